@@ -1,0 +1,26 @@
+"""aniformer-kernels: fused GPU ops for AniFormer-style mesh transformers, with a PyTorch reference fallback.
+
+Public API::
+
+    vertex_attention(q, k, v, *, scale=1.0, backend=None)       # (B, C, V) x3 -> (B, Cv, V)
+    spadain(x, cond, wg, bg, wb, bb, *, eps=1e-5, relu=False, backend=None)
+    VertexSelfAttention, SPAdaIN, SPAdaINResBlock                # drop-in modules, public parameter names
+    patch(model) -> int                                          # swap them into an existing model
+    available_backends(), explain_backend(op, *tensors)          # what runs here, and what auto picks
+"""
+
+from . import _dispatch
+from ._dispatch import ENV_VAR, BackendUnavailableError, available_backends
+from ._dispatch import explain as explain_backend
+from .functional import spadain, vertex_attention
+from .modules import SPAdaIN, SPAdaINResBlock, VertexSelfAttention
+from .patch import patch
+
+_dispatch._load_backends()
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ENV_VAR", "BackendUnavailableError", "available_backends", "explain_backend",
+    "vertex_attention", "spadain", "VertexSelfAttention", "SPAdaIN", "SPAdaINResBlock", "patch",
+]

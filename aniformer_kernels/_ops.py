@@ -1,0 +1,108 @@
+"""Defines each backend's ops as ``torch.library`` custom ops, with fake (meta) implementations and autograd.
+
+Every backend supplies plain-torch launchers with the signatures below; this module wraps them into ops named
+``aniformer_kernels::<op>_<backend>`` and ``aniformer_kernels::<op>_<backend>_backward`` so that the shape
+logic, the saved tensors and the gradient plumbing are written once, not once per backend.
+
+vertex attention
+    forward  ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``
+    backward ``(grad_out, q, k, v, out, lse, scale) -> (dq, dk, dv)``
+    ``lse[b, i] = log Σ_j exp(scale · q[b,:,i]·k[b,:,j])`` is the only statistic the backward needs: it recomputes
+    the scores from q and k, so nothing of size V×V is ever saved.
+
+SPAdaIN
+    forward  ``(x (B,C,V), cond (B,Cc,V), wg (C,Cc), bg (C,), wb (C,Cc), bb (C,), eps, relu)
+              -> (y (B,C,V) in x.dtype, mean (B,C) float32, rstd (B,C) float32)``
+    backward ``(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu, need_cond_grad) -> (dx, dcond, dwg, dbg, dwb, dbb)``
+    ``dcond`` is an empty tensor when ``need_cond_grad`` is false. Only x, cond, the parameters and the two (B, C)
+    statistics are saved: γ, β, the normalised x and the ReLU mask are recomputed in the backward.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Dict
+
+import torch
+
+_NS = "aniformer_kernels"
+_DEFINED: Dict[str, object] = {}
+
+
+def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
+    """Register the forward/backward launchers of one backend; returns the forward op."""
+    name = f"vertex_attention_{backend}"
+    fwd_op = torch.library.custom_op(
+        f"{_NS}::{name}", fwd, mutates_args=(),
+        schema="(Tensor q, Tensor k, Tensor v, float scale) -> (Tensor, Tensor)")
+    bwd_op = torch.library.custom_op(
+        f"{_NS}::{name}_backward", bwd, mutates_args=(),
+        schema="(Tensor grad_out, Tensor q, Tensor k, Tensor v, Tensor out, Tensor lse, float scale)"
+               " -> (Tensor, Tensor, Tensor)")
+
+    @fwd_op.register_fake
+    def _(q, k, v, scale):
+        B, _, V = q.shape
+        return (q.new_empty((B, v.shape[1], V)), q.new_empty((B, V), dtype=torch.float32))
+
+    @bwd_op.register_fake
+    def _(grad_out, q, k, v, out, lse, scale):
+        return torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
+
+    def setup_context(ctx, inputs, output):
+        q, k, v, scale = inputs
+        out, lse = output
+        ctx.save_for_backward(q, k, v, out, lse)
+        ctx.scale = scale
+
+    def backward(ctx, grad_out, grad_lse):
+        q, k, v, out, lse = ctx.saved_tensors
+        # lse is an auxiliary output: nothing in the public API returns it, so its gradient is always zero.
+        dq, dk, dv = bwd_op(grad_out.contiguous(), q, k, v, out, lse, ctx.scale)
+        return dq, dk, dv, None
+
+    fwd_op.register_autograd(backward, setup_context=setup_context)
+    _DEFINED[name] = fwd_op
+    return fwd_op
+
+
+def define_spadain_op(backend: str, fwd: Callable, bwd: Callable):
+    """Register the forward/backward launchers of one backend; returns the forward op."""
+    name = f"spadain_{backend}"
+    fwd_op = torch.library.custom_op(
+        f"{_NS}::{name}", fwd, mutates_args=(),
+        schema="(Tensor x, Tensor cond, Tensor weight_gamma, Tensor bias_gamma, Tensor weight_beta, "
+               "Tensor bias_beta, float eps, bool relu) -> (Tensor, Tensor, Tensor)")
+    bwd_op = torch.library.custom_op(
+        f"{_NS}::{name}_backward", bwd, mutates_args=(),
+        schema="(Tensor grad_y, Tensor x, Tensor cond, Tensor weight_gamma, Tensor bias_gamma, "
+               "Tensor weight_beta, Tensor bias_beta, Tensor mean, Tensor rstd, bool relu, bool need_cond_grad)"
+               " -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)")
+
+    @fwd_op.register_fake
+    def _(x, cond, wg, bg, wb, bb, eps, relu):
+        B, C, _ = x.shape
+        stat = x.new_empty((B, C), dtype=torch.float32)
+        return torch.empty_like(x), stat, stat.clone()
+
+    @bwd_op.register_fake
+    def _(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu, need_cond_grad):
+        dcond = torch.empty_like(cond) if need_cond_grad else cond.new_empty((0,))
+        return (torch.empty_like(x), dcond, torch.empty_like(wg), torch.empty_like(bg),
+                torch.empty_like(wb), torch.empty_like(bb))
+
+    def setup_context(ctx, inputs, output):
+        x, cond, wg, bg, wb, bb, eps, relu = inputs
+        _, mean, rstd = output
+        ctx.save_for_backward(x, cond, wg, bg, wb, bb, mean, rstd)
+        ctx.relu = relu
+
+    def backward(ctx, grad_y, grad_mean, grad_rstd):
+        x, cond, wg, bg, wb, bb, mean, rstd = ctx.saved_tensors
+        need_cond = ctx.needs_input_grad[1]
+        dx, dcond, dwg, dbg, dwb, dbb = bwd_op(grad_y.contiguous(), x, cond, wg, bg, wb, bb, mean, rstd,
+                                               ctx.relu, need_cond)
+        return dx, (dcond if need_cond else None), dwg, dbg, dwb, dbb, None, None
+
+    fwd_op.register_autograd(backward, setup_context=setup_context)
+    _DEFINED[name] = fwd_op
+    return fwd_op
