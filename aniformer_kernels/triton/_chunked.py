@@ -46,8 +46,10 @@ import triton.language as tl
 WORKSPACE_BYTES = 64 * 2**20
 #: V is padded to a multiple of this (a multiple of 8 keeps cuBLAS on its fast path; 64 matches the kernels' tiles).
 PAD = 64
-#: Row block of the fused softmax kernels (elements of one row handled per loop step).
-_BLOCK = 1024
+#: Longest padded row the forward softmax holds in registers (one read of S); longer rows take two passes.
+ONE_PASS_MAX = 32768
+#: Row step of the two-pass forward softmax.
+TWO_PASS_BLOCK = 4096
 
 
 def _round_up(x: int, m: int) -> int:
@@ -58,199 +60,275 @@ def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-def _per_row_bytes(Vp: int, C: int, Cv: int, dtype: torch.dtype, backward: bool) -> int:
-    e = torch.empty((), dtype=dtype).element_size()
-    a = torch.empty((), dtype=_acc_dtype(dtype)).element_size()
+def _elt(dtype: torch.dtype) -> int:
+    return torch.empty((), dtype=dtype).element_size()
+
+
+def _per_row_bytes(Vp: int, C: int, Cv: int, dtype: torch.dtype, backward: bool, score_dtype: torch.dtype) -> int:
+    """Chunk-buffer bytes per query row (one batch element)."""
+    e, s = _elt(dtype), _elt(score_dtype)
     if backward:
-        return Vp * (2 * a + 2 * e) + C * e          # S, dP (acc) + P, dS (input dtype) + dq rows
-    return Vp * (a + e) + Cv * e                      # S (acc) + P (input dtype) + output rows
+        return Vp * (2 * s + 2 * e) + C * e           # S, dP (score dtype) + P, dS (input dtype) + dq rows
+    return Vp * (s + e) + Cv * e                      # S (score dtype) + P (input dtype) + output rows
 
 
-def chunk_rows(V: int, C: int, Cv: int, dtype: torch.dtype, backward: bool = False) -> int:
-    """Query rows per chunk: the largest multiple of ``PAD`` whose buffers fit ``WORKSPACE_BYTES`` (at least PAD)."""
+def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
+         score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None):
+    """``(g, n)``: batch elements per group and query rows per chunk.
+
+    ``n`` is a multiple of ``PAD`` such that the chunk buffers of ``g`` batch elements fit ``WORKSPACE_BYTES``; the
+    rows are split into chunks of equal size (so no GEMM is a thin tail). When a whole batch element fits, ``g > 1``
+    elements share each GEMM (``n = Vp``), which keeps small meshes from being launch-bound. ``chunk`` forces ``n``
+    (tests) and then ``g = 1``."""
     Vp = _round_up(V, PAD)
-    n = WORKSPACE_BYTES // _per_row_bytes(Vp, C, Cv, dtype, backward) // PAD * PAD
-    return max(PAD, min(Vp, n))
+    sd = _score_dtype(dtype, score_dtype)
+    if chunk is not None:
+        return 1, max(PAD, min(Vp, _round_up(chunk, PAD)))
+    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward, sd)
+    n_max = max(PAD, WORKSPACE_BYTES // per_row // PAD * PAD)
+    if n_max >= Vp:
+        return max(1, min(B, WORKSPACE_BYTES // (per_row * Vp))), Vp
+    pieces = -(-Vp // n_max)
+    return 1, _round_up(-(-Vp // pieces), PAD)
 
 
-def workspace_bytes(V: int, C: int, Cv: int, dtype: torch.dtype, backward: bool = False,
-                    chunk: Optional[int] = None) -> int:
-    """Upper bound of the device memory the launcher allocates beyond its inputs, outputs and (B, V) statistics."""
+def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
+                    score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None) -> int:
+    """Upper bound of the device memory a launcher allocates beyond its inputs, outputs and (B, V) statistics:
+    the chunk buffers (at most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the zero-padded
+    copies (only when ``V % PAD != 0``) and, in the backward, the dk/dv accumulators and the delta row."""
+    g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk)
     Vp = _round_up(V, PAD)
-    n = chunk_rows(V, C, Cv, dtype, backward) if chunk is None else chunk
-    e = torch.empty((), dtype=dtype).element_size()
-    a = torch.empty((), dtype=_acc_dtype(dtype)).element_size()
-    total = n * _per_row_bytes(Vp, C, Cv, dtype, backward)
-    if Vp != V:                                       # padded copies of one batch element
-        total += Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
+    e = _elt(dtype)
+    a = _elt(_acc_dtype(dtype))
+    total = g * n * _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype))
+    if Vp != V:
+        total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
-        total += Vp * a * (C + Cv) + Vp * 4           # dk, dv accumulators of one batch element; delta row
+        total += g * Vp * a * (C + Cv) + B * V * 4
     return total
 
 
 @triton.jit
-def _softmax_fwd(S, P, LSE, V, Vp, rows_valid, stride_s, stride_p, scale,
-                 BLOCK: tl.constexpr):
-    """One program per score row: lse = log sum_{j<V} exp(scale*S) in float32 (online max/sum over BLOCK-wide steps),
-    then P = exp(scale*S - lse) for j < V and 0 for the padded columns V <= j < Vp. Rows >= rows_valid (padded
-    queries) get P but no lse."""
-    r = tl.program_id(0).to(tl.int64)
-    s_row = S + r * stride_s
-    p_row = P + r * stride_p
-    c = scale * 1.4426950408889634                    # work in base 2: exp(x) = exp2(x * log2(e))
-    m = tl.full((), float("-inf"), tl.float32)
-    l = tl.zeros((), tl.float32)
-    for j0 in range(0, V, BLOCK):
-        offs = j0 + tl.arange(0, BLOCK)
-        x = tl.load(s_row + offs, mask=offs < V, other=float("-inf")).to(tl.float32) * c
-        m_new = tl.maximum(m, tl.max(x, axis=0))
-        l = l * tl.exp2(m - m_new) + tl.sum(tl.exp2(x - m_new), axis=0)
-        m = m_new
-    lse2 = m + tl.log2(l)
-    for j0 in range(0, Vp, BLOCK):
-        offs = j0 + tl.arange(0, BLOCK)
-        x = tl.load(s_row + offs, mask=offs < V, other=float("-inf")).to(tl.float32) * c
-        tl.store(p_row + offs, tl.exp2(x - lse2).to(P.dtype.element_ty), mask=offs < Vp)
-    if r < rows_valid:
-        tl.store(LSE + r, lse2 * 0.6931471805599453)
+def _softmax_fwd(S, P, LSE, V, Vp, n_rows, rows, rows_valid, i0, stride_sb, stride_sr, stride_pb, stride_pr, scale,
+                 ROWS: tl.constexpr, BLOCK: tl.constexpr, ONE_PASS: tl.constexpr):
+    """Rows of a (g, rows, Vp) score block, ROWS rows per program (grid cdiv(g*rows, ROWS)):
+    lse = log sum_{j<V} exp(scale*S) in float32, P = exp(scale*S - lse) for j < V and 0 for the padded columns
+    V <= j < Vp. Query rows i >= rows_valid (padding) get P but no lse. ONE_PASS (BLOCK >= Vp): each row is read
+    once and held in registers; otherwise an online max/sum over BLOCK-wide steps and a second read of the row."""
+    r = tl.program_id(0) * ROWS + tl.arange(0, ROWS)
+    r_ok = r < n_rows
+    bl = (r // rows).to(tl.int64)
+    i = r % rows
+    s_row = S + bl * stride_sb + i.to(tl.int64) * stride_sr
+    p_row = P + bl * stride_pb + i.to(tl.int64) * stride_pr
+    c = scale * 1.4426950408889634                    # base 2 throughout: exp(x) = exp2(x * log2(e))
+    if ONE_PASS:
+        offs = tl.arange(0, BLOCK)
+        x = tl.load(s_row[:, None] + offs[None, :], mask=r_ok[:, None] & (offs[None, :] < V),
+                    other=float("-inf")).to(tl.float32) * c
+        m = tl.where(r_ok, tl.max(x, axis=1), 0.0)  # rows past the end: keep them finite (nothing is stored)
+        lse2 = m + tl.log2(tl.sum(tl.exp2(x - m[:, None]), axis=1))
+        tl.store(p_row[:, None] + offs[None, :], tl.exp2(x - lse2[:, None]).to(P.dtype.element_ty),
+                 mask=r_ok[:, None] & (offs[None, :] < Vp))
+    else:
+        m = tl.full((ROWS,), float("-inf"), tl.float32)
+        l = tl.zeros((ROWS,), tl.float32)
+        for j0 in range(0, V, BLOCK):
+            offs = j0 + tl.arange(0, BLOCK)
+            x = tl.load(s_row[:, None] + offs[None, :], mask=r_ok[:, None] & (offs[None, :] < V),
+                        other=float("-inf")).to(tl.float32) * c
+            m_new = tl.where(r_ok, tl.maximum(m, tl.max(x, axis=1)), 0.0)
+            l = l * tl.exp2(m - m_new) + tl.sum(tl.exp2(x - m_new[:, None]), axis=1)
+            m = m_new
+        lse2 = m + tl.log2(l)
+        for j0 in range(0, Vp, BLOCK):
+            offs = j0 + tl.arange(0, BLOCK)
+            x = tl.load(s_row[:, None] + offs[None, :], mask=r_ok[:, None] & (offs[None, :] < V),
+                        other=float("-inf")).to(tl.float32) * c
+            tl.store(p_row[:, None] + offs[None, :], tl.exp2(x - lse2[:, None]).to(P.dtype.element_ty),
+                     mask=r_ok[:, None] & (offs[None, :] < Vp))
+    tl.store(LSE + bl * V + i0 + i, lse2 * 0.6931471805599453, mask=r_ok & (i < rows_valid))
 
 
 @triton.jit
-def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, rows_valid, stride_s, stride_dp, stride_p, stride_ds, scale,
-                 BLOCK: tl.constexpr):
-    """One program per score row: P = exp(scale*S - lse), dS = scale * P * (dP - delta), both 0 for padded columns
-    (j >= V) and padded query rows (r >= rows_valid); written in the GEMM input dtype. The scale of dq = scale*k*dS^T
-    and dk = scale*q*dS is folded into dS here."""
-    r = tl.program_id(0).to(tl.int64)
-    valid = r < rows_valid
-    lse2 = tl.load(LSE + r, mask=valid, other=0.0) * 1.4426950408889634
-    delta = tl.load(DELTA + r, mask=valid, other=0.0)
-    c = scale * 1.4426950408889634
-    v_live = tl.where(valid, V, 0)                    # padded query rows: every column is dead
-    for j0 in range(0, Vp, BLOCK):
-        offs = j0 + tl.arange(0, BLOCK)
-        live = offs < v_live
-        x = tl.load(S + r * stride_s + offs, mask=live, other=float("-inf")).to(tl.float32)
-        dp = tl.load(DP + r * stride_dp + offs, mask=live, other=0.0).to(tl.float32)
-        p = tl.exp2(x * c - lse2)
-        p = tl.where(live, p, 0.0)
-        ds = p * (dp - delta) * scale
-        tl.store(P + r * stride_p + offs, p.to(P.dtype.element_ty), mask=offs < Vp)
-        tl.store(DS + r * stride_ds + offs, ds.to(DS.dtype.element_ty), mask=offs < Vp)
+def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, stride_sb, stride_sr, stride_pb,
+                 stride_pr, scale, ROWS: tl.constexpr, BLOCK: tl.constexpr):
+    """Tiles of ROWS x BLOCK of a (g, rows, Vp) block (grid (cdiv(g*rows, ROWS), cdiv(Vp, BLOCK))):
+    P = exp(scale*S - lse), dS = scale*P*(dP - delta), both 0 for padded columns (j >= V) and padded query rows
+    (i >= rows_valid), written in the GEMM input dtype. S and dP share strides, as do P and dS. The scale of
+    dq = scale*k*dS^T and dk = scale*q*dS is folded in here."""
+    r = tl.program_id(0) * ROWS + tl.arange(0, ROWS)
+    r_ok = r < n_rows
+    bl = (r // rows).to(tl.int64)
+    i = r % rows
+    valid = r_ok & (i < rows_valid)
+    stat = bl * V + i0 + i
+    lse2 = tl.load(LSE + stat, mask=valid, other=0.0) * 1.4426950408889634
+    delta = tl.load(DELTA + stat, mask=valid, other=0.0)
+    offs = tl.program_id(1) * BLOCK + tl.arange(0, BLOCK)
+    live = valid[:, None] & (offs[None, :] < V)       # padded query rows: every column is dead
+    store = r_ok[:, None] & (offs[None, :] < Vp)
+    so = (bl * stride_sb + i.to(tl.int64) * stride_sr)[:, None] + offs[None, :]
+    po = (bl * stride_pb + i.to(tl.int64) * stride_pr)[:, None] + offs[None, :]
+    x = tl.load(S + so, mask=live, other=float("-inf")).to(tl.float32)
+    dp = tl.load(DP + so, mask=live, other=0.0).to(tl.float32)
+    p = tl.where(live, tl.exp2(x * (scale * 1.4426950408889634) - lse2[:, None]), 0.0)
+    ds = p * (dp - delta[:, None]) * scale
+    tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
+    tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
 
 
 @triton.jit
-def _delta_kernel(DO, O, DELTA, C, V, stride_b, stride_c, stride_ob, stride_oc, BLOCK_V: tl.constexpr,
+def _delta_kernel(DO, O, DELTA, C, V, s_db, s_dc, s_dv, s_ob, s_oc, s_ov, BLOCK_V: tl.constexpr,
                   BLOCK_C: tl.constexpr):
-    """delta[b, i] = sum_c dO[b, c, i] * O[b, c, i] in float32; grid (B, cdiv(V, BLOCK_V))."""
+    """delta[b, i] = sum_c dO[b, c, i] * O[b, c, i] in float32 (any strides); grid (B, cdiv(V, BLOCK_V))."""
     b = tl.program_id(0).to(tl.int64)
     offs_v = tl.program_id(1) * BLOCK_V + tl.arange(0, BLOCK_V)
     acc = tl.zeros((BLOCK_V,), tl.float32)
     for c0 in range(0, C, BLOCK_C):
         offs_c = c0 + tl.arange(0, BLOCK_C)
         mask = (offs_c[:, None] < C) & (offs_v[None, :] < V)
-        do = tl.load(DO + b * stride_b + offs_c[:, None] * stride_c + offs_v[None, :], mask=mask, other=0.0)
-        o = tl.load(O + b * stride_ob + offs_c[:, None] * stride_oc + offs_v[None, :], mask=mask, other=0.0)
+        do = tl.load(DO + b * s_db + offs_c[:, None] * s_dc + offs_v[None, :] * s_dv, mask=mask, other=0.0)
+        o = tl.load(O + b * s_ob + offs_c[:, None] * s_oc + offs_v[None, :] * s_ov, mask=mask, other=0.0)
         acc += tl.sum(do.to(tl.float32) * o.to(tl.float32), axis=0)
     tl.store(DELTA + b * V + offs_v, acc, mask=offs_v < V)
 
 
-def _mm_acc(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a @ b with float32 (float64 for float64) output; half inputs stay on the tensor cores on CUDA."""
-    acc = _acc_dtype(a.dtype)
-    if a.dtype == acc:
-        return a @ b
+def _score_dtype(dtype: torch.dtype, score_dtype: Optional[torch.dtype]) -> torch.dtype:
+    acc = _acc_dtype(dtype)
+    if score_dtype is None:
+        return acc
+    if score_dtype not in (dtype, acc):
+        raise ValueError(f"score_dtype must be {dtype} or {acc}, got {score_dtype}")
+    return score_dtype
+
+
+def _bmm(a: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+    """a @ b with ``out_dtype`` output; half inputs stay on the tensor cores (float32 accumulation) on CUDA."""
+    if a.dtype == out_dtype:
+        return torch.bmm(a, b)
     if a.is_cuda:
-        return torch.mm(a, b, out_dtype=acc)
-    return a.to(acc) @ b.to(acc)
+        return torch.bmm(a, b, out_dtype=out_dtype)
+    return torch.bmm(a.to(out_dtype), b.to(out_dtype))
 
 
-def _addmm_acc_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+def _baddbmm_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
     """acc += a @ b, accumulated in acc's dtype (float32 for half inputs) inside the GEMM."""
     if a.dtype == acc.dtype:
-        acc.addmm_(a, b)
+        acc.baddbmm_(a, b)
     elif a.is_cuda:
-        torch.addmm(acc, a, b, out_dtype=acc.dtype, out=acc)
+        torch.ops.aten.baddbmm.dtype_out(acc, a, b, acc.dtype, out=acc)
     else:
-        acc.addmm_(a.to(acc.dtype), b.to(acc.dtype))
+        acc.baddbmm_(a.to(acc.dtype), b.to(acc.dtype))
 
 
 def _padded(x: torch.Tensor, Vp: int) -> torch.Tensor:
-    """(C, V) -> (C, Vp) with zero columns V..Vp (the input itself when already aligned)."""
-    C, V = x.shape
-    if V == Vp and x.is_contiguous():
+    """(g, C, V) -> (g, C, Vp) with zero columns V..Vp; the input itself when it is already aligned and dense."""
+    g, C, V = x.shape
+    if V == Vp and x.stride(2) == 1 and x.stride(1) == V:
         return x
-    out = x.new_zeros((C, Vp))
-    out[:, :V] = x
+    out = x.new_zeros((g, C, Vp))
+    out[:, :, :V] = x
     return out
 
 
+def _fwd_tiles(Vp: int):
+    """(ROWS, BLOCK, ONE_PASS, num_warps) of the forward row kernel: one pass while a row fits 32768 float32
+    registers of one program; short rows are packed ROWS to a program so that each handles >= 4096 elements."""
+    block = triton.next_power_of_2(Vp)
+    if block <= ONE_PASS_MAX:
+        return max(1, 4096 // block), block, True, max(4, min(16, block // 2048))
+    return max(1, 4096 // TWO_PASS_BLOCK), TWO_PASS_BLOCK, False, 8
+
+
+def _bwd_tiles(Vp: int):
+    """(ROWS, BLOCK) of the backward elementwise kernel: 4096-element tiles, at most 1024 columns wide."""
+    block = min(1024, triton.next_power_of_2(Vp))
+    return 4096 // block, block
+
+
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
-                    chunk: Optional[int] = None):
+                    chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
-    ``chunk`` overrides the query rows per chunk (a multiple of ``PAD``; tests use it to force several chunks)."""
+    ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``; tests use it to run several
+    chunks). ``score_dtype`` is the dtype of the score block: float32 (default; float64 for float64 inputs) or the
+    input dtype, which halves the score traffic but rounds the logits to the input precision before the
+    exponential, as plain PyTorch does."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
-    n = chunk_rows(V, C, Cv, q.dtype) if chunk is None else min(_round_up(chunk, PAD), Vp)
+    sd = _score_dtype(q.dtype, score_dtype)
+    g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk)
+    rows_t, block, one_pass, warps = _fwd_tiles(Vp)
     out = torch.empty((B, Cv, V), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
-    p = torch.empty((n, Vp), dtype=q.dtype, device=q.device)
-    for b in range(B):
-        qb, kb, vb = _padded(q[b], Vp), _padded(k[b], Vp), _padded(v[b], Vp)
+    for b0 in range(0, B, g):
+        b1 = min(B, b0 + g)
+        qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
         for i0 in range(0, V, n):
-            rows = min(n, Vp - i0)
-            valid = min(n, V - i0)
-            s = _mm_acc(qb[:, i0:i0 + rows].t(), kb)                      # (rows, Vp), float32
-            _softmax_fwd[(rows,)](s, p, lse[b, i0:], V, Vp, valid, s.stride(0), p.stride(0), float(scale),
-                                  BLOCK=_BLOCK, num_warps=4)
-            o_t = p[:rows] @ vb.t()                                       # (rows, Cv), input dtype
-            out[b, :, i0:i0 + valid] = o_t[:valid].t()
+            rows, valid = min(n, Vp - i0), min(n, V - i0)
+            s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)        # (g, rows, Vp)
+            p = torch.empty((b1 - b0, rows, Vp), dtype=q.dtype, device=q.device)
+            nr = (b1 - b0) * rows
+            _softmax_fwd[(triton.cdiv(nr, rows_t),)](s, p, lse[b0:], V, Vp, nr, rows, valid, i0, s.stride(0),
+                                                     s.stride(1), p.stride(0), p.stride(1), float(scale),
+                                                     ROWS=rows_t, BLOCK=block, ONE_PASS=one_pass, num_warps=warps)
+            del s
+            o_t = torch.bmm(p, vg.transpose(1, 2))                            # (g, rows, Cv)
+            out[b0:b1, :, i0:i0 + valid] = o_t[:, :valid].transpose(1, 2)
     return out, lse
 
 
 def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                     out: torch.Tensor, lse: torch.Tensor, scale: float, *, chunk: Optional[int] = None):
+                     out: torch.Tensor, lse: torch.Tensor, scale: float, *, chunk: Optional[int] = None,
+                     score_dtype: Optional[torch.dtype] = None):
     """Backward: ``(grad_out, q, k, v, out, lse, scale) -> (dq, dk, dv)`` in the inputs' dtypes.
 
-    ``chunk`` overrides the query rows per chunk (a multiple of ``PAD``)."""
+    ``chunk`` and ``score_dtype`` (here: the dtype of S and dP) as in :func:`chunked_forward`. With a single chunk
+    per batch element dk and dv are one GEMM each; with several they accumulate in float32 inside the GEMMs."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
-    n = chunk_rows(V, C, Cv, q.dtype, backward=True) if chunk is None else min(_round_up(chunk, PAD), Vp)
+    sd = _score_dtype(q.dtype, score_dtype)
+    g, n = plan(B, C, Cv, V, q.dtype, True, sd, chunk)
     acc = _acc_dtype(q.dtype)
     dev = q.device
-    grad_out = grad_out.contiguous()
-    out = out.contiguous()
     delta = torch.empty((B, V), dtype=torch.float32, device=dev)
-    _delta_kernel[(B, triton.cdiv(V, 128))](grad_out, out, delta, Cv, V, grad_out.stride(0), grad_out.stride(1),
-                                            out.stride(0), out.stride(1), BLOCK_V=128, BLOCK_C=32, num_warps=4)
-    dq = torch.empty_like(q)
-    dk = torch.empty_like(k)
-    dv = torch.empty_like(v)
-    p = torch.empty((n, Vp), dtype=q.dtype, device=dev)
-    ds = torch.empty((n, Vp), dtype=q.dtype, device=dev)
-    dk_acc = torch.empty((C, Vp), dtype=acc, device=dev)
-    dv_acc = torch.empty((Cv, Vp), dtype=acc, device=dev)
-    for b in range(B):
-        qb, kb, vb = _padded(q[b], Vp), _padded(k[b], Vp), _padded(v[b], Vp)
-        dob = _padded(grad_out[b], Vp)
-        dk_acc.zero_()
-        dv_acc.zero_()
+    _delta_kernel[(B, triton.cdiv(V, 128))](grad_out, out, delta, Cv, V, *grad_out.stride(), *out.stride(),
+                                            BLOCK_V=128, BLOCK_C=32, num_warps=4)
+    dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
+    single = n >= Vp
+    rows_t, block = _bwd_tiles(Vp)
+    for b0 in range(0, B, g):
+        b1 = min(B, b0 + g)
+        gb = b1 - b0
+        qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
+        dog = _padded(grad_out[b0:b1], Vp)
+        if not single:
+            dk_acc = torch.zeros((gb, C, Vp), dtype=acc, device=dev)
+            dv_acc = torch.zeros((gb, Cv, Vp), dtype=acc, device=dev)
         for i0 in range(0, V, n):
-            rows = min(n, Vp - i0)
-            valid = min(n, V - i0)
-            q_c, do_c = qb[:, i0:i0 + rows], dob[:, i0:i0 + rows]
-            s = _mm_acc(q_c.t(), kb)                                      # (rows, Vp)
-            dp = _mm_acc(do_c.t(), vb)                                    # (rows, Vp)
-            _softmax_bwd[(rows,)](s, dp, p, ds, lse[b, i0:], delta[b, i0:], V, Vp, valid,
-                                  s.stride(0), dp.stride(0), p.stride(0), ds.stride(0), float(scale),
-                                  BLOCK=_BLOCK, num_warps=4)
-            _addmm_acc_(dv_acc, do_c, p[:rows])                           # dv += dO_c P_c
-            _addmm_acc_(dk_acc, q_c, ds[:rows])                           # dk += scale q_c dS_c
-            dq_t = ds[:rows] @ kb.t()                                     # (rows, C) = scale dS_c k^T
-            dq[b, :, i0:i0 + valid] = dq_t[:valid].t()
-        dk[b] = dk_acc[:, :V]
-        dv[b] = dv_acc[:, :V]
+            rows, valid = min(n, Vp - i0), min(n, V - i0)
+            q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]
+            s = _bmm(q_c.transpose(1, 2), kg, sd)                             # (g, rows, Vp)
+            dp = _bmm(do_c.transpose(1, 2), vg, sd)                           # (g, rows, Vp)
+            p = torch.empty((gb, rows, Vp), dtype=q.dtype, device=dev)
+            ds = torch.empty_like(p)
+            _softmax_bwd[(triton.cdiv(gb * rows, rows_t), triton.cdiv(Vp, block))](
+                s, dp, p, ds, lse[b0:], delta[b0:], V, Vp, gb * rows, rows, valid, i0, s.stride(0), s.stride(1),
+                p.stride(0), p.stride(1), float(scale), ROWS=rows_t, BLOCK=block, num_warps=4)
+            del s, dp
+            if single:                                                        # the whole of dk, dv at once
+                dv[b0:b1] = torch.bmm(do_c, p)[:, :, :V]
+                dk[b0:b1] = torch.bmm(q_c, ds)[:, :, :V]
+            else:
+                _baddbmm_(dv_acc, do_c, p)                                    # dv += dO_c P_c
+                _baddbmm_(dk_acc, q_c, ds)                                    # dk += scale q_c dS_c
+            dq_t = torch.bmm(ds, kg.transpose(1, 2))                          # (g, rows, C) = scale dS_c k^T
+            dq[b0:b1, :, i0:i0 + valid] = dq_t[:, :valid].transpose(1, 2)
+        if not single:
+            dk[b0:b1] = dk_acc[:, :, :V]
+            dv[b0:b1] = dv_acc[:, :, :V]
     return dq, dk, dv

@@ -1,0 +1,224 @@
+"""Query-chunked GEMM attention (aniformer_kernels/triton/_chunked.py) against the float64 reference.
+
+CPU (CI): the Triton kernels under TRITON_INTERPRET=1 (set by conftest), GEMMs as torch matmuls, small shapes with
+forced small chunks so that several chunks, a masked key tail and padded query rows all run. Every torch.empty /
+empty_like inside the launchers is poisoned with NaN, so an element left unwritten (or a padded element read
+without masking) shows up as NaN in the result.
+GPU (marked gpu): C in {512, 1024}, V in {37, 3889, 6890}, bf16/fp16/fp32: error vs float64 at most 2x that of plain
+PyTorch (bmm -> softmax -> bmm, autograd) in the same dtype; large logits; the memory bound at V = 27,554.
+"""
+
+import contextlib
+import math
+
+import pytest
+import torch
+
+import aniformer_kernels  # noqa: F401  (registers the reference op)
+from aniformer_kernels.reference import attention as ref
+from aniformer_kernels.triton import _chunked
+
+CUDA = torch.cuda.is_available()
+
+
+def _ref64(q, k, v, grad, scale):
+    q, k, v, grad = (t.double() for t in (q, k, v, grad))
+    out, lse = ref._fwd(q, k, v, scale)
+    return (out, lse) + tuple(ref._bwd(grad, q, k, v, out, lse.double(), scale))
+
+
+@contextlib.contextmanager
+def _poisoned():
+    """torch.empty / empty_like return NaN-filled floating tensors inside the block (the launchers only)."""
+    empty, empty_like = torch.empty, torch.empty_like
+
+    def fill(t):
+        return t.fill_(float("nan")) if t.is_floating_point() else t
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch, "empty", lambda *a, **kw: fill(empty(*a, **kw)))
+        mp.setattr(torch, "empty_like", lambda *a, **kw: fill(empty_like(*a, **kw)))
+        yield
+
+
+def _inputs(B, C, Cv, V, dtype=torch.float32, device="cpu", logit_std=1.0, seed=0):
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    amp = math.sqrt(logit_std) / C ** 0.25          # q_i . k_j ~ N(0, logit_std^2)
+    q = (torch.randn(B, C, V, generator=g) * amp).to(device, dtype)
+    k = (torch.randn(B, C, V, generator=g) * amp).to(device, dtype)
+    v = torch.randn(B, Cv, V, generator=g).to(device, dtype)
+    grad = torch.randn(B, Cv, V, generator=g).to(device, dtype)
+    return q, k, v, grad
+
+
+def _run(q, k, v, grad, scale, **kw):
+    """Forward and backward of the chunked launchers, with every buffer they allocate poisoned on CPU."""
+    with _poisoned() if q.device.type == "cpu" else contextlib.nullcontext():
+        out, lse = _chunked.chunked_forward(q, k, v, scale, **kw)
+        return (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, scale, **kw))
+
+
+NAMES = ("out", "lse", "dq", "dk", "dv")
+
+
+@pytest.mark.parametrize("B,C,Cv,V,chunk", [
+    (2, 16, 32, 1, None),        # a single key
+    (2, 32, 16, 7, None),        # Cv < C, one group of both batch elements
+    (2, 64, 32, 37, None),
+    (2, 16, 48, 130, 64),        # three chunks, the last with 2 valid rows and 62 padded ones
+    (3, 32, 32, 130, None),      # whole batch elements grouped into one GEMM
+])
+def test_matches_float64_reference(B, C, Cv, V, chunk):
+    q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0)
+    got = _run(q, k, v, grad, 0.7, chunk=chunk)
+    want = _ref64(q, k, v, grad, 0.7)
+    for name, a, b in zip(NAMES, got, want):
+        assert a.dtype == (torch.float32 if name == "lse" else q.dtype), name
+        assert a.shape == b.shape, name
+        assert torch.isfinite(a).all(), name
+        _close(a, b, 1e-4)
+
+
+def test_two_pass_softmax(monkeypatch):
+    """Rows longer than ONE_PASS_MAX take the online two-pass softmax (forced here at a small V)."""
+    monkeypatch.setattr(_chunked, "ONE_PASS_MAX", 64)
+    monkeypatch.setattr(_chunked, "TWO_PASS_BLOCK", 64)
+    q, k, v, grad = _inputs(2, 16, 16, 150, logit_std=5.0)
+    with _poisoned():
+        got = _chunked.chunked_forward(q, k, v, 1.0, chunk=64)
+    want = _ref64(q, k, v, grad, 1.0)
+    for name, a, b in zip(NAMES[:2], got, want):
+        _close(a, b, 1e-4)
+
+
+def test_large_logits_no_nan():
+    """|q.k| in the hundreds (unscaled features): exact max subtraction, nothing overflows."""
+    q, k, v, grad = _inputs(2, 64, 32, 37, logit_std=300.0)
+    got = _run(q, k, v, grad, 1.0, chunk=64)
+    want = _ref64(q, k, v, grad, 1.0)
+    assert want[1].abs().max() > 100                                # the logits really are large
+    for name, a, b in zip(NAMES, got, want):
+        assert torch.isfinite(a).all(), name
+        _close(a, b, 1e-3)
+
+
+def test_strided_inputs():
+    """Inputs that are views (V not the innermost dense axis) are read correctly."""
+    q, k, v, grad = _inputs(2, 32, 16, 37)
+    qs = q.transpose(1, 2).contiguous().transpose(1, 2)             # (B, C, V) with stride(2) = C
+    vs = torch.cat([v, v], dim=1)[:, ::2]                           # every other channel
+    got = _run(qs, k, vs, grad, 1.0)
+    want = _ref64(q, k, vs, grad, 1.0)
+    for name, a, b in zip(NAMES, got, want):
+        _close(a, b, 1e-4)
+
+
+@pytest.mark.parametrize("score_dtype", [torch.float32, torch.bfloat16])
+def test_bfloat16_within_twice_plain_error(score_dtype):
+    """bf16 inputs: error vs float64 at most 2x that of the reference computed from the same bf16 inputs."""
+    q, k, v, grad = _inputs(2, 32, 32, 130, dtype=torch.bfloat16, logit_std=4.0)
+    got = _run(q, k, v, grad, 1.0, chunk=64, score_dtype=score_dtype)
+    want = _ref64(q, k, v, grad, 1.0)
+    plain = _plain(q, k, v, grad, 1.0)
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert a.dtype == (torch.float32 if name == "lse" else torch.bfloat16), name
+        assert _err(a, b) <= 2 * _err(p, b) + 1e-6, name
+
+
+def test_plan_respects_workspace():
+    for B, C, Cv, V in [(6, 1024, 1024, 6890), (6, 512, 512, 27554), (6, 1024, 1024, 3889), (2, 256, 256, 10**5)]:
+        for dtype in (torch.bfloat16, torch.float32):
+            for backward in (False, True):
+                g, n = _chunked.plan(B, C, Cv, V, dtype, backward)
+                Vp = -(-V // _chunked.PAD) * _chunked.PAD
+                assert n % _chunked.PAD == 0 and 1 <= g <= B and n <= Vp
+                per_row = _chunked._per_row_bytes(Vp, C, Cv, dtype, backward, torch.float32)
+                assert g * n * per_row <= max(_chunked.WORKSPACE_BYTES, _chunked.PAD * per_row)
+                assert g == 1 or n == Vp
+
+
+def test_rejects_bad_score_dtype():
+    q, k, v, _ = _inputs(1, 16, 16, 7)
+    with pytest.raises(ValueError, match="score_dtype"):
+        _chunked.chunked_forward(q, k, v, 1.0, score_dtype=torch.float16)
+
+
+# ----------------------------------------------------------------------------------------------------------- helpers
+
+def _plain(q, k, v, grad, scale):
+    """Plain PyTorch in the inputs' dtype: bmm -> softmax -> bmm, gradients by autograd."""
+    q, k, v = (t.detach().clone().requires_grad_(True) for t in (q, k, v))
+    s = torch.bmm(q.transpose(1, 2), k) * scale
+    lse = torch.logsumexp(s.float(), dim=-1)
+    out = torch.bmm(v, torch.softmax(s, dim=-1).transpose(1, 2))
+    out.backward(grad)
+    return out.detach(), lse, q.grad, k.grad, v.grad
+
+
+def _close(a, b, tol):
+    """a (any dtype) against the float64 b: |a - b| <= tol * (|b| + max(max|b|, 1)); the floor of 1 is the scale of
+    the unit-variance data (at V = 1, dq and dk are 0 up to rounding of terms of that size)."""
+    torch.testing.assert_close(a.double(), b.double(), rtol=tol, atol=tol * max(b.abs().max().item(), 1.0))
+
+
+def _err(a, b):
+    """Relative Frobenius error of a against the float64 b."""
+    return ((a.double() - b).norm() / b.norm().clamp_min(1e-30)).item()
+
+
+# --------------------------------------------------------------------------------------------------------------- GPU
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
+@pytest.mark.parametrize("V", [37, 3889, 6890])
+@pytest.mark.parametrize("C", [512, 1024])
+def test_gpu_error_within_twice_plain(C, V, dtype):
+    q, k, v, grad = _inputs(2, C, C, V, dtype=dtype, device="cuda", logit_std=4.0, seed=C + V)
+    got = _run(q, k, v, grad, 1.0)
+    want = _ref64(q, k, v, grad, 1.0)
+    plain = _plain(q, k, v, grad, 1.0)
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
+        assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_gpu_large_logits(dtype):
+    """Unscaled 1024-dim features: logits in the hundreds; no NaN/inf, and no worse than 2x plain PyTorch."""
+    q, k, v, grad = _inputs(2, 1024, 1024, 3889, dtype=dtype, device="cuda", logit_std=200.0, seed=7)
+    got = _run(q, k, v, grad, 1.0)
+    want = _ref64(q, k, v, grad, 1.0)
+    plain = _plain(q, k, v, grad, 1.0)
+    assert want[1].abs().max() > 100
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
+        assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("backward", [False, True])
+def test_gpu_memory_bound_long_sequence(backward):
+    """V = 27,554: peak memory beyond inputs and outputs stays within workspace_bytes (+ 8 MiB slack)."""
+    B, C, V = 2, 1024, 27554
+    q, k, v, grad = _inputs(B, C, C, V, dtype=torch.bfloat16, device="cuda", seed=3)
+    out, lse = _chunked.chunked_forward(q, k, v, 1.0)
+    if backward:
+        _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0)           # warm-up (cuBLAS workspace, kernels)
+        outputs_bytes = 3 * q.numel() * q.element_size()
+    else:
+        outputs_bytes = out.numel() * out.element_size() + lse.numel() * 4
+        del out, lse
+        _chunked.chunked_forward(q, k, v, 1.0)
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    if backward:
+        res = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0)
+    else:
+        res = _chunked.chunked_forward(q, k, v, 1.0)
+    torch.cuda.synchronize()
+    extra = torch.cuda.max_memory_allocated() - base - outputs_bytes
+    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward)
+    assert all(torch.isfinite(t).all() for t in res)
+    assert extra <= bound + 8 * 2**20, (extra, bound)
