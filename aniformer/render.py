@@ -85,6 +85,11 @@ def render(vertices, faces, width: int = 256, height: int = 256, azimuth: float 
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
+def render_mesh(vertices, faces, size: int = 256, **kwargs) -> np.ndarray:
+    """``render`` to a square ``size`` × ``size`` image (the preview cell of ``aniformer animate``)."""
+    return render(vertices, faces, width=size, height=size, **kwargs)
+
+
 def _numpy(x):
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()

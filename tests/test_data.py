@@ -2,6 +2,7 @@
 distinct identities, rigid bones), the pair dataset (ground truth, shuffling, determinism) and the loaders."""
 
 import sys
+import time
 
 import h5py
 import numpy as np
@@ -61,6 +62,16 @@ def test_skinning_rejects_bad_shapes():
         linear_blend_skinning(rest, np.zeros((3, 2), int), np.zeros((3, 2)), np.zeros((1, 2, 3, 3)), np.zeros((1, 2, 3)))
     with pytest.raises(ValueError, match=r"\[0, 2\)"):
         linear_blend_skinning(rest, np.full((4, 2), 5), np.zeros((4, 2)), np.zeros((1, 2, 3, 3)), np.zeros((1, 2, 3)))
+
+
+@pytest.mark.gpu
+def test_skinning_kernel_on_cuda_matches_cpu():
+    rng = np.random.default_rng(1)
+    V, K, J, F = 6890, 4, 24, 30
+    args = (rng.standard_normal((V, 3)), rng.integers(0, J, size=(V, K)), rng.dirichlet(np.ones(K), size=V),
+            _random_rotations(rng, (F, J)), rng.standard_normal((F, J, 3)))
+    np.testing.assert_allclose(linear_blend_skinning(*args, device="cuda"), linear_blend_skinning(*args),
+                               rtol=0, atol=1e-5)
 
 
 def test_bodies_pose_with_kernel_equals_reference(bodies):
@@ -141,6 +152,15 @@ def test_weights_normalised_and_rigid_bones_move_rigidly(bodies):
             x = seq[f][rigid]
             d = np.linalg.norm(x[:, None] - x[None], axis=-1)
             np.testing.assert_allclose(d, d0, atol=1e-4)
+
+
+def test_one_full_size_sequence_takes_well_under_a_second():
+    b = SyntheticBodies(n_train_identities=2, n_test_identities=1)
+    b.posed(1, 0, [0])                       # kernel loaded, identity 1 built (a one-off cost per identity)
+    t = time.perf_counter()
+    seq = b.sequence(1, 3)
+    elapsed = time.perf_counter() - t
+    assert seq.shape == (30, 6890, 3) and elapsed < 1.0, elapsed
 
 
 def test_posed_subset_equals_sequence_frames(bodies):

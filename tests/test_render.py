@@ -62,6 +62,14 @@ def test_box_head_on_and_from_the_side_and_winding_does_not_matter():
     assert abs(small / big - 0.25) < 0.03
 
 
+@pytest.mark.gpu
+def test_render_on_cuda_matches_cpu():
+    s = trimesh.creation.icosphere(subdivisions=3)
+    cpu = render(s.vertices, s.faces, width=64, height=64).astype(int)
+    gpu = render(s.vertices, s.faces, width=64, height=64, device="cuda").astype(int)
+    assert (np.abs(cpu - gpu) > 1).mean() < 0.01          # float32 ray hits may differ by an ulp at silhouettes
+
+
 def test_render_accepts_torch_and_rejects_bad_shapes():
     s = trimesh.creation.icosphere(subdivisions=2)
     a = render(torch.tensor(s.vertices, dtype=torch.float32), torch.tensor(s.faces), width=32, height=24)

@@ -92,7 +92,7 @@ class PairDataset(torch.utils.data.Dataset):
         self.shuffle_vertices, self.seed, self.device = shuffle_vertices, int(seed), torch.device(device)
         self.target_pose = target_pose
         self.epoch = 0
-        self._faces = torch.as_tensor(np.asarray(bodies.faces, dtype=np.int64))
+        self._faces = np.asarray(bodies.faces, dtype=np.int64)
 
     def set_epoch(self, epoch: int):
         self.epoch = int(epoch)
@@ -131,10 +131,12 @@ class PairDataset(torch.utils.data.Dataset):
             target = self.bodies.posed(p["target"], p["target_motion"], [p["target_frame"]])[0]
         else:
             target = self.bodies.rest(p["target"])
-        sample = dict(driving=torch.from_numpy(np.ascontiguousarray(driving.transpose(0, 2, 1))),
-                      target=torch.from_numpy(np.ascontiguousarray(target.T)),
-                      gt=torch.from_numpy(np.ascontiguousarray(gt.transpose(0, 2, 1))),
-                      faces=self._faces.clone(), driving_faces=self._faces.clone())
+        # assembled and shuffled in numpy, then handed to torch without copies (fresh torch allocations are the
+        # slow part on small CPUs)
+        sample = dict(driving=driving.transpose(0, 2, 1), target=target.T, gt=gt.transpose(0, 2, 1),
+                      faces=self._faces, driving_faces=self._faces)
         if self.shuffle_vertices:
             sample = shuffle_pair(sample, rng)
-        return {k: v.to(self.device) for k, v in sample.items()}
+        else:
+            sample["faces"], sample["driving_faces"] = self._faces.copy(), self._faces.copy()
+        return {k: torch.from_numpy(np.ascontiguousarray(v)).to(self.device) for k, v in sample.items()}

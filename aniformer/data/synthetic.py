@@ -503,10 +503,12 @@ def _humanoid_motion(mtype: str, q: Dict[str, float], tau: np.ndarray) -> _Pose:
         arms_at_sides()
     elif mtype == "bow":
         b = np.sin(np.pi * ((q["speed"] * tau) % 1.0)) ** 2 * a
-        for j in (3, 6, 9):
-            P.turn(j, "x", 20 * b)
-        P.turn(15, "x", 15 * b)
+        # the pelvis tips forward about the hips and the hips extend by as much, so the legs stay upright
+        P.turn(0, "x", 25 * b)
         P.turn(1, "x", -25 * b), P.turn(1, "x", -25 * b, side=-1)
+        for j in (3, 6, 9):
+            P.turn(j, "x", 15 * b)
+        P.turn(15, "x", 15 * b)
         arms_at_sides(85)
         P.turn(16, "x", -20 * b), P.turn(16, "x", -20 * b, side=-1)
     elif mtype == "lunge":
