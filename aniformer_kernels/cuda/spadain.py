@@ -1,0 +1,132 @@
+"""Fused SPAdaIN (+ReLU) through the CUDA C++ extension (``csrc/spadain.cu``, ``csrc/spadain_bindings.cpp``).
+
+The extension is ``aniformer_kernels._C`` when setup.py built it (a CUDA toolkit and a CUDA build of torch at
+install time). Otherwise, on a machine with a CUDA device, a CUDA build of torch and nvcc, the same sources are
+built once with ``torch.utils.cpp_extension.load`` into ``$XDG_CACHE_HOME/aniformer_kernels/`` (default
+``~/.cache``), in a folder keyed by the torch and CUDA versions and a hash of the sources, and loaded from there
+afterwards. :func:`load_extension` says why neither worked; the dispatcher reports that reason.
+
+Kernel design, grid and numerics: see the header of ``csrc/spadain.cu``. The launchers here make x and grad_y
+contiguous (a copy only for strided inputs), convert cond and the parameters (small) to contiguous float32, sum the
+kernel's per-(b, c) parameter-gradient partials over B, and cast the gradients back to the inputs' dtypes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Optional, Tuple
+
+import torch
+
+from .. import _dispatch
+from .._ops import define_spadain_op
+
+_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+MAX_COND_CHANNELS = 8  # kMaxCondChannels in csrc/spadain.h
+_SOURCES = ("spadain_bindings.cpp", "spadain.cu")
+_CSRC = Path(__file__).resolve().parents[2] / "csrc"
+
+_ext = None
+_ext_error: Optional[str] = None
+_ext_tried = False
+
+
+def _jit_build_dir() -> Path:
+    digest = hashlib.sha256()
+    for name in _SOURCES + ("spadain.h",):
+        digest.update((_CSRC / name).read_bytes())
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "aniformer_kernels"
+    tag = f"torch{torch.__version__}-cuda{torch.version.cuda}-{digest.hexdigest()[:12]}".replace("+", "_")
+    return base / tag
+
+
+def _load() -> Tuple[object, Optional[str]]:
+    try:
+        from .. import _C  # built by setup.py
+        return _C, None
+    except ImportError as exc:
+        not_built = f"aniformer_kernels._C is not built ({exc})"
+    if torch.version.cuda is None:
+        return None, f"{not_built}, and torch {torch.__version__} is a CPU build (no JIT build possible)"
+    if not torch.cuda.is_available():
+        return None, f"{not_built}, and no CUDA device is visible"
+    from torch.utils import cpp_extension
+    if cpp_extension.CUDA_HOME is None:
+        return None, f"{not_built}, and no CUDA toolkit (nvcc) was found for a JIT build"
+    if not all((_CSRC / name).is_file() for name in _SOURCES):
+        return None, f"{not_built}, and the sources are not at {_CSRC} (a wheel install ships none)"
+    build_dir = _jit_build_dir()
+    build_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        ext = cpp_extension.load(
+            name="aniformer_kernels_C", sources=[str(_CSRC / n) for n in _SOURCES], build_directory=str(build_dir),
+            extra_cflags=["-O3"], extra_cuda_cflags=["-O3", "--expt-relaxed-constexpr"], verbose=False)
+    except Exception as exc:  # noqa: BLE001 - a failed build makes the backend unavailable, with the reason
+        return None, f"{not_built}, and the JIT build in {build_dir} failed: {type(exc).__name__}: {exc}"
+    return ext, None
+
+
+def load_extension():
+    """The extension module (built or JIT-built), or None; the reason is :func:`extension_error`."""
+    global _ext, _ext_error, _ext_tried
+    if not _ext_tried:
+        _ext_tried = True
+        _ext, _ext_error = _load()
+    return _ext
+
+
+def extension_error() -> Optional[str]:
+    load_extension()
+    return _ext_error
+
+
+def _available() -> Optional[str]:
+    if not torch.cuda.is_available():
+        return "no CUDA device"
+    return extension_error()
+
+
+def _f32(t: torch.Tensor) -> torch.Tensor:
+    return t.to(torch.float32).contiguous()
+
+
+def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
+    y, mean, rstd = load_extension().spadain_fwd(x.contiguous(), _f32(cond), _f32(wg), _f32(bg), _f32(wb), _f32(bb),
+                                                 float(eps), bool(relu), 0)
+    return y, mean, rstd
+
+
+def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
+    ext = load_extension()
+    args = (grad_y.contiguous(), x.contiguous(), _f32(cond), _f32(wg), _f32(bg), _f32(wb), _f32(bb),
+            mean.contiguous(), rstd.contiguous(), bool(relu))
+    dx, part = ext.spadain_bwd(*args, 0)
+    Cc = cond.shape[1]
+    # (C, 2 Cc + 2): dwg | dwb | dbg | dbb, split into separate copies (custom-op outputs may not alias).
+    sums = part.sum(dim=0)
+    dwg = sums[:, :Cc].to(wg.dtype, memory_format=torch.contiguous_format, copy=True)
+    dwb = sums[:, Cc:2 * Cc].to(wb.dtype, memory_format=torch.contiguous_format, copy=True)
+    dbg = sums[:, 2 * Cc].to(bg.dtype, memory_format=torch.contiguous_format, copy=True)
+    dbb = sums[:, 2 * Cc + 1].to(bb.dtype, memory_format=torch.contiguous_format, copy=True)
+    dcond = ext.spadain_dcond(*args).to(cond.dtype) if need_cond_grad else cond.new_empty((0,))
+    return dx, dcond, dwg, dbg, dwb, dbb
+
+
+def supports(x, cond, *args) -> Optional[str]:
+    """None when the CUDA kernels can run these inputs, else the reason."""
+    if x.device.type != "cuda":
+        return f"x is on {x.device}, not a CUDA device"
+    if x.dtype not in _DTYPES:
+        return f"dtype {x.dtype} not supported (float32, float16, bfloat16)"
+    if cond.shape[1] > MAX_COND_CHANNELS:
+        return f"cond has {cond.shape[1]} channels; the CUDA kernels take at most {MAX_COND_CHANNELS}"
+    if x.numel() >= 2 ** 31:
+        return "x has 2**31 or more elements (32-bit offsets)"
+    return None
+
+
+spadain_cuda = define_spadain_op("cuda", _fwd, _bwd)
+
+_dispatch.register("spadain", "cuda", spadain_cuda, priority=20, available=_available, supports=supports)

@@ -1,0 +1,358 @@
+"""Fused SPAdaIN (+ReLU) in Triton: forward and backward kernels and their launchers.
+
+Math (per batch b, channel c, vertex v; see ``reference/spadain.py`` for the oracle)::
+
+    mean, var = mean_v x, mean_v (x - mean)^2          (biased)      rstd = 1 / sqrt(var + eps)
+    xhat  = (x - mean) * rstd
+    gamma = bg[c] + sum_k wg[c, k] cond[b, k, v]        beta = bb[c] + sum_k wb[c, k] cond[b, k, v]
+    y     = xhat * gamma + beta                         (then max(y, 0) if relu)
+
+gamma and beta are never materialised: each program recomputes them from the Cc condition values of its vertices
+(Cc FMAs each), so the forward moves x in and y out and nothing else of size (B, C, V).
+
+Forward, ``_fwd_kernel``, grid ``(cdiv(C, BLOCK_C), B)``: one program owns BLOCK_C channels of one batch item (the
+rows share the condition tile it loads) and the whole vertex axis.
+
+* ``ONE_TILE`` (V <= BLOCK_V): the rows are loaded once into registers; exact two-pass statistics from registers,
+  then y from the same registers: one read of x, one write of y.
+* otherwise: pass 1 walks V in BLOCK_V chunks and merges per-chunk (mean, M2) pairs (Chan et al.'s parallel
+  Welford update: the chunk's own two-pass M2 plus ``delta^2 * n_a n_b / n``), which stays exact for large means
+  (mean 1e3, std 1e-2); pass 2 re-reads the chunks (from L2 when the program's rows fit there) and writes y.
+
+Backward (g = dL/dy, masked by the recomputed ``y > 0`` when relu; dxhat = g * gamma)::
+
+    dx   = rstd * (dxhat - mean_v dxhat - xhat * mean_v(dxhat * xhat))
+    dwg  = sum_{b,v} (g xhat) cond^T    dbg = sum_{b,v} g xhat    dwb = sum_{b,v} g cond^T    dbb = sum_{b,v} g
+    dcond[b, k, v] = sum_c wg[c, k] g xhat + wb[c, k] g
+
+* ``_bwd_kernel``, same grid and the same ONE_TILE / two-pass structure as the forward: per row the two sums
+  for dx, then dx; the parameter gradients as per-(b, c) partials (B, 2 Cc + 2, C) float32 written by plain stores,
+  which the launcher sums over B (a (B, C, 2 Cc + 2) tensor, tiny): no atomics, deterministic.
+* ``_dcond_kernel``, grid ``(cdiv(V, BLOCK_V), B)``, only when cond needs a gradient: one program owns BLOCK_V
+  vertices and walks all C channels (a reduction over C), re-reading x and g.
+
+Numerics: everything is computed in float32 (statistics, gamma/beta, sums); y and dx are stored in x's dtype, the
+parameter gradients in the parameters' dtype, dcond in cond's dtype. V = 1 (any constant row) gives var = 0, so
+xhat = 0, y = beta and dx = 0, as in the reference. x, cond and grad_y are read through their strides (no copies);
+offsets are 32-bit except for the batch offset, which is 64-bit.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import triton
+import triton.language as tl
+
+from .. import _dispatch
+from .._ops import define_spadain_op
+
+_INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
+_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+# Condition channels are unrolled at compile time (one specialisation per Cc); more than this is not a "small" Cc.
+MAX_COND_CHANNELS = 16
+# Largest tile (channels x vertices) held in registers by one program; past it the vertex axis is walked in chunks.
+_MAX_TILE = 1024 if _INTERPRET else 8192
+
+
+@triton.jit
+def _gamma_beta(cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC: tl.constexpr,
+                BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr):
+    """gamma, beta (BLOCK_C, BLOCK_V) float32 from the CC condition rows at ``cond_ptrs`` (vertex pointers)."""
+    gamma = tl.zeros([BLOCK_C, BLOCK_V], tl.float32) + tl.load(BG + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None]
+    beta = tl.zeros([BLOCK_C, BLOCK_V], tl.float32) + tl.load(BB + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None]
+    for k in tl.static_range(CC):
+        ck = tl.load(cond_ptrs + k * scc, mask=vmask, other=0.0).to(tl.float32)[None, :]
+        gamma += tl.load(WG + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None] * ck
+        beta += tl.load(WB + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None] * ck
+    return gamma, beta
+
+
+@triton.jit
+def _modulate(x, mean, rstd, gamma, beta, RELU: tl.constexpr):
+    y = (x - mean[:, None]) * rstd[:, None] * gamma + beta
+    if RELU:
+        y = tl.maximum(y, 0.0)
+    return y
+
+
+@triton.jit
+def _chunk_stats(x, mask, n):
+    """Mean and M2 (sum of squared deviations) of the masked rows of x, two-pass in registers; n = valid count."""
+    mean = tl.sum(x, axis=1) / n
+    d = tl.where(mask, x - mean[:, None], 0.0)
+    return mean, tl.sum(d * d, axis=1)
+
+
+@triton.jit
+def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
+                sxb, sxc, sxv, scb, scc, scv, eps,
+                CC: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr,
+                ONE_TILE: tl.constexpr):
+    pid_c = tl.program_id(0)
+    b = tl.program_id(1).to(tl.int64)
+    offs_c = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
+    cmask = offs_c < C
+    ar = tl.arange(0, BLOCK_V)
+    x_rows = X + b * sxb + offs_c[:, None] * sxc
+    y_rows = Y + b * C * V + offs_c[:, None] * V
+    c_base = COND + b * scb
+    vf = V * 1.0
+    if ONE_TILE:
+        vmask = ar < V
+        m = cmask[:, None] & vmask[None, :]
+        x = tl.load(x_rows + ar[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+        mean, m2 = _chunk_stats(x, m, vf)
+        rstd = 1.0 / tl.sqrt(m2 / vf + eps)
+        gamma, beta = _gamma_beta(c_base + ar * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+        y = _modulate(x, mean, rstd, gamma, beta, RELU)
+        tl.store(y_rows + ar[None, :], y.to(Y.dtype.element_ty), mask=m)
+    else:
+        mean = tl.zeros([BLOCK_C], tl.float32)
+        m2 = tl.zeros([BLOCK_C], tl.float32)
+        n = tl.zeros([BLOCK_C], tl.float32)
+        for start in range(0, V, BLOCK_V):
+            offs_v = start + ar
+            m = cmask[:, None] & (offs_v < V)[None, :]
+            x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+            nb = tl.minimum(V - start, BLOCK_V) * 1.0
+            mb, m2b = _chunk_stats(x, m, nb)
+            delta = mb - mean
+            tot = n + nb
+            mean += delta * (nb / tot)
+            m2 += m2b + delta * delta * (n * nb / tot)
+            n = tot
+        rstd = 1.0 / tl.sqrt(m2 / vf + eps)
+        for start in range(0, V, BLOCK_V):
+            offs_v = start + ar
+            vmask = offs_v < V
+            m = cmask[:, None] & vmask[None, :]
+            x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+            gamma, beta = _gamma_beta(c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
+                                      BLOCK_C, BLOCK_V)
+            y = _modulate(x, mean, rstd, gamma, beta, RELU)
+            tl.store(y_rows + offs_v[None, :], y.to(Y.dtype.element_ty), mask=m)
+    tl.store(MEAN + b * C + offs_c, mean, mask=cmask)
+    tl.store(RSTD + b * C + offs_c, rstd, mask=cmask)
+
+
+@triton.jit
+def _bwd_terms(x, g, mean, rstd, gamma, beta, RELU: tl.constexpr):
+    """xhat, the (relu-masked) output gradient and dxhat = g * gamma for one tile."""
+    xhat = (x - mean[:, None]) * rstd[:, None]
+    if RELU:
+        g = tl.where(xhat * gamma + beta > 0, g, 0.0)
+    return xhat, g, g * gamma
+
+
+@triton.jit
+def _param_sums(gx, g, cond_ptrs, scc, vmask, acc_w, acc_b, CC: tl.constexpr, CCP: tl.constexpr):
+    """acc_w[c, k] += sum_v gx[c, v] cond[k, v], acc_b[c, k] += sum_v g[c, v] cond[k, v] (BLOCK_C x CCP tiles)."""
+    kk = tl.arange(0, CCP)[None, :]
+    for k in tl.static_range(CC):
+        ck = tl.load(cond_ptrs + k * scc, mask=vmask, other=0.0).to(tl.float32)[None, :]
+        acc_w += tl.where(kk == k, tl.sum(gx * ck, axis=1)[:, None], 0.0)
+        acc_b += tl.where(kk == k, tl.sum(g * ck, axis=1)[:, None], 0.0)
+    return acc_w, acc_b
+
+
+@triton.jit
+def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
+                sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv,
+                CC: tl.constexpr, CCP: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr,
+                BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr):
+    pid_c = tl.program_id(0)
+    b = tl.program_id(1).to(tl.int64)
+    offs_c = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
+    cmask = offs_c < C
+    ar = tl.arange(0, BLOCK_V)
+    x_rows = X + b * sxb + offs_c[:, None] * sxc
+    g_rows = G + b * sgb + offs_c[:, None] * sgc
+    dx_rows = DX + b * C * V + offs_c[:, None] * V
+    c_base = COND + b * scb
+    mean = tl.load(MEAN + b * C + offs_c, mask=cmask, other=0.0)
+    rstd = tl.load(RSTD + b * C + offs_c, mask=cmask, other=0.0)
+    vf = V * 1.0
+    s_dxhat = tl.zeros([BLOCK_C], tl.float32)
+    s_dxhat_xhat = tl.zeros([BLOCK_C], tl.float32)
+    s_gx = tl.zeros([BLOCK_C], tl.float32)
+    s_g = tl.zeros([BLOCK_C], tl.float32)
+    acc_w = tl.zeros([BLOCK_C, CCP], tl.float32)
+    acc_b = tl.zeros([BLOCK_C, CCP], tl.float32)
+    if ONE_TILE:
+        vmask = ar < V
+        m = cmask[:, None] & vmask[None, :]
+        cptr = c_base + ar * scv
+        x = tl.load(x_rows + ar[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+        g = tl.load(g_rows + ar[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
+        gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+        xhat, g, dxhat = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+        gx = g * xhat
+        s_dxhat = tl.sum(dxhat, axis=1)
+        s_dxhat_xhat = tl.sum(dxhat * xhat, axis=1)
+        s_gx = tl.sum(gx, axis=1)
+        s_g = tl.sum(g, axis=1)
+        acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
+        dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
+        tl.store(dx_rows + ar[None, :], dx.to(DX.dtype.element_ty), mask=m)
+    else:
+        for start in range(0, V, BLOCK_V):
+            offs_v = start + ar
+            vmask = offs_v < V
+            m = cmask[:, None] & vmask[None, :]
+            cptr = c_base + offs_v * scv
+            x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+            g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
+            gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+            xhat, g, dxhat = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+            gx = g * xhat
+            s_dxhat += tl.sum(dxhat, axis=1)
+            s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
+            s_gx += tl.sum(gx, axis=1)
+            s_g += tl.sum(g, axis=1)
+            acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
+        for start in range(0, V, BLOCK_V):
+            offs_v = start + ar
+            vmask = offs_v < V
+            m = cmask[:, None] & vmask[None, :]
+            x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+            g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
+            gamma, beta = _gamma_beta(c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
+                                      BLOCK_C, BLOCK_V)
+            xhat, g, dxhat = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+            dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
+            tl.store(dx_rows + offs_v[None, :], dx.to(DX.dtype.element_ty), mask=m)
+    # Partials laid out (B, 2*CC + 2, C): rows 0..CC-1 dwg, CC..2CC-1 dwb, 2CC dbg, 2CC+1 dbb.
+    part = PART + b * (2 * CC + 2) * C
+    kk = tl.arange(0, CCP)[None, :]
+    pmask = cmask[:, None] & (kk < CC)
+    tl.store(part + kk * C + offs_c[:, None], acc_w, mask=pmask)
+    tl.store(part + (CC + kk) * C + offs_c[:, None], acc_b, mask=pmask)
+    tl.store(part + 2 * CC * C + offs_c, s_gx, mask=cmask)
+    tl.store(part + (2 * CC + 1) * C + offs_c, s_g, mask=cmask)
+
+
+@triton.jit
+def _dcond_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DCOND, C, V,
+                  sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv,
+                  CC: tl.constexpr, CCP: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr,
+                  BLOCK_V: tl.constexpr):
+    pid_v = tl.program_id(0)
+    b = tl.program_id(1).to(tl.int64)
+    offs_v = pid_v * BLOCK_V + tl.arange(0, BLOCK_V)
+    vmask = offs_v < V
+    cptr = COND + b * scb + offs_v * scv
+    kk = tl.arange(0, CCP)[:, None]
+    acc = tl.zeros([CCP, BLOCK_V], tl.float32)
+    for c0 in range(0, C, BLOCK_C):
+        offs_c = c0 + tl.arange(0, BLOCK_C)
+        cmask = offs_c < C
+        m = cmask[:, None] & vmask[None, :]
+        x = tl.load(X + b * sxb + offs_c[:, None] * sxc + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+        g = tl.load(G + b * sgb + offs_c[:, None] * sgc + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
+        mean = tl.load(MEAN + b * C + offs_c, mask=cmask, other=0.0)
+        rstd = tl.load(RSTD + b * C + offs_c, mask=cmask, other=0.0)
+        gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+        xhat, g, _ = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+        gx = g * xhat
+        for k in tl.static_range(CC):
+            wgk = tl.load(WG + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None]
+            wbk = tl.load(WB + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None]
+            acc += tl.where(kk == k, tl.sum(wgk * gx + wbk * g, axis=0)[None, :], 0.0)
+    tl.store(DCOND + b * CC * V + kk * V + offs_v[None, :], acc.to(DCOND.dtype.element_ty),
+             mask=(kk < CC) & vmask[None, :])
+
+
+def _row_tiling(C: int, V: int):
+    """(BLOCK_C, BLOCK_V, ONE_TILE, num_warps) for the row kernels: whole rows in registers when they fit."""
+    vp = triton.next_power_of_2(V)
+    if vp <= _MAX_TILE:
+        block_v = vp
+        block_c = max(1, min(triton.next_power_of_2(C), _MAX_TILE // vp, 16))
+        one_tile = True
+    else:
+        block_v = min(_MAX_TILE, 2048)
+        block_c = max(1, min(triton.next_power_of_2(C), _MAX_TILE // block_v))
+        one_tile = False
+    num_warps = max(1, min(16, block_c * block_v // 512))
+    return block_c, block_v, one_tile, num_warps
+
+
+def _launch_params(wg, bg, wb, bb):
+    # The parameters are tiny (C x Cc); a contiguous copy makes the kernels' [c * CC + k] indexing valid.
+    return wg.contiguous(), bg.contiguous(), wb.contiguous(), bb.contiguous()
+
+
+def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
+    B, C, V = x.shape
+    Cc = cond.shape[1]
+    wg, bg, wb, bb = _launch_params(wg, bg, wb, bb)
+    y = torch.empty((B, C, V), dtype=x.dtype, device=x.device)
+    mean = torch.empty((B, C), dtype=torch.float32, device=x.device)
+    rstd = torch.empty((B, C), dtype=torch.float32, device=x.device)
+    block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
+    grid = (triton.cdiv(C, block_c), B)
+    _fwd_kernel[grid](x, cond, wg, bg, wb, bb, y, mean, rstd, C, V,
+                      x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2),
+                      float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
+                      num_warps=num_warps)
+    return y, mean, rstd
+
+
+def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
+    B, C, V = x.shape
+    Cc = cond.shape[1]
+    ccp = triton.next_power_of_2(Cc)
+    wg_c, bg_c, wb_c, bb_c = _launch_params(wg, bg, wb, bb)
+    mean, rstd = mean.contiguous(), rstd.contiguous()
+    dx = torch.empty((B, C, V), dtype=x.dtype, device=x.device)
+    part = torch.empty((B, 2 * Cc + 2, C), dtype=torch.float32, device=x.device)
+    block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
+    strides = (grad_y.stride(0), grad_y.stride(1), grad_y.stride(2), x.stride(0), x.stride(1), x.stride(2),
+               cond.stride(0), cond.stride(1), cond.stride(2))
+    _bwd_kernel[(triton.cdiv(C, block_c), B)](
+        grad_y, x, cond, wg_c, bg_c, wb_c, bb_c, mean, rstd, dx, part, C, V, *strides,
+        CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
+        num_warps=num_warps)
+    # Separate copies: custom-op outputs may not alias one another.
+    sums = part.sum(dim=0)
+    dwg = sums[:Cc].t().to(wg.dtype, memory_format=torch.contiguous_format, copy=True)
+    dwb = sums[Cc:2 * Cc].t().to(wb.dtype, memory_format=torch.contiguous_format, copy=True)
+    dbg = sums[2 * Cc].to(bg.dtype, copy=True)
+    dbb = sums[2 * Cc + 1].to(bb.dtype, copy=True)
+    if need_cond_grad:
+        dcond = torch.empty((B, Cc, V), dtype=cond.dtype, device=x.device)
+        block_vc = 64 if _INTERPRET else 128
+        _dcond_kernel[(triton.cdiv(V, block_vc), B)](
+            grad_y, x, cond, wg_c, bg_c, wb_c, bb_c, mean, rstd, dcond, C, V, *strides,
+            CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=32, BLOCK_V=block_vc, num_warps=4)
+    else:
+        dcond = cond.new_empty((0,))
+    return dx, dcond, dwg, dbg, dwb, dbb
+
+
+def _available():
+    if _INTERPRET:
+        return None
+    if not torch.cuda.is_available():
+        return "no CUDA device (set TRITON_INTERPRET=1 to run the Triton kernels on CPU tensors)"
+    return None
+
+
+def supports(x, cond, *args):
+    """None when the Triton kernels can run these inputs, else the reason."""
+    if x.dtype not in _DTYPES:
+        return f"dtype {x.dtype} not supported (float32, float16, bfloat16)"
+    if not _INTERPRET and x.device.type != "cuda":
+        return f"x is on {x.device}, not a CUDA device"
+    if cond.shape[1] > MAX_COND_CHANNELS:
+        return f"cond has {cond.shape[1]} channels; the Triton kernels unroll at most {MAX_COND_CHANNELS}"
+    if x.numel() >= 2 ** 31 or x.shape[0] * x.shape[1] * (2 * cond.shape[1] + 2) >= 2 ** 31:
+        return "tensors with 2**31 or more elements are not supported (32-bit offsets)"
+    return None
+
+
+spadain_triton = define_spadain_op("triton", _fwd, _bwd)
+
+_dispatch.register("spadain", "triton", spadain_triton, priority=10, available=_available, supports=supports)

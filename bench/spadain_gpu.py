@@ -1,0 +1,297 @@
+"""GPU benchmark of the fused SPAdaIN (+ReLU) op: CUDA C++ and Triton against eager PyTorch, in one run.
+
+    python bench/spadain_gpu.py --out DIR [--install] [--variants] [--tests]
+
+Steps, in this order (each result is written to DIR as soon as it exists, so a run cut short keeps what it did):
+
+1. ``--install``: ``pip install --no-build-isolation --no-deps -e .`` with ANIFORMER_KERNELS_FORCE_CUDA=1 (timed; the
+   log goes to DIR/install.log). If it fails, the CUDA backend falls back to its JIT build, which is reported.
+2. Correctness at every benchmark shape: forward and backward of both backends against the reference op (float32
+   math on the same inputs), max abs error.
+3. Timing, B·T = 6, V in {6890, 27554}, C in {256, 512, 1024}, bf16 and fp32, relu on (the model's case): forward,
+   and backward alone (gradients of x and the four parameters; cond is the target's xyz and needs none), for cuda,
+   triton and eager PyTorch (instance_norm, two 1x1 convs, mul, add, relu). CUDA events after warm-up, median of
+   REPS runs, inputs rotated over enough copies to exceed 3x the 50 MB L2, random data. Bandwidth counts the
+   minimum traffic: forward reads x and writes y, backward reads x and grad_y and writes dx. The ceiling is a
+   device-to-device copy of 1 GiB measured in the same run (bytes read + written).
+4. Saved-activation bytes per op (torch.autograd.graph.saved_tensors_hooks, unique storages).
+5. ``--variants``: at C = 512, the Triton kernels with other register-tile limits and the CUDA kernels with each
+   forced rows-per-block (for choosing the defaults).
+6. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
+
+Writes DIR/spadain_gpu.json and prints a table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+ROOT = Path(__file__).resolve().parents[1]
+REPS = 20
+WARMUP = 3
+L2_BYTES = 50 * 2 ** 20
+SHAPES = [(6, C, V) for V in (6890, 27554) for C in (256, 512, 1024)]
+DTYPES = {"bf16": torch.bfloat16, "fp32": torch.float32}
+
+
+def install(out: Path) -> dict:
+    env = dict(os.environ, ANIFORMER_KERNELS_FORCE_CUDA="1")
+    major, minor = torch.cuda.get_device_capability()
+    env.setdefault("TORCH_CUDA_ARCH_LIST", f"{major}.{minor}")
+    env.setdefault("MAX_JOBS", str(os.cpu_count() or 4))
+    t0 = time.time()
+    res = subprocess.run([sys.executable, "-m", "pip", "install", "--no-build-isolation", "--no-deps", "-e", "."],
+                         cwd=ROOT, env=env, capture_output=True, text=True)
+    (out / "install.log").write_text(res.stdout + "\n---- stderr ----\n" + res.stderr)
+    return {"returncode": res.returncode, "seconds": round(time.time() - t0, 1),
+            "tail": (res.stdout + res.stderr)[-1500:] if res.returncode else ""}
+
+
+def eager_spadain(x, cond, wg, bg, wb, bb, eps=1e-5, relu=True):
+    y = F.instance_norm(x, eps=eps) * F.conv1d(cond, wg[..., None], bg) + F.conv1d(cond, wb[..., None], bb)
+    return torch.relu(y) if relu else y
+
+
+def make_sets(B, C, V, dtype, n, seed=0):
+    g = torch.Generator(device="cuda").manual_seed(seed)
+    sets = []
+    for _ in range(n):
+        x = torch.randn(B, C, V, device="cuda", dtype=torch.float32, generator=g).mul_(2).add_(1).to(dtype)
+        cond = torch.randn(B, 3, V, device="cuda", generator=g).to(dtype)
+        gy = torch.randn(B, C, V, device="cuda", generator=g).to(dtype)
+        sets.append((x, cond, gy))
+    params = [torch.randn(C, 3, device="cuda", generator=g).mul_(0.5), torch.randn(C, device="cuda", generator=g),
+              torch.randn(C, 3, device="cuda", generator=g).mul_(0.5), torch.randn(C, device="cuda", generator=g)]
+    return sets, [p.to(dtype) for p in params]
+
+
+def median_ms(fn, n_sets):
+    for i in range(WARMUP):
+        fn(i % n_sets)
+    torch.cuda.synchronize()
+    times = []
+    for i in range(REPS):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn(i % n_sets)
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end))
+    times.sort()
+    return times[len(times) // 2]
+
+
+def copy_bandwidth():
+    n = 2 ** 30 // 4
+    srcs = [torch.randn(n, device="cuda") for _ in range(2)]
+    dst = torch.empty(n, device="cuda")
+    ms = median_ms(lambda i: dst.copy_(srcs[i]), 2)
+    del srcs, dst
+    return 2 * n * 4 / ms / 1e6
+
+
+def forward_fn(backend):
+    import aniformer_kernels as ak
+    if backend == "eager":
+        return eager_spadain
+    return lambda x, cond, wg, bg, wb, bb: ak.spadain(x, cond, wg, bg, wb, bb, relu=True, backend=backend)
+
+
+def saved_bytes(fn, x, cond, params):
+    seen = {}
+
+    def pack(t):
+        seen[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+        return t
+
+    leaves = [x.detach().requires_grad_()] + [p.detach().requires_grad_() for p in params]
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        fn(leaves[0], cond, *leaves[1:])
+    return sum(seen.values())
+
+
+def check(backend, x, cond, gy, params):
+    """Max abs errors of y, dx and the parameter gradients against the reference op (float32 math)."""
+    fn, ref = forward_fn(backend), forward_fn("reference")
+    out = {}
+    results = []
+    for f in (fn, ref):
+        leaves = [x.detach().float().requires_grad_()] if f is ref else [x.detach().requires_grad_()]
+        ps = [p.detach().float().requires_grad_() if f is ref else p.detach().requires_grad_() for p in params]
+        y = f(leaves[0], cond.float() if f is ref else cond, *ps)
+        grads = torch.autograd.grad(y, leaves + ps, gy.float() if f is ref else gy)
+        results.append([y] + list(grads))
+    for name, a, b in zip(("y", "dx", "dwg", "dbg", "dwb", "dbb"), *results):
+        scale = b.abs().max().item() or 1.0
+        out[name] = (a.float() - b.float()).abs().max().item() / scale
+    return out
+
+
+def time_case(backend, sets, params):
+    fn = forward_fn(backend)
+    n = len(sets)
+    with torch.no_grad():
+        fwd = median_ms(lambda i: fn(sets[i][0], sets[i][1], *params), n)
+    graphs = []
+    for x, cond, gy in sets:
+        leaves = [x.detach().requires_grad_()] + [p.detach().requires_grad_() for p in params]
+        y = fn(leaves[0], cond, *leaves[1:])
+        graphs.append((y, leaves, gy))
+
+    def bwd_step(i):
+        y, leaves, gy = graphs[i]
+        torch.autograd.grad(y, leaves, gy, retain_graph=True)
+
+    bwd = median_ms(bwd_step, n)
+    del graphs
+    return fwd, bwd
+
+
+def run_tests(out: Path, timeout: int) -> dict:
+    t0 = time.time()
+    try:
+        res = subprocess.run([sys.executable, "-m", "pytest", "-q", "--maxfail=8", "-p", "no:cacheprovider",
+                              "tests/test_spadain_kernels.py", "tests/test_setup_build.py"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+        text, rc = res.stdout + res.stderr, res.returncode
+    except subprocess.TimeoutExpired as exc:
+        text, rc = (exc.stdout or b"").decode() if isinstance(exc.stdout, bytes) else (exc.stdout or ""), "timeout"
+    (out / "tests.log").write_text(text)
+    return {"returncode": rc, "seconds": round(time.time() - t0, 1), "summary": text.strip().splitlines()[-3:]}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--install", action="store_true")
+    ap.add_argument("--tests", action="store_true")
+    ap.add_argument("--variants", action="store_true", help="also time other Triton tile limits at C = 512")
+    ap.add_argument("--tests-timeout", type=int, default=120)
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    result = {"device": torch.cuda.get_device_name(), "torch": torch.__version__}
+    path = args.out / "spadain_gpu.json"
+
+    def save():
+        path.write_text(json.dumps(result, indent=1))
+
+    if args.install:
+        result["install"] = install(args.out)
+        save()
+    t0 = time.time()
+    import triton
+
+    import aniformer_kernels as ak
+    from aniformer_kernels.cuda import spadain as cuda_spadain
+    result["triton"] = triton.__version__
+    result["cuda_extension"] = {"error": cuda_spadain.extension_error(),
+                                "module": getattr(cuda_spadain.load_extension(), "__file__", None),
+                                "load_seconds": round(time.time() - t0, 1)}
+    backends = [b for b in ("cuda", "triton") if b in ak.available_backends("spadain")]
+    result["backends"] = backends
+    save()
+
+    result["copy_GBps"] = copy_bandwidth()
+    save()
+    rows = []
+    result["cases"] = rows
+    for dname, dtype in DTYPES.items():
+        for B, C, V in SHAPES:
+            x_bytes = B * C * V * dtype.itemsize
+            n_sets = max(2, math.ceil(3 * L2_BYTES / x_bytes))
+            sets, params = make_sets(B, C, V, dtype, n_sets)
+            row = {"dtype": dname, "B": B, "C": C, "V": V, "n_sets": n_sets}
+            for backend in backends + ["eager"]:
+                if backend != "eager":
+                    row[f"{backend}_err"] = check(backend, *sets[0], params)
+                fwd, bwd = time_case(backend, sets, params)
+                row[f"{backend}_fwd_ms"], row[f"{backend}_bwd_ms"] = fwd, bwd
+                row[f"{backend}_fwd_GBps"] = 2 * x_bytes / fwd / 1e6
+                row[f"{backend}_bwd_GBps"] = 3 * x_bytes / bwd / 1e6
+                row[f"{backend}_saved_MB"] = saved_bytes(forward_fn(backend), sets[0][0], sets[0][1], params) / 1e6
+            rows.append(row)
+            del sets
+            torch.cuda.empty_cache()
+            save()
+    if args.variants:
+        # Triton's register-tile limit (rows x vertices per program; past it V is walked in chunks), at C = 512.
+        from aniformer_kernels.triton import spadain as tri_spadain
+        default = tri_spadain._MAX_TILE
+        variants = []
+        result["triton_tile_variants"] = variants
+        for tile in (4096, 16384):
+            tri_spadain._MAX_TILE = tile
+            for dname, dtype in DTYPES.items():
+                for V in (6890, 27554):
+                    B, C = 6, 512
+                    x_bytes = B * C * V * dtype.itemsize
+                    sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)))
+                    fwd, bwd = time_case("triton", sets, params)
+                    variants.append({"max_tile": tile, "dtype": dname, "C": C, "V": V, "fwd_ms": fwd, "bwd_ms": bwd,
+                                     "err": check("triton", *sets[0], params)})
+                    del sets
+                    save()
+        tri_spadain._MAX_TILE = default
+        # The CUDA kernels' rows (channels) per block, forced, at C = 512 (0 = the heuristic the op uses).
+        ext = cuda_spadain.load_extension()
+        rows_variants = []
+        result["cuda_rows_variants"] = rows_variants
+        for dname, dtype in DTYPES.items() if ext is not None else ():
+            for V in (6890, 27554):
+                B, C = 6, 512
+                x_bytes = B * C * V * dtype.itemsize
+                sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)))
+                p32 = [p.float().contiguous() for p in params]
+                c32 = [s_[1].float().contiguous() for s_ in sets]
+                stats = [ext.spadain_fwd(s_[0], c, *p32, 1e-5, True, 0)[1:] for s_, c in zip(sets, c32)]
+                n = len(sets)
+                for rows in (0, 1, 2, 4):
+                    fwd = median_ms(lambda i: ext.spadain_fwd(sets[i][0], c32[i], *p32, 1e-5, True, rows), n)
+                    bwd = None if rows == 4 else median_ms(
+                        lambda i: ext.spadain_bwd(sets[i][2], sets[i][0], c32[i], *p32, *stats[i], True, rows), n)
+                    rows_variants.append({"rows": rows, "dtype": dname, "C": C, "V": V, "fwd_ms": fwd, "bwd_ms": bwd})
+                del sets, stats
+                save()
+    if args.tests:
+        result["tests"] = run_tests(args.out, args.tests_timeout)
+        save()
+
+    cp = result["copy_GBps"]
+    print(f"device {result['device']}  torch {result['torch']}  triton {result['triton']}  copy {cp:.0f} GB/s")
+    print(f"cuda extension: {result['cuda_extension']}")
+    if "install" in result:
+        print(f"install: rc {result['install']['returncode']} in {result['install']['seconds']} s")
+    if "tests" in result:
+        print(f"tests: rc {result['tests']['returncode']} in {result['tests']['seconds']} s: {result['tests']['summary']}")
+    head = f"{'dtype':5} {'C':>5} {'V':>6} |"
+    for b in backends + ["eager"]:
+        head += f" {b + ' fwd ms (%cp)':>20} {b + ' bwd ms (%cp)':>20} {'MB':>6} |"
+    print(head)
+    for r in rows:
+        line = f"{r['dtype']:5} {r['C']:>5} {r['V']:>6} |"
+        for b in backends + ["eager"]:
+            line += (f" {r[b + '_fwd_ms']:>11.3f} ({100 * r[b + '_fwd_GBps'] / cp:>4.0f}%)"
+                     f" {r[b + '_bwd_ms']:>11.3f} ({100 * r[b + '_bwd_GBps'] / cp:>4.0f}%) {r[b + '_saved_MB']:>6.0f} |")
+        print(line)
+    for r in rows:
+        errs = {b: f"{max(r[b + '_err'].values()):.1e}" for b in backends}
+        print(f"{r['dtype']} C={r['C']} V={r['V']} max rel err vs reference: {errs}")
+    for v in result.get("cuda_rows_variants", []):
+        print(f"cuda rows {v['rows']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms bwd {v['bwd_ms']}")
+    for v in result.get("triton_tile_variants", []):
+        print(f"triton max_tile {v['max_tile']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms "
+              f"bwd {v['bwd_ms']:.3f} ms err {max(v['err'].values()):.1e}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,35 @@
+// Raw-pointer launchers of the fused SPAdaIN kernels (spadain.cu), called by the torch bindings (spadain_bindings.cpp).
+// All tensors are contiguous; x, y, g, dx are (B, C, V) in `dtype`; cond (B, cc, V), wg/wb (C, cc), bg/bb (C),
+// mean/rstd (B, C), part (B, C, 2 cc + 2) and dcond (B, cc, V) are float32. Each returns the launch's error code.
+#pragma once
+
+#include <cuda_runtime.h>
+
+#include <cstdint>
+
+namespace aniformer {
+
+enum class DType : int { kFloat32 = 0, kFloat16 = 1, kBFloat16 = 2 };
+
+constexpr int kMaxCondChannels = 8;
+
+struct SpadainArgs {
+  const void* x;
+  const float* cond;
+  const float* wg;
+  const float* bg;
+  const float* wb;
+  const float* bb;
+  int B, C, V, cc;
+  bool relu;
+  int rows;  // rows (channels) per block: 0 picks by the heuristic in spadain.cu; the benchmark sweeps it
+};
+
+cudaError_t spadain_fwd_launch(DType dtype, const SpadainArgs& a, void* y, float* mean, float* rstd, float eps,
+                               cudaStream_t stream);
+cudaError_t spadain_bwd_launch(DType dtype, const SpadainArgs& a, const void* g, const float* mean, const float* rstd,
+                               void* dx, float* part, cudaStream_t stream);
+cudaError_t spadain_dcond_launch(DType dtype, const SpadainArgs& a, const void* g, const float* mean,
+                                 const float* rstd, float* dcond, cudaStream_t stream);
+
+}  // namespace aniformer

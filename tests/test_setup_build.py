@@ -1,0 +1,97 @@
+"""setup.py's CUDA-extension logic, as far as a CPU machine can check it: the build decision under patched
+conditions (torch missing, CPU torch, no toolkit, everything present, the two switches), the extension it would
+declare, and real ``python setup.py --name`` runs (a pure-Python configuration; FORCE failing loudly). No install."""
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def setup_mod():
+    spec = importlib.util.spec_from_file_location("aniformer_setup_under_test", ROOT / "setup.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)  # defines the functions; setup() runs only under __main__
+    return mod
+
+
+def probe(cuda="13.0", home="/opt/cuda"):
+    return lambda: ("2.11.0", cuda, home)
+
+
+def no_torch():
+    raise ImportError("No module named 'torch'")
+
+
+def test_builds_when_cuda_torch_and_toolkit(setup_mod):
+    build, why = setup_mod.cuda_build_decision({}, probe())
+    assert build and "13.0" in why and "/opt/cuda" in why
+
+
+@pytest.mark.parametrize("torch_probe,expected", [
+    (no_torch, "no-build-isolation"), (probe(cuda=None), "CPU build"), (probe(home=None), "no CUDA toolkit")])
+def test_pure_python_when_something_is_missing(setup_mod, torch_probe, expected):
+    build, why = setup_mod.cuda_build_decision({}, torch_probe)
+    assert not build and expected in why
+    with pytest.raises(RuntimeError, match=expected):
+        setup_mod.cuda_build_decision({setup_mod.FORCE_ENV: "1"}, torch_probe)
+
+
+def test_force_builds_when_possible(setup_mod):
+    assert setup_mod.cuda_build_decision({setup_mod.FORCE_ENV: "1"}, probe())[0]
+
+
+def test_skip_never_probes_torch(setup_mod):
+    def must_not_run():
+        raise AssertionError("probed torch despite the skip switch")
+    assert setup_mod.cuda_build_decision({setup_mod.SKIP_ENV: "1"}, must_not_run) == (
+        False, f"{setup_mod.SKIP_ENV}=1")
+    assert not setup_mod.cuda_extension_kwargs({setup_mod.SKIP_ENV: "1"}, must_not_run)
+
+
+def test_contradictory_or_malformed_switches(setup_mod):
+    with pytest.raises(RuntimeError, match="contradict"):
+        setup_mod.cuda_build_decision({setup_mod.FORCE_ENV: "1", setup_mod.SKIP_ENV: "1"}, probe())
+    with pytest.raises(RuntimeError, match="expected 1 or 0"):
+        setup_mod.cuda_build_decision({setup_mod.FORCE_ENV: "maybe"}, probe())
+    assert not setup_mod.cuda_build_decision({setup_mod.FORCE_ENV: "0"}, probe(cuda=None))[0]
+
+
+def test_declares_the_extension(setup_mod, monkeypatch):
+    from torch.utils import cpp_extension
+    monkeypatch.setattr(cpp_extension, "CUDA_HOME", "/opt/cuda")
+    kwargs = setup_mod.cuda_extension_kwargs({}, probe())
+    (ext,) = kwargs["ext_modules"]
+    assert ext.name == "aniformer_kernels._C"
+    assert all((ROOT / s).is_file() for s in ext.sources) and any(s.endswith(".cu") for s in ext.sources)
+    assert kwargs["cmdclass"]["build_ext"] is cpp_extension.BuildExtension
+
+
+def _setup_py(*args, **env):
+    full_env = {k: v for k, v in os.environ.items() if not k.startswith("ANIFORMER_KERNELS_")}
+    full_env.update(env)
+    return subprocess.run([sys.executable, "setup.py", *args], cwd=ROOT, env=full_env, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_setup_py_configures_pure_python_with_skip():
+    res = _setup_py("--name", ANIFORMER_KERNELS_SKIP_CUDA_BUILD="1")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "aniformer-kernels"
+    assert "not building the CUDA extension" in res.stderr
+
+
+@pytest.mark.skipif(torch.version.cuda is not None, reason="needs a CPU build of torch")
+def test_setup_py_force_fails_loudly_without_cuda():
+    res = _setup_py("--name", ANIFORMER_KERNELS_FORCE_CUDA="1")
+    assert res.returncode != 0
+    assert "ANIFORMER_KERNELS_FORCE_CUDA=1 but the CUDA extension cannot be built" in res.stderr
+    res = _setup_py("--name")
+    assert res.returncode == 0 and "CPU build" in res.stderr, res.stderr

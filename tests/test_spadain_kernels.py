@@ -1,0 +1,217 @@
+"""The fused SPAdaIN kernels (Triton, CUDA C++) against the reference op in float64: forward, every gradient (dx,
+dcond, the four parameter gradients), relu on and off, V = 1 and 7, strided inputs, both Triton code paths (rows in
+registers, chunked rows), large constant offsets, argument errors and backend selection.
+
+On CPU the Triton kernels run under TRITON_INTERPRET=1 (set by conftest.py); the tests marked ``gpu`` run both
+backends at real shapes in every dtype, with the 2x rule for low precision: a kernel's error against float64 may be
+at most twice that of plain PyTorch (instance_norm, two 1x1 convs, mul, add, relu) in the same dtype."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import aniformer_kernels as ak
+from aniformer_kernels import BackendUnavailableError
+from aniformer_kernels.triton import spadain as tri_spadain
+
+GRAD_NAMES = ("x", "cond", "weight_gamma", "bias_gamma", "weight_beta", "bias_beta")
+
+
+def make_inputs(B, C, V, Cc=3, dtype=torch.float32, device="cpu", seed=0, loc=3.0, scale=2.0):
+    g = torch.Generator().manual_seed(seed)
+    x = loc + scale * torch.randn(B, C, V, generator=g, dtype=torch.float64)
+    cond = torch.randn(B, Cc, V, generator=g, dtype=torch.float64)
+    params = [torch.randn(C, Cc, generator=g, dtype=torch.float64) * 0.5, torch.randn(C, generator=g, dtype=torch.float64),
+              torch.randn(C, Cc, generator=g, dtype=torch.float64) * 0.5, torch.randn(C, generator=g, dtype=torch.float64)]
+    grad_y = torch.randn(B, C, V, generator=g, dtype=torch.float64)
+    return [t.to(device=device, dtype=dtype) for t in [x, cond] + params], grad_y.to(device=device, dtype=dtype)
+
+
+def run(inputs, grad_y, backend, relu, eps=1e-5, cond_grad=True):
+    """y and the gradients of sum(y * grad_y) with respect to every input, through the public functional op."""
+    leaves = [t.detach().clone().requires_grad_(i != 1 or cond_grad) for i, t in enumerate(inputs)]
+    y = ak.spadain(*leaves, eps=eps, relu=relu, backend=backend)
+    y.backward(grad_y)
+    return y.detach(), [t.grad for t in leaves]
+
+
+def oracle(inputs, grad_y, relu, eps=1e-5):
+    return run([t.double() for t in inputs], grad_y.double(), "reference", relu, eps)
+
+
+def assert_matches_oracle(inputs, grad_y, backend, relu, tol, cond_grad=True):
+    y, grads = run(inputs, grad_y, backend, relu, cond_grad=cond_grad)
+    y_ref, grads_ref = oracle(inputs, grad_y, relu)
+    assert y.dtype == inputs[0].dtype and y.shape == inputs[0].shape
+    torch.testing.assert_close(y.double(), y_ref, rtol=tol, atol=tol)
+    for name, gk, gr in zip(GRAD_NAMES, grads, grads_ref):
+        if name == "cond" and not cond_grad:
+            assert gk is None
+            continue
+        scale = max(1.0, gr.abs().max().item())
+        torch.testing.assert_close(gk.double(), gr, rtol=tol, atol=tol * scale, msg=lambda m: f"d{name}: {m}")
+
+
+@pytest.fixture(params=["registers", "chunked"])
+def triton_path(request, monkeypatch):
+    """Both code paths of the Triton row kernels: whole rows in registers, or V walked in chunks of 4."""
+    if request.param == "chunked":
+        monkeypatch.setattr(tri_spadain, "_MAX_TILE", 4)
+    return request.param
+
+
+# ---------------------------------------------------------------- Triton (interpreter on CPU)
+
+@pytest.mark.parametrize("V", [1, 7])
+@pytest.mark.parametrize("relu", [False, True])
+def test_triton_matches_reference(V, relu, triton_path):
+    inputs, grad_y = make_inputs(2, 5, V)
+    if triton_path == "chunked":
+        assert tri_spadain._row_tiling(5, V)[2] is (V <= 4)
+    assert_matches_oracle(inputs, grad_y, "triton", relu, tol=2e-5)
+
+
+def test_triton_v1_is_beta_and_zero_dx():
+    inputs, grad_y = make_inputs(2, 3, 1)
+    y, grads = run(inputs, grad_y, "triton", relu=False)
+    x, cond, wg, bg, wb, bb = inputs
+    beta = torch.einsum("ok,bkv->bov", wb, cond) + bb[:, None]
+    torch.testing.assert_close(y, beta, rtol=1e-6, atol=1e-6)
+    assert torch.all(grads[0] == 0)
+
+
+@pytest.mark.parametrize("Cc", [1, 5])
+def test_triton_other_cond_channels(Cc, triton_path):
+    inputs, grad_y = make_inputs(2, 6, 11, Cc=Cc, seed=Cc)
+    assert_matches_oracle(inputs, grad_y, "triton", relu=True, tol=2e-5)
+
+
+def test_triton_strided_inputs_and_no_cond_grad(triton_path):
+    inputs, grad_y = make_inputs(2, 6, 9, seed=3)
+    x, cond = inputs[0], inputs[1]
+    # (B, V, C) and (V, B, Cc) storage seen through transposes: no dimension of x or cond is unit-stride in V.
+    inputs[0] = x.transpose(1, 2).contiguous().transpose(1, 2)
+    inputs[1] = cond.permute(2, 0, 1).contiguous().permute(1, 2, 0)
+    assert not inputs[0].is_contiguous() and not inputs[1].is_contiguous()
+    grad_y = grad_y.transpose(1, 2).contiguous().transpose(1, 2)
+    assert_matches_oracle(inputs, grad_y, "triton", relu=True, tol=2e-5, cond_grad=False)
+
+
+def test_triton_large_offset_keeps_float32_accuracy(triton_path):
+    inputs, grad_y = make_inputs(1, 4, 64, loc=1e3, scale=1e-2, seed=5)
+    y, mean, rstd = tri_spadain.spadain_triton(*inputs, 1e-5, False)
+    x64 = inputs[0].double()
+    torch.testing.assert_close(mean.double(), x64.mean(2), rtol=1e-7, atol=0)
+    # rstd is ~100 here; float32 x itself carries ~3e-5 absolute rounding at 1e3, i.e. ~0.3 % of the std.
+    torch.testing.assert_close(rstd.double(), 1 / torch.sqrt(x64.var(2, unbiased=False) + 1e-5), rtol=2e-3, atol=0)
+
+
+def test_triton_declines_float64_with_reason():
+    inputs, _ = make_inputs(1, 2, 3, dtype=torch.float64)
+    with pytest.raises(BackendUnavailableError, match="float64"):
+        ak.spadain(*inputs, backend="triton")
+
+
+# ---------------------------------------------------------------- CUDA backend: selection without a GPU
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the no-GPU behaviour")
+def test_cuda_backend_reports_why_it_cannot_run():
+    inputs, _ = make_inputs(1, 2, 3)
+    with pytest.raises(BackendUnavailableError, match="backend 'cuda'"):
+        ak.spadain(*inputs, backend="cuda")
+    assert "cuda" in ak.explain_backend("spadain", inputs[0], inputs[1])
+
+
+# ---------------------------------------------------------------- GPU
+
+def eager_spadain(x, cond, wg, bg, wb, bb, eps=1e-5, relu=False):
+    """Plain PyTorch in the inputs' dtype: what the fused op replaces."""
+    y = F.instance_norm(x, eps=eps) * F.conv1d(cond, wg[..., None], bg) + F.conv1d(cond, wb[..., None], bb)
+    return torch.relu(y) if relu else y
+
+
+def max_err(a, b):
+    return (a.double() - b.double()).abs().max().item()
+
+
+GPU_BACKENDS = ["triton", "cuda"]
+DTYPES = [torch.float32, torch.bfloat16, torch.float16]
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("B,C,V", [(2, 16, 1), (2, 24, 7), (3, 64, 6890), (2, 32, 27554)])
+def test_gpu_matches_reference_and_2x_rule(backend, dtype, B, C, V):
+    inputs, grad_y = make_inputs(B, C, V, dtype=dtype, device="cuda", seed=V)
+    relu = True
+    y, grads = run(inputs, grad_y, backend, relu)
+    y_ref, grads_ref = oracle(inputs, grad_y, relu)
+    leaves = [t.detach().clone().requires_grad_() for t in inputs]
+    y_eager = eager_spadain(*leaves, relu=relu)
+    y_eager.backward(grad_y)
+    # The floor: one rounding of the largest value in this dtype (eager can be exact where the kernel rounds once).
+    ulp = torch.finfo(dtype).eps
+    for name, out, ref, eag in [("y", y, y_ref, y_eager.detach())] + [
+            (f"d{n}", gk, gr, leaf.grad) for n, gk, gr, leaf in zip(GRAD_NAMES, grads, grads_ref, leaves)]:
+        assert out.dtype == eag.dtype, name
+        floor = ulp * max(1.0, ref.abs().max().item())
+        assert max_err(out, ref) <= 2 * max_err(eag, ref) + floor, (name, max_err(out, ref), max_err(eag, ref))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_gpu_large_offset_keeps_float32_accuracy(backend):
+    inputs, grad_y = make_inputs(2, 32, 6890, device="cuda", loc=1e3, scale=1e-2, seed=11)
+    y, grads = run(inputs, grad_y, backend, relu=False)
+    y_ref, grads_ref = oracle(inputs, grad_y, relu=False)
+    y_eager = eager_spadain(*inputs)
+    assert max_err(y, y_ref) <= 2 * max_err(y_eager, y_ref) + 1e-6
+    assert max_err(y, y_ref) < 5e-2  # |y| ~ a few; float32 x at 1e3 carries ~0.3 % of the std
+    torch.testing.assert_close(grads[0].double(), grads_ref[0], rtol=5e-2, atol=5e-2 * grads_ref[0].abs().max().item())
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_gpu_v1_gives_beta(backend):
+    inputs, grad_y = make_inputs(3, 8, 1, device="cuda")
+    y, grads = run(inputs, grad_y, backend, relu=False)
+    x, cond, wg, bg, wb, bb = inputs
+    torch.testing.assert_close(y, torch.einsum("ok,bkv->bov", wb, cond) + bb[:, None], rtol=1e-6, atol=1e-6)
+    assert torch.all(grads[0] == 0)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("backend", GPU_BACKENDS)
+def test_gpu_other_cond_channels_and_strides(backend):
+    inputs, grad_y = make_inputs(2, 40, 999, Cc=5, device="cuda", seed=2)
+    inputs[0] = inputs[0].transpose(1, 2).contiguous().transpose(1, 2)
+    assert_matches_oracle(inputs, grad_y, backend, relu=True, tol=1e-4)
+
+
+@pytest.mark.gpu
+def test_gpu_bad_inputs_give_clear_errors():
+    inputs, _ = make_inputs(2, 8, 50, device="cuda")
+    with pytest.raises(BackendUnavailableError, match="float64"):
+        ak.spadain(*[t.double() for t in inputs], backend="cuda")
+    many, _ = make_inputs(2, 8, 50, Cc=9, device="cuda")
+    with pytest.raises(BackendUnavailableError, match="9 channels"):
+        ak.spadain(*many, backend="cuda")
+    with pytest.raises(ValueError, match="cond is on"):
+        ak.spadain(inputs[0], inputs[1].cpu(), *inputs[2:], backend="cuda")
+    from aniformer_kernels.cuda import spadain as cuda_spadain
+    ext = cuda_spadain.load_extension()
+    x, cond, wg, bg, wb, bb = inputs
+    with pytest.raises(RuntimeError, match="contiguous"):
+        ext.spadain_fwd(x.transpose(1, 2).contiguous().transpose(1, 2), cond, wg, bg, wb, bb, 1e-5, False, 0)
+    with pytest.raises(RuntimeError, match="weight_gamma must have shape"):
+        ext.spadain_fwd(x, cond, wg[:4].contiguous(), bg, wb, bb, 1e-5, False, 0)
+    with pytest.raises(RuntimeError, match="rows must be"):
+        ext.spadain_fwd(x, cond, wg, bg, wb, bb, 1e-5, False, 3)
+
+
+@pytest.mark.gpu
+def test_gpu_auto_picks_a_fused_backend():
+    inputs, _ = make_inputs(2, 64, 6890, device="cuda")
+    chosen = ak._dispatch.resolve("spadain", "auto", inputs[0], inputs[1]).backend
+    assert chosen in ("cuda", "triton")
