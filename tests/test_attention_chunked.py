@@ -19,6 +19,8 @@ from aniformer_kernels.reference import attention as ref
 from aniformer_kernels.triton import _chunked
 
 CUDA = torch.cuda.is_available()
+#: The small-shape tests run under the interpreter on CPU, and compiled on the GPU when there is one.
+DEV = "cuda" if CUDA else "cpu"
 
 
 def _ref64(q, k, v, grad, scale):
@@ -41,7 +43,7 @@ def _poisoned():
         yield
 
 
-def _inputs(B, C, Cv, V, dtype=torch.float32, device="cpu", logit_std=1.0, seed=0):
+def _inputs(B, C, Cv, V, dtype=torch.float32, device=DEV, logit_std=1.0, seed=0):
     g = torch.Generator(device="cpu").manual_seed(seed)
     amp = math.sqrt(logit_std) / C ** 0.25          # q_i . k_j ~ N(0, logit_std^2)
     q = (torch.randn(B, C, V, generator=g) * amp).to(device, dtype)
@@ -52,8 +54,8 @@ def _inputs(B, C, Cv, V, dtype=torch.float32, device="cpu", logit_std=1.0, seed=
 
 
 def _run(q, k, v, grad, scale, **kw):
-    """Forward and backward of the chunked launchers, with every buffer they allocate poisoned on CPU."""
-    with _poisoned() if q.device.type == "cpu" else contextlib.nullcontext():
+    """Forward and backward of the chunked launchers, with every buffer they allocate poisoned."""
+    with _poisoned():
         out, lse = _chunked.chunked_forward(q, k, v, scale, **kw)
         return (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, scale, **kw))
 
@@ -61,17 +63,17 @@ def _run(q, k, v, grad, scale, **kw):
 NAMES = ("out", "lse", "dq", "dk", "dv")
 
 
-@pytest.mark.parametrize("B,C,Cv,V,chunk", [
-    (2, 16, 32, 1, None),        # a single key
-    (2, 32, 16, 7, None),        # Cv < C, one group of both batch elements
-    (2, 64, 32, 37, None),
-    (2, 16, 48, 130, 64),        # three chunks, the last with 2 valid rows and 62 padded ones
-    (3, 32, 32, 130, None),      # whole batch elements grouped into one GEMM
+@pytest.mark.parametrize("B,C,Cv,V,chunk,scale", [
+    (2, 16, 32, 1, None, 0.7),   # a single key
+    (2, 32, 16, 7, None, 0.7),   # Cv < C, one group of both batch elements
+    (2, 64, 32, 37, None, -0.5),  # a negative scale: the key mask must not flip sign with it
+    (2, 16, 48, 130, 64, 0.7),   # three chunks, the last with 2 valid rows and 62 padded ones
+    (3, 32, 32, 130, None, 1.0),  # whole batch elements grouped into one GEMM
 ])
-def test_matches_float64_reference(B, C, Cv, V, chunk):
+def test_matches_float64_reference(B, C, Cv, V, chunk, scale):
     q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0)
-    got = _run(q, k, v, grad, 0.7, chunk=chunk)
-    want = _ref64(q, k, v, grad, 0.7)
+    got = _run(q, k, v, grad, scale, chunk=chunk)
+    want = _ref64(q, k, v, grad, scale)
     for name, a, b in zip(NAMES, got, want):
         assert a.dtype == (torch.float32 if name == "lse" else q.dtype), name
         assert a.shape == b.shape, name

@@ -39,6 +39,7 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 import triton
 import triton.language as tl
 
@@ -113,42 +114,49 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
 def _softmax_fwd(S, P, LSE, V, Vp, n_rows, rows, rows_valid, i0, stride_sb, stride_sr, stride_pb, stride_pr, scale,
                  ROWS: tl.constexpr, BLOCK: tl.constexpr, ONE_PASS: tl.constexpr):
     """Rows of a (g, rows, Vp) score block, ROWS rows per program (grid cdiv(g*rows, ROWS)):
-    lse = log sum_{j<V} exp(scale*S) in float32, P = exp(scale*S - lse) for j < V and 0 for the padded columns
-    V <= j < Vp. Query rows i >= rows_valid (padding) get P but no lse. ONE_PASS (BLOCK >= Vp): each row is read
-    once and held in registers; otherwise an online max/sum over BLOCK-wide steps and a second read of the row."""
+    x = scale*S, lse = max(x) + log sum_{j<V} exp(x - max(x)) in float32, P = exp(x - lse) for j < V and 0 for the
+    padded columns V <= j < Vp. Query rows i >= rows_valid (padding) get P but no lse. ONE_PASS (BLOCK >= Vp): each
+    row is read once and held in registers; otherwise an online max/sum over BLOCK-wide steps and a second read.
+    Differences are taken in natural units before the exp2 conversion, so logits in the hundreds lose no more than
+    the rounding of scale*S itself (as in torch.softmax)."""
     r = tl.program_id(0) * ROWS + tl.arange(0, ROWS)
     r_ok = r < n_rows
     bl = (r // rows).to(tl.int64)
     i = r % rows
     s_row = S + bl * stride_sb + i.to(tl.int64) * stride_sr
     p_row = P + bl * stride_pb + i.to(tl.int64) * stride_pr
-    c = scale * 1.4426950408889634                    # base 2 throughout: exp(x) = exp2(x * log2(e))
     if ONE_PASS:
         offs = tl.arange(0, BLOCK)
-        x = tl.load(s_row[:, None] + offs[None, :], mask=r_ok[:, None] & (offs[None, :] < V),
-                    other=float("-inf")).to(tl.float32) * c
+        live = r_ok[:, None] & (offs[None, :] < V)
+        x = tl.load(s_row[:, None] + offs[None, :], mask=live, other=0.0).to(tl.float32) * scale
+        x = tl.where(live, x, float("-inf"))
         m = tl.where(r_ok, tl.max(x, axis=1), 0.0)  # rows past the end: keep them finite (nothing is stored)
-        lse2 = m + tl.log2(tl.sum(tl.exp2(x - m[:, None]), axis=1))
-        tl.store(p_row[:, None] + offs[None, :], tl.exp2(x - lse2[:, None]).to(P.dtype.element_ty),
+        e = tl.exp2((x - m[:, None]) * 1.4426950408889634)
+        l = tl.sum(e, axis=1)
+        lse = m + tl.log(l)
+        tl.store(p_row[:, None] + offs[None, :], (e * (1.0 / l)[:, None]).to(P.dtype.element_ty),
                  mask=r_ok[:, None] & (offs[None, :] < Vp))
     else:
         m = tl.full((ROWS,), float("-inf"), tl.float32)
         l = tl.zeros((ROWS,), tl.float32)
         for j0 in range(0, V, BLOCK):
             offs = j0 + tl.arange(0, BLOCK)
-            x = tl.load(s_row[:, None] + offs[None, :], mask=r_ok[:, None] & (offs[None, :] < V),
-                        other=float("-inf")).to(tl.float32) * c
+            live = r_ok[:, None] & (offs[None, :] < V)
+            x = tl.load(s_row[:, None] + offs[None, :], mask=live, other=0.0).to(tl.float32) * scale
+            x = tl.where(live, x, float("-inf"))
             m_new = tl.where(r_ok, tl.maximum(m, tl.max(x, axis=1)), 0.0)
-            l = l * tl.exp2(m - m_new) + tl.sum(tl.exp2(x - m_new[:, None]), axis=1)
+            l = l * tl.exp2((m - m_new) * 1.4426950408889634) + \
+                tl.sum(tl.exp2((x - m_new[:, None]) * 1.4426950408889634), axis=1)
             m = m_new
-        lse2 = m + tl.log2(l)
+        lse = m + tl.log(l)
         for j0 in range(0, Vp, BLOCK):
             offs = j0 + tl.arange(0, BLOCK)
-            x = tl.load(s_row[:, None] + offs[None, :], mask=r_ok[:, None] & (offs[None, :] < V),
-                        other=float("-inf")).to(tl.float32) * c
-            tl.store(p_row[:, None] + offs[None, :], tl.exp2(x - lse2[:, None]).to(P.dtype.element_ty),
+            live = r_ok[:, None] & (offs[None, :] < V)
+            x = tl.load(s_row[:, None] + offs[None, :], mask=live, other=0.0).to(tl.float32) * scale
+            p = tl.where(live, tl.exp2((x - lse[:, None]) * 1.4426950408889634), 0.0)
+            tl.store(p_row[:, None] + offs[None, :], p.to(P.dtype.element_ty),
                      mask=r_ok[:, None] & (offs[None, :] < Vp))
-    tl.store(LSE + bl * V + i0 + i, lse2 * 0.6931471805599453, mask=r_ok & (i < rows_valid))
+    tl.store(LSE + bl * V + i0 + i, lse, mask=r_ok & (i < rows_valid))
 
 
 @triton.jit
@@ -164,16 +172,16 @@ def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, 
     i = r % rows
     valid = r_ok & (i < rows_valid)
     stat = bl * V + i0 + i
-    lse2 = tl.load(LSE + stat, mask=valid, other=0.0) * 1.4426950408889634
+    lse = tl.load(LSE + stat, mask=valid, other=0.0)
     delta = tl.load(DELTA + stat, mask=valid, other=0.0)
     offs = tl.program_id(1) * BLOCK + tl.arange(0, BLOCK)
     live = valid[:, None] & (offs[None, :] < V)       # padded query rows: every column is dead
     store = r_ok[:, None] & (offs[None, :] < Vp)
     so = (bl * stride_sb + i.to(tl.int64) * stride_sr)[:, None] + offs[None, :]
     po = (bl * stride_pb + i.to(tl.int64) * stride_pr)[:, None] + offs[None, :]
-    x = tl.load(S + so, mask=live, other=float("-inf")).to(tl.float32)
+    x = tl.load(S + so, mask=live, other=0.0).to(tl.float32) * scale
     dp = tl.load(DP + so, mask=live, other=0.0).to(tl.float32)
-    p = tl.where(live, tl.exp2(x * (scale * 1.4426950408889634) - lse2[:, None]), 0.0)
+    p = tl.where(live, tl.exp2((x - lse[:, None]) * 1.4426950408889634), 0.0)
     ds = p * (dp - delta[:, None]) * scale
     tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
     tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
@@ -224,13 +232,12 @@ def _baddbmm_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
 
 
 def _padded(x: torch.Tensor, Vp: int) -> torch.Tensor:
-    """(g, C, V) -> (g, C, Vp) with zero columns V..Vp; the input itself when it is already aligned and dense."""
-    g, C, V = x.shape
+    """(g, C, V) -> (g, C, Vp) with zero columns V..Vp (one copy kernel); the input itself when it is already aligned
+    and dense along V."""
+    V = x.shape[2]
     if V == Vp and x.stride(2) == 1 and x.stride(1) == V:
         return x
-    out = x.new_zeros((g, C, Vp))
-    out[:, :, :V] = x
-    return out
+    return F.pad(x, (0, Vp - V))
 
 
 def _fwd_tiles(Vp: int):
@@ -276,8 +283,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                                                      s.stride(1), p.stride(0), p.stride(1), float(scale),
                                                      ROWS=rows_t, BLOCK=block, ONE_PASS=one_pass, num_warps=warps)
             del s
-            o_t = torch.bmm(p, vg.transpose(1, 2))                            # (g, rows, Cv)
-            out[b0:b1, :, i0:i0 + valid] = o_t[:, :valid].transpose(1, 2)
+            o = torch.bmm(vg, p.transpose(1, 2))                              # (g, Cv, rows): rows % 64 == 0
+            out[b0:b1, :, i0:i0 + valid] = o[:, :, :valid]
     return out, lse
 
 
@@ -326,8 +333,8 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             else:
                 _baddbmm_(dv_acc, do_c, p)                                    # dv += dO_c P_c
                 _baddbmm_(dk_acc, q_c, ds)                                    # dk += scale q_c dS_c
-            dq_t = torch.bmm(ds, kg.transpose(1, 2))                          # (g, rows, C) = scale dS_c k^T
-            dq[b0:b1, :, i0:i0 + valid] = dq_t[:, :valid].transpose(1, 2)
+            dq_c = torch.bmm(kg, ds.transpose(1, 2))                          # (g, C, rows) = scale k dS_c^T
+            dq[b0:b1, :, i0:i0 + valid] = dq_c[:, :, :valid]
         if not single:
             dk[b0:b1] = dk_acc[:, :, :V]
             dv[b0:b1] = dv_acc[:, :, :V]

@@ -1,0 +1,247 @@
+"""Check and time the query-chunked GEMM attention (aniformer_kernels/triton/_chunked.py) on a CUDA GPU.
+
+    python bench/attention_chunked_gpu.py [--out results.json] [--quick] [--profile]
+
+Cases: B = 6, V in {3889, 6890, 27554}, C = Cv in {512, 1024}, bfloat16, and float32 with TF32 at C = 1024.
+Variants, forward and backward:
+  chunked        the module's default (float32 score block)
+  chunked-s16    score block in the input dtype (half the score traffic, logits rounded before exp)
+  plain          bmm -> softmax -> bmm in the input dtype (materialises B x V x V), autograd backward
+  plain-pad      the same at V rounded up to a multiple of 64 (cuBLAS fast path), V = 6890 only
+  sdpa           torch SDPA, scale = 1.0, mem-efficient backend (the only one accepting C > 256), autograd
+TFLOP/s count 4*B*V^2*C forward and 2.5x that backward (at the variant's own V). Timing: CUDA events, 3 warm-ups,
+median of >= 10 runs, two input sets alternated (each larger than the 50 MB L2), random normal data with logits of
+standard deviation 4. Peak = torch.cuda.max_memory_allocated during one call minus the memory held before it
+(so it includes the outputs). Errors: relative Frobenius error vs a float64 reference on batch element 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from aniformer_kernels.reference import attention as ref  # noqa: E402
+from aniformer_kernels.triton import _chunked  # noqa: E402
+
+try:
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+except ImportError:  # pragma: no cover
+    SDPBackend = sdpa_kernel = None
+
+
+def _inputs(B, C, V, dtype, seed):
+    g = torch.Generator(device="cuda").manual_seed(seed)
+    amp = math.sqrt(4.0) / C ** 0.25
+    q = torch.randn(B, C, V, device="cuda", generator=g) * amp
+    k = torch.randn(B, C, V, device="cuda", generator=g) * amp
+    v = torch.randn(B, C, V, device="cuda", generator=g)
+    do = torch.randn(B, C, V, device="cuda", generator=g)
+    return [t.to(dtype) for t in (q, k, v, do)]
+
+
+def _time(fn, sets, reps):
+    """Median milliseconds of fn(*set) over reps calls, alternating the input sets."""
+    for i in range(3):
+        fn(*sets[i % len(sets)])
+    starts = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
+    ends = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
+    for i in range(reps):
+        args = sets[i % len(sets)]
+        starts[i].record()
+        fn(*args)
+        ends[i].record()
+    torch.cuda.synchronize()
+    return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends))
+
+
+def _peak(fn, args):
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    res = fn(*args)
+    torch.cuda.synchronize()
+    peak = torch.cuda.max_memory_allocated() - base
+    del res
+    return peak
+
+
+# ------------------------------------------------------------------------------------------------------- variants
+
+def chunked_fwd(score_dtype=None):
+    return lambda q, k, v, do: _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
+
+
+def chunked_bwd(score_dtype=None):
+    def prep(q, k, v, do):
+        out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
+        return (do, q, k, v, out, lse)
+
+    def run(do, q, k, v, out, lse):
+        return _chunked.chunked_backward(do, q, k, v, out, lse, 1.0, score_dtype=score_dtype)
+    return prep, run
+
+
+def plain_fwd(q, k, v, do=None):
+    s = torch.bmm(q.transpose(1, 2), k)
+    return torch.bmm(v, torch.softmax(s, dim=-1).transpose(1, 2))
+
+
+def sdpa_fwd(qt, kt, vt, do=None):
+    with sdpa_kernel([SDPBackend.EFFICIENT_ATTENTION]):
+        return F.scaled_dot_product_attention(qt, kt, vt, scale=1.0)
+
+
+def _to_sdpa(q, k, v, do):
+    return [t.transpose(1, 2).unsqueeze(1).contiguous() for t in (q, k, v, do)]
+
+
+def autograd_bwd(fwd):
+    def prep(*ts):
+        leaves = [t.detach().requires_grad_(True) for t in ts[:3]]
+        out = fwd(*leaves)
+        return (out, ts[3], leaves)
+
+    def run(out, do, leaves):
+        for t in leaves:
+            t.grad = None
+        out.backward(do, retain_graph=True)
+        return [t.grad for t in leaves]
+    return prep, run
+
+
+# ------------------------------------------------------------------------------------------------------- checks
+
+def _err(a, b):
+    return ((a.double() - b).norm() / b.norm()).item()
+
+
+def errors(q, k, v, do, score_dtype=None):
+    """Relative errors (out, dq, dk, dv) of chunked and plain vs float64, batch element 0."""
+    q, k, v, do = (t[:1] for t in (q, k, v, do))
+    q64, k64, v64, do64 = (t.double() for t in (q, k, v, do))
+    o64, l64 = ref._fwd(q64, k64, v64, 1.0)
+    want = [o64] + list(ref._bwd(do64, q64, k64, v64, o64, l64.double(), 1.0))
+    out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
+    got = [out] + list(_chunked.chunked_backward(do, q, k, v, out, lse, 1.0, score_dtype=score_dtype))
+    prep, run = autograd_bwd(plain_fwd)
+    o, d, leaves = prep(q, k, v, do)
+    plain = [o.detach()] + run(o, d, leaves)
+    return ([_err(a, b) for a, b in zip(got, want)], [_err(a, b) for a, b in zip(plain, want)])
+
+
+# ------------------------------------------------------------------------------------------------------- main
+
+def run_case(B, C, V, dtype, reps, rows):
+    tf32 = dtype == torch.float32
+    torch.backends.cuda.matmul.allow_tf32 = tf32
+    label = "tf32" if tf32 else str(dtype).replace("torch.", "")
+    flops = 4 * B * V * V * C
+    sets = [_inputs(B, C, V, dtype, seed) for seed in (1, 2)]
+    variants = [("chunked", None)] + ([] if tf32 else [("chunked-s16", dtype)])
+    for name, sd in variants:
+        e_c, e_p = errors(*sets[0], score_dtype=sd)
+        t_f = _time(chunked_fwd(sd), sets, reps)
+        m_f = _peak(chunked_fwd(sd), sets[0])
+        prep, run = chunked_bwd(sd)
+        bsets = [prep(*s) for s in sets]
+        t_b = _time(run, bsets, reps)
+        m_b = _peak(run, bsets[0])
+        del bsets
+        rows.append(dict(variant=name, dtype=label, B=B, C=C, V=V, fwd_ms=t_f, bwd_ms=t_b,
+                         fwd_tflops=flops / t_f / 1e9, bwd_tflops=2.5 * flops / t_b / 1e9,
+                         fwd_peak_mib=m_f / 2**20, bwd_peak_mib=m_b / 2**20,
+                         err=dict(zip(("out", "dq", "dk", "dv"), e_c)),
+                         err_plain=dict(zip(("out", "dq", "dk", "dv"), e_p))))
+        print(json.dumps(rows[-1]), flush=True)
+    baselines = [("plain", V, plain_fwd, None)]
+    if V == 6890:
+        baselines.append(("plain-pad", -(-V // 64) * 64, plain_fwd, None))
+    if sdpa_kernel is not None:
+        baselines.append(("sdpa", V, sdpa_fwd, _to_sdpa))
+    for name, Vb, fwd, conv in baselines:
+        if name == "plain" and V > 20000 and tf32:
+            continue                               # B x V x V float32 scores and their gradients: > 80 GB
+        try:
+            bs = sets if Vb == V else [_inputs(B, C, Vb, dtype, seed) for seed in (1, 2)]
+            if conv is not None:
+                bs = [conv(*s) for s in bs]
+            fl = 4 * B * Vb * Vb * C
+            t_f = _time(fwd, bs, reps)
+            m_f = _peak(fwd, bs[0])
+            prep, run = autograd_bwd(fwd)
+            bsets = [prep(*s) for s in bs]
+            t_b = _time(run, bsets, reps)
+            m_b = _peak(run, bsets[0])
+            del bsets, bs
+            rows.append(dict(variant=name, dtype=label, B=B, C=C, V=Vb, fwd_ms=t_f, bwd_ms=t_b,
+                             fwd_tflops=fl / t_f / 1e9, bwd_tflops=2.5 * fl / t_b / 1e9,
+                             fwd_peak_mib=m_f / 2**20, bwd_peak_mib=m_b / 2**20))
+        except torch.cuda.OutOfMemoryError:
+            rows.append(dict(variant=name, dtype=label, B=B, C=C, V=Vb, oom=True))
+        print(json.dumps(rows[-1]), flush=True)
+        torch.cuda.empty_cache()
+    del sets
+    torch.cuda.empty_cache()
+
+
+def profile(B=6, C=1024, V=6890, dtype=torch.bfloat16):
+    """Per-kernel CUDA time of one chunked forward and backward (the breakdown behind the NOTES)."""
+    from torch.profiler import ProfilerActivity, profile as prof
+    q, k, v, do = _inputs(B, C, V, dtype, 1)
+    out, lse = _chunked.chunked_forward(q, k, v, 1.0)
+    _chunked.chunked_backward(do, q, k, v, out, lse, 1.0)
+    torch.cuda.synchronize()
+    for name, fn in (("forward", lambda: _chunked.chunked_forward(q, k, v, 1.0)),
+                     ("backward", lambda: _chunked.chunked_backward(do, q, k, v, out, lse, 1.0))):
+        with prof(activities=[ProfilerActivity.CUDA]) as p:
+            fn()
+            torch.cuda.synchronize()
+        print(f"--- {name} B={B} C={C} V={V} {dtype}")
+        print(p.key_averages().table(sort_by="cuda_time_total", row_limit=10, max_name_column_width=70))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--quick", action="store_true", help="V = 6890 only")
+    ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--reps", type=int, default=10)
+    args = ap.parse_args()
+    print(torch.cuda.get_device_name(), "torch", torch.__version__, "triton", __import__("triton").__version__)
+    if args.profile:
+        profile()
+    rows = []
+    Vs = [6890] if args.quick else [3889, 6890, 27554]
+    cases = [(6, C, V, torch.bfloat16) for V in Vs for C in (1024, 512)] + [(6, 1024, V, torch.float32) for V in Vs]
+    for B, C, V, dtype in cases:
+        run_case(B, C, V, dtype, args.reps, rows)
+    torch.backends.cuda.matmul.allow_tf32 = False
+    meta = dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
+                triton=__import__("triton").__version__, workspace_bytes=_chunked.WORKSPACE_BYTES)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(dict(meta=meta, rows=rows), f, indent=1)
+    print(f"\n{'variant':12} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
+          f"{'fwd MiB':>8} {'bwd MiB':>8}  err out/dq/dk/dv (plain)")
+    for r in rows:
+        if r.get("oom"):
+            print(f"{r['variant']:12} {r['dtype']:8} {r['C']:5} {r['V']:6}  out of memory")
+            continue
+        e = ""
+        if "err" in r:
+            e = " ".join(f"{r['err'][x]:.1e}" for x in ("out", "dq", "dk", "dv")) + " (" + \
+                " ".join(f"{r['err_plain'][x]:.1e}" for x in ("out", "dq", "dk", "dv")) + ")"
+        print(f"{r['variant']:12} {r['dtype']:8} {r['C']:5} {r['V']:6} {r['fwd_ms']:8.2f} {r['fwd_tflops']:6.0f} "
+              f"{r['bwd_ms']:8.2f} {r['bwd_tflops']:6.0f} {r['fwd_peak_mib']:8.0f} {r['bwd_peak_mib']:8.0f}  {e}")
+
+
+if __name__ == "__main__":
+    main()
