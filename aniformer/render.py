@@ -97,11 +97,14 @@ def _numpy(x):
 
 
 def contact_sheet(rows: Sequence[Sequence], path, titles: Sequence[str] = None, row_labels: Sequence[str] = None,
-                  cell_inches: float = 2.2, dpi: int = 100, **render_kwargs) -> Path:
+                  cell_inches: float = 2.2, dpi: int = 100, framing: str = "column", **render_kwargs) -> Path:
     """Save a PNG grid: one row per frame, one column per item (e.g. driving | target | result).
 
     Each cell is an (H, W, 3) uint8 image or a (vertices, faces) pair, which is rendered with ``render``
-    (``render_kwargs`` passed on). ``titles`` label the columns, ``row_labels`` the rows. Returns the path.
+    (``render_kwargs`` passed on). ``framing`` chooses the box that mesh cells frame: ``"column"`` (default) one box
+    per column, the union over its rows, so that motion over the frames stays visible (a jump goes up); ``"sheet"``
+    one box for all; ``"cell"`` each mesh its own. ``titles`` label the columns, ``row_labels`` the rows.
+    Returns the path.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -116,12 +119,28 @@ def contact_sheet(rows: Sequence[Sequence], path, titles: Sequence[str] = None, 
         raise ValueError(f"{len(titles)} titles for {n_cols} columns")
     if row_labels is not None and len(row_labels) != len(rows):
         raise ValueError(f"{len(row_labels)} row labels for {len(rows)} rows")
+    if framing not in ("column", "sheet", "cell"):
+        raise ValueError(f"framing must be 'column', 'sheet' or 'cell', got {framing!r}")
+    boxes = {}
+    for c in range(n_cols):
+        meshes = [_numpy(r[c][0]) for r in rows if isinstance(r[c], tuple)]
+        if meshes:
+            boxes[c] = (np.min([m.min(0) for m in meshes], 0), np.max([m.max(0) for m in meshes], 0))
+    if framing == "sheet" and boxes:
+        lo, hi = np.min([b[0] for b in boxes.values()], 0), np.max([b[1] for b in boxes.values()], 0)
+        boxes = {c: (lo, hi) for c in boxes}
     fig = Figure(figsize=(cell_inches * n_cols, cell_inches * len(rows)), dpi=dpi)
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(rows), n_cols, squeeze=False)
     for r, row in enumerate(rows):
         for c, cell in enumerate(row):
-            img = render(*cell, **render_kwargs) if isinstance(cell, tuple) else np.asarray(cell)
+            if isinstance(cell, tuple):
+                kw = dict(render_kwargs)
+                if framing != "cell":
+                    kw.setdefault("bounds", boxes[c])
+                img = render(*cell, **kw)
+            else:
+                img = np.asarray(cell)
             ax = axes[r, c]
             ax.imshow(img)
             ax.set_xticks([]), ax.set_yticks([])

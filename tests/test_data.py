@@ -1,6 +1,7 @@
 """Data: the warp skinning kernel against its numpy oracle, the procedural bodies (exact count, closed, deterministic,
 distinct identities, rigid bones), the pair dataset (ground truth, shuffling, determinism) and the loaders."""
 
+import pickle
 import sys
 import time
 
@@ -343,6 +344,45 @@ def test_smpl_loader_errors(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "smplx", None)            # import smplx now raises ImportError
     with pytest.raises(ImportError, match="pip install smplx"):
         load_smpl_pairs(tmp_path / "models")
+
+
+def _write_smpl_format_model(path, bodies, identity):
+    """An SMPL model file (the layout smplx reads) made of a synthetic humanoid: its rest mesh as the template, its
+    skinning weights, no pose correctives, a small random shape basis, and a joint regressor that reproduces its
+    joints exactly (the least-norm affine combination of vertices)."""
+    v = bodies.rest(identity).astype(np.float64)
+    joints = bodies.joints(identity)
+    idx, w = bodies.skinning_weights(identity)
+    V = v.shape[0]
+    A = np.concatenate([v.T, np.ones((1, V))])                            # (4, V)
+    reg = np.linalg.lstsq(A, np.concatenate([joints.T, np.ones((1, 24))]), rcond=None)[0].T   # (24, V)
+    weights = np.zeros((V, 24))
+    np.put_along_axis(weights, idx.astype(np.int64), w, axis=1)
+    rng = np.random.default_rng(0)
+    parents = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
+    model = dict(v_template=v, f=bodies.faces.astype(np.uint32), weights=weights, J_regressor=reg,
+                 kintree_table=np.array([[4294967295] + parents[1:], list(range(24))], dtype=np.int64),
+                 posedirs=np.zeros((V, 3, 207)), shapedirs=rng.standard_normal((V, 3, 10)) * 1e-3)
+    with open(path, "wb") as f:
+        pickle.dump(model, f)
+
+
+def test_smpl_pairs_through_smplx_pose_like_the_synthetic_rig(tmp_path):
+    """SMPL's pose vector is our humanoid's local rotations: an SMPL-format file holding a synthetic identity,
+    posed by smplx with β = 0, must reproduce that identity posed by our own kernel (translation-free motions)."""
+    pytest.importorskip("smplx")
+    b = SyntheticBodies(n_frames=10, seed=5, n_train_identities=2, n_test_identities=1)
+    _write_smpl_format_model(tmp_path / "SMPL_NEUTRAL.pkl", b, identity=1)
+    smpl = load_smpl_pairs(tmp_path, n_frames=10, seed=5, beta_std=0.0, n_train_identities=2, n_test_identities=1)
+    assert smpl.n_vertices == 6890 and smpl.faces.shape == b.faces.shape
+    np.testing.assert_allclose(smpl.rest(0), b.rest(1), atol=1e-5)
+    names = [b.motion_name(m) for m in range(100)]
+    for name in ("wave_00", "kick_00", "punch_00", "turn_00"):     # types without root translation
+        m = names.index(name)
+        assert smpl.motion_name(m) == name
+        np.testing.assert_allclose(smpl.posed(0, m, [0, 4, 9]), b.posed(1, m, [0, 4, 9]), atol=2e-4)
+    ds = PairDataset(smpl, smpl.train_identities, smpl.seen_motions[:4], frames=3, pairs_per_epoch=2)
+    assert ds[0]["gt"].shape == (3, 3, 6890)
 
 
 def test_axis_angle_of_rotation_matrices():

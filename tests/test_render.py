@@ -70,6 +70,23 @@ def test_render_on_cuda_matches_cpu():
     assert (np.abs(cpu - gpu) > 1).mean() < 0.01          # float32 ray hits may differ by an ulp at silhouettes
 
 
+def test_contact_sheet_column_framing_keeps_the_scale(tmp_path):
+    """A column's meshes share one framing box: the half-size sphere of row 1 covers a quarter of row 0's pixels."""
+    s = trimesh.creation.icosphere(subdivisions=3)
+    rows = [[(s.vertices, s.faces)], [(s.vertices * 0.5, s.faces)]]
+    cells = {}
+    for framing in ("column", "cell"):
+        path = contact_sheet(rows, tmp_path / f"{framing}.png", framing=framing, cell_inches=1.0, dpi=80,
+                             width=80, height=80, margin=0.1)
+        img = (matplotlib.image.imread(path)[..., :3] * 255).round()
+        half = img.shape[0] // 2
+        cells[framing] = [_mask(img[:half]).sum(), _mask(img[half:]).sum()]
+    big, small = cells["column"]
+    assert abs(small / big - 0.25) < 0.05
+    big, small = cells["cell"]
+    assert abs(small / big - 1.0) < 0.05
+
+
 def test_render_accepts_torch_and_rejects_bad_shapes():
     s = trimesh.creation.icosphere(subdivisions=2)
     a = render(torch.tensor(s.vertices, dtype=torch.float32), torch.tensor(s.faces), width=32, height=24)
@@ -87,6 +104,8 @@ def test_contact_sheet_writes_a_png_grid(tmp_path):
     out = matplotlib.image.imread(path)
     assert out.shape[:2] == (100, 150)
     assert (out[..., :3] < 0.99).any()                  # something was drawn
+    with pytest.raises(ValueError, match="framing"):
+        contact_sheet(rows, tmp_path / "bad.png", framing="row")
     with pytest.raises(ValueError, match="every row needs 3 cells"):
         contact_sheet([[img, img, img], [img]], tmp_path / "bad.png")
     with pytest.raises(ValueError, match="titles"):

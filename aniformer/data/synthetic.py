@@ -825,16 +825,15 @@ class SyntheticBodies:
         return linear_blend_skinning(verts, idx, w, R, t, device=self.device)
 
     def sequence(self, identity: int, motion: int) -> np.ndarray:
-        """``identity`` posed by every frame of ``motion``: (n_frames, V, 3) float32 (LRU-cached; do not modify)."""
+        """``identity`` posed by every frame of ``motion``: (n_frames, V, 3) float32, a fresh copy of an LRU-cached
+        array (so callers may modify it, and torch.from_numpy gets a writable array)."""
         key = (identity, motion)
         if key not in self._sequences:
-            seq = self.posed(identity, motion, np.arange(self.n_frames))
-            seq.setflags(write=False)
-            self._sequences[key] = seq
+            self._sequences[key] = self.posed(identity, motion, np.arange(self.n_frames))
             if len(self._sequences) > _CACHE_SEQUENCES:
                 self._sequences.popitem(last=False)
         self._sequences.move_to_end(key)
-        return self._sequences[key]
+        return self._sequences[key].copy()
 
     def motion_name(self, motion: int) -> str:
         return self.motions.name(motion)
