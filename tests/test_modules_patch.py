@@ -1,0 +1,160 @@
+"""The drop-in modules carry the public code's parameter names, and ``patch()`` swaps them into a model with the
+public structure (tests/public_structure.py, written independently of this package) without changing its outputs,
+its gradients or its Parameter objects."""
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+import aniformer_kernels as ak
+import public_structure as pub
+
+REF = "reference"
+
+
+def _randn(*shape, seed=0, dtype=torch.float32):
+    return torch.randn(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
+
+
+def _public_model(V=9, width=128, T=2, seed=0, dtype=torch.float32):
+    torch.manual_seed(seed)
+    return pub.randomize_(pub.Transformer3D(num_points=V, bottleneck_size=width, video_len=T), seed=seed).to(dtype)
+
+
+def _inputs(N=2, T=2, V=9, dtype=torch.float32):
+    return _randn(N, T, 3, V, seed=1, dtype=dtype), _randn(N, 3, V, seed=2, dtype=dtype)
+
+
+# ---------------------------------------------------------------- modules: names and math
+
+@pytest.mark.parametrize("ours,theirs,call", [
+    (lambda: ak.VertexSelfAttention(16, backend=REF), lambda: pub.AttentionBlock(16), "x"),
+    (lambda: ak.SPAdaIN(3, 16, backend=REF), lambda: pub.SPAdaIN(nn.InstanceNorm1d, 3, 16), "xc"),
+    (lambda: ak.SPAdaINResBlock(3, 16, backend=REF), lambda: pub.SPAdaINResBlock(3, 16), "xc"),
+])
+def test_module_state_dict_equals_public(ours, theirs, call):
+    mine, public = ours(), pub.randomize_(theirs().double())
+    assert [(k, v.shape) for k, v in mine.state_dict().items()] == \
+           [(k, v.shape) for k, v in public.state_dict().items()]
+    mine.load_state_dict(public.state_dict())                   # strict: a public checkpoint loads unchanged
+    mine.double()
+    x, cond = _randn(2, 16, 11, seed=3, dtype=torch.float64), _randn(2, 3, 11, seed=4, dtype=torch.float64)
+    args = (x,) if call == "x" else (x, cond)
+    torch.testing.assert_close(mine(*args), public(*args), rtol=1e-12, atol=1e-12)
+
+
+def test_fresh_attention_block_is_identity():
+    block = ak.VertexSelfAttention(8, backend=REF)
+    assert block.gamma.shape == (1,) and block.gamma.item() == 0.0
+    x = _randn(2, 8, 5)
+    torch.testing.assert_close(block(x), x, rtol=0, atol=0)
+
+
+# ---------------------------------------------------------------- patch()
+
+N_PATCHED = 4 + 4 + 4 * 3       # attention blocks, residual blocks, and the three SPAdaINs of each residual block
+
+
+def test_patch_keeps_outputs_count_and_parameters():
+    model = _public_model()
+    driving, target = _inputs()
+    with torch.no_grad():
+        before = model(driving, target)
+    params_before = dict(model.named_parameters())
+    keys_before = list(model.state_dict())
+
+    assert ak.patch(model, backend=REF) == N_PATCHED
+    assert ak.patch(model, backend=REF) == 0                     # a second patch finds nothing left to replace
+
+    kinds = [type(m) for m in model.modules()]
+    assert kinds.count(ak.VertexSelfAttention) == 4 and kinds.count(ak.SPAdaINResBlock) == 4
+    assert kinds.count(ak.SPAdaIN) == 12 and pub.AttentionBlock not in kinds and pub.SPAdaIN not in kinds
+    assert list(model.state_dict()) == keys_before
+    after_params = dict(model.named_parameters())
+    assert after_params.keys() == params_before.keys()
+    assert all(after_params[n] is p for n, p in params_before.items())     # the very same Parameter objects
+
+    with torch.no_grad():
+        after = model(driving, target)
+    assert after.shape == before.shape == (2, 2, 9, 3)
+    assert (after - before).abs().max().item() <= 1e-5
+    assert before.std() > 0.05                                   # a meaningful output, not a constant
+
+
+def test_patch_full_width_float64():
+    """The public widths (1024, 512, 512, 256) in float64: the patched model equals the original to rounding."""
+    model = _public_model(V=6, width=1024, T=1, dtype=torch.float64)
+    driving, target = _inputs(N=1, T=1, V=6, dtype=torch.float64)
+    with torch.no_grad():
+        before = model(driving, target)
+        assert ak.patch(model, backend=REF) == N_PATCHED
+        after = model(driving, target)
+    torch.testing.assert_close(after, before, rtol=1e-10, atol=1e-10)
+
+
+def test_patch_training_optimizer_built_before_patch():
+    model = _public_model(seed=5)
+    twin = copy.deepcopy(model)                                  # stays unpatched
+    opt = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9)
+    opt_twin = torch.optim.SGD(twin.parameters(), lr=0.1, momentum=0.9)
+    assert ak.patch(model, backend=REF) == N_PATCHED
+    model.train()
+    assert all(m.training for m in model.modules())
+    driving, target = _inputs()
+    goal = _randn(2, 2, 9, 3, seed=6)
+    for _ in range(2):
+        for m, o in ((model, opt), (twin, opt_twin)):
+            o.zero_grad()
+            loss = ((m(driving, target) - goal) ** 2).mean()
+            loss.backward()
+            o.step()
+        for (name, p), q in zip(model.named_parameters(), twin.parameters()):
+            if name.startswith("decoder.norm"):
+                continue                                         # unused by the public forward: no gradient
+            assert p.grad is not None, name
+            torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-6, msg=name)
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+    # key_conv.bias adds q_i . b to every logit of row i: softmax ignores it, so its gradient is exactly zero.
+    used = [(n, p) for n, p in model.named_parameters()
+            if not n.startswith("decoder.norm") and not n.endswith("key_conv.bias")]
+    initial = dict(_public_model(seed=5).named_parameters())
+    moved = [n for n, p in used if not torch.equal(p.detach(), initial[n])]
+    assert len(moved) == len(used), sorted(set(n for n, _ in used) - set(moved))  # every used parameter stepped
+    assert any("att_block" in n for n in moved) and any("conv_weight" in n for n in moved)
+
+
+def test_patched_model_runs_through_the_dispatcher(monkeypatch):
+    model = _public_model(width=64)
+    assert ak.patch(model) == N_PATCHED                          # backend=None: the environment decides per call
+    driving, target = _inputs()
+    monkeypatch.setenv(ak.ENV_VAR, "reference")
+    model(driving, target)
+    monkeypatch.setenv(ak.ENV_VAR, "no-such-backend")
+    with pytest.raises(ValueError, match=ak.ENV_VAR):
+        model(driving, target)
+
+
+def test_patch_recognises_structure_not_names():
+    class NotOneByOne(pub.AttentionBlock):
+        def __init__(self):
+            super().__init__(4)
+            self.key_conv = nn.Conv1d(4, 4, kernel_size=3, padding=1)   # a 3-tap conv is not vertex attention
+
+    class AffineNorm(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv_weight, self.conv_bias = nn.Conv1d(3, 4, 1), nn.Conv1d(3, 4, 1)
+            self.norm = nn.InstanceNorm1d(4, affine=True)            # extra parameters SPAdaIN does not have
+
+    class Holder(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.b = NotOneByOne(), AffineNorm()
+            self.c = nn.Sequential(pub.SPAdaIN(nn.InstanceNorm1d, 3, 4))   # nested and unrelated names: found
+
+    holder = Holder()
+    assert ak.patch(holder, backend=REF) == 1
+    assert isinstance(holder.a, NotOneByOne) and isinstance(holder.b, AffineNorm)
+    assert isinstance(holder.c[0], ak.SPAdaIN)

@@ -1,0 +1,350 @@
+"""The reference ops (the oracle of every other backend) against direct formulas, torch SDPA, finite differences and
+torch.library's own checks; NaN propagation; argument errors through the public API; backend selection."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import aniformer_kernels as ak
+from aniformer_kernels import BackendUnavailableError, ENV_VAR
+from aniformer_kernels.reference import attention as ref_attention
+from aniformer_kernels.reference import spadain as ref_spadain
+
+REF = "reference"
+
+
+def _gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+def attention_formula(q, k, v, scale=1.0):
+    """Materialised softmax in float64: out[b, :, i] = sum_j softmax_j(scale q_i . k_j) v_j."""
+    s = scale * torch.einsum("bci,bcj->bij", q.double(), k.double())
+    return torch.einsum("bij,bcj->bci", torch.softmax(s, dim=-1), v.double())
+
+
+def spadain_formula(x, cond, wg, bg, wb, bb, eps=1e-5, relu=False):
+    x, cond = x.double(), cond.double()
+    mean = x.mean(dim=2, keepdim=True)
+    var = ((x - mean) ** 2).mean(dim=2, keepdim=True)
+    gamma = torch.einsum("ok,bkv->bov", wg.double(), cond) + bg.double()[:, None]
+    beta = torch.einsum("ok,bkv->bov", wb.double(), cond) + bb.double()[:, None]
+    y = (x - mean) / torch.sqrt(var + eps) * gamma + beta
+    return torch.relu(y) if relu else y
+
+
+def attention_inputs(B, C, Cv, V, dtype=torch.float32, seed=0, spread=1.0):
+    g = _gen(seed)
+    return tuple((spread * torch.randn(B, c, V, generator=g)).to(dtype) for c in (C, C, Cv))
+
+
+def spadain_inputs(B, C, V, Cc=3, dtype=torch.float32, seed=0):
+    g = _gen(seed)
+    x = (3.0 + 2.0 * torch.randn(B, C, V, generator=g)).to(dtype)     # nonzero mean: exercises the two-pass stats
+    cond = torch.randn(B, Cc, V, generator=g).to(dtype)
+    wg, wb = torch.randn(C, Cc, generator=g).to(dtype), torch.randn(C, Cc, generator=g).to(dtype)
+    bg, bb = torch.randn(C, generator=g).to(dtype), torch.randn(C, generator=g).to(dtype)
+    return x, cond, wg, bg, wb, bb
+
+
+# ---------------------------------------------------------------- vertex attention: values
+
+@pytest.mark.parametrize("B,C,Cv,V,scale", [(2, 8, 8, 13, 1.0), (1, 16, 5, 1, 1.0), (3, 4, 12, 40, 0.3),
+                                             (2, 32, 32, 7, 1.0)])
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
+def test_attention_matches_formula(B, C, Cv, V, scale, dtype, tol):
+    q, k, v = attention_inputs(B, C, Cv, V, dtype, spread=0.5)
+    out = ak.vertex_attention(q, k, v, scale=scale, backend=REF)
+    assert out.shape == (B, Cv, V) and out.dtype == dtype
+    torch.testing.assert_close(out.double(), attention_formula(q, k, v, scale), rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_attention_half_inputs_computed_in_float32(dtype):
+    q, k, v = attention_inputs(2, 16, 16, 21, dtype, spread=0.5)
+    out = ak.vertex_attention(q, k, v, backend=REF)
+    assert out.dtype == dtype
+    expect = attention_formula(q, k, v).to(dtype)      # the exact result, rounded once
+    torch.testing.assert_close(out, expect, rtol=0, atol=2 * torch.finfo(dtype).eps)
+
+
+def test_attention_matches_sdpa_scale_one():
+    # Large logits (no 1/sqrt(C)): AniFormer's regime, where a naive exp would overflow.
+    q, k, v = attention_inputs(2, 64, 48, 50, spread=1.0, seed=3)
+    out = ak.vertex_attention(q, k, v, scale=1.0, backend=REF)
+    sdpa = F.scaled_dot_product_attention(q.mT, k.mT, v.mT, scale=1.0).mT
+    torch.testing.assert_close(out, sdpa, rtol=1e-5, atol=1e-5)
+
+
+def test_attention_non_contiguous_inputs():
+    q, k, v = attention_inputs(2, 6, 6, 9, torch.float64)
+    qt, kt, vt = (t.transpose(1, 2).contiguous().transpose(1, 2) for t in (q, k, v))
+    assert not qt.is_contiguous()
+    out = ak.vertex_attention(qt, kt, vt[:, ::2], backend=REF)
+    torch.testing.assert_close(out, attention_formula(q, k, v[:, ::2]).to(out.dtype))
+
+
+def test_chunked_equals_unchunked(monkeypatch):
+    B, C, Cv, V = 2, 8, 6, 23
+    q, k, v = attention_inputs(B, C, Cv, V, torch.float64, seed=5)
+    q, k, v = (t.requires_grad_() for t in (q, k, v))
+    go = torch.randn(B, Cv, V, dtype=torch.float64, generator=_gen(9))
+
+    def run():
+        out = ak.vertex_attention(q, k, v, backend=REF)
+        grads = torch.autograd.grad(out, (q, k, v), go)
+        return out.detach(), grads
+
+    assert ref_attention._chunk(B, V) == V              # the default workspace holds this case in one chunk
+    full_out, full_grads = run()
+    # 5 query rows per chunk: chunks 5, 5, 5, 5, 3 (the last one ragged).
+    monkeypatch.setattr(ref_attention, "WORKSPACE_BYTES", 4 * B * V * 5)
+    assert ref_attention._chunk(B, V) == 5
+    chunk_out, chunk_grads = run()
+    torch.testing.assert_close(chunk_out, full_out, rtol=1e-13, atol=1e-13)
+    for a, b in zip(chunk_grads, full_grads):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(full_out, attention_formula(q, k, v), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("Cv", [5, 3])
+def test_attention_gradcheck(Cv, monkeypatch):
+    monkeypatch.setattr(ref_attention, "WORKSPACE_BYTES", 4 * 2 * 7 * 3)     # several chunks in the backward too
+    q, k, v = (t.requires_grad_() for t in attention_inputs(2, 5, Cv, 7, torch.float64, seed=1))
+    assert torch.autograd.gradcheck(lambda a, b, c: ak.vertex_attention(a, b, c, scale=0.7, backend=REF),
+                                    (q, k, v))
+
+
+# ---------------------------------------------------------------- SPAdaIN: values
+
+@pytest.mark.parametrize("B,C,V", [(2, 6, 17), (1, 3, 1), (3, 16, 64)])
+@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
+def test_spadain_matches_formula(B, C, V, relu, dtype, tol):
+    args = spadain_inputs(B, C, V, dtype=dtype)
+    y = ak.spadain(*args, eps=1e-5, relu=relu, backend=REF)
+    assert y.shape == (B, C, V) and y.dtype == dtype
+    torch.testing.assert_close(y.double(), spadain_formula(*args, relu=relu), rtol=tol, atol=tol)
+
+
+def test_spadain_single_vertex_is_beta():
+    x, cond, wg, bg, wb, bb = spadain_inputs(2, 4, 1, dtype=torch.float64)
+    y = ak.spadain(x, cond, wg, bg, wb, bb, backend=REF)
+    torch.testing.assert_close(y, torch.einsum("ok,bkv->bov", wb, cond) + bb[:, None])
+
+
+def test_spadain_matches_instance_norm_module_and_conv_weights():
+    """The public SPAdaIN's math (InstanceNorm1d, Conv1d weights of shape (C, Cc, 1)) in float32."""
+    x, cond, _, _, _, _ = spadain_inputs(2, 8, 30)
+    cw, cb = torch.nn.Conv1d(3, 8, 1), torch.nn.Conv1d(3, 8, 1)
+    expect = cw(cond) * torch.nn.InstanceNorm1d(8)(x) + cb(cond)
+    y = ak.spadain(x, cond, cw.weight, cw.bias, cb.weight, cb.bias, backend=REF)
+    torch.testing.assert_close(y, expect, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("cond_grad", [False, True])
+def test_spadain_gradcheck(relu, cond_grad):
+    x, cond, wg, bg, wb, bb = spadain_inputs(2, 4, 6, dtype=torch.float64, seed=2)
+    for t in (x, wg, bg, wb, bb):
+        t.requires_grad_()
+    cond.requires_grad_(cond_grad)
+
+    def fn(x, cond, wg, bg, wb, bb):
+        return ak.spadain(x, cond, wg, bg, wb, bb, relu=relu, backend=REF)
+
+    assert torch.autograd.gradcheck(fn, (x, cond, wg, bg, wb, bb))
+    y = fn(x, cond, wg, bg, wb, bb)
+    grads = torch.autograd.grad(y.sum(), (x, cond, wg) if cond_grad else (x, wg))
+    assert all(g is not None for g in grads)
+
+
+# ---------------------------------------------------------------- torch.library checks
+
+def test_opcheck_attention():
+    q, k, v = attention_inputs(2, 4, 3, 5, seed=4)
+    torch.library.opcheck(ref_attention.vertex_attention_reference, (q, k, v, 1.0))
+    q, k, v = (t.requires_grad_() for t in (q, k, v))
+    torch.library.opcheck(ref_attention.vertex_attention_reference, (q, k, v, 0.5))
+
+
+@pytest.mark.parametrize("relu", [False, True])
+def test_opcheck_spadain(relu):
+    args = spadain_inputs(2, 4, 5, seed=6)
+    torch.library.opcheck(ref_spadain.spadain_reference, (*args, 1e-5, relu))
+    x, cond, *params = args
+    grad_args = (x.requires_grad_(), cond.requires_grad_(), *(p.requires_grad_() for p in params))
+    torch.library.opcheck(ref_spadain.spadain_reference, (*grad_args, 1e-5, relu))
+
+
+# ---------------------------------------------------------------- NaN never passes silently
+
+def test_attention_nan_propagates():
+    q, k, v = attention_inputs(1, 4, 4, 6, seed=7)
+    q[0, 1, 2] = float("nan")
+    out = ak.vertex_attention(q, k, v, backend=REF)
+    assert torch.isnan(out[0, :, 2]).all()                      # the NaN query's row
+    assert torch.isfinite(out[0, :, [0, 1, 3, 4, 5]]).all()
+    q, k, v = attention_inputs(1, 4, 4, 6, seed=7)
+    k[0, 0, 4] = float("nan")                                   # a NaN key reaches every query
+    assert torch.isnan(ak.vertex_attention(q, k, v, backend=REF)).all()
+    q, k, v = attention_inputs(1, 4, 4, 6, seed=7)
+    v[0, 3, 1] = float("nan")
+    out = ak.vertex_attention(q, k, v, backend=REF)
+    assert torch.isnan(out[0, 3]).all() and torch.isfinite(out[0, :3]).all()
+
+
+@pytest.mark.parametrize("relu", [False, True])
+def test_spadain_nan_propagates(relu):
+    x, cond, wg, bg, wb, bb = spadain_inputs(2, 3, 8, seed=8)
+    x[1, 2, 5] = float("nan")
+    y = ak.spadain(x, cond, wg, bg, wb, bb, relu=relu, backend=REF)
+    assert torch.isnan(y[1, 2]).all()                           # the whole (b, c) row: its mean is NaN
+    assert torch.isfinite(y[0]).all() and torch.isfinite(y[1, :2]).all()
+    x, cond, wg, bg, wb, bb = spadain_inputs(2, 3, 8, seed=8)
+    cond[0, 0, 3] = float("nan")
+    y = ak.spadain(x, cond, wg, bg, wb, bb, relu=relu, backend=REF)
+    assert torch.isnan(y[0, :, 3]).all()
+
+
+# ---------------------------------------------------------------- bad inputs name the argument
+
+def _att(**over):
+    q, k, v = attention_inputs(2, 4, 4, 6)
+    args = dict(q=q, k=k, v=v)
+    args.update(over)
+    return args
+
+
+@pytest.mark.parametrize("over,exc,name", [
+    (dict(q=torch.randn(4, 6)), ValueError, "q"),                              # wrong rank
+    (dict(k=torch.randn(2, 4, 6, 1)), ValueError, "k"),
+    (dict(v=torch.randn(2, 4)), ValueError, "v"),
+    (dict(k=torch.randn(3, 4, 6)), ValueError, "k"),                           # batch
+    (dict(k=torch.randn(2, 5, 6)), ValueError, "k"),                           # channels of q and k
+    (dict(k=torch.randn(2, 4, 7)), ValueError, "k"),                           # vertices
+    (dict(v=torch.randn(2, 4, 5)), ValueError, "v"),
+    (dict(v=torch.randn(1, 4, 6)), ValueError, "v"),
+    (dict(q=torch.ones(2, 4, 6, dtype=torch.int64)), TypeError, "q"),          # integer dtype
+    (dict(v=torch.randn(2, 4, 6, dtype=torch.float64)), TypeError, "v"),       # mixed float dtypes
+    (dict(q=[[0.0]]), TypeError, "q"),
+    (dict(q=torch.randn(2, 4, 0), k=torch.randn(2, 4, 0), v=torch.randn(2, 4, 0)), ValueError, "q"),
+])
+def test_attention_bad_inputs_name_the_argument(over, exc, name):
+    args = _att(**over)
+    with pytest.raises(exc, match=rf"^{name}\b"):
+        ak.vertex_attention(args["q"], args["k"], args["v"], backend=REF)
+
+
+def _spa(**over):
+    names = ("x", "cond", "weight_gamma", "bias_gamma", "weight_beta", "bias_beta")
+    args = dict(zip(names, spadain_inputs(2, 4, 6)))
+    args.update(over)
+    return [args[n] for n in names]
+
+
+@pytest.mark.parametrize("over,exc,pattern", [
+    (dict(x=torch.randn(4, 6)), ValueError, r"^x\b"),
+    (dict(cond=torch.randn(2, 3)), ValueError, r"^cond\b"),
+    (dict(cond=torch.randn(3, 3, 6)), ValueError, r"^cond\b.*batch"),
+    (dict(cond=torch.randn(2, 3, 7)), ValueError, r"^cond\b.*vertex"),
+    (dict(cond=torch.randn(2, 4, 6)), ValueError, r"^weight_gamma\b.*cond"),   # cond with the wrong channels
+    (dict(x=torch.randn(2, 5, 6)), ValueError, r"^weight_gamma\b"),            # C of x vs the weights
+    (dict(weight_beta=torch.randn(4, 2)), ValueError, r"^weight_beta\b"),
+    (dict(weight_gamma=torch.randn(4, 3, 2)), ValueError, r"^weight_gamma\b"),
+    (dict(bias_gamma=torch.randn(5)), ValueError, r"^bias_gamma\b"),
+    (dict(bias_beta=torch.randn(4, 1)), ValueError, r"^bias_beta\b"),
+    (dict(x=torch.ones(2, 4, 6, dtype=torch.int32)), TypeError, r"^x\b"),
+    (dict(cond=torch.ones(2, 3, 6, dtype=torch.int64)), TypeError, r"^cond\b"),
+    (dict(x=torch.randn(2, 4, 0), cond=torch.randn(2, 3, 0)), ValueError, r"^x\b"),
+])
+def test_spadain_bad_inputs_name_the_argument(over, exc, pattern):
+    with pytest.raises(exc, match=pattern):
+        ak.spadain(*_spa(**over), backend=REF)
+
+
+def test_module_cond_with_wrong_channels_names_cond():
+    block = ak.SPAdaIN(3, 4, backend=REF)
+    with pytest.raises(ValueError, match=r"cond \(2, 5, 6\)"):
+        block(torch.randn(2, 4, 6), torch.randn(2, 5, 6))
+
+
+def test_device_mismatch_names_the_argument():
+    # CI has no second real device; the meta device is one, and the check runs before any backend is chosen.
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    with pytest.raises(ValueError, match=r"^k is on meta but q is on cpu"):
+        ak.vertex_attention(q, k.to("meta"), v, backend=REF)
+    args = _spa()
+    args[3] = args[3].to("meta")
+    with pytest.raises(ValueError, match=r"^bias_gamma is on meta but x is on cpu"):
+        ak.spadain(*args, backend=REF)
+
+
+# ---------------------------------------------------------------- backend selection
+
+def test_explicit_reference_backend_is_used():
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    assert ak._dispatch.resolve("vertex_attention", REF, q, k, v).fn is ref_attention.vertex_attention_reference
+    assert "reference" in ak.available_backends("vertex_attention")
+    assert "reference" in ak.available_backends("spadain")
+
+
+def test_env_var_selects_backend(monkeypatch):
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    monkeypatch.setenv(ENV_VAR, "reference")
+    assert ak._dispatch.resolve("vertex_attention", None, q, k, v).backend == "reference"
+    torch.testing.assert_close(ak.vertex_attention(q, k, v), attention_formula(q, k, v).float())
+    monkeypatch.setenv(ENV_VAR, " Reference ")                   # case and blanks do not matter
+    assert ak._dispatch.resolve("vertex_attention", None, q, k, v).backend == "reference"
+    monkeypatch.setenv(ENV_VAR, "auto")
+    assert ak._dispatch.resolve("vertex_attention", None, q, k, v) is ak._dispatch.resolve(
+        "vertex_attention", "auto", q, k, v)
+    # The argument wins over the environment.
+    monkeypatch.setenv(ENV_VAR, "no-such-backend")
+    assert ak._dispatch.resolve("vertex_attention", "reference", q, k, v).backend == "reference"
+    with pytest.raises(ValueError, match=ENV_VAR):
+        ak.vertex_attention(q, k, v)
+
+
+def test_unknown_backend_raises_value_error():
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    with pytest.raises(ValueError, match=r"backend='bogus'"):
+        ak.vertex_attention(q, k, v, backend="bogus")
+    with pytest.raises(ValueError, match=r"backend='bogus'"):
+        ak.spadain(*_spa(), backend="bogus")
+
+
+@pytest.mark.parametrize("backend", ["triton", "cuda"])
+@pytest.mark.parametrize("op", ["vertex_attention", "spadain"])
+def test_unavailable_backend_raises(backend, op, monkeypatch):
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    sp = _spa()
+    args = (q, k, v) if op == "vertex_attention" else (sp[0], sp[1])
+    impl = ak._dispatch._REGISTRY.get(op, {}).get(backend)
+    if impl is not None and ak._dispatch._is_available(impl) is None and impl.supports(*args) is None:
+        pytest.skip(f"{backend} can run {op} on these CPU inputs here")
+
+    def call():
+        return ak.vertex_attention(q, k, v, backend=None) if op == "vertex_attention" else ak.spadain(*sp)
+
+    monkeypatch.setenv(ENV_VAR, backend)                          # through the environment variable ...
+    with pytest.raises(BackendUnavailableError, match=backend):
+        call()
+    monkeypatch.delenv(ENV_VAR)
+    with pytest.raises(BackendUnavailableError, match=backend):  # ... and through the argument
+        if op == "vertex_attention":
+            ak.vertex_attention(q, k, v, backend=backend)
+        else:
+            ak.spadain(*sp, backend=backend)
+
+
+def test_explain_backend_names_the_choice():
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    chosen = ak._dispatch.resolve("vertex_attention", "auto", q, k, v).backend
+    text = ak.explain_backend("vertex_attention", q, k, v)
+    assert text.splitlines()[0] == f"vertex_attention: auto -> {chosen}"
+    for b in ak._dispatch.BACKENDS:                               # every backend is accounted for
+        assert any(line.strip().startswith(b) for line in text.splitlines()[1:]), (b, text)
+    assert "CHOSEN" in next(line for line in text.splitlines()[1:] if line.strip().startswith(chosen))
+    x, cond = _spa()[:2]
+    assert ak.explain_backend("spadain", x, cond).startswith("spadain: auto -> ")
