@@ -72,7 +72,8 @@ class PairDataset(torch.utils.data.Dataset):
 
     ``bodies`` is a :class:`SyntheticBodies` or any source with the same protocol: ``faces``, ``n_frames``,
     ``seen_motions``, ``rest(i)`` and ``posed(i, m, frames)``. ``identities`` (at least two) and ``motions``
-    are the split to draw from; ``frames`` = T, the window length.
+    are the split to draw from; ``frames`` = T, the window length. ``device`` is where the returned tensors go
+    (keep "cpu" when a DataLoader with worker processes does the loading, and move batches in the training loop).
     """
 
     def __init__(self, bodies, identities: Sequence[int], motions: Sequence[int], frames: int = 3,
