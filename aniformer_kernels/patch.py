@@ -3,10 +3,12 @@
 Modules are recognised by structure, never by class, so any model written like the public code qualifies:
 
 * attention block: children ``query_conv``, ``key_conv``, ``value_conv`` (1x1 Conv1d, with bias, q/k/v all
-  reading C channels, value writing C) and a 1-element parameter ``gamma``;
+  reading C channels, value writing C) and a 1-element parameter ``gamma``; a ``softmax`` child, if any, must be
+  ``nn.Softmax`` over the last axis;
 * SPAdaIN: children ``conv_weight``, ``conv_bias`` (1x1 Conv1d with bias, same shapes) and ``norm``, an
   ``InstanceNorm1d`` without affine parameters or running statistics;
-* residual block: children ``spadain1, conv1, spadain2, conv2, spadain_res, conv_res`` whose SPAdaINs qualify.
+* residual block: children ``spadain1, conv1, spadain2, conv2, spadain_res, conv_res`` whose SPAdaINs qualify;
+  a ``relu`` child, if any, must be ``nn.ReLU``.
 
 Replacements hold the *same* Parameter and submodule objects, so an optimizer built before the patch keeps
 working and ``state_dict`` keys are unchanged. The model's own ``forward`` must call these blocks as
@@ -33,6 +35,9 @@ def _as_attention(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
     q, k, v = (getattr(m, n, None) for n in ("query_conv", "key_conv", "value_conv"))
     gamma = getattr(m, "gamma", None)
     if not all(_is_1x1(c) for c in (q, k, v)) or not isinstance(gamma, nn.Parameter) or gamma.numel() != 1:
+        return None
+    softmax = getattr(m, "softmax", None)          # the public block's softmax runs over the keys (last axis)
+    if softmax is not None and not (type(softmax) is nn.Softmax and softmax.dim in (-1, 2)):
         return None
     C = v.in_channels
     if not (q.in_channels == k.in_channels == C and v.out_channels == C and q.out_channels == k.out_channels):
@@ -69,6 +74,9 @@ def _as_resblock(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
     if not all(isinstance(p, nn.Module) for p in parts):
         return None
     if not all(isinstance(getattr(m, n), SPAdaIN) for n in ("spadain1", "spadain2", "spadain_res")):
+        return None
+    relu = getattr(m, "relu", None)                # the public block's activation; any other is not ours to fuse
+    if relu is not None and type(relu) is not nn.ReLU:
         return None
     new = SPAdaINResBlock.__new__(SPAdaINResBlock)
     nn.Module.__init__(new)

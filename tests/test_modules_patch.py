@@ -158,3 +158,16 @@ def test_patch_recognises_structure_not_names():
     assert ak.patch(holder, backend=REF) == 1
     assert isinstance(holder.a, NotOneByOne) and isinstance(holder.b, AffineNorm)
     assert isinstance(holder.c[0], ak.SPAdaIN)
+
+
+def test_patch_leaves_blocks_whose_activation_or_softmax_differ():
+    """Same children names, other math: replacing them would change the outputs silently."""
+    leaky = pub.SPAdaINResBlock(3, 4)
+    leaky.relu = nn.LeakyReLU(0.2)                               # the public block's activation is a plain ReLU
+    column = pub.AttentionBlock(4)
+    column.softmax = nn.Softmax(dim=1)                           # normalised over the queries, not the keys
+    holder = nn.Sequential(leaky, column)
+    # The three SPAdaINs inside the leaky block are still ordinary SPAdaINs; the block itself and the attention stay.
+    assert ak.patch(holder, backend=REF) == 3
+    assert holder[0].relu is leaky.relu and type(holder[0]) is pub.SPAdaINResBlock
+    assert type(holder[1]) is pub.AttentionBlock
