@@ -1,0 +1,105 @@
+"""Triton vertex attention: ``aniformer_kernels::vertex_attention_triton`` (priority 10).
+
+Math: see :mod:`aniformer_kernels.reference.attention`; ``lse[b, i] = log sum_j exp(scale q_i . k_j)``, natural log,
+float32. Two algorithms implement it with the same launcher signatures and the same ``lse``, so the backward of
+either runs on the forward of either:
+
+* ``_flash``   -- FlashAttention-style fused kernels (online softmax, value dimension split across programs,
+  FA2 backward recomputing the scores). No workspace beyond ``B x V`` float32.
+* ``_chunked`` -- query-chunked GEMM attention with a fused softmax and a bounded workspace.
+
+Which one runs is decided per call by :func:`forward_algorithm` and :func:`backward_algorithm` from (C, Cv, V, dtype); the rule comes from measurements on
+the H100 (bench/attention_flash_gpu.py, table in bench/NOTES-attention-flash.md):
+
+    TFLOP/s (4*B*V^2*C forward, 2.5x that backward), B = 6, bf16, H100, torch 2.11, triton 3.6:
+    | C    | V      | fwd flash | fwd chunked | bwd flash | bwd chunked |
+    | 256  | 3,889  | 121       | 46          |           |             |
+    | 256  | 6,890  | 126       | 67          | 48        | 56          |
+    | 256  | 27,554 | 133       | 91          |           |             |
+    | 512  | 6,890  | 70        | 133         | 27        | 122         |
+    | 1024 | 6,890  | 39        | 292         | 15        | 239         |
+    | 1024 | 27,554 | 40        | 319         |           |             |
+    TF32 forward, C = 1024, V = 6,890: flash 16, chunked 154.
+
+    The flash forward wins while the value block is the whole of Cv (max(C, Cv) <= 256): beyond that it recomputes
+    the scores once per value split. The chunked backward wins at every C measured.
+
+float32 inputs run on TF32 tensor cores only when ``torch.backends.cuda.matmul.allow_tf32`` is true (torch's
+default: false, so true float32); the flag is read at every call. Inputs of any strides are accepted; each algorithm
+copies those it cannot read fast (rows not aligned for wide loads) into aligned buffers, and documents the memory.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+import torch
+
+from .. import _dispatch
+from .._ops import define_attention_op
+
+try:
+    from . import _chunked, _flash
+    _IMPORT_ERROR: Optional[str] = None
+except ImportError as exc:  # triton missing or broken: the backend reports itself unavailable
+    _chunked = _flash = None
+    _IMPORT_ERROR = f"triton cannot be imported ({type(exc).__name__}: {exc})"
+
+_MAX_C = 1024
+_MAX_NUMEL = 2**31  # the kernels use 32-bit offsets
+
+
+def _interpret() -> bool:
+    return os.environ.get("TRITON_INTERPRET") == "1"
+
+
+def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype) -> str:
+    """``"flash"`` or ``"chunked"`` for the forward of this problem (the measured rule in the module docstring)."""
+    if dtype == torch.float32:
+        return "chunked"
+    return "flash" if max(C, Cv) <= 256 else "chunked"
+
+
+def backward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype) -> str:
+    """``"flash"`` or ``"chunked"`` for the backward of this problem (the measured rule in the module docstring)."""
+    return "chunked"
+
+
+def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
+    if forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype) == "flash":
+        return _flash.flash_forward(q, k, v, scale)
+    return _chunked.chunked_forward(q, k, v, scale)
+
+
+def _bwd(grad_out, q, k, v, out, lse, scale: float):
+    if backward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype) == "flash":
+        return _flash.flash_backward(grad_out, q, k, v, out, lse, scale)
+    return _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)
+
+
+def available() -> Optional[str]:
+    if _IMPORT_ERROR is not None:
+        return _IMPORT_ERROR
+    if not _interpret() and not torch.cuda.is_available():
+        return "no CUDA device (set TRITON_INTERPRET=1 to run the Triton kernels on CPU)"
+    return None
+
+
+def supports(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> Optional[str]:
+    if q.device.type != "cuda" and not (_interpret() and q.device.type == "cpu"):
+        return f"tensors on {q.device} (needs CUDA, or CPU with TRITON_INTERPRET=1)"
+    if q.dtype not in (torch.float16, torch.bfloat16, torch.float32):
+        return f"dtype {q.dtype} (supported: float16, bfloat16, float32)"
+    C = q.shape[1]
+    if C % 16 or C > _MAX_C:
+        return f"C = {C} (must be a multiple of 16, at most {_MAX_C})"
+    if max(t.numel() for t in (q, k, v)) >= _MAX_NUMEL:
+        return f"a tensor has {max(t.numel() for t in (q, k, v))} elements (kernels use 32-bit offsets: < 2**31)"
+    return None
+
+
+vertex_attention_triton = define_attention_op("triton", _fwd, _bwd)
+
+_dispatch.register("vertex_attention", "triton", vertex_attention_triton, priority=10,
+                   available=available, supports=supports)
