@@ -261,3 +261,13 @@ def test_convert_training_script_checkpoint_formats():
     missing = {k: v for k, v in sd.items() if k != "decoder.conv2.bias"}
     with pytest.raises(RuntimeError, match=r"encoders\.1\.conv\.bias"):
         from_public_checkpoint(missing)
+
+
+def test_package_import_is_light():
+    """``import aniformer`` (what ``aniformer.data`` and the CLI pay) loads neither torch nor the kernels."""
+    import pathlib
+    import subprocess
+    import sys
+    code = "import sys, aniformer; assert not {'torch', 'aniformer_kernels'} & set(sys.modules), sorted(sys.modules)"
+    root = pathlib.Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=root)
