@@ -3,13 +3,17 @@
 Shapes are channels-first, as the 1x1 Conv1d's use: driving ``(N, T, 3, Vd)``, target ``(N, 3, Vt)``, output
 ``(N, T, 3, Vt)``. Every frame shares the weights, so the ``N * T`` frames run as one batch of ``B = N * T``.
 
-Architecture (supplement, Tables 1-4; channel widths are the defaults)::
+Architecture (the supplement's Tables 1-4 as issue 2 states them, the public code where they are silent; the widths
+are the defaults)::
 
     extractor   3 -> 64 -> 128 -> C (C = 1024): per layer 1x1 conv, norm over V, ReLU        (B, C, Vd)
     temporal    + E[t], one learnable (C,) vector per frame index t < max_frames
     encoder i   1x1 conv -> VertexSelfAttention -> SPAdaINResBlock(cond = target xyz)
                 C -> 1024 -> 512 -> 512 -> 256                                              (B, Ci, Vt)
     head        1x1 conv 256 -> 3, then 2 * tanh                                            (B, 3, Vt)
+
+The extractor's norm is an instance norm over V (the supplement's choice, any V); ``extractor_norm="layer"`` gives
+the public code's ``LayerNorm(V)``, which ties the model to one vertex count.
 
 What the first encoder's conv reads. The public code (``TransformerDecoder.forward``) feeds ``conv1`` the driving
 features alone (1024 -> 1024); the target enters every encoder through the SPAdaIN condition (its xyz), never through
