@@ -11,7 +11,8 @@ exceed the 50 MB L2 twice, random data. TFLOP/s count 4*B*V^2*C forward and 2.5x
 
 ``--sweep`` times every flash config of each kernel by itself (the autotuner's candidates) at V = 6890;
 ``--long`` adds the forward at V = 3889 and 27554 and the TF32 forward at C = 1024; ``--rule`` instead times
-flash against chunked, forward and backward, at short sequences (the dispatch rule). Results: ``DIR/*.json``.
+flash against chunked, forward and backward, at short sequences (the dispatch rule); ``--variants`` first times
+extra forward configs at C = 256 (``VARIANTS``). Results: ``DIR/*.json``.
 """
 
 from __future__ import annotations
@@ -221,7 +222,26 @@ def run_case(B, C, V, dtype, *, sweep, grads, label):
     torch.cuda.empty_cache()
 
 
-def sweep_configs(sets, oracle, base, f_f, f_b, grads):
+#: Forward candidates beyond the library's list, for C <= 256 (``--variants``): deeper pipelines, 16 warps (the
+#: 128 x 256 float32 accumulator at 64 registers a thread), narrower value blocks.
+VARIANTS = [
+    _flash._cfg(8, 3, BLOCK_M=128, BLOCK_N=64, BLOCK_C=256, BLOCK_CV=128),
+    _flash._cfg(4, 3, BLOCK_M=64, BLOCK_N=128, BLOCK_C=256, BLOCK_CV=128),
+    _flash._cfg(16, 2, BLOCK_M=128, BLOCK_N=128, BLOCK_C=256, BLOCK_CV=256),
+    _flash._cfg(16, 2, BLOCK_M=128, BLOCK_N=64, BLOCK_C=256, BLOCK_CV=256),
+    _flash._cfg(8, 2, BLOCK_M=64, BLOCK_N=128, BLOCK_C=256, BLOCK_CV=256),
+    _flash._cfg(8, 2, BLOCK_M=128, BLOCK_N=128, BLOCK_C=256, BLOCK_CV=64),
+]
+
+
+def variants(B, C, V):
+    sets = make_sets(B, C, C, V, torch.bfloat16)
+    oracle = Oracle(*sets[0], with_grad=False)
+    sweep_configs(sets, oracle, dict(C=C, V=V, B=B, dtype="bf16"), flops(B, C, C, V, "fwd"), None, False,
+                  fwd_configs=VARIANTS)
+
+
+def sweep_configs(sets, oracle, base, f_f, f_b, grads, fwd_configs=None):
     # The launchers copy misaligned inputs (V % 16 != 0) into aligned buffers; the kernels alone see those.
     sets = [tuple(_flash._aligned(t) for t in s) for s in sets]
     q0, k0, v0, do0 = sets[0]
@@ -229,7 +249,7 @@ def sweep_configs(sets, oracle, base, f_f, f_b, grads):
     Cv = v0.shape[1]
     prec = _flash.precision(q0.dtype)
     meta = dict(C=C, CV=Cv, PREC=prec)
-    for cfg in _flash._prune(_flash._FWD_CONFIGS, {"q_ptr": q0}, C=C, CV=Cv):
+    for cfg in fwd_configs or _flash._prune(_flash._FWD_CONFIGS, {"q_ptr": q0}, C=C, CV=Cv):
         kw = dict(cfg.kwargs, num_warps=cfg.num_warps, num_stages=cfg.num_stages)
 
         def fwd(q, k, v, do, kw=kw):
@@ -317,6 +337,7 @@ def main():
     ap.add_argument("--sweep", action="store_true")
     ap.add_argument("--long", action="store_true")
     ap.add_argument("--rule", action="store_true")
+    ap.add_argument("--variants", action="store_true")
     ap.add_argument("--C", type=int, nargs="*", default=[256, 512, 1024])
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -330,6 +351,9 @@ def main():
             json.dump(dict(env=env, records=RECORDS), f, indent=1, default=str)
 
     B = 6
+    if args.variants:
+        variants(B, 256, 6890)
+        dump()
     if args.rule:
         rule_sweep(B, args.C)
         dump()

@@ -174,6 +174,8 @@ def test_supports_names_the_reason():
     assert tri_attn.supports(q, q, q) is None
     wide = torch.empty(1, 1040, 1, device=DEV)
     assert "1024" in tri_attn.supports(wide, wide, wide)
+    long = torch.empty(1, 16, 1, device=DEV).expand(1, 16, 2**27)  # 2**31 elements, no memory
+    assert "32-bit" in tri_attn.supports(long, long, long)
     # A CPU tensor without the interpreter is refused with a reason, never run.
     with pytest.MonkeyPatch.context() as mp:
         mp.delenv("TRITON_INTERPRET", raising=False)
@@ -231,13 +233,22 @@ def test_gpu_public_op_error_at_most_twice_plain_torch(C, dtype):
 
 @pytest.mark.gpu
 def test_gpu_tf32_follows_torch_flag():
+    """float32 runs as true float32 by default and as TF32 once torch's flag allows it: the TF32 error is orders of
+    magnitude above the float32 one. The flash TF32 forward is not held to 2x plain TF32: measured on the H100
+    (C = 1024, V = 6890, B = 6) its error was 3.4x that of cuBLAS TF32 (0.0060 vs 0.0018), which is why the op
+    sends float32 to the chunked (cuBLAS) algorithm; the public op is held to the 2x rule."""
     q, k, v, do = _inputs(1, 1024, 1024, 3889, torch.float32)
-    assert _flash.precision(torch.float32) == ("tf32" if torch.backends.cuda.matmul.allow_tf32 else "ieee")
+    want = _reference64(q, k, v, do, 1.0)[0]
+    assert not torch.backends.cuda.matmul.allow_tf32 and _flash.precision(torch.float32) == "ieee"
+    e_ieee = _max_err(_flash.flash_forward(q, k, v, 1.0)[0], want)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
         assert _flash.precision(torch.float32) == "tf32"
-        out, lse = _flash.flash_forward(q, k, v, 1.0)
-        grads = _flash.flash_backward(do, q, k, v, out, lse, 1.0)
+        e_tf32 = _max_err(_flash.flash_forward(q, k, v, 1.0)[0], want)
+        assert e_tf32 > 10 * e_ieee
+        leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+        out = ak.vertex_attention(*leaves, backend="triton")
+        grads = torch.autograd.grad(out, leaves, do)
         _check_against_plain((out,) + grads, q, k, v, do, 1.0)
 
 
@@ -264,6 +275,10 @@ def test_gpu_long_sequence_memory_bound(C):
     one = q.numel() * q.element_size()
     stats = 2 * B * V * 4                                       # lse and delta
     outputs = 4 * one                                           # out, dq, dk, dv
+    # Tune first: the autotuner's benchmarking allocates an L2-flush buffer that is no part of the op's memory.
+    out, lse = _flash.flash_forward(q, k, v, 1.0)
+    _flash.flash_backward(do, q, k, v, out, lse, 1.0)
+    del out, lse
     torch.cuda.synchronize()
     torch.cuda.reset_peak_memory_stats()
     base = torch.cuda.memory_allocated()

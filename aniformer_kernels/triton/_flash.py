@@ -314,10 +314,10 @@ def _aligned(x: torch.Tensor) -> torch.Tensor:
     ``(B, C, round_up(V, 16))`` buffer, returned as its ``(B, C, V)`` view.
 
     Why copy: a contiguous ``(B, C, V)`` tensor with V % 16 != 0 (V = 6890, 3889, 27554) starts every channel row
-    at an address Triton cannot prove aligned, so every tile load becomes 2-byte loads that the software pipeline
-    cannot issue asynchronously (measured on the H100, bf16, C = 256, V = 6890: the best forward config at 83 TFLOP/s on the raw
-    inputs, 133 on aligned copies). The
-    copy costs one read and write of the tensor and memory of its size; the padding columns are never read."""
+    at an address Triton cannot prove aligned, so it cannot use wide, asynchronous tile loads (our reading; the SASS
+    was not inspected). Measured on the H100, bf16, C = 256, V = 6890, B = 6, one config (128, 64, 256, 128): 83
+    TFLOP/s on the raw inputs, 113 on aligned ones. The copy costs one read and write of the tensor and memory of
+    its size; the padding columns are never read."""
     B, C, V = x.shape
     s0, s1, s2 = x.stride()
     inner = (s2 == 1 and s1 % _ALIGN == 0) or (s1 == 1 and s2 % _ALIGN == 0)

@@ -5,24 +5,32 @@ float32. Two algorithms implement it with the same launcher signatures and the s
 either runs on the forward of either:
 
 * ``_flash``   -- FlashAttention-style fused kernels (online softmax, value dimension split across programs,
-  FA2 backward recomputing the scores). No workspace beyond ``B x V`` float32.
+  FA2 backward recomputing the scores). No workspace beyond ``B x V`` float32 and aligned copies of inputs whose
+  rows are not 16-element aligned.
 * ``_chunked`` -- query-chunked GEMM attention with a fused softmax and a bounded workspace.
 
-Which one runs is decided per call by :func:`forward_algorithm` and :func:`backward_algorithm` from (C, Cv, V, dtype); the rule comes from measurements on
-the H100 (bench/attention_flash_gpu.py, table in bench/NOTES-attention-flash.md):
+The forward picks one per call with :func:`forward_algorithm` from (C, Cv, V, dtype); the rule comes from
+measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES-attention-flash.md):
 
     TFLOP/s (4*B*V^2*C forward, 2.5x that backward), B = 6, bf16, H100, torch 2.11, triton 3.6:
     | C    | V      | fwd flash | fwd chunked | bwd flash | bwd chunked |
     | 256  | 3,889  | 121       | 46          |           |             |
     | 256  | 6,890  | 126       | 67          | 48        | 56          |
     | 256  | 27,554 | 133       | 91          |           |             |
+    | 512  | 3,889  | 72        | 88          |           |             |
     | 512  | 6,890  | 70        | 133         | 27        | 122         |
+    | 512  | 27,554 | 72        | 186         |           |             |
+    | 1024 | 3,889  | 41        | 176         |           |             |
     | 1024 | 6,890  | 39        | 292         | 15        | 239         |
     | 1024 | 27,554 | 40        | 319         |           |             |
     TF32 forward, C = 1024, V = 6,890: flash 16, chunked 154.
 
-    The flash forward wins while the value block is the whole of Cv (max(C, Cv) <= 256): beyond that it recomputes
-    the scores once per value split. The chunked backward wins at every C measured.
+    The flash forward wins at C <= 256, where one value split is at most two blocks (its best config splits Cv = 256
+    in two); beyond that it recomputes the scores once per value split and falls behind the GEMMs. float32 goes to
+    chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs against Triton's float32 dots at C <= 256 were
+    not measured). The backward is always chunked: faster at every C measured (the flash backward recomputes the
+    scores in three kernels and once per channel split; it stays in ``_flash`` for the bench and as the reference
+    for the lse contract).
 
 float32 inputs run on TF32 tensor cores only when ``torch.backends.cuda.matmul.allow_tf32`` is true (torch's
 default: false, so true float32); the flag is read at every call. Inputs of any strides are accepted; each algorithm
@@ -47,7 +55,7 @@ except ImportError as exc:  # triton missing or broken: the backend reports itse
     _IMPORT_ERROR = f"triton cannot be imported ({type(exc).__name__}: {exc})"
 
 _MAX_C = 1024
-_MAX_NUMEL = 2**31  # the kernels use 32-bit offsets
+_MAX_NUMEL = 2**31
 
 
 def _interpret() -> bool:
@@ -56,14 +64,9 @@ def _interpret() -> bool:
 
 def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype) -> str:
     """``"flash"`` or ``"chunked"`` for the forward of this problem (the measured rule in the module docstring)."""
-    if dtype == torch.float32:
+    if dtype == torch.float32 or max(C, Cv) > 256:
         return "chunked"
-    return "flash" if max(C, Cv) <= 256 else "chunked"
-
-
-def backward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype) -> str:
-    """``"flash"`` or ``"chunked"`` for the backward of this problem (the measured rule in the module docstring)."""
-    return "chunked"
+    return "flash"
 
 
 def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
@@ -73,8 +76,8 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
 
 
 def _bwd(grad_out, q, k, v, out, lse, scale: float):
-    if backward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype) == "flash":
-        return _flash.flash_backward(grad_out, q, k, v, out, lse, scale)
+    # The chunked backward was measured faster than the flash one at every C (table above); it runs on the lse of
+    # either forward.
     return _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)
 
 
@@ -94,8 +97,10 @@ def supports(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> Optional[str]
     C = q.shape[1]
     if C % 16 or C > _MAX_C:
         return f"C = {C} (must be a multiple of 16, at most {_MAX_C})"
-    if max(t.numel() for t in (q, k, v)) >= _MAX_NUMEL:
-        return f"a tensor has {max(t.numel() for t in (q, k, v))} elements (kernels use 32-bit offsets: < 2**31)"
+    B, V = q.shape[0], q.shape[2]
+    padded = B * max(C, v.shape[1]) * (-(-V // 64) * 64)  # the largest aligned copy either algorithm makes
+    if padded >= _MAX_NUMEL:
+        return f"B * max(C, Cv) * V = {padded} (padded) elements (the kernels use 32-bit offsets: < 2**31)"
     return None
 
 
