@@ -6,7 +6,7 @@ chunked GEMM algorithm, torch SDPA (scale=1.0, every backend that accepts the sh
 Checks (same rule as the GPU tests): every timed implementation's output (and gradients, where timed) against the
 float64 reference; error at most twice that of plain PyTorch in the same dtype, plus 1e-3 * max|reference|.
 Timing: CUDA events around each call after warm-up, median of >= 10 calls, input sets rotated so that together they
-exceed the 50 MB L2 twice, random data. TFLOP/s count 4*B*V^2*C forward and 2.5x that backward; peak memory is
+exceed the 50 MB L2 twice (at most 32 sets: the short sequences of ``--rule`` may stay in L2), random data. TFLOP/s count 4*B*V^2*C forward and 2.5x that backward; peak memory is
 ``max_memory_allocated`` during one call minus what was allocated before it.
 
 ``--sweep`` times every flash config of each kernel by itself (the autotuner's candidates) at V = 6890;
@@ -45,7 +45,7 @@ def log(*a):
 def make_sets(B, C, Cv, V, dtype, n_min=2, seed=0):
     g = torch.Generator(device="cuda").manual_seed(seed)
     per = B * V * (2 * C + 2 * Cv) * torch.empty((), dtype=dtype).element_size()
-    n = max(n_min, math.ceil(2 * L2 / per))
+    n = min(32, max(n_min, math.ceil(2 * L2 / per)))  # tiny problems: 32 sets, which may stay in L2
     amp = (2.0 / C ** 0.5) ** 0.5
     sets = []
     for _ in range(n):
