@@ -1,6 +1,6 @@
 """GPU benchmark of the fused SPAdaIN (+ReLU) op: CUDA C++ and Triton against eager PyTorch, in one run.
 
-    python bench/spadain_gpu.py --out DIR [--install] [--variants] [--tests]
+    python bench/spadain_gpu.py [--out DIR] [--install] [--variants] [--tests]
 
 Steps, in this order (each result is written to DIR as soon as it exists, so a run cut short keeps what it did):
 
@@ -19,7 +19,7 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
    forced rows-per-block (for choosing the defaults).
 6. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
 
-Writes DIR/spadain_gpu.json and prints a table last.
+Writes DIR/spadain_gpu.json (DIR defaults to bench/results/<gpu name>/) and prints a table last.
 """
 
 from __future__ import annotations
@@ -172,12 +172,15 @@ def run_tests(out: Path, timeout: int) -> dict:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--out", type=Path, default=None,
+                    help="result folder (default: bench/results/<gpu name>/)")
     ap.add_argument("--install", action="store_true")
     ap.add_argument("--tests", action="store_true")
     ap.add_argument("--variants", action="store_true", help="also time other Triton tile limits at C = 512")
     ap.add_argument("--tests-timeout", type=int, default=120)
     args = ap.parse_args()
+    if args.out is None:
+        args.out = ROOT / "bench" / "results" / torch.cuda.get_device_name().replace(" ", "_")
     args.out.mkdir(parents=True, exist_ok=True)
     result = {"device": torch.cuda.get_device_name(), "torch": torch.__version__}
     path = args.out / "spadain_gpu.json"

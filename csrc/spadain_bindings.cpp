@@ -44,6 +44,7 @@ SpadainArgs make_args(const torch::Tensor& x, const torch::Tensor& cond, const t
   TORCH_CHECK(x.is_contiguous(), "spadain (cuda): x must be contiguous");
   TORCH_CHECK(x.numel() < (int64_t(1) << 31), "spadain (cuda): x must have fewer than 2**31 elements");
   const int64_t B = x.size(0), C = x.size(1), V = x.size(2);
+  TORCH_CHECK(B <= 65535, "spadain (cuda): batch size ", B, " exceeds the grid's y limit of 65535");
   TORCH_CHECK(cond.dim() == 3 && cond.size(0) == B && cond.size(2) == V, "spadain (cuda): cond must be (B, Cc, V) = (",
               B, ", Cc, ", V, "), got ", cond.sizes());
   const int64_t cc = cond.size(1);
