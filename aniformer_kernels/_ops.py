@@ -6,6 +6,7 @@ logic, the saved tensors and the gradient plumbing are written once, not once pe
 
 vertex attention
     forward  ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``
+    (statistics are float64 for float64 inputs, so the float64 oracle's backward is exact; float32 otherwise)
     backward ``(grad_out, q, k, v, out, lse, scale) -> (dq, dk, dv)``
     ``lse[b, i] = log Σ_j exp(scale · q[b,:,i]·k[b,:,j])`` is the only statistic the backward needs: it recomputes
     the scores from q and k, so nothing of size V×V is ever saved.
@@ -25,6 +26,11 @@ from typing import Callable, Dict
 import torch
 
 _NS = "aniformer_kernels"
+
+
+def stat_dtype(dtype: torch.dtype) -> torch.dtype:
+    """dtype of the saved softmax / normalisation statistics: float64 for float64 inputs, else float32."""
+    return torch.float64 if dtype == torch.float64 else torch.float32
 _DEFINED: Dict[str, object] = {}
 
 
@@ -42,7 +48,7 @@ def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
     @fwd_op.register_fake
     def _(q, k, v, scale):
         B, _, V = q.shape
-        return (q.new_empty((B, v.shape[1], V)), q.new_empty((B, V), dtype=torch.float32))
+        return (q.new_empty((B, v.shape[1], V)), q.new_empty((B, V), dtype=stat_dtype(q.dtype)))
 
     @bwd_op.register_fake
     def _(grad_out, q, k, v, out, lse, scale):
@@ -81,7 +87,7 @@ def define_spadain_op(backend: str, fwd: Callable, bwd: Callable):
     @fwd_op.register_fake
     def _(x, cond, wg, bg, wb, bb, eps, relu):
         B, C, _ = x.shape
-        stat = x.new_empty((B, C), dtype=torch.float32)
+        stat = x.new_empty((B, C), dtype=stat_dtype(x.dtype))
         return torch.empty_like(x), stat, stat.clone()
 
     @bwd_op.register_fake

@@ -159,12 +159,6 @@ def test_spadain_gradcheck(relu, cond_grad):
     assert all(g is not None for g in grads)
 
 
-_F64_STATS = pytest.mark.xfail(strict=True, reason=(
-    "the ops save their statistics (attention lse, SPAdaIN mean/rstd) in float32 even for float64 inputs, so the "
-    "float64 backward is only float32-accurate (~1e-7 relative); gradcheck's default tolerances do not see it"))
-
-
-@_F64_STATS
 def test_attention_float64_backward_is_float64_accurate():
     q, k, v = (t.requires_grad_() for t in attention_inputs(2, 8, 6, 30, torch.float64, seed=3))
     go = torch.randn(2, 6, 30, dtype=torch.float64, generator=_gen(4))
@@ -174,7 +168,6 @@ def test_attention_float64_backward_is_float64_accurate():
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
-@_F64_STATS
 def test_spadain_float64_backward_is_float64_accurate():
     args = [t.requires_grad_() for t in spadain_inputs(2, 8, 50, dtype=torch.float64, seed=3)]
     go = torch.randn(2, 8, 50, dtype=torch.float64, generator=_gen(4))

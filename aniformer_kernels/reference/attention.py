@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 
 from .. import _dispatch
-from .._ops import define_attention_op
+from .._ops import define_attention_op, stat_dtype
 
 #: Bound on the float32 score block of one query chunk (all batches together).
 WORKSPACE_BYTES = 64 * 2**20
@@ -41,7 +41,7 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     ct = _compute_dtype(q.dtype)
     qc, kc, vc = q.to(ct), k.to(ct), v.to(ct)
     out = torch.empty((B, v.shape[1], V), dtype=ct, device=q.device)
-    lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
+    lse = torch.empty((B, V), dtype=stat_dtype(q.dtype), device=q.device)
     step = _chunk(B, V)
     for i0 in range(0, V, step):
         i1 = min(V, i0 + step)
@@ -51,7 +51,7 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
         p = torch.exp(s - m)
         denom = p.sum(dim=-1, keepdim=True)
         out[:, :, i0:i1] = torch.bmm(vc, (p / denom).transpose(1, 2))       # (B, Cv, n)
-        lse[:, i0:i1] = (m + torch.log(denom)).squeeze(-1).float()
+        lse[:, i0:i1] = (m + torch.log(denom)).squeeze(-1)
     return out.to(q.dtype), lse
 
 

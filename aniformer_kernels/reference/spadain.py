@@ -53,7 +53,7 @@ def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
     y = (xc - mean[..., None]) * rstd[..., None] * gamma + beta
     if relu:
         y = torch.relu(y)
-    return y.to(x.dtype), mean.float(), rstd.float()
+    return y.to(x.dtype), mean, rstd  # float32, or float64 for float64 inputs (_ops.stat_dtype)
 
 
 def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
