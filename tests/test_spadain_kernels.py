@@ -106,6 +106,18 @@ def test_triton_large_offset_keeps_float32_accuracy(triton_path):
     torch.testing.assert_close(rstd.double(), 1 / torch.sqrt(x64.var(2, unbiased=False) + 1e-5), rtol=2e-3, atol=0)
 
 
+@pytest.mark.parametrize("need_cond_grad", [False, True])
+def test_triton_opcheck(need_cond_grad):
+    """torch.library's own checks (schema, fake tensors, autograd registration, AOT dispatch) of both Triton ops."""
+    inputs, grad_y = make_inputs(2, 3, 5)
+    if not need_cond_grad:
+        leaves = [t.clone().requires_grad_(i != 1) for i, t in enumerate(inputs)]
+        torch.library.opcheck(tri_spadain.spadain_triton, (*leaves, 1e-5, True))
+    _, mean, rstd = tri_spadain.spadain_triton(*inputs, 1e-5, True)
+    torch.library.opcheck(torch.ops.aniformer_kernels.spadain_triton_backward.default,
+                          (grad_y, *inputs, mean, rstd, True, need_cond_grad))
+
+
 def test_triton_declines_float64_with_reason():
     inputs, _ = make_inputs(1, 2, 3, dtype=torch.float64)
     with pytest.raises(BackendUnavailableError, match="float64"):
@@ -120,6 +132,13 @@ def test_cuda_backend_reports_why_it_cannot_run():
     with pytest.raises(BackendUnavailableError, match="backend 'cuda'"):
         ak.spadain(*inputs, backend="cuda")
     assert "cuda" in ak.explain_backend("spadain", inputs[0], inputs[1])
+
+
+@pytest.mark.skipif(torch.version.cuda is not None, reason="needs a CPU build of torch")
+def test_cuda_extension_reason_on_cpu_torch():
+    from aniformer_kernels.cuda import spadain as cuda_spadain
+    assert cuda_spadain.load_extension() is None
+    assert "not built" in cuda_spadain.extension_error() and "CPU build" in cuda_spadain.extension_error()
 
 
 # ---------------------------------------------------------------- GPU
