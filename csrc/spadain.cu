@@ -104,7 +104,7 @@ spadain_fwd_kernel(const T* __restrict__ x, const float* __restrict__ cond, cons
                    int cc_rt, float eps, bool relu, bool cached) {
   constexpr int KC = CC > 0 ? CC : kMaxCc;
   const int cc = CC > 0 ? CC : cc_rt;
-  extern __shared__ unsigned char smem_raw[];
+  extern __shared__ __align__(16) unsigned char smem_raw[];
   T* cache = reinterpret_cast<T*>(smem_raw);  // R * V values when `cached`
   __shared__ float scratch[kWarps * R];
   __shared__ RowParams<R, KC> p;
@@ -201,7 +201,7 @@ spadain_bwd_kernel(const T* __restrict__ g, const T* __restrict__ x, const float
   constexpr int KC = CC > 0 ? CC : kMaxCc;
   constexpr int NS = 4 + 2 * KC;  // per row: sum dxhat, sum dxhat*xhat, sum g*xhat, sum g, then the cond products
   const int cc = CC > 0 ? CC : cc_rt;
-  extern __shared__ unsigned char smem_raw[];
+  extern __shared__ __align__(16) unsigned char smem_raw[];
   T* xcache = reinterpret_cast<T*>(smem_raw);  // R * V
   T* gcache = xcache + R * V;                   // R * V
   __shared__ float scratch[kWarps * R * NS];

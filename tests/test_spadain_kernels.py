@@ -160,8 +160,9 @@ DTYPES = [torch.float32, torch.bfloat16, torch.float16]
 @pytest.mark.gpu
 @pytest.mark.parametrize("backend", GPU_BACKENDS)
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
-@pytest.mark.parametrize("B,C,V", [(2, 16, 1), (2, 24, 7), (3, 64, 6890), (2, 32, 27554)])
+@pytest.mark.parametrize("B,C,V", [(2, 16, 2), (2, 24, 7), (3, 64, 6890), (2, 32, 27554)])
 def test_gpu_matches_reference_and_2x_rule(backend, dtype, B, C, V):
+    # V = 1 is test_gpu_v1_gives_beta: torch's instance_norm (the eager baseline) refuses a single vertex.
     inputs, grad_y = make_inputs(B, C, V, dtype=dtype, device="cuda", seed=V)
     relu = True
     y, grads = run(inputs, grad_y, backend, relu)
@@ -192,11 +193,14 @@ def test_gpu_large_offset_keeps_float32_accuracy(backend):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("backend", GPU_BACKENDS)
-def test_gpu_v1_gives_beta(backend):
-    inputs, grad_y = make_inputs(3, 8, 1, device="cuda")
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+def test_gpu_v1_gives_beta(backend, dtype):
+    inputs, grad_y = make_inputs(3, 8, 1, dtype=dtype, device="cuda")
     y, grads = run(inputs, grad_y, backend, relu=False)
-    x, cond, wg, bg, wb, bb = inputs
-    torch.testing.assert_close(y, torch.einsum("ok,bkv->bov", wb, cond) + bb[:, None], rtol=1e-6, atol=1e-6)
+    x, cond, wg, bg, wb, bb = [t.double() for t in inputs]
+    beta = torch.einsum("ok,bkv->bov", wb, cond) + bb[:, None]
+    tol = 1e-6 if dtype == torch.float32 else 2 * torch.finfo(dtype).eps * max(1.0, beta.abs().max().item())
+    torch.testing.assert_close(y.double(), beta, rtol=tol, atol=tol)
     assert torch.all(grads[0] == 0)
 
 
