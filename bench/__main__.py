@@ -1,0 +1,139 @@
+"""``python -m bench {attention,spadain,model,train,all}``: time every comparator and every library backend in one
+process and write JSON records, a markdown table and PNG plots per suite.
+
+Examples::
+
+    python -m bench all                                   # the budgeted H100 lists (bench/cases.py), ~8 min
+    python -m bench model --dtype bf16 --V 6890 --batch 2 # one case
+    python -m bench attention --device cpu                # tiny sizes: checks the harness, not speed
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import gc
+import os
+import sys
+import time
+from typing import List, Optional, Sequence
+
+import torch
+
+from . import cases as cases_mod
+from . import harness
+
+
+def _ints(text: str) -> List[int]:
+    return [int(x) for x in text.replace(",", " ").split()]
+
+
+def _names(text: str) -> List[str]:
+    return [x for x in text.replace(",", " ").split()]
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("suite", choices=cases_mod.SUITES + ("all",))
+    p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
+    p.add_argument("--dtype", type=_names, default=None, help="comma list of bf16, tf32, fp32")
+    p.add_argument("--V", type=_ints, default=None, help="comma list of vertex counts")
+    p.add_argument("--batch", type=_ints, default=None, help="comma list of batch sizes B (meshes per clip batch)")
+    p.add_argument("--frames", type=int, default=None, help="frames per clip T")
+    p.add_argument("--C", type=_ints, default=None,
+                   help="comma list of channel counts (op suites) or model widths C (model suites: encoders C, C, "
+                        "C/2, C/2, C/4; default 1024 on a GPU, 32 on a CPU)")
+    p.add_argument("--only", type=_names, default=None,
+                   help="impl names or shell patterns to run (e.g. 'plain,lib-*'); default: all")
+    p.add_argument("--skip", type=_names, default=[], help="impl names or patterns not to run (e.g. compile)")
+    p.add_argument("--reps", type=int, default=None, help="minimum timed calls (default 10 on a GPU, 3 on a CPU)")
+    p.add_argument("--out", default=None, help="output folder (default bench/results/<gpu-name>/)")
+    args = p.parse_args(argv)
+    for d in args.dtype or ():
+        harness.Precision(d)  # validates
+    return args
+
+
+def _selected(name: str, only: Optional[Sequence[str]], skip: Sequence[str]) -> bool:
+    if only is not None and not any(fnmatch.fnmatchcase(name, pat) for pat in only):
+        return False
+    return not any(fnmatch.fnmatchcase(name, pat) for pat in skip)
+
+
+def _log(rec) -> None:
+    what = f"{rec['op']:<16} {rec['pass']:<5} {rec['dtype']:<4} B={rec['B']} T={rec['T']} V={rec['V']:<6}" \
+           + (f" C={rec['C']:<5}" if rec["C"] else "") + f" {rec['impl']:<15}"
+    if rec["status"] == "ok":
+        rate = f"{rec['tflops']:.1f} TFLOP/s" if rec["tflops"] is not None else f"{rec['gbps']:.0f} GB/s"
+        mem = f" peak {rec['peak_mib']:.0f} MiB" if rec["peak_mib"] is not None else ""
+        err = f" err {rec['err']:.1e}" if rec["err"] is not None else ""
+        print(f"{what} {rec['ms_per_frame']:9.4f} ms/frame {rate}{mem}{err}", flush=True)
+    else:
+        print(f"{what} {rec['status']}: {rec['reason']}", flush=True)
+
+
+def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: harness.TimingConfig,
+              env, ceilings) -> List[dict]:
+    case_list = cases_mod.build_cases(suite, device, dtypes=args.dtype, Vs=args.V, batches=args.batch,
+                                      frames=args.frames, Cs=args.C)
+    head = cases_mod.headline(case_list)
+    records: List[dict] = []
+    for case in case_list:
+        wl = cases_mod.WORKLOADS[suite](case, device)
+        work = wl.work()
+        ceiling = (harness.gemm_ceiling(ceilings, case.dtype) if "flops" in work else ceilings.get("copy_gbps"))
+        floor = None
+        if "flops" in work and ceiling:
+            floor = work["flops"] / (ceiling * 1e9) / case.frames
+        for impl in wl.impls(head):
+            if not _selected(impl.name, args.only, args.skip):
+                continue
+            rec = harness.new_record(env, suite=suite, op=case.op, impl=impl.name, kind=impl.kind, dtype=case.dtype,
+                                     B=case.B, T=case.T, V=case.V, C=case.C, floor_ms_per_frame=floor,
+                                     detail=impl.detail, **{"pass": case.pass_})
+            check = wl.checker(impl.family)
+            with harness.Precision(case.dtype).flags():
+                harness.run_record(rec, impl.build, wl.make_inputs, cfg, check=check, flops=work.get("flops"),
+                                   nbytes=work.get("nbytes"), ceiling=ceiling)
+            _log(rec)
+            records.append(rec)
+        del wl
+        harness.release_memory()
+    return records
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = parse_args(argv)
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("--device cuda was asked for but torch sees no CUDA device", file=sys.stderr)
+        return 2
+    if device.type == "cpu":
+        torch.set_num_threads(1)  # CPU mode checks the harness, not speed (see harness.cpu_threads)
+    cfg = harness.TimingConfig.for_device(device, args.reps)
+    env = harness.environment(device)
+    out_dir = args.out or os.path.join(harness.ROOT, "bench", "results", harness.slug(env["gpu"]))
+    print(f"# {env['gpu']}, torch {env['torch']}, triton {env['triton']}, commit {env['commit']} -> {out_dir}",
+          flush=True)
+    t0 = time.perf_counter()
+    import aniformer_kernels  # noqa: F401 - every backend module loads now, before anything is timed
+    # Everything alive now (torch, the kernel modules) lives for the whole run: keep the collector off it, so that
+    # the collection before each memory measurement costs milliseconds, not a third of a second.
+    gc.collect()
+    gc.freeze()
+    ceilings = harness.measure_ceilings(cfg)
+    print("# ceilings: " + ", ".join(f"{k} {v:,.1f}" for k, v in ceilings.items()), flush=True)
+    suites = cases_mod.SUITES if args.suite == "all" else (args.suite,)
+    for suite in suites:
+        ts = time.perf_counter()
+        records = run_suite(suite, args, device, cfg, env, ceilings)
+        paths = harness.write_outputs(suite, records, env, ceilings, out_dir, cases_mod.TARGETS)
+        print(f"# {suite}: {len(records)} records in {time.perf_counter() - ts:.0f} s -> {', '.join(paths)}",
+              flush=True)
+    print(f"# total {time.perf_counter() - t0:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""The benchmark suite on the CPU: ``python -m bench all`` at tiny sizes writes JSON, markdown and PNG that parse and
+agree with each other; and the harness's pieces (failure handling, error check, targets, GPU case budget) in-process.
+
+The CLI runs with ``TRITON_INTERPRET=0``: the Triton backends are then unavailable and must be recorded as skipped
+with the library's reason, and ``auto`` resolves to the reference backend (the Triton kernels have their own tests;
+timing them under the interpreter would only make this one slow).
+"""
+
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from bench import cases, harness
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+VS = (16, 32)
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    env = dict(os.environ, TRITON_INTERPRET="0")
+    proc = subprocess.run([sys.executable, "-m", "bench", "all", "--device", "cpu", "--V", ",".join(map(str, VS)),
+                           "--dtype", "bf16", "--reps", "1", "--skip", "compile", "--out", str(out)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    docs = {s: json.loads((out / f"{s}.json").read_text()) for s in cases.SUITES}
+    return out, docs, proc.stdout
+
+
+def test_every_suite_writes_json_markdown_and_png(results):
+    import matplotlib.image
+
+    out, docs, _ = results
+    for suite, doc in docs.items():
+        assert doc["suite"] == suite and doc["records"], suite
+        assert set(doc["ceilings"]) == {"gemm_bf16_tflops", "gemm_tf32_tflops", "gemm_fp32_tflops", "copy_gbps"}
+        assert all(v > 0 for v in doc["ceilings"].values())
+        for r in doc["records"]:
+            assert list(r) == list(harness.RECORD_FIELDS)
+            assert r["gpu"] == "cpu" and r["torch"] == torch.__version__ and r["commit"]
+        md = (out / f"{suite}.md").read_text()
+        rows = [line for line in md.splitlines() if line.startswith(f"| {doc['records'][0]['op']} |")]
+        assert len(rows) >= len(doc["records"]), suite       # one row per record (+ speed-up rows)
+        img = matplotlib.image.imread(str(out / f"{suite}.png"))
+        assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+
+
+def test_records_cover_the_cases_and_are_consistent(results):
+    _, docs, _ = results
+    for suite, doc in docs.items():
+        recs = doc["records"]
+        assert {r["V"] for r in recs} == set(VS)
+        assert {r["pass"] for r in recs} == set(cases._passes(suite))
+        for r in recs:
+            assert r["status"] in ("ok", "skipped", "OOM", "error"), r
+            assert r["impl"] != "compile"                              # --skip compile
+            if r["status"] != "ok":
+                assert r["reason"], r
+                continue
+            frames = r["B"] * r["T"]
+            assert r["ms"] > 0 and math.isclose(r["ms_per_frame"], r["ms"] / frames)
+            assert r["reps"] >= 1 and r["sets"] >= 2 and r["peak_mib"] is None     # no memory stats on a CPU
+            if suite == "attention":
+                flops = 4 * frames * r["V"] ** 2 * r["C"] * (3.5 if r["pass"] == "train" else 1)
+                assert math.isclose(r["tflops"], flops / (r["ms"] * 1e9), rel_tol=1e-9)
+            elif suite == "spadain":
+                assert r["gbps"] > 0 and r["tflops"] is None
+            else:
+                assert r["tflops"] > 0 and r["floor_ms_per_frame"] > 0
+            assert math.isclose(r["ceiling_frac"], (r["tflops"] or r["gbps"]) / (
+                doc["ceilings"]["copy_gbps"] if suite == "spadain" else doc["ceilings"]["gemm_bf16_tflops"]))
+
+
+def test_the_harness_own_impls_run_and_match_float64(results):
+    _, docs, _ = results
+    must_run = {"attention": ("plain", "sdpa-math", "lib-reference", "lib-auto"),
+                "spadain": ("plain", "lib-reference", "lib-auto"),
+                "model": ("plain", "plain-sdpa", "lib-patch", "lib-reference", "lib-auto"),
+                "train": ("plain", "plain-sdpa", "lib-patch", "lib-reference", "lib-auto", "lib-auto-ckpt")}
+    for suite, names in must_run.items():
+        for r in (r for r in docs[suite]["records"] if r["impl"] in names):
+            assert r["status"] == "ok", r
+            if suite == "train":
+                assert r["err"] is None                    # a training step changes the weights it is timed with
+            else:
+                assert r["err_ok"] is True and r["err"] < harness.err_tolerance(r), r
+        assert {r["impl"] for r in docs[suite]["records"]} >= set(names)
+
+
+def test_unavailable_backends_and_refused_sdpa_are_skipped_with_reasons(results):
+    _, docs, _ = results
+    for suite, doc in docs.items():
+        by_impl = {}
+        for r in doc["records"]:
+            by_impl.setdefault(r["impl"], []).append(r)
+        for r in by_impl["lib-triton"] + by_impl["lib-cuda"]:
+            assert r["status"] == "skipped" and r["reason"], r
+        assert all("TRITON_INTERPRET" in r["reason"] for r in by_impl["lib-triton"])
+        assert all("reference" in r["detail"] for r in by_impl["lib-auto"])    # auto -> reference here
+    flash = [r for r in docs["attention"]["records"] if r["impl"] == "sdpa-flash"]
+    assert flash and all(r["status"] == "skipped" and "SDPA flash" in r["reason"] for r in flash)
+
+
+def test_speedups_are_comparator_over_library(results):
+    _, docs, _ = results
+    for suite, doc in docs.items():
+        recs = {(r["impl"], r["pass"], r["V"]): r for r in doc["records"]}
+        rows = [s for s in doc["speedups"] if s["impl"] == "lib-reference" and s["vs"] == "plain"]
+        assert len(rows) == len(cases._passes(suite)) * len(VS)     # one dtype, B and C in this run
+        for s in rows:
+            _, ps, _, _, _, V, _ = s["case"]
+            assert math.isclose(s["speedup"], recs[("plain", ps, V)]["ms"] / recs[("lib-reference", ps, V)]["ms"])
+
+
+# ---------------------------------------------------------------------------------------------- harness in-process
+
+def _record(**kw):
+    base = dict(suite="attention", op="vertex_attention", impl="x", kind="comparator", dtype="fp32", B=1, T=2, V=8,
+                C=4, **{"pass": "fwd"})
+    base.update(kw)
+    return harness.new_record({"gpu": "cpu", "torch": torch.__version__, "triton": "-", "commit": "-"}, **base)
+
+
+def _inputs(i):
+    return (torch.randn(4, 4),)
+
+
+@pytest.mark.parametrize("exc, status", [(torch.cuda.OutOfMemoryError("CUDA out of memory. Tried"), "OOM"),
+                                         (RuntimeError("CUBLAS alloc: out of memory"), "OOM"),
+                                         (harness.Skip("no kernel for this"), "skipped"),
+                                         (ValueError("broken"), "error")])
+def test_failures_are_recorded_not_raised(exc, status):
+    def build():
+        def fn(x):
+            raise exc
+        return fn
+    cfg = harness.TimingConfig.for_device(torch.device("cpu"), 1)
+    rec = harness.run_record(_record(), build, _inputs, cfg)
+    assert rec["status"] == status and rec["reason"] and rec["ms"] is None
+
+
+def test_a_wrong_result_is_flagged():
+    cfg = harness.TimingConfig.for_device(torch.device("cpu"), 1)
+    ref = torch.ones(3)
+    good = harness.run_record(_record(), lambda: (lambda x: torch.ones(3)), _inputs, cfg,
+                              check=lambda out: harness.relative_error(out, ref), flops=1e3)
+    bad = harness.run_record(_record(), lambda: (lambda x: torch.ones(3) * 1.01), _inputs, cfg,
+                             check=lambda out: harness.relative_error(out, ref), flops=1e3)
+    assert good["status"] == bad["status"] == "ok"
+    assert good["err"] == 0 and good["err_ok"] is True
+    assert bad["err"] == pytest.approx(0.01) and bad["err_ok"] is False
+    assert "WRONG" in harness.markdown("attention", [good, bad], {k: good[k] for k in ("gpu", "torch", "triton",
+                                                                                        "commit")}, {})
+
+
+def test_targets_say_by_how_much_they_are_missed():
+    recs = [_record(suite="model", op="aniformer", kind="library", impl="lib-a", dtype="bf16", B=2, T=3, V=6890,
+                    status="ok", ms_per_frame=1.5, peak_mib=2048.0),
+            _record(suite="model", op="aniformer", kind="library", impl="lib-b", dtype="bf16", B=2, T=3, V=6890,
+                    status="ok", ms_per_frame=1.25, peak_mib=4096.0),
+            _record(suite="model", op="aniformer", kind="comparator", impl="plain", dtype="bf16", B=2, T=3, V=6890,
+                    status="ok", ms_per_frame=0.5, peak_mib=1.0)]
+    t = harness.check_targets(recs, [{"what": "x", "match": {"suite": "model", "V": 6890}, "metric": "ms_per_frame",
+                                      "bound": 1.0},
+                                     {"what": "y", "match": {"suite": "model", "V": 6890}, "metric": "peak_gib",
+                                      "bound": 3.0},
+                                     {"what": "z", "match": {"suite": "train"}, "metric": "peak_gib", "bound": 3.0}])
+    assert (t[0]["impl"], t[0]["met"], t[0]["missed_by"]) == ("lib-b", False, pytest.approx(0.25))
+    assert (t[1]["impl"], t[1]["met"], t[1]["value"]) == ("lib-a", True, pytest.approx(2.0))
+    assert t[2]["met"] is None
+
+
+def test_compile_comparator_runs_and_records_its_compile_time():
+    case = cases.Case("attention", "fwd", "fp32", 1, 2, 16, 16)
+    wl = cases.AttentionWorkload(case, torch.device("cpu"))
+    impl = next(i for i in wl.impls(cases.headline([case])) if i.name == "compile")
+    rec = _record(impl="compile", V=16, C=16)
+    with harness.cpu_threads(1):
+        harness.run_record(rec, impl.build, wl.make_inputs, harness.TimingConfig.for_device(torch.device("cpu"), 1),
+                           check=wl.check, flops=wl.work()["flops"])
+    assert rec["status"] == "ok" and rec["err_ok"] is True, rec
+    assert rec["first_call_s"] * 1e3 > 10 * rec["ms"]          # the first call compiled
+
+
+def test_gpu_default_lists_hold_every_target_case_and_budget_compile():
+    gpu = torch.device("cuda")             # only the device type is used: no GPU needed
+    lists = {s: cases.build_cases(s, gpu) for s in cases.SUITES}
+    for t in cases.TARGETS:
+        m = t["match"]
+        assert any(all(getattr(c, k if k != "suite" else "suite") == v for k, v in m.items())
+                   for c in lists[m["suite"]]), t["what"]
+    for s, lst in lists.items():
+        assert {c.V for c in lst} == set(cases.GPU_V) and {c.T for c in lst} == {3}
+        assert cases.headline(lst)[:2] == (6890, 2)
+    assert {c.B for c in lists["model"]} == {1, 2} and {c.C for c in lists["attention"]} == {256, 512, 1024}
+    explicit = cases.build_cases("attention", gpu, Vs=[100], dtypes=["fp32"], Cs=[64])
+    assert [(c.pass_, c.dtype, c.V, c.C) for c in explicit] == [("fwd", "fp32", 100, 64), ("train", "fp32", 100, 64)]
