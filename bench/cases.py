@@ -21,6 +21,8 @@ Budget (the default GPU lists: a whole ``all`` run should stay near 8 minutes on
       each suite (V = 6,890 where listed, the largest B and C, the first dtype);
     * SDPA comparators at V > 8,192 run in bf16 only (fp32 SDPA has only the ~35 TFLOP/s efficient/math kernels);
       ``plain-sdpa`` in the model runs in bf16 only, for the same reason;
+    * ``lib-reference`` (the CPU fallback, chunked PyTorch) runs at model level on a GPU only up to V = 8,192: at
+      27,554 it takes seconds per call, and the op suites already time it there;
     * op sweeps: V in {3889, 6890, 27554} at C = 1024 and C in {256, 512} at V = 6890 (SPAdaIN, being cheap, runs
       the whole C x V grid), B = 2, T = 3, bf16 and TF32, plus fp32 at the headline shape;
     * model and training: V in {3889, 6890, 27554} x B in {1, 2}, T = 3, bf16 and TF32, plus fp32 at V = 6890, B = 2.
@@ -51,6 +53,7 @@ GPU_C = (256, 512, 1024)
 HEADLINE_V = 6890
 GPU_DTYPES = ("bf16", "tf32")
 SDPA_BF16_ONLY_ABOVE_V = 8192
+REFERENCE_MODEL_MAX_V = 8192
 
 CPU_V = (16, 32)
 CPU_BATCH = (1,)
@@ -546,7 +549,8 @@ class ModelWorkload:
             _kernels().patch(model)
             return model
         out.append(Impl("lib-patch", "library", self._plain_build(transform=patched)))
-        out += [self._lib_impl(b) for b in LIB_BACKENDS]
+        gpu_large = self.device.type == "cuda" and c.V > REFERENCE_MODEL_MAX_V
+        out += [self._lib_impl(b) for b in LIB_BACKENDS if not (b == "reference" and gpu_large)]
         if self.train:
             # Activation checkpointing per encoder: the memory-bound configuration of issue 7's V = 27,554 target.
             out.append(self._lib_impl("auto", "lib-auto-ckpt", checkpoint_encoders=True))

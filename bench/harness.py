@@ -3,7 +3,7 @@
 Timing (:func:`measure`)
     1. one call on input set 0, wall-clock timed (``first_call_s``: compilation and autotuning show here) -- its
        output goes to the correctness check;
-    2. ``warmup - 1`` more calls;
+    2. ``warmup - 1`` more calls (default none on a GPU: step 3 is the second warm-up call);
     3. one call alone after ``torch.cuda.reset_peak_memory_stats``: ``peak_mib`` is ``max_memory_allocated`` in it
        (absolute: weights, optimizer state and one input set included), ``base_mib`` what was allocated before it;
        its duration sets the repetition count, ``reps = clamp(target_s / duration, min_reps, max_reps)``;
@@ -175,7 +175,7 @@ def is_oom(exc: BaseException) -> bool:
 @dataclasses.dataclass(frozen=True)
 class TimingConfig:
     device: torch.device
-    warmup: int = 2
+    warmup: int = 1
     min_reps: int = 10
     max_reps: int = 200
     target_s: float = 0.25
