@@ -9,10 +9,14 @@ PyTorch (bmm -> softmax -> bmm, autograd) in the same dtype; large logits; the m
 """
 
 import contextlib
+import gc
 import math
+import weakref
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
 
 import aniformer_kernels  # noqa: F401  (registers the reference op)
 from aniformer_kernels.reference import attention as ref
@@ -137,6 +141,59 @@ def test_plan_respects_workspace():
                 per_row = _chunked._per_row_bytes(Vp, C, Cv, dtype, backward, torch.float32)
                 assert g * n * per_row <= max(_chunked.WORKSPACE_BYTES, _chunked.PAD * per_row)
                 assert g == 1 or n == Vp
+
+
+class _LiveBytes(TorchDispatchMode):
+    """Counts the bytes of the storages that torch ops allocate inside the block (storages of ``keep`` excluded) and
+    their peak. Storages die when their last tensor does (finalizer on the preserved storage object); the Triton
+    interpreter holds launch arguments in reference cycles, so cycles are collected before each new storage is
+    counted (with the pre-existing heap frozen, that collection is cheap)."""
+
+    def __init__(self, keep=()):
+        super().__init__()
+        self.live = self.peak = 0
+        self._seen = {t.untyped_storage()._cdata for t in keep}
+
+    def __enter__(self):
+        gc.collect()
+        gc.freeze()
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        gc.unfreeze()
+        return super().__exit__(*exc)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in tree_leaves(out):
+            if isinstance(t, torch.Tensor) and t.untyped_storage()._cdata not in self._seen:
+                st = t.untyped_storage()
+                gc.collect()
+                self._seen.add(st._cdata)
+                self.live += st.nbytes()
+                self.peak = max(self.peak, self.live)
+                weakref.finalize(st, self._free, st._cdata, st.nbytes())
+        return out
+
+    def _free(self, key, nbytes):
+        self.live -= nbytes
+        self._seen.discard(key)
+
+
+@pytest.mark.skipif(CUDA, reason="CPU allocation tracking; the GPU test below measures the CUDA allocator")
+@pytest.mark.parametrize("B,C,Cv,V,chunk", [(2, 16, 32, 130, 64), (3, 16, 16, 70, None)])
+def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk):
+    """Peak bytes allocated beyond inputs and outputs <= workspace_bytes: several chunks with float32 dk/dv
+    accumulators and padded copies, and a group of whole batch elements."""
+    q, k, v, grad = _inputs(B, C, Cv, V)
+    with _LiveBytes((q, k, v)) as m:
+        out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk)
+    outputs = out.numel() * out.element_size() + lse.numel() * 4
+    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, chunk=chunk)
+    with _LiveBytes((q, k, v, grad, out, lse)) as m:
+        grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk)
+    outputs = sum(t.numel() * t.element_size() for t in grads)
+    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, True, chunk=chunk)
 
 
 def test_rejects_bad_score_dtype():

@@ -10,28 +10,35 @@ Math (channels-first, one head, ``scale`` multiplies the logits; AniFormer uses 
     dS = P * (dP - delta)                             dq[:, i] = scale sum_j dS[i, j] k[:, j]
     dk[:, j] = scale sum_i dS[i, j] q[:, i]           dv[:, j] = sum_i P[i, j] dO[:, i]
 
-Schedule: for each batch element, the queries are processed in chunks of ``n`` rows. Per chunk the score block
-``S`` (n x Vp) is one GEMM with float32 output, a fused Triton row kernel turns it into ``P`` (input dtype) and ``lse``,
-and ``out`` is one more GEMM. The backward per chunk runs two GEMMs (S, dP; float32 output), one fused Triton kernel
-(P and dS, input dtype) and three GEMMs (dv, dk accumulated in float32; dq complete per chunk).
+Schedule: the queries of a group of batch elements are processed in chunks of ``n`` rows (see :func:`plan`: one
+element per group and equal chunks sized by the workspace; several whole elements per group when they fit). Per
+chunk: the score block S (g x n x Vp) is one batched GEMM with float32 output; a fused Triton row kernel turns it into
+P (input dtype) and lse; out = v P^T is one more GEMM. Backward per chunk: two GEMMs (S, dP; float32 output), one fused
+elementwise Triton kernel (P, dS in the input dtype), three GEMMs (dv, dk accumulated in float32 inside the GEMM
+across chunks; dq complete per chunk). delta comes from one Triton reduction over dO * O.
 
 Padding: cuBLAS leaves its fast path when a leading dimension is not a multiple of 8 elements (measured on the H100:
 the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 6912). So V is padded to ``Vp``, a multiple of 64:
-when ``V % 64 != 0`` each batch element's q, k, v (and dO in the backward) are copied, zero-padded, into aligned
-buffers; padded keys are masked to -inf in the softmax (their probability is exactly 0) and padded query rows are
-computed and dropped. No GEMM ever sees an odd V.
+when ``V % 64 != 0`` each group's q, k, v (and dO in the backward) are copied, zero-padded, into aligned buffers;
+padded keys are masked to -inf in the softmax (their probability is exactly 0) and padded query rows are computed and
+dropped. Every GEMM has aligned leading dimensions; chunk outputs are (C, n) blocks with n % 64 == 0, copied into
+the (B, C, V) results. Inputs of any strides are accepted (they are read by the padding copy, or used in place when
+V % 64 == 0 and V is the dense innermost axis).
 
-Memory (see :func:`workspace_bytes`): the chunk buffers (S and P, plus dP and dS in the backward, plus the chunk's
-output rows) are bounded by ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come the per-batch-element
-O((C + Cv) * V) buffers: the padded copies (only when V % 64 != 0) and, in the backward, the float32 dk/dv
-accumulators of one batch element. Nothing of size V x V ever exists.
+Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests): the chunk buffers (S and P, plus dP
+and dS in the backward, plus the chunk's output rows) take at most ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``;
+on top of that come O((C + Cv) * V) buffers of one group: the padded copies (only when V % 64 != 0) and, in the
+backward, the float32 dk/dv accumulators. At B = 6, V = 27,554, C = 1024, bfloat16 that is 223 MiB (forward) and
+492 MiB (backward) beyond inputs and outputs. Nothing of size V x V ever exists.
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. With float16/bfloat16 inputs the
-GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (so logits in the hundreds
-keep ~7 significant digits before the exponential), and P and dS are rounded to the input dtype before the GEMMs that
-consume them, as in FlashAttention. float32 inputs: the GEMMs follow ``torch.backends.cuda.matmul.allow_tf32``
-(False by default: true fp32; set it True for TF32). On CPU tensors (tests, under ``TRITON_INTERPRET=1``) the GEMMs are
-torch matmuls in float32 (float64 stays float64).
+GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (``score_dtype`` may choose
+the input dtype instead: faster, but logits in the hundreds are then rounded by ~1 before the exponential, as in
+plain PyTorch), and P and dS are rounded to the input dtype before the GEMMs that consume them, as in FlashAttention.
+The softmax subtracts the row max (forward) or lse (backward) in natural units before converting to base 2, so the
+exponent's rounding is that of the difference, not of the logit. float32 inputs: the GEMMs follow
+``torch.backends.cuda.matmul.allow_tf32`` (torch's default False: true fp32; set it True for TF32). On CPU tensors
+(tests, under ``TRITON_INTERPRET=1``) the GEMMs are torch matmuls in float32 (float64 stays float64).
 """
 
 from __future__ import annotations
@@ -80,12 +87,19 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
     ``n`` is a multiple of ``PAD`` such that the chunk buffers of ``g`` batch elements fit ``WORKSPACE_BYTES``; the
     rows are split into chunks of equal size (so no GEMM is a thin tail). When a whole batch element fits, ``g > 1``
     elements share each GEMM (``n = Vp``), which keeps small meshes from being launch-bound. ``chunk`` forces ``n``
-    (tests) and then ``g = 1``."""
+    (tests) and then ``g = 1``. A chunk has at least ``PAD`` rows, so beyond V ~ 87,000 (bfloat16 backward)
+    the chunk buffers exceed ``WORKSPACE_BYTES`` by that floor.
+
+    Full-precision inputs (float32, float64) chunk the forward like the backward: the backward's score GEMMs then
+    have the forward's shapes, cuBLAS picks the same kernel and the recomputed scores are the forward's bit for bit.
+    With logits in the hundreds a different summation order alone moves P by ~1e-4 relative (the H100 showed a
+    gradient error 5x plain PyTorch's, 1.6e-4 vs 3.2e-5, at C = 1024, V = 3889, logits of std 200, before this
+    rule); half inputs round P to 2^-9 anyway and keep the larger forward chunks."""
     Vp = _round_up(V, PAD)
     sd = _score_dtype(dtype, score_dtype)
     if chunk is not None:
         return 1, max(PAD, min(Vp, _round_up(chunk, PAD)))
-    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward, sd)
+    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward or _acc_dtype(dtype) == dtype, sd)
     n_max = max(PAD, WORKSPACE_BYTES // per_row // PAD * PAD)
     if n_max >= Vp:
         return max(1, min(B, WORKSPACE_BYTES // (per_row * Vp))), Vp
@@ -271,20 +285,25 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     rows_t, block, one_pass, warps = _fwd_tiles(Vp)
     out = torch.empty((B, Cv, V), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
+    p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P of one chunk, reused by every chunk
+    # Buffers are freed (del) as soon as they are dead: the caching allocator's peak is what workspace_bytes bounds.
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
+        gb = b1 - b0
         qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
         for i0 in range(0, V, n):
             rows, valid = min(n, Vp - i0), min(n, V - i0)
-            s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)        # (g, rows, Vp)
-            p = torch.empty((b1 - b0, rows, Vp), dtype=q.dtype, device=q.device)
-            nr = (b1 - b0) * rows
-            _softmax_fwd[(triton.cdiv(nr, rows_t),)](s, p, lse[b0:], V, Vp, nr, rows, valid, i0, s.stride(0),
-                                                     s.stride(1), p.stride(0), p.stride(1), float(scale),
-                                                     ROWS=rows_t, BLOCK=block, ONE_PASS=one_pass, num_warps=warps)
+            s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)        # (gb, rows, Vp)
+            p = p_buf[:gb, :rows]
+            _softmax_fwd[(triton.cdiv(gb * rows, rows_t),)](s, p, lse[b0:], V, Vp, gb * rows, rows, valid, i0,
+                                                            s.stride(0), s.stride(1), p.stride(0), p.stride(1),
+                                                            float(scale), ROWS=rows_t, BLOCK=block,
+                                                            ONE_PASS=one_pass, num_warps=warps)
             del s
-            o = torch.bmm(vg, p.transpose(1, 2))                              # (g, Cv, rows): rows % 64 == 0
+            o = torch.bmm(vg, p.transpose(1, 2))                              # (gb, Cv, rows): rows % 64 == 0
             out[b0:b1, :, i0:i0 + valid] = o[:, :, :valid]
+            del o
+        del qg, kg, vg
     return out, lse
 
 
@@ -308,21 +327,25 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
     single = n >= Vp
     rows_t, block = _bwd_tiles(Vp)
+    p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=dev)        # P and dS of one chunk, reused
+    ds_buf = torch.empty_like(p_buf)
+    if not single:
+        dk_acc = torch.empty((g, C, Vp), dtype=acc, device=dev)
+        dv_acc = torch.empty((g, Cv, Vp), dtype=acc, device=dev)
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
         gb = b1 - b0
         qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
         dog = _padded(grad_out[b0:b1], Vp)
         if not single:
-            dk_acc = torch.zeros((gb, C, Vp), dtype=acc, device=dev)
-            dv_acc = torch.zeros((gb, Cv, Vp), dtype=acc, device=dev)
+            dk_acc[:gb].zero_()
+            dv_acc[:gb].zero_()
         for i0 in range(0, V, n):
             rows, valid = min(n, Vp - i0), min(n, V - i0)
             q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]
-            s = _bmm(q_c.transpose(1, 2), kg, sd)                             # (g, rows, Vp)
-            dp = _bmm(do_c.transpose(1, 2), vg, sd)                           # (g, rows, Vp)
-            p = torch.empty((gb, rows, Vp), dtype=q.dtype, device=dev)
-            ds = torch.empty_like(p)
+            s = _bmm(q_c.transpose(1, 2), kg, sd)                             # (gb, rows, Vp)
+            dp = _bmm(do_c.transpose(1, 2), vg, sd)                           # (gb, rows, Vp)
+            p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]
             _softmax_bwd[(triton.cdiv(gb * rows, rows_t), triton.cdiv(Vp, block))](
                 s, dp, p, ds, lse[b0:], delta[b0:], V, Vp, gb * rows, rows, valid, i0, s.stride(0), s.stride(1),
                 p.stride(0), p.stride(1), float(scale), ROWS=rows_t, BLOCK=block, num_warps=4)
@@ -331,11 +354,13 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                 dv[b0:b1] = torch.bmm(do_c, p)[:, :, :V]
                 dk[b0:b1] = torch.bmm(q_c, ds)[:, :, :V]
             else:
-                _baddbmm_(dv_acc, do_c, p)                                    # dv += dO_c P_c
-                _baddbmm_(dk_acc, q_c, ds)                                    # dk += scale q_c dS_c
-            dq_c = torch.bmm(kg, ds.transpose(1, 2))                          # (g, C, rows) = scale k dS_c^T
+                _baddbmm_(dv_acc[:gb], do_c, p)                               # dv += dO_c P_c
+                _baddbmm_(dk_acc[:gb], q_c, ds)                               # dk += scale q_c dS_c
+            dq_c = torch.bmm(kg, ds.transpose(1, 2))                          # (gb, C, rows) = scale k dS_c^T
             dq[b0:b1, :, i0:i0 + valid] = dq_c[:, :, :valid]
+            del dq_c
         if not single:
-            dk[b0:b1] = dk_acc[:, :, :V]
-            dv[b0:b1] = dv_acc[:, :, :V]
+            dk[b0:b1] = dk_acc[:gb, :, :V]
+            dv[b0:b1] = dv_acc[:gb, :, :V]
+        del qg, kg, vg, dog
     return dq, dk, dv
