@@ -125,12 +125,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ceilings = harness.measure_ceilings(cfg)
     print("# ceilings: " + ", ".join(f"{k} {v:,.1f}" for k, v in ceilings.items()), flush=True)
     suites = cases_mod.SUITES if args.suite == "all" else (args.suite,)
+    model_records = []
     for suite in suites:
         ts = time.perf_counter()
         records = run_suite(suite, args, device, cfg, env, ceilings)
         paths = harness.write_outputs(suite, records, env, ceilings, out_dir, cases_mod.TARGETS)
         print(f"# {suite}: {len(records)} records in {time.perf_counter() - ts:.0f} s -> {', '.join(paths)}",
               flush=True)
+        model_records += [r for r in records if r["op"] == "aniformer"]
+    if model_records:
+        # The headline table (the README's): one file for the model suites that ran in this invocation.
+        path = os.path.join(out_dir, "summary.md" if args.suite == "all" else f"summary-{args.suite}.md")
+        with open(path, "w") as f:
+            f.write(harness.summary_markdown(model_records, env))
+        print(f"# headline table -> {path}", flush=True)
     print(f"# total {time.perf_counter() - t0:.0f} s", flush=True)
     return 0
 

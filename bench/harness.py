@@ -486,6 +486,41 @@ def markdown(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings:
     return "\n".join(lines) + "\n"
 
 
+def summary_markdown(records: Sequence[dict], env: Dict[str, str]) -> str:
+    """The headline table: per model case, ms per frame of each comparator and of the fastest library impl, the
+    speed-ups over plain and over torch.compile, and peak memory (plain -> ours)."""
+    comparators = ("plain", "plain-sdpa", "compile")
+    lines = [f"AniFormer, {env['gpu']}, torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`; "
+             "ms per output mesh (frame), median of "
+             + ("perf_counter timings (CPU: a harness check, not a speed result)." if env["gpu"] == "cpu"
+                else "CUDA-event timings."), "",
+             "| case | dtype | B | T | V | " + " | ".join(comparators)
+             + " | ours (fastest library impl) | × vs plain | × vs compile | peak GiB plain → ours |",
+             "| --- | --- | --: | --: | --: | " + " | ".join("--:" for _ in comparators) + " | --: | --: | --: | --- |"]
+
+    def cell(r):
+        if r is None:
+            return "—"
+        return _fmt(r["ms_per_frame"], ".3g") if r["status"] == "ok" else r["status"]
+
+    def gib(r):
+        return "—" if r is None or r["peak_mib"] is None else f"{r['peak_mib'] / 1024:.2f}"
+    for key, recs in _groups([r for r in records if r["op"] == "aniformer"]).items():
+        by = {r["impl"]: r for r in recs}
+        libs = [r for r in recs if r["kind"] == "library" and r["status"] == "ok"]
+        best = min(libs, key=lambda r: r["ms"]) if libs else None
+        plain, comp = by.get("plain"), by.get("compile")
+
+        def ratio(c):
+            return _fmt(c["ms"] / best["ms"], ".2f") if best and c and c["status"] == "ok" else "—"
+        _, ps, dt, B, T, V, _ = key
+        ours = f"{best['ms_per_frame']:.3g} ({best['impl']})" if best else "—"
+        lines.append(f"| {'inference' if ps == 'infer' else 'training step'} | {dt} | {B} | {T} | {V} | "
+                     + " | ".join(cell(by.get(c)) for c in comparators)
+                     + f" | {ours} | {ratio(plain)} | {ratio(comp)} | {gib(plain)} → {gib(best)} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(records: Sequence[dict], path: str, title: str) -> None:
     """ms per frame vs V and peak memory vs V (log-log), one line per impl, one row per (op, pass, dtype, B, T, C)."""
     import matplotlib

@@ -52,6 +52,18 @@ def test_every_suite_writes_json_markdown_and_png(results):
         assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
 
 
+def test_the_headline_table_has_one_row_per_model_case(results):
+    out, docs, _ = results
+    rows = [line for line in (out / "summary.md").read_text().splitlines()
+            if line.startswith(("| inference |", "| training step |"))]
+    assert len(rows) == 2 * len(VS)                                   # model + train suites, one dtype and B
+    plain = {(r["pass"], r["V"]): r for s in ("model", "train") for r in docs[s]["records"] if r["impl"] == "plain"}
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        ps = "infer" if cells[0] == "inference" else "train"
+        assert float(cells[5]) == pytest.approx(plain[(ps, int(cells[4]))]["ms_per_frame"], rel=1e-2)
+
+
 def test_records_cover_the_cases_and_are_consistent(results):
     _, docs, _ = results
     for suite, doc in docs.items():
