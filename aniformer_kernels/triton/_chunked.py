@@ -91,10 +91,12 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
     the chunk buffers exceed ``WORKSPACE_BYTES`` by that floor.
 
     Full-precision inputs (float32, float64) chunk the forward like the backward: the backward's score GEMMs then
-    have the forward's shapes, cuBLAS picks the same kernel and the recomputed scores are the forward's bit for bit.
-    With logits in the hundreds a different summation order alone moves P by ~1e-4 relative (the H100 showed a
-    gradient error 5x plain PyTorch's, 1.6e-4 vs 3.2e-5, at C = 1024, V = 3889, logits of std 200, before this
-    rule); half inputs round P to 2^-9 anyway and keep the larger forward chunks."""
+    have the forward's shapes, so cuBLAS picks the same kernel and the recomputed scores are the forward's bit for
+    bit. With logits in the hundreds a different summation order alone moves P by ~1e-4 relative, which is the
+    size of plain PyTorch's whole error in float32. (On the H100 the float32 large-logit test failed with chunks of
+    different sizes, while on the CPU, whose GEMM results do not depend on the chunk shape, errors match plain
+    PyTorch; this rule is not yet verified on the GPU.) Half inputs round P to 2^-9 anyway and keep the larger
+    forward chunks."""
     Vp = _round_up(V, PAD)
     sd = _score_dtype(dtype, score_dtype)
     if chunk is not None:
@@ -109,9 +111,10 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
 
 def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
                     score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None) -> int:
-    """Upper bound of the device memory a launcher allocates beyond its inputs, outputs and (B, V) statistics:
-    the chunk buffers (at most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the zero-padded
-    copies (only when ``V % PAD != 0``) and, in the backward, the dk/dv accumulators and the delta row."""
+    """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
+    along V: the chunk buffers (at most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the
+    zero-padded copies (when ``V % PAD != 0``; inputs not dense along V are copied at any V) and, in the backward,
+    the dk/dv accumulators and the (B, V) delta."""
     g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk)
     Vp = _round_up(V, PAD)
     e = _elt(dtype)
