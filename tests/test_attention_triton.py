@@ -297,3 +297,12 @@ def test_gpu_long_sequence_memory_bound(C):
     torch.cuda.synchronize()
     workspace = max(4 * one, *(_chunked.workspace_bytes(B, C, C, V, torch.bfloat16, backward=bw) for bw in (0, 1)))
     assert torch.cuda.max_memory_allocated() - base <= outputs + stats + workspace + 2**20
+
+
+@pytest.mark.skipif(not _INTERPRET, reason="only the CPU interpreter declines bfloat16")
+def test_auto_sends_bfloat16_cpu_to_the_reference():
+    q = torch.randn(1, 16, 9, dtype=torch.bfloat16)
+    assert "bfloat16 under TRITON_INTERPRET" in (tri_attn.supports(q, q, q) or "")
+    out = ak.vertex_attention(q, q, q)
+    ref = ak.vertex_attention(q, q, q, backend="reference")
+    torch.testing.assert_close(out, ref)

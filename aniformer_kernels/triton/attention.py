@@ -94,6 +94,10 @@ def supports(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> Optional[str]
         return f"tensors on {q.device} (needs CUDA, or CPU with TRITON_INTERPRET=1)"
     if q.dtype not in (torch.float16, torch.bfloat16, torch.float32):
         return f"dtype {q.dtype} (supported: float16, bfloat16, float32)"
+    if q.device.type == "cpu" and q.dtype == torch.bfloat16:
+        # Seen with triton 3.9: the interpreter's bfloat16 tl.dot is wrong by orders of magnitude, so auto must not
+        # send bfloat16 CPU tensors here (the reference runs them).
+        return "bfloat16 under TRITON_INTERPRET (the interpreter's bfloat16 tl.dot gives wrong results)"
     C = q.shape[1]
     if C % 16 or C > _MAX_C:
         return f"C = {C} (must be a multiple of 16, at most {_MAX_C})"
