@@ -13,7 +13,7 @@ step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
 git rev-parse --short HEAD 2>/dev/null || true
-step 150 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
+step 130 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
@@ -21,10 +21,10 @@ print(ak.explain_backend("spadain", x, c.bfloat16()))
 q = torch.randn(6, 1024, 6890, device="cuda", dtype=torch.bfloat16)
 print(ak.explain_backend("vertex_attention", q, q, q))
 PY
-step 140 gputests python -m pytest -q -rf -m gpu -p no:cacheprovider tests/test_spadain_kernels.py \
+step 120 gputests python -m pytest -q -rf -m gpu -p no:cacheprovider tests/test_spadain_kernels.py \
     tests/test_attention_chunked.py tests/test_attention_triton.py
-step 90 spadain python bench/spadain_gpu.py --out "$R"
-step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
-step 100 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --skip compile --out "$R"
+step 70 spadain python bench/spadain_gpu.py --out "$R"
+step 70 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
+step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --skip compile --out "$R"
 tar czf "$OUT/results.tgz" -C "$R" .
 cat "$R"/summary*.md 2>/dev/null | head -40
