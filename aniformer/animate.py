@@ -1,0 +1,143 @@
+"""Animation: pose a target mesh with every frame of a driving sequence, write the frames and a preview sheet.
+
+``animate(model, driving (T, Vd, 3), target (Vt, 3), window=W)`` runs the model on consecutive windows of W frames
+(the T the model was trained with, each window using temporal embeddings 0..W-1); a last partial window is taken
+as the final W frames of the sequence and only its new frames are kept, so every frame is predicted in a full
+window whenever the sequence has at least W frames. Vertices are (V, 3) here, as mesh files store them; the model's
+channels-first layout stays inside :func:`animate`.
+
+Meshes are fed as they are: they must be in the coordinate frame of the training data (for the built-in synthetic
+bodies: y up, about 1.8 units tall, centred near the origin), and with a model trained without ``pool="max"`` the
+driving and target meshes must share one vertex order (as all SMPL meshes do).
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from typing import List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+
+MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+
+
+def load_mesh(path: str) -> Tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3) float32, faces (F, 3) int64) of a triangle mesh file, in the file's vertex order."""
+    import trimesh
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"mesh file {path!r} does not exist")
+    try:
+        mesh = trimesh.load(path, process=False, force="mesh")
+    except Exception as exc:  # noqa: BLE001 - any parser failure is reported with the file's name
+        raise ValueError(f"could not read {path!r} as a triangle mesh ({type(exc).__name__}: {exc})") from exc
+    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float32)
+    f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise ValueError(f"{path!r} must hold a triangle mesh (vertices (V, 3) and faces (F, 3)); got vertices "
+                         f"{v.shape} and faces {f.shape}")
+    return v, f
+
+
+def sequence_files(driving: Union[str, Sequence[str]]) -> List[str]:
+    """The mesh files of a sequence: a directory (its mesh files, sorted by name) or an explicit list of files."""
+    if isinstance(driving, str) and os.path.isdir(driving):
+        files = sorted(p for p in glob.glob(os.path.join(driving, "*")) if p.lower().endswith(MESH_SUFFIXES))
+        if not files:
+            raise FileNotFoundError(f"directory {driving!r} holds no mesh files ({', '.join(MESH_SUFFIXES)})")
+        return files
+    files = [driving] if isinstance(driving, str) else list(driving)
+    if not files:
+        raise ValueError("the driving sequence is empty: give a directory or at least one mesh file")
+    return files
+
+
+def load_sequence(driving: Union[str, Sequence[str]]) -> Tuple[np.ndarray, np.ndarray, List[str]]:
+    """(frames (T, V, 3) float32, faces of the first frame, the files) of a driving sequence."""
+    files = sequence_files(driving)
+    frames, faces = [], None
+    for p in files:
+        v, f = load_mesh(p)
+        if frames and v.shape != frames[0].shape:
+            raise ValueError(f"{p!r} has {len(v)} vertices but {files[0]!r} has {len(frames[0])}; every frame of a "
+                             f"sequence must have the same vertices")
+        frames.append(v)
+        faces = f if faces is None else faces
+    return np.stack(frames), faces, files
+
+
+def windows(n_frames: int, window: int) -> List[Tuple[int, int, int]]:
+    """``(start, stop, keep_from)`` per model call: frames start..stop-1 run together, keep those >= keep_from."""
+    if n_frames < 1 or window < 1:
+        raise ValueError(f"need at least one frame and a window of at least one, got {n_frames} and {window}")
+    out = []
+    for start in range(0, n_frames, window):
+        stop = min(start + window, n_frames)
+        if stop - start < window and n_frames >= window:
+            out.append((n_frames - window, n_frames, start))
+        else:
+            out.append((start, stop, start))
+    return out
+
+
+@torch.no_grad()
+def animate(model, driving: np.ndarray, target: np.ndarray, *, window: int, device="cpu") -> np.ndarray:
+    """The target posed like each driving frame: driving (T, Vd, 3), target (Vt, 3) -> (T, Vt, 3) float32."""
+    device = torch.device(device)
+    d = torch.as_tensor(np.asarray(driving, dtype=np.float32), device=device).transpose(1, 2)   # (T, 3, Vd)
+    t = torch.as_tensor(np.asarray(target, dtype=np.float32), device=device).T[None]          # (1, 3, Vt)
+    out = torch.empty((d.shape[0], 3, t.shape[2]), device=device)
+    for start, stop, keep in windows(d.shape[0], window):
+        pred = model(d[None, start:stop], t)[0].float()                                      # (w, 3, Vt)
+        out[keep:stop] = pred[keep - start:]
+    return out.transpose(1, 2).cpu().numpy()
+
+
+def write_meshes(out_dir: str, frames: np.ndarray, faces: np.ndarray, fmt: str = "obj",
+                 prefix: str = "frame") -> List[str]:
+    """One mesh file per frame, ``<prefix>_0000.<fmt>``...; returns the paths."""
+    if fmt not in ("obj", "ply"):
+        raise ValueError(f"fmt must be 'obj' or 'ply', got {fmt!r}")
+    os.makedirs(out_dir, exist_ok=True)
+    paths = [os.path.join(out_dir, f"{prefix}_{i:04d}.{fmt}") for i in range(len(frames))]
+    for path, v in zip(paths, frames):
+        write_mesh(path, v, faces)
+    return paths
+
+
+def write_mesh(path: str, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """One mesh file, format from the suffix, vertex order kept."""
+    import trimesh
+    trimesh.Trimesh(vertices=vertices, faces=faces, process=False).export(path)
+
+
+def preview(path: str, driving: np.ndarray, driving_faces: np.ndarray, target: np.ndarray,
+            target_faces: np.ndarray, result: np.ndarray, *, max_rows: int = 6, size: int = 256) -> List[int]:
+    """Contact sheet with one row per shown frame: driving | target | result. Returns the frame indices shown
+    (at most ``max_rows``, evenly spread over the sequence)."""
+    from .render import contact_sheet, render_mesh
+    T = len(result)
+    shown = sorted(set(np.linspace(0, T - 1, min(T, max_rows)).round().astype(int).tolist()))
+    target_img = render_mesh(target, target_faces, size=size)
+    rows = [[render_mesh(driving[i], driving_faces, size=size), target_img, render_mesh(result[i], target_faces,
+                                                                                        size=size)]
+            for i in shown]
+    contact_sheet(rows, path, titles=["driving", "target", "result"])
+    return shown
+
+
+def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: str, out: str, *,
+                  fmt: str = "obj", device: str = "auto", backend: Optional[str] = None,
+                  max_rows: int = 6) -> dict:
+    """The ``aniformer animate`` command: files in, one mesh per frame and ``preview.png`` out."""
+    from .train import load_model, resolve_device
+    dev = resolve_device(device)
+    model, cfg, _ = load_model(checkpoint, dev, backend=backend)
+    tv, tf = load_mesh(target)
+    frames, dfaces, files = load_sequence(driving)
+    result = animate(model, frames, tv, window=cfg.frames, device=dev)
+    paths = write_meshes(out, result, tf, fmt)
+    sheet = os.path.join(out, "preview.png")
+    shown = preview(sheet, frames, dfaces, tv, tf, result, max_rows=max_rows)
+    return {"meshes": paths, "preview": sheet, "preview_frames": shown, "driving": files, "result": result}

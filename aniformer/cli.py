@@ -1,0 +1,154 @@
+"""The ``aniformer`` command: ``train``, ``eval``, ``animate`` and ``demo`` (``aniformer <command> --help``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import List, Optional
+
+from .train import TrainConfig
+
+#: Template vertex counts of the synthetic bodies when --vertices is not given (SMPL's and SMAL's).
+DEFAULT_VERTICES = {"humanoid": 6890, "quadruped": 3889}
+
+
+def _pool(value: str) -> Optional[str]:
+    if value not in ("none", "max"):
+        raise argparse.ArgumentTypeError(f"--pool must be 'none' or 'max', got {value!r}")
+    return None if value == "none" else value
+
+
+def _train_parser(sub) -> None:
+    d = TrainConfig()
+    p = sub.add_parser("train", help="train AniFormer (paper recipe by default) on the synthetic bodies",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", default=d.out, help="run directory: log.csv, loss.png, checkpoint.pt")
+    p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
+                   help="continue from CKPT (no value: OUT/checkpoint.pt)")
+    p.add_argument("--kind", choices=("humanoid", "quadruped"), default=d.kind)
+    p.add_argument("--vertices", type=int, default=None, help="template vertex count (default 6890 / 3889)")
+    p.add_argument("--sequence-frames", type=int, default=d.sequence_frames, help="frames per synthetic motion")
+    p.add_argument("--data-seed", type=int, default=d.data_seed, help="seed of the synthetic bodies")
+    p.add_argument("--frames", type=int, default=d.frames, help="T, frames per training window")
+    p.add_argument("--pairs-per-epoch", type=int, default=d.pairs_per_epoch)
+    p.add_argument("--shuffle", choices=("auto", "yes", "no"), default="auto",
+                   help="shuffle vertex orders (driving and target independently); auto: yes exactly with --pool max")
+    p.add_argument("--target-pose", choices=("random", "rest"), default=d.target_pose,
+                   help="the target mesh's pose: a random frame of a seen motion, or the rest pose")
+    p.add_argument("--feat-channels", type=int, default=d.feat_channels)
+    p.add_argument("--encoder-channels", type=int, nargs=4, default=list(d.encoder_channels))
+    p.add_argument("--pool", type=_pool, default=d.pool, help="'none' (shared vertex order) or 'max'")
+    p.add_argument("--checkpoint-encoders", action="store_true", help="recompute encoders in the backward")
+    p.add_argument("--backend", default=d.backend, help="auto (fused kernels where available), reference, "
+                                                       "triton or cuda")
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="per process")
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--steps", type=int, default=None, help="stop after this many optimizer steps in total")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model's forward")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--device", default=d.device, help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes")
+    p.add_argument("--log-every", type=int, default=d.log_every)
+    p.add_argument("--save-every", type=int, default=d.save_every)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(a: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(
+        kind=a.kind, vertices=a.vertices or DEFAULT_VERTICES[a.kind], sequence_frames=a.sequence_frames,
+        data_seed=a.data_seed, frames=a.frames, pairs_per_epoch=a.pairs_per_epoch,
+        shuffle_vertices={"auto": None, "yes": True, "no": False}[a.shuffle], target_pose=a.target_pose,
+        feat_channels=a.feat_channels, encoder_channels=tuple(a.encoder_channels), pool=a.pool,
+        checkpoint_encoders=a.checkpoint_encoders,
+        backend=a.backend, lr=a.lr, batch_size=a.batch_size, epochs=a.epochs, steps=a.steps, bf16=a.bf16,
+        seed=a.seed, device=a.device, workers=a.workers, out=a.out, log_every=a.log_every,
+        save_every=a.save_every, progress=not a.no_progress)
+
+
+def _cmd_train(a) -> int:
+    from .train import CHECKPOINT_NAME, train
+    cfg = config_from_args(a)
+    resume = None if a.resume is None else (a.resume or os.path.join(cfg.out, CHECKPOINT_NAME))
+    summary = train(cfg, resume=resume)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"trained to step {summary['step']} (epoch {summary['epoch']}) on {summary['device']}"
+              f" x{summary['world_size']}; last losses {summary['last']}")
+        print(f"checkpoint: {summary['checkpoint']}\nlog:        {summary['log']}\ncurve:      {summary['curve']}")
+    return 0
+
+
+def _cmd_eval(a) -> int:
+    from .evaluate import evaluate_checkpoint, format_report
+    out = a.out or os.path.join(os.path.dirname(os.path.abspath(a.checkpoint)), "eval.json")
+    report = evaluate_checkpoint(a.checkpoint, out=out, pairs=a.pairs, batch_size=a.batch_size, device=a.device,
+                                 backend=a.backend, bf16=a.bf16)
+    print(format_report(report["splits"]))
+    print(f"report: {out}")
+    return 0
+
+
+def _cmd_animate(a) -> int:
+    from .animate import animate_files
+    driving = a.driving[0] if len(a.driving) == 1 else a.driving
+    res = animate_files(a.target, driving, a.checkpoint, a.out, fmt=a.format, device=a.device,
+                        backend=a.backend, max_rows=a.rows)
+    print(f"{len(res['meshes'])} frames written to {os.path.abspath(a.out)}; preview: {res['preview']}")
+    return 0
+
+
+def _cmd_demo(a) -> int:
+    from .demo import run_demo
+    res = run_demo(a.out, quick=a.quick, device=a.device, seed=a.seed, steps=a.steps)
+    if a.json:
+        print(json.dumps(res, indent=2, default=str))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="aniformer", description="AniFormer on aniformer-kernels: train, "
+                                     "evaluate (PMD), animate meshes, or run the end-to-end demo.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _train_parser(sub)
+
+    p = sub.add_parser("eval", help="PMD of a checkpoint on seen/unseen motions and identities, plus the baseline",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", default=None, help="JSON report (default: eval.json next to the checkpoint)")
+    p.add_argument("--pairs", type=int, default=256, help="pairs per split")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--backend", default=None, help="override the checkpoint's backend")
+    p.add_argument("--bf16", action="store_true")
+
+    p = sub.add_parser("animate", help="pose a target mesh with a driving sequence; meshes + preview PNG",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--target", required=True, help="target mesh (OBJ/PLY/OFF) in its rest pose")
+    p.add_argument("--driving", required=True, nargs="+", help="a directory of frames or the frame files in order")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--format", choices=("obj", "ply"), default="obj")
+    p.add_argument("--rows", type=int, default=6, help="frames shown in the preview")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--backend", default=None, help="override the checkpoint's backend")
+
+    p = sub.add_parser("demo", help="synthetic data -> short training -> PMD vs baseline -> animation + preview",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--out", default="aniformer_demo")
+    p.add_argument("--quick", action="store_true", help="tiny sizes, seconds not minutes (a smoke test)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="override the schedule's number of steps")
+    p.add_argument("--json", action="store_true", help="also print the summary as JSON")
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    return {"train": _cmd_train, "eval": _cmd_eval, "animate": _cmd_animate, "demo": _cmd_demo}[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+"""``aniformer demo``: the whole pipeline end to end, sized for the machine it runs on.
+
+1. generate synthetic bodies (:class:`aniformer.data.SyntheticBodies`);
+2. train a short schedule (:func:`aniformer.train.train`), writing ``train/{checkpoint.pt, log.csv, loss.png}``;
+3. evaluate PMD on the four splits against the unposed-target baseline (``eval.json``);
+4. animate an unseen identity with an unseen motion driven by another unseen identity, through the same file path
+   as ``aniformer animate`` (``driving/*.obj``, ``target.obj`` in; ``animation/frame_*.obj`` and
+   ``animation/preview.png`` out), and score that sequence against its ground truth;
+5. print where everything went.
+
+Schedules (:func:`demo_config`). On a CPU the paper's model and recipe (6,890 vertices, width 1024, lr 5e-5,
+800k steps) would take weeks, so the CPU schedule shrinks everything: a coarse template, a narrow model, a larger
+batch and a larger learning rate, a few hundred steps; it is tuned to finish in about three minutes on two cores and
+to end well below the baseline. On a GPU the demo uses the full template and model with the fused kernels (backend
+``auto``) and a few thousand steps. ``quick`` is a smoke test of the pipeline at toy sizes (seconds; its PMD means
+nothing).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import replace
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .train import TrainConfig, resolve_device
+
+#: name -> (TrainConfig overrides, eval pairs per split)
+SCHEDULES = {
+    "gpu": (dict(vertices=6890, feat_channels=1024, encoder_channels=(1024, 512, 512, 256), batch_size=2,
+                 lr=2e-4, steps=3000, pairs_per_epoch=8000, save_every=1000, target_pose="rest"), 256),
+    "cpu": (dict(vertices=500, feat_channels=64, encoder_channels=(64, 64, 32, 32), batch_size=4, lr=2e-3,
+                 steps=300, pairs_per_epoch=1200, save_every=10_000, target_pose="rest"), 32),
+    "quick": (dict(vertices=200, sequence_frames=8, feat_channels=8, encoder_channels=(8, 8, 8, 8), batch_size=2,
+                   lr=1e-3, steps=3, pairs_per_epoch=6, save_every=10_000, target_pose="rest", log_every=1), 2),
+}
+
+
+def demo_config(out: str, device: torch.device, *, quick: bool = False, seed: int = 0,
+                steps: Optional[int] = None) -> "tuple[TrainConfig, int, str]":
+    """(training config, eval pairs per split, schedule name) for this device."""
+    name = "quick" if quick else ("gpu" if device.type == "cuda" else "cpu")
+    overrides, eval_pairs = SCHEDULES[name]
+    cfg = replace(TrainConfig(), **overrides, seed=seed, device=str(device), out=os.path.join(out, "train"))
+    if steps is not None:
+        cfg.steps = steps
+    return cfg, eval_pairs, name
+
+
+def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = "auto", seed: int = 0,
+             steps: Optional[int] = None) -> dict:
+    """Run the demo into directory ``out``; returns a summary (paths, PMDs, timings) and prints it."""
+    from .animate import animate_files, write_mesh, write_meshes
+    from .evaluate import evaluate, format_report
+    from .metrics import in_paper_units, pmd
+    from .train import load_model, make_bodies, shuffles, train
+
+    t_start = time.time()
+    dev = resolve_device(device)
+    cfg, eval_pairs, schedule = demo_config(out, dev, quick=quick, seed=seed, steps=steps)
+    os.makedirs(out, exist_ok=True)
+    print(f"[demo] schedule {schedule!r} on {dev}: {cfg.vertices} vertices, width {cfg.feat_channels}/"
+          f"{list(cfg.encoder_channels)}, {cfg.steps} steps of batch {cfg.batch_size}, lr {cfg.lr:g}")
+
+    t = time.time()
+    bodies = make_bodies(cfg)
+    print(f"[demo] synthetic {cfg.kind} bodies: {bodies.n_vertices} vertices, {len(bodies.train_identities)} "
+          f"train / {len(bodies.test_identities)} test identities, {len(bodies.seen_motions)} seen / "
+          f"{len(bodies.unseen_motions)} unseen motions ({time.time() - t:.1f} s)")
+
+    t = time.time()
+    summary = train(cfg)
+    t_train = time.time() - t
+    print(f"[demo] trained {summary['step']} steps in {t_train:.1f} s; final loss {summary['last'].get('loss')}")
+
+    model, cfg, _ = load_model(summary["checkpoint"], dev)
+    t = time.time()
+    splits = evaluate(model, bodies, frames=cfg.frames, pairs=eval_pairs, batch_size=8, device=dev,
+                      shuffle_vertices=shuffles(cfg), target_pose=cfg.target_pose)
+    eval_path = os.path.join(out, "eval.json")
+    with open(eval_path, "w") as f:
+        json.dump({"schedule": schedule, "splits": splits, "config": cfg.to_dict()}, f, indent=2)
+    print(f"[demo] PMD (units of 1e-4; {eval_pairs} pairs per split, {time.time() - t:.1f} s):")
+    print(format_report(splits))
+
+    # Animation: an unseen identity, an unseen motion performed by another unseen identity, full sequence.
+    target_id, driver_id = bodies.test_identities[0], bodies.test_identities[1]
+    motion = bodies.unseen_motions[0]
+    driving = bodies.sequence(driver_id, motion)
+    target = bodies.rest(target_id)
+    faces = np.asarray(bodies.faces)
+    driving_paths = write_meshes(os.path.join(out, "driving"), driving, faces, "obj")
+    target_path = os.path.join(out, "target.obj")
+    write_mesh(target_path, target, faces)
+    anim = animate_files(target_path, os.path.join(out, "driving"), summary["checkpoint"],
+                         os.path.join(out, "animation"), device=str(dev))
+    result = anim["result"]
+    gt = torch.from_numpy(bodies.sequence(target_id, motion)).transpose(1, 2)
+    anim_pmd = in_paper_units(pmd(torch.from_numpy(result).transpose(1, 2), gt).mean().item())
+    anim_base = in_paper_units(pmd(torch.from_numpy(target).T.expand_as(gt), gt).mean().item())
+
+    total = time.time() - t_start
+    unseen = splits["unseen_motions"]
+    beats = all(r["pmd"] < r["baseline_pmd"] for r in splits.values())
+    print(f"[demo] animation of unseen identity {target_id} with unseen motion "
+          f"{bodies.motion_name(motion)!r} (driven by identity {driver_id}): PMD {anim_pmd:.3f} vs baseline "
+          f"{anim_base:.3f} (x1e-4)")
+    print(f"[demo] unseen motions: PMD {unseen['pmd_x1e-4']:.3f} vs baseline {unseen['baseline_pmd_x1e-4']:.3f} "
+          f"(x1e-4) -> {'below the baseline on every split' if beats else 'NOT below the baseline everywhere'}")
+    print(f"[demo] outputs in {os.path.abspath(out)}:\n"
+          f"  preview     {anim['preview']}\n"
+          f"  animation   {os.path.dirname(anim['meshes'][0])}/frame_*.obj ({len(anim['meshes'])} frames)\n"
+          f"  inputs      {target_path}, {os.path.dirname(driving_paths[0])}/\n"
+          f"  evaluation  {eval_path}\n"
+          f"  training    {summary['checkpoint']}, {summary['log']}, {summary['curve']}\n"
+          f"[demo] done in {total:.0f} s")
+    return {"schedule": schedule, "device": str(dev), "seconds": total, "train_seconds": t_train,
+            "splits": splits, "beats_baseline": beats, "animation_pmd_x1e-4": anim_pmd,
+            "animation_baseline_pmd_x1e-4": anim_base, "preview": anim["preview"], "animation": anim["meshes"],
+            "eval": eval_path, "checkpoint": summary["checkpoint"], "log": summary["log"],
+            "curve": summary["curve"]}
+

@@ -1,0 +1,372 @@
+"""Training AniFormer: the paper's recipe on the built-in synthetic bodies, one GPU, many GPUs, or a CPU.
+
+Recipe (defaults of :class:`TrainConfig`): Adam, lr 5e-5, batch 2 (per process), windows of T = 3 frames,
+8,000 random pairs per epoch, 200 epochs; loss ``rec + 5e-4 edge + 5e-4 motion`` (:mod:`aniformer.losses`), the
+paper's architecture (``pool=None``: driving and target meshes in one template vertex order, so pairs are not
+shuffled; ``pool="max"`` is order-free and trains on independently shuffled vertex orders), constant learning rate.
+``bf16`` runs the model's forward under ``torch.autocast(bfloat16)``; the losses are computed in float32. ``backend``
+``auto`` lets aniformer_kernels take the fused kernels wherever they can run, ``reference`` forces plain PyTorch.
+
+What a run writes under ``out``:
+
+* ``log.csv``        -- one row every ``log_every`` steps: step, epoch, the window means of the losses, lr and the
+                        wall time since the run started (summed over resumed segments);
+* ``loss.png``       -- the loss curve, redrawn at every checkpoint;
+* ``checkpoint.pt``  -- model, optimizer, epoch, step, position inside the epoch, RNG state and the config, written
+                        atomically (a temporary file, then ``os.replace``) every ``save_every`` steps, at the end of
+                        every epoch and at the end of the run. ``resume`` continues exactly where it stopped: the
+                        sample order of an epoch is a function of (seed, epoch) only, so the batches already seen are
+                        skipped, not redrawn.
+
+Multi-GPU: launched by ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) each process takes the GPU
+``LOCAL_RANK``, the model is wrapped in ``DistributedDataParallel`` and a ``DistributedSampler`` splits each epoch's
+pairs; only rank 0 logs, draws and checkpoints. ``batch_size`` is per process.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Dict, Iterator, List, Optional, Tuple
+
+import torch
+from torch.utils.data import DataLoader, DistributedSampler, Sampler
+
+from .losses import aniformer_loss
+
+#: Columns of ``log.csv``.
+LOG_COLUMNS = ("step", "epoch", "loss", "rec", "edge", "motion", "lr", "time")
+CHECKPOINT_NAME = "checkpoint.pt"
+LOG_NAME = "log.csv"
+CURVE_NAME = "loss.png"
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on; stored in every checkpoint so that eval/animate rebuild the same model and data."""
+    # data (SyntheticBodies is deterministic given these)
+    kind: str = "humanoid"
+    vertices: int = 6890
+    sequence_frames: int = 30
+    data_seed: int = 0
+    frames: int = 3
+    pairs_per_epoch: int = 8000
+    shuffle_vertices: Optional[bool] = None    # None: shuffle exactly when the model is order-free (pool="max")
+    target_pose: str = "random"                # target mesh: a random pose of a seen motion, or "rest"
+    # model
+    feat_channels: int = 1024
+    encoder_channels: Tuple[int, ...] = (1024, 512, 512, 256)
+    pool: Optional[str] = None
+    checkpoint_encoders: bool = False
+    backend: str = "auto"
+    # optimisation
+    lr: float = 5e-5
+    batch_size: int = 2
+    epochs: int = 200
+    steps: Optional[int] = None                # stop after this many optimizer steps in total (None: run all epochs)
+    bf16: bool = False
+    seed: int = 0
+    # run
+    device: str = "auto"
+    workers: int = 0
+    out: str = "runs/aniformer"
+    log_every: int = 10
+    save_every: int = 1000
+    progress: bool = True
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["encoder_channels"] = list(self.encoder_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        cfg = cls(**{k: v for k, v in d.items() if k in known})
+        cfg.encoder_channels = tuple(cfg.encoder_channels)
+        return cfg
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def model_backend(cfg: TrainConfig) -> Optional[str]:
+    """``auto`` means: let aniformer_kernels pick the fused kernels where they can run (None)."""
+    return None if cfg.backend == "auto" else cfg.backend
+
+
+def build_model(cfg: TrainConfig):
+    from .model import AniFormer
+    return AniFormer(feat_channels=cfg.feat_channels, encoder_channels=tuple(cfg.encoder_channels),
+                     max_frames=cfg.frames, pool=cfg.pool, backend=model_backend(cfg),
+                     checkpoint_encoders=cfg.checkpoint_encoders)
+
+
+def make_bodies(cfg: TrainConfig):
+    from .data import SyntheticBodies
+    return SyntheticBodies(kind=cfg.kind, n_vertices=cfg.vertices, n_frames=cfg.sequence_frames,
+                           seed=cfg.data_seed)
+
+
+def shuffles(cfg: TrainConfig) -> bool:
+    """Whether pairs get shuffled vertex orders. PairDataset permutes the driving mesh and the target independently,
+    which only an order-free model can learn from: with ``pool=None`` driving vertex v is read as target vertex v
+    (the public architecture, both meshes in one template order), so the orders are kept."""
+    if cfg.shuffle_vertices is None:
+        return cfg.pool == "max"
+    if cfg.shuffle_vertices and cfg.pool is None:
+        raise ValueError("shuffle_vertices=True needs pool='max': with pool=None the model reads driving vertex v as "
+                         "target vertex v, and shuffling gives the two meshes unrelated vertex orders")
+    return bool(cfg.shuffle_vertices)
+
+
+def training_set(cfg: TrainConfig, bodies):
+    from .data import PairDataset
+    return PairDataset(bodies, list(bodies.train_identities), list(bodies.seen_motions), frames=cfg.frames,
+                       pairs_per_epoch=cfg.pairs_per_epoch, shuffle_vertices=shuffles(cfg),
+                       seed=cfg.seed, target_pose=cfg.target_pose)
+
+
+def save_checkpoint(path: str, payload: dict) -> None:
+    """``torch.save`` to a temporary file in the same directory, then an atomic ``os.replace``."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, map_location="cpu") -> dict:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint {path!r} does not exist")
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    for key in ("model", "config", "step"):
+        if key not in ckpt:
+            raise ValueError(f"{path!r} is not an aniformer training checkpoint (no {key!r} entry)")
+    return ckpt
+
+
+def load_model(path: str, device="cpu", backend: Optional[str] = None):
+    """The model of a checkpoint, in eval mode, and its config. ``backend`` overrides the trained one."""
+    ckpt = load_checkpoint(path)
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    if backend is not None:
+        cfg.backend = backend
+    model = build_model(cfg)
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval(), cfg, ckpt
+
+
+def plot_curve(csv_path: str, png_path: str) -> None:
+    """Loss (and its reconstruction term) against step, log scale, from ``log.csv``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = read_log(csv_path)
+    if not rows:
+        return
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    ax.plot(steps, [r["loss"] for r in rows], label="total")
+    ax.plot(steps, [r["rec"] for r in rows], label="reconstruction", alpha=0.7)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = f"{png_path}.tmp{os.getpid()}.png"
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, png_path)
+
+
+def read_log(csv_path: str) -> List[Dict[str, float]]:
+    if not os.path.isfile(csv_path):
+        return []
+    with open(csv_path, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def _truncate_log(csv_path: str, last_step: int) -> None:
+    """On resume, drop rows logged after the checkpoint (a crashed run may have logged past its last save)."""
+    rows = [r for r in read_log(csv_path) if r["step"] <= last_step]
+    with open(csv_path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(LOG_COLUMNS)
+        for r in rows:
+            w.writerow([int(r["step"]), int(r["epoch"])] + [r[k] for k in LOG_COLUMNS[2:]])
+
+
+class _SkipSampler(Sampler):
+    """The base sampler's order for this epoch, minus its first ``skip`` indices (resuming mid-epoch)."""
+
+    def __init__(self, base: Sampler, skip: int):
+        self.base, self.skip = base, skip
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(list(self.base)[self.skip:])
+
+    def __len__(self) -> int:
+        return max(0, len(self.base) - self.skip)
+
+
+def _distributed() -> Tuple[int, int, int]:
+    """(rank, local_rank, world_size) from torchrun's environment; (0, 0, 1) without it."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 0, 1
+    return int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0")), world
+
+
+def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
+    """Run (or continue, from checkpoint path ``resume``) a training run; returns a summary dict."""
+    rank, local_rank, world = _distributed()
+    device = resolve_device(cfg.device)
+    if world > 1:
+        import torch.distributed as dist
+        if device.type == "cuda":
+            device = torch.device("cuda", local_rank)
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    try:
+        return _train(cfg, resume, rank, world, device)
+    finally:
+        if world > 1:
+            import torch.distributed as dist
+            dist.destroy_process_group()
+
+
+_RUNTIME_FIELDS = ("epochs", "steps", "device", "backend", "out", "log_every", "save_every", "progress", "workers")
+
+
+def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, device: torch.device) -> dict:
+    main = rank == 0
+    os.makedirs(cfg.out, exist_ok=True)
+    ckpt_path = os.path.join(cfg.out, CHECKPOINT_NAME)
+    csv_path = os.path.join(cfg.out, LOG_NAME)
+    png_path = os.path.join(cfg.out, CURVE_NAME)
+
+    state = None
+    if resume is not None:
+        state = load_checkpoint(resume)
+        stored = TrainConfig.from_dict(state["config"])
+        # The run's identity (data, model, recipe) comes from the checkpoint; only how far to go (epochs, steps)
+        # and how to run it (device, kernel backend, output, logging, workers) may change on resume.
+        for f in fields(TrainConfig):
+            if f.name not in _RUNTIME_FIELDS:
+                setattr(cfg, f.name, getattr(stored, f.name))
+
+    torch.manual_seed(cfg.seed)
+    bodies = make_bodies(cfg)
+    dataset = training_set(cfg, bodies)
+    model = build_model(cfg).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    step, epoch, done_in_epoch, elapsed0 = 0, 0, 0, 0.0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        step, epoch, done_in_epoch = int(state["step"]), int(state["epoch"]), int(state["batch_in_epoch"])
+        elapsed0 = float(state.get("elapsed", 0.0))
+        torch.set_rng_state(state["torch_rng"])
+        if main:
+            _truncate_log(csv_path, step)
+    net = model
+    if world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
+                                 drop_last=True)
+    per_epoch = len(sampler) // cfg.batch_size
+    if per_epoch == 0:
+        raise ValueError(f"pairs_per_epoch={cfg.pairs_per_epoch} gives no full batch of {cfg.batch_size} "
+                         f"on each of {world} processes")
+    total = cfg.epochs * per_epoch if cfg.steps is None else min(cfg.steps, cfg.epochs * per_epoch)
+
+    # A fresh run starts a fresh log; a resumed one appends to the rows kept by _truncate_log.
+    log_file = open(csv_path, "a" if state is not None else "w", newline="") if main else None
+    writer = csv.writer(log_file) if main else None
+    if main and log_file.tell() == 0:
+        writer.writerow(LOG_COLUMNS)
+    bar = None
+    if main and cfg.progress:
+        from tqdm import tqdm
+        bar = tqdm(total=total, initial=step, desc="train", unit="step", dynamic_ncols=True)
+
+    def checkpoint():
+        if not main:
+            return
+        save_checkpoint(ckpt_path, {
+            "format": 1, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+            "epoch": epoch, "batch_in_epoch": done_in_epoch, "elapsed": elapsed0 + time.time() - t0,
+            "torch_rng": torch.get_rng_state(), "config": cfg.to_dict()})
+        log_file.flush()
+        plot_curve(csv_path, png_path)
+
+    autocast = dict(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    window: Dict[str, float] = {}
+    last: Dict[str, float] = {}
+    t0 = time.time()
+    model.train()
+    try:
+        while epoch < cfg.epochs and step < total:
+            if done_in_epoch >= per_epoch:
+                epoch, done_in_epoch = epoch + 1, 0
+                continue
+            dataset.set_epoch(epoch)
+            sampler.set_epoch(epoch)
+            loader = DataLoader(dataset, batch_size=cfg.batch_size, drop_last=True, num_workers=cfg.workers,
+                                sampler=_SkipSampler(sampler, done_in_epoch * cfg.batch_size),
+                                pin_memory=device.type == "cuda")
+            for batch in loader:
+                driving = batch["driving"].to(device, non_blocking=True).float()
+                target = batch["target"].to(device, non_blocking=True).float()
+                gt = batch["gt"].to(device, non_blocking=True).float()
+                faces = batch["faces"].to(device, non_blocking=True)
+                with torch.autocast(**autocast):
+                    pred = net(driving, target)
+                losses = aniformer_loss(pred, gt, faces)
+                optimizer.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                optimizer.step()
+                step += 1
+                done_in_epoch += 1
+                for k in ("loss", "rec", "edge", "motion"):
+                    window[k] = window.get(k, 0.0) + losses[k].detach()
+                if step % cfg.log_every == 0 or step == total:
+                    n = (step - 1) % cfg.log_every + 1
+                    means = torch.stack([window[k] for k in ("loss", "rec", "edge", "motion")]) / n
+                    if world > 1:
+                        import torch.distributed as dist
+                        dist.all_reduce(means)
+                        means /= world
+                    last = dict(zip(("loss", "rec", "edge", "motion"), means.tolist()))
+                    window = {}
+                    if not all(math.isfinite(v) for v in last.values()):
+                        raise FloatingPointError(f"non-finite loss at step {step}: {last}")
+                    if main:
+                        writer.writerow([step, epoch] + [last[k] for k in ("loss", "rec", "edge", "motion")]
+                                        + [optimizer.param_groups[0]["lr"], elapsed0 + time.time() - t0])
+                        if bar is not None:
+                            bar.set_postfix(loss=f"{last['loss']:.3g}", epoch=epoch)
+                if bar is not None:
+                    bar.update(1)
+                if step >= total:
+                    break
+                if step % cfg.save_every == 0 and done_in_epoch < per_epoch:
+                    checkpoint()
+            if done_in_epoch >= per_epoch:
+                epoch, done_in_epoch = epoch + 1, 0
+            checkpoint()
+    finally:
+        if bar is not None:
+            bar.close()
+        if log_file is not None:
+            log_file.close()
+    return {"step": step, "epoch": epoch, "checkpoint": ckpt_path, "log": csv_path, "curve": png_path,
+            "last": last, "seconds": time.time() - t0, "device": str(device), "world_size": world}

@@ -1,0 +1,155 @@
+"""The ``aniformer`` command at toy sizes: train (log, curve, atomic checkpoint), exact resume, eval JSON, animate
+files, the demo's pipeline (``--quick``), torchrun, and error messages that name the file."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from aniformer import cli
+from aniformer.animate import animate, load_mesh, windows, write_mesh, write_meshes
+from aniformer.data import PairDataset, SyntheticBodies
+from aniformer.evaluate import EVAL_SEED, SPLITS, split_members
+from aniformer.metrics import pmd
+from aniformer.train import LOG_COLUMNS, load_checkpoint, load_model, read_log
+
+# 200 vertices, 6-frame motions, width 8: 3 steps per epoch, so a 4-step run crosses an epoch boundary.
+TINY = ["--vertices", "200", "--sequence-frames", "6", "--feat-channels", "8", "--encoder-channels", "8", "8", "8",
+        "8", "--pairs-per-epoch", "6", "--batch-size", "2", "--pool", "max", "--no-progress", "--log-every", "1",
+        "--device", "cpu"]
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _is_png(path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(8) == PNG
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    assert cli.main(["train", "--out", str(out), "--steps", "4", *TINY]) == 0
+    return out
+
+
+def test_train_writes_log_curve_and_checkpoint(run):
+    rows = read_log(run / "log.csv")
+    with open(run / "log.csv") as f:
+        assert f.readline().strip().split(",") == list(LOG_COLUMNS)
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
+    assert [int(r["epoch"]) for r in rows] == [0, 0, 0, 1]
+    assert all(np.isfinite(r[k]) and r[k] >= 0 for r in rows for k in ("loss", "rec", "edge", "motion", "time"))
+    assert all(r["lr"] == 5e-5 for r in rows)
+    assert _is_png(run / "loss.png")
+    ckpt = load_checkpoint(str(run / "checkpoint.pt"))
+    assert (ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]) == (4, 1, 1)
+    assert ckpt["config"]["vertices"] == 200 and ckpt["config"]["pool"] == "max"
+    assert {"model", "optimizer", "torch_rng"} <= set(ckpt)
+    assert not [p for p in os.listdir(run) if ".tmp" in p], "atomic writes must not leave temporary files"
+
+
+def test_resume_continues_exactly_where_it_stopped(run, tmp_path):
+    assert cli.main(["train", "--out", str(tmp_path), "--steps", "2", *TINY]) == 0
+    assert load_checkpoint(str(tmp_path / "checkpoint.pt"))["step"] == 2
+    assert cli.main(["train", "--out", str(tmp_path), "--steps", "4", "--resume", *TINY]) == 0
+    cols = ("step", "epoch", "loss", "rec", "edge", "motion")
+    resumed = [[r[c] for c in cols] for r in read_log(tmp_path / "log.csv")]
+    straight = [[r[c] for c in cols] for r in read_log(run / "log.csv")]
+    assert resumed == straight
+    a = load_checkpoint(str(run / "checkpoint.pt"))["model"]
+    b = load_checkpoint(str(tmp_path / "checkpoint.pt"))["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_eval_writes_json_report(run, tmp_path):
+    out = tmp_path / "eval.json"
+    assert cli.main(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(out), "--pairs", "5",
+                     "--batch-size", "2", "--device", "cpu"]) == 0
+    report = json.loads(out.read_text())
+    assert report["step"] == 4 and set(report["splits"]) == set(SPLITS)
+    # The baseline, recomputed pair by pair from the same pairs: checks the averaging over uneven batches.
+    bodies = SyntheticBodies(n_vertices=200, n_frames=6)
+    for i, split in enumerate(SPLITS):
+        r = report["splits"][split]
+        assert r["pairs"] == 5 and r["meshes"] == 15
+        ids, motions = split_members(bodies, split)
+        ds = PairDataset(bodies, list(ids), list(motions), frames=3, pairs_per_epoch=5, seed=EVAL_SEED + i)
+        base = np.mean([pmd(s["target"][None].expand_as(s["gt"]), s["gt"]).mean().item() for s in ds])
+        assert r["baseline_pmd"] == pytest.approx(base, rel=1e-9)
+        assert r["pmd_x1e-4"] == pytest.approx(r["pmd"] / 1e-4) and np.isfinite(r["pmd"]) and r["pmd"] > 0
+
+
+def test_windows_cover_every_frame_once_in_full_windows():
+    for n in range(1, 9):
+        for w in range(1, 5):
+            kept = []
+            for start, stop, keep in windows(n, w):
+                assert stop - start == min(w, n) and start <= keep < stop
+                kept += range(keep, stop)
+            assert kept == list(range(n)), (n, w)
+
+
+def test_animate_writes_meshes_and_preview(run, tmp_path):
+    bodies = SyntheticBodies(n_vertices=200, n_frames=6)
+    driving = bodies.sequence(bodies.test_identities[1], bodies.unseen_motions[0])[:5]   # 5 frames, window 3
+    write_meshes(str(tmp_path / "driving"), driving, bodies.faces, "obj")
+    target = bodies.rest(bodies.test_identities[0])
+    write_mesh(str(tmp_path / "target.ply"), target, bodies.faces)
+    out = tmp_path / "anim"
+    assert cli.main(["animate", "--target", str(tmp_path / "target.ply"), "--driving", str(tmp_path / "driving"),
+                     "--checkpoint", str(run / "checkpoint.pt"), "--out", str(out), "--format", "ply",
+                     "--device", "cpu"]) == 0
+    files = sorted(p for p in os.listdir(out) if p.endswith(".ply"))
+    assert files == [f"frame_{i:04d}.ply" for i in range(5)]
+    assert _is_png(out / "preview.png")
+    # Frames 0-2 come from the first window, 3-4 from the window of the last three frames.
+    model, _, _ = load_model(str(run / "checkpoint.pt"))
+    d = torch.stack([torch.from_numpy(load_mesh(str(tmp_path / "driving" / f"frame_{i:04d}.obj"))[0])
+                     for i in range(5)]).transpose(1, 2)
+    t = torch.from_numpy(load_mesh(str(tmp_path / "target.ply"))[0]).T[None]
+    with torch.no_grad():
+        want = torch.cat([model(d[None, 0:3], t)[0], model(d[None, 2:5], t)[0, 1:]]).transpose(1, 2)
+    got = np.stack([load_mesh(str(out / f))[0] for f in files])
+    np.testing.assert_allclose(got, want.numpy(), atol=1e-5)
+    np.testing.assert_allclose(animate(model, d.transpose(1, 2).numpy(), t[0].T.numpy(), window=3), want.numpy(),
+                               atol=1e-6)
+
+
+def test_demo_quick_runs_the_whole_pipeline(tmp_path):
+    from aniformer.demo import run_demo
+    res = run_demo(str(tmp_path), quick=True, device="cpu")
+    assert _is_png(res["preview"]) and _is_png(res["curve"])
+    assert len(res["animation"]) == 8 and all(os.path.isfile(p) for p in res["animation"])
+    assert set(json.loads(open(res["eval"]).read())["splits"]) == set(SPLITS)
+    assert np.isfinite(res["animation_pmd_x1e-4"]) and res["animation_baseline_pmd_x1e-4"] > 0
+
+
+def test_errors_name_the_file(tmp_path):
+    missing = str(tmp_path / "nope.pt")
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        cli.main(["eval", "--checkpoint", missing])
+    bad = tmp_path / "bad.obj"
+    bad.write_text("this is not a mesh\n")
+    with pytest.raises(ValueError, match="bad.obj"):
+        load_mesh(str(bad))
+    not_ckpt = tmp_path / "weights.pt"
+    torch.save({"weights": torch.zeros(1)}, not_ckpt)
+    with pytest.raises(ValueError, match="weights.pt"):
+        load_checkpoint(str(not_ckpt))
+
+
+def test_torchrun_two_processes(tmp_path):
+    """DistributedDataParallel over two CPU processes (gloo): rank 0 logs and checkpoints, the others do not."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "aniformer",
+           "train", "--out", str(tmp_path), "--steps", "2", *TINY, "--pairs-per-epoch", "8"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = load_checkpoint(str(tmp_path / "checkpoint.pt"))
+    assert ckpt["step"] == 2 and [int(r["step"]) for r in read_log(tmp_path / "log.csv")] == [1, 2]
+    assert proc.stdout.count("trained to step 2") == 1
+    assert "x2" in proc.stdout
