@@ -9,7 +9,8 @@ mkdir -p "$OUT"
 R=/tmp/aniformer-results; mkdir -p "$R"   # tarred into $OUT at the end (few files come back)
 step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
   timeout "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?
-  echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"; }
+  echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"
+  tar czf "$OUT/results.tgz" -C "$R" . 2>/dev/null; }   # after every step: a later step may hit the call's limit
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
 git rev-parse --short HEAD 2>/dev/null || true
@@ -23,8 +24,7 @@ print(ak.explain_backend("vertex_attention", q, q, q))
 PY
 step 120 gputests python -m pytest -q -rf -m gpu -p no:cacheprovider tests/test_spadain_kernels.py \
     tests/test_attention_chunked.py tests/test_attention_triton.py
-step 70 spadain python bench/spadain_gpu.py --out "$R"
 step 70 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
+step 70 spadain python bench/spadain_gpu.py --out "$R"
 step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --skip compile --out "$R"
-tar czf "$OUT/results.tgz" -C "$R" .
 cat "$R"/summary*.md 2>/dev/null | head -40
