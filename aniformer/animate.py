@@ -6,9 +6,10 @@ as the final W frames of the sequence and only its new frames are kept, so every
 window whenever the sequence has at least W frames. Vertices are (V, 3) here, as mesh files store them; the model's
 channels-first layout stays inside :func:`animate`.
 
-Meshes are fed as they are: they must be in the coordinate frame of the training data (for the built-in synthetic
-bodies: y up, about 1.8 units tall, centred near the origin), and with a model trained without ``pool="max"`` the
-driving and target meshes must share one vertex order (as all SMPL meshes do).
+Meshes are read in world coordinates and must be in the frame of the training data (for the built-in synthetic
+bodies: y up, feet on y = 0, 1.5 to 2.1 units tall); the shift to the model's frame (the checkpoint's ``origin``,
+see :func:`aniformer.train.data_origin`) is applied inside. With a model trained without ``pool="max"`` the driving
+and target meshes must share one vertex order (as all SMPL meshes, or all meshes of one synthetic template, do).
 """
 
 from __future__ import annotations
@@ -82,14 +83,17 @@ def windows(n_frames: int, window: int) -> List[Tuple[int, int, int]]:
 
 
 @torch.no_grad()
-def animate(model, driving: np.ndarray, target: np.ndarray, *, window: int, device="cpu") -> np.ndarray:
-    """The target posed like each driving frame: driving (T, Vd, 3), target (Vt, 3) -> (T, Vt, 3) float32."""
+def animate(model, driving: np.ndarray, target: np.ndarray, *, window: int, device="cpu",
+            origin=None) -> np.ndarray:
+    """The target posed like each driving frame: driving (T, Vd, 3), target (Vt, 3) -> (T, Vt, 3) float32.
+    ``origin``: the model frame's origin of the checkpoint (:func:`aniformer.train.predict`)."""
+    from .train import predict
     device = torch.device(device)
     d = torch.as_tensor(np.asarray(driving, dtype=np.float32), device=device).transpose(1, 2)   # (T, 3, Vd)
     t = torch.as_tensor(np.asarray(target, dtype=np.float32), device=device).T[None]          # (1, 3, Vt)
     out = torch.empty((d.shape[0], 3, t.shape[2]), device=device)
     for start, stop, keep in windows(d.shape[0], window):
-        pred = model(d[None, start:stop], t)[0].float()                                      # (w, 3, Vt)
+        pred = predict(model, d[None, start:stop], t, origin)[0].float()                     # (w, 3, Vt)
         out[keep:stop] = pred[keep - start:]
     return out.transpose(1, 2).cpu().numpy()
 
@@ -136,7 +140,7 @@ def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: s
     model, cfg, _ = load_model(checkpoint, dev, backend=backend)
     tv, tf = load_mesh(target)
     frames, dfaces, files = load_sequence(driving)
-    result = animate(model, frames, tv, window=cfg.frames, device=dev)
+    result = animate(model, frames, tv, window=cfg.frames, device=dev, origin=cfg.origin)
     paths = write_meshes(out, result, tf, fmt)
     sheet = os.path.join(out, "preview.png")
     shown = preview(sheet, frames, dfaces, tv, tf, result, max_rows=max_rows)

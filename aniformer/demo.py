@@ -33,8 +33,8 @@ from .train import TrainConfig, resolve_device
 SCHEDULES = {
     "gpu": (dict(vertices=6890, feat_channels=1024, encoder_channels=(1024, 512, 512, 256), batch_size=2,
                  lr=2e-4, steps=3000, pairs_per_epoch=8000, save_every=1000, target_pose="rest"), 256),
-    "cpu": (dict(vertices=500, feat_channels=64, encoder_channels=(64, 64, 32, 32), batch_size=4, lr=2e-3,
-                 steps=300, pairs_per_epoch=1200, save_every=10_000, target_pose="rest"), 32),
+    "cpu": (dict(vertices=400, feat_channels=64, encoder_channels=(64, 64, 32, 32), batch_size=4, lr=2e-3,
+                 steps=500, pairs_per_epoch=2000, save_every=10_000, target_pose="rest"), 32),
     "quick": (dict(vertices=200, sequence_frames=8, feat_channels=8, encoder_channels=(8, 8, 8, 8), batch_size=2,
                    lr=1e-3, steps=3, pairs_per_epoch=6, save_every=10_000, target_pose="rest", log_every=1), 2),
 }
@@ -80,7 +80,7 @@ def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = 
     model, cfg, _ = load_model(summary["checkpoint"], dev)
     t = time.time()
     splits = evaluate(model, bodies, frames=cfg.frames, pairs=eval_pairs, batch_size=8, device=dev,
-                      shuffle_vertices=shuffles(cfg), target_pose=cfg.target_pose)
+                      shuffle_vertices=shuffles(cfg), target_pose=cfg.target_pose, origin=cfg.origin)
     eval_path = os.path.join(out, "eval.json")
     with open(eval_path, "w") as f:
         json.dump({"schedule": schedule, "splits": splits, "config": cfg.to_dict()}, f, indent=2)

@@ -47,9 +47,11 @@ def split_members(bodies, split: str) -> Tuple[Sequence[int], Sequence[int]]:
 @torch.no_grad()
 def evaluate(model, bodies, *, frames: int, pairs: int = 256, batch_size: int = 8, device="cpu",
              splits: Sequence[str] = SPLITS, bf16: bool = False, shuffle_vertices: bool = True,
-             target_pose: str = "random") -> Dict[str, dict]:
-    """PMD of ``model`` and of the baseline on each split: ``{split: {pmd, baseline_pmd, ... , pairs, meshes}}``."""
+             target_pose: str = "random", origin=None) -> Dict[str, dict]:
+    """PMD of ``model`` (run in the frame centred on ``origin``, see :func:`aniformer.train.predict`) and of the
+    baseline on each split: ``{split: {pmd, baseline_pmd, pmd_x1e-4, baseline_pmd_x1e-4, pairs, meshes}}``."""
     from .data import PairDataset
+    from .train import predict
     device = torch.device(device)
     was_training = model.training
     model.eval()
@@ -65,7 +67,7 @@ def evaluate(model, bodies, *, frames: int, pairs: int = 256, batch_size: int = 
             target = batch["target"].to(device).float()
             gt = batch["gt"].to(device).float()
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
-                pred = model(driving, target)
+                pred = predict(model, driving, target, origin)
             total += pmd(pred.float(), gt).sum().item()
             base += pmd(target[:, None].expand_as(gt), gt).sum().item()
             meshes += gt.shape[0] * gt.shape[1]
@@ -86,7 +88,7 @@ def evaluate_checkpoint(checkpoint: str, *, out: Optional[str] = None, pairs: in
     model, cfg, ckpt = load_model(checkpoint, dev, backend=backend)
     results = evaluate(model, make_bodies(cfg), frames=cfg.frames, pairs=pairs, batch_size=batch_size,
                        device=dev, bf16=bf16, shuffle_vertices=shuffles(cfg),
-                       target_pose=cfg.target_pose)
+                       target_pose=cfg.target_pose, origin=cfg.origin)
     report = {"checkpoint": os.path.abspath(checkpoint), "step": int(ckpt["step"]), "device": str(dev),
               "backend": backend or cfg.backend, "bf16": bf16, "pmd_unit_note":
               "pmd is the raw mean squared error per coordinate after bounding-box centring; *_x1e-4 is it / 1e-4",

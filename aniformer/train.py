@@ -56,6 +56,7 @@ class TrainConfig:
     pairs_per_epoch: int = 8000
     shuffle_vertices: Optional[bool] = None    # None: shuffle exactly when the model is order-free (pool="max")
     target_pose: str = "random"                # target mesh: a random pose of a seen motion, or "rest"
+    origin: Optional[Tuple[float, ...]] = None # model frame origin; None: measured from the training identities
     # model
     feat_channels: int = 1024
     encoder_channels: Tuple[int, ...] = (1024, 512, 512, 256)
@@ -80,6 +81,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["encoder_channels"] = list(self.encoder_channels)
+        d["origin"] = None if self.origin is None else list(self.origin)
         return d
 
     @classmethod
@@ -87,6 +89,7 @@ class TrainConfig:
         known = {f.name for f in fields(cls)}
         cfg = cls(**{k: v for k, v in d.items() if k in known})
         cfg.encoder_channels = tuple(cfg.encoder_channels)
+        cfg.origin = None if cfg.origin is None else tuple(cfg.origin)
         return cfg
 
 
@@ -106,6 +109,25 @@ def build_model(cfg: TrainConfig):
     return AniFormer(feat_channels=cfg.feat_channels, encoder_channels=tuple(cfg.encoder_channels),
                      max_frames=cfg.frames, pool=cfg.pool, backend=model_backend(cfg),
                      checkpoint_encoders=cfg.checkpoint_encoders)
+
+
+def data_origin(bodies) -> Tuple[float, float, float]:
+    """The mean bounding-box centre of the training identities' rest meshes.
+
+    The model's head ends in ``2 * tanh``, so its outputs lie within 2 units of the origin of whatever frame it sees.
+    The synthetic bodies stand on y = 0 and the tallest are over 2 units tall, so the model works in a frame whose
+    origin is this point: inputs are shifted by ``-origin`` and outputs back by ``+origin`` (:func:`predict`).
+    """
+    import numpy as np
+    centres = [(r.max(0) + r.min(0)) / 2 for r in (bodies.rest(i) for i in bodies.train_identities)]
+    return tuple(float(c) for c in np.mean(centres, axis=0))
+
+
+def predict(model, driving: torch.Tensor, target: torch.Tensor, origin) -> torch.Tensor:
+    """``model(driving, target)`` in the frame centred on ``origin`` (see :func:`data_origin`); world coordinates
+    in and out: driving (N, T, 3, Vd), target (N, 3, Vt) -> (N, T, 3, Vt)."""
+    o = torch.as_tensor(origin or (0.0, 0.0, 0.0), dtype=target.dtype, device=target.device).view(3, 1)
+    return model(driving - o, target - o) + o
 
 
 def make_bodies(cfg: TrainConfig):
@@ -263,6 +285,8 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
 
     torch.manual_seed(cfg.seed)
     bodies = make_bodies(cfg)
+    if cfg.origin is None:
+        cfg.origin = data_origin(bodies)
     dataset = training_set(cfg, bodies)
     model = build_model(cfg).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -329,7 +353,7 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
                 gt = batch["gt"].to(device, non_blocking=True).float()
                 faces = batch["faces"].to(device, non_blocking=True)
                 with torch.autocast(**autocast):
-                    pred = net(driving, target)
+                    pred = predict(net, driving, target, cfg.origin)
                 losses = aniformer_loss(pred, gt, faces)
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()

@@ -15,7 +15,7 @@ from aniformer.animate import animate, load_mesh, windows, write_mesh, write_mes
 from aniformer.data import PairDataset, SyntheticBodies
 from aniformer.evaluate import EVAL_SEED, SPLITS, split_members
 from aniformer.metrics import pmd
-from aniformer.train import LOG_COLUMNS, load_checkpoint, load_model, read_log
+from aniformer.train import LOG_COLUMNS, load_checkpoint, load_model, predict, read_log
 
 # 200 vertices, 6-frame motions, width 8: 3 steps per epoch, so a 4-step run crosses an epoch boundary.
 TINY = ["--vertices", "200", "--sequence-frames", "6", "--feat-channels", "8", "--encoder-channels", "8", "8", "8",
@@ -24,13 +24,22 @@ TINY = ["--vertices", "200", "--sequence-frames", "6", "--feat-channels", "8", "
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.fixture(scope="module", autouse=True)
+def reference_ops():
+    """The CLI is under test here, not the kernels: run the reference ops (conftest's TRITON_INTERPRET=1 would
+    otherwise let ``auto`` pick the Triton kernels, interpreted on the CPU, which is slow)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("ANIFORMER_KERNELS_BACKEND", "reference")
+        yield
+
+
 def _is_png(path) -> bool:
     with open(path, "rb") as f:
         return f.read(8) == PNG
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, reference_ops):
     out = tmp_path_factory.mktemp("run")
     assert cli.main(["train", "--out", str(out), "--steps", "4", *TINY]) == 0
     return out
@@ -107,16 +116,18 @@ def test_animate_writes_meshes_and_preview(run, tmp_path):
     assert files == [f"frame_{i:04d}.ply" for i in range(5)]
     assert _is_png(out / "preview.png")
     # Frames 0-2 come from the first window, 3-4 from the window of the last three frames.
-    model, _, _ = load_model(str(run / "checkpoint.pt"))
+    model, cfg, _ = load_model(str(run / "checkpoint.pt"))
+    assert cfg.origin is not None and 0.5 < cfg.origin[1] < 1.5          # the bodies stand on y = 0
     d = torch.stack([torch.from_numpy(load_mesh(str(tmp_path / "driving" / f"frame_{i:04d}.obj"))[0])
                      for i in range(5)]).transpose(1, 2)
     t = torch.from_numpy(load_mesh(str(tmp_path / "target.ply"))[0]).T[None]
     with torch.no_grad():
-        want = torch.cat([model(d[None, 0:3], t)[0], model(d[None, 2:5], t)[0, 1:]]).transpose(1, 2)
+        want = torch.cat([predict(model, d[None, 0:3], t, cfg.origin)[0],
+                          predict(model, d[None, 2:5], t, cfg.origin)[0, 1:]]).transpose(1, 2)
     got = np.stack([load_mesh(str(out / f))[0] for f in files])
     np.testing.assert_allclose(got, want.numpy(), atol=1e-5)
-    np.testing.assert_allclose(animate(model, d.transpose(1, 2).numpy(), t[0].T.numpy(), window=3), want.numpy(),
-                               atol=1e-6)
+    np.testing.assert_allclose(animate(model, d.transpose(1, 2).numpy(), t[0].T.numpy(), window=3,
+                                       origin=cfg.origin), want.numpy(), atol=1e-6)
 
 
 def test_demo_quick_runs_the_whole_pipeline(tmp_path):
