@@ -65,12 +65,17 @@ def reconstruction_loss(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 
 
 def edge_lengths(x: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Lengths of the three edges (0-1, 1-2, 2-0) of every face: x (N, T, 3, V), faces (N, F, 3) -> (N, T, F, 3)."""
+    """Lengths of the three edges (0-1, 1-2, 2-0) of every face: x (N, T, 3, V), faces (N, F, 3) -> (N, T, F, 3).
+
+    One ``index_select`` of the batch's vertex rows (vertices of sample n offset by n * V), all frames at once;
+    it is several times faster than a per-sample loop or a ``gather`` with an expanded index, forward and backward.
+    """
     N, T, _, V = x.shape
     F = faces.shape[1]
-    idx = faces.reshape(N, 1, 1, F * 3).expand(N, T, 3, F * 3)
-    corners = x.gather(3, idx).view(N, T, 3, F, 3)                       # (N, T, xyz, face, corner)
-    return torch.linalg.vector_norm(corners - corners.roll(-1, dims=4), dim=2)
+    rows = (faces + V * torch.arange(N, device=faces.device).view(N, 1, 1)).reshape(-1)        # (N * F * 3,)
+    corners = x.permute(0, 3, 1, 2).reshape(N * V, T * 3).index_select(0, rows).view(N, F, 3, T, 3)
+    edges = corners - corners[:, :, [1, 2, 0]]                                                # (n, f, edge, t, xyz)
+    return torch.linalg.vector_norm(edges, dim=-1).permute(0, 3, 1, 2)
 
 
 def _check_faces(faces: torch.Tensor, N: int) -> torch.Tensor:

@@ -164,3 +164,14 @@ def test_torchrun_two_processes(tmp_path):
     assert ckpt["step"] == 2 and [int(r["step"]) for r in read_log(tmp_path / "log.csv")] == [1, 2]
     assert proc.stdout.count("trained to step 2") == 1
     assert "x2" in proc.stdout
+
+
+def test_bf16_autocast_and_the_paper_architecture_train(tmp_path):
+    """pool=None (the default, paper architecture) keeps one vertex order; --bf16 autocasts the forward."""
+    args = [a for a in TINY if a not in ("--pool", "max")]
+    assert cli.main(["train", "--out", str(tmp_path), "--steps", "2", "--bf16", *args]) == 0
+    ckpt = load_checkpoint(str(tmp_path / "checkpoint.pt"))
+    assert ckpt["config"]["pool"] is None and ckpt["config"]["bf16"]
+    assert all(np.isfinite(r["loss"]) for r in read_log(tmp_path / "log.csv"))
+    with pytest.raises(ValueError, match="pool='max'"):
+        cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--shuffle", "yes", *args])
