@@ -118,16 +118,15 @@ def write_mesh(path: str, vertices: np.ndarray, faces: np.ndarray) -> None:
 
 def preview(path: str, driving: np.ndarray, driving_faces: np.ndarray, target: np.ndarray,
             target_faces: np.ndarray, result: np.ndarray, *, max_rows: int = 6, size: int = 256) -> List[int]:
-    """Contact sheet with one row per shown frame: driving | target | result. Returns the frame indices shown
-    (at most ``max_rows``, evenly spread over the sequence)."""
-    from .render import contact_sheet, render_mesh
+    """Contact sheet with one row per shown frame: driving | target | result, each column framed by one box (so
+    the motion over the frames stays visible). Returns the frame indices shown (at most ``max_rows``, evenly spread
+    over the sequence)."""
+    from .render import contact_sheet
     T = len(result)
     shown = sorted(set(np.linspace(0, T - 1, min(T, max_rows)).round().astype(int).tolist()))
-    target_img = render_mesh(target, target_faces, size=size)
-    rows = [[render_mesh(driving[i], driving_faces, size=size), target_img, render_mesh(result[i], target_faces,
-                                                                                        size=size)]
-            for i in shown]
-    contact_sheet(rows, path, titles=["driving", "target", "result"])
+    rows = [[(driving[i], driving_faces), (target, target_faces), (result[i], target_faces)] for i in shown]
+    contact_sheet(rows, path, titles=["driving", "target", "result"], row_labels=[f"frame {i}" for i in shown],
+                  width=size, height=size)
     return shown
 
 
