@@ -8,12 +8,14 @@
    ``animation/preview.png`` out), and score that sequence against its ground truth;
 5. print where everything went.
 
-Schedules (:func:`demo_config`). On a CPU the paper's model and recipe (6,890 vertices, width 1024, lr 5e-5,
-800k steps) would take weeks, so the CPU schedule shrinks everything: a coarse template, a narrow model, a larger
-batch and a larger learning rate, a few hundred steps; it is tuned to finish in about three minutes on two cores and
-to end well below the baseline. On a GPU the demo uses the full template and model with the fused kernels (backend
-``auto``) and a few thousand steps. ``quick`` is a smoke test of the pipeline at toy sizes (seconds; its PMD means
-nothing).
+Schedules (:func:`demo_config`, :data:`SCHEDULES`). All use the paper's architecture (``pool=None``, driving and
+target in the template's vertex order), windows of T = 3 and a rest-pose target (what ``animate`` is given). On a
+CPU the paper's model and recipe (6,890 vertices, width 1024, lr 5e-5, 800k steps) would take weeks, so the CPU
+schedule shrinks everything: a 400-vertex template, widths 64/(64, 64, 32, 32), batch 4, lr 2e-3 (40x the paper's,
+for a 500-step run), 500 steps; measured on a shared 2-core machine: 2.5 to 3 minutes in all,
+unseen-motion PMD about 115 against a baseline of 400 (x1e-4). On a GPU the demo uses the full template and model
+with the fused kernels (backend ``auto``), lr 2e-4, 3,000 steps. ``quick`` is a smoke test of the pipeline at toy
+sizes (seconds; its PMD means nothing).
 """
 
 from __future__ import annotations
