@@ -564,3 +564,16 @@ class ModelWorkload:
 
 WORKLOADS = {"attention": AttentionWorkload, "spadain": SpadainWorkload, "model": ModelWorkload,
              "train": ModelWorkload}
+
+
+def benchmark_impl(benchmark, workload_cls, case: Case, device: torch.device, impl_name: str, *, rounds: int,
+                   warmup_rounds: int):
+    """Run one implementation of one case under pytest-benchmark (the ``bench/test_bench_*.py`` files).
+
+    Returns the error against the float64 reference (None where the workload has no reference, e.g. a train step).
+    """
+    from . import harness
+    wl = workload_cls(case, device)
+    impl = next(i for i in wl.impls(headline([case])) if i.name == impl_name)
+    with Precision(case.dtype).flags():
+        return harness.pytest_benchmark_case(benchmark, wl, impl, rounds=rounds, warmup_rounds=warmup_rounds)

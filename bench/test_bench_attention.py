@@ -14,29 +14,19 @@ import pytest
 import torch
 
 from bench import cases, harness
+from bench.conftest import DEVICE, GPU, ROUNDS, WARMUP
 
 pytestmark = pytest.mark.benchmark(timer=harness.synchronized_clock, group="attention")
 
-GPU = torch.cuda.is_available()
-DEVICE = torch.device("cuda" if GPU else "cpu")
 SHAPE = dict(dtype="bf16", B=2, T=3, V=6890, C=1024) if GPU else dict(dtype="fp32", B=1, T=2, V=16, C=16)
 IMPLS = (["plain", "sdpa-efficient", "compile"] + [f"lib-{b}" for b in cases.LIB_BACKENDS] if GPU
          else ["plain", "lib-reference"])
-ROUNDS, WARMUP = (10, 2) if GPU else (2, 1)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_cpu_thread():
-    with harness.cpu_threads(None if GPU else 1):
-        yield
 
 
 @pytest.mark.parametrize("pass_", ["fwd", "train"])
 @pytest.mark.parametrize("impl_name", IMPLS)
 def test_attention(benchmark, impl_name, pass_):
     case = cases.Case("attention", pass_, **SHAPE)
-    wl = cases.AttentionWorkload(case, DEVICE)
-    impl = next(i for i in wl.impls(cases.headline([case])) if i.name == impl_name)
-    with harness.Precision(case.dtype).flags():
-        err = harness.pytest_benchmark_case(benchmark, wl, impl, rounds=ROUNDS, warmup_rounds=WARMUP)
+    err = cases.benchmark_impl(benchmark, cases.AttentionWorkload, case, DEVICE, impl_name,
+                               rounds=ROUNDS, warmup_rounds=WARMUP)
     assert err is not None and err <= harness.ERR_TOL[case.dtype], f"{impl_name}: error {err} vs float64"

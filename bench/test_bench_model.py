@@ -11,30 +11,20 @@ import pytest
 import torch
 
 from bench import cases, harness
+from bench.conftest import DEVICE, GPU, ROUNDS, WARMUP
 
 pytestmark = pytest.mark.benchmark(timer=harness.synchronized_clock, group="model")
 
-GPU = torch.cuda.is_available()
-DEVICE = torch.device("cuda" if GPU else "cpu")
 SHAPE = dict(dtype="bf16", B=2, T=3, V=6890, C=1024) if GPU else dict(dtype="fp32", B=1, T=2, V=16, C=32)
 IMPLS = (["plain", "compile", "lib-patch", "lib-auto"] if GPU else ["plain", "lib-reference"])
-ROUNDS, WARMUP = (10, 2) if GPU else (2, 1)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_cpu_thread():
-    with harness.cpu_threads(None if GPU else 1):
-        yield
 
 
 @pytest.mark.parametrize("suite", ["model", "train"])
 @pytest.mark.parametrize("impl_name", IMPLS)
 def test_model(benchmark, impl_name, suite):
     case = cases.Case(suite, "infer" if suite == "model" else "train", **SHAPE)
-    wl = cases.ModelWorkload(case, DEVICE)
-    impl = next(i for i in wl.impls(cases.headline([case])) if i.name == impl_name)
-    with harness.Precision(case.dtype).flags():
-        err = harness.pytest_benchmark_case(benchmark, wl, impl, rounds=ROUNDS, warmup_rounds=WARMUP)
+    err = cases.benchmark_impl(benchmark, cases.ModelWorkload, case, DEVICE, impl_name,
+                               rounds=ROUNDS, warmup_rounds=WARMUP)
     if suite == "model":
         assert err is not None and err <= harness.MODEL_ERR_TOL[case.dtype], f"{impl_name}: error {err} vs float64"
     else:
