@@ -381,7 +381,8 @@ size_t row_cache_bytes(Kernel kernel, size_t bytes, cudaError_t& err) {
   cudaFuncAttributes attr;
   err = cudaFuncGetAttributes(&attr, kernel);
   if (err != cudaSuccess || bytes + attr.sharedSizeBytes > limit) return 0;
-  if (bytes > 48 * 1024) {
+  // Opt in past the kernel's current dynamic limit (by default 48 KB minus its static shared memory, not 48 KB).
+  if (bytes > static_cast<size_t>(attr.maxDynamicSharedSizeBytes)) {
     err = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
   }
   return err == cudaSuccess ? bytes : 0;

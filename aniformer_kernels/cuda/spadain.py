@@ -122,6 +122,10 @@ def supports(x, cond, *args) -> Optional[str]:
         return f"dtype {x.dtype} not supported (float32, float16, bfloat16)"
     if cond.shape[1] > MAX_COND_CHANNELS:
         return f"cond has {cond.shape[1]} channels; the CUDA kernels take at most {MAX_COND_CHANNELS}"
+    if cond.shape[1] < 1:  # the extension rejects cond without channels
+        return "cond has 0 channels; the CUDA kernels need at least 1"
+    if x.shape[0] > 65535:  # grid y = B (the extension rejects more)
+        return f"batch size {x.shape[0]} exceeds the CUDA grid's y limit of 65535"
     if x.numel() >= 2 ** 31:
         return "x has 2**31 or more elements (32-bit offsets)"
     return None

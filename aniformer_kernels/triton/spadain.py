@@ -39,6 +39,7 @@ offsets are 32-bit except for the batch offset, which is 64-bit.
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import torch
@@ -284,7 +285,17 @@ def _launch_params(wg, bg, wb, bb):
     return wg.contiguous(), bg.contiguous(), wb.contiguous(), bb.contiguous()
 
 
+def _on_device(x):
+    # Triton launches on torch.cuda.current_device()'s current stream, not on x's device: make x's device current.
+    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
+
+
 def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
+    with _on_device(x):
+        return _fwd_impl(x, cond, wg, bg, wb, bb, eps, relu)
+
+
+def _fwd_impl(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
     B, C, V = x.shape
     Cc = cond.shape[1]
     wg, bg, wb, bb = _launch_params(wg, bg, wb, bb)
@@ -301,6 +312,11 @@ def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
 
 
 def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
+    with _on_device(x):
+        return _bwd_impl(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu, need_cond_grad)
+
+
+def _bwd_impl(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
     B, C, V = x.shape
     Cc = cond.shape[1]
     ccp = triton.next_power_of_2(Cc)
@@ -348,6 +364,10 @@ def supports(x, cond, *args):
         return f"x is on {x.device}, not a CUDA device"
     if cond.shape[1] > MAX_COND_CHANNELS:
         return f"cond has {cond.shape[1]} channels; the Triton kernels unroll at most {MAX_COND_CHANNELS}"
+    if cond.shape[1] < 1:  # tl.arange(0, next_power_of_2(0)) does not compile
+        return "cond has 0 channels; the Triton kernels need at least 1"
+    if x.shape[0] > 65535:  # grid axis 1 = B
+        return f"batch size {x.shape[0]} exceeds the CUDA grid's y limit of 65535"
     if x.numel() >= 2 ** 31 or x.shape[0] * x.shape[1] * (2 * cond.shape[1] + 2) >= 2 ** 31:
         return "tensors with 2**31 or more elements are not supported (32-bit offsets)"
     return None
