@@ -8,7 +8,7 @@ OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
 R=/tmp/aniformer-results; mkdir -p "$R"   # tarred into $OUT at the end (few files come back)
 step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
-  timeout "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?
+  timeout -s INT -k 10 "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?   # INT: pytest still prints its summary
   echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"
   tar czf "$OUT/results.tgz" -C "$R" . 2>/dev/null; }   # after every step: a later step may hit the call's limit
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader

@@ -181,7 +181,10 @@ class _LiveBytes(TorchDispatchMode):
 
 
 @pytest.mark.skipif(CUDA, reason="CPU allocation tracking; the GPU test below measures the CUDA allocator")
-@pytest.mark.parametrize("B,C,Cv,V,chunk", [(2, 16, 32, 130, 64), (3, 16, 16, 70, None)])
+@pytest.mark.parametrize("B,C,Cv,V,chunk", [
+    (2, 16, 32, 130, 64), (3, 16, 16, 70, None),
+    (2, 512, 64, 70, 64),  # (C + Cv) * Vp > the score buffers: a padded copy kept alive past its group shows
+])
 def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk):
     """Peak bytes allocated beyond inputs and outputs <= workspace_bytes: several chunks with float32 dk/dv
     accumulators and padded copies, and a group of whole batch elements."""

@@ -106,10 +106,10 @@ def test_algorithms_share_lse(fwd_alg, bwd_alg):
 def test_non_contiguous_inputs_read_through_strides():
     B, C, Cv, V = 2, 32, 16, 37
     # (B, V, C) storage seen as (B, C, V): the vertex stride is C, not 1; v is every other vertex of a longer one.
-    q = torch.randn(B, V, C).transpose(1, 2)
-    k = torch.randn(B, V, C).transpose(1, 2) * 0.3
-    v = torch.randn(B, Cv, 2 * V)[:, :, ::2]
-    do = torch.randn(B, V, Cv).transpose(1, 2)
+    q = torch.randn(B, V, C, device=DEV).transpose(1, 2)
+    k = torch.randn(B, V, C, device=DEV).transpose(1, 2) * 0.3
+    v = torch.randn(B, Cv, 2 * V, device=DEV)[:, :, ::2]
+    do = torch.randn(B, V, Cv, device=DEV).transpose(1, 2)
     assert not (q.is_contiguous() or k.is_contiguous() or v.is_contiguous() or do.is_contiguous())
     out, lse = _flash.flash_forward(q, k, v, 1.0)
     dq, dk, dv = _flash.flash_backward(do, q, k, v, out, lse, 1.0)
@@ -158,7 +158,7 @@ def test_bad_inputs_give_clear_errors():
     q, k, v, _ = _inputs(1, 32, 16, 7, torch.float32)
     with pytest.raises(ak.BackendUnavailableError, match="float64"):
         ak.vertex_attention(q.double(), k.double(), v.double(), backend="triton")
-    q24 = torch.randn(1, 24, 7)
+    q24 = torch.randn(1, 24, 7, device=DEV)
     with pytest.raises(ak.BackendUnavailableError, match="multiple of 16"):
         ak.vertex_attention(q24, q24, v, backend="triton")
     with pytest.raises(ValueError, match="vertex count"):
@@ -170,7 +170,7 @@ def test_bad_inputs_give_clear_errors():
 
 
 def test_supports_names_the_reason():
-    q = torch.randn(1, 16, 7)
+    q = torch.randn(1, 16, 7, device=DEV)
     assert tri_attn.supports(q, q, q) is None
     wide = torch.empty(1, 1040, 1, device=DEV)
     assert "1024" in tri_attn.supports(wide, wide, wide)
@@ -179,6 +179,7 @@ def test_supports_names_the_reason():
     # A CPU tensor without the interpreter is refused with a reason, never run.
     with pytest.MonkeyPatch.context() as mp:
         mp.delenv("TRITON_INTERPRET", raising=False)
+        q = q.cpu()
         assert "TRITON_INTERPRET" in tri_attn.supports(q, q, q)
 
 
@@ -275,6 +276,10 @@ def test_gpu_long_sequence_memory_bound(C):
     one = q.numel() * q.element_size()
     stats = 2 * B * V * 4                                       # lse and delta
     outputs = 4 * one                                           # out, dq, dk, dv
+    # The caching allocator counts a large block whole when the rest of its 2 MiB-rounded segment is <= 1 MiB (at
+    # C = 1024 each of the ~8 live 108 MiB blocks counts 0.3-0.4 MiB more than requested): 8 MiB, as in
+    # test_attention_chunked.py.
+    slack = 8 * 2**20
     # Tune first: the autotuner's benchmarking allocates an L2-flush buffer that is no part of the op's memory.
     out, lse = _flash.flash_forward(q, k, v, 1.0)
     _flash.flash_backward(do, q, k, v, out, lse, 1.0)
@@ -285,7 +290,7 @@ def test_gpu_long_sequence_memory_bound(C):
     out, lse = _flash.flash_forward(q, k, v, 1.0)
     grads = _flash.flash_backward(do, q, k, v, out, lse, 1.0)
     torch.cuda.synchronize()
-    assert torch.cuda.max_memory_allocated() - base <= outputs + stats + 4 * one + 2**20  # + copies of q, k, v, dO
+    assert torch.cuda.max_memory_allocated() - base <= outputs + stats + 4 * one + slack  # + copies of q, k, v, dO
     assert all(torch.isfinite(t).all() for t in (out,) + grads)
     del out, lse, grads
     leaves = [t.clone().requires_grad_() for t in (q, k, v)]
@@ -296,7 +301,7 @@ def test_gpu_long_sequence_memory_bound(C):
     torch.autograd.grad(out, leaves, do)
     torch.cuda.synchronize()
     workspace = max(4 * one, *(_chunked.workspace_bytes(B, C, C, V, torch.bfloat16, backward=bw) for bw in (0, 1)))
-    assert torch.cuda.max_memory_allocated() - base <= outputs + stats + workspace + 2**20
+    assert torch.cuda.max_memory_allocated() - base <= outputs + stats + workspace + slack
 
 
 @pytest.mark.skipif(not _INTERPRET, reason="only the CPU interpreter declines bfloat16")

@@ -365,5 +365,5 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
         if not single:
             dk[b0:b1] = dk_acc[:gb, :, :V]
             dv[b0:b1] = dv_acc[:gb, :, :V]
-        del qg, kg, vg, dog
+        del qg, kg, vg, dog, q_c, do_c    # q_c, do_c are views of qg, dog: they would keep them alive
     return dq, dk, dv

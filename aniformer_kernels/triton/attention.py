@@ -39,6 +39,7 @@ copies those it cannot read fast (rows not aligned for wide loads) into aligned 
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Optional
 
@@ -69,16 +70,24 @@ def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype) -> str:
     return "flash"
 
 
+def _on_device(x: torch.Tensor):
+    # Triton launches on torch.cuda.current_device()'s current stream, not on x's device: make x's device current
+    # (else tensors on another GPU are read from the wrong device, unordered with the torch ops around the kernel).
+    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
+
+
 def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
-    if forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype) == "flash":
-        return _flash.flash_forward(q, k, v, scale)
-    return _chunked.chunked_forward(q, k, v, scale)
+    with _on_device(q):
+        if forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype) == "flash":
+            return _flash.flash_forward(q, k, v, scale)
+        return _chunked.chunked_forward(q, k, v, scale)
 
 
 def _bwd(grad_out, q, k, v, out, lse, scale: float):
     # The chunked backward was measured faster than the flash one at every C (table above); it runs on the lse of
     # either forward.
-    return _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)
+    with _on_device(q):
+        return _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)
 
 
 def available() -> Optional[str]:
