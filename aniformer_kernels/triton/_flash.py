@@ -80,7 +80,7 @@ if _INTERPRET:
     _DELTA_CONFIG = dict(BLOCK_V=32, BLOCK_C=16)
 else:
     # The measured best of a wider sweep (bench/attention_flash_gpu.py --sweep, H100, bf16, V = 6890; table in
-    # bench/NOTES-attention-flash.md), plus one small config (last) that also fits float32 tiles in shared memory.
+    # bench/NOTES.md, section 1), plus one small config (last) that also fits float32 tiles in shared memory.
     _FWD_CONFIGS = [
         _cfg(8, 2, BLOCK_M=128, BLOCK_N=128, BLOCK_C=256, BLOCK_CV=128),  # best at C = 256
         _cfg(8, 2, BLOCK_M=128, BLOCK_N=64, BLOCK_C=256, BLOCK_CV=256),

@@ -10,7 +10,7 @@ either runs on the forward of either:
 * ``_chunked`` -- query-chunked GEMM attention with a fused softmax and a bounded workspace.
 
 The forward picks one per call with :func:`forward_algorithm` from (C, Cv, V, dtype); the rule comes from
-measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES-attention-flash.md):
+measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md, section 1):
 
     TFLOP/s (4*B*V^2*C forward, 2.5x that backward), B = 6, bf16, H100, torch 2.11, triton 3.6:
     | C    | V      | fwd flash | fwd chunked | bwd flash | bwd chunked |
