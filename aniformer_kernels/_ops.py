@@ -112,3 +112,13 @@ def define_spadain_op(backend: str, fwd: Callable, bwd: Callable):
     fwd_op.register_autograd(backward, setup_context=setup_context)
     _DEFINED[name] = fwd_op
     return fwd_op
+
+
+def like_fake(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """``t`` with the strides of ``torch.empty_like(ref)``, which the fake impls above return; torch.compile checks
+    that real outputs match them. Backends whose kernels write contiguous outputs pass them through this (a copy only
+    when ``ref`` is a permuted, e.g. channels-last, tensor)."""
+    strides = torch.empty_like(ref, device="meta").stride()
+    if t.stride() == strides:
+        return t
+    return torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device).copy_(t)

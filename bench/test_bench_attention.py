@@ -11,7 +11,6 @@ reference backend only, 2 rounds). Each test also checks the output against the 
 """
 
 import pytest
-import torch
 
 from bench import cases, harness
 from bench.conftest import DEVICE, GPU, ROUNDS, WARMUP

@@ -8,7 +8,6 @@ Inference outputs are checked against the float64 model (a training step changes
 """
 
 import pytest
-import torch
 
 from bench import cases, harness
 from bench.conftest import DEVICE, GPU, ROUNDS, WARMUP

@@ -6,7 +6,6 @@ Regression tracking on a GPU: ``python -m pytest bench/test_bench_spadain.py --b
 """
 
 import pytest
-import torch
 
 from bench import cases, harness
 from bench.conftest import DEVICE, GPU, ROUNDS, WARMUP

@@ -21,7 +21,7 @@ from typing import Optional, Tuple
 import torch
 
 from .. import _dispatch
-from .._ops import define_spadain_op
+from .._ops import define_spadain_op, like_fake
 
 _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 MAX_COND_CHANNELS = 8  # kMaxCondChannels in csrc/spadain.h
@@ -92,19 +92,10 @@ def _f32(t: torch.Tensor) -> torch.Tensor:
     return t.to(torch.float32).contiguous()
 
 
-def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """t with the strides of ``torch.empty_like(ref)``, which the fake impls (_ops.py) return; torch.compile checks
-    that real outputs match them (a copy only when ref is a permuted, e.g. channels-last, tensor)."""
-    strides = torch.empty_like(ref, device="meta").stride()
-    if t.stride() == strides:
-        return t
-    return torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device).copy_(t)
-
-
 def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
     y, mean, rstd = load_extension().spadain_fwd(x.contiguous(), _f32(cond), _f32(wg), _f32(bg), _f32(wb), _f32(bb),
                                                  float(eps), bool(relu), 0)
-    return _like(y, x), mean, rstd
+    return like_fake(y, x), mean, rstd
 
 
 def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
@@ -119,8 +110,8 @@ def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad
     dwb = sums[:, Cc:2 * Cc].to(wb.dtype, memory_format=torch.contiguous_format, copy=True)
     dbg = sums[:, 2 * Cc].to(bg.dtype, memory_format=torch.contiguous_format, copy=True)
     dbb = sums[:, 2 * Cc + 1].to(bb.dtype, memory_format=torch.contiguous_format, copy=True)
-    dcond = _like(ext.spadain_dcond(*args).to(cond.dtype), cond) if need_cond_grad else cond.new_empty((0,))
-    return _like(dx, x), dcond, _like(dwg, wg), _like(dbg, bg), _like(dwb, wb), _like(dbb, bb)
+    dcond = like_fake(ext.spadain_dcond(*args).to(cond.dtype), cond) if need_cond_grad else cond.new_empty((0,))
+    return like_fake(dx, x), dcond, like_fake(dwg, wg), like_fake(dbg, bg), like_fake(dwb, wb), like_fake(dbb, bb)
 
 
 def supports(x, cond, *args) -> Optional[str]:

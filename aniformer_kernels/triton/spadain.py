@@ -47,7 +47,7 @@ import triton
 import triton.language as tl
 
 from .. import _dispatch
-from .._ops import define_spadain_op
+from .._ops import define_spadain_op, like_fake
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
 _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
@@ -285,15 +285,6 @@ def _launch_params(wg, bg, wb, bb):
     return wg.contiguous(), bg.contiguous(), wb.contiguous(), bb.contiguous()
 
 
-def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """t with the strides of ``torch.empty_like(ref)``, which the fake impls (_ops.py) return; torch.compile checks
-    that real outputs match them (a copy only when ref is a permuted, e.g. channels-last, tensor)."""
-    strides = torch.empty_like(ref, device="meta").stride()
-    if t.stride() == strides:
-        return t
-    return torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device).copy_(t)
-
-
 def _on_device(x):
     # Triton launches on torch.cuda.current_device()'s current stream, not on x's device: make x's device current.
     return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
@@ -317,7 +308,7 @@ def _fwd_impl(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
                       x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2),
                       float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
                       num_warps=num_warps)
-    return _like(y, x), mean, rstd
+    return like_fake(y, x), mean, rstd
 
 
 def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
@@ -352,10 +343,10 @@ def _bwd_impl(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond
         _dcond_kernel[(triton.cdiv(V, block_vc), B)](
             grad_y, x, cond, wg_c, bg_c, wb_c, bb_c, mean, rstd, dcond, C, V, *strides,
             CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=32, BLOCK_V=block_vc, num_warps=4)
-        dcond = _like(dcond, cond)
+        dcond = like_fake(dcond, cond)
     else:
         dcond = cond.new_empty((0,))
-    return _like(dx, x), dcond, _like(dwg, wg), _like(dbg, bg), _like(dwb, wb), _like(dbb, bb)
+    return like_fake(dx, x), dcond, like_fake(dwg, wg), like_fake(dbg, bg), like_fake(dwb, wb), like_fake(dbb, bb)
 
 
 def _available():
