@@ -366,3 +366,29 @@ def test_explain_backend_names_the_choice():
     assert "CHOSEN" in next(line for line in text.splitlines()[1:] if line.strip().startswith(chosen))
     x, cond = _spa()[:2]
     assert ak.explain_backend("spadain", x, cond).startswith("spadain: auto -> ")
+
+
+def test_compiled_ops_accept_permuted_inputs():
+    """The fake impls promise ``empty_like`` strides; a permuted (channels-last) input must still compile and run."""
+    g = torch.Generator().manual_seed(11)
+
+    def permuted(*shape):  # (B, C, V) values stored as (B, V, C)
+        return torch.randn(shape[0], shape[2], shape[1], generator=g).permute(0, 2, 1).requires_grad_()
+
+    x, q, k, v = permuted(2, 16, 8), permuted(2, 16, 8), permuted(2, 16, 8), permuted(2, 16, 8)
+    cond = torch.randn(2, 3, 8, generator=g)
+    params = [torch.randn(16, 3, generator=g), torch.randn(16, generator=g), torch.randn(16, 3, generator=g),
+              torch.randn(16, generator=g)]
+
+    def f(x, q, k, v):
+        y = ak.spadain(x, cond, *params, relu=True, backend=REF)
+        return y + ak.vertex_attention(q, k, v, backend=REF)
+
+    torch._dynamo.reset()
+    got = torch.compile(f, fullgraph=True)(x, q, k, v)
+    grads = torch.autograd.grad(got.square().sum(), (x, q, k, v))
+    want = f(x, q, k, v)
+    want_grads = torch.autograd.grad(want.square().sum(), (x, q, k, v))
+    torch.testing.assert_close(got, want)
+    for a, b in zip(grads, want_grads):
+        torch.testing.assert_close(a, b)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import torch
 
 from .. import _dispatch
-from .._ops import define_spadain_op
+from .._ops import define_spadain_op, like_fake
 
 
 def _ct(dtype: torch.dtype) -> torch.dtype:
@@ -53,7 +53,8 @@ def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
     y = (xc - mean[..., None]) * rstd[..., None] * gamma + beta
     if relu:
         y = torch.relu(y)
-    return y.to(x.dtype), mean, rstd  # float32, or float64 for float64 inputs (_ops.stat_dtype)
+    # mean/rstd: float32, or float64 for float64 inputs (_ops.stat_dtype)
+    return like_fake(y.to(x.dtype), x), mean, rstd
 
 
 def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
@@ -73,10 +74,13 @@ def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad
     dbg = gx.sum(dim=(0, 2))
     dbb = g.sum(dim=(0, 2))
     if need_cond_grad:
-        dcond = (torch.einsum("ok,bov->bkv", wg.to(ct), gx) + torch.einsum("ok,bov->bkv", wb.to(ct), g)).to(cond.dtype)
+        dcond = (torch.einsum("ok,bov->bkv", wg.to(ct), gx) + torch.einsum("ok,bov->bkv", wb.to(ct), g))
+        dcond = like_fake(dcond.to(cond.dtype), cond)
     else:
         dcond = cond.new_empty((0,))
-    return (dx.to(x.dtype), dcond, dwg.to(wg.dtype), dbg.to(bg.dtype), dwb.to(wb.dtype), dbb.to(bb.dtype))
+    # Outputs take the strides the fake impls promise (empty_like of each input), as torch.compile checks.
+    return (like_fake(dx.to(x.dtype), x), dcond, like_fake(dwg.to(wg.dtype), wg), like_fake(dbg.to(bg.dtype), bg),
+            like_fake(dwb.to(wb.dtype), wb), like_fake(dbb.to(bb.dtype), bb))
 
 
 spadain_reference = define_spadain_op("reference", _fwd, _bwd)
