@@ -392,3 +392,32 @@ def test_compiled_ops_accept_permuted_inputs():
     torch.testing.assert_close(got, want)
     for a, b in zip(grads, want_grads):
         torch.testing.assert_close(a, b)
+
+
+def test_reference_attention_runs_the_cloth_resolution_in_bounded_memory():
+    """V = 27,554 (MG-cloth): the CPU fallback never builds V x V (3 GB in float32 here); it is chunked by
+    WORKSPACE_BYTES. Checked against SDPA on a slice of query rows, forward and backward."""
+    B, C, V = 1, 16, 27554
+    g = torch.Generator().manual_seed(5)
+    q, k, v = (torch.randn(B, C, V, generator=g).requires_grad_() for _ in range(3))
+    seen = []
+    real_bmm = torch.bmm
+
+    def spy(a, b, *args, **kw):
+        out = real_bmm(a, b, *args, **kw)
+        seen.append(out.numel() * out.element_size())
+        return out
+
+    torch.bmm = spy
+    try:
+        out = ak.vertex_attention(q, k, v, backend=REF)
+        out[:, :, :64].sum().backward()
+    finally:
+        torch.bmm = real_bmm
+    assert max(seen) <= ref_attention.WORKSPACE_BYTES, f"largest bmm result {max(seen)} B"
+    rows = slice(0, 64)
+    want = F.scaled_dot_product_attention(q[:, :, rows].detach().transpose(1, 2), k.detach().transpose(1, 2),
+                                          v.detach().transpose(1, 2), scale=1.0).transpose(1, 2)
+    torch.testing.assert_close(out[:, :, rows], want, rtol=1e-4, atol=1e-5)
+    assert torch.isfinite(q.grad).all() and torch.isfinite(k.grad).all() and torch.isfinite(v.grad).all()
+    assert q.grad[:, :, 64:].abs().max() == 0 and q.grad[:, :, :64].abs().max() > 0
