@@ -58,6 +58,12 @@ def check_spadain_args(x, cond, weight_gamma, bias_gamma, weight_beta, bias_beta
     C, Cc = x.shape[1], cond.shape[1]
     for n, w in (("weight_gamma", weight_gamma), ("weight_beta", weight_beta)):
         check_tensor(n, w, 2, "(C, Cc)")
+    wshape = tuple(weight_gamma.shape)
+    if wshape == tuple(weight_beta.shape) and wshape[0] == C and wshape[1] != Cc:
+        # Both weights agree on the condition's width (3 for xyz): the odd one out is cond.
+        raise ValueError(f"cond has {Cc} channels (shape {tuple(cond.shape)}) but weight_gamma and weight_beta "
+                         f"{wshape} take {wshape[1]}: cond must be (B, {wshape[1]}, V)")
+    for n, w in (("weight_gamma", weight_gamma), ("weight_beta", weight_beta)):
         if tuple(w.shape) != (C, Cc):
             raise ValueError(f"{n} must have shape (C, Cc) = ({C}, {Cc}) for x {tuple(x.shape)} and "
                              f"cond {tuple(cond.shape)}, got {tuple(w.shape)}")

@@ -266,7 +266,7 @@ def _spa(**over):
     (dict(cond=torch.randn(2, 3)), ValueError, r"^cond\b"),
     (dict(cond=torch.randn(3, 3, 6)), ValueError, r"^cond\b.*batch"),
     (dict(cond=torch.randn(2, 3, 7)), ValueError, r"^cond\b.*vertex"),
-    (dict(cond=torch.randn(2, 4, 6)), ValueError, r"^weight_gamma\b.*cond"),   # cond with the wrong channels
+    (dict(cond=torch.randn(2, 4, 6)), ValueError, r"^cond has 4 channels"),     # cond with the wrong channels
     (dict(x=torch.randn(2, 5, 6)), ValueError, r"^weight_gamma\b"),            # C of x vs the weights
     (dict(weight_beta=torch.randn(4, 2)), ValueError, r"^weight_beta\b"),
     (dict(weight_gamma=torch.randn(4, 3, 2)), ValueError, r"^weight_gamma\b"),
@@ -283,7 +283,7 @@ def test_spadain_bad_inputs_name_the_argument(over, exc, pattern):
 
 def test_module_cond_with_wrong_channels_names_cond():
     block = ak.SPAdaIN(3, 4, backend=REF)
-    with pytest.raises(ValueError, match=r"cond \(2, 5, 6\)"):
+    with pytest.raises(ValueError, match=r"^cond has 5 channels \(shape \(2, 5, 6\)\)"):
         block(torch.randn(2, 4, 6), torch.randn(2, 5, 6))
 
 
