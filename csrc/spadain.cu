@@ -72,7 +72,24 @@ __device__ __forceinline__ void block_allreduce(float (&v)[N], float* scratch) {
 template <int R, int KC>
 struct RowParams {
   float wg[R][KC], wb[R][KC], bg[R], bb[R];
+
+  // gamma and beta of row r at one vertex, from its condition values: 2 * KC FMAs, never stored.
+  __device__ __forceinline__ void modulation(int r, const float (&cv)[KC], float& gamma, float& beta) const {
+    gamma = bg[r];
+    beta = bb[r];
+#pragma unroll
+    for (int k = 0; k < KC; ++k) {
+      gamma = fmaf(wg[r][k], cv[k], gamma);
+      beta = fmaf(wb[r][k], cv[k], beta);
+    }
+  }
 };
+
+// The upstream gradient after a fused ReLU: zero where the recomputed output xhat * gamma + beta was not positive.
+__device__ __forceinline__ float relu_grad(float g, float xhat, float gamma, float beta, bool relu) {
+  if (relu && !(fmaf(xhat, gamma, beta) > 0.f)) g = 0.f;
+  return g;
+}
 
 template <int R, int KC>
 __device__ __forceinline__ void load_params(RowParams<R, KC>& p, const float* wg, const float* bg, const float* wb,
@@ -176,12 +193,8 @@ spadain_fwd_kernel(const T* __restrict__ x, const float* __restrict__ cond, cons
 #pragma unroll
     for (int r = 0; r < R; ++r) {
       if (r < nrows) {
-        float gamma = p.bg[r], beta = p.bb[r];
-#pragma unroll
-        for (int k = 0; k < KC; ++k) {
-          gamma = fmaf(p.wg[r][k], cv[k], gamma);
-          beta = fmaf(p.wb[r][k], cv[k], beta);
-        }
+        float gamma, beta;
+        p.modulation(r, cv, gamma, beta);
         const float xv = to_float(cached ? cache[r * V + v] : xb[static_cast<int64_t>(r) * V + v]);
         float out = fmaf((xv - mean[r]) * rstd[r], gamma, beta);
         if (relu) out = fmaxf(out, 0.f);
@@ -240,15 +253,10 @@ spadain_bwd_kernel(const T* __restrict__ g, const T* __restrict__ x, const float
           xcache[r * V + v] = xr;
           gcache[r * V + v] = gr;
         }
-        float gamma = p.bg[r], beta = p.bb[r];
-#pragma unroll
-        for (int k = 0; k < KC; ++k) {
-          gamma = fmaf(p.wg[r][k], cv[k], gamma);
-          beta = fmaf(p.wb[r][k], cv[k], beta);
-        }
+        float gamma, beta;
+        p.modulation(r, cv, gamma, beta);
         const float xhat = (to_float(xr) - mean[r]) * rstd[r];
-        float gv = to_float(gr);
-        if (relu && !(fmaf(xhat, gamma, beta) > 0.f)) gv = 0.f;
+        const float gv = relu_grad(to_float(gr), xhat, gamma, beta, relu);
         const float dxhat = gv * gamma, gx = gv * xhat;
         float* a = acc + r * NS;
         a[0] += dxhat;
@@ -300,15 +308,10 @@ spadain_bwd_kernel(const T* __restrict__ g, const T* __restrict__ x, const float
         const int64_t i = static_cast<int64_t>(r) * V + v;
         const T xr = cached ? xcache[r * V + v] : xb[i];
         const T gr = cached ? gcache[r * V + v] : gb[i];
-        float gamma = p.bg[r], beta = p.bb[r];
-#pragma unroll
-        for (int k = 0; k < KC; ++k) {
-          gamma = fmaf(p.wg[r][k], cv[k], gamma);
-          beta = fmaf(p.wb[r][k], cv[k], beta);
-        }
+        float gamma, beta;
+        p.modulation(r, cv, gamma, beta);
         const float xhat = (to_float(xr) - mean[r]) * rstd[r];
-        float gv = to_float(gr);
-        if (relu && !(fmaf(xhat, gamma, beta) > 0.f)) gv = 0.f;
+        const float gv = relu_grad(to_float(gr), xhat, gamma, beta, relu);
         dxb[i] = from_float<T>(rstd[r] * (gv * gamma - m1[r] - xhat * m2[r]));
       }
     }
@@ -350,8 +353,7 @@ spadain_dcond_kernel(const T* __restrict__ g, const T* __restrict__ x, const flo
       beta = fmaf(wbc[k], cv[k], beta);
     }
     const float xhat = (to_float(x[base + static_cast<int64_t>(c) * V]) - __ldg(mb + c)) * __ldg(rb + c);
-    float gv = to_float(g[base + static_cast<int64_t>(c) * V]);
-    if (relu && !(fmaf(xhat, gamma, beta) > 0.f)) gv = 0.f;
+    const float gv = relu_grad(to_float(g[base + static_cast<int64_t>(c) * V]), xhat, gamma, beta, relu);
     const float gx = gv * xhat;
 #pragma unroll
     for (int k = 0; k < KC; ++k) acc[k] = fmaf(wgc[k], gx, fmaf(wbc[k], gv, acc[k]));
