@@ -24,6 +24,16 @@ from torch import nn
 from .modules import SPAdaIN, SPAdaINResBlock, VertexSelfAttention
 
 
+def _around(cls, **attrs) -> nn.Module:
+    """An instance of ``cls`` that holds the given (existing) submodules, Parameters and attributes, without running
+    ``cls.__init__`` (which would create fresh parameters)."""
+    new = cls.__new__(cls)
+    nn.Module.__init__(new)
+    for name, value in attrs.items():
+        setattr(new, name, value)
+    return new
+
+
 def _is_1x1(conv) -> bool:
     return (isinstance(conv, nn.Conv1d) and conv.kernel_size == (1,) and conv.stride == (1,)
             and conv.padding == (0,) and conv.dilation == (1,) and conv.groups == 1 and conv.bias is not None)
@@ -42,11 +52,8 @@ def _as_attention(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
     C = v.in_channels
     if not (q.in_channels == k.in_channels == C and v.out_channels == C and q.out_channels == k.out_channels):
         return None
-    new = VertexSelfAttention.__new__(VertexSelfAttention)
-    nn.Module.__init__(new)
-    new.channels, new.backend = C, backend
-    new.query_conv, new.key_conv, new.value_conv, new.gamma = q, k, v, gamma
-    return new
+    return _around(VertexSelfAttention, channels=C, backend=backend, query_conv=q, key_conv=k, value_conv=v,
+                   gamma=gamma)
 
 
 def _as_spadain(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
@@ -57,11 +64,7 @@ def _as_spadain(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
         return None
     if norm.affine or norm.track_running_stats or cw.weight.shape != cb.weight.shape:
         return None
-    new = SPAdaIN.__new__(SPAdaIN)
-    nn.Module.__init__(new)
-    new.eps, new.backend = float(norm.eps), backend
-    new.conv_weight, new.conv_bias = cw, cb
-    return new
+    return _around(SPAdaIN, eps=float(norm.eps), backend=backend, conv_weight=cw, conv_bias=cb)
 
 
 _RES_CHILDREN = ("spadain1", "conv1", "spadain2", "conv2", "spadain_res", "conv_res")
@@ -78,11 +81,7 @@ def _as_resblock(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
     relu = getattr(m, "relu", None)                # the public block's activation; any other is not ours to fuse
     if relu is not None and type(relu) is not nn.ReLU:
         return None
-    new = SPAdaINResBlock.__new__(SPAdaINResBlock)
-    nn.Module.__init__(new)
-    for n, p in zip(_RES_CHILDREN, parts):
-        setattr(new, n, p)
-    return new
+    return _around(SPAdaINResBlock, **dict(zip(_RES_CHILDREN, parts)))
 
 
 _MATCHERS = (_as_attention, _as_spadain, _as_resblock)
