@@ -83,17 +83,29 @@ def windows(n_frames: int, window: int) -> List[Tuple[int, int, int]]:
 
 
 @torch.no_grad()
-def animate(model, driving: np.ndarray, target: np.ndarray, *, window: int, device="cpu",
-            origin=None) -> np.ndarray:
+def animate(model, driving: np.ndarray, target: np.ndarray, *, window: int, device="cpu", origin=None,
+            precision="fp32", cuda_graph: bool = False) -> np.ndarray:
     """The target posed like each driving frame: driving (T, Vd, 3), target (Vt, 3) -> (T, Vt, 3) float32.
-    ``origin``: the model frame's origin of the checkpoint (:func:`aniformer.train.predict`)."""
+    ``origin``: the model frame's origin of the checkpoint (:func:`aniformer.train.predict`). ``precision``: a policy
+    of :mod:`aniformer.inference` (``fp32``, ``tf32``, ``bf16``); ``cuda_graph``: replay each window from a CUDA graph
+    (:class:`aniformer.inference.GraphedModel`; CUDA only, one capture per window length)."""
+    from .inference import GraphedModel, as_precision
     from .train import predict
     device = torch.device(device)
+    policy = as_precision(precision)
+    if cuda_graph:
+        if device.type != "cuda":
+            raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
+        run = GraphedModel(model, policy)
+    else:
+        def run(d, t):
+            with policy.apply(device.type):
+                return model(d, t)
     d = torch.as_tensor(np.asarray(driving, dtype=np.float32), device=device).transpose(1, 2)   # (T, 3, Vd)
     t = torch.as_tensor(np.asarray(target, dtype=np.float32), device=device).T[None]          # (1, 3, Vt)
     out = torch.empty((d.shape[0], 3, t.shape[2]), device=device)
     for start, stop, keep in windows(d.shape[0], window):
-        pred = predict(model, d[None, start:stop], t, origin)[0].float()                     # (w, 3, Vt)
+        pred = predict(run, d[None, start:stop].contiguous(), t, origin)[0].float()          # (w, 3, Vt)
         out[keep:stop] = pred[keep - start:]
     return out.transpose(1, 2).cpu().numpy()
 
@@ -132,14 +144,15 @@ def preview(path: str, driving: np.ndarray, driving_faces: np.ndarray, target: n
 
 def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: str, out: str, *,
                   fmt: str = "obj", device: str = "auto", backend: Optional[str] = None,
-                  max_rows: int = 6) -> dict:
+                  max_rows: int = 6, precision: str = "fp32", cuda_graph: bool = False) -> dict:
     """The ``aniformer animate`` command: files in, one mesh per frame and ``preview.png`` out."""
     from .train import load_model, resolve_device
     dev = resolve_device(device)
     model, cfg, _ = load_model(checkpoint, dev, backend=backend)
     tv, tf = load_mesh(target)
     frames, dfaces, files = load_sequence(driving)
-    result = animate(model, frames, tv, window=cfg.frames, device=dev, origin=cfg.origin)
+    result = animate(model, frames, tv, window=cfg.frames, device=dev, origin=cfg.origin, precision=precision,
+                     cuda_graph=cuda_graph)
     paths = write_meshes(out, result, tf, fmt)
     sheet = os.path.join(out, "preview.png")
     shown = preview(sheet, frames, dfaces, tv, tf, result, max_rows=max_rows)

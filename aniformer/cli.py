@@ -94,7 +94,7 @@ def _cmd_animate(a) -> int:
     from .animate import animate_files
     driving = a.driving[0] if len(a.driving) == 1 else a.driving
     res = animate_files(a.target, driving, a.checkpoint, a.out, fmt=a.format, device=a.device,
-                        backend=a.backend, max_rows=a.rows)
+                        backend=a.backend, max_rows=a.rows, precision=a.precision, cuda_graph=a.cuda_graph)
     print(f"{len(res['meshes'])} frames written to {os.path.abspath(a.out)}; preview: {res['preview']}")
     return 0
 
@@ -133,6 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rows", type=int, default=6, help="frames shown in the preview")
     p.add_argument("--device", default="auto")
     p.add_argument("--backend", default=None, help="override the checkpoint's backend")
+    p.add_argument("--precision", choices=("fp32", "tf32", "bf16"), default="fp32",
+                   help="precision policy (aniformer.inference.Precision)")
+    p.add_argument("--cuda-graph", action="store_true", help="replay each window from a CUDA graph (CUDA only)")
 
     p = sub.add_parser("demo", help="synthetic data -> short training -> PMD vs baseline -> animation + preview",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -14,7 +14,7 @@ Implementations (``kind`` comparator | library)
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
                 ``aniformer_kernels.patch`` applied to ``plain``). A backend that cannot run here is recorded as
                 skipped with the reason ``aniformer_kernels.explain_backend`` gives.
-Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`bench.harness.Precision`.
+Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
 Budget (the default GPU lists: a whole ``all`` run should stay near 8 minutes on an H100)
     * ``torch.compile`` costs 20-45 s of compilation per model shape, so ``compile`` runs only at the headline case of

@@ -38,6 +38,8 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
 import torch
 
+from aniformer.inference import Precision  # noqa: F401  (the precision policy; bench re-exports it)
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 #: Every record has these keys (None where not applicable), in this order in the JSON.
@@ -56,46 +58,6 @@ _L2_FALLBACK = 50 * 2**20
 
 class Skip(Exception):
     """This implementation cannot run this case here; the message says why."""
-
-
-# ---------------------------------------------------------------------------------------------------- precision
-
-@dataclasses.dataclass(frozen=True)
-class Precision:
-    """One of ``bf16`` (fp32 weights under bf16 autocast, bf16 op inputs), ``tf32`` (fp32 tensors, TF32 allowed in
-    matmuls and convolutions) or ``fp32`` (fp32 tensors, TF32 off everywhere)."""
-
-    name: str
-
-    def __post_init__(self):
-        if self.name not in ERR_TOL:
-            raise ValueError(f"precision {self.name!r} is not one of {tuple(ERR_TOL)}")
-
-    @property
-    def dtype(self) -> torch.dtype:
-        """The dtype of op-level inputs."""
-        return torch.bfloat16 if self.name == "bf16" else torch.float32
-
-    def autocast(self, device_type: str):
-        """bf16 autocast for ``bf16``, nothing otherwise. Wrap forwards only (backward runs outside autocast)."""
-        if self.name == "bf16":
-            return torch.autocast(device_type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
-
-    @contextlib.contextmanager
-    def flags(self):
-        """TF32 on for ``bf16``/``tf32`` and off for ``fp32``, in matmuls and cuDNN convolutions; restored after.
-
-        PyTorch's own default is TF32 off in matmuls but on in cuDNN convolutions (the 1x1 convs).
-        """
-        old_mm, old_conv = torch.get_float32_matmul_precision(), torch.backends.cudnn.allow_tf32
-        torch.set_float32_matmul_precision("highest" if self.name == "fp32" else "high")
-        torch.backends.cudnn.allow_tf32 = self.name != "fp32"
-        try:
-            yield
-        finally:
-            torch.set_float32_matmul_precision(old_mm)
-            torch.backends.cudnn.allow_tf32 = old_conv
 
 
 # ---------------------------------------------------------------------------------------------------- environment

@@ -1,0 +1,121 @@
+"""Fast inference: the precision policy and CUDA-graph replay of a model at fixed shapes.
+
+Precision policy (``Precision(name)``; the same three names everywhere: the Python API, ``aniformer animate
+--precision``, ``python -m bench --dtype``):
+
+* ``fp32``: float32 tensors, TF32 off in matmuls and cuDNN convolutions (true float32; the attention kernels read
+  ``torch.backends.cuda.matmul.allow_tf32`` and follow it).
+* ``tf32``: float32 tensors, TF32 tensor cores allowed in matmuls and convolutions (10-bit mantissa products,
+  float32 accumulation).
+* ``bf16``: float32 weights under ``torch.autocast(dtype=bfloat16)``: the 1x1 convs run in bf16 and hand bf16
+  activations to the attention and SPAdaIN ops, which keep their statistics in float32.
+
+Measured end-to-end output error against the float64 reference is in ``bench/NOTES.md`` (the ``err`` column of
+``python -m bench model``); ``tests/test_inference.py`` bounds it on random weights on the CPU.
+
+CUDA graphs (``GraphedModel``): eager AniFormer launches a few hundred kernels per call, which at V = 6,890 costs
+a visible share of a ~1 ms forward. ``GraphedModel`` captures one forward per input shape (after a warm-up on a side
+stream that also triggers every lazy build and autotune) into a ``torch.cuda.CUDAGraph`` and replays it; inputs are
+copied into the graph's static buffers, so callers pass ordinary tensors. The model's weights must not be replaced
+(in-place updates are seen by the replay; new Parameter objects are not).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from typing import Dict, Tuple
+
+import torch
+
+PRECISIONS = ("bf16", "tf32", "fp32")
+
+
+@dataclasses.dataclass(frozen=True)
+class Precision:
+    """A precision policy: ``bf16``, ``tf32`` or ``fp32`` (module docstring)."""
+
+    name: str
+
+    def __post_init__(self):
+        if self.name not in PRECISIONS:
+            raise ValueError(f"precision {self.name!r} is not one of {PRECISIONS}")
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype the ops see (and op-level inputs have)."""
+        return torch.bfloat16 if self.name == "bf16" else torch.float32
+
+    def autocast(self, device_type: str):
+        """bf16 autocast for ``bf16``, nothing otherwise. Wrap forwards only (the backward runs outside it)."""
+        if self.name == "bf16":
+            return torch.autocast(device_type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    @contextlib.contextmanager
+    def flags(self):
+        """TF32 on for ``bf16``/``tf32`` and off for ``fp32``, in matmuls and cuDNN convolutions; restored after.
+        (PyTorch's own default is TF32 off in matmuls but on in cuDNN convolutions.)"""
+        old_mm, old_conv = torch.get_float32_matmul_precision(), torch.backends.cudnn.allow_tf32
+        torch.set_float32_matmul_precision("highest" if self.name == "fp32" else "high")
+        torch.backends.cudnn.allow_tf32 = self.name != "fp32"
+        try:
+            yield
+        finally:
+            torch.set_float32_matmul_precision(old_mm)
+            torch.backends.cudnn.allow_tf32 = old_conv
+
+    @contextlib.contextmanager
+    def apply(self, device_type: str):
+        """``flags()`` and ``autocast()`` together: wrap an inference call or a training forward."""
+        with self.flags(), self.autocast(device_type):
+            yield
+
+
+def as_precision(p) -> Precision:
+    return p if isinstance(p, Precision) else Precision(str(p))
+
+
+class GraphedModel:
+    """``model(driving, target)`` replayed from one CUDA graph per input shape (module docstring).
+
+    ``GraphedModel(model, precision="fp32", warmup=2)``; calling it returns a tensor owned by the graph, valid until
+    the next call with the same shape (``clone()`` it to keep it). No autograd: inference only.
+    """
+
+    def __init__(self, model: torch.nn.Module, precision="fp32", warmup: int = 2):
+        if not torch.cuda.is_available():
+            raise RuntimeError("GraphedModel needs a CUDA device (CUDA graphs); run the model directly on the CPU")
+        self.model, self.precision, self.warmup = model, as_precision(precision), int(warmup)
+        self._graphs: Dict[Tuple, Tuple[torch.cuda.CUDAGraph, Tuple[torch.Tensor, ...], torch.Tensor]] = {}
+
+    def _run(self, driving, target):
+        with self.precision.apply("cuda"):
+            return self.model(driving, target)
+
+    def _capture(self, driving: torch.Tensor, target: torch.Tensor):
+        static = (driving.clone(), target.clone())
+        side = torch.cuda.Stream(device=driving.device)
+        side.wait_stream(torch.cuda.current_stream(driving.device))
+        with torch.cuda.stream(side):
+            for _ in range(max(1, self.warmup)):   # lazy builds, autotuning and allocator growth happen here
+                self._run(*static)
+        torch.cuda.current_stream(driving.device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            out = self._run(*static)
+        return graph, static, out
+
+    @torch.no_grad()
+    def __call__(self, driving: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        if not (driving.is_cuda and target.is_cuda):
+            raise ValueError(f"GraphedModel takes CUDA tensors, got driving on {driving.device} and target on "
+                             f"{target.device}")
+        key = (tuple(driving.shape), tuple(target.shape), driving.dtype, target.dtype, driving.device)
+        if key not in self._graphs:
+            self._graphs[key] = self._capture(driving, target)
+        graph, (d, t), out = self._graphs[key]
+        d.copy_(driving)
+        t.copy_(target)
+        graph.replay()
+        return out

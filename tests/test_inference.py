@@ -1,0 +1,90 @@
+"""The precision policy and CUDA-graph inference (aniformer.inference)."""
+
+import copy
+
+import pytest
+import torch
+
+import public_structure as pub
+from aniformer import from_public_checkpoint
+from aniformer.inference import GraphedModel, Precision
+from aniformer.model import AniFormer
+
+
+def _model(backend="reference", C=32):
+    torch.manual_seed(0)
+    m = AniFormer(feat_channels=C, encoder_channels=(C, C // 2, C // 2, C // 2), max_frames=4, backend=backend)
+    with torch.no_grad():   # the gammas start at 0: make the attention reach the output
+        for name, p in m.named_parameters():
+            if name.endswith("attention.gamma"):
+                p.fill_(0.5)
+            elif name == "temporal_embed":
+                p.normal_(0.0, 0.1)
+    return m.eval()
+
+
+def _inputs(V=37, N=1, T=2, device="cpu", seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return (0.5 * torch.randn(N, T, 3, V, generator=g)).to(device), (0.5 * torch.randn(N, 3, V, generator=g)).to(device)
+
+
+def test_unknown_precision_is_named():
+    with pytest.raises(ValueError, match="'fp16'"):
+        Precision("fp16")
+
+
+def test_flags_are_restored():
+    old_mm, old_conv = torch.get_float32_matmul_precision(), torch.backends.cudnn.allow_tf32
+    with Precision("tf32").flags():
+        assert torch.get_float32_matmul_precision() == "high" and torch.backends.cudnn.allow_tf32
+    with Precision("fp32").flags():
+        assert torch.get_float32_matmul_precision() == "highest" and not torch.backends.cudnn.allow_tf32
+    assert (torch.get_float32_matmul_precision(), torch.backends.cudnn.allow_tf32) == (old_mm, old_conv)
+
+
+@pytest.mark.parametrize("policy", ["fp32", "bf16"])
+def test_end_to_end_error_against_float64(policy):
+    """The whole model's output under each policy against the same weights in float64 (error relative to max |ref|):
+    fp32 within 1e-5; bf16 at most twice the error of the public structure in plain PyTorch under the same policy
+    (the peer, same weights through the converter), and of bf16's size (the policy really ran in bf16)."""
+    V, T = 37, 2
+    torch.manual_seed(0)
+    public = pub.randomize_(pub.Transformer3D(num_points=V, bottleneck_size=128, video_len=T), seed=0)
+    model = from_public_checkpoint(public.state_dict(), backend="reference")
+    driving, target = _inputs(V=V, T=T)
+
+    def err(m):
+        ref = copy.deepcopy(m).double()(driving.double(), target.double())
+        with torch.no_grad(), Precision(policy).apply("cpu"):
+            out = m(driving, target)
+        assert torch.isfinite(out).all()
+        return ((out.double() - ref).abs().max() / ref.abs().max()).item()
+
+    ours, peer = err(model), err(public)   # (max-abs errors: the two output layouts do not matter)
+    if policy == "fp32":
+        assert ours <= 1e-5, ours
+    else:
+        assert 1e-4 < ours <= 2 * peer, (ours, peer)
+    print(f"{policy}: ours {ours:.3g}, plain {peer:.3g}")
+
+
+def test_graphed_model_needs_cuda():
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present")
+    with pytest.raises(RuntimeError, match="CUDA"):
+        GraphedModel(_model())
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("policy", ["fp32", "bf16"])
+def test_graphed_model_matches_eager(policy):
+    model = _model(backend=None, C=64).cuda()
+    graphed = GraphedModel(model, policy)
+    for seed in (1, 2):   # the second call replays the captured graph on new inputs
+        driving, target = _inputs(V=6890, N=2, T=3, device="cuda", seed=seed)
+        with torch.no_grad(), Precision(policy).apply("cuda"):
+            eager = model(driving, target).float()
+        out = graphed(driving, target).float()
+        tol = 1e-5 if policy == "fp32" else 2e-2
+        assert torch.allclose(out, eager, atol=tol * eager.abs().max().item(), rtol=0), (policy, seed)
+    assert len(graphed._graphs) == 1
