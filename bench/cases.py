@@ -508,13 +508,16 @@ class ModelWorkload:
             return self._runner(transform(model) if transform else model)
         return build
 
-    def _lib_build(self, backend: str, **options):
+    def _lib_build(self, backend: str, graph: bool = False, **options):
         def build():
             model = self.ours_master(backend, **options).to(self.device)
+            if graph:   # inference replayed from a CUDA graph (aniformer.inference.GraphedModel)
+                from aniformer.inference import GraphedModel
+                return GraphedModel(model.eval(), self.precision)
             return self._runner(model)
         return build
 
-    def _lib_impl(self, backend: str, name: Optional[str] = None, **options) -> Impl:
+    def _lib_impl(self, backend: str, name: Optional[str] = None, graph: bool = False, **options) -> Impl:
         c, dt = self.case, self.precision.dtype
         detail, why = None, None
         for C in sorted(set(model_widths(c.C))):
@@ -526,7 +529,7 @@ class ModelWorkload:
                 detail = (f"attention {auto_choice('vertex_attention', t, t, t)}, "
                           f"spadain {auto_choice('spadain', t, cond)} (C={C})")
             del t, cond
-        build = self._lib_build(backend, **options)
+        build = self._lib_build(backend, graph, **options)
 
         def checked_build():
             if why is not None:
@@ -551,6 +554,8 @@ class ModelWorkload:
         out.append(Impl("lib-patch", "library", self._plain_build(transform=patched)))
         gpu_large = self.device.type == "cuda" and c.V > REFERENCE_MODEL_MAX_V
         out += [self._lib_impl(b) for b in LIB_BACKENDS if not (b == "reference" and gpu_large)]
+        if not self.train and self.device.type == "cuda":
+            out.append(self._lib_impl("auto", "lib-auto-graph", graph=True))
         if self.train:
             # Activation checkpointing per encoder: the memory-bound configuration of issue 7's V = 27,554 target.
             out.append(self._lib_impl("auto", "lib-auto-ckpt", checkpoint_encoders=True))
