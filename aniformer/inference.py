@@ -49,8 +49,9 @@ class Precision:
     def autocast(self, device_type: str):
         """bf16 autocast for ``bf16``, nothing otherwise. Wrap forwards only (the backward runs outside it).
 
-        The cast-weight cache is off: a weight is used once (the extractor's twice with pool="max") per forward, and a cache filled during a CUDA
-        graph capture would hand the replay tensors freed at the end of the capture (PyTorch's CUDA-graph notes)."""
+        The cast-weight cache is off: a weight is used once per forward (the extractor's twice with pool="max"),
+        and a cache filled during a CUDA graph capture would hand the replay tensors freed at the end of the capture
+        (PyTorch's CUDA-graph notes)."""
         if self.name == "bf16":
             return torch.autocast(device_type, dtype=torch.bfloat16, cache_enabled=False)
         return contextlib.nullcontext()
