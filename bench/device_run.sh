@@ -35,9 +35,10 @@ case "$phase" in
     step 150 gpu-triton $PYTEST_GPU tests/test_attention_triton.py ;;
   bench)
     step 90 spadain python bench/spadain_gpu.py --out "$R"
-    step 60 conv-layout python bench/conv_layout_gpu.py --out "$R"
+    step 40 conv-layout python bench/conv_layout_gpu.py --out "$R"
+    step 40 gpu-inference $PYTEST_GPU tests/test_inference.py
     step 100 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
-    step 150 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --skip compile --out "$R" ;;
+    step 130 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --skip compile --out "$R" ;;
   *) echo "unknown phase $phase (tests|bench)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
