@@ -233,6 +233,24 @@ def test_gpu_public_op_error_at_most_twice_plain_torch(C, dtype):
 
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("V", [1, 37, 6890])
+def test_gpu_cudnn_forward_and_its_lse(V, dtype):
+    """C <= 256 in half precision goes to cuDNN's forward: its output and its log-sum-exp (natural log, which the
+    chunked backward consumes) against float64, and the op's gradients by the 2x rule."""
+    q, k, v, do = _inputs(2, 256, 256, V, dtype)
+    assert tri_attn.forward_algorithm(256, 256, V, dtype, q.device) == "cudnn"
+    out, lse = tri_attn._cudnn_forward(q, k, v, 1.0)
+    want = _reference64(q, k, v, do, 1.0)
+    assert out.shape == q.shape and out.is_contiguous() and lse.shape == (2, V) and lse.dtype == torch.float32
+    assert _max_err(lse, want[1]) <= 1e-2 * max(1.0, want[1].abs().max().item())
+    leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+    out = ak.vertex_attention(*leaves, backend="triton")
+    grads = torch.autograd.grad(out, leaves, do)
+    _check_against_plain((out,) + grads, q, k, v, do, 1.0)
+
+
+@pytest.mark.gpu
 def test_gpu_tf32_follows_torch_flag():
     """float32 runs as true float32 by default and as TF32 once torch's flag allows it: the TF32 error is orders of
     magnitude above the float32 one. The flash TF32 forward is not held to 2x plain TF32: measured on the H100

@@ -25,7 +25,10 @@ measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md,
     | 1024 | 27,554 | 40        | 319         |           |             |
     TF32 forward, C = 1024, V = 6,890: flash 16, chunked 154.
 
-    The flash forward wins at C <= 256, where one value split is at most two blocks (its best config splits Cv = 256
+    At C <= 256 (C == Cv, half dtypes, sm_80+) the forward is cuDNN's fused attention through torch: measured
+    there at 504-600 TFLOP/s (C = 256, V = 6,890, B = 6, bf16; cuDNN SDPA in ``python -m bench attention``), 4x
+    our flash kernel; the backward stays ours (chunked), reading cuDNN's natural-log lse. Elsewhere at C <= 256 (no
+    cuDNN, Cv != C) the flash forward runs: it wins at C <= 256, where one value split is at most two blocks (its best config splits Cv = 256
     in two); beyond that it recomputes the scores once per value split and falls behind the GEMMs. float32 goes to
     chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs against Triton's float32 dots at C <= 256 were
     not measured). The backward is always chunked: faster at every C measured (the flash backward recomputes the
@@ -63,11 +66,28 @@ def _interpret() -> bool:
     return os.environ.get("TRITON_INTERPRET") == "1"
 
 
-def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype) -> str:
-    """``"flash"`` or ``"chunked"`` for the forward of this problem (the measured rule in the module docstring)."""
+def _cudnn_usable(device: torch.device) -> bool:
+    return (device.type == "cuda" and torch.backends.cudnn.is_available()
+            and torch.cuda.get_device_capability(device) >= (8, 0))
+
+
+def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype, device: torch.device) -> str:
+    """``"cudnn"``, ``"flash"`` or ``"chunked"`` for the forward of this problem (the measured rule in the module
+    docstring)."""
     if dtype == torch.float32 or max(C, Cv) > 256:
         return "chunked"
-    return "flash"
+    return "cudnn" if C == Cv and _cudnn_usable(device) else "flash"
+
+
+def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
+    """cuDNN's fused attention (through torch) on one head: (B, C, V) -> (B, 1, V, C) copies with the head dim
+    dense (cuDNN reads it so), out copied back to a contiguous (B, C, V). Its log-sum-exp is natural-log float32
+    per query row, the contract the chunked backward consumes. Extra memory: the three copies and the output."""
+    B, C, V = q.shape
+    qt, kt, vt = (t.transpose(1, 2).unsqueeze(1).contiguous() for t in (q, k, v))
+    out, lse = torch.ops.aten._scaled_dot_product_cudnn_attention(qt, kt, vt, None, True, 0.0, False, False,
+                                                                  scale=scale)[:2]
+    return out[:, 0].transpose(1, 2).contiguous(), lse.reshape(B, V).float()
 
 
 def _on_device(x: torch.Tensor):
@@ -78,7 +98,10 @@ def _on_device(x: torch.Tensor):
 
 def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     with _on_device(q):
-        if forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype) == "flash":
+        alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
+        if alg == "cudnn":
+            return _cudnn_forward(q, k, v, scale)
+        if alg == "flash":
             return _flash.flash_forward(q, k, v, scale)
         return _chunked.chunked_forward(q, k, v, scale)
 
