@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .functional import spadain, vertex_attention
@@ -13,7 +14,9 @@ from .functional import spadain, vertex_attention
 class VertexSelfAttention(nn.Module):
     """``x + gamma * attention(q, k, v)`` over the vertices, with q, k, v 1x1 convs of x (C -> C), no scaling.
 
-    ``gamma`` is a 1-element parameter initialised to 0, so a fresh block is the identity.
+    ``gamma`` is a 1-element parameter initialised to 0, so a fresh block is the identity. The three projections
+    run as one 1x1 conv with the concatenated weights (one GEMM reading x once; q, k, v are channel slices of its
+    output, which the attention reads through their strides), and the residual is one ``addcmul``.
     """
 
     def __init__(self, channels: int, *, backend: Optional[str] = None):
@@ -26,8 +29,12 @@ class VertexSelfAttention(nn.Module):
         self.gamma = nn.Parameter(torch.zeros(1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        q, k, v = self.query_conv(x), self.key_conv(x), self.value_conv(x)
-        return x + self.gamma * vertex_attention(q, k, v, scale=1.0, backend=self.backend)
+        convs = (self.query_conv, self.key_conv, self.value_conv)
+        qkv = F.conv1d(x, torch.cat([c.weight for c in convs]), torch.cat([c.bias for c in convs]))
+        q, k, v = qkv.split(self.channels, dim=1)
+        # gamma in x's dtype: under bf16 autocast the block's output stays bf16 (a float32 1-element tensor would
+        # promote it, doubling the bytes every later norm reads).
+        return torch.addcmul(x, self.gamma.to(x.dtype), vertex_attention(q, k, v, scale=1.0, backend=self.backend))
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}"
