@@ -38,7 +38,10 @@ case "$phase" in
     step 40 conv-layout python bench/conv_layout_gpu.py --out "$R"
     step 40 gpu-inference $PYTEST_GPU tests/test_inference.py
     step 100 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
-    step 130 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --skip compile --out "$R" ;;
+    step 80 train python -m bench train --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R/train-6890"
+    # plain-sdpa's backward takes seconds per step at this V (mem-efficient kernel, 40 TFLOP/s): not repeated here
+    step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --skip compile,plain-sdpa,lib-patch \
+      --out "$R/train-27554" ;;
   *) echo "unknown phase $phase (tests|bench)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
