@@ -39,8 +39,8 @@ case "$phase" in
     step 40 gpu-inference $PYTEST_GPU tests/test_inference.py
     step 100 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
     step 80 train python -m bench train --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R/train-6890"
-    # plain-sdpa's backward takes seconds per step at this V (mem-efficient kernel, 40 TFLOP/s): not repeated here
-    step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --skip compile,plain-sdpa,lib-patch \
+    # plain: out of memory expected; plain-sdpa's backward takes seconds per step here (40 TFLOP/s): left out
+    step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt \
       --out "$R/train-27554" ;;
   *) echo "unknown phase $phase (tests|bench)"; exit 2 ;;
 esac
