@@ -9,6 +9,9 @@ its implementation with :func:`register`, giving
 * ``supports``  -- a callable taking the op's tensor arguments: can this backend run *these* inputs
                    (device, dtype, shape limits)? Returns ``None`` when yes, else a short reason.
 * ``priority``  -- higher wins under ``auto``; ties are impossible by construction (a ``ValueError``).
+* ``defer``     -- optional, taking the op's tensor arguments: a reason for ``auto`` to pass this backend over for
+                   *these* inputs although it can run them (a lower-priority backend was measured faster at this
+                   shape), or ``None``. An explicit request ignores it.
 
 Selection rules (documented in the README):
 
@@ -16,7 +19,8 @@ Selection rules (documented in the README):
   then ``"auto"``;
 * an explicit backend that cannot run the inputs raises :class:`BackendUnavailableError` naming the reason;
   it never silently falls back;
-* ``auto`` takes the highest-priority backend whose ``available()`` and ``supports(...)`` pass. The reference
+* ``auto`` takes the highest-priority backend whose ``available()`` and ``supports(...)`` pass and that does not
+  ``defer(...)`` (a backend that defers is still taken when nothing else can run the inputs). The reference
   backend supports everything, so ``auto`` always finds one. :func:`explain` says what ``auto`` would choose and
   why the others were passed over.
 
@@ -59,6 +63,7 @@ class Impl:
     available: Callable[[], Optional[str]]
     supports: Callable[..., Optional[str]]
     priority: int
+    defer: Callable[..., Optional[str]]
 
 
 _REGISTRY: Dict[str, Dict[str, Impl]] = {}
@@ -69,7 +74,8 @@ _loaded = False
 
 def register(op: str, backend: str, fn: Callable, *, priority: int,
              available: Callable[[], Optional[str]] = lambda: None,
-             supports: Callable[..., Optional[str]] = lambda *a, **k: None) -> None:
+             supports: Callable[..., Optional[str]] = lambda *a, **k: None,
+             defer: Callable[..., Optional[str]] = lambda *a, **k: None) -> None:
     """Register ``fn`` as the ``backend`` implementation of ``op`` (see the module docstring)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -77,7 +83,7 @@ def register(op: str, backend: str, fn: Callable, *, priority: int,
     for other in impls.values():
         if other.backend != backend and other.priority == priority:
             raise ValueError(f"{op}: backends {other.backend!r} and {backend!r} share priority {priority}")
-    impls[backend] = Impl(op, backend, fn, available, supports, priority)
+    impls[backend] = Impl(op, backend, fn, available, supports, priority, defer)
 
 
 def _load_backends() -> None:
@@ -132,9 +138,12 @@ def resolve(op: str, backend: Optional[str], *args) -> Impl:
     if not candidates:
         raise KeyError(f"no implementation registered for op {op!r}")
     if choice == "auto":
-        for impl, why in candidates:
-            if why is None:
+        usable = [impl for impl, why in candidates if why is None]
+        for impl in usable:
+            if impl.defer(*args) is None:
                 return impl
+        if usable:
+            return usable[0]
         raise BackendUnavailableError(f"{op}: no backend can run these inputs: "
                                       + "; ".join(f"{i.backend}: {w}" for i, w in candidates))
     for impl, why in candidates:
@@ -155,13 +164,17 @@ def _import_error_for(backend: str) -> Optional[str]:
 def explain(op: str, *args) -> str:
     """A human-readable account of which backend ``auto`` picks for these arguments, and why not the others."""
     lines = []
-    chosen = None
+    try:
+        chosen = resolve(op, "auto", *args).backend
+    except BackendUnavailableError:
+        chosen = None
     for impl, why in _reasons(op, args):
-        if why is None and chosen is None:
-            chosen = impl.backend
+        if impl.backend == chosen:
             lines.append(f"  {impl.backend:<10} priority {impl.priority:>3}: CHOSEN")
         elif why is None:
-            lines.append(f"  {impl.backend:<10} priority {impl.priority:>3}: usable, lower priority")
+            deferred = impl.defer(*args)
+            lines.append(f"  {impl.backend:<10} priority {impl.priority:>3}: usable, "
+                         + (f"deferred ({deferred})" if deferred else "lower priority"))
         else:
             lines.append(f"  {impl.backend:<10} priority {impl.priority:>3}: skipped ({why})")
     registered = set(_REGISTRY.get(op, {}))

@@ -368,6 +368,24 @@ def test_explain_backend_names_the_choice():
     assert ak.explain_backend("spadain", x, cond).startswith("spadain: auto -> ")
 
 
+def test_auto_passes_over_a_deferring_backend(monkeypatch):
+    """``defer`` steers auto only: a higher-priority backend that defers for these inputs loses to the next usable
+    one, is still taken when it is the only usable one, and an explicit request gets it regardless."""
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    reg = {"reference": ak._dispatch._REGISTRY["vertex_attention"]["reference"]}
+    hi = ak._dispatch.Impl("vertex_attention", "cuda", ref_attention.vertex_attention_reference, lambda: None,
+                           lambda *a: None, 99, lambda q, k, v: "measured slower at V=5" if q.shape[2] == 5 else None)
+    monkeypatch.setitem(ak._dispatch._REGISTRY, "vertex_attention", dict(reg, cuda=hi))
+    monkeypatch.setitem(ak._dispatch._AVAILABLE_CACHE, ("vertex_attention", "cuda"), None)
+    assert ak._dispatch.resolve("vertex_attention", "auto", q, k, v).backend == "reference"
+    assert "deferred (measured slower at V=5)" in ak.explain_backend("vertex_attention", q, k, v)
+    assert ak._dispatch.resolve("vertex_attention", "cuda", q, k, v) is hi
+    q6 = attention_inputs(1, 4, 4, 6)
+    assert ak._dispatch.resolve("vertex_attention", "auto", *q6).backend == "cuda"
+    monkeypatch.setitem(ak._dispatch._REGISTRY, "vertex_attention", {"cuda": hi})
+    assert ak._dispatch.resolve("vertex_attention", "auto", q, k, v) is hi
+
+
 def test_compiled_ops_accept_permuted_inputs():
     """The fake impls promise ``empty_like`` strides; a permuted (channels-last) input must still compile and run."""
     g = torch.Generator().manual_seed(11)
