@@ -4,9 +4,10 @@
 # come back even when a later step is cut off.
 #   bash bench/device_run.sh tests   # build, then the GPU tests of each kernel file (about 9 minutes at most)
 #   bash bench/device_run.sh bench   # build, then the SPAdaIN op timings and the model/train suites
+#   bash bench/device_run.sh core    # build, the main GPU tests and the headline timings (when one call is all)
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
@@ -42,6 +43,13 @@ case "$phase" in
     # plain: out of memory expected; plain-sdpa's backward takes seconds per step here (40 TFLOP/s): left out
     step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt \
       --out "$R/train-27554" ;;
-  *) echo "unknown phase $phase (tests|bench)"; exit 2 ;;
+  core)   # when one call may be all there is: the kernels' main GPU tests, then the headline timings
+    step 80 gpu-spadain $PYTEST_GPU -x tests/test_spadain_kernels.py
+    step 80 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "public_op or cudnn or long_sequence"
+    step 60 spadain python bench/spadain_gpu.py --out "$R"
+    step 90 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
+    step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt \
+      --out "$R/train" ;;
+  *) echo "unknown phase $phase (tests|bench|core)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
