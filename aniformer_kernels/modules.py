@@ -14,9 +14,14 @@ from .functional import spadain, vertex_attention
 class VertexSelfAttention(nn.Module):
     """``x + gamma * attention(q, k, v)`` over the vertices, with q, k, v 1x1 convs of x (C -> C), no scaling.
 
-    ``gamma`` is a 1-element parameter initialised to 0, so a fresh block is the identity. The three projections
-    run as one 1x1 conv with the concatenated weights (one GEMM reading x once; q, k, v are channel slices of its
-    output, which the attention reads through their strides), and the residual is one ``addcmul``.
+    ``gamma`` is a 1-element parameter initialised to 0, so a fresh block is the identity.
+
+    The key projection is folded into the query one. With q = Wq x + bq and k = Wk x + bk,
+    ``q_i . k_j = (Wk^T q_i) . x_j + q_i . bk``, and the last term does not depend on the key j, so the softmax
+    over j drops it: the attention of (Wk^T q, x, v) equals that of (q, k, v). So one conv with the weights
+    ``[Wk^T Wq ; Wv]`` and biases ``[Wk^T bq ; bv]`` (one GEMM over x instead of three; Wk^T Wq is C^3 FLOPs per
+    call, computed in float32 or wider) gives the queries and the values, and x itself serves as the keys. ``key_conv.bias``
+    gets an exactly zero gradient, its true one. The residual is one ``addcmul``.
     """
 
     def __init__(self, channels: int, *, backend: Optional[str] = None):
@@ -29,12 +34,19 @@ class VertexSelfAttention(nn.Module):
         self.gamma = nn.Parameter(torch.zeros(1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        convs = (self.query_conv, self.key_conv, self.value_conv)
-        qkv = F.conv1d(x, torch.cat([c.weight for c in convs]), torch.cat([c.bias for c in convs]))
-        q, k, v = qkv.split(self.channels, dim=1)
+        wq, wk, wv = (c.weight[:, :, 0] for c in (self.query_conv, self.key_conv, self.value_conv))
+        acc = torch.promote_types(x.dtype, torch.float32)
+        with torch.autocast(x.device.type, enabled=False):   # the folded weights in (at least) float32
+            wk_t = wk.t().to(acc)
+            w = torch.cat([wk_t @ wq.to(acc), wv.to(acc)]).to(x.dtype)
+            # key_conv.bias has no effect (its gradient is exactly zero); it enters as 0 * bk so that it is part of
+            # the graph like every other parameter (DistributedDataParallel requires that), with that zero gradient.
+            bq = wk_t @ self.query_conv.bias.to(acc) + 0 * self.key_conv.bias.to(acc)
+            b = torch.cat([bq, self.value_conv.bias.to(acc)]).to(x.dtype)
+        q, v = F.conv1d(x, w[:, :, None], b).split(self.channels, dim=1)
         # gamma in x's dtype: under bf16 autocast the block's output stays bf16 (a float32 1-element tensor would
         # promote it, doubling the bytes every later norm reads).
-        return torch.addcmul(x, self.gamma.to(x.dtype), vertex_attention(q, k, v, scale=1.0, backend=self.backend))
+        return torch.addcmul(x, self.gamma.to(x.dtype), vertex_attention(q, x, v, scale=1.0, backend=self.backend))
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}"

@@ -113,6 +113,11 @@ def test_patch_training_optimizer_built_before_patch():
         for (name, p), q in zip(model.named_parameters(), twin.parameters()):
             if name.startswith("decoder.norm"):
                 continue                                         # unused by the public forward: no gradient
+            if name.endswith("key_conv.bias"):
+                # folded away by VertexSelfAttention (softmax ignores q_i . b): gradient exactly 0, the public one ~0
+                assert not p.grad.any() and q.grad.abs().max() <= 1e-6, name
+                torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+                continue
             assert p.grad is not None, name
             torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-6, msg=name)
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
