@@ -45,9 +45,10 @@ case "$phase" in
       --out "$R/train-27554" ;;
   core)   # when one call may be all there is: the kernels' main GPU tests, then the headline timings
     step 80 gpu-spadain $PYTEST_GPU -x tests/test_spadain_kernels.py
-    step 80 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "public_op or cudnn or long_sequence"
+    step 70 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "public_op or cudnn or long_sequence"
     step 60 spadain python bench/spadain_gpu.py --out "$R"
-    step 90 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
+    step 30 conv-layout python bench/conv_layout_gpu.py --out "$R"
+    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
     step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt \
       --out "$R/train" ;;
   *) echo "unknown phase $phase (tests|bench|core)"; exit 2 ;;
