@@ -19,6 +19,8 @@ step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
 git rev-parse --short HEAD 2>/dev/null || true
+# Build for this card only (torch's default is every arch it was built for: several times the nvcc time).
+export TORCH_CUDA_ARCH_LIST=$(python -c "import torch; print('%d.%d' % torch.cuda.get_device_capability())")
 step 130 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
 step 60 backends python - <<'PY'
