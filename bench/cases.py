@@ -12,8 +12,10 @@ Implementations (``kind`` comparator | library)
                 ``plain-sdpa`` (model), ``compile`` (``torch.compile`` of ``plain``).
     library     ``lib-<backend>`` for reference, triton, cuda and auto (op-level: the functional op with that
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
-                ``aniformer_kernels.patch`` applied to ``plain``). A backend that cannot run here is recorded as
-                skipped with the reason ``aniformer_kernels.explain_backend`` gives.
+                ``aniformer_kernels.patch`` applied to ``plain``); model suites also ``lib-auto-compile``
+                (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (inference replayed from a
+                CUDA graph) and ``lib-auto-ckpt`` (training with per-encoder checkpointing). A backend that cannot
+                run here is recorded as skipped with the reason ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
 Budget (the default GPU lists: a whole ``all`` run should stay near 8 minutes on an H100)
@@ -508,16 +510,17 @@ class ModelWorkload:
             return self._runner(transform(model) if transform else model)
         return build
 
-    def _lib_build(self, backend: str, graph: bool = False, **options):
+    def _lib_build(self, backend: str, graph: bool = False, transform: Optional[Callable] = None, **options):
         def build():
             model = self.ours_master(backend, **options).to(self.device)
             if graph:   # inference replayed from a CUDA graph (aniformer.inference.GraphedModel)
                 from aniformer.inference import GraphedModel
                 return GraphedModel(model.eval(), self.precision)
-            return self._runner(model)
+            return self._runner(transform(model) if transform else model)
         return build
 
-    def _lib_impl(self, backend: str, name: Optional[str] = None, graph: bool = False, **options) -> Impl:
+    def _lib_impl(self, backend: str, name: Optional[str] = None, graph: bool = False,
+                  transform: Optional[Callable] = None, **options) -> Impl:
         c, dt = self.case, self.precision.dtype
         detail, why = None, None
         for C in sorted(set(model_widths(c.C))):
@@ -529,7 +532,7 @@ class ModelWorkload:
                 detail = (f"attention {auto_choice('vertex_attention', t, t, t)}, "
                           f"spadain {auto_choice('spadain', t, cond)} (C={C})")
             del t, cond
-        build = self._lib_build(backend, graph, **options)
+        build = self._lib_build(backend, graph, transform, **options)
 
         def checked_build():
             if why is not None:
@@ -542,10 +545,10 @@ class ModelWorkload:
         out = [Impl("plain", "comparator", self._plain_build())]
         if c.dtype == "bf16":
             out.append(Impl("plain-sdpa", "comparator", self._plain_build(attention=baselines.sdpa_attention)))
+        def compiled(model):
+            torch._dynamo.reset()
+            return torch.compile(model, dynamic=False)
         if (c.V, c.B, c.C, c.dtype) == head:
-            def compiled(model):
-                torch._dynamo.reset()
-                return torch.compile(model, dynamic=False)
             out.append(Impl("compile", "comparator", self._plain_build(transform=compiled)))
 
         def patched(model):
@@ -554,6 +557,8 @@ class ModelWorkload:
         out.append(Impl("lib-patch", "library", self._plain_build(transform=patched)))
         gpu_large = self.device.type == "cuda" and c.V > REFERENCE_MODEL_MAX_V
         out += [self._lib_impl(b) for b in LIB_BACKENDS if not (b == "reference" and gpu_large)]
+        if (c.V, c.B, c.C, c.dtype) == head:   # our ops are torch.library ops: the whole model compiles
+            out.append(self._lib_impl("auto", "lib-auto-compile", transform=compiled))
         if not self.train and self.device.type == "cuda":
             out.append(self._lib_impl("auto", "lib-auto-graph", graph=True))
         if self.train:

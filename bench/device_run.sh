@@ -50,7 +50,7 @@ case "$phase" in
     step 70 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "public_op or cudnn or long_sequence"
     step 60 spadain python bench/spadain_gpu.py --out "$R"
     step 30 conv-layout python bench/conv_layout_gpu.py --out "$R"
-    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
+    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
     step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt \
       --out "$R/train" ;;
   *) echo "unknown phase $phase (tests|bench|core)"; exit 2 ;;
