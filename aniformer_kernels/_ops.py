@@ -63,7 +63,9 @@ def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
     def backward(ctx, grad_out, grad_lse):
         q, k, v, out, lse = ctx.saved_tensors
         # lse is an auxiliary output: nothing in the public API returns it, so its gradient is always zero.
-        dq, dk, dv = bwd_op(grad_out.contiguous(), q, k, v, out, lse, ctx.scale)
+        # Every backend reads the incoming gradient through its strides (or copies it itself): no copy here, which
+        # would transpose a channels-last gradient for nothing.
+        dq, dk, dv = bwd_op(grad_out, q, k, v, out, lse, ctx.scale)
         return dq, dk, dv, None
 
     fwd_op.register_autograd(backward, setup_context=setup_context)
@@ -105,7 +107,7 @@ def define_spadain_op(backend: str, fwd: Callable, bwd: Callable):
     def backward(ctx, grad_y, grad_mean, grad_rstd):
         x, cond, wg, bg, wb, bb, mean, rstd = ctx.saved_tensors
         need_cond = ctx.needs_input_grad[1]
-        dx, dcond, dwg, dbg, dwb, dbb = bwd_op(grad_y.contiguous(), x, cond, wg, bg, wb, bb, mean, rstd,
+        dx, dcond, dwg, dbg, dwb, dbb = bwd_op(grad_y, x, cond, wg, bg, wb, bb, mean, rstd,   # any strides (above)
                                                ctx.relu, need_cond)
         return dx, (dcond if need_cond else None), dwg, dbg, dwb, dbb, None, None
 

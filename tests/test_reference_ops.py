@@ -408,8 +408,8 @@ def test_compiled_ops_accept_permuted_inputs():
     want = f(x, q, k, v)
     want_grads = torch.autograd.grad(want.square().sum(), (x, q, k, v))
     torch.testing.assert_close(got, want)
-    for a, b in zip(grads, want_grads):
-        torch.testing.assert_close(a, b)
+    for a, b in zip(grads, want_grads):   # compiled and eager hand the ops gradients in different layouts, so the
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)   # GEMMs sum in different orders: fp32 rounding
 
 
 def test_reference_attention_runs_the_cloth_resolution_in_bounded_memory():

@@ -95,6 +95,10 @@ def test_triton_strided_inputs_and_no_cond_grad(triton_path):
     assert not inputs[0].is_contiguous() and not inputs[1].is_contiguous()
     grad_y = grad_y.transpose(1, 2).contiguous().transpose(1, 2)
     assert_matches_oracle(inputs, grad_y, "triton", relu=True, tol=2e-5, cond_grad=False)
+    # The kernels write y and dx in x's (channels-last) layout themselves: no layout copy is needed after them.
+    y, mean, rstd = tri_spadain._fwd(*inputs, 1e-5, True)
+    dx = tri_spadain._bwd(grad_y, *inputs, mean, rstd, True, False)[0]
+    assert y.stride() == dx.stride() == inputs[0].stride()
 
 
 def test_triton_large_offset_keeps_float32_accuracy(triton_path):

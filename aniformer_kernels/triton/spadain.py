@@ -33,7 +33,8 @@ Backward (g = dL/dy, masked by the recomputed ``y > 0`` when relu; dxhat = g * g
 
 Numerics: everything is computed in float32 (statistics, gamma/beta, sums); y and dx are stored in x's dtype, the
 parameter gradients in the parameters' dtype, dcond in cond's dtype. V = 1 (any constant row) gives var = 0, so
-xhat = 0, y = beta and dx = 0, as in the reference. x, cond and grad_y are read through their strides (no copies);
+xhat = 0, y = beta and dx = 0, as in the reference. x, cond and grad_y are read through their strides, and y and dx
+are written in x's layout (``empty_like``, e.g. channels-last), so no layout copy is made either way;
 offsets are 32-bit except for the batch offset, which is 64-bit.
 """
 
@@ -88,7 +89,7 @@ def _chunk_stats(x, mask, n):
 
 @triton.jit
 def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
-                sxb, sxc, sxv, scb, scc, scv, eps,
+                sxb, sxc, sxv, scb, scc, scv, syb, syc, syv, eps,
                 CC: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr,
                 ONE_TILE: tl.constexpr):
     pid_c = tl.program_id(0)
@@ -97,7 +98,7 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
     cmask = offs_c < C
     ar = tl.arange(0, BLOCK_V)
     x_rows = X + b * sxb + offs_c[:, None] * sxc
-    y_rows = Y + b * C * V + offs_c[:, None] * V
+    y_rows = Y + b * syb + offs_c[:, None] * syc
     c_base = COND + b * scb
     vf = V * 1.0
     if ONE_TILE:
@@ -108,7 +109,7 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
         rstd = 1.0 / tl.sqrt(m2 / vf + eps)
         gamma, beta = _gamma_beta(c_base + ar * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
         y = _modulate(x, mean, rstd, gamma, beta, RELU)
-        tl.store(y_rows + ar[None, :], y.to(Y.dtype.element_ty), mask=m)
+        tl.store(y_rows + ar[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
     else:
         mean = tl.zeros([BLOCK_C], tl.float32)
         m2 = tl.zeros([BLOCK_C], tl.float32)
@@ -133,7 +134,7 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
             gamma, beta = _gamma_beta(c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
                                       BLOCK_C, BLOCK_V)
             y = _modulate(x, mean, rstd, gamma, beta, RELU)
-            tl.store(y_rows + offs_v[None, :], y.to(Y.dtype.element_ty), mask=m)
+            tl.store(y_rows + offs_v[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
     tl.store(MEAN + b * C + offs_c, mean, mask=cmask)
     tl.store(RSTD + b * C + offs_c, rstd, mask=cmask)
 
@@ -160,7 +161,7 @@ def _param_sums(gx, g, cond_ptrs, scc, vmask, acc_w, acc_b, CC: tl.constexpr, CC
 
 @triton.jit
 def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
-                sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv,
+                sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv, sdb, sdc, sdv,
                 CC: tl.constexpr, CCP: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr,
                 BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr):
     pid_c = tl.program_id(0)
@@ -170,7 +171,7 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
     ar = tl.arange(0, BLOCK_V)
     x_rows = X + b * sxb + offs_c[:, None] * sxc
     g_rows = G + b * sgb + offs_c[:, None] * sgc
-    dx_rows = DX + b * C * V + offs_c[:, None] * V
+    dx_rows = DX + b * sdb + offs_c[:, None] * sdc
     c_base = COND + b * scb
     mean = tl.load(MEAN + b * C + offs_c, mask=cmask, other=0.0)
     rstd = tl.load(RSTD + b * C + offs_c, mask=cmask, other=0.0)
@@ -196,7 +197,7 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
         s_g = tl.sum(g, axis=1)
         acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
         dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
-        tl.store(dx_rows + ar[None, :], dx.to(DX.dtype.element_ty), mask=m)
+        tl.store(dx_rows + ar[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
     else:
         for start in range(0, V, BLOCK_V):
             offs_v = start + ar
@@ -223,7 +224,7 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
                                       BLOCK_C, BLOCK_V)
             xhat, g, dxhat = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
-            tl.store(dx_rows + offs_v[None, :], dx.to(DX.dtype.element_ty), mask=m)
+            tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
     # Partials laid out (B, 2*CC + 2, C): rows 0..CC-1 dwg, CC..2CC-1 dwb, 2CC dbg, 2CC+1 dbb.
     part = PART + b * (2 * CC + 2) * C
     kk = tl.arange(0, CCP)[None, :]
@@ -280,6 +281,12 @@ def _row_tiling(C: int, V: int):
     return block_c, block_v, one_tile, num_warps
 
 
+def _empty_like_fake(x):
+    """An output in the layout the fake impl promises (``torch.empty_like(x)``: x's strides when x is dense, e.g.
+    channels-last), written directly by the kernels through its strides, so no layout copy follows."""
+    return torch.empty_like(x)
+
+
 def _launch_params(wg, bg, wb, bb):
     # The parameters are tiny (C x Cc); a contiguous copy makes the kernels' [c * CC + k] indexing valid.
     return wg.contiguous(), bg.contiguous(), wb.contiguous(), bb.contiguous()
@@ -299,16 +306,16 @@ def _fwd_impl(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
     B, C, V = x.shape
     Cc = cond.shape[1]
     wg, bg, wb, bb = _launch_params(wg, bg, wb, bb)
-    y = torch.empty((B, C, V), dtype=x.dtype, device=x.device)
+    y = _empty_like_fake(x)
     mean = torch.empty((B, C), dtype=torch.float32, device=x.device)
     rstd = torch.empty((B, C), dtype=torch.float32, device=x.device)
     block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
     grid = (triton.cdiv(C, block_c), B)
     _fwd_kernel[grid](x, cond, wg, bg, wb, bb, y, mean, rstd, C, V,
                       x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2),
-                      float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
+                      y.stride(0), y.stride(1), y.stride(2), float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
                       num_warps=num_warps)
-    return like_fake(y, x), mean, rstd
+    return y, mean, rstd
 
 
 def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
@@ -322,13 +329,13 @@ def _bwd_impl(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond
     ccp = triton.next_power_of_2(Cc)
     wg_c, bg_c, wb_c, bb_c = _launch_params(wg, bg, wb, bb)
     mean, rstd = mean.contiguous(), rstd.contiguous()
-    dx = torch.empty((B, C, V), dtype=x.dtype, device=x.device)
+    dx = _empty_like_fake(x)
     part = torch.empty((B, 2 * Cc + 2, C), dtype=torch.float32, device=x.device)
     block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
     strides = (grad_y.stride(0), grad_y.stride(1), grad_y.stride(2), x.stride(0), x.stride(1), x.stride(2),
                cond.stride(0), cond.stride(1), cond.stride(2))
     _bwd_kernel[(triton.cdiv(C, block_c), B)](
-        grad_y, x, cond, wg_c, bg_c, wb_c, bb_c, mean, rstd, dx, part, C, V, *strides,
+        grad_y, x, cond, wg_c, bg_c, wb_c, bb_c, mean, rstd, dx, part, C, V, *strides, *dx.stride(),
         CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
         num_warps=num_warps)
     # Separate copies: custom-op outputs may not alias one another.
@@ -346,7 +353,7 @@ def _bwd_impl(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond
         dcond = like_fake(dcond, cond)
     else:
         dcond = cond.new_empty((0,))
-    return like_fake(dx, x), dcond, like_fake(dwg, wg), like_fake(dbg, bg), like_fake(dwb, wb), like_fake(dbb, bb)
+    return dx, dcond, like_fake(dwg, wg), like_fake(dbg, bg), like_fake(dwb, wb), like_fake(dbb, bb)
 
 
 def _available():
