@@ -138,6 +138,24 @@ def test_cuda_backend_reports_why_it_cannot_run():
     assert "cuda" in ak.explain_backend("spadain", inputs[0], inputs[1])
 
 
+def test_cuda_defers_permuted_x_to_triton():
+    """auto leaves a channels-last x to Triton (which reads and writes it in place); a contiguous x stays CUDA's."""
+    from aniformer_kernels.cuda import spadain as cuda_spadain
+    x, cond = make_inputs(1, 4, 6)[0][:2]
+    assert cuda_spadain.defer(x, cond) is None
+    assert "not contiguous" in cuda_spadain.defer(x.transpose(1, 2).contiguous().transpose(1, 2), cond)
+
+
+@pytest.mark.gpu
+def test_gpu_auto_picks_triton_for_channels_last():
+    inputs, _ = make_inputs(2, 64, 999, device="cuda")
+    cl = inputs[0].transpose(1, 2).contiguous().transpose(1, 2)
+    if "cuda" in ak.available_backends("spadain"):
+        assert ak._dispatch.resolve("spadain", "auto", inputs[0], inputs[1]).backend == "cuda"
+    assert ak._dispatch.resolve("spadain", "auto", cl, inputs[1]).backend == "triton"
+    assert ak._dispatch.resolve("spadain", "cuda", cl, inputs[1]).backend == "cuda"   # explicit: still runs
+
+
 @pytest.mark.skipif(torch.version.cuda is not None, reason="needs a CPU build of torch")
 def test_cuda_extension_reason_on_cpu_torch():
     from aniformer_kernels.cuda import spadain as cuda_spadain

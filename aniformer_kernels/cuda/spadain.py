@@ -131,6 +131,16 @@ def supports(x, cond, *args) -> Optional[str]:
     return None
 
 
+def defer(x, cond, *args) -> Optional[str]:
+    """Why ``auto`` should leave these inputs to the Triton kernels, or None. The CUDA kernels read and write
+    contiguous (B, C, V) rows, so a permuted x (e.g. channels-last) costs them a copy in and a copy out, which the
+    Triton kernels (any strides, outputs in x's layout) do not make."""
+    if not x.is_contiguous():
+        return "x is not contiguous (the CUDA kernels would copy it in and the output back; triton reads it in place)"
+    return None
+
+
 spadain_cuda = define_spadain_op("cuda", _fwd, _bwd)
 
-_dispatch.register("spadain", "cuda", spadain_cuda, priority=20, available=_available, supports=supports)
+_dispatch.register("spadain", "cuda", spadain_cuda, priority=20, available=_available, supports=supports,
+                   defer=defer)
