@@ -150,10 +150,10 @@ def test_cuda_defers_permuted_x_to_triton():
 def test_gpu_auto_picks_triton_for_channels_last():
     inputs, _ = make_inputs(2, 64, 999, device="cuda")
     cl = inputs[0].transpose(1, 2).contiguous().transpose(1, 2)
+    assert ak._dispatch.resolve("spadain", "auto", cl, inputs[1]).backend == "triton"
     if "cuda" in ak.available_backends("spadain"):
         assert ak._dispatch.resolve("spadain", "auto", inputs[0], inputs[1]).backend == "cuda"
-    assert ak._dispatch.resolve("spadain", "auto", cl, inputs[1]).backend == "triton"
-    assert ak._dispatch.resolve("spadain", "cuda", cl, inputs[1]).backend == "cuda"   # explicit: still runs
+        assert ak._dispatch.resolve("spadain", "cuda", cl, inputs[1]).backend == "cuda"   # explicit: still runs
 
 
 @pytest.mark.skipif(torch.version.cuda is not None, reason="needs a CPU build of torch")
