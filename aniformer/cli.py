@@ -84,7 +84,7 @@ def _cmd_eval(a) -> int:
     from .evaluate import evaluate_checkpoint, format_report
     out = a.out or os.path.join(os.path.dirname(os.path.abspath(a.checkpoint)), "eval.json")
     report = evaluate_checkpoint(a.checkpoint, out=out, pairs=a.pairs, batch_size=a.batch_size, device=a.device,
-                                 backend=a.backend, bf16=a.bf16)
+                                 backend=a.backend, precision=a.precision)
     print(format_report(report["splits"]))
     print(f"report: {out}")
     return 0
@@ -121,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--device", default="auto")
     p.add_argument("--backend", default=None, help="override the checkpoint's backend")
-    p.add_argument("--bf16", action="store_true")
+    p.add_argument("--precision", choices=("fp32", "tf32", "bf16"), default="fp32",
+                   help="precision policy (aniformer.inference.Precision)")
 
     p = sub.add_parser("animate", help="pose a target mesh with a driving sequence; meshes + preview PNG",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -46,13 +46,16 @@ def split_members(bodies, split: str) -> Tuple[Sequence[int], Sequence[int]]:
 
 @torch.no_grad()
 def evaluate(model, bodies, *, frames: int, pairs: int = 256, batch_size: int = 8, device="cpu",
-             splits: Sequence[str] = SPLITS, bf16: bool = False, shuffle_vertices: bool = True,
+             splits: Sequence[str] = SPLITS, precision="fp32", shuffle_vertices: bool = True,
              target_pose: str = "random", origin=None) -> Dict[str, dict]:
-    """PMD of ``model`` (run in the frame centred on ``origin``, see :func:`aniformer.train.predict`) and of the
-    baseline on each split: ``{split: {pmd, baseline_pmd, pmd_x1e-4, baseline_pmd_x1e-4, pairs, meshes}}``."""
+    """PMD of ``model`` (run in the frame centred on ``origin``, see :func:`aniformer.train.predict`, under the
+    precision policy ``precision`` of :mod:`aniformer.inference`) and of the baseline on each split:
+    ``{split: {pmd, baseline_pmd, pmd_x1e-4, baseline_pmd_x1e-4, pairs, meshes}}``."""
     from .data import PairDataset
+    from .inference import as_precision
     from .train import predict
     device = torch.device(device)
+    policy = as_precision(precision)
     was_training = model.training
     model.eval()
     report = {}
@@ -66,7 +69,7 @@ def evaluate(model, bodies, *, frames: int, pairs: int = 256, batch_size: int = 
             driving = batch["driving"].to(device).float()
             target = batch["target"].to(device).float()
             gt = batch["gt"].to(device).float()
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
+            with policy.apply(device.type):
                 pred = predict(model, driving, target, origin)
             total += pmd(pred.float(), gt).sum().item()
             base += pmd(target[:, None].expand_as(gt), gt).sum().item()
@@ -81,16 +84,16 @@ def evaluate(model, bodies, *, frames: int, pairs: int = 256, batch_size: int = 
 
 
 def evaluate_checkpoint(checkpoint: str, *, out: Optional[str] = None, pairs: int = 256, batch_size: int = 8,
-                        device: str = "auto", backend: Optional[str] = None, bf16: bool = False) -> dict:
+                        device: str = "auto", backend: Optional[str] = None, precision: str = "fp32") -> dict:
     """Load a training checkpoint, rebuild its synthetic bodies, evaluate, and write the JSON report to ``out``."""
     from .train import load_model, make_bodies, resolve_device, shuffles
     dev = resolve_device(device)
     model, cfg, ckpt = load_model(checkpoint, dev, backend=backend)
     results = evaluate(model, make_bodies(cfg), frames=cfg.frames, pairs=pairs, batch_size=batch_size,
-                       device=dev, bf16=bf16, shuffle_vertices=shuffles(cfg),
+                       device=dev, precision=precision, shuffle_vertices=shuffles(cfg),
                        target_pose=cfg.target_pose, origin=cfg.origin)
     report = {"checkpoint": os.path.abspath(checkpoint), "step": int(ckpt["step"]), "device": str(dev),
-              "backend": backend or cfg.backend, "bf16": bf16, "pmd_unit_note":
+              "backend": backend or cfg.backend, "precision": precision, "pmd_unit_note":
               "pmd is the raw mean squared error per coordinate after bounding-box centring; *_x1e-4 is it / 1e-4",
               "splits": results, "config": ckpt["config"]}
     if out is not None:
