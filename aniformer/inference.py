@@ -18,6 +18,12 @@ a visible share of a ~1 ms forward. ``GraphedModel`` captures one forward per in
 stream that also triggers every lazy build and autotune) into a ``torch.cuda.CUDAGraph`` and replays it; inputs are
 copied into the graph's static buffers, so callers pass ordinary tensors. The model's weights must not be replaced
 (in-place updates are seen by the replay; new Parameter objects are not).
+
+Training with CUDA graphs (``graphed_for_training``): the same launch gaps cost the backward too (about 1.8 ms of
+idle GPU in an 11.8 ms attention backward was measured on the H100, ``bench/NOTES.md``). ``graphed_for_training``
+wraps ``torch.cuda.make_graphed_callables`` around the model under a precision policy: forward and backward are
+captured once for one input shape and replayed; the loss and the optimizer step stay outside (Adam updates the
+parameters in place, which the replays see).
 """
 
 from __future__ import annotations
@@ -123,3 +129,29 @@ class GraphedModel:
         t.copy_(target)
         graph.replay()
         return out
+
+
+class _PolicyForward(torch.nn.Module):
+    """``model(driving, target)`` under a precision policy, as one module (what make_graphed_callables captures)."""
+
+    def __init__(self, model: torch.nn.Module, precision: Precision):
+        super().__init__()
+        self.model, self.precision = model, precision
+
+    def forward(self, driving, target):
+        with self.precision.apply("cuda"):
+            return self.model(driving, target)
+
+
+def graphed_for_training(model: torch.nn.Module, driving: torch.Tensor, target: torch.Tensor,
+                         precision="fp32", warmup: int = 3) -> torch.nn.Module:
+    """A module computing ``model(driving, target)`` under ``precision`` whose forward and backward replay CUDA
+    graphs captured for these input shapes (module docstring). Call it with tensors of the same shapes, dtypes and
+    devices as ``driving`` and ``target``; it returns a tensor with autograd history. The model must be in train
+    mode and its parameters must stay the same objects."""
+    if not (driving.is_cuda and target.is_cuda):
+        raise ValueError(f"graphed_for_training takes CUDA tensors, got driving on {driving.device} and target on "
+                         f"{target.device}")
+    wrapped = _PolicyForward(model, as_precision(precision))
+    return torch.cuda.make_graphed_callables(wrapped, (driving.detach(), target.detach()),
+                                             num_warmup_iters=int(warmup))

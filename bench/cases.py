@@ -13,8 +13,8 @@ Implementations (``kind`` comparator | library)
     library     ``lib-<backend>`` for reference, triton, cuda and auto (op-level: the functional op with that
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
                 ``aniformer_kernels.patch`` applied to ``plain``); model suites also ``lib-auto-compile``
-                (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (inference replayed from a
-                CUDA graph) and ``lib-auto-ckpt`` (training with per-encoder checkpointing). A backend that cannot
+                (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (CUDA graphs: inference, or
+                forward and backward of a training step) and ``lib-auto-ckpt`` (training with per-encoder checkpointing). A backend that cannot
                 run here is recorded as skipped with the reason ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
@@ -513,9 +513,12 @@ class ModelWorkload:
     def _lib_build(self, backend: str, graph: bool = False, transform: Optional[Callable] = None, **options):
         def build():
             model = self.ours_master(backend, **options).to(self.device)
-            if graph:   # inference replayed from a CUDA graph (aniformer.inference.GraphedModel)
+            if graph and not self.train:   # inference replayed from a CUDA graph
                 from aniformer.inference import GraphedModel
                 return GraphedModel(model.eval(), self.precision)
+            if graph:                      # forward and backward replayed from CUDA graphs
+                from aniformer.inference import graphed_for_training
+                model = graphed_for_training(model.train(), *self.make_inputs(0)[:2], self.precision)
             return self._runner(transform(model) if transform else model)
         return build
 
@@ -559,7 +562,7 @@ class ModelWorkload:
         out += [self._lib_impl(b) for b in LIB_BACKENDS if not (b == "reference" and gpu_large)]
         if (c.V, c.B, c.C, c.dtype) == head:   # our ops are torch.library ops: the whole model compiles
             out.append(self._lib_impl("auto", "lib-auto-compile", transform=compiled))
-        if not self.train and self.device.type == "cuda":
+        if self.device.type == "cuda":
             out.append(self._lib_impl("auto", "lib-auto-graph", graph=True))
         if self.train:
             # Activation checkpointing per encoder: the memory-bound configuration of issue 7's V = 27,554 target.

@@ -7,7 +7,7 @@ import torch
 
 import public_structure as pub
 from aniformer import from_public_checkpoint
-from aniformer.inference import GraphedModel, Precision
+from aniformer.inference import GraphedModel, Precision, graphed_for_training
 from aniformer.model import AniFormer
 
 
@@ -73,6 +73,35 @@ def test_graphed_model_needs_cuda():
         pytest.skip("CUDA present")
     with pytest.raises(RuntimeError, match="CUDA"):
         GraphedModel(_model())
+
+
+def test_graphed_training_takes_cuda_tensors_only():
+    with pytest.raises(ValueError, match="CUDA tensors"):
+        graphed_for_training(_model(), *_inputs())
+
+
+@pytest.mark.gpu
+def test_graphed_training_step_matches_eager():
+    """Forward and backward replayed from CUDA graphs give eager's loss and gradients, step after step (the
+    parameters change in place between replays)."""
+    torch.manual_seed(3)
+    eager = _model(backend=None, C=64).cuda().train()
+    graphed_src = copy.deepcopy(eager)
+    driving, target = _inputs(V=6890, N=2, T=3, device="cuda", seed=1)
+    graphed = graphed_for_training(graphed_src, driving, target, "fp32")
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-3) for m in (eager, graphed_src)]
+    for step in range(3):
+        d, t = _inputs(V=6890, N=2, T=3, device="cuda", seed=10 + step)
+        losses = []
+        for m, opt in zip((eager, graphed), opts):
+            opt.zero_grad(set_to_none=False)
+            loss = m(d, t).square().mean()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        assert abs(losses[0] - losses[1]) <= 1e-5 * abs(losses[0]), (step, losses)
+        for (name, a), b in zip(eager.named_parameters(), graphed_src.parameters()):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
 
 
 @pytest.mark.gpu
