@@ -232,6 +232,29 @@ def test_gpu_public_op_error_at_most_twice_plain_torch(C, dtype):
     _check_against_plain((out,) + grads, q, k, v, do, 1.0)
 
 
+def test_cudnn_refusal_falls_back_to_flash_once(monkeypatch):
+    """When cuDNN raises for a shape, that shape runs our flash forward from then on, with one warning."""
+    q, k, v, _ = _inputs(1, 16, 16, 37, torch.float32, device="cpu")
+    calls = []
+
+    def refuse(*args):
+        calls.append(1)
+        raise RuntimeError("cuDNN Frontend error: No valid execution plans built.")
+    monkeypatch.setattr(tri_attn, "forward_algorithm", lambda *a: "cudnn")
+    monkeypatch.setattr(tri_attn, "_cudnn_forward", refuse)
+    monkeypatch.setattr(tri_attn, "_CUDNN_REFUSED", set())
+    with pytest.warns(UserWarning, match="cuDNN refused"):
+        out, lse = tri_attn._fwd(q, k, v, 1.0)
+    want_out, want_lse = _flash.flash_forward(q, k, v, 1.0)
+    torch.testing.assert_close(out, want_out)
+    torch.testing.assert_close(lse, want_lse)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tri_attn._fwd(q, k, v, 1.0)          # remembered: no second attempt, no second warning
+    assert len(calls) == 1
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
 @pytest.mark.parametrize("V", [1, 37, 6890])

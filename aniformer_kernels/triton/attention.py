@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from typing import Optional
 
 import torch
@@ -60,6 +61,8 @@ except ImportError as exc:  # triton missing or broken: the backend reports itse
 
 _MAX_C = 1024
 _MAX_NUMEL = 2**31
+#: (shape, dtype) that cuDNN refused in this process; they run the flash forward instead.
+_CUDNN_REFUSED: set = set()
 
 
 def _interpret() -> bool:
@@ -100,7 +103,16 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     with _on_device(q):
         alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
         if alg == "cudnn":
-            return _cudnn_forward(q, k, v, scale)
+            if (q.shape, q.dtype) not in _CUDNN_REFUSED:
+                try:
+                    return _cudnn_forward(q, k, v, scale)
+                except RuntimeError as exc:
+                    # cuDNN's support depends on its version and the card ("no valid execution plan"): run our
+                    # flash kernel for this shape from now on, and say so once.
+                    _CUDNN_REFUSED.add((q.shape, q.dtype))
+                    warnings.warn(f"vertex_attention (triton): cuDNN refused {tuple(q.shape)} {q.dtype} "
+                                  f"({str(exc).splitlines()[0][:200]}); using the Triton flash forward for it")
+            alg = "flash"
         if alg == "flash":
             return _flash.flash_forward(q, k, v, scale)
         return _chunked.chunked_forward(q, k, v, scale)
