@@ -49,6 +49,7 @@ _BACKEND_MODULES = (
     "aniformer_kernels.triton.spadain",
     "aniformer_kernels.cuda.spadain",
 )
+# Ops: vertex_attention, spadain, and spadain_dual (two SPAdaINs of one x; reference and triton only).
 
 
 class BackendUnavailableError(RuntimeError):
@@ -152,8 +153,10 @@ def resolve(op: str, backend: Optional[str], *args) -> Impl:
                 raise BackendUnavailableError(f"{op}: backend {choice!r} was requested but cannot run: {why}")
             return impl
     err = _import_error_for(choice)
-    raise BackendUnavailableError(f"{op}: backend {choice!r} was requested but is not installed"
-                                  + (f" ({err})" if err else ""))
+    if err:
+        raise BackendUnavailableError(f"{op}: backend {choice!r} was requested but is not installed ({err})")
+    raise BackendUnavailableError(f"{op}: backend {choice!r} has no implementation of this op (implemented by: "
+                                  f"{', '.join(i.backend for i, _ in candidates)})")
 
 
 def _import_error_for(backend: str) -> Optional[str]:

@@ -17,6 +17,9 @@ SPAdaIN
     backward ``(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu, need_cond_grad) -> (dx, dcond, dwg, dbg, dwb, dbb)``
     ``dcond`` is an empty tensor when ``need_cond_grad`` is false. Only x, cond, the parameters and the two (B, C)
     statistics are saved: γ, β, the normalised x and the ReLU mask are recomputed in the backward.
+    ``spadain_dual``: the same with two parameter sets (wg1, bg1, wb1, bb1, wg2, bg2, wb2, bb2) on one
+    normalisation of x: ``-> (y1, y2, mean, rstd)``; backward ``(grad_y1, grad_y2, x, cond, 8 params, mean, rstd,
+    relu, need_cond_grad) -> (dx, dcond, 8 parameter gradients)``.
 """
 
 from __future__ import annotations
@@ -73,43 +76,56 @@ def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
     return fwd_op
 
 
-def define_spadain_op(backend: str, fwd: Callable, bwd: Callable):
-    """Register the forward/backward launchers of one backend; returns the forward op."""
-    name = f"spadain_{backend}"
+def _param_names(sets: int):
+    if sets == 1:
+        return ["weight_gamma", "bias_gamma", "weight_beta", "bias_beta"]
+    return [f"{n}{i}" for i in range(1, sets + 1) for n in ("weight_gamma", "bias_gamma", "weight_beta", "bias_beta")]
+
+
+def define_spadain_op(backend: str, fwd: Callable, bwd: Callable, sets: int = 1):
+    """Register the forward/backward launchers of one backend; returns the forward op. ``sets`` parameter sets
+    modulate one normalisation of x (``sets=2``: the op ``spadain_dual``, two outputs); the schema, fakes and
+    autograd are generated for that count."""
+    name = f"spadain_{backend}" if sets == 1 else f"spadain_dual_{backend}"
+    params = _param_names(sets)
+    n_p = len(params)
+    ps = ", ".join(f"Tensor {p}" for p in params)
+    grads_in = ", ".join(["Tensor grad_y"] if sets == 1 else [f"Tensor grad_y{i}" for i in range(1, sets + 1)])
     fwd_op = torch.library.custom_op(
         f"{_NS}::{name}", fwd, mutates_args=(),
-        schema="(Tensor x, Tensor cond, Tensor weight_gamma, Tensor bias_gamma, Tensor weight_beta, "
-               "Tensor bias_beta, float eps, bool relu) -> (Tensor, Tensor, Tensor)")
+        schema=f"(Tensor x, Tensor cond, {ps}, float eps, bool relu) -> ({', '.join(['Tensor'] * (sets + 2))})")
     bwd_op = torch.library.custom_op(
         f"{_NS}::{name}_backward", bwd, mutates_args=(),
-        schema="(Tensor grad_y, Tensor x, Tensor cond, Tensor weight_gamma, Tensor bias_gamma, "
-               "Tensor weight_beta, Tensor bias_beta, Tensor mean, Tensor rstd, bool relu, bool need_cond_grad)"
-               " -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)")
+        schema=f"({grads_in}, Tensor x, Tensor cond, {ps}, Tensor mean, Tensor rstd, bool relu, "
+               f"bool need_cond_grad) -> ({', '.join(['Tensor'] * (n_p + 2))})")
 
     @fwd_op.register_fake
-    def _(x, cond, wg, bg, wb, bb, eps, relu):
+    def _(x, cond, *rest):
         B, C, _ = x.shape
         stat = x.new_empty((B, C), dtype=stat_dtype(x.dtype))
-        return torch.empty_like(x), stat, stat.clone()
+        return (*(torch.empty_like(x) for _ in range(sets)), stat, stat.clone())
 
     @bwd_op.register_fake
-    def _(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu, need_cond_grad):
+    def _(*args):
+        x, cond, p = args[sets], args[sets + 1], args[sets + 2: sets + 2 + n_p]
+        need_cond_grad = args[-1]
         dcond = torch.empty_like(cond) if need_cond_grad else cond.new_empty((0,))
-        return (torch.empty_like(x), dcond, torch.empty_like(wg), torch.empty_like(bg),
-                torch.empty_like(wb), torch.empty_like(bb))
+        return (torch.empty_like(x), dcond, *(torch.empty_like(t) for t in p))
 
     def setup_context(ctx, inputs, output):
-        x, cond, wg, bg, wb, bb, eps, relu = inputs
-        _, mean, rstd = output
-        ctx.save_for_backward(x, cond, wg, bg, wb, bb, mean, rstd)
-        ctx.relu = relu
+        x, cond, *p = inputs[: 2 + n_p]
+        ctx.relu = inputs[-1]
+        mean, rstd = output[sets:]
+        ctx.save_for_backward(x, cond, *p, mean, rstd)
 
-    def backward(ctx, grad_y, grad_mean, grad_rstd):
-        x, cond, wg, bg, wb, bb, mean, rstd = ctx.saved_tensors
+    def backward(ctx, *grads):
+        x, cond, *p, mean, rstd = ctx.saved_tensors
         need_cond = ctx.needs_input_grad[1]
-        dx, dcond, dwg, dbg, dwb, dbb = bwd_op(grad_y, x, cond, wg, bg, wb, bb, mean, rstd,   # any strides (above)
-                                               ctx.relu, need_cond)
-        return dx, (dcond if need_cond else None), dwg, dbg, dwb, dbb, None, None
+        # An output the loss does not use has no gradient: it contributes zeros. Every backend reads the gradients
+        # through their strides (or copies them itself).
+        gy = [g if g is not None else torch.zeros_like(x) for g in grads[:sets]]
+        dx, dcond, *dp = bwd_op(*gy, x, cond, *p, mean, rstd, ctx.relu, need_cond)
+        return (dx, dcond if need_cond else None, *dp, None, None)
 
     fwd_op.register_autograd(backward, setup_context=setup_context)
     _DEFINED[name] = fwd_op

@@ -3,7 +3,7 @@ backend's ``torch.library`` op. Nothing else lives here."""
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Sequence, Tuple
 
 import torch
 
@@ -49,11 +49,31 @@ def spadain(x: torch.Tensor, cond: torch.Tensor, weight_gamma: torch.Tensor, bia
     Returns:
         ``(B, C, V)`` in the dtype of x.
     """
-    if isinstance(weight_gamma, torch.Tensor) and weight_gamma.dim() == 3 and weight_gamma.shape[-1] == 1:
-        weight_gamma = weight_gamma.squeeze(-1)
-    if isinstance(weight_beta, torch.Tensor) and weight_beta.dim() == 3 and weight_beta.shape[-1] == 1:
-        weight_beta = weight_beta.squeeze(-1)
-    check_spadain_args(x, cond, weight_gamma, bias_gamma, weight_beta, bias_beta)
+    params = _checked_params(x, cond, (weight_gamma, bias_gamma, weight_beta, bias_beta))
     impl = _dispatch.resolve("spadain", backend, x, cond)
-    y, _, _ = impl.fn(x, cond, weight_gamma, bias_gamma, weight_beta, bias_beta, float(eps), bool(relu))
+    y, _, _ = impl.fn(x, cond, *params, float(eps), bool(relu))
     return y
+
+
+def spadain_dual(x: torch.Tensor, cond: torch.Tensor, params1: Sequence[torch.Tensor],
+                 params2: Sequence[torch.Tensor], *, eps: float = 1e-5, relu: bool = False,
+                 backend: Optional[str] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Two SPAdaINs of the same x, ``(spadain(x, cond, *params1), spadain(x, cond, *params2))``, from one
+    normalisation: x is read once for both outputs (and once in the backward for both gradients). Each ``params``
+    is ``(weight_gamma, bias_gamma, weight_beta, bias_beta)`` as for :func:`spadain`; eps and relu are shared.
+    This is the residual block's ``spadain1`` and ``spadain_res``."""
+    p1 = _checked_params(x, cond, tuple(params1))
+    p2 = _checked_params(x, cond, tuple(params2))
+    impl = _dispatch.resolve("spadain_dual", backend, x, cond)
+    y1, y2, _, _ = impl.fn(x, cond, *p1, *p2, float(eps), bool(relu))
+    return y1, y2
+
+
+def _checked_params(x, cond, params):
+    """The four modulation parameters with Conv1d weights ``(C, Cc, 1)`` squeezed to ``(C, Cc)``, checked."""
+    if len(params) != 4:
+        raise ValueError(f"expected (weight_gamma, bias_gamma, weight_beta, bias_beta), got {len(params)} tensors")
+    wg, bg, wb, bb = (w.squeeze(-1) if isinstance(w, torch.Tensor) and w.dim() == 3 and w.shape[-1] == 1 else w
+                      for w in params)
+    check_spadain_args(x, cond, wg, bg, wb, bb)
+    return wg, bg, wb, bb

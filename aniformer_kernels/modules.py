@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .functional import spadain, vertex_attention
+from .functional import spadain, spadain_dual, vertex_attention
 
 
 class VertexSelfAttention(nn.Module):
@@ -62,13 +62,19 @@ class SPAdaIN(nn.Module):
         self.conv_weight = nn.Conv1d(cond_channels, channels, kernel_size=1)
         self.conv_bias = nn.Conv1d(cond_channels, channels, kernel_size=1)
 
+    def params(self):
+        """(weight_gamma, bias_gamma, weight_beta, bias_beta) as the functional ops take them."""
+        return self.conv_weight.weight, self.conv_weight.bias, self.conv_bias.weight, self.conv_bias.bias
+
     def forward(self, x: torch.Tensor, cond: torch.Tensor, *, relu: bool = False) -> torch.Tensor:
-        return spadain(x, cond, self.conv_weight.weight, self.conv_weight.bias, self.conv_bias.weight,
-                       self.conv_bias.bias, eps=self.eps, relu=relu, backend=self.backend)
+        return spadain(x, cond, *self.params(), eps=self.eps, relu=relu, backend=self.backend)
 
 
 class SPAdaINResBlock(nn.Module):
-    """``conv2(relu(spadain2(conv1(relu(spadain1(x))))) + conv_res(relu(spadain_res(x)))``, all SPAdaINs on cond."""
+    """``conv2(relu(spadain2(conv1(relu(spadain1(x))))) + conv_res(relu(spadain_res(x)))``, all SPAdaINs on cond.
+
+    spadain1 and spadain_res run as one :func:`spadain_dual` (one normalisation of x for both; spadain1's eps and
+    backend serve both, as the constructor gives them the same)."""
 
     def __init__(self, cond_channels: int, channels: int, *, eps: float = 1e-5, backend: Optional[str] = None):
         super().__init__()
@@ -80,5 +86,8 @@ class SPAdaINResBlock(nn.Module):
         self.conv_res = nn.Conv1d(channels, channels, kernel_size=1)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        out = self.conv2(self.spadain2(self.conv1(self.spadain1(x, cond, relu=True)), cond, relu=True))
-        return out + self.conv_res(self.spadain_res(x, cond, relu=True))
+        # spadain1 and spadain_res normalise the same x: one fused op serves both (x read once).
+        a, r = self.spadain1, self.spadain_res
+        h, res = spadain_dual(x, cond, a.params(), r.params(), eps=a.eps, relu=True, backend=a.backend)
+        out = self.conv2(self.spadain2(self.conv1(h), cond, relu=True))
+        return out + self.conv_res(res)

@@ -88,10 +88,10 @@ def _chunk_stats(x, mask, n):
 
 
 @triton.jit
-def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
+def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, C, V,
                 sxb, sxc, sxv, scb, scc, scv, syb, syc, syv, eps,
                 CC: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr,
-                ONE_TILE: tl.constexpr):
+                ONE_TILE: tl.constexpr, DUAL: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
     offs_c = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
@@ -99,6 +99,7 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
     ar = tl.arange(0, BLOCK_V)
     x_rows = X + b * sxb + offs_c[:, None] * sxc
     y_rows = Y + b * syb + offs_c[:, None] * syc
+    y2_rows = Y2 + b * syb + offs_c[:, None] * syc     # DUAL: a second output, same layout as the first
     c_base = COND + b * scb
     vf = V * 1.0
     if ONE_TILE:
@@ -110,6 +111,11 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
         gamma, beta = _gamma_beta(c_base + ar * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
         y = _modulate(x, mean, rstd, gamma, beta, RELU)
         tl.store(y_rows + ar[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
+        if DUAL:
+            gamma, beta = _gamma_beta(c_base + ar * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, CC,
+                                      BLOCK_C, BLOCK_V)
+            y = _modulate(x, mean, rstd, gamma, beta, RELU)
+            tl.store(y2_rows + ar[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
     else:
         mean = tl.zeros([BLOCK_C], tl.float32)
         m2 = tl.zeros([BLOCK_C], tl.float32)
@@ -135,6 +141,11 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, MEAN, RSTD, C, V,
                                       BLOCK_C, BLOCK_V)
             y = _modulate(x, mean, rstd, gamma, beta, RELU)
             tl.store(y_rows + offs_v[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
+            if DUAL:
+                gamma, beta = _gamma_beta(c_base + offs_v * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, CC,
+                                          BLOCK_C, BLOCK_V)
+                y = _modulate(x, mean, rstd, gamma, beta, RELU)
+                tl.store(y2_rows + offs_v[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
     tl.store(MEAN + b * C + offs_c, mean, mask=cmask)
     tl.store(RSTD + b * C + offs_c, rstd, mask=cmask)
 
@@ -160,10 +171,30 @@ def _param_sums(gx, g, cond_ptrs, scc, vmask, acc_w, acc_b, CC: tl.constexpr, CC
 
 
 @triton.jit
-def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
-                sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv, sdb, sdc, sdv,
+def _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC: tl.constexpr,
+              BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr, RELU: tl.constexpr):
+    """xhat, the masked output gradient and dxhat of one parameter set on one tile (gamma, beta recomputed)."""
+    gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+    return _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+
+
+@triton.jit
+def _store_partials(PART, b, C, offs_c, cmask, acc_w, acc_b, s_gx, s_g, CC: tl.constexpr, CCP: tl.constexpr):
+    # Partials laid out (B, 2*CC + 2, C): rows 0..CC-1 dwg, CC..2CC-1 dwb, 2CC dbg, 2CC+1 dbb.
+    part = PART + b * (2 * CC + 2) * C
+    kk = tl.arange(0, CCP)[None, :]
+    pmask = cmask[:, None] & (kk < CC)
+    tl.store(part + kk * C + offs_c[:, None], acc_w, mask=pmask)
+    tl.store(part + (CC + kk) * C + offs_c[:, None], acc_b, mask=pmask)
+    tl.store(part + 2 * CC * C + offs_c, s_gx, mask=cmask)
+    tl.store(part + (2 * CC + 1) * C + offs_c, s_g, mask=cmask)
+
+
+@triton.jit
+def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, DX, PART, PART2, C, V,
+                sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv, sdb, sdc, sdv, sg2b, sg2c, sg2v,
                 CC: tl.constexpr, CCP: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr,
-                BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr):
+                BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr, DUAL: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
     offs_c = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
@@ -171,6 +202,7 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
     ar = tl.arange(0, BLOCK_V)
     x_rows = X + b * sxb + offs_c[:, None] * sxc
     g_rows = G + b * sgb + offs_c[:, None] * sgc
+    g2_rows = G2 + b * sg2b + offs_c[:, None] * sg2c   # DUAL: the second output's gradient
     dx_rows = DX + b * sdb + offs_c[:, None] * sdc
     c_base = COND + b * scb
     mean = tl.load(MEAN + b * C + offs_c, mask=cmask, other=0.0)
@@ -182,23 +214,41 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
     s_g = tl.zeros([BLOCK_C], tl.float32)
     acc_w = tl.zeros([BLOCK_C, CCP], tl.float32)
     acc_b = tl.zeros([BLOCK_C, CCP], tl.float32)
-    if ONE_TILE:
-        vmask = ar < V
+    s_gx2 = tl.zeros([BLOCK_C], tl.float32)
+    s_g2 = tl.zeros([BLOCK_C], tl.float32)
+    acc_w2 = tl.zeros([BLOCK_C, CCP], tl.float32)
+    acc_b2 = tl.zeros([BLOCK_C, CCP], tl.float32)
+    # Pass 1 (the only one when the rows fit in registers): the sums for dx and the parameter partials of each
+    # set; the sets' dxhat add up (dx is linear in dxhat). Pass 2 (rows walked in chunks) recomputes dxhat for dx.
+    n_pass1 = 1 if ONE_TILE else tl.cdiv(V, BLOCK_V)
+    for it in range(0, n_pass1):
+        offs_v = it * BLOCK_V + ar
+        vmask = offs_v < V
         m = cmask[:, None] & vmask[None, :]
-        cptr = c_base + ar * scv
-        x = tl.load(x_rows + ar[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-        g = tl.load(g_rows + ar[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
-        gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
-        xhat, g, dxhat = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+        cptr = c_base + offs_v * scv
+        x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+        g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
+        xhat, g, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
+                                   BLOCK_C, BLOCK_V, RELU)
         gx = g * xhat
-        s_dxhat = tl.sum(dxhat, axis=1)
-        s_dxhat_xhat = tl.sum(dxhat * xhat, axis=1)
-        s_gx = tl.sum(gx, axis=1)
-        s_g = tl.sum(g, axis=1)
+        s_gx += tl.sum(gx, axis=1)
+        s_g += tl.sum(g, axis=1)
         acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
-        dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
-        tl.store(dx_rows + ar[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
-    else:
+        if DUAL:
+            g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
+            _, g2, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, CC,
+                                      BLOCK_C, BLOCK_V, RELU)
+            gx2 = g2 * xhat
+            s_gx2 += tl.sum(gx2, axis=1)
+            s_g2 += tl.sum(g2, axis=1)
+            acc_w2, acc_b2 = _param_sums(gx2, g2, cptr, scc, vmask, acc_w2, acc_b2, CC, CCP)
+            dxhat += dxhat2
+        s_dxhat += tl.sum(dxhat, axis=1)
+        s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
+        if ONE_TILE:
+            dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
+            tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
+    if not ONE_TILE:
         for start in range(0, V, BLOCK_V):
             offs_v = start + ar
             vmask = offs_v < V
@@ -206,33 +256,18 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DX, PART, C, V,
             cptr = c_base + offs_v * scv
             x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
             g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
-            gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
-            xhat, g, dxhat = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
-            gx = g * xhat
-            s_dxhat += tl.sum(dxhat, axis=1)
-            s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
-            s_gx += tl.sum(gx, axis=1)
-            s_g += tl.sum(g, axis=1)
-            acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
-        for start in range(0, V, BLOCK_V):
-            offs_v = start + ar
-            vmask = offs_v < V
-            m = cmask[:, None] & vmask[None, :]
-            x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-            g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
-            gamma, beta = _gamma_beta(c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
-                                      BLOCK_C, BLOCK_V)
-            xhat, g, dxhat = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+            xhat, _, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
+                                       BLOCK_C, BLOCK_V, RELU)
+            if DUAL:
+                g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
+                _, _, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
+                                         CC, BLOCK_C, BLOCK_V, RELU)
+                dxhat += dxhat2
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
-    # Partials laid out (B, 2*CC + 2, C): rows 0..CC-1 dwg, CC..2CC-1 dwb, 2CC dbg, 2CC+1 dbb.
-    part = PART + b * (2 * CC + 2) * C
-    kk = tl.arange(0, CCP)[None, :]
-    pmask = cmask[:, None] & (kk < CC)
-    tl.store(part + kk * C + offs_c[:, None], acc_w, mask=pmask)
-    tl.store(part + (CC + kk) * C + offs_c[:, None], acc_b, mask=pmask)
-    tl.store(part + 2 * CC * C + offs_c, s_gx, mask=cmask)
-    tl.store(part + (2 * CC + 1) * C + offs_c, s_g, mask=cmask)
+    _store_partials(PART, b, C, offs_c, cmask, acc_w, acc_b, s_gx, s_g, CC, CCP)
+    if DUAL:
+        _store_partials(PART2, b, C, offs_c, cmask, acc_w2, acc_b2, s_gx2, s_g2, CC, CCP)
 
 
 @triton.jit
@@ -297,63 +332,86 @@ def _on_device(x):
     return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
 
 
-def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
-    with _on_device(x):
-        return _fwd_impl(x, cond, wg, bg, wb, bb, eps, relu)
-
-
-def _fwd_impl(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
+def _fwd_sets(x, cond, sets, eps: float, relu: bool):
+    """Launch the forward for one or two parameter sets (DUAL): ``(*ys, mean, rstd)``."""
     B, C, V = x.shape
     Cc = cond.shape[1]
-    wg, bg, wb, bb = _launch_params(wg, bg, wb, bb)
-    y = _empty_like_fake(x)
+    params = [_launch_params(*p) for p in sets]
+    ys = [_empty_like_fake(x) for _ in sets]
     mean = torch.empty((B, C), dtype=torch.float32, device=x.device)
     rstd = torch.empty((B, C), dtype=torch.float32, device=x.device)
     block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
-    grid = (triton.cdiv(C, block_c), B)
-    _fwd_kernel[grid](x, cond, wg, bg, wb, bb, y, mean, rstd, C, V,
-                      x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2),
-                      y.stride(0), y.stride(1), y.stride(2), float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-                      num_warps=num_warps)
-    return y, mean, rstd
+    dual = len(sets) == 2
+    second = (*params[-1], ys[-1])   # unused by the kernel unless DUAL
+    _fwd_kernel[(triton.cdiv(C, block_c), B)](
+        x, cond, *params[0], ys[0], *second, mean, rstd, C, V,
+        x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
+        float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile, DUAL=dual,
+        num_warps=num_warps)
+    return (*ys, mean, rstd)
+
+
+def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool):
+    """Launch the backward for one or two parameter sets: ``(dx, dcond, *per-set parameter gradients)``."""
+    B, C, V = x.shape
+    Cc = cond.shape[1]
+    ccp = triton.next_power_of_2(Cc)
+    params = [_launch_params(*p) for p in sets]
+    mean, rstd = mean.contiguous(), rstd.contiguous()
+    dx = _empty_like_fake(x)
+    parts = [torch.empty((B, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
+    block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
+    x_cond_strides = (x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2))
+    g2 = grads[-1]   # unused by the kernel unless DUAL
+    _bwd_kernel[(triton.cdiv(C, block_c), B)](
+        grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], C, V,
+        *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
+        CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
+        DUAL=len(sets) == 2, num_warps=num_warps)
+    out = []
+    for part, (wg, bg, wb, bb) in zip(parts, sets):
+        # Separate copies: custom-op outputs may not alias one another.
+        sums = part.sum(dim=0)
+        out += [like_fake(sums[:Cc].t().to(wg.dtype, memory_format=torch.contiguous_format, copy=True), wg),
+                like_fake(sums[2 * Cc].to(bg.dtype, copy=True), bg),
+                like_fake(sums[Cc:2 * Cc].t().to(wb.dtype, memory_format=torch.contiguous_format, copy=True), wb),
+                like_fake(sums[2 * Cc + 1].to(bb.dtype, copy=True), bb)]
+    if need_cond_grad:
+        # One reduction over C per vertex and per set (the sets' dcond add up); AniFormer's cond needs none.
+        dcond = torch.zeros((B, Cc, V), dtype=torch.float32, device=x.device)
+        block_vc = 64 if _INTERPRET else 128
+        for g, p in zip(grads, params):
+            part_cond = torch.empty((B, Cc, V), dtype=torch.float32, device=x.device)
+            _dcond_kernel[(triton.cdiv(V, block_vc), B)](
+                g, x, cond, *p, mean, rstd, part_cond, C, V, *g.stride(), *x_cond_strides,
+                CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=32, BLOCK_V=block_vc, num_warps=4)
+            dcond += part_cond
+        dcond = like_fake(dcond.to(cond.dtype), cond)
+    else:
+        dcond = cond.new_empty((0,))
+    return (dx, dcond, *out)
+
+
+def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
+    with _on_device(x):
+        return _fwd_sets(x, cond, [(wg, bg, wb, bb)], eps, relu)
 
 
 def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
     with _on_device(x):
-        return _bwd_impl(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu, need_cond_grad)
+        return _bwd_sets([grad_y], x, cond, [(wg, bg, wb, bb)], mean, rstd, relu, need_cond_grad)
 
 
-def _bwd_impl(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
-    B, C, V = x.shape
-    Cc = cond.shape[1]
-    ccp = triton.next_power_of_2(Cc)
-    wg_c, bg_c, wb_c, bb_c = _launch_params(wg, bg, wb, bb)
-    mean, rstd = mean.contiguous(), rstd.contiguous()
-    dx = _empty_like_fake(x)
-    part = torch.empty((B, 2 * Cc + 2, C), dtype=torch.float32, device=x.device)
-    block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
-    strides = (grad_y.stride(0), grad_y.stride(1), grad_y.stride(2), x.stride(0), x.stride(1), x.stride(2),
-               cond.stride(0), cond.stride(1), cond.stride(2))
-    _bwd_kernel[(triton.cdiv(C, block_c), B)](
-        grad_y, x, cond, wg_c, bg_c, wb_c, bb_c, mean, rstd, dx, part, C, V, *strides, *dx.stride(),
-        CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-        num_warps=num_warps)
-    # Separate copies: custom-op outputs may not alias one another.
-    sums = part.sum(dim=0)
-    dwg = sums[:Cc].t().to(wg.dtype, memory_format=torch.contiguous_format, copy=True)
-    dwb = sums[Cc:2 * Cc].t().to(wb.dtype, memory_format=torch.contiguous_format, copy=True)
-    dbg = sums[2 * Cc].to(bg.dtype, copy=True)
-    dbb = sums[2 * Cc + 1].to(bb.dtype, copy=True)
-    if need_cond_grad:
-        dcond = torch.empty((B, Cc, V), dtype=cond.dtype, device=x.device)
-        block_vc = 64 if _INTERPRET else 128
-        _dcond_kernel[(triton.cdiv(V, block_vc), B)](
-            grad_y, x, cond, wg_c, bg_c, wb_c, bb_c, mean, rstd, dcond, C, V, *strides,
-            CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=32, BLOCK_V=block_vc, num_warps=4)
-        dcond = like_fake(dcond, cond)
-    else:
-        dcond = cond.new_empty((0,))
-    return dx, dcond, like_fake(dwg, wg), like_fake(dbg, bg), like_fake(dwb, wb), like_fake(dbb, bb)
+def _fwd_dual(x, cond, wg1, bg1, wb1, bb1, wg2, bg2, wb2, bb2, eps: float, relu: bool):
+    with _on_device(x):
+        return _fwd_sets(x, cond, [(wg1, bg1, wb1, bb1), (wg2, bg2, wb2, bb2)], eps, relu)
+
+
+def _bwd_dual(grad_y1, grad_y2, x, cond, wg1, bg1, wb1, bb1, wg2, bg2, wb2, bb2, mean, rstd, relu: bool,
+              need_cond_grad: bool):
+    with _on_device(x):
+        return _bwd_sets([grad_y1, grad_y2], x, cond, [(wg1, bg1, wb1, bb1), (wg2, bg2, wb2, bb2)], mean, rstd,
+                         relu, need_cond_grad)
 
 
 def _available():
@@ -382,5 +440,8 @@ def supports(x, cond, *args):
 
 
 spadain_triton = define_spadain_op("triton", _fwd, _bwd)
+spadain_dual_triton = define_spadain_op("triton", _fwd_dual, _bwd_dual, sets=2)
 
 _dispatch.register("spadain", "triton", spadain_triton, priority=10, available=_available, supports=supports)
+_dispatch.register("spadain_dual", "triton", spadain_dual_triton, priority=10, available=_available,
+                   supports=supports)
