@@ -33,7 +33,7 @@ PY
 PYTEST_GPU="python -m pytest -q -rf -m gpu -p no:cacheprovider"
 case "$phase" in
   tests)
-    step 90 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py
+    step 90 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
     step 120 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
     step 150 gpu-triton $PYTEST_GPU tests/test_attention_triton.py ;;
   bench)
@@ -46,7 +46,7 @@ case "$phase" in
     step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt,lib-auto-graph \
       --out "$R/train-27554" ;;
   core)   # when one call may be all there is: the kernels' main GPU tests, then the headline timings
-    step 80 gpu-spadain $PYTEST_GPU -x tests/test_spadain_kernels.py
+    step 80 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
     step 70 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "public_op or cudnn or long_sequence"
     step 60 spadain python bench/spadain_gpu.py --out "$R"
     step 30 conv-layout python bench/conv_layout_gpu.py --out "$R"
