@@ -124,7 +124,8 @@ def data_origin(bodies) -> Tuple[float, float, float]:
 
 
 def predict(model, driving: torch.Tensor, target: torch.Tensor, origin) -> torch.Tensor:
-    """``model(driving, target)`` (any callable of the two) in the frame centred on ``origin`` (see :func:`data_origin`); world coordinates
+    """``model(driving, target)`` (any callable of the two) in the frame centred on ``origin`` (see
+    :func:`data_origin`); world coordinates
     in and out: driving (N, T, 3, Vd), target (N, 3, Vt) -> (N, T, 3, Vt)."""
     o = torch.as_tensor(origin or (0.0, 0.0, 0.0), dtype=target.dtype, device=target.device).view(3, 1)
     return model(driving - o, target - o) + o

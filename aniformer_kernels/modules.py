@@ -20,8 +20,8 @@ class VertexSelfAttention(nn.Module):
     ``q_i . k_j = (Wk^T q_i) . x_j + q_i . bk``, and the last term does not depend on the key j, so the softmax
     over j drops it: the attention of (Wk^T q, x, v) equals that of (q, k, v). So one conv with the weights
     ``[Wk^T Wq ; Wv]`` and biases ``[Wk^T bq ; bv]`` (one GEMM over x instead of three; Wk^T Wq is C^3 FLOPs per
-    call, computed in float32 or wider) gives the queries and the values, and x itself serves as the keys. ``key_conv.bias``
-    gets an exactly zero gradient, its true one. The residual is one ``addcmul``.
+    call, computed in float32 or wider) gives the queries and the values, and x itself serves as the keys.
+    ``key_conv.bias`` gets an exactly zero gradient, its true one. The residual is one ``addcmul``.
     """
 
     def __init__(self, channels: int, *, backend: Optional[str] = None):

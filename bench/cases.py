@@ -14,8 +14,9 @@ Implementations (``kind`` comparator | library)
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
                 ``aniformer_kernels.patch`` applied to ``plain``); model suites also ``lib-auto-compile``
                 (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (CUDA graphs: inference, or
-                forward and backward of a training step) and ``lib-auto-ckpt`` (training with per-encoder checkpointing). A backend that cannot
-                run here is recorded as skipped with the reason ``aniformer_kernels.explain_backend`` gives.
+                forward and backward of a training step) and ``lib-auto-ckpt`` (training with per-encoder
+                checkpointing). A backend that cannot run here is recorded as skipped with the reason
+                ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
 Budget (the default GPU lists: a whole ``all`` run should stay near 8 minutes on an H100)

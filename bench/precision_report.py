@@ -113,8 +113,9 @@ def main(argv=None) -> int:
         errs, preds = _errors(model, model64, batches, Precision(name), device)
         row = {"policy": name, "weights": "checkpoint" if args.checkpoint else "random", **errs}
         if gts is not None:
-            row["pmd_x1e-4"] = in_paper_units(sum(pmd(p, g).mean().item() for (p, _), g in zip(preds, gts)) / len(gts))
-            row["pmd64_x1e-4"] = in_paper_units(sum(pmd(r, g).mean().item() for (_, r), g in zip(preds, gts)) / len(gts))
+            n = len(gts)
+            row["pmd_x1e-4"] = in_paper_units(sum(pmd(p, g).mean().item() for (p, _), g in zip(preds, gts)) / n)
+            row["pmd64_x1e-4"] = in_paper_units(sum(pmd(r, g).mean().item() for (_, r), g in zip(preds, gts)) / n)
         rows.append(row)
     env = environment(device)
     what = args.checkpoint or f"random weights, width {args.width}, V = {args.V}, B = {args.batch}, T = {args.frames}"
