@@ -214,3 +214,16 @@ def test_gpu_default_lists_hold_every_target_case_and_budget_compile():
     assert {c.B for c in lists["model"]} == {1, 2} and {c.C for c in lists["attention"]} == {256, 512, 1024}
     explicit = cases.build_cases("attention", gpu, Vs=[100], dtypes=["fp32"], Cs=[64])
     assert [(c.pass_, c.dtype, c.V, c.C) for c in explicit] == [("fwd", "fp32", 100, 64), ("train", "fp32", 100, 64)]
+
+
+def test_precision_report_at_tiny_size(tmp_path):
+    """bench/precision_report.py on random weights: fp32 at float32 rounding, bf16 visibly coarser, files written."""
+    env = dict(os.environ, TRITON_INTERPRET="0")
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "precision_report.py"), "--device", "cpu",
+                           "--V", "24", "--width", "16", "--out", str(tmp_path)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = {r["policy"]: r for r in json.loads((tmp_path / "precision_random.json").read_text())["rows"]}
+    assert set(rows) == {"fp32", "tf32", "bf16"}
+    assert rows["fp32"]["rel_max_err"] < 1e-5 < 1e-3 < rows["bf16"]["rel_max_err"] < 0.5
+    assert "| bf16 |" in (tmp_path / "precision_random.md").read_text()
