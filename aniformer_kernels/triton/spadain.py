@@ -214,15 +214,15 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
     s_g = tl.zeros([BLOCK_C], tl.float32)
     acc_w = tl.zeros([BLOCK_C, CCP], tl.float32)
     acc_b = tl.zeros([BLOCK_C, CCP], tl.float32)
-    s_gx2 = tl.zeros([BLOCK_C], tl.float32)
-    s_g2 = tl.zeros([BLOCK_C], tl.float32)
-    acc_w2 = tl.zeros([BLOCK_C, CCP], tl.float32)
-    acc_b2 = tl.zeros([BLOCK_C, CCP], tl.float32)
-    # Pass 1 (the only one when the rows fit in registers): the sums for dx and the parameter partials of each
-    # set; the sets' dxhat add up (dx is linear in dxhat). Pass 2 (rows walked in chunks) recomputes dxhat for dx.
-    n_pass1 = 1 if ONE_TILE else tl.cdiv(V, BLOCK_V)
-    for it in range(0, n_pass1):
-        offs_v = it * BLOCK_V + ar
+    if DUAL:   # defined only for DUAL, so a single-set kernel carries no extra loop state (register pressure)
+        s_gx2 = tl.zeros([BLOCK_C], tl.float32)
+        s_g2 = tl.zeros([BLOCK_C], tl.float32)
+        acc_w2 = tl.zeros([BLOCK_C, CCP], tl.float32)
+        acc_b2 = tl.zeros([BLOCK_C, CCP], tl.float32)
+    # Pass 1 (the only one when the rows fit in registers, ONE_TILE): the sums for dx and the parameter partials of
+    # each set; the sets' dxhat add up (dx is linear in dxhat). Otherwise pass 2 recomputes dxhat chunk by chunk.
+    for start in range(0, BLOCK_V if ONE_TILE else V, BLOCK_V):
+        offs_v = start + ar
         vmask = offs_v < V
         m = cmask[:, None] & vmask[None, :]
         cptr = c_base + offs_v * scv
@@ -231,10 +231,11 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         xhat, g, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
                                    BLOCK_C, BLOCK_V, RELU)
         gx = g * xhat
-        s_gx += tl.sum(gx, axis=1)
-        s_g += tl.sum(g, axis=1)
-        acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
         if DUAL:
+            # Set 1's parameter sums before set 2's tiles are loaded, so that g is dead by then (fewer live tiles).
+            s_gx += tl.sum(gx, axis=1)
+            s_g += tl.sum(g, axis=1)
+            acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
             g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
             _, g2, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, CC,
                                       BLOCK_C, BLOCK_V, RELU)
@@ -243,8 +244,15 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
             s_g2 += tl.sum(g2, axis=1)
             acc_w2, acc_b2 = _param_sums(gx2, g2, cptr, scc, vmask, acc_w2, acc_b2, CC, CCP)
             dxhat += dxhat2
-        s_dxhat += tl.sum(dxhat, axis=1)
-        s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
+            s_dxhat += tl.sum(dxhat, axis=1)
+            s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
+        else:
+            # One set: the dx sums, then the parameter sums (this order compiles without spills on sm_90).
+            s_dxhat += tl.sum(dxhat, axis=1)
+            s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
+            s_gx += tl.sum(gx, axis=1)
+            s_g += tl.sum(g, axis=1)
+            acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
         if ONE_TILE:
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
