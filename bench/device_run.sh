@@ -37,7 +37,7 @@ case "$phase" in
     step 120 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
     step 150 gpu-triton $PYTEST_GPU tests/test_attention_triton.py ;;
   bench)
-    step 90 spadain python bench/spadain_gpu.py --out "$R"
+    step 120 spadain python bench/spadain_gpu.py --pairs --out "$R"
     step 40 conv-layout python bench/conv_layout_gpu.py --out "$R"
     step 40 gpu-inference $PYTEST_GPU tests/test_inference.py
     step 100 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"

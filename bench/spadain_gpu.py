@@ -15,9 +15,11 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
    minimum traffic: forward reads x and writes y, backward reads x and grad_y and writes dx. The ceiling is a
    device-to-device copy of 1 GiB measured in the same run (bytes read + written).
 4. Saved-activation bytes per op (torch.autograd.graph.saved_tensors_hooks, unique storages).
-5. ``--variants``: at C = 512, the Triton kernels with other register-tile limits and the CUDA kernels with each
+5. ``--pairs``: the residual block's two SPAdaINs of one x, bf16, every shape: ``spadain_dual`` (Triton) against
+   two single ops per backend (outputs summed, so both variants pay the same extra add), errors vs the reference.
+6. ``--variants``: at C = 512, the Triton kernels with other register-tile limits and the CUDA kernels with each
    forced rows-per-block (for choosing the defaults).
-6. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
+7. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
 
 Writes DIR/spadain_gpu.json (DIR defaults to bench/results/<gpu name>/) and prints a table last.
 """
@@ -107,6 +109,23 @@ def forward_fn(backend):
     return lambda x, cond, wg, bg, wb, bb: ak.spadain(x, cond, wg, bg, wb, bb, relu=True, backend=backend)
 
 
+def pair_fn(kind):
+    """The residual block's two SPAdaINs of one x (two parameter sets, 8 tensors), summed so that one output carries
+    both: ``dual`` = one ``spadain_dual`` (Triton), ``singles-<backend>`` = two ``spadain`` calls."""
+    import aniformer_kernels as ak
+    if kind == "dual":
+        def dual(x, cond, *p):
+            y1, y2 = ak.spadain_dual(x, cond, p[:4], p[4:], relu=True, backend="triton")
+            return y1 + y2
+        return dual
+    backend = kind.split("-", 1)[1]
+
+    def singles(x, cond, *p):
+        return (ak.spadain(x, cond, *p[:4], relu=True, backend=backend)
+                + ak.spadain(x, cond, *p[4:], relu=True, backend=backend))
+    return singles
+
+
 def saved_bytes(fn, x, cond, params):
     seen = {}
 
@@ -120,9 +139,10 @@ def saved_bytes(fn, x, cond, params):
     return sum(seen.values())
 
 
-def check(backend, x, cond, gy, params):
-    """Max abs errors of y, dx and the parameter gradients against the reference op (float32 math)."""
-    fn, ref = forward_fn(backend), forward_fn("reference")
+def check(backend, x, cond, gy, params, fn=None, ref=None):
+    """Max abs errors of y, dx and the parameter gradients against the reference op (float32 math); ``fn`` and
+    ``ref`` replace the backend's op and the reference op (the pair comparison)."""
+    fn, ref = fn or forward_fn(backend), ref or forward_fn("reference")
     out = {}
     results = []
     for f in (fn, ref):
@@ -131,14 +151,15 @@ def check(backend, x, cond, gy, params):
         y = f(leaves[0], cond.float() if f is ref else cond, *ps)
         grads = torch.autograd.grad(y, leaves + ps, gy.float() if f is ref else gy)
         results.append([y] + list(grads))
-    for name, a, b in zip(("y", "dx", "dwg", "dbg", "dwb", "dbb"), *results):
+    names = ["y", "dx"] + [f"dparam{i}" for i in range(len(params))]
+    for name, a, b in zip(names, *results):
         scale = b.abs().max().item() or 1.0
         out[name] = (a.float() - b.float()).abs().max().item() / scale
     return out
 
 
-def time_case(backend, sets, params):
-    fn = forward_fn(backend)
+def time_case(backend, sets, params, fn=None):
+    fn = fn or forward_fn(backend)
     n = len(sets)
     with torch.no_grad():
         fwd = median_ms(lambda i: fn(sets[i][0], sets[i][1], *params), n)
@@ -178,6 +199,8 @@ def main():
     ap.add_argument("--tests", action="store_true")
     ap.add_argument("--variants", action="store_true", help="also time other Triton tile limits at C = 512")
     ap.add_argument("--tests-timeout", type=int, default=120)
+    ap.add_argument("--pairs", action="store_true",
+                    help="also time the residual block's pair (spadain_dual vs two single ops), bf16")
     args = ap.parse_args()
     if args.out is None:
         args.out = ROOT / "bench" / "results" / torch.cuda.get_device_name().replace(" ", "_")
@@ -223,6 +246,25 @@ def main():
                 row[f"{backend}_bwd_GBps"] = 3 * x_bytes / bwd / 1e6
                 row[f"{backend}_saved_MB"] = saved_bytes(forward_fn(backend), sets[0][0], sets[0][1], params) / 1e6
             rows.append(row)
+            del sets
+            torch.cuda.empty_cache()
+            save()
+    if args.pairs and "triton" in backends:
+        pairs = []
+        result["pair_cases"] = pairs
+        kinds = ["dual"] + [f"singles-{b}" for b in backends]
+        for B, C, V in SHAPES:
+            dtype = DTYPES["bf16"]
+            x_bytes = B * C * V * dtype.itemsize
+            sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)))
+            params2 = make_sets(B, C, 1, dtype, 1, seed=1)[1]
+            row = {"dtype": "bf16", "B": B, "C": C, "V": V}
+            for kind in kinds:
+                fn = pair_fn(kind)
+                row[f"{kind}_err"] = max(check(kind, *sets[0], params + params2, fn=fn,
+                                               ref=pair_fn("singles-reference")).values())
+                row[f"{kind}_fwd_ms"], row[f"{kind}_bwd_ms"] = time_case(kind, sets, params + params2, fn=fn)
+            pairs.append(row)
             del sets
             torch.cuda.empty_cache()
             save()
@@ -289,6 +331,10 @@ def main():
     for r in rows:
         errs = {b: f"{max(r[b + '_err'].values()):.1e}" for b in backends}
         print(f"{r['dtype']} C={r['C']} V={r['V']} max rel err vs reference: {errs}")
+    for r in result.get("pair_cases", []):
+        print(f"pair bf16 C={r['C']} V={r['V']}: " + ", ".join(
+            f"{k} fwd {r[k + '_fwd_ms']:.3f} bwd {r[k + '_bwd_ms']:.3f} ms (err {r[k + '_err']:.1e})"
+            for k in ["dual"] + [f"singles-{b}" for b in result["backends"]]))
     for v in result.get("cuda_rows_variants", []):
         print(f"cuda rows {v['rows']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms bwd {v['bwd_ms']}")
     for v in result.get("triton_tile_variants", []):
