@@ -5,9 +5,10 @@
 #   bash bench/device_run.sh tests   # build, then the GPU tests of each kernel file (about 9 minutes at most)
 #   bash bench/device_run.sh bench   # build, then the SPAdaIN op timings and the model/train suites
 #   bash bench/device_run.sh core    # build, the main GPU tests and the headline timings (when one call is all)
+#   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|train}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
@@ -53,6 +54,15 @@ case "$phase" in
     step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
     step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt,lib-auto-graph \
       --out "$R/train" ;;
-  *) echo "unknown phase $phase (tests|bench|core)"; exit 2 ;;
+  train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
+    # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
+    # `source bench/warp_wheel.sh install`. STEPS (default 1500) per run; both runs and their PMD fit one call.
+    S=${STEPS:-1500}
+    TRAIN="python -m aniformer train --steps $S --seed 0 --no-progress --workers 8 --log-every 50"
+    step 280 train-fused $TRAIN --bf16 --out "$R/fused"
+    step 40 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64
+    step 200 train-reference $TRAIN --backend reference --out "$R/reference"
+    step 40 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64 ;;
+  *) echo "unknown phase $phase (tests|bench|core|train)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
