@@ -89,18 +89,12 @@ def animate(model, driving: np.ndarray, target: np.ndarray, *, window: int, devi
     ``origin``: the model frame's origin of the checkpoint (:func:`aniformer.train.predict`). ``precision``: a policy
     of :mod:`aniformer.inference` (``fp32``, ``tf32``, ``bf16``); ``cuda_graph``: replay each window from a CUDA graph
     (:class:`aniformer.inference.GraphedModel`; CUDA only, one capture per window length)."""
-    from .inference import GraphedModel, as_precision
+    from .inference import GraphedModel, PolicyForward
     from .train import predict
     device = torch.device(device)
-    policy = as_precision(precision)
-    if cuda_graph:
-        if device.type != "cuda":
-            raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
-        run = GraphedModel(model, policy)
-    else:
-        def run(d, t):
-            with policy.apply(device.type):
-                return model(d, t)
+    if cuda_graph and device.type != "cuda":
+        raise ValueError(f"cuda_graph=True needs a CUDA device, got {device}")
+    run = GraphedModel(model, precision) if cuda_graph else PolicyForward(model, precision)
     d = torch.as_tensor(np.asarray(driving, dtype=np.float32), device=device).transpose(1, 2)   # (T, 3, Vd)
     t = torch.as_tensor(np.asarray(target, dtype=np.float32), device=device).T[None]          # (1, 3, Vt)
     out = torch.empty((d.shape[0], 3, t.shape[2]), device=device)

@@ -107,6 +107,12 @@ def _cmd_demo(a) -> int:
     return 0
 
 
+def _add_precision(p) -> None:
+    from .inference import PRECISIONS
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32",
+                   help="precision policy (aniformer.inference.Precision)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="aniformer", description="AniFormer on aniformer-kernels: train, "
                                      "evaluate (PMD), animate meshes, or run the end-to-end demo.")
@@ -121,8 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--device", default="auto")
     p.add_argument("--backend", default=None, help="override the checkpoint's backend")
-    p.add_argument("--precision", choices=("fp32", "tf32", "bf16"), default="fp32",
-                   help="precision policy (aniformer.inference.Precision)")
+    _add_precision(p)
 
     p = sub.add_parser("animate", help="pose a target mesh with a driving sequence; meshes + preview PNG",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -134,8 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rows", type=int, default=6, help="frames shown in the preview")
     p.add_argument("--device", default="auto")
     p.add_argument("--backend", default=None, help="override the checkpoint's backend")
-    p.add_argument("--precision", choices=("fp32", "tf32", "bf16"), default="fp32",
-                   help="precision policy (aniformer.inference.Precision)")
+    _add_precision(p)
     p.add_argument("--cuda-graph", action="store_true", help="replay each window from a CUDA graph (CUDA only)")
 
     p = sub.add_parser("demo", help="synthetic data -> short training -> PMD vs baseline -> animation + preview",

@@ -86,6 +86,19 @@ def as_precision(p) -> Precision:
     return p if isinstance(p, Precision) else Precision(str(p))
 
 
+class PolicyForward(torch.nn.Module):
+    """``model(driving, target)`` under a precision policy (on the inputs' device type), as one module: what the
+    CUDA-graph paths capture and what ``animate`` runs."""
+
+    def __init__(self, model: torch.nn.Module, precision="fp32"):
+        super().__init__()
+        self.model, self.precision = model, as_precision(precision)
+
+    def forward(self, driving, target):
+        with self.precision.apply(driving.device.type):
+            return self.model(driving, target)
+
+
 class GraphedModel:
     """``model(driving, target)`` replayed from one CUDA graph per input shape (module docstring).
 
@@ -96,12 +109,8 @@ class GraphedModel:
     def __init__(self, model: torch.nn.Module, precision="fp32", warmup: int = 2):
         if not torch.cuda.is_available():
             raise RuntimeError("GraphedModel needs a CUDA device (CUDA graphs); run the model directly on the CPU")
-        self.model, self.precision, self.warmup = model, as_precision(precision), int(warmup)
+        self._run, self.warmup = PolicyForward(model, precision), int(warmup)
         self._graphs: Dict[Tuple, Tuple[torch.cuda.CUDAGraph, Tuple[torch.Tensor, ...], torch.Tensor]] = {}
-
-    def _run(self, driving, target):
-        with self.precision.apply("cuda"):
-            return self.model(driving, target)
 
     def _capture(self, driving: torch.Tensor, target: torch.Tensor):
         static = (driving.clone(), target.clone())
@@ -131,18 +140,6 @@ class GraphedModel:
         return out
 
 
-class _PolicyForward(torch.nn.Module):
-    """``model(driving, target)`` under a precision policy, as one module (what make_graphed_callables captures)."""
-
-    def __init__(self, model: torch.nn.Module, precision: Precision):
-        super().__init__()
-        self.model, self.precision = model, precision
-
-    def forward(self, driving, target):
-        with self.precision.apply("cuda"):
-            return self.model(driving, target)
-
-
 def graphed_for_training(model: torch.nn.Module, driving: torch.Tensor, target: torch.Tensor,
                          precision="fp32", warmup: int = 3) -> torch.nn.Module:
     """A module computing ``model(driving, target)`` under ``precision`` whose forward and backward replay CUDA
@@ -152,6 +149,5 @@ def graphed_for_training(model: torch.nn.Module, driving: torch.Tensor, target: 
     if not (driving.is_cuda and target.is_cuda):
         raise ValueError(f"graphed_for_training takes CUDA tensors, got driving on {driving.device} and target on "
                          f"{target.device}")
-    wrapped = _PolicyForward(model, as_precision(precision))
-    return torch.cuda.make_graphed_callables(wrapped, (driving.detach(), target.detach()),
-                                             num_warmup_iters=int(warmup))
+    return torch.cuda.make_graphed_callables(PolicyForward(model, precision),
+                                             (driving.detach(), target.detach()), num_warmup_iters=int(warmup))

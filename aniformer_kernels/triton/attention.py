@@ -29,9 +29,9 @@ measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md,
     there at 504-600 TFLOP/s (C = 256, V = 6,890, B = 6, bf16; cuDNN SDPA in ``python -m bench attention``), 4x
     our flash kernel; the backward stays ours (chunked), reading cuDNN's natural-log lse. Elsewhere at C <= 256 (no
     cuDNN, Cv != C) the flash forward runs: it wins at C <= 256, where one value split is at most two blocks
-    (its best config splits Cv = 256 in two); beyond that it recomputes the scores once per value split and falls behind the GEMMs. float32 goes to
-    chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs against Triton's float32 dots at C <= 256 were
-    not measured). The backward is always chunked: faster at every C measured (the flash backward recomputes the
+    (its best config splits Cv = 256 in two); beyond that it recomputes the scores once per value split and falls
+    behind the GEMMs. float32 goes to chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs against
+    Triton's float32 dots at C <= 256 were not measured). The backward is always chunked: faster at every C measured (the flash backward recomputes the
     scores in three kernels and once per channel split; it stays in ``_flash`` for the bench and as the reference
     for the lse contract).
 
