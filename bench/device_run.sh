@@ -41,6 +41,7 @@ case "$phase" in
     step 120 spadain python bench/spadain_gpu.py --pairs --out "$R"
     step 40 conv-layout python bench/conv_layout_gpu.py --out "$R"
     step 40 gpu-inference $PYTEST_GPU tests/test_inference.py
+    step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile"
     step 100 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
     step 80 train python -m bench train --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R/train-6890"
     # plain: out of memory expected; plain-sdpa's backward takes seconds per step here (40 TFLOP/s): left out

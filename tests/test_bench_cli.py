@@ -227,3 +227,27 @@ def test_precision_report_at_tiny_size(tmp_path):
     assert set(rows) == {"fp32", "tf32", "bf16"}
     assert rows["fp32"]["rel_max_err"] < 1e-5 < 1e-3 < rows["bf16"]["rel_max_err"] < 0.5
     assert "| bf16 |" in (tmp_path / "precision_random.md").read_text()
+
+
+def test_profile_breakdown_on_cpu(tmp_path):
+    """bench/profile_model.py attributes time to categories: the plain model's bmm/softmax is attention, its
+    instance norms are norms, its 1x1 convs (including q/k/v projections) convs, Adam the optimizer."""
+    env = dict(os.environ, TRITON_INTERPRET="0")
+    proc = subprocess.run([sys.executable, "bench/profile_model.py", "--device", "cpu", "--V", "37", "--C", "16",
+                           "--batch", "1", "--frames", "2", "--impl", "plain,lib-reference", "--out", str(tmp_path)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    recs = json.loads((tmp_path / "profile.json").read_text())["records"]
+    assert {(r["suite"], r["impl"]) for r in recs} == {(s, i) for s in ("model", "train")
+                                                      for i in ("plain", "lib-reference")}
+    for r in recs:
+        for cat in ("attention", "conv", "norm"):
+            assert r["us"][cat] > 0, (r["suite"], r["impl"], cat)
+        assert (r["us"]["optimizer"] > 0) == (r["suite"] == "train")
+        assert math.isclose(r["busy_us"], sum(r["us"].values()), rel_tol=1e-9)
+        for t in r["top"]:
+            if t["name"] in ("aten::bmm", "aten::_softmax"):
+                assert t["category"] in ("attention", "norm"), t   # norm: our reference SPAdaIN's einsum
+            if r["impl"] == "plain" and t["name"] == "aten::bmm":
+                assert t["category"] == "attention", t
+    assert "| model | plain | 37 |" in (tmp_path / "profile.md").read_text()
