@@ -57,13 +57,18 @@ case "$phase" in
       --out "$R/train" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
-    # `source bench/warp_wheel.sh install`. STEPS (default 1500) per run; both runs and their PMD fit one call.
-    S=${STEPS:-1500}
-    TRAIN="python -m aniformer train --steps $S --seed 0 --no-progress --workers 8 --log-every 50"
-    step 280 train-fused $TRAIN --bf16 --out "$R/fused"
-    step 40 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64
-    step 200 train-reference $TRAIN --backend reference --out "$R/reference"
-    step 40 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64 ;;
+    # `source bench/warp_wheel.sh install`. The full architecture on a VERTICES-vertex template (default 2048: the
+    # fp32 reference runs ~52 TFLOP/s on the H100, so at 6,890 vertices 3,000 steps alone would take ~20 minutes);
+    # STEPS (default 3000) per run. Checkpoints every 500 steps, so a run cut off by its time limit still evaluates.
+    S=${STEPS:-3000}; NV=${VERTICES:-2048}
+    TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --no-progress --workers 8 --log-every 50 --save-every 500"
+    step 170 train-fused $TRAIN --bf16 --out "$R/fused"
+    step 230 train-reference $TRAIN --backend reference --out "$R/reference"
+    step 30 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64 \
+      --out "$R/fused/eval-bf16.json"
+    step 30 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
+    step 30 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
+      --pairs 64 --out "$R/fused/eval-fp32.json" ;;
   *) echo "unknown phase $phase (tests|bench|core|train)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
