@@ -232,9 +232,11 @@ def test_gpu_public_op_error_at_most_twice_plain_torch(C, dtype):
     _check_against_plain((out,) + grads, q, k, v, do, 1.0)
 
 
-def test_cudnn_refusal_falls_back_to_flash_once(monkeypatch):
-    """When cuDNN raises for a shape, that shape runs our flash forward from then on, with one warning."""
-    q, k, v, _ = _inputs(1, 16, 16, 37, torch.float32, device="cpu")
+def test_cudnn_refusal_falls_back_to_our_kernels_once(monkeypatch):
+    """When cuDNN raises for a shape, that shape runs our flash forward / chunked backward from then on, with one
+    warning each."""
+    import warnings
+    q, k, v, do = _inputs(1, 16, 16, 37, torch.float32, device="cpu")
     calls = []
 
     def refuse(*args):
@@ -242,34 +244,46 @@ def test_cudnn_refusal_falls_back_to_flash_once(monkeypatch):
         raise RuntimeError("cuDNN Frontend error: No valid execution plans built.")
     monkeypatch.setattr(tri_attn, "forward_algorithm", lambda *a: "cudnn")
     monkeypatch.setattr(tri_attn, "_cudnn_forward", refuse)
+    monkeypatch.setattr(tri_attn, "_cudnn_backward", refuse)
     monkeypatch.setattr(tri_attn, "_CUDNN_REFUSED", set())
-    with pytest.warns(UserWarning, match="cuDNN refused"):
+    monkeypatch.setattr(tri_attn, "_CUDNN_REFUSED_BWD", set())
+    with pytest.warns(UserWarning, match="cuDNN refused the forward"):
         out, lse = tri_attn._fwd(q, k, v, 1.0)
     want_out, want_lse = _flash.flash_forward(q, k, v, 1.0)
     torch.testing.assert_close(out, want_out)
     torch.testing.assert_close(lse, want_lse)
-    import warnings
+    with pytest.warns(UserWarning, match="cuDNN refused the backward"):
+        grads = tri_attn._bwd(do, q, k, v, out, lse, 1.0)
+    for g, w in zip(grads, _chunked.chunked_backward(do, q, k, v, out, lse, 1.0)):
+        torch.testing.assert_close(g, w)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         tri_attn._fwd(q, k, v, 1.0)          # remembered: no second attempt, no second warning
-    assert len(calls) == 1
+        tri_attn._bwd(do, q, k, v, out, lse, 1.0)
+    assert len(calls) == 2
 
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
 @pytest.mark.parametrize("V", [1, 37, 6890])
 def test_gpu_cudnn_forward_and_its_lse(V, dtype):
-    """C <= 256 in half precision goes to cuDNN's forward: its output and its log-sum-exp (natural log, which the
-    chunked backward consumes) against float64, and the op's gradients by the 2x rule."""
+    """C <= 256 in half precision goes to cuDNN, forward and backward: the forward's log-sum-exp (natural log, which
+    every backward consumes) against float64; cuDNN's backward on our flash forward's lse (the contract) against
+    float64 by the 2x rule; the op's output and gradients by the 2x rule, with no refusal warning."""
     q, k, v, do = _inputs(2, 256, 256, V, dtype)
     assert tri_attn.forward_algorithm(256, 256, V, dtype, q.device) == "cudnn"
     out, lse = tri_attn._cudnn_forward(q, k, v, 1.0)
     want = _reference64(q, k, v, do, 1.0)
     assert out.shape == q.shape and out.is_contiguous() and lse.shape == (2, V) and lse.dtype == torch.float32
     assert _max_err(lse, want[1]) <= 1e-2 * max(1.0, want[1].abs().max().item())
+    f_out, f_lse = _flash.flash_forward(q, k, v, 1.0)
+    _check_against_plain((f_out,) + tri_attn._cudnn_backward(do, q, k, v, f_out, f_lse, 1.0), q, k, v, do, 1.0)
+    import warnings
     leaves = [t.clone().requires_grad_() for t in (q, k, v)]
-    out = ak.vertex_attention(*leaves, backend="triton")
-    grads = torch.autograd.grad(out, leaves, do)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = ak.vertex_attention(*leaves, backend="triton")
+        grads = torch.autograd.grad(out, leaves, do)
     _check_against_plain((out,) + grads, q, k, v, do, 1.0)
 
 
@@ -342,6 +356,8 @@ def test_gpu_long_sequence_memory_bound(C):
     torch.autograd.grad(out, leaves, do)
     torch.cuda.synchronize()
     workspace = max(4 * one, *(_chunked.workspace_bytes(B, C, C, V, torch.bfloat16, backward=bw) for bw in (0, 1)))
+    if tri_attn.forward_algorithm(C, C, V, torch.bfloat16, q.device) == "cudnn":
+        workspace = max(workspace, tri_attn.cudnn_backward_bytes(B, C, V, torch.bfloat16))
     assert torch.cuda.max_memory_allocated() - base <= outputs + stats + workspace + slack
 
 

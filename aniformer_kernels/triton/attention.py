@@ -25,15 +25,15 @@ measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md,
     | 1024 | 27,554 | 40        | 319         |           |             |
     TF32 forward, C = 1024, V = 6,890: flash 16, chunked 154.
 
-    At C <= 256 (C == Cv, half dtypes, sm_80+) the forward is cuDNN's fused attention through torch: measured
-    there at 504-600 TFLOP/s (C = 256, V = 6,890, B = 6, bf16; cuDNN SDPA in ``python -m bench attention``), 4x
-    our flash kernel; the backward stays ours (chunked), reading cuDNN's natural-log lse. Elsewhere at C <= 256 (no
-    cuDNN, Cv != C) the flash forward runs: it wins at C <= 256, where one value split is at most two blocks
-    (its best config splits Cv = 256 in two); beyond that it recomputes the scores once per value split and falls
-    behind the GEMMs. float32 goes to chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs against
-    Triton's float32 dots at C <= 256 were not measured). The backward is always chunked: faster at every C measured (the flash backward recomputes the
-    scores in three kernels and once per channel split; it stays in ``_flash`` for the bench and as the reference
-    for the lse contract).
+    At C <= 256 (C == Cv, half dtypes, sm_80+) forward and backward are cuDNN's fused attention through torch:
+    measured there at 504-600 TFLOP/s forward and 332 backward (C = 256, V = 6,890, B = 6, bf16; cuDNN SDPA in
+    ``python -m bench attention``), against 126 and 56 for our flash forward and chunked backward. Elsewhere at
+    C <= 256 (no cuDNN, Cv != C) the flash forward runs: it wins at C <= 256, where one value split is at most two
+    blocks (its best config splits Cv = 256 in two); beyond that it recomputes the scores once per value split and
+    falls behind the GEMMs. float32 goes to chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs
+    against Triton's float32 dots at C <= 256 were not measured). Without cuDNN the backward is chunked: faster
+    than the flash one at every C measured (the flash backward recomputes the scores in three kernels and once per
+    channel split; it stays in ``_flash`` for the bench and as the reference for the lse contract).
 
 float32 inputs run on TF32 tensor cores only when ``torch.backends.cuda.matmul.allow_tf32`` is true (torch's
 default: false, so true float32); the flag is read at every call. Inputs of any strides are accepted; each algorithm
@@ -61,8 +61,9 @@ except ImportError as exc:  # triton missing or broken: the backend reports itse
 
 _MAX_C = 1024
 _MAX_NUMEL = 2**31
-#: (shape, dtype) that cuDNN refused in this process; they run the flash forward instead.
+#: (shape, dtype) whose forward / backward cuDNN refused in this process; they run our kernels instead.
 _CUDNN_REFUSED: set = set()
+_CUDNN_REFUSED_BWD: set = set()
 
 
 def _interpret() -> bool:
@@ -82,15 +83,57 @@ def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype, device: torch
     return "cudnn" if C == Cv and _cudnn_usable(device) else "flash"
 
 
+def _heads(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, V) -> (B, 1, V, C) with the head dim dense, the layout cuDNN's attention reads."""
+    return x.transpose(1, 2).unsqueeze(1).contiguous()
+
+
+def _channels_first(x: torch.Tensor) -> torch.Tensor:
+    """(B, 1, V, C) -> contiguous (B, C, V)."""
+    return x[:, 0].transpose(1, 2).contiguous()
+
+
 def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
-    """cuDNN's fused attention (through torch) on one head: (B, C, V) -> (B, 1, V, C) copies with the head dim
-    dense (cuDNN reads it so), out copied back to a contiguous (B, C, V). Its log-sum-exp is natural-log float32
-    per query row, the contract the chunked backward consumes. Extra memory: the three copies and the output."""
+    """cuDNN's fused attention (through torch) on one head: (B, C, V) -> (B, 1, V, C) copies, out copied back to a
+    contiguous (B, C, V). Its log-sum-exp is natural-log float32 per query row (cuDNN's "stats", (B, 1, V)), the
+    contract every backward here consumes. Extra memory: the three copies and the output."""
     B, C, V = q.shape
-    qt, kt, vt = (t.transpose(1, 2).unsqueeze(1).contiguous() for t in (q, k, v))
-    out, lse = torch.ops.aten._scaled_dot_product_cudnn_attention(qt, kt, vt, None, True, 0.0, False, False,
-                                                                  scale=scale)[:2]
-    return out[:, 0].transpose(1, 2).contiguous(), lse.reshape(B, V).float()
+    out, lse = torch.ops.aten._scaled_dot_product_cudnn_attention(_heads(q), _heads(k), _heads(v), None, True, 0.0,
+                                                                  False, False, scale=scale)[:2]
+    return _channels_first(out), lse.reshape(B, V).float()
+
+
+def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
+    """cuDNN's fused attention backward on the (B, 1, V, C) copies of dO, q, k, v, out and the (B, 1, V) view of
+    lse; dq, dk, dv copied back to (B, C, V). No dropout: the philox seed/offset are never read, so they are
+    placeholders. Extra memory: eight (B, V, C) copies plus cuDNN's own workspace (at most three (B, V, C) float32
+    buffers in the bound the GPU test checks, :func:`cudnn_backward_bytes`)."""
+    B, C, V = q.shape
+    unused = torch.empty((), dtype=torch.int64, device=q.device)
+    grads = torch.ops.aten._scaled_dot_product_cudnn_attention_backward(
+        _heads(grad_out.to(q.dtype)), _heads(q), _heads(k), _heads(v), _heads(out), lse.reshape(B, 1, V).float(),
+        unused, unused, None, None, None, V, V, 0.0, False, scale=scale)
+    return tuple(_channels_first(g) for g in grads)
+
+
+def cudnn_backward_bytes(B: int, C: int, V: int, dtype: torch.dtype) -> int:
+    """Bound on what the cuDNN backward allocates beyond its inputs, dq, dk and dv: eight (B, V, C) copies in
+    ``dtype`` and up to three float32 (B, V, C) buffers of cuDNN's workspace (its dq accumulator and row sums)."""
+    return B * V * C * (8 * torch.empty((), dtype=dtype).element_size() + 3 * 4)
+
+
+def _with_cudnn(kind: str, refused: set, key, run, fallback):
+    """``run()``, or ``fallback()`` once cuDNN has refused ``key`` for this ``kind`` ("forward"/"backward"): cuDNN's
+    support depends on its version and the card ("no valid execution plan"), so a refusal is remembered and said
+    once."""
+    if key not in refused:
+        try:
+            return run()
+        except RuntimeError as exc:
+            refused.add(key)
+            warnings.warn(f"vertex_attention (triton): cuDNN refused the {kind} of {tuple(key[0])} {key[1]} "
+                          f"({str(exc).splitlines()[0][:200]}); using the Triton kernels for it")
+    return fallback()
 
 
 def _on_device(x: torch.Tensor):
@@ -103,26 +146,23 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     with _on_device(q):
         alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
         if alg == "cudnn":
-            if (q.shape, q.dtype) not in _CUDNN_REFUSED:
-                try:
-                    return _cudnn_forward(q, k, v, scale)
-                except RuntimeError as exc:
-                    # cuDNN's support depends on its version and the card ("no valid execution plan"): run our
-                    # flash kernel for this shape from now on, and say so once.
-                    _CUDNN_REFUSED.add((q.shape, q.dtype))
-                    warnings.warn(f"vertex_attention (triton): cuDNN refused {tuple(q.shape)} {q.dtype} "
-                                  f"({str(exc).splitlines()[0][:200]}); using the Triton flash forward for it")
-            alg = "flash"
+            return _with_cudnn("forward", _CUDNN_REFUSED, (q.shape, q.dtype),
+                               lambda: _cudnn_forward(q, k, v, scale), lambda: _flash.flash_forward(q, k, v, scale))
         if alg == "flash":
             return _flash.flash_forward(q, k, v, scale)
         return _chunked.chunked_forward(q, k, v, scale)
 
 
 def _bwd(grad_out, q, k, v, out, lse, scale: float):
-    # The chunked backward was measured faster than the flash one at every C (table above); it runs on the lse of
-    # either forward.
+    # Where the forward rule picks cuDNN (C = Cv <= 256, half dtypes) the backward is cuDNN's too (measured 332
+    # TFLOP/s at C = 256, V = 6,890 against 56 for our chunked one); elsewhere the chunked backward, measured faster
+    # than the flash one at every C (table above). Each runs on the lse of any forward.
     with _on_device(q):
-        return _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)
+        chunked = lambda: _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)  # noqa: E731
+        if forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device) == "cudnn":
+            return _with_cudnn("backward", _CUDNN_REFUSED_BWD, (q.shape, q.dtype),
+                               lambda: _cudnn_backward(grad_out, q, k, v, out, lse, scale), chunked)
+        return chunked()
 
 
 def available() -> Optional[str]:
