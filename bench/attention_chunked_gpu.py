@@ -79,13 +79,13 @@ def chunked_fwd(score_dtype=None):
     return lambda q, k, v, do: _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
 
 
-def chunked_bwd(score_dtype=None):
+def chunked_bwd(score_dtype=None, fused=None):
     def prep(q, k, v, do):
         out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
         return (do, q, k, v, out, lse)
 
     def run(do, q, k, v, out, lse):
-        return _chunked.chunked_backward(do, q, k, v, out, lse, 1.0, score_dtype=score_dtype)
+        return _chunked.chunked_backward(do, q, k, v, out, lse, 1.0, score_dtype=score_dtype, fused=fused)
     return prep, run
 
 
@@ -123,14 +123,14 @@ def _err(a, b):
     return ((a.double() - b).norm() / b.norm()).item()
 
 
-def errors(q, k, v, do, score_dtype=None):
+def errors(q, k, v, do, score_dtype=None, fused=None):
     """Relative errors (out, dq, dk, dv) of chunked and plain vs float64, batch element 0."""
     q, k, v, do = (t[:1] for t in (q, k, v, do))
     q64, k64, v64, do64 = (t.double() for t in (q, k, v, do))
     o64, l64 = ref._fwd(q64, k64, v64, 1.0)
     want = [o64] + list(ref._bwd(do64, q64, k64, v64, o64, l64.double(), 1.0))
     out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
-    got = [out] + list(_chunked.chunked_backward(do, q, k, v, out, lse, 1.0, score_dtype=score_dtype))
+    got = [out] + list(_chunked.chunked_backward(do, q, k, v, out, lse, 1.0, score_dtype=score_dtype, fused=fused))
     prep, run = autograd_bwd(plain_fwd)
     o, d, leaves = prep(q, k, v, do)
     plain = [o.detach()] + run(o, d, leaves)
@@ -145,12 +145,15 @@ def run_case(B, C, V, dtype, reps, rows):
     label = "tf32" if tf32 else str(dtype).replace("torch.", "")
     flops = 4 * B * V * V * C
     sets = [_inputs(B, C, V, dtype, seed) for seed in (1, 2)]
-    variants = [("chunked", None)] + ([] if tf32 else [("chunked-s16", dtype)])
-    for name, sd in variants:
-        e_c, e_p = errors(*sets[0], score_dtype=sd)
+    # (name, score dtype, fused score backward): the default path (fused for half dtypes), the GEMM score backward
+    # it replaced, and half-precision score blocks (forward, and the GEMM backward).
+    variants = [("chunked", None, None)] + ([] if tf32 else [("chunked-gemmbwd", None, False),
+                                                             ("chunked-s16", dtype, False)])
+    for name, sd, fused in variants:
+        e_c, e_p = errors(*sets[0], score_dtype=sd, fused=fused)
         t_f = _time(chunked_fwd(sd), sets, reps)
         m_f = _peak(chunked_fwd(sd), sets[0])
-        prep, run = chunked_bwd(sd)
+        prep, run = chunked_bwd(sd, fused)
         bsets = [prep(*s) for s in sets]
         t_b = _time(run, bsets, reps)
         m_b = _peak(run, bsets[0])
@@ -229,17 +232,17 @@ def main():
     if args.out:
         with open(args.out, "w") as f:
             json.dump(dict(meta=meta, rows=rows), f, indent=1)
-    print(f"\n{'variant':12} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
+    print(f"\n{'variant':15} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
           f"{'fwd MiB':>8} {'bwd MiB':>8}  err out/dq/dk/dv (plain)")
     for r in rows:
         if r.get("oom"):
-            print(f"{r['variant']:12} {r['dtype']:8} {r['C']:5} {r['V']:6}  out of memory")
+            print(f"{r['variant']:15} {r['dtype']:8} {r['C']:5} {r['V']:6}  out of memory")
             continue
         e = ""
         if "err" in r:
             e = " ".join(f"{r['err'][x]:.1e}" for x in ("out", "dq", "dk", "dv")) + " (" + \
                 " ".join(f"{r['err_plain'][x]:.1e}" for x in ("out", "dq", "dk", "dv")) + ")"
-        print(f"{r['variant']:12} {r['dtype']:8} {r['C']:5} {r['V']:6} {r['fwd_ms']:8.2f} {r['fwd_tflops']:6.0f} "
+        print(f"{r['variant']:15} {r['dtype']:8} {r['C']:5} {r['V']:6} {r['fwd_ms']:8.2f} {r['fwd_tflops']:6.0f} "
               f"{r['bwd_ms']:8.2f} {r['bwd_tflops']:6.0f} {r['fwd_peak_mib']:8.0f} {r['bwd_peak_mib']:8.0f}  {e}")
 
 

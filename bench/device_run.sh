@@ -39,6 +39,7 @@ case "$phase" in
     step 150 gpu-triton $PYTEST_GPU tests/test_attention_triton.py ;;
   bench)
     step 120 spadain python bench/spadain_gpu.py --pairs --out "$R"
+    step 150 attn-chunked python bench/attention_chunked_gpu.py --reps 5 --out "$R/attention_chunked_v3.json"
     step 40 conv-layout python bench/conv_layout_gpu.py --out "$R"
     step 40 gpu-inference $PYTEST_GPU tests/test_inference.py
     step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile"
@@ -47,14 +48,17 @@ case "$phase" in
     # plain: out of memory expected; plain-sdpa's backward takes seconds per step here (40 TFLOP/s): left out
     step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt,lib-auto-graph \
       --out "$R/train-27554" ;;
-  core)   # when one call may be all there is: the kernels' main GPU tests, then the headline timings
+  core)   # when one call may be all there is, in order of what is least known: the attention and SPAdaIN GPU
+    # tests, the chunked attention variants (fused score backward vs GEMM scores), then the headline timings.
+    step 100 gpu-attention $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
+      -k "public_op or cudnn or long_sequence or (gpu_error and 6890) or memory_bound"
+    step 80 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json"
     step 80 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
-    step 70 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "public_op or cudnn or long_sequence"
-    step 60 spadain python bench/spadain_gpu.py --out "$R"
-    step 30 conv-layout python bench/conv_layout_gpu.py --out "$R"
     step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
     step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt,lib-auto-graph \
-      --out "$R/train" ;;
+      --out "$R/train"
+    step 60 spadain python bench/spadain_gpu.py --out "$R"
+    step 30 conv-layout python bench/conv_layout_gpu.py --out "$R" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
     # `source bench/warp_wheel.sh install`. The full architecture on a VERTICES-vertex template (default 2048: the

@@ -57,11 +57,11 @@ def _inputs(B, C, Cv, V, dtype=torch.float32, device=DEV, logit_std=1.0, seed=0)
     return q, k, v, grad
 
 
-def _run(q, k, v, grad, scale, **kw):
+def _run(q, k, v, grad, scale, fused=None, **kw):
     """Forward and backward of the chunked launchers, with every buffer they allocate poisoned."""
     with _poisoned():
         out, lse = _chunked.chunked_forward(q, k, v, scale, **kw)
-        return (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, scale, **kw))
+        return (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, scale, fused=fused, **kw))
 
 
 NAMES = ("out", "lse", "dq", "dk", "dv")
@@ -83,6 +83,42 @@ def test_matches_float64_reference(B, C, Cv, V, chunk, scale):
         assert a.shape == b.shape, name
         assert torch.isfinite(a).all(), name
         _close(a, b, 1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("B,C,Cv,V,chunk", [
+    (2, 16, 32, 1, None),      # a single key
+    (2, 48, 16, 37, None),     # C not a multiple of the channel block, Cv < C
+    (2, 16, 48, 130, 64),      # three chunks, the last with 2 valid rows; Cv > C
+    (3, 32, 32, 130, None),    # whole batch elements grouped
+])
+def test_fused_score_backward(B, C, Cv, V, chunk, dtype):
+    """The fused score kernel (S, dP, P, dS in one Triton kernel; the GPU's path for half dtypes) against float64;
+    float16 by the 2x rule against plain PyTorch (the interpreter's bfloat16 dot is unusable, see fused_scores)."""
+    q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0)
+    with _poisoned():
+        out, lse = _chunked.chunked_forward(q, k, v, 0.7, chunk=chunk)
+        got = (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, 0.7, chunk=chunk, fused=True))
+    want = _ref64(q, k, v, grad, 0.7)
+    plain = _plain(q, k, v, grad, 0.7)
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert a.dtype == (torch.float32 if name == "lse" else dtype) and a.shape == b.shape, name
+        assert torch.isfinite(a).all(), name
+        if dtype == torch.float32:
+            _close(a, b, 1e-4)
+        else:   # max error; the floor covers rounding noise where the answer is 0 (dq, dk at V = 1)
+            e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
+            assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+
+
+def test_fused_scores_rule():
+    assert _chunked.fused_scores(torch.bfloat16, torch.device("cuda"))
+    assert _chunked.fused_scores(torch.float16, torch.device("cuda"))
+    assert not _chunked.fused_scores(torch.float32, torch.device("cuda"))
+    assert not _chunked.fused_scores(torch.bfloat16, torch.device("cpu"))
+    # Its chunks are over twice as tall for the same workspace (S and dP never stored; equal chunks round it).
+    assert _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True, fused=True)[1] >= \
+        2 * _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True)[1]
 
 
 def test_two_pass_softmax(monkeypatch):
@@ -185,7 +221,8 @@ class _LiveBytes(TorchDispatchMode):
     (2, 16, 32, 130, 64), (3, 16, 16, 70, None),
     (2, 512, 64, 70, 64),  # (C + Cv) * Vp > the score buffers: a padded copy kept alive past its group shows
 ])
-def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk):
+@pytest.mark.parametrize("fused", [False, True])
+def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused):
     """Peak bytes allocated beyond inputs and outputs <= workspace_bytes: several chunks with float32 dk/dv
     accumulators and padded copies, and a group of whole batch elements."""
     q, k, v, grad = _inputs(B, C, Cv, V)
@@ -194,9 +231,9 @@ def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk):
     outputs = out.numel() * out.element_size() + lse.numel() * 4
     assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, chunk=chunk)
     with _LiveBytes((q, k, v, grad, out, lse)) as m:
-        grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk)
+        grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk, fused=fused)
     outputs = sum(t.numel() * t.element_size() for t in grads)
-    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, True, chunk=chunk)
+    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, True, chunk=chunk, fused=fused)
 
 
 def test_rejects_bad_score_dtype():
@@ -234,9 +271,12 @@ def _err(a, b):
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
 @pytest.mark.parametrize("V", [37, 3889, 6890])
 @pytest.mark.parametrize("C", [512, 1024])
-def test_gpu_error_within_twice_plain(C, V, dtype):
+@pytest.mark.parametrize("fused", [None, False], ids=["default", "gemm-scores"])
+def test_gpu_error_within_twice_plain(C, V, dtype, fused):
+    if fused is False and dtype == torch.float32:
+        pytest.skip("float32 always takes the GEMM score path")
     q, k, v, grad = _inputs(2, C, C, V, dtype=dtype, device="cuda", logit_std=4.0, seed=C + V)
-    got = _run(q, k, v, grad, 1.0)
+    got = _run(q, k, v, grad, 1.0, fused=fused)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):
@@ -281,6 +321,7 @@ def test_gpu_memory_bound_long_sequence(backward):
         res = _chunked.chunked_forward(q, k, v, 1.0)
     torch.cuda.synchronize()
     extra = torch.cuda.max_memory_allocated() - base - outputs_bytes
-    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward)
+    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward,
+                                     fused=backward and _chunked.fused_scores(q.dtype, q.device))
     assert all(torch.isfinite(t).all() for t in res)
     assert extra <= bound + 8 * 2**20, (extra, bound)

@@ -50,6 +50,8 @@ import torch.nn.functional as F
 import triton
 import triton.language as tl
 
+from . import _flash
+
 #: Bound on the per-chunk buffers (S, P; dP, dS in the backward; the chunk's output rows).
 WORKSPACE_BYTES = 64 * 2**20
 #: V is padded to a multiple of this (a multiple of 8 keeps cuBLAS on its fast path; 64 matches the kernels' tiles).
@@ -72,16 +74,19 @@ def _elt(dtype: torch.dtype) -> int:
     return torch.empty((), dtype=dtype).element_size()
 
 
-def _per_row_bytes(Vp: int, C: int, Cv: int, dtype: torch.dtype, backward: bool, score_dtype: torch.dtype) -> int:
+def _per_row_bytes(Vp: int, C: int, Cv: int, dtype: torch.dtype, backward: bool, score_dtype: torch.dtype,
+                   fused: bool = False) -> int:
     """Chunk-buffer bytes per query row (one batch element)."""
     e, s = _elt(dtype), _elt(score_dtype)
+    if backward and fused:
+        return Vp * 2 * e + C * e                     # P, dS (input dtype) + dq rows: S, dP stay in registers
     if backward:
         return Vp * (2 * s + 2 * e) + C * e           # S, dP (score dtype) + P, dS (input dtype) + dq rows
     return Vp * (s + e) + Cv * e                      # S (score dtype) + P (input dtype) + output rows
 
 
 def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
-         score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None):
+         score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None, fused: bool = False):
     """``(g, n)``: batch elements per group and query rows per chunk.
 
     ``n`` is a multiple of ``PAD`` such that the chunk buffers of ``g`` batch elements fit ``WORKSPACE_BYTES``; the
@@ -101,7 +106,7 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
     sd = _score_dtype(dtype, score_dtype)
     if chunk is not None:
         return 1, max(PAD, min(Vp, _round_up(chunk, PAD)))
-    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward or _acc_dtype(dtype) == dtype, sd)
+    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward or _acc_dtype(dtype) == dtype, sd, fused and backward)
     n_max = max(PAD, WORKSPACE_BYTES // per_row // PAD * PAD)
     if n_max >= Vp:
         return max(1, min(B, WORKSPACE_BYTES // (per_row * Vp))), Vp
@@ -110,16 +115,18 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
 
 
 def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
-                    score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None) -> int:
+                    score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None,
+                    fused: bool = False) -> int:
     """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
     along V: the chunk buffers (at most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the
     zero-padded copies (when ``V % PAD != 0``; inputs not dense along V are copied at any V) and, in the backward,
-    the dk/dv accumulators and the (B, V) delta."""
-    g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk)
+    the dk/dv accumulators and the (B, V) delta. ``fused``: the backward's fused score kernel (no S, dP buffers;
+    see :func:`fused_scores`)."""
+    g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk, fused)
     Vp = _round_up(V, PAD)
     e = _elt(dtype)
     a = _elt(_acc_dtype(dtype))
-    total = g * n * _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype))
+    total = g * n * _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype), fused and backward)
     if Vp != V:
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
@@ -204,6 +211,70 @@ def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, 
     tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
 
 
+def fused_scores(dtype: torch.dtype, device: torch.device) -> bool:
+    """Whether the backward computes S and dP inside :func:`_scores_bwd` (half dtypes on CUDA) rather than as
+    float32 cuBLAS GEMMs. float32 keeps the GEMMs: its recomputed scores must be the forward's bit for bit (see
+    :func:`plan`), and the forward's are cuBLAS's. On the CPU the interpreter's bfloat16 ``tl.dot`` is wrong, so the
+    CPU keeps the GEMMs too (the tests force the fused kernel in float32 and float16 there)."""
+    return device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
+
+
+def _cfg(num_warps, num_stages, **blocks):
+    return triton.Config(blocks, num_warps=num_warps, num_stages=num_stages)
+
+
+if _flash._INTERPRET:
+    _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16)]
+else:
+    # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
+    # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
+    _SCORES_CONFIGS = [
+        _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64),
+        _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64),
+        _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
+    ]
+
+
+@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"])
+@triton.jit
+def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, rows, rows_valid, i0,
+                sq_b, sq_c, sk_b, sk_c, sdo_b, sdo_c, sv_b, sv_c, sp_b, sp_r, scale,
+                C: tl.constexpr, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
+                BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_C: tl.constexpr):
+    """The backward's score tiles of one chunk, fused: for query rows i0 + i (i < rows) and keys j < Vp of batch
+    element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, BLOCK_N), g)),
+
+        S = q[:, i0+i]^T k[:, j]    dP = dO[:, i0+i]^T v[:, j]     (two tensor-core GEMM tiles, float32 in registers)
+        P = exp(scale*S - lse)       dS = scale * P * (dP - delta)   written in the input dtype; 0 where j >= V or
+                                                                      the query row is padding (i >= rows_valid).
+
+    Shapes: Q (g, C, Vp) with channel stride sq_c, V innermost and dense; K likewise; DO, VV (g, CV, Vp); P, DS
+    (g, rows, Vp) with row stride sp_r; LSE, DELTA (g, V) float32 at the group's first element. Against the GEMM
+    path this skips writing and re-reading S and dP in float32 (16 of its 26 bytes per score), and the smaller
+    chunk buffers let a chunk hold over twice the rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the
+    float32 dk/dv accumulators are read and written fewer times."""
+    b = tl.program_id(2).to(tl.int64)
+    offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
+    offs_j = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
+    m_i, m_j = offs_i < rows, offs_j < Vp
+    s = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), Q + b * sq_b + i0, sq_c, 1, offs_i, m_i,
+                            K + b * sk_b, sk_c, 1, offs_j, m_j, C, BLOCK_C, PREC)
+    dp = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), DO + b * sdo_b + i0, sdo_c, 1, offs_i, m_i,
+                             VV + b * sv_b, sv_c, 1, offs_j, m_j, CV, BLOCK_C, PREC)
+    valid = m_i & (offs_i < rows_valid)
+    stat = b * V + i0 + offs_i
+    lse = tl.load(LSE + stat, mask=valid, other=0.0)
+    delta = tl.load(DELTA + stat, mask=valid, other=0.0)
+    live = valid[:, None] & (offs_j[None, :] < V)
+    p = tl.where(live, tl.exp2((s * scale - lse[:, None]) * 1.4426950408889634), 0.0)
+    ds = p * (dp - delta[:, None]) * scale
+    po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
+    store = m_i[:, None] & m_j[None, :]
+    tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
+    tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
+
+
 @triton.jit
 def _delta_kernel(DO, O, DELTA, C, V, s_db, s_dc, s_dv, s_ob, s_oc, s_ov, BLOCK_V: tl.constexpr,
                   BLOCK_C: tl.constexpr):
@@ -250,11 +321,11 @@ def _baddbmm_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
 
 def _padded(x: torch.Tensor, Vp: int) -> torch.Tensor:
     """(g, C, V) -> (g, C, Vp) with zero columns V..Vp (one copy kernel); the input itself when it is already aligned
-    and dense along V."""
+    and dense along V. The result is always dense along V (the fused score kernel relies on it)."""
     V = x.shape[2]
     if V == Vp and x.stride(2) == 1 and x.stride(1) == V:
         return x
-    return F.pad(x, (0, Vp - V))
+    return F.pad(x, (0, Vp - V)).contiguous()
 
 
 def _fwd_tiles(Vp: int):
@@ -312,16 +383,19 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
 
 def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                      out: torch.Tensor, lse: torch.Tensor, scale: float, *, chunk: Optional[int] = None,
-                     score_dtype: Optional[torch.dtype] = None):
+                     score_dtype: Optional[torch.dtype] = None, fused: Optional[bool] = None):
     """Backward: ``(grad_out, q, k, v, out, lse, scale) -> (dq, dk, dv)`` in the inputs' dtypes.
 
-    ``chunk`` and ``score_dtype`` (here: the dtype of S and dP) as in :func:`chunked_forward`. With a single chunk
-    per batch element dk and dv are one GEMM each; with several they accumulate in float32 inside the GEMMs."""
+    ``chunk`` and ``score_dtype`` (here: the dtype of S and dP; GEMM path only) as in :func:`chunked_forward`.
+    ``fused`` (default :func:`fused_scores`): S, dP, P and dS of a chunk in one Triton kernel instead of two GEMMs
+    and an elementwise kernel. With a single chunk per batch element dk and dv are one GEMM each; with several they
+    accumulate in float32 inside the GEMMs."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
     sd = _score_dtype(q.dtype, score_dtype)
-    g, n = plan(B, C, Cv, V, q.dtype, True, sd, chunk)
+    fused = fused_scores(q.dtype, q.device) if fused is None else fused
+    g, n = plan(B, C, Cv, V, q.dtype, True, sd, chunk, fused)
     acc = _acc_dtype(q.dtype)
     dev = q.device
     delta = torch.empty((B, V), dtype=torch.float32, device=dev)
@@ -346,13 +420,21 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
         for i0 in range(0, V, n):
             rows, valid = min(n, Vp - i0), min(n, V - i0)
             q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]
-            s = _bmm(q_c.transpose(1, 2), kg, sd)                             # (gb, rows, Vp)
-            dp = _bmm(do_c.transpose(1, 2), vg, sd)                           # (gb, rows, Vp)
             p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]
-            _softmax_bwd[(triton.cdiv(gb * rows, rows_t), triton.cdiv(Vp, block))](
-                s, dp, p, ds, lse[b0:], delta[b0:], V, Vp, gb * rows, rows, valid, i0, s.stride(0), s.stride(1),
-                p.stride(0), p.stride(1), float(scale), ROWS=rows_t, BLOCK=block, num_warps=4)
-            del s, dp
+            if fused:
+                grid = lambda meta: (triton.cdiv(rows, meta["BLOCK_M"]), triton.cdiv(Vp, meta["BLOCK_N"]), gb)  # noqa: E731
+                _scores_bwd[grid](qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, rows, valid, i0,
+                                  qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1), dog.stride(0),
+                                  dog.stride(1), vg.stride(0), vg.stride(1), p.stride(0), p.stride(1), float(scale),
+                                  C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(Vp), 8192),
+                                  PREC=_flash.precision(q.dtype))
+            else:
+                s = _bmm(q_c.transpose(1, 2), kg, sd)                         # (gb, rows, Vp)
+                dp = _bmm(do_c.transpose(1, 2), vg, sd)                       # (gb, rows, Vp)
+                _softmax_bwd[(triton.cdiv(gb * rows, rows_t), triton.cdiv(Vp, block))](
+                    s, dp, p, ds, lse[b0:], delta[b0:], V, Vp, gb * rows, rows, valid, i0, s.stride(0), s.stride(1),
+                    p.stride(0), p.stride(1), float(scale), ROWS=rows_t, BLOCK=block, num_warps=4)
+                del s, dp
             if single:                                                        # the whole of dk, dv at once
                 dv[b0:b1] = torch.bmm(do_c, p)[:, :, :V]
                 dk[b0:b1] = torch.bmm(q_c, ds)[:, :, :V]
