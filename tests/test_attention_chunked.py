@@ -60,7 +60,7 @@ def _inputs(B, C, Cv, V, dtype=torch.float32, device=DEV, logit_std=1.0, seed=0)
 def _run(q, k, v, grad, scale, fused=None, **kw):
     """Forward and backward of the chunked launchers, with every buffer they allocate poisoned."""
     with _poisoned():
-        out, lse = _chunked.chunked_forward(q, k, v, scale, **kw)
+        out, lse = _chunked.chunked_forward(q, k, v, scale, fused=fused, **kw)
         return (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, scale, fused=fused, **kw))
 
 
@@ -92,12 +92,13 @@ def test_matches_float64_reference(B, C, Cv, V, chunk, scale):
     (2, 16, 48, 130, 64),      # three chunks, the last with 2 valid rows; Cv > C
     (3, 32, 32, 130, None),    # whole batch elements grouped
 ])
-def test_fused_score_backward(B, C, Cv, V, chunk, dtype):
-    """The fused score kernel (S, dP, P, dS in one Triton kernel; the GPU's path for half dtypes) against float64;
-    float16 by the 2x rule against plain PyTorch (the interpreter's bfloat16 dot is unusable, see fused_scores)."""
+def test_fused_score_kernels(B, C, Cv, V, chunk, dtype):
+    """The fused score kernels (the GPU's path for half dtypes: forward P' + per-tile statistics, then PV with lse;
+    backward S, dP, P, dS in one kernel) against float64; float16 by the 2x rule against plain PyTorch (the
+    interpreter's bfloat16 dot is unusable, see fused_scores). Buffers poisoned: every output element written."""
     q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0)
     with _poisoned():
-        out, lse = _chunked.chunked_forward(q, k, v, 0.7, chunk=chunk)
+        out, lse = _chunked.chunked_forward(q, k, v, 0.7, chunk=chunk, fused=True)
         got = (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, 0.7, chunk=chunk, fused=True))
     want = _ref64(q, k, v, grad, 0.7)
     plain = _plain(q, k, v, grad, 0.7)
@@ -119,6 +120,8 @@ def test_fused_scores_rule():
     # Its chunks are over twice as tall for the same workspace (S and dP never stored; equal chunks round it).
     assert _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True, fused=True)[1] >= \
         2 * _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True)[1]
+    assert _chunked.plan(6, 512, 512, 6890, torch.bfloat16, fused=True)[1] >= \
+        2 * _chunked.plan(6, 512, 512, 6890, torch.bfloat16)[1]
 
 
 def test_two_pass_softmax(monkeypatch):
@@ -227,9 +230,9 @@ def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused):
     accumulators and padded copies, and a group of whole batch elements."""
     q, k, v, grad = _inputs(B, C, Cv, V)
     with _LiveBytes((q, k, v)) as m:
-        out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk)
+        out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused)
     outputs = out.numel() * out.element_size() + lse.numel() * 4
-    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, chunk=chunk)
+    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, chunk=chunk, fused=fused)
     with _LiveBytes((q, k, v, grad, out, lse)) as m:
         grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk, fused=fused)
     outputs = sum(t.numel() * t.element_size() for t in grads)
@@ -271,7 +274,7 @@ def _err(a, b):
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
 @pytest.mark.parametrize("V", [37, 3889, 6890])
 @pytest.mark.parametrize("C", [512, 1024])
-@pytest.mark.parametrize("fused", [None, False], ids=["default", "gemm-scores"])
+@pytest.mark.parametrize("fused", [None, False], ids=["default", "gemm-scores"])   # default: fused for half
 def test_gpu_error_within_twice_plain(C, V, dtype, fused):
     if fused is False and dtype == torch.float32:
         pytest.skip("float32 always takes the GEMM score path")
@@ -321,7 +324,6 @@ def test_gpu_memory_bound_long_sequence(backward):
         res = _chunked.chunked_forward(q, k, v, 1.0)
     torch.cuda.synchronize()
     extra = torch.cuda.max_memory_allocated() - base - outputs_bytes
-    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward,
-                                     fused=backward and _chunked.fused_scores(q.dtype, q.device))
+    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward, fused=_chunked.fused_scores(q.dtype, q.device))
     assert all(torch.isfinite(t).all() for t in res)
     assert extra <= bound + 8 * 2**20, (extra, bound)

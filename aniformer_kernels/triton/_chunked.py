@@ -60,6 +60,12 @@ PAD = 64
 ONE_PASS_MAX = 32768
 #: Row step of the two-pass forward softmax.
 TWO_PASS_BLOCK = 4096
+#: Key tile of the fused forward: P' and its (max, sum) statistics are kept per tile of this many keys.
+STAT_TILE = 128
+
+
+def _stat_tiles(Vp: int) -> int:
+    return -(-Vp // STAT_TILE)
 
 
 def _round_up(x: int, m: int) -> int:
@@ -80,6 +86,8 @@ def _per_row_bytes(Vp: int, C: int, Cv: int, dtype: torch.dtype, backward: bool,
     e, s = _elt(dtype), _elt(score_dtype)
     if backward and fused:
         return Vp * 2 * e + C * e                     # P, dS (input dtype) + dq rows: S, dP stay in registers
+    if fused:
+        return Vp * e + 2 * 4 * _stat_tiles(Vp)       # P' (input dtype) + per-tile max / sum: no S, no output rows
     if backward:
         return Vp * (2 * s + 2 * e) + C * e           # S, dP (score dtype) + P, dS (input dtype) + dq rows
     return Vp * (s + e) + Cv * e                      # S (score dtype) + P (input dtype) + output rows
@@ -106,7 +114,7 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
     sd = _score_dtype(dtype, score_dtype)
     if chunk is not None:
         return 1, max(PAD, min(Vp, _round_up(chunk, PAD)))
-    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward or _acc_dtype(dtype) == dtype, sd, fused and backward)
+    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward or _acc_dtype(dtype) == dtype, sd, fused)
     n_max = max(PAD, WORKSPACE_BYTES // per_row // PAD * PAD)
     if n_max >= Vp:
         return max(1, min(B, WORKSPACE_BYTES // (per_row * Vp))), Vp
@@ -120,13 +128,13 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
     """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
     along V: the chunk buffers (at most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the
     zero-padded copies (when ``V % PAD != 0``; inputs not dense along V are copied at any V) and, in the backward,
-    the dk/dv accumulators and the (B, V) delta. ``fused``: the backward's fused score kernel (no S, dP buffers;
+    the dk/dv accumulators and the (B, V) delta. ``fused``: the fused score kernels (no float32 score buffers;
     see :func:`fused_scores`)."""
     g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk, fused)
     Vp = _round_up(V, PAD)
     e = _elt(dtype)
     a = _elt(_acc_dtype(dtype))
-    total = g * n * _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype), fused and backward)
+    total = g * n * _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype), fused)
     if Vp != V:
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
@@ -212,10 +220,11 @@ def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, 
 
 
 def fused_scores(dtype: torch.dtype, device: torch.device) -> bool:
-    """Whether the backward computes S and dP inside :func:`_scores_bwd` (half dtypes on CUDA) rather than as
-    float32 cuBLAS GEMMs. float32 keeps the GEMMs: its recomputed scores must be the forward's bit for bit (see
-    :func:`plan`), and the forward's are cuBLAS's. On the CPU the interpreter's bfloat16 ``tl.dot`` is wrong, so the
-    CPU keeps the GEMMs too (the tests force the fused kernel in float32 and float16 there)."""
+    """Whether the scores stay in registers (half dtypes on CUDA): the forward as :func:`_scores_fwd` +
+    :func:`_pv_fwd`, the backward as :func:`_scores_bwd`, rather than float32 cuBLAS GEMM outputs and separate
+    softmax kernels. float32 keeps the GEMMs in both directions: its recomputed scores must be the forward's bit
+    for bit (see :func:`plan`). On the CPU the interpreter's bfloat16 ``tl.dot`` is wrong, so the CPU keeps the
+    GEMMs too (the tests force the fused kernels in float32 and float16 there)."""
     return device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
 
 
@@ -225,7 +234,21 @@ def _cfg(num_warps, num_stages, **blocks):
 
 if _flash._INTERPRET:
     _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16)]
+    _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16)]
+    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32)]
 else:
+    # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
+    # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator and one product of that size. Not yet measured.
+    _SFWD_CONFIGS = [
+        _cfg(8, 3, BLOCK_M=128, BLOCK_C=64),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_C=32),
+        _cfg(4, 4, BLOCK_M=64, BLOCK_C=64),
+    ]
+    _PV_CONFIGS = [
+        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128),
+        _cfg(4, 4, BLOCK_M=64, BLOCK_CV=128),
+        _cfg(4, 4, BLOCK_M=128, BLOCK_CV=64),
+    ]
     # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
     # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
     _SCORES_CONFIGS = [
@@ -234,6 +257,84 @@ else:
         _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64),
         _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
     ]
+
+
+@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC"])
+@triton.jit
+def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, sp_r, st_b, st_r, scale,
+                C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
+                BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr):
+    """The forward's score tiles of one chunk, fused: for query rows i0 + i (i < rows), key tile t (keys
+    t*TILE + j, j < TILE) of batch element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, TILE), g)),
+
+        S = scale * q[:, i0+i]^T k[:, keys]   (tensor-core tile, float32 in registers; keys >= V masked to -inf)
+        m[i, t] = max_j S                  P'[i, keys] = exp(S - m[i, t])  (input dtype)
+        l[i, t] = sum_j exp(S - m[i, t])   (float32, from the unrounded exponentials)
+
+    Shapes: Q (g, C, Vp), K (g, C, Vp) with V innermost and dense; P (g, rows, Vp); MT, LT (g, rows, cdiv(Vp, TILE))
+    float32. :func:`_pv_fwd` turns the per-tile statistics into lse and P' into P on the fly, so the scores are
+    never stored in float32 and no separate softmax pass reads them."""
+    b = tl.program_id(2).to(tl.int64)
+    t = tl.program_id(1)
+    offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
+    offs_j = t * TILE + tl.arange(0, TILE)
+    m_i, m_j = offs_i < rows, offs_j < Vp
+    x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b + i0, sq_c, 1, offs_i, m_i,
+                            K + b * sk_b, sk_c, 1, offs_j, m_j, C, BLOCK_C, PREC) * scale
+    x = tl.where((offs_j < V)[None, :], x, float("-inf"))
+    m = tl.max(x, axis=1)
+    m = tl.where(m == float("-inf"), 0.0, m)          # a tile without live keys: all of its P' are 0
+    e = tl.exp2((x - m[:, None]) * 1.4426950408889634)
+    po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
+    tl.store(P + po, e.to(P.dtype.element_ty), mask=m_i[:, None] & m_j[None, :])
+    so = b * st_b + offs_i.to(tl.int64) * st_r + t
+    tl.store(MT + so, m, mask=m_i)
+    tl.store(LT + so, tl.sum(e, axis=1), mask=m_i)
+
+
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC"])
+@triton.jit
+def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
+            so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
+            TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr):
+    """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
+    chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(rows, BLOCK_M),
+    cdiv(CV, BLOCK_CV), g)). The BLOCK_CV x BLOCK_M output block is written straight into out (B, CV, V) (strides
+    so_b, so_c, V dense; rows i >= rows_valid are padding and are not written); the programs of the first channel
+    block write lse. VV (g, CV, Vp) with zero (or finite) padded columns: P' is 0 there, and 0 * finite = 0."""
+    b = tl.program_id(2).to(tl.int64)
+    offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
+    offs_c = tl.program_id(1) * BLOCK_CV + tl.arange(0, BLOCK_CV)
+    m_i, m_c = offs_i < rows, offs_c < CV
+    st = MT + b * st_b + offs_i.to(tl.int64) * st_r
+    lt = LT + b * st_b + offs_i.to(tl.int64) * st_r
+    big = tl.full((BLOCK_M,), float("-inf"), tl.float32)
+    for t in range(0, n_tiles):
+        big = tl.maximum(big, tl.load(st + t, mask=m_i, other=0.0))
+    tot = tl.zeros((BLOCK_M,), tl.float32)
+    for t in range(0, n_tiles):
+        tot += tl.load(lt + t, mask=m_i, other=0.0) * tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - big)
+                                                              * 1.4426950408889634)
+    lse = big + tl.log(tl.where(m_i, tot, 1.0))
+    acc = tl.zeros((BLOCK_CV, BLOCK_M), tl.float32)
+    offs_t = tl.arange(0, TILE)
+    for t in range(0, n_tiles):
+        offs_j = t * TILE + offs_t
+        m_j = offs_j < Vp
+        vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :], mask=m_c[:, None] & m_j[None, :],
+                     other=0.0)
+        pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
+                     mask=m_j[:, None] & m_i[None, :], other=0.0)          # (TILE, BLOCK_M): P'^T
+        alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
+        # P = P' * alpha rounded to the input dtype before the MMA (as the GEMM path rounds P): the product then
+        # accumulates inside the tensor-core instruction (scaling the float32 product instead spills registers).
+        pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
+        acc = tl.dot(vt, pt, acc, input_precision=PREC)
+    valid = m_i & (offs_i < rows_valid)
+    oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :]
+    tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
+    if tl.program_id(1) == 0:
+        tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
 
 @triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"])
@@ -344,22 +445,31 @@ def _bwd_tiles(Vp: int):
 
 
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
-                    chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None):
+                    chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None,
+                    fused: Optional[bool] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
     ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``; tests use it to run several
-    chunks). ``score_dtype`` is the dtype of the score block: float32 (default; float64 for float64 inputs) or the
-    input dtype, which halves the score traffic but rounds the logits to the input precision before the
-    exponential, as plain PyTorch does."""
+    chunks). ``score_dtype`` is the dtype of the score block of the GEMM path: float32 (default; float64 for
+    float64 inputs) or the input dtype, which halves the score traffic but rounds the logits to the input precision
+    before the exponential, as plain PyTorch does. ``fused`` (default :func:`fused_scores`): per chunk one Triton
+    kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
+    out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy)."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
     sd = _score_dtype(q.dtype, score_dtype)
-    g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk)
+    fused = fused_scores(q.dtype, q.device) if fused is None else fused
+    g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk, fused)
     rows_t, block, one_pass, warps = _fwd_tiles(Vp)
     out = torch.empty((B, Cv, V), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
-    p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P of one chunk, reused by every chunk
+    p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P (or P') of one chunk, reused
+    if fused:
+        nt = _stat_tiles(Vp)
+        m_buf = torch.empty((g, n, nt), dtype=torch.float32, device=q.device)
+        l_buf = torch.empty_like(m_buf)
+        bucket, prec = min(triton.next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
     # Buffers are freed (del) as soon as they are dead: the caching allocator's peak is what workspace_bytes bounds.
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
@@ -367,8 +477,20 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
         qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
         for i0 in range(0, V, n):
             rows, valid = min(n, Vp - i0), min(n, V - i0)
-            s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)        # (gb, rows, Vp)
             p = p_buf[:gb, :rows]
+            if fused:
+                mt, lt = m_buf[:gb, :rows], l_buf[:gb, :rows]
+                _scores_fwd[lambda meta: (triton.cdiv(rows, meta["BLOCK_M"]), nt, gb)](
+                    qg, kg, p, mt, lt, V, Vp, rows, i0, qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1),
+                    p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket,
+                    PREC=prec, TILE=STAT_TILE)
+                ob = out[b0:b1]
+                _pv_fwd[lambda meta: (triton.cdiv(rows, meta["BLOCK_M"]), triton.cdiv(Cv, meta["BLOCK_CV"]), gb)](
+                    vg, p, mt, lt, ob, lse[b0:], V, Vp, rows, valid, i0, vg.stride(0), vg.stride(1), p.stride(0),
+                    p.stride(1), mt.stride(0), mt.stride(1), ob.stride(0), ob.stride(1), nt, CV=Cv,
+                    VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
+                continue
+            s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)        # (gb, rows, Vp)
             _softmax_fwd[(triton.cdiv(gb * rows, rows_t),)](s, p, lse[b0:], V, Vp, gb * rows, rows, valid, i0,
                                                             s.stride(0), s.stride(1), p.stride(0), p.stride(1),
                                                             float(scale), ROWS=rows_t, BLOCK=block,
