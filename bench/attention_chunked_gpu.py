@@ -4,8 +4,9 @@
 
 Cases: B = 6, V in {3889, 6890, 27554}, C = Cv in {512, 1024}, bfloat16, and float32 with TF32 at C = 1024.
 Variants, forward and backward:
-  chunked        the module's default (float32 score block)
-  chunked-s16    score block in the input dtype (half the score traffic, logits rounded before exp)
+  chunked        the module's default (half dtypes: fused score kernels, scores in registers; TF32: GEMM path)
+  chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
+  chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   plain          bmm -> softmax -> bmm in the input dtype (materialises B x V x V), autograd backward
   plain-pad      the same at V rounded up to a multiple of 64 (cuBLAS fast path), V = 6890 only
   sdpa           torch SDPA, scale = 1.0, mem-efficient backend (the only one accepting C > 256), autograd
@@ -75,13 +76,13 @@ def _peak(fn, args):
 
 # ------------------------------------------------------------------------------------------------------- variants
 
-def chunked_fwd(score_dtype=None):
-    return lambda q, k, v, do: _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
+def chunked_fwd(score_dtype=None, fused=None):
+    return lambda q, k, v, do: _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype, fused=fused)
 
 
 def chunked_bwd(score_dtype=None, fused=None):
     def prep(q, k, v, do):
-        out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
+        out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype, fused=fused)
         return (do, q, k, v, out, lse)
 
     def run(do, q, k, v, out, lse):
@@ -129,7 +130,7 @@ def errors(q, k, v, do, score_dtype=None, fused=None):
     q64, k64, v64, do64 = (t.double() for t in (q, k, v, do))
     o64, l64 = ref._fwd(q64, k64, v64, 1.0)
     want = [o64] + list(ref._bwd(do64, q64, k64, v64, o64, l64.double(), 1.0))
-    out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype)
+    out, lse = _chunked.chunked_forward(q, k, v, 1.0, score_dtype=score_dtype, fused=fused)
     got = [out] + list(_chunked.chunked_backward(do, q, k, v, out, lse, 1.0, score_dtype=score_dtype, fused=fused))
     prep, run = autograd_bwd(plain_fwd)
     o, d, leaves = prep(q, k, v, do)
@@ -145,14 +146,14 @@ def run_case(B, C, V, dtype, reps, rows):
     label = "tf32" if tf32 else str(dtype).replace("torch.", "")
     flops = 4 * B * V * V * C
     sets = [_inputs(B, C, V, dtype, seed) for seed in (1, 2)]
-    # (name, score dtype, fused score backward): the default path (fused for half dtypes), the GEMM score backward
-    # it replaced, and half-precision score blocks (forward, and the GEMM backward).
-    variants = [("chunked", None, None)] + ([] if tf32 else [("chunked-gemmbwd", None, False),
+    # (name, score dtype, fused scores): the default path (fused score kernels for half dtypes), the GEMM score
+    # path they replaced (v2), and that path with half-precision score blocks.
+    variants = [("chunked", None, None)] + ([] if tf32 else [("chunked-gemm", None, False),
                                                              ("chunked-s16", dtype, False)])
     for name, sd, fused in variants:
         e_c, e_p = errors(*sets[0], score_dtype=sd, fused=fused)
-        t_f = _time(chunked_fwd(sd), sets, reps)
-        m_f = _peak(chunked_fwd(sd), sets[0])
+        t_f = _time(chunked_fwd(sd, fused), sets, reps)
+        m_f = _peak(chunked_fwd(sd, fused), sets[0])
         prep, run = chunked_bwd(sd, fused)
         bsets = [prep(*s) for s in sets]
         t_b = _time(run, bsets, reps)
