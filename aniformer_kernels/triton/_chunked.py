@@ -298,13 +298,14 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
             so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
             TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr):
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
-    chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(rows, BLOCK_M),
-    cdiv(CV, BLOCK_CV), g)). The BLOCK_CV x BLOCK_M output block is written straight into out (B, CV, V) (strides
+    chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
+    cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
+    rather than once per channel block from memory). The BLOCK_CV x BLOCK_M output block is written straight into out (B, CV, V) (strides
     so_b, so_c, V dense; rows i >= rows_valid are padding and are not written); the programs of the first channel
     block write lse. VV (g, CV, Vp) with zero (or finite) padded columns: P' is 0 there, and 0 * finite = 0."""
     b = tl.program_id(2).to(tl.int64)
-    offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
-    offs_c = tl.program_id(1) * BLOCK_CV + tl.arange(0, BLOCK_CV)
+    offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
+    offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
     m_i, m_c = offs_i < rows, offs_c < CV
     st = MT + b * st_b + offs_i.to(tl.int64) * st_r
     lt = LT + b * st_b + offs_i.to(tl.int64) * st_r
@@ -333,7 +334,7 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
     valid = m_i & (offs_i < rows_valid)
     oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :]
     tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
-    if tl.program_id(1) == 0:
+    if tl.program_id(0) == 0:
         tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
 
@@ -485,7 +486,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                     p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket,
                     PREC=prec, TILE=STAT_TILE)
                 ob = out[b0:b1]
-                _pv_fwd[lambda meta: (triton.cdiv(rows, meta["BLOCK_M"]), triton.cdiv(Cv, meta["BLOCK_CV"]), gb)](
+                _pv_fwd[lambda meta: (triton.cdiv(Cv, meta["BLOCK_CV"]), triton.cdiv(rows, meta["BLOCK_M"]), gb)](
                     vg, p, mt, lt, ob, lse[b0:], V, Vp, rows, valid, i0, vg.stride(0), vg.stride(1), p.stride(0),
                     p.stride(1), mt.stride(0), mt.stride(1), ob.stride(0), ob.stride(1), nt, CV=Cv,
                     VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
