@@ -282,9 +282,8 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
     x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b + i0, sq_c, 1, offs_i, m_i,
                             K + b * sk_b, sk_c, 1, offs_j, m_j, C, BLOCK_C, PREC) * scale
     x = tl.where((offs_j < V)[None, :], x, float("-inf"))
-    m = tl.max(x, axis=1)
-    m = tl.where(m == float("-inf"), 0.0, m)          # a tile without live keys: all of its P' are 0
-    e = tl.exp2((x - m[:, None]) * 1.4426950408889634)
+    m = tl.max(x, axis=1)                             # -inf for a tile without live keys: it then adds nothing
+    e = tl.exp2((x - tl.where(m == float("-inf"), 0.0, m)[:, None]) * 1.4426950408889634)
     po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
     tl.store(P + po, e.to(P.dtype.element_ty), mask=m_i[:, None] & m_j[None, :])
     so = b * st_b + offs_i.to(tl.int64) * st_r + t
