@@ -220,16 +220,30 @@ def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, 
 
 
 def fused_scores(dtype: torch.dtype, device: torch.device) -> bool:
-    """Whether the scores stay in registers (half dtypes on CUDA): the forward as :func:`_scores_fwd` +
-    :func:`_pv_fwd`, the backward as :func:`_scores_bwd`, rather than float32 cuBLAS GEMM outputs and separate
-    softmax kernels. float32 keeps the GEMMs in both directions: its recomputed scores must be the forward's bit
-    for bit (see :func:`plan`). On the CPU the interpreter's bfloat16 ``tl.dot`` is wrong, so the CPU keeps the
-    GEMMs too (the tests force the fused kernels in float32 and float16 there)."""
-    return device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
+    """Whether the scores stay in registers: the forward as :func:`_scores_fwd` + :func:`_pv_fwd`, the backward as
+    :func:`_scores_bwd`, rather than cuBLAS GEMM outputs in float32 and separate softmax kernels. On CUDA for half
+    dtypes, and for float32 when TF32 is allowed (``torch.backends.cuda.matmul.allow_tf32``, read at each call).
+    True float32 keeps the GEMMs in both directions: its recomputed scores must be the forward's bit for bit (see
+    :func:`plan`), while TF32's own rounding (~1e-3) dwarfs the ~1e-4 a different summation order makes. On the CPU
+    the interpreter's bfloat16 ``tl.dot`` is wrong, so the CPU keeps the GEMMs too (the tests force the fused
+    kernels in float32 and float16 there)."""
+    if device.type != "cuda":
+        return False
+    return dtype in (torch.float16, torch.bfloat16) or (dtype == torch.float32
+                                                         and torch.backends.cuda.matmul.allow_tf32)
 
 
 def _cfg(num_warps, num_stages, **blocks):
     return triton.Config(blocks, num_warps=num_warps, num_stages=num_stages)
+
+
+def _prune_by_dtype(configs, named_args, **kwargs):
+    """float32 (TF32) inputs get the last config, whose 4-byte tiles fit the H100's 227 KB of shared memory per
+    block (the others need up to 384 KB); half inputs all the others. One config each under the interpreter."""
+    if len(configs) == 1:
+        return configs
+    first = next(a for a in named_args.values() if isinstance(a, torch.Tensor))
+    return configs[-1:] if first.dtype == torch.float32 else configs[:-1]
 
 
 if _flash._INTERPRET:
@@ -238,16 +252,19 @@ if _flash._INTERPRET:
     _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32)]
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
-    # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator and one product of that size. Not yet measured.
+    # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. Not yet measured; the last config of each list is the
+    # float32 one (see _prune_by_dtype).
     _SFWD_CONFIGS = [
         _cfg(8, 3, BLOCK_M=128, BLOCK_C=64),
         _cfg(8, 4, BLOCK_M=128, BLOCK_C=32),
         _cfg(4, 4, BLOCK_M=64, BLOCK_C=64),
+        _cfg(4, 3, BLOCK_M=64, BLOCK_C=32),                   # float32: 72 KB
     ]
     _PV_CONFIGS = [
         _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128),
         _cfg(4, 4, BLOCK_M=64, BLOCK_CV=128),
         _cfg(4, 4, BLOCK_M=128, BLOCK_CV=64),
+        _cfg(4, 2, BLOCK_M=64, BLOCK_CV=64),                  # float32: 128 KB
     ]
     # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
     # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
@@ -256,10 +273,11 @@ else:
         _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64),
         _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64),
         _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
+        _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32),       # float32: 64 KB
     ]
 
 
-@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC"])
+@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC"], prune_configs_by={"early_config_prune": _prune_by_dtype})
 @triton.jit
 def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, sp_r, st_b, st_r, scale,
                 C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
@@ -291,7 +309,7 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
     tl.store(LT + so, tl.sum(e, axis=1), mask=m_i)
 
 
-@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC"])
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC"], prune_configs_by={"early_config_prune": _prune_by_dtype})
 @triton.jit
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
             so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
@@ -337,7 +355,7 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
         tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
 
-@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"])
+@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"], prune_configs_by={"early_config_prune": _prune_by_dtype})
 @triton.jit
 def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, rows, rows_valid, i0,
                 sq_b, sq_c, sk_b, sk_c, sdo_b, sdo_c, sv_b, sv_c, sp_b, sp_r, scale,
