@@ -11,11 +11,19 @@ Math (channels-first, one head, ``scale`` multiplies the logits; AniFormer uses 
     dk[:, j] = scale sum_i dS[i, j] q[:, i]           dv[:, j] = sum_i P[i, j] dO[:, i]
 
 Schedule: the queries of a group of batch elements are processed in chunks of ``n`` rows (see :func:`plan`: one
-element per group and equal chunks sized by the workspace; several whole elements per group when they fit). Per
-chunk: the score block S (g x n x Vp) is one batched GEMM with float32 output; a fused Triton row kernel turns it into
-P (input dtype) and lse; out = v P^T is one more GEMM. Backward per chunk: two GEMMs (S, dP; float32 output), one fused
-elementwise Triton kernel (P, dS in the input dtype), three GEMMs (dv, dk accumulated in float32 inside the GEMM
-across chunks; dq complete per chunk). delta comes from one Triton reduction over dO * O.
+element per group and equal chunks sized by the workspace; several whole elements per group when they fit). Two
+score paths (:func:`fused_scores` picks one; both honour the same lse contract):
+
+* fused (half dtypes and TF32 on CUDA): forward per chunk, :func:`_scores_fwd` writes P' = exp(S - tile max) in
+  the input dtype and each 128-key tile's (max, sum), and :func:`_pv_fwd` forms lse from those and accumulates
+  out = v (P' * exp(tile max - lse))^T straight into the output; backward per chunk, :func:`_scores_bwd` computes
+  the S and dP tiles together and writes P and dS. The scores never leave registers in float32.
+* GEMM (true float32, and the CPU): the score block S (g x n x Vp) is one batched GEMM with float32 output; a fused
+  Triton row kernel turns it into P (input dtype) and lse; out = v P^T is one more GEMM. Backward: two GEMMs (S,
+  dP; float32 output) and one fused elementwise Triton kernel (P, dS in the input dtype).
+
+Either way the backward then runs three GEMMs per chunk (dv, dk accumulated in float32 inside the GEMM across
+chunks; dq complete per chunk), and delta comes from one Triton reduction over dO * O.
 
 Padding: cuBLAS leaves its fast path when a leading dimension is not a multiple of 8 elements (measured on the H100:
 the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 6912). So V is padded to ``Vp``, a multiple of 64:
@@ -25,21 +33,23 @@ dropped. Every GEMM has aligned leading dimensions; chunk outputs are (C, n) blo
 the (B, C, V) results. Inputs of any strides are accepted (they are read by the padding copy, or used in place when
 V % 64 == 0 and V is the dense innermost axis).
 
-Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests): the chunk buffers (S and P, plus dP
-and dS in the backward, plus the chunk's output rows) take at most ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``;
-on top of that come O((C + Cv) * V) buffers of one group: the padded copies (only when V % 64 != 0) and, in the
-backward, the float32 dk/dv accumulators. At B = 6, V = 27,554, C = 1024, bfloat16 that is 223 MiB (forward) and
-492 MiB (backward) beyond inputs and outputs. Nothing of size V x V ever exists.
+Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests): the chunk buffers (P and S or the
+tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chunk's output or dq rows) take at most
+``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
+padded copies (only when V % 64 != 0) and, in the backward, the float32 dk/dv accumulators. At B = 6, V = 27,554, C
+= 1024, bfloat16 (fused path) that is 224 MiB (forward) and 493 MiB (backward) beyond inputs and outputs. Nothing of
+size V x V ever exists.
 
-Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. With float16/bfloat16 inputs the
-GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (``score_dtype`` may choose
-the input dtype instead: faster, but logits in the hundreds are then rounded by ~1 before the exponential, as in
-plain PyTorch), and P and dS are rounded to the input dtype before the GEMMs that consume them, as in FlashAttention.
-The softmax subtracts the row max (forward) or lse (backward) in natural units before converting to base 2, so the
-exponent's rounding is that of the difference, not of the logit. float32 inputs: the GEMMs follow
-``torch.backends.cuda.matmul.allow_tf32`` (torch's default False: true fp32; set it True for TF32). On CPU tensors
-(tests, under ``TRITON_INTERPRET=1``) the GEMMs are torch matmuls in float32 (float64 stays float64).
-"""
+Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
+float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
+~2^-9 relative in bfloat16). On the GEMM path with float16/bfloat16 inputs the GEMMs run on the tensor cores with
+float32 accumulation and float32 output for S and dP (``score_dtype`` may choose the input dtype instead: faster,
+but logits in the hundreds are then rounded by ~1 before the exponential, as in plain PyTorch), and P and dS are
+rounded to the input dtype before the GEMMs that consume them, as in FlashAttention. The softmax subtracts the row
+max (forward) or lse (backward) in natural units before converting to base 2, so the exponent's rounding is that of
+the difference, not of the logit. float32 inputs: the GEMMs follow ``torch.backends.cuda.matmul.allow_tf32``
+(torch's default False: true fp32; set it True for TF32). On CPU tensors (tests, under ``TRITON_INTERPRET=1``) the
+GEMMs are torch matmuls in float32 (float64 stays float64). """
 
 from __future__ import annotations
 
@@ -52,7 +62,8 @@ import triton.language as tl
 
 from . import _flash
 
-#: Bound on the per-chunk buffers (S, P; dP, dS in the backward; the chunk's output rows).
+#: Bound on the per-chunk buffers (P, and S or the tile statistics; P, dS and dP, S on the GEMM path in the
+#: backward; the chunk's output or dq rows).
 WORKSPACE_BYTES = 64 * 2**20
 #: V is padded to a multiple of this (a multiple of 8 keeps cuBLAS on its fast path; 64 matches the kernels' tiles).
 PAD = 64
@@ -246,6 +257,8 @@ def _prune_by_dtype(configs, named_args, **kwargs):
     return configs[-1:] if first.dtype == torch.float32 else configs[:-1]
 
 
+_BY_DTYPE = dict(prune_configs_by={"early_config_prune": _prune_by_dtype})
+
 if _flash._INTERPRET:
     _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16)]
     _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16)]
@@ -277,7 +290,7 @@ else:
     ]
 
 
-@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC"], prune_configs_by={"early_config_prune": _prune_by_dtype})
+@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC"], **_BY_DTYPE)
 @triton.jit
 def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, sp_r, st_b, st_r, scale,
                 C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
@@ -309,7 +322,7 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
     tl.store(LT + so, tl.sum(e, axis=1), mask=m_i)
 
 
-@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC"], prune_configs_by={"early_config_prune": _prune_by_dtype})
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC"], **_BY_DTYPE)
 @triton.jit
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
             so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
@@ -317,9 +330,10 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
     chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
     cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
-    rather than once per channel block from memory). The BLOCK_CV x BLOCK_M output block is written straight into out (B, CV, V) (strides
-    so_b, so_c, V dense; rows i >= rows_valid are padding and are not written); the programs of the first channel
-    block write lse. VV (g, CV, Vp) with zero (or finite) padded columns: P' is 0 there, and 0 * finite = 0."""
+    rather than once per channel block from memory). The BLOCK_CV x BLOCK_M output block is written straight into
+    out (B, CV, V) (strides so_b, so_c, V dense; rows i >= rows_valid are padding and are not written); the programs
+    of the first channel block write lse. VV (g, CV, Vp) with zero (or finite) padded columns: P' is 0 there, and 0
+    * finite = 0."""
     b = tl.program_id(2).to(tl.int64)
     offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
     offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -355,7 +369,7 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
         tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
 
-@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"], prune_configs_by={"early_config_prune": _prune_by_dtype})
+@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"], **_BY_DTYPE)
 @triton.jit
 def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, rows, rows_valid, i0,
                 sq_b, sq_c, sk_b, sk_c, sdo_b, sdo_c, sv_b, sv_c, sp_b, sp_r, scale,
@@ -438,6 +452,11 @@ def _baddbmm_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
         acc.baddbmm_(a.to(acc.dtype), b.to(acc.dtype))
 
 
+def _grid_2d(n0: int, n1: int, g: int, block0: str, block1: Optional[str]):
+    """Autotuned launch grid (cdiv(n0, meta[block0]), cdiv(n1, meta[block1] or STAT_TILE), g)."""
+    return lambda meta: (triton.cdiv(n0, meta[block0]), triton.cdiv(n1, meta[block1] if block1 else STAT_TILE), g)
+
+
 def _padded(x: torch.Tensor, Vp: int) -> torch.Tensor:
     """(g, C, V) -> (g, C, Vp) with zero columns V..Vp (one copy kernel); the input itself when it is already aligned
     and dense along V. The result is always dense along V (the fused score kernel relies on it)."""
@@ -498,12 +517,12 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             p = p_buf[:gb, :rows]
             if fused:
                 mt, lt = m_buf[:gb, :rows], l_buf[:gb, :rows]
-                _scores_fwd[lambda meta: (triton.cdiv(rows, meta["BLOCK_M"]), nt, gb)](
+                _scores_fwd[_grid_2d(rows, nt * STAT_TILE, gb, "BLOCK_M", None)](
                     qg, kg, p, mt, lt, V, Vp, rows, i0, qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1),
                     p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket,
                     PREC=prec, TILE=STAT_TILE)
                 ob = out[b0:b1]
-                _pv_fwd[lambda meta: (triton.cdiv(Cv, meta["BLOCK_CV"]), triton.cdiv(rows, meta["BLOCK_M"]), gb)](
+                _pv_fwd[_grid_2d(Cv, rows, gb, "BLOCK_CV", "BLOCK_M")](
                     vg, p, mt, lt, ob, lse[b0:], V, Vp, rows, valid, i0, vg.stride(0), vg.stride(1), p.stride(0),
                     p.stride(1), mt.stride(0), mt.stride(1), ob.stride(0), ob.stride(1), nt, CV=Cv,
                     VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
@@ -562,12 +581,11 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]
             p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]
             if fused:
-                grid = lambda meta: (triton.cdiv(rows, meta["BLOCK_M"]), triton.cdiv(Vp, meta["BLOCK_N"]), gb)  # noqa: E731
-                _scores_bwd[grid](qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, rows, valid, i0,
-                                  qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1), dog.stride(0),
-                                  dog.stride(1), vg.stride(0), vg.stride(1), p.stride(0), p.stride(1), float(scale),
-                                  C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(Vp), 8192),
-                                  PREC=_flash.precision(q.dtype))
+                _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
+                    qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, rows, valid, i0,
+                    qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1), dog.stride(0), dog.stride(1),
+                    vg.stride(0), vg.stride(1), p.stride(0), p.stride(1), float(scale), C=C, CV=Cv,
+                    VP_BUCKET=min(triton.next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype))
             else:
                 s = _bmm(q_c.transpose(1, 2), kg, sd)                         # (gb, rows, Vp)
                 dp = _bmm(do_c.transpose(1, 2), vg, sd)                       # (gb, rows, Vp)
