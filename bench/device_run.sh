@@ -22,9 +22,9 @@ python -c "import torch, triton; print('torch', torch.__version__, 'triton', tri
 git rev-parse --short HEAD 2>/dev/null || true
 # Build for this card only (torch's default is every arch it was built for: several times the nvcc time).
 export TORCH_CUDA_ARCH_LIST=$(python -c "import torch; print('%d.%d' % torch.cuda.get_device_capability())")
-step 130 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
+step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
-step 60 backends python - <<'PY'
+step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
 print(ak.explain_backend("spadain", x, c.bfloat16()))
