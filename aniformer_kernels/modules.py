@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .functional import spadain, spadain_dual, vertex_attention
+from .functional import spadain, vertex_attention
 
 
 class VertexSelfAttention(nn.Module):
@@ -73,8 +73,8 @@ class SPAdaIN(nn.Module):
 class SPAdaINResBlock(nn.Module):
     """``conv2(relu(spadain2(conv1(relu(spadain1(x))))) + conv_res(relu(spadain_res(x)))``, all SPAdaINs on cond.
 
-    spadain1 and spadain_res run as one :func:`spadain_dual` (one normalisation of x for both; spadain1's eps and
-    backend serve both, as the constructor gives them the same)."""
+    spadain1 and spadain_res run as two single ops: :func:`spadain_dual` (both from one normalisation) has no GPU
+    kernel that passed the H100 tests yet (see its backends)."""
 
     def __init__(self, cond_channels: int, channels: int, *, eps: float = 1e-5, backend: Optional[str] = None):
         super().__init__()
@@ -86,8 +86,7 @@ class SPAdaINResBlock(nn.Module):
         self.conv_res = nn.Conv1d(channels, channels, kernel_size=1)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        # spadain1 and spadain_res normalise the same x: one fused op serves both (x read once).
-        a, r = self.spadain1, self.spadain_res
-        h, res = spadain_dual(x, cond, a.params(), r.params(), eps=a.eps, relu=True, backend=a.backend)
+        h = self.spadain1(x, cond, relu=True)
+        res = self.spadain_res(x, cond, relu=True)
         out = self.conv2(self.spadain2(self.conv1(h), cond, relu=True))
         return out + self.conv_res(res)

@@ -5,10 +5,11 @@
 #   bash bench/device_run.sh tests   # build, then the GPU tests of each kernel file (about 9 minutes at most)
 #   bash bench/device_run.sh bench   # build, then the SPAdaIN op timings and the model/train suites
 #   bash bench/device_run.sh core    # build, the main GPU tests and the headline timings (when one call is all)
+#   bash bench/device_run.sh quick   # build, the cuDNN/SPAdaIN GPU tests, model and train headlines (~3 minutes)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|train}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|train}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
@@ -59,6 +60,12 @@ case "$phase" in
       --out "$R/train"
     step 60 spadain python bench/spadain_gpu.py --out "$R"
     step 30 conv-layout python bench/conv_layout_gpu.py --out "$R" ;;
+  quick)  # about 3 minutes: the cuDNN attention and SPAdaIN GPU tests, then the model and train headlines at 6,890
+    step 60 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "cudnn or (long_sequence and 256)"
+    step 40 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py -k "v1 or dispatch"
+    step 40 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
+    step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
+      --out "$R/train" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
     # `source bench/warp_wheel.sh install`. The full architecture on a VERTICES-vertex template (default 2048: the
@@ -73,6 +80,6 @@ case "$phase" in
     step 30 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
     step 30 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
       --pairs 64 --out "$R/fused/eval-fp32.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|train)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|quick|train)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

@@ -51,7 +51,9 @@ RECORD_FIELDS = ("suite", "op", "impl", "kind", "dtype", "B", "T", "V", "C", "pa
 #: (four encoders of convs, norms and attention compound the rounding). These catch a broken kernel; they do not
 #: grade precision (the precision policy's own bounds are the model's business).
 ERR_TOL = {"bf16": 3e-2, "tf32": 1e-2, "fp32": 1e-4}
-MODEL_ERR_TOL = {"bf16": 1e-1, "tf32": 3e-2, "fp32": 1e-4}
+#: Whole-model bounds: plain PyTorch itself measured 0.16 in bf16 on the H100 (B = 2, T = 3, V = 6,890, random
+#: weights; every library impl 0.11-0.21 in the same run), so bf16 is held to 0.25.
+MODEL_ERR_TOL = {"bf16": 2.5e-1, "tf32": 3e-2, "fp32": 1e-4}
 
 _L2_FALLBACK = 50 * 2**20
 

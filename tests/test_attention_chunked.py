@@ -115,10 +115,10 @@ def test_fused_score_kernels(B, C, Cv, V, chunk, dtype):
 def test_fused_scores_rule():
     assert _chunked.fused_scores(torch.bfloat16, torch.device("cuda"))
     assert _chunked.fused_scores(torch.float16, torch.device("cuda"))
-    assert not _chunked.fused_scores(torch.float32, torch.device("cuda"))      # true float32: the GEMM path
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
-        assert _chunked.fused_scores(torch.float32, torch.device("cuda"))       # TF32: fused
+        for tf32 in (False, True):    # TF32 measured slower fused (41 vs 154 TFLOP/s): the GEMM path either way
+            mp.setattr(torch.backends.cuda.matmul, "allow_tf32", tf32)
+            assert not _chunked.fused_scores(torch.float32, torch.device("cuda"))
     assert not _chunked.fused_scores(torch.bfloat16, torch.device("cpu"))
     # Its chunks are over twice as tall for the same workspace (S and dP never stored; equal chunks round it).
     assert _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True, fused=True)[1] >= \

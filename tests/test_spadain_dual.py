@@ -117,14 +117,21 @@ def test_dual_names_bad_params_and_backends():
         ak.spadain_dual(x, cond, p1, p2, backend="cuda")
 
 
+_DUAL_BUG = pytest.mark.xfail(strict=True, reason="H100, torch 2.11, triton 3.6: float32 dx of the Triton dual "
+                               "backward off by 0.065 (C = 256, V = 6,890; plain PyTorch 5.5e-6); not found yet")
+
+
 @pytest.mark.gpu
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=str)
-@pytest.mark.parametrize("C,V", [(64, 1), (256, 6890), (512, 27554)])
+@pytest.mark.parametrize("C,V,dtype", [(C, V, dt) if dt != torch.float32 or V == 1
+                                       else pytest.param(C, V, dt, marks=_DUAL_BUG)
+                                       for C, V in [(64, 1), (256, 6890), (512, 27554)]
+                                       for dt in (torch.float32, torch.bfloat16, torch.float16)])
 def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype):
-    """Against float64: each output and gradient within 2x the error of two plain-PyTorch SPAdaINs in the dtype."""
+    """The Triton dual kernels (called as the op: dispatch keeps CUDA tensors from them, see the next test) against
+    float64: each output and gradient within 2x the error of two plain-PyTorch SPAdaINs in the dtype."""
     x, cond, p1, p2 = inputs(2, C, V, dtype=dtype, device="cuda", seed=1)
     leaves = [t.clone().requires_grad_() for t in (x, cond, *p1, *p2)]
-    got = ak.spadain_dual(leaves[0], leaves[1], leaves[2:6], leaves[6:], relu=True, backend="triton")
+    got = tri_spadain.spadain_dual_triton(*leaves, 1e-5, True)[:2]
     g = [torch.randn_like(t) for t in got]
     got_grads = torch.autograd.grad(got, leaves, g)
     plain_leaves = [t.clone().requires_grad_() for t in leaves]
@@ -140,3 +147,16 @@ def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype):
         assert torch.isfinite(a).all(), name
         e, ep = (a.double() - w).abs().max().item(), (p.double() - w).abs().max().item()
         assert e <= 2 * ep + 1e-5 * max(1.0, w.abs().max().item()), f"{name}: {e:.3g} vs plain {ep:.3g}"
+
+
+@pytest.mark.gpu
+def test_gpu_dual_dispatch_avoids_the_triton_kernels():
+    """Until the float32 dual backward is fixed, auto sends CUDA tensors to the reference and an explicit Triton
+    request says why."""
+    x, cond, p1, p2 = inputs(2, 16, 37, dtype=torch.float32, device="cuda")
+    with pytest.raises(BackendUnavailableError, match="H100 test"):
+        ak.spadain_dual(x, cond, p1, p2, backend="triton")
+    got = ak.spadain_dual(x, cond, p1, p2, relu=True)
+    want = ak.spadain_dual(x, cond, p1, p2, relu=True, backend="reference")
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)

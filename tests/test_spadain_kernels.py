@@ -223,7 +223,11 @@ def test_gpu_v1_gives_beta(backend, dtype):
     beta = torch.einsum("ok,bkv->bov", wb, cond) + bb[:, None]
     tol = 1e-6 if dtype == torch.float32 else 2 * torch.finfo(dtype).eps * max(1.0, beta.abs().max().item())
     torch.testing.assert_close(y.double(), beta, rtol=tol, atol=tol)
-    assert torch.all(grads[0] == 0)
+    # dx = rstd * (dxhat - mean(dxhat) - xhat * ...) is 0 at V = 1 in exact arithmetic; on the GPU the two ways of
+    # forming dxhat (elementwise and inside the sum) can differ by an ulp, which rstd = 1/sqrt(eps) amplifies.
+    gamma = torch.einsum("ok,bkv->bov", wg, cond) + bg[:, None]
+    bound = 4 * torch.finfo(torch.float32).eps * (1e-5) ** -0.5 * (grad_y.double().abs() * gamma.abs()).max()
+    assert grads[0].double().abs().max() <= bound
 
 
 @pytest.mark.gpu

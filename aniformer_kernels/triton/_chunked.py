@@ -14,11 +14,11 @@ Schedule: the queries of a group of batch elements are processed in chunks of ``
 element per group and equal chunks sized by the workspace; several whole elements per group when they fit). Two
 score paths (:func:`fused_scores` picks one; both honour the same lse contract):
 
-* fused (half dtypes and TF32 on CUDA): forward per chunk, :func:`_scores_fwd` writes P' = exp(S - tile max) in
+* fused (half dtypes on CUDA): forward per chunk, :func:`_scores_fwd` writes P' = exp(S - tile max) in
   the input dtype and each 128-key tile's (max, sum), and :func:`_pv_fwd` forms lse from those and accumulates
   out = v (P' * exp(tile max - lse))^T straight into the output; backward per chunk, :func:`_scores_bwd` computes
   the S and dP tiles together and writes P and dS. The scores never leave registers in float32.
-* GEMM (true float32, and the CPU): the score block S (g x n x Vp) is one batched GEMM with float32 output; a fused
+* GEMM (float32, and the CPU): the score block S (g x n x Vp) is one batched GEMM with float32 output; a fused
   Triton row kernel turns it into P (input dtype) and lse; out = v P^T is one more GEMM. Backward: two GEMMs (S,
   dP; float32 output) and one fused elementwise Triton kernel (P, dS in the input dtype).
 
@@ -233,15 +233,12 @@ def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, 
 def fused_scores(dtype: torch.dtype, device: torch.device) -> bool:
     """Whether the scores stay in registers: the forward as :func:`_scores_fwd` + :func:`_pv_fwd`, the backward as
     :func:`_scores_bwd`, rather than cuBLAS GEMM outputs in float32 and separate softmax kernels. On CUDA for half
-    dtypes, and for float32 when TF32 is allowed (``torch.backends.cuda.matmul.allow_tf32``, read at each call).
-    True float32 keeps the GEMMs in both directions: its recomputed scores must be the forward's bit for bit (see
-    :func:`plan`), while TF32's own rounding (~1e-3) dwarfs the ~1e-4 a different summation order makes. On the CPU
-    the interpreter's bfloat16 ``tl.dot`` is wrong, so the CPU keeps the GEMMs too (the tests force the fused
-    kernels in float32 and float16 there)."""
-    if device.type != "cuda":
-        return False
-    return dtype in (torch.float16, torch.bfloat16) or (dtype == torch.float32
-                                                         and torch.backends.cuda.matmul.allow_tf32)
+    dtypes only. Measured on the H100 (B = 6, V = 6,890, bf16): forward 284 vs 267 TFLOP/s at C = 1024 and 255 vs
+    147 at C = 512, backward 376 vs 231 and 290 vs 118. float32 keeps the GEMMs: true float32 because its
+    recomputed scores must be the forward's bit for bit (see :func:`plan`), TF32 because the fused kernels measured
+    41 against 154 TFLOP/s there (C = 1024) with 2.6x plain TF32's error. On the CPU the interpreter's bfloat16
+    ``tl.dot`` is wrong, so the CPU keeps the GEMMs too (the tests force the fused kernels in float32 and float16)."""
+    return device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
 
 
 def _cfg(num_warps, num_stages, **blocks):
@@ -249,8 +246,9 @@ def _cfg(num_warps, num_stages, **blocks):
 
 
 def _prune_by_dtype(configs, named_args, **kwargs):
-    """float32 (TF32) inputs get the last config, whose 4-byte tiles fit the H100's 227 KB of shared memory per
-    block (the others need up to 384 KB); half inputs all the others. One config each under the interpreter."""
+    """float32 inputs (only when a caller forces ``fused=True``, as the tests do) get the last config, whose 4-byte
+    tiles fit the H100's 227 KB of shared memory per block (the others need up to 384 KB); half inputs all the
+    others. One config each under the interpreter."""
     if len(configs) == 1:
         return configs
     first = next(a for a in named_args.values() if isinstance(a, torch.Tensor))

@@ -95,8 +95,8 @@ def _channels_first(x: torch.Tensor) -> torch.Tensor:
 
 def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     """cuDNN's fused attention (through torch) on one head: (B, C, V) -> (B, 1, V, C) copies, out copied back to a
-    contiguous (B, C, V). Its log-sum-exp is natural-log float32 per query row (cuDNN's "stats", (B, 1, V)), the
-    contract every backward here consumes. Extra memory: the three copies and the output."""
+    contiguous (B, C, V). Its log-sum-exp is natural-log float32 per query row (cuDNN's "stats"; checked against
+    float64 on the H100), the contract every backward here consumes. Extra memory: the three copies and the output."""
     B, C, V = q.shape
     out, lse = torch.ops.aten._scaled_dot_product_cudnn_attention(_heads(q), _heads(k), _heads(v), None, True, 0.0,
                                                                   False, False, scale=scale)[:2]
@@ -104,14 +104,14 @@ def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: flo
 
 
 def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
-    """cuDNN's fused attention backward on the (B, 1, V, C) copies of dO, q, k, v, out and the (B, 1, V) view of
-    lse; dq, dk, dv copied back to (B, C, V). No dropout: the philox seed/offset are never read, so they are
+    """cuDNN's fused attention backward on the (B, 1, V, C) copies of dO, q, k, v, out and the (B, 1, V, 1) view of
+    lse (cuDNN's stats layout: torch 2.11 refused (B, 1, V) with "The dim for input_names::Stats is invalid"); dq, dk, dv copied back to (B, C, V). No dropout: the philox seed/offset are never read, so they are
     placeholders. Extra memory: eight (B, V, C) copies plus cuDNN's own workspace (at most three (B, V, C) float32
     buffers in the bound the GPU test checks, :func:`cudnn_backward_bytes`)."""
     B, C, V = q.shape
     unused = torch.empty((), dtype=torch.int64, device=q.device)
     grads = torch.ops.aten._scaled_dot_product_cudnn_attention_backward(
-        _heads(grad_out.to(q.dtype)), _heads(q), _heads(k), _heads(v), _heads(out), lse.reshape(B, 1, V).float(),
+        _heads(grad_out.to(q.dtype)), _heads(q), _heads(k), _heads(v), _heads(out), lse.reshape(B, 1, V, 1).float(),
         unused, unused, None, None, None, V, V, 0.0, False, scale=scale)
     return tuple(_channels_first(g) for g in grads)
 
