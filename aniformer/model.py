@@ -56,7 +56,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from aniformer_kernels import SPAdaINResBlock, VertexSelfAttention
+from aniformer_kernels import Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv
 
 _EXTRACTOR_WIDTHS = (64, 128)
 
@@ -74,7 +74,7 @@ class FeatureExtractor(nn.Module):
         super().__init__()
         widths = (3,) + _EXTRACTOR_WIDTHS + (channels,)
         for i in range(3):
-            setattr(self, f"conv{i + 1}", nn.Conv1d(widths[i], widths[i + 1], 1))
+            setattr(self, f"conv{i + 1}", Conv1x1(widths[i], widths[i + 1]))
             setattr(self, f"norm{i + 1}", nn.InstanceNorm1d(widths[i + 1]) if norm == "instance"
                     else nn.LayerNorm(n_vertices))
 
@@ -91,7 +91,7 @@ class EncoderBlock(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, *, backend: Optional[str] = None):
         super().__init__()
-        self.conv = nn.Conv1d(in_channels, out_channels, 1)
+        self.conv = Conv1x1(in_channels, out_channels)
         self.attention = VertexSelfAttention(out_channels, backend=backend)
         self.spadain_block = SPAdaINResBlock(3, out_channels, backend=backend)
 
@@ -147,10 +147,10 @@ class AniFormer(nn.Module):
         self.extractor = FeatureExtractor(feat_channels, norm=extractor_norm, n_vertices=n_vertices)
         self.temporal_embed = nn.Parameter(torch.zeros(1, max_frames, feat_channels, n_vertices or 1))
         if pool == "max":
-            self.fuse = nn.Conv1d(2 * feat_channels, feat_channels, 1)
+            self.fuse = Conv1x1(2 * feat_channels, feat_channels)
         widths = (feat_channels,) + encoder_channels
         self.encoders = nn.ModuleList(EncoderBlock(widths[i], widths[i + 1], backend=backend) for i in range(4))
-        self.head = nn.Conv1d(encoder_channels[-1], 3, 1)
+        self.head = Conv1x1(encoder_channels[-1], 3)
 
     def _check(self, driving: torch.Tensor, target: torch.Tensor) -> None:
         for name, t, ndim, shape in (("driving", driving, 4, "(N, T, 3, Vd)"), ("target", target, 3, "(N, 3, Vt)")):
@@ -187,7 +187,7 @@ class AniFormer(nn.Module):
         if self.pool == "max":
             code = x.amax(dim=2)                                                        # (B, C)
             w_code, w_target = self.fuse.weight[:, :C, 0], self.fuse.weight[:, C:]
-            from_target = F.conv1d(self.extractor(target), w_target, self.fuse.bias)    # (N, C, Vt)
+            from_target = pointwise_conv(self.extractor(target), w_target, self.fuse.bias)  # (N, C, Vt)
             from_code = (code @ w_code.t()).view(N, T, C, 1)
             x = F.relu(from_code + from_target[:, None]).reshape(B, C, Vt)
 

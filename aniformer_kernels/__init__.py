@@ -5,6 +5,7 @@ Public API::
     vertex_attention(q, k, v, *, scale=1.0, backend=None)       # (B, C, V) x3 -> (B, Cv, V)
     spadain(x, cond, wg, bg, wb, bb, *, eps=1e-5, relu=False, backend=None)
     spadain_dual(x, cond, params1, params2, ...) -> (y1, y2)     # two SPAdaINs of one x, one normalisation
+    pointwise_conv(x, weight, bias), Conv1x1                    # 1x1 conv; a channels-last GEMM on CUDA
     VertexSelfAttention, SPAdaIN, SPAdaINResBlock                # drop-in modules, public parameter names
     patch(model) -> int                                          # swap them into an existing model
     available_backends(), explain_backend(op, *tensors)          # what runs here, and what auto picks
@@ -13,8 +14,8 @@ Public API::
 from . import _dispatch
 from ._dispatch import ENV_VAR, BackendUnavailableError, available_backends
 from ._dispatch import explain as explain_backend
-from .functional import spadain, spadain_dual, vertex_attention
-from .modules import SPAdaIN, SPAdaINResBlock, VertexSelfAttention
+from .functional import pointwise_conv, spadain, spadain_dual, vertex_attention
+from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexSelfAttention
 from .patch import patch
 
 _dispatch._load_backends()
@@ -23,5 +24,6 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ENV_VAR", "BackendUnavailableError", "available_backends", "explain_backend",
-    "vertex_attention", "spadain", "spadain_dual", "VertexSelfAttention", "SPAdaIN", "SPAdaINResBlock", "patch",
+    "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "Conv1x1", "VertexSelfAttention", "SPAdaIN",
+    "SPAdaINResBlock", "patch",
 ]

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Optional, Sequence, Tuple
 
 import torch
+import torch.nn.functional as F
 
 from . import _dispatch
 from ._checks import check_attention_args, check_spadain_args
@@ -31,6 +32,38 @@ def vertex_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, scale
     impl = _dispatch.resolve("vertex_attention", backend, q, k, v)
     out, _ = impl.fn(q, k, v, float(scale))
     return out
+
+
+#: Smallest channel count (of input and output) at which a CUDA 1x1 conv runs as a channels-last GEMM.
+POINTWISE_GEMM_MIN_CHANNELS = 512
+
+
+def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """1x1 conv over vertices: ``(B, Cin, V)`` with ``weight`` ``(Cout, Cin)`` or ``(Cout, Cin, 1)`` -> contiguous
+    ``(B, Cout, V)``, ``out[b] = weight @ x[b] + bias``; the same math as ``F.conv1d(x, weight, bias)``.
+
+    On CUDA with Cin and Cout >= ``POINTWISE_GEMM_MIN_CHANNELS`` in half precision (or TF32; see
+    :func:`_pointwise_as_gemm`) it runs as one GEMM over all B*V vertices on a channels-last copy of x
+    (``F.linear``), then copies the result back: measured on the H100 (bf16, B = 6, V =
+    6,890, C = Cin = Cout = 1024, bench/conv_layout_gpu.py) cuDNN's conv1d ran at 189 TFLOP/s, the GEMM on
+    channels-last data at 703 (512: 121 vs 510; 256: 75 vs 143), because a row length of 6,890 elements takes
+    cuBLAS and cuDNN off their aligned paths. The two copies (2 x B*V*(Cin + Cout) elements read and written) are
+    cheaper than that difference from C = 512 up; elsewhere it is ``F.conv1d``."""
+    w = weight[..., 0] if weight.dim() == 3 else weight
+    if _pointwise_as_gemm(x, w):
+        return F.linear(x.transpose(1, 2), w, bias).transpose(1, 2).contiguous()
+    return F.conv1d(x, w[:, :, None], bias)
+
+
+def _pointwise_as_gemm(x: torch.Tensor, w: torch.Tensor) -> bool:
+    """CUDA, both channel counts >= POINTWISE_GEMM_MIN_CHANNELS, and a half compute dtype (autocast's, if on) or
+    float32 with TF32 matmuls allowed. float32 without that flag stays on conv1d: cuDNN convs run TF32 by torch's
+    default (``torch.backends.cudnn.allow_tf32``) while a float32 GEMM would run at the true-float32 rate."""
+    if not x.is_cuda or min(w.shape) < POINTWISE_GEMM_MIN_CHANNELS:
+        return False
+    dtype = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else x.dtype
+    return dtype in (torch.float16, torch.bfloat16) or (dtype == torch.float32
+                                                         and torch.backends.cuda.matmul.allow_tf32)
 
 
 def spadain(x: torch.Tensor, cond: torch.Tensor, weight_gamma: torch.Tensor, bias_gamma: torch.Tensor,

@@ -5,10 +5,20 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from .functional import spadain, vertex_attention
+from .functional import pointwise_conv, spadain, vertex_attention
+
+
+class Conv1x1(nn.Conv1d):
+    """``nn.Conv1d(in_channels, out_channels, 1)`` (same parameters and state dict) whose forward is
+    :func:`pointwise_conv`: a channels-last GEMM on CUDA where that was measured faster."""
+
+    def __init__(self, in_channels: int, out_channels: int, bias: bool = True):
+        super().__init__(in_channels, out_channels, kernel_size=1, bias=bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return pointwise_conv(x, self.weight, self.bias)
 
 
 class VertexSelfAttention(nn.Module):
@@ -43,7 +53,7 @@ class VertexSelfAttention(nn.Module):
             # the graph like every other parameter (DistributedDataParallel requires that), with that zero gradient.
             bq = wk_t @ self.query_conv.bias.to(acc) + 0 * self.key_conv.bias.to(acc)
             b = torch.cat([bq, self.value_conv.bias.to(acc)]).to(x.dtype)
-        q, v = F.conv1d(x, w[:, :, None], b).split(self.channels, dim=1)
+        q, v = pointwise_conv(x, w, b).split(self.channels, dim=1)
         # gamma in x's dtype: under bf16 autocast the block's output stays bf16 (a float32 1-element tensor would
         # promote it, doubling the bytes every later norm reads).
         return torch.addcmul(x, self.gamma.to(x.dtype), vertex_attention(q, x, v, scale=1.0, backend=self.backend))
@@ -79,11 +89,11 @@ class SPAdaINResBlock(nn.Module):
     def __init__(self, cond_channels: int, channels: int, *, eps: float = 1e-5, backend: Optional[str] = None):
         super().__init__()
         self.spadain1 = SPAdaIN(cond_channels, channels, eps=eps, backend=backend)
-        self.conv1 = nn.Conv1d(channels, channels, kernel_size=1)
+        self.conv1 = Conv1x1(channels, channels)
         self.spadain2 = SPAdaIN(cond_channels, channels, eps=eps, backend=backend)
-        self.conv2 = nn.Conv1d(channels, channels, kernel_size=1)
+        self.conv2 = Conv1x1(channels, channels)
         self.spadain_res = SPAdaIN(cond_channels, channels, eps=eps, backend=backend)
-        self.conv_res = nn.Conv1d(channels, channels, kernel_size=1)
+        self.conv_res = Conv1x1(channels, channels)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         h = self.spadain1(x, cond, relu=True)

@@ -60,12 +60,12 @@ case "$phase" in
       --out "$R/train"
     step 60 spadain python bench/spadain_gpu.py --out "$R"
     step 30 conv-layout python bench/conv_layout_gpu.py --out "$R" ;;
-  quick)  # about 3 minutes: the cuDNN attention and SPAdaIN GPU tests, then the model and train headlines at 6,890
-    step 60 gpu-attention $PYTEST_GPU tests/test_attention_triton.py -k "cudnn or (long_sequence and 256)"
-    step 40 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py -k "v1 or dispatch"
+  quick)  # about 3 minutes: the model and train headlines at 6,890, then the cuDNN, 1x1-conv and SPAdaIN GPU tests
     step 40 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
     step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
-      --out "$R/train" ;;
+      --out "$R/train"
+    step 60 gpu-tests $PYTEST_GPU tests/test_attention_triton.py tests/test_pointwise_conv.py \
+      tests/test_spadain_kernels.py tests/test_spadain_dual.py -k "cudnn or twice_conv1d or v1 or dispatch" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
     # `source bench/warp_wheel.sh install`. The full architecture on a VERTICES-vertex template (default 2048: the

@@ -1,0 +1,70 @@
+"""``pointwise_conv`` / ``Conv1x1``: the 1x1 conv the model uses, a channels-last GEMM on CUDA from 512 channels.
+
+Both code paths against ``F.conv1d`` in float64 on the CPU (the GEMM path forced), the module's state dict equal to
+``nn.Conv1d``'s, and on the GPU the dispatch rule and the 2x rule against cuDNN's conv1d in each dtype.
+"""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+import aniformer_kernels as ak
+from aniformer_kernels import functional
+
+DTYPES = [torch.float32, torch.bfloat16, torch.float16]
+
+
+@pytest.mark.parametrize("gemm", [False, True])
+@pytest.mark.parametrize("V", [1, 7, 37])
+def test_matches_conv1d(V, gemm, monkeypatch):
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: gemm)
+    g = torch.Generator().manual_seed(V)
+    x = torch.randn(3, 24, V, generator=g, dtype=torch.float64)[:, ::2]       # strided input too
+    w, b = torch.randn(5, 12, 1, generator=g, dtype=torch.float64), torch.randn(5, generator=g, dtype=torch.float64)
+    for weight in (w, w[..., 0]):
+        out = ak.pointwise_conv(x, weight, b)
+        assert out.is_contiguous() and out.shape == (3, 5, V)
+        torch.testing.assert_close(out, F.conv1d(x, w, b), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(ak.pointwise_conv(x, w), F.conv1d(x, w), rtol=1e-12, atol=1e-12)
+
+
+def test_gradients_through_the_gemm_path(monkeypatch):
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: True)
+    x = torch.randn(2, 6, 9, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(4, 6, 1, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(ak.pointwise_conv, (x, w, b))
+
+
+def test_module_is_a_conv1d_with_the_same_state():
+    ref = nn.Conv1d(8, 16, 1)
+    mod = ak.Conv1x1(8, 16)
+    assert isinstance(mod, nn.Conv1d) and mod.state_dict().keys() == ref.state_dict().keys()
+    mod.load_state_dict(ref.state_dict())
+    x = torch.randn(2, 8, 11)
+    torch.testing.assert_close(mod(x), ref(x))
+
+
+def test_rule_on_cpu():
+    assert not functional._pointwise_as_gemm(torch.empty(1, 512, 3), torch.empty(512, 512))   # CPU: conv1d
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("C,V", [(512, 6890), (1024, 37), (256, 6890)])
+def test_gpu_error_at_most_twice_conv1d(C, V, dtype):
+    g = torch.Generator().manual_seed(C + V)
+    x = torch.randn(6, C, V, generator=g).cuda().to(dtype)
+    w, b = (torch.randn(C, C, 1, generator=g) / C ** 0.5).cuda().to(dtype), torch.randn(C, generator=g).cuda().to(dtype)
+    assert functional._pointwise_as_gemm(x, w[..., 0]) == (C >= 512 and dtype != torch.float32)
+    want = F.conv1d(x.double(), w.double(), b.double())
+    got, plain = ak.pointwise_conv(x, w, b), F.conv1d(x, w, b)
+    if dtype == torch.float32:
+        with pytest.MonkeyPatch.context() as mp:     # TF32 matmuls allowed: the GEMM path, held to TF32 conv1d
+            mp.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
+            assert functional._pointwise_as_gemm(x, w[..., 0]) == (C >= 512)
+            got = ak.pointwise_conv(x, w, b)
+    assert got.dtype == dtype and got.is_contiguous()
+    e, ep = ((t.double() - want).abs().max().item() for t in (got, plain))
+    assert e <= 2 * ep + 1e-6, (e, ep)
