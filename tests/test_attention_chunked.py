@@ -21,6 +21,7 @@ from torch.utils._pytree import tree_leaves
 import aniformer_kernels  # noqa: F401  (registers the reference op)
 from aniformer_kernels.reference import attention as ref
 from aniformer_kernels.triton import _chunked
+from torch_flags import matmul_tf32
 
 CUDA = torch.cuda.is_available()
 #: The small-shape tests run under the interpreter on CPU, and compiled on the GPU when there is one.
@@ -115,9 +116,8 @@ def test_fused_score_kernels(B, C, Cv, V, chunk, dtype):
 def test_fused_scores_rule():
     assert _chunked.fused_scores(torch.bfloat16, torch.device("cuda"))
     assert _chunked.fused_scores(torch.float16, torch.device("cuda"))
-    with pytest.MonkeyPatch.context() as mp:
-        for tf32 in (False, True):    # TF32 measured slower fused (41 vs 154 TFLOP/s): the GEMM path either way
-            mp.setattr(torch.backends.cuda.matmul, "allow_tf32", tf32)
+    for tf32 in (False, True):    # TF32 measured slower fused (41 vs 154 TFLOP/s): the GEMM path either way
+        with matmul_tf32(tf32):
             assert not _chunked.fused_scores(torch.float32, torch.device("cuda"))
     assert not _chunked.fused_scores(torch.bfloat16, torch.device("cpu"))
     # Its chunks are over twice as tall for the same workspace (S and dP never stored; equal chunks round it).

@@ -14,6 +14,7 @@ import aniformer_kernels as ak
 from aniformer_kernels.reference import attention as ref
 from aniformer_kernels.triton import _chunked, _flash
 from aniformer_kernels.triton import attention as tri_attn
+from torch_flags import matmul_tf32
 
 DEV = "cuda" if torch.cuda.is_available() else "cpu"
 
@@ -297,8 +298,7 @@ def test_gpu_tf32_follows_torch_flag():
     want = _reference64(q, k, v, do, 1.0)[0]
     assert not torch.backends.cuda.matmul.allow_tf32 and _flash.precision(torch.float32) == "ieee"
     e_ieee = _max_err(_flash.flash_forward(q, k, v, 1.0)[0], want)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
+    with matmul_tf32(True):
         assert _flash.precision(torch.float32) == "tf32"
         e_tf32 = _max_err(_flash.flash_forward(q, k, v, 1.0)[0], want)
         assert e_tf32 > 10 * e_ieee

@@ -11,6 +11,7 @@ from torch import nn
 
 import aniformer_kernels as ak
 from aniformer_kernels import functional
+from torch_flags import matmul_tf32
 
 DTYPES = [torch.float32, torch.bfloat16, torch.float16]
 
@@ -61,8 +62,7 @@ def test_gpu_error_at_most_twice_conv1d(C, V, dtype):
     want = F.conv1d(x.double(), w.double(), b.double())
     got, plain = ak.pointwise_conv(x, w, b), F.conv1d(x, w, b)
     if dtype == torch.float32:
-        with pytest.MonkeyPatch.context() as mp:     # TF32 matmuls allowed: the GEMM path, held to TF32 conv1d
-            mp.setattr(torch.backends.cuda.matmul, "allow_tf32", True)
+        with matmul_tf32(True):     # TF32 matmuls allowed: the GEMM path, held to TF32 conv1d
             assert functional._pointwise_as_gemm(x, w[..., 0]) == (C >= 512)
             got = ak.pointwise_conv(x, w, b)
     assert got.dtype == dtype and got.is_contiguous()
