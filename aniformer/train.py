@@ -257,7 +257,14 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
             torch.cuda.set_device(device)
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     try:
-        return _train(cfg, resume, rank, world, device)
+        summary = _train(cfg, resume, rank, world, device)
+        if world > 1:
+            # Leave together: rank 0 still writes the checkpoint and the curve when the others are done, and a gloo
+            # rank that tears its group down while a peer is busy was seen to abort ("terminate called without an
+            # active exception") in a loaded two-process CPU run.
+            import torch.distributed as dist
+            dist.barrier()
+        return summary
     finally:
         if world > 1:
             import torch.distributed as dist
