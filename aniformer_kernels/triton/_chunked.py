@@ -248,7 +248,8 @@ def _cfg(num_warps, num_stages, **blocks):
 def _prune_by_dtype(configs, named_args, **kwargs):
     """float32 inputs (only when a caller forces ``fused=True``, as the tests do) get the last config, whose 4-byte
     tiles fit the H100's 227 KB of shared memory per block (the others need up to 384 KB); half inputs all the
-    others. One config each under the interpreter."""
+    others. Under the interpreter the PV kernel has one config per variant, so float32 runs SCALE_P=False and
+    float16 SCALE_P=True there (the tests cover both); the other kernels have one config."""
     if len(configs) == 1:
         return configs
     first = next(a for a in named_args.values() if isinstance(a, torch.Tensor))
@@ -260,7 +261,7 @@ _BY_DTYPE = dict(prune_configs_by={"early_config_prune": _prune_by_dtype})
 if _flash._INTERPRET:
     _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16)]
     _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16)]
-    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32)]
+    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, SCALE_P=p) for p in (True, False)]
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
     # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. Not yet measured; the last config of each list is the
@@ -272,10 +273,12 @@ else:
         _cfg(4, 3, BLOCK_M=64, BLOCK_C=32),                   # float32: 72 KB
     ]
     _PV_CONFIGS = [
-        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128),
-        _cfg(4, 4, BLOCK_M=64, BLOCK_CV=128),
-        _cfg(4, 4, BLOCK_M=128, BLOCK_CV=64),
-        _cfg(4, 2, BLOCK_M=64, BLOCK_CV=64),                  # float32: 128 KB
+        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, SCALE_P=True),
+        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, SCALE_P=False),
+        _cfg(4, 4, BLOCK_M=64, BLOCK_CV=128, SCALE_P=True),
+        _cfg(8, 4, BLOCK_M=64, BLOCK_CV=128, SCALE_P=False),
+        _cfg(4, 4, BLOCK_M=128, BLOCK_CV=64, SCALE_P=True),
+        _cfg(4, 2, BLOCK_M=64, BLOCK_CV=64, SCALE_P=True),                   # float32: 128 KB
     ]
     # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
     # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
@@ -324,7 +327,7 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
 @triton.jit
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
             so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-            TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr):
+            TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, SCALE_P: tl.constexpr):
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
     chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
     cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
@@ -356,10 +359,15 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
         pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
                      mask=m_j[:, None] & m_i[None, :], other=0.0)          # (TILE, BLOCK_M): P'^T
         alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
-        # P = P' * alpha rounded to the input dtype before the MMA (as the GEMM path rounds P): the product then
-        # accumulates inside the tensor-core instruction (scaling the float32 product instead spills registers).
-        pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
-        acc = tl.dot(vt, pt, acc, input_precision=PREC)
+        if SCALE_P:
+            # P = P' * alpha rounded to the input dtype before the MMA (as the GEMM path rounds P): the product
+            # accumulates inside the tensor-core instruction, but the P' tile passes through registers.
+            pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
+            acc = tl.dot(vt, pt, acc, input_precision=PREC)
+        else:
+            # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost of
+            # a second accumulator-sized tile of registers. The autotuner picks between the two per shape.
+            acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < rows_valid)
     oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :]
     tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
