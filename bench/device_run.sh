@@ -67,7 +67,7 @@ case "$phase" in
       --out "$R/train"
     step 100 gpu-tests $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
       tests/test_pointwise_conv.py tests/test_spadain_kernels.py tests/test_spadain_dual.py \
-      -k "cudnn or twice_conv1d or v1 or dispatch or (gpu_error_within and 6890 and default)" ;;
+      -k "cudnn or (long_sequence and 256) or twice_conv1d or v1 or dispatch or (gpu_error_within and 6890 and default)" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
     # `source bench/warp_wheel.sh install`. The full architecture on a VERTICES-vertex template (default 2048: the
