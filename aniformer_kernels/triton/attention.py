@@ -96,7 +96,8 @@ def _channels_first(x: torch.Tensor) -> torch.Tensor:
 def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     """cuDNN's fused attention (through torch) on one head: (B, C, V) -> (B, 1, V, C) copies, out copied back to a
     contiguous (B, C, V). Its log-sum-exp is natural-log float32 per query row (cuDNN's "stats"; checked against
-    float64 on the H100), the contract every backward here consumes. Extra memory: the three copies and the output."""
+    float64 on the H100), the contract every backward here consumes. Extra memory: the three copies and the
+    output."""
     B, C, V = q.shape
     out, lse = torch.ops.aten._scaled_dot_product_cudnn_attention(_heads(q), _heads(k), _heads(v), None, True, 0.0,
                                                                   False, False, scale=scale)[:2]
@@ -104,10 +105,11 @@ def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: flo
 
 
 def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
-    """cuDNN's fused attention backward on the (B, 1, V, C) copies of dO, q, k, v, out and the (B, 1, V, 1) view of
-    lse (cuDNN's stats layout: torch 2.11 refused (B, 1, V) with "The dim for input_names::Stats is invalid"); dq, dk, dv copied back to (B, C, V). No dropout: the philox seed/offset are never read, so they are
-    placeholders. Extra memory: eight (B, V, C) copies plus cuDNN's own workspace (at most three (B, V, C) float32
-    buffers in the bound the GPU test checks, :func:`cudnn_backward_bytes`)."""
+    """cuDNN's fused attention backward on the (B, 1, V, C) copies of dO, q, k, v, out and the (B, 1, V, 1) view of lse
+    (cuDNN's stats layout: torch 2.11 refused (B, 1, V) with "The dim for input_names::Stats is invalid"); dq,
+    dk, dv copied back to (B, C, V). No dropout: the philox seed/offset are never read, so they are placeholders.
+    Extra memory: eight (B, V, C) copies plus cuDNN's own workspace (at most three (B, V, C) float32 buffers in
+    the bound the GPU test checks, :func:`cudnn_backward_bytes`)."""
     B, C, V = q.shape
     unused = torch.empty((), dtype=torch.int64, device=q.device)
     grads = torch.ops.aten._scaled_dot_product_cudnn_attention_backward(
@@ -129,6 +131,8 @@ def _with_cudnn(kind: str, refused: set, key, run, fallback):
     if key not in refused:
         try:
             return run()
+        except torch.cuda.OutOfMemoryError:
+            raise                          # not a refusal: the caller's memory, not cuDNN's support
         except RuntimeError as exc:
             refused.add(key)
             warnings.warn(f"vertex_attention (triton): cuDNN refused the {kind} of {tuple(key[0])} {key[1]} "
