@@ -7,7 +7,7 @@ from typing import Optional
 import torch
 from torch import nn
 
-from .functional import pointwise_conv, spadain, vertex_attention
+from .functional import pointwise_conv, spadain, spadain_dual, vertex_attention
 
 
 class Conv1x1(nn.Conv1d):
@@ -83,8 +83,8 @@ class SPAdaIN(nn.Module):
 class SPAdaINResBlock(nn.Module):
     """``conv2(relu(spadain2(conv1(relu(spadain1(x))))) + conv_res(relu(spadain_res(x)))``, all SPAdaINs on cond.
 
-    spadain1 and spadain_res run as two single ops: :func:`spadain_dual` (both from one normalisation) has no GPU
-    kernel that passed the H100 tests yet (see its backends)."""
+    spadain1 and spadain_res run as one :func:`spadain_dual` (one normalisation of x for both; spadain1's eps and
+    backend serve both, as the constructor gives them the same)."""
 
     def __init__(self, cond_channels: int, channels: int, *, eps: float = 1e-5, backend: Optional[str] = None):
         super().__init__()
@@ -96,7 +96,8 @@ class SPAdaINResBlock(nn.Module):
         self.conv_res = Conv1x1(channels, channels)
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        h = self.spadain1(x, cond, relu=True)
-        res = self.spadain_res(x, cond, relu=True)
+        # spadain1 and spadain_res normalise the same x: one fused op serves both (x read once).
+        a, r = self.spadain1, self.spadain_res
+        h, res = spadain_dual(x, cond, a.params(), r.params(), eps=a.eps, relu=True, backend=a.backend)
         out = self.conv2(self.spadain2(self.conv1(h), cond, relu=True))
         return out + self.conv_res(res)

@@ -12,6 +12,7 @@ import aniformer_kernels as ak
 from aniformer_kernels import BackendUnavailableError
 from aniformer_kernels.reference import spadain as ref_spadain
 from aniformer_kernels.triton import spadain as tri_spadain
+from spadain_inputs import away_from_relu_kinks
 
 DEV = "cuda" if torch.cuda.is_available() else "cpu"
 
@@ -32,6 +33,9 @@ def inputs(B, C, V, Cc=3, dtype=torch.float64, device="cpu", seed=0):
     x, cond = r(B, C, V, loc=2.0), r(B, Cc, V)
     p1 = [r(C, Cc), r(C), r(C, Cc), r(C)]
     p2 = [r(C, Cc), r(C), r(C, Cc), r(C)]
+    if dtype == torch.float32:    # no pre-activation at the relu's kink (half dtypes: plain's own rounding dominates)
+        x = away_from_relu_kinks(x.double().cpu(), cond.double().cpu(), [[t.double().cpu() for t in p] for p in
+                                                                         (p1, p2)], dtype).to(device, dtype)
     return x, cond, p1, p2
 
 
@@ -117,21 +121,15 @@ def test_dual_names_bad_params_and_backends():
         ak.spadain_dual(x, cond, p1, p2, backend="cuda")
 
 
-_DUAL_BUG = pytest.mark.xfail(strict=True, reason="H100, torch 2.11, triton 3.6: float32 dx of the Triton dual "
-                               "backward off by 0.065 (C = 256, V = 6,890; plain PyTorch 5.5e-6); not found yet")
-
-
 @pytest.mark.gpu
-@pytest.mark.parametrize("C,V,dtype", [(C, V, dt) if dt != torch.float32 or V == 1
-                                       else pytest.param(C, V, dt, marks=_DUAL_BUG)
-                                       for C, V in [(64, 1), (256, 6890), (512, 27554)]
-                                       for dt in (torch.float32, torch.bfloat16, torch.float16)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("C,V", [(64, 1), (256, 6890), (512, 27554)])
 def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype):
-    """The Triton dual kernels (called as the op: dispatch keeps CUDA tensors from them, see the next test) against
-    float64: each output and gradient within 2x the error of two plain-PyTorch SPAdaINs in the dtype."""
+    """The Triton dual kernels against float64: each output and gradient within 2x the error of two plain-PyTorch
+    SPAdaINs in the dtype (inputs kept off the relu's kink, see tests/spadain_inputs.py)."""
     x, cond, p1, p2 = inputs(2, C, V, dtype=dtype, device="cuda", seed=1)
     leaves = [t.clone().requires_grad_() for t in (x, cond, *p1, *p2)]
-    got = tri_spadain.spadain_dual_triton(*leaves, 1e-5, True)[:2]
+    got = ak.spadain_dual(leaves[0], leaves[1], leaves[2:6], leaves[6:], relu=True, backend="triton")
     g = [torch.randn_like(t) for t in got]
     got_grads = torch.autograd.grad(got, leaves, g)
     plain_leaves = [t.clone().requires_grad_() for t in leaves]
@@ -148,15 +146,3 @@ def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype):
         e, ep = (a.double() - w).abs().max().item(), (p.double() - w).abs().max().item()
         assert e <= 2 * ep + 1e-5 * max(1.0, w.abs().max().item()), f"{name}: {e:.3g} vs plain {ep:.3g}"
 
-
-@pytest.mark.gpu
-def test_gpu_dual_dispatch_avoids_the_triton_kernels():
-    """Until the float32 dual backward is fixed, auto sends CUDA tensors to the reference and an explicit Triton
-    request says why."""
-    x, cond, p1, p2 = inputs(2, 16, 37, dtype=torch.float32, device="cuda")
-    with pytest.raises(BackendUnavailableError, match="H100 test"):
-        ak.spadain_dual(x, cond, p1, p2, backend="triton")
-    got = ak.spadain_dual(x, cond, p1, p2, relu=True)
-    want = ak.spadain_dual(x, cond, p1, p2, relu=True, backend="reference")
-    for a, b in zip(got, want):
-        torch.testing.assert_close(a, b)

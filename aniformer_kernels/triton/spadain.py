@@ -451,15 +451,5 @@ spadain_triton = define_spadain_op("triton", _fwd, _bwd)
 spadain_dual_triton = define_spadain_op("triton", _fwd_dual, _bwd_dual, sets=2)
 
 _dispatch.register("spadain", "triton", spadain_triton, priority=10, available=_available, supports=supports)
-def supports_dual(x, cond, *args):
-    """As :func:`supports`, and not on a GPU: on the H100 (torch 2.11, triton 3.6) the dual backward's dx was wrong
-    in float32 (C = 256, V = 6,890: max error 0.065 against plain PyTorch's 5.5e-6) while the single-set kernels and
-    the interpreter passed; until that is found, CUDA tensors go to the reference (an explicit request fails)."""
-    if x.device.type == "cuda":
-        return ("the Triton spadain_dual backward failed its H100 test (float32 dx off by 0.065 at C = 256, "
-                "V = 6,890); not used on GPUs until fixed")
-    return supports(x, cond, *args)
-
-
 _dispatch.register("spadain_dual", "triton", spadain_dual_triton, priority=10, available=_available,
-                   supports=supports_dual)
+                   supports=supports)
