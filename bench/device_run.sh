@@ -61,13 +61,13 @@ case "$phase" in
     step 60 spadain python bench/spadain_gpu.py --out "$R"
     step 30 conv-layout python bench/conv_layout_gpu.py --out "$R" ;;
   quick)  # about 4 minutes: the model and train headlines at 6,890, then the GPU tests of what changed after the
-    # first H100 run (cuDNN backward, 1x1 convs, SPAdaIN V = 1 and dual dispatch, the PV kernel's variants)
+    # first H100 run (cuDNN backward, 1x1 convs, SPAdaIN V = 1 and the dual's kink-free tests, the PV variants)
     step 40 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
     step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
       --out "$R/train"
     step 100 gpu-tests $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
       tests/test_pointwise_conv.py tests/test_spadain_kernels.py tests/test_spadain_dual.py \
-      -k "cudnn or (long_sequence and 256) or twice_conv1d or v1 or dispatch or (gpu_error_within and 6890 and default)" ;;
+      -k "cudnn or (long_sequence and 256) or twice_conv1d or v1 or (gpu_dual and float32) or (gpu_error_within and 6890 and default)" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
     # `source bench/warp_wheel.sh install`. The full architecture on a VERTICES-vertex template (default 2048: the
