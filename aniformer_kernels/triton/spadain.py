@@ -80,6 +80,16 @@ def _modulate(x, mean, rstd, gamma, beta, RELU: tl.constexpr):
 
 
 @triton.jit
+def _modulate_store(x, mean, rstd, cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, out_ptrs, mask,
+                    CC: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr, RELU: tl.constexpr):
+    """One parameter set's output tile: gamma, beta recomputed from cond, the modulated (relu'd) x stored at
+    ``out_ptrs`` in the output's dtype."""
+    gamma, beta = _gamma_beta(cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+    y = _modulate(x, mean, rstd, gamma, beta, RELU)
+    tl.store(out_ptrs, y.to(out_ptrs.dtype.element_ty), mask=mask)
+
+
+@triton.jit
 def _chunk_stats(x, mask, n):
     """Mean and M2 (sum of squared deviations) of the masked rows of x, two-pass in registers; n = valid count."""
     mean = tl.sum(x, axis=1) / n
@@ -108,14 +118,11 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
         x = tl.load(x_rows + ar[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
         mean, m2 = _chunk_stats(x, m, vf)
         rstd = 1.0 / tl.sqrt(m2 / vf + eps)
-        gamma, beta = _gamma_beta(c_base + ar * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
-        y = _modulate(x, mean, rstd, gamma, beta, RELU)
-        tl.store(y_rows + ar[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
+        _modulate_store(x, mean, rstd, c_base + ar * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask,
+                        y_rows + ar[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
         if DUAL:
-            gamma, beta = _gamma_beta(c_base + ar * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, CC,
-                                      BLOCK_C, BLOCK_V)
-            y = _modulate(x, mean, rstd, gamma, beta, RELU)
-            tl.store(y2_rows + ar[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
+            _modulate_store(x, mean, rstd, c_base + ar * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
+                            y2_rows + ar[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
     else:
         mean = tl.zeros([BLOCK_C], tl.float32)
         m2 = tl.zeros([BLOCK_C], tl.float32)
@@ -137,15 +144,11 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
             vmask = offs_v < V
             m = cmask[:, None] & vmask[None, :]
             x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-            gamma, beta = _gamma_beta(c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
-                                      BLOCK_C, BLOCK_V)
-            y = _modulate(x, mean, rstd, gamma, beta, RELU)
-            tl.store(y_rows + offs_v[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
+            _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask,
+                            y_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
             if DUAL:
-                gamma, beta = _gamma_beta(c_base + offs_v * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, CC,
-                                          BLOCK_C, BLOCK_V)
-                y = _modulate(x, mean, rstd, gamma, beta, RELU)
-                tl.store(y2_rows + offs_v[None, :] * syv, y.to(Y.dtype.element_ty), mask=m)
+                _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c,
+                                cmask, y2_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
     tl.store(MEAN + b * C + offs_c, mean, mask=cmask)
     tl.store(RSTD + b * C + offs_c, rstd, mask=cmask)
 
