@@ -127,7 +127,6 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
         raise SystemExit(f"--impl {impl_name!r} is not an implementation of the {suite} suite")
     with wl.precision.flags():
         fn = impl.build()
-        model = getattr(fn, "__self__", None)
         inputs = [wl.make_inputs(i % 2) for i in range(2)]
         for i in range(warmup):
             fn(*inputs[i % 2])
@@ -135,9 +134,8 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
         acts = [torch.profiler.ProfilerActivity.CPU]
         if device.type == "cuda":
             acts.append(torch.profiler.ProfilerActivity.CUDA)
-        models = [m for m in _closure_modules(fn)] if model is None else [model]
         with contextlib.ExitStack() as stack:
-            for m in models:
+            for m in _closure_modules(fn):
                 stack.enter_context(module_labels(m))
             with torch.profiler.profile(activities=acts) as prof:
                 t0 = time.perf_counter()
