@@ -12,16 +12,13 @@ import aniformer_kernels as ak
 from aniformer_kernels import BackendUnavailableError
 from aniformer_kernels.reference import spadain as ref_spadain
 from aniformer_kernels.triton import spadain as tri_spadain
-from spadain_inputs import away_from_relu_kinks
+from spadain_inputs import away_from_relu_kinks, pre_activation
 
 DEV = "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def formula(x, cond, wg, bg, wb, bb, eps=1e-5, relu=True):
-    mean = x.mean(2, keepdim=True)
-    var = x.var(2, unbiased=False, keepdim=True)
-    y = (x - mean) / torch.sqrt(var + eps) * (torch.einsum("ok,bkv->bov", wg, cond) + bg[:, None]) \
-        + torch.einsum("ok,bkv->bov", wb, cond) + bb[:, None]
+    y = pre_activation(x, cond, wg, bg, wb, bb, eps)
     return torch.relu(y) if relu else y
 
 
