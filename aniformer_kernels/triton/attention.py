@@ -121,7 +121,7 @@ def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
 def cudnn_backward_bytes(B: int, C: int, V: int, dtype: torch.dtype) -> int:
     """Bound on what the cuDNN backward allocates beyond its inputs, dq, dk and dv: eight (B, V, C) copies in
     ``dtype`` and up to three float32 (B, V, C) buffers of cuDNN's workspace (its dq accumulator and row sums)."""
-    return B * V * C * (8 * torch.empty((), dtype=dtype).element_size() + 3 * 4)
+    return B * V * C * (8 * _chunked._elt(dtype) + 3 * 4)
 
 
 def _with_cudnn(kind: str, refused: set, key, run, fallback):
