@@ -6,13 +6,20 @@
 #   bash bench/device_run.sh bench   # build, then the SPAdaIN op timings and the model/train suites
 #   bash bench/device_run.sh core    # build, the main GPU tests and the headline timings (when one call is all)
 #   bash bench/device_run.sh quick   # build, model and train headlines, GPU tests of the latest changes (~4 min)
+#   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
+#                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
+#   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
+# Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
+# along with useful calls.
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|train}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
+if compgen -G ".whl/p*/warp.part.*" > /dev/null; then bash bench/warp_wheel.sh stash; fi
+[ "$phase" = stash ] && exit 0
 R=/tmp/aniformer-results; mkdir -p "$R"   # tarred into $OUT after every step (few files come back)
 step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
   timeout -s INT -k 10 "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?   # INT: pytest still prints its summary
@@ -23,7 +30,11 @@ python -c "import torch, triton; print('torch', torch.__version__, 'triton', tri
 git rev-parse --short HEAD 2>/dev/null || true
 # Build for this card only (torch's default is every arch it was built for: several times the nvcc time).
 export TORCH_CUDA_ARCH_LIST=$(python -c "import torch; print('%d.%d' % torch.cuda.get_device_capability())")
-step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
+if [ "$phase" = train ] && python -c "import aniformer_kernels._C" 2>/dev/null; then
+  echo "== install: the extension this machine built in an earlier call is still there"
+else
+  step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
+fi
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
 step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
@@ -68,11 +79,21 @@ case "$phase" in
     step 100 gpu-tests $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
       tests/test_pointwise_conv.py tests/test_spadain_kernels.py tests/test_spadain_dual.py \
       -k "cudnn or (long_sequence and 256) or twice_conv1d or v1 or (gpu_dual and float32) or (gpu_error_within and 6890 and default)" ;;
+  verify)  # the SPAdaIN GPU tests in full (issue 3), the GPU tests of the changes made after the first H100 run, the
+    # model and train headlines at 6,890 and the profile breakdown (issue 7)
+    step 100 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
+    step 70 gpu-changes $PYTEST_GPU tests/test_pointwise_conv.py tests/test_inference.py tests/test_attention_triton.py \
+      tests/test_attention_chunked.py -k "pointwise or inference or cudnn or public_op or (long_sequence and 256) or (gpu_error_within and 6890 and default)"
+    step 45 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
+    step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
+      --out "$R/train"
+    step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
-    # Needs warp: carry .whl/p1..p3 in three calls before this one (bench/warp_wheel.sh stash), in this call first
-    # `source bench/warp_wheel.sh install`. The full architecture on a VERTICES-vertex template (default 2048: the
+    # Needs warp: carry .whl/p1, .whl/p2 and .whl/p3 in this call and the two before it (any phase keeps a carried
+    # part; the calls must follow each other within ~30 s); this phase then joins and installs the wheel. The full architecture on a VERTICES-vertex template (default 2048: the
     # fp32 reference runs ~52 TFLOP/s on the H100, so at 6,890 vertices 3,000 steps alone would take ~20 minutes);
     # STEPS (default 3000) per run. Checkpoints every 500 steps, so a run cut off by its time limit still evaluates.
+    python -c "import warp" 2>/dev/null || source bench/warp_wheel.sh install || exit 1
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
     TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --no-progress --workers 8 --log-every 50 --save-every 500"
     step 170 train-fused $TRAIN --bf16 --out "$R/fused"
@@ -82,6 +103,6 @@ case "$phase" in
     step 30 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
     step 30 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
       --pairs 64 --out "$R/fused/eval-fp32.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|quick|train)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|quick|verify|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
