@@ -9,12 +9,13 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
+#   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu, the op timings
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
 # along with useful calls.
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
@@ -36,7 +37,7 @@ else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
-step 40 backends python - <<'PY'
+[ "$phase" != train ] && step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
 print(ak.explain_backend("spadain", x, c.bfloat16()))
@@ -88,6 +89,13 @@ case "$phase" in
     step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
       --out "$R/train"
     step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile" ;;
+  attn)  # issue 6: every attention GPU test, then Nsight Compute on the tuned fused-score kernels, then the sweep
+    step 130 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
+    step 160 gpu-triton $PYTEST_GPU tests/test_attention_triton.py
+    step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
+      --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
+      --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
+    step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1, .whl/p2 and .whl/p3 in this call and the two before it (any phase keeps a carried
     # part; the calls must follow each other within ~30 s); this phase then joins and installs the wheel. The full architecture on a VERTICES-vertex template (default 2048: the
@@ -96,13 +104,13 @@ case "$phase" in
     python -c "import warp" 2>/dev/null || source bench/warp_wheel.sh install || exit 1
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
     TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --no-progress --workers 8 --log-every 50 --save-every 500"
-    step 170 train-fused $TRAIN --bf16 --out "$R/fused"
-    step 230 train-reference $TRAIN --backend reference --out "$R/reference"
-    step 30 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64 \
+    step 190 train-fused $TRAIN --bf16 --out "$R/fused"
+    step 240 train-reference $TRAIN --backend reference --out "$R/reference"
+    step 25 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64 \
       --out "$R/fused/eval-bf16.json"
-    step 30 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
-    step 30 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
+    step 25 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
+    step 25 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
       --pairs 64 --out "$R/fused/eval-fp32.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|quick|verify|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|quick|verify|attn|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
