@@ -7,7 +7,7 @@ import torch
 
 import public_structure as pub
 from aniformer import from_public_checkpoint
-from aniformer.inference import GraphedModel, Precision, graphed_for_training
+from aniformer.inference import GraphedModel, PolicyForward, Precision, graphed_for_training
 from aniformer.model import AniFormer
 
 
@@ -89,11 +89,14 @@ def test_graphed_training_step_matches_eager():
     graphed_src = copy.deepcopy(eager)
     driving, target = _inputs(V=6890, N=2, T=3, device="cuda", seed=1)
     graphed = graphed_for_training(graphed_src, driving, target, "fp32")
+    # Eager under the same policy: torch's default runs cuDNN convolutions in TF32 (cudnn.allow_tf32), the fp32
+    # policy does not (on the H200 that difference alone moved the loss by 2.4e-5 relative).
+    eager_fp32 = PolicyForward(eager, "fp32")
     opts = [torch.optim.Adam(m.parameters(), lr=1e-3) for m in (eager, graphed_src)]
     for step in range(3):
         d, t = _inputs(V=6890, N=2, T=3, device="cuda", seed=10 + step)
         losses = []
-        for m, opt in zip((eager, graphed), opts):
+        for m, opt in zip((eager_fp32, graphed), opts):
             opt.zero_grad(set_to_none=False)
             loss = m(d, t).square().mean()
             loss.backward()
