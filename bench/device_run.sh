@@ -11,12 +11,13 @@
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 #   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu, the op timings
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890 (bench/attention_chunked_gpu.py --quick)
+#   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
 # along with useful calls.
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|sweep|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|sweep|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
@@ -97,6 +98,7 @@ case "$phase" in
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
     step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json" ;;
+  build) ;;
   sweep)
     step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
@@ -114,6 +116,6 @@ case "$phase" in
     step 25 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
     step 25 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
       --pairs 64 --out "$R/fused/eval-fp32.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|quick|verify|attn|sweep|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|quick|verify|attn|sweep|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
