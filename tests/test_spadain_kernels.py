@@ -146,6 +146,18 @@ def test_cuda_defers_permuted_x_to_triton():
     assert "not contiguous" in cuda_spadain.defer(x.transpose(1, 2).contiguous().transpose(1, 2), cond)
 
 
+@pytest.mark.parametrize("dtype,C,V,defers", [
+    (torch.float32, 1024, 16385, True),     # the measured shape's regime (V = 27,554): Triton was faster
+    (torch.float32, 1024, 16384, False),
+    (torch.float32, 512, 27554, False),     # a tie there: cuda keeps it
+    (torch.bfloat16, 1024, 27554, False),   # cuda faster at every bf16 shape
+])
+def test_cuda_defers_long_float32_rows_to_triton(dtype, C, V, defers):
+    from aniformer_kernels.cuda import spadain as cuda_spadain
+    x, cond = torch.empty(1, C, V, dtype=dtype, device="meta"), torch.empty(1, 3, V, device="meta")
+    assert (cuda_spadain.defer(x, cond) is not None) == defers
+
+
 @pytest.mark.gpu
 def test_gpu_auto_picks_triton_for_channels_last():
     inputs, _ = make_inputs(2, 64, 999, device="cuda")

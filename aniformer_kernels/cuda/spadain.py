@@ -131,12 +131,23 @@ def supports(x, cond, *args) -> Optional[str]:
     return None
 
 
+#: Above this V, float32 inputs with C >= 1024 go to the Triton kernels under ``auto`` (see :func:`defer`).
+TRITON_FP32_LONG_V = 16384
+
+
 def defer(x, cond, *args) -> Optional[str]:
     """Why ``auto`` should leave these inputs to the Triton kernels, or None. The CUDA kernels read and write
     contiguous (B, C, V) rows, so a permuted x (e.g. channels-last) costs them a copy in and a copy out, which the
-    Triton kernels (any strides, outputs in x's layout) do not make."""
+    Triton kernels (any strides, outputs in x's layout) do not make; and long float32 rows of many channels ran
+    faster in Triton (the one measured shape where it won)."""
     if not x.is_contiguous():
         return "x is not contiguous (the CUDA kernels would copy it in and the output back; triton reads it in place)"
+    if x.dtype == torch.float32 and x.shape[1] >= 1024 and x.shape[2] > TRITON_FP32_LONG_V:
+        # Measured on the H100 (B = 6, bench/spadain_gpu.py, forward + backward through autograd): float32, C = 1024,
+        # V = 27,554: triton 1.053 + 2.525 ms against cuda 1.143 + 2.933; C = 512 there was a tie (2.181 vs 2.185);
+        # every other benchmark shape (bf16 all, float32 up to V = 6,890) went to cuda.
+        return (f"float32 with C >= 1024 and V > {TRITON_FP32_LONG_V}: the Triton kernels measured faster "
+                "(H100, C = 1024, V = 27,554: 3.58 vs 4.08 ms forward + backward)")
     return None
 
 
