@@ -27,7 +27,7 @@ R=/tmp/aniformer-results; mkdir -p "$R"   # tarred into $OUT after every step (f
 step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
   timeout -s INT -k 10 "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?   # INT: pytest still prints its summary
   echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"
-  tar czf "$OUT/results.tgz" -C "$R" . 2>/dev/null; }
+  tar czf "$OUT/results.tgz" --exclude='*.pt' -C "$R" . 2>/dev/null; }   # checkpoints stay (16 MiB a file)
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
 git rev-parse --short HEAD 2>/dev/null || true
