@@ -108,7 +108,9 @@ case "$phase" in
     # STEPS (default 3000) per run. Checkpoints every 500 steps, so a run cut off by its time limit still evaluates.
     python -c "import warp" 2>/dev/null || source bench/warp_wheel.sh install || exit 1
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
-    TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --no-progress --workers 8 --log-every 50 --save-every 500"
+    # The schedule of `aniformer demo` on a GPU (lr 2e-4, targets in the rest pose; the paper's 5e-5 is for 800k steps)
+    TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --lr 2e-4 --target-pose rest --no-progress \
+      --workers 8 --log-every 50 --save-every 500"
     step 190 train-fused $TRAIN --bf16 --out "$R/fused"
     step 240 train-reference $TRAIN --backend reference --out "$R/reference"
     step 25 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64 \
