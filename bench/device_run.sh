@@ -15,6 +15,7 @@
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
 # along with useful calls.
+# SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
 phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|sweep|build|train|stash}
@@ -33,8 +34,8 @@ python -c "import torch, triton; print('torch', torch.__version__, 'triton', tri
 git rev-parse --short HEAD 2>/dev/null || true
 # Build for this card only (torch's default is every arch it was built for: several times the nvcc time).
 export TORCH_CUDA_ARCH_LIST=$(python -c "import torch; print('%d.%d' % torch.cuda.get_device_capability())")
-if [ "$phase" = train ] && python -c "import aniformer_kernels._C" 2>/dev/null; then
-  echo "== install: the extension this machine built in an earlier call is still there"
+if [ -n "${SKIP_BUILD:-}" ] || { [ "$phase" = train ] && python -c "import aniformer_kernels._C" 2>/dev/null; }; then
+  echo "== install skipped (SKIP_BUILD, or the extension built by an earlier call is still there)"
 else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
