@@ -100,8 +100,9 @@ case "$phase" in
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
     step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json" ;;
   build) ;;
-  sweep)
-    step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json" ;;
+  sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
+    step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json"
+    step 70 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py -k "(gpu_error_within and 6890 and default) or large_logits" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1, .whl/p2 and .whl/p3 in this call and the two before it (any phase keeps a carried
     # part; the calls must follow each other within ~30 s); this phase then joins and installs the wheel. The full architecture on a VERTICES-vertex template (default 2048: the
