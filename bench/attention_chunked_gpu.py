@@ -5,7 +5,6 @@
 Cases: B = 6, V in {3889, 6890, 27554}, C = Cv in {512, 1024}, bfloat16, and float32 with TF32 at C = 1024.
 Variants, forward and backward:
   chunked        the module's default (half dtypes: fused score kernels, scores in registers; TF32: GEMM path)
-  chunked-norm   the fused path with P' normalised in place first, so the PV kernel is a plain GEMM (forward)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   plain          bmm -> softmax -> bmm in the input dtype (materialises B x V x V), autograd backward
@@ -77,10 +76,6 @@ def _peak(fn, args):
 
 # ------------------------------------------------------------------------------------------------------- variants
 
-def _bwd_kw(kw):
-    return {n: kw[n] for n in ("score_dtype", "fused") if n in kw}     # pv is the forward's alone
-
-
 def chunked_fwd(**kw):
     return lambda q, k, v, do: _chunked.chunked_forward(q, k, v, 1.0, **kw)
 
@@ -91,7 +86,7 @@ def chunked_bwd(**kw):
         return (do, q, k, v, out, lse)
 
     def run(do, q, k, v, out, lse):
-        return _chunked.chunked_backward(do, q, k, v, out, lse, 1.0, **_bwd_kw(kw))
+        return _chunked.chunked_backward(do, q, k, v, out, lse, 1.0, **kw)
     return prep, run
 
 
@@ -136,7 +131,7 @@ def errors(q, k, v, do, **kw):
     o64, l64 = ref._fwd(q64, k64, v64, 1.0)
     want = [o64] + list(ref._bwd(do64, q64, k64, v64, o64, l64.double(), 1.0))
     out, lse = _chunked.chunked_forward(q, k, v, 1.0, **kw)
-    got = [out] + list(_chunked.chunked_backward(do, q, k, v, out, lse, 1.0, **_bwd_kw(kw)))
+    got = [out] + list(_chunked.chunked_backward(do, q, k, v, out, lse, 1.0, **kw))
     prep, run = autograd_bwd(plain_fwd)
     o, d, leaves = prep(q, k, v, do)
     plain = [o.detach()] + run(o, d, leaves)
@@ -151,11 +146,9 @@ def run_case(B, C, V, dtype, reps, rows):
     label = "tf32" if tf32 else str(dtype).replace("torch.", "")
     flops = 4 * B * V * V * C
     sets = [_inputs(B, C, V, dtype, seed) for seed in (1, 2)]
-    # (name, launcher options): the default path (fused score kernels for half dtypes), the fused path with P
-    # normalised in place before a plain PV GEMM, the GEMM score path they replaced (v2), and that path with
-    # half-precision score blocks.
-    variants = [("chunked", {})] + ([] if tf32 else [("chunked-norm", dict(pv="normalise")),
-                                                     ("chunked-gemm", dict(fused=False)),
+    # (name, launcher options): the default path (fused score kernels for half dtypes), the GEMM score path they
+    # replaced (v2), and that path with half-precision score blocks.
+    variants = [("chunked", {})] + ([] if tf32 else [("chunked-gemm", dict(fused=False)),
                                                      ("chunked-s16", dict(score_dtype=dtype, fused=False))])
     for name, kw in variants:
         e_c, e_p = errors(*sets[0], **kw)

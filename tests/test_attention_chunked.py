@@ -86,7 +86,6 @@ def test_matches_float64_reference(B, C, Cv, V, chunk, scale):
         _close(a, b, 1e-4)
 
 
-@pytest.mark.parametrize("pv", ["rescale", "normalise"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
 @pytest.mark.parametrize("B,C,Cv,V,chunk", [
     (2, 16, 32, 1, None),      # a single key
@@ -94,14 +93,13 @@ def test_matches_float64_reference(B, C, Cv, V, chunk, scale):
     (2, 16, 48, 130, 64),      # three chunks, the last with 2 valid rows; Cv > C
     (3, 32, 32, 130, None),    # whole batch elements grouped
 ])
-def test_fused_score_kernels(B, C, Cv, V, chunk, dtype, pv):
-    """The fused score kernels (the GPU's path for half dtypes: forward P' + per-tile statistics, then PV with lse,
-    or P normalised in place first; backward S, dP, P, dS in one kernel) against float64; float16 by the 2x rule
-    against plain PyTorch (the interpreter's bfloat16 dot is unusable, see fused_scores). Buffers poisoned: every
-    output element written."""
+def test_fused_score_kernels(B, C, Cv, V, chunk, dtype):
+    """The fused score kernels (the GPU's path for half dtypes: forward P' + per-tile statistics, then PV with lse;
+    backward S, dP, P, dS in one kernel) against float64; float16 by the 2x rule against plain PyTorch (the
+    interpreter's bfloat16 dot is unusable, see fused_scores). Buffers poisoned: every output element written."""
     q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0)
     with _poisoned():
-        out, lse = _chunked.chunked_forward(q, k, v, 0.7, chunk=chunk, fused=True, pv=pv)
+        out, lse = _chunked.chunked_forward(q, k, v, 0.7, chunk=chunk, fused=True)
         got = (out, lse) + tuple(_chunked.chunked_backward(grad, q, k, v, out, lse, 0.7, chunk=chunk, fused=True))
     want = _ref64(q, k, v, grad, 0.7)
     plain = _plain(q, k, v, grad, 0.7)
@@ -248,12 +246,6 @@ def test_rejects_bad_score_dtype():
     q, k, v, _ = _inputs(1, 16, 16, 7)
     with pytest.raises(ValueError, match="score_dtype"):
         _chunked.chunked_forward(q, k, v, 1.0, score_dtype=torch.float16)
-
-
-def test_rejects_bad_pv_mode():
-    q, k, v, _ = _inputs(1, 16, 16, 7)
-    with pytest.raises(ValueError, match="pv must be"):
-        _chunked.chunked_forward(q, k, v, 1.0, fused=True, pv="cublas")
 
 
 # ----------------------------------------------------------------------------------------------------------- helpers

@@ -73,8 +73,6 @@ ONE_PASS_MAX = 32768
 TWO_PASS_BLOCK = 4096
 #: Key tile of the fused forward: P' and its (max, sum) statistics are kept per tile of this many keys.
 STAT_TILE = 128
-#: Query rows per program of the in-place normalisation of P' (``pv="normalise"``): 32 x 128 tiles, 8 KB in bfloat16.
-NORM_ROWS = 32
 
 
 def _stat_tiles(Vp: int) -> int:
@@ -325,10 +323,24 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
     tl.store(LT + so, tl.sum(e, axis=1), mask=m_i)
 
 
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC"], **_BY_DTYPE)
 @triton.jit
-def _row_lse(st, lt, m_i, n_tiles, BLOCK_M: tl.constexpr):
-    """lse of BLOCK_M query rows from their per-tile statistics (st, lt: pointers to each row's first tile's max and
-    sum; tiles contiguous): lse = M + log sum_t l[t] exp(m[t] - M), M = max_t m[t]. Rows with m_i False give 0."""
+def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
+            so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
+            TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, SCALE_P: tl.constexpr):
+    """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
+    chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
+    cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
+    rather than once per channel block from memory). The BLOCK_CV x BLOCK_M output block is written straight into
+    out (B, CV, V) (strides so_b, so_c, V dense; rows i >= rows_valid are padding and are not written); the programs
+    of the first channel block write lse. VV (g, CV, Vp) with zero (or finite) padded columns: P' is 0 there, and 0
+    * finite = 0."""
+    b = tl.program_id(2).to(tl.int64)
+    offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
+    offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
+    m_i, m_c = offs_i < rows, offs_c < CV
+    st = MT + b * st_b + offs_i.to(tl.int64) * st_r
+    lt = LT + b * st_b + offs_i.to(tl.int64) * st_r
     big = tl.full((BLOCK_M,), float("-inf"), tl.float32)
     for t in range(0, n_tiles):
         big = tl.maximum(big, tl.load(st + t, mask=m_i, other=0.0))
@@ -336,52 +348,7 @@ def _row_lse(st, lt, m_i, n_tiles, BLOCK_M: tl.constexpr):
     for t in range(0, n_tiles):
         tot += tl.load(lt + t, mask=m_i, other=0.0) * tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - big)
                                                               * 1.4426950408889634)
-    return big + tl.log(tl.where(m_i, tot, 1.0))
-
-
-@triton.jit
-def _normalise_fwd(P, MT, LT, LSE, V, Vp, rows, rows_valid, i0, sp_b, sp_r, st_b, st_r, n_tiles,
-                   TILE: tl.constexpr, BLOCK_M: tl.constexpr):
-    """In place, for BLOCK_M query rows of one chunk and every key tile t (grid (cdiv(rows, BLOCK_M), g)):
-    P[i, tile t] = P'[i, tile t] * exp(m[i, t] - lse[i]), the probabilities rounded once more to the input dtype;
-    writes lse of the valid rows. A pass at memory speed that leaves :func:`_pv_fwd` a plain GEMM (NORMALISED)."""
-    b = tl.program_id(1).to(tl.int64)
-    offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
-    m_i = offs_i < rows
-    st = MT + b * st_b + offs_i.to(tl.int64) * st_r
-    lse = _row_lse(st, LT + b * st_b + offs_i.to(tl.int64) * st_r, m_i, n_tiles, BLOCK_M)
-    offs_t = tl.arange(0, TILE)
-    for t in range(0, n_tiles):
-        offs_j = t * TILE + offs_t
-        alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
-        po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
-        mask = m_i[:, None] & (offs_j < Vp)[None, :]
-        pt = tl.load(P + po, mask=mask, other=0.0)
-        tl.store(P + po, (pt.to(tl.float32) * alpha[:, None]).to(P.dtype.element_ty), mask=mask)
-    tl.store(LSE + b * V + i0 + offs_i, lse, mask=m_i & (offs_i < rows_valid))
-
-
-@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "NORMALISED"], **_BY_DTYPE)
-@triton.jit
-def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
-            so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-            NORMALISED: tl.constexpr, TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr,
-            SCALE_P: tl.constexpr):
-    """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
-    chunk, with lse from the tile statistics (:func:`_row_lse`) (grid (cdiv(CV, BLOCK_CV), cdiv(rows, BLOCK_M), g):
-    the channel blocks of one row block run side by side, so their P' rows come from L2 rather than once per channel
-    block from memory). With NORMALISED, P already holds the probabilities (:func:`_normalise_fwd` wrote them and
-    lse): a plain GEMM out = v P^T, statistics unused. The BLOCK_CV x BLOCK_M output block is written straight into
-    out (B, CV, V) (strides so_b, so_c, V dense; rows i >= rows_valid are padding and are not written); otherwise
-    the programs of the first channel block write lse. VV (g, CV, Vp) with zero (or finite) padded columns: P' is 0
-    there, and 0 * finite = 0."""
-    b = tl.program_id(2).to(tl.int64)
-    offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
-    offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    m_i, m_c = offs_i < rows, offs_c < CV
-    st = MT + b * st_b + offs_i.to(tl.int64) * st_r
-    if not NORMALISED:
-        lse = _row_lse(st, LT + b * st_b + offs_i.to(tl.int64) * st_r, m_i, n_tiles, BLOCK_M)
+    lse = big + tl.log(tl.where(m_i, tot, 1.0))
     acc = tl.zeros((BLOCK_CV, BLOCK_M), tl.float32)
     offs_t = tl.arange(0, TILE)
     for t in range(0, n_tiles):
@@ -391,25 +358,21 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
                      other=0.0)
         pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
                      mask=m_j[:, None] & m_i[None, :], other=0.0)          # (TILE, BLOCK_M): P'^T
-        if NORMALISED:
+        alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
+        if SCALE_P:
+            # P = P' * alpha rounded to the input dtype before the MMA (as the GEMM path rounds P): the product
+            # accumulates inside the tensor-core instruction, but the P' tile passes through registers.
+            pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
             acc = tl.dot(vt, pt, acc, input_precision=PREC)
         else:
-            alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
-            if SCALE_P:
-                # P = P' * alpha rounded to the input dtype before the MMA (as the GEMM path rounds P): the product
-                # accumulates inside the tensor-core instruction, but the P' tile passes through registers.
-                pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
-                acc = tl.dot(vt, pt, acc, input_precision=PREC)
-            else:
-                # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost
-                # of a second accumulator-sized tile of registers. The autotuner picks between the two per shape.
-                acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
+            # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost of
+            # a second accumulator-sized tile of registers. The autotuner picks between the two per shape.
+            acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < rows_valid)
     oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :]
     tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
-    if not NORMALISED:
-        if tl.program_id(0) == 0:
-            tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
+    if tl.program_id(0) == 0:
+        tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
 
 @triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"], **_BY_DTYPE)
@@ -526,7 +489,7 @@ def _bwd_tiles(Vp: int):
 
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
                     chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None,
-                    fused: Optional[bool] = None, pv: str = "rescale"):
+                    fused: Optional[bool] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
     ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``; tests use it to run several
@@ -534,12 +497,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     float64 inputs) or the input dtype, which halves the score traffic but rounds the logits to the input precision
     before the exponential, as plain PyTorch does. ``fused`` (default :func:`fused_scores`): per chunk one Triton
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
-    out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
-    ``pv`` (fused path): ``"rescale"`` scales each P' tile by exp(tile max - lse) inside the PV GEMM;
-    ``"normalise"`` first rewrites P' into P in place with a memory-bound pass (:func:`_normalise_fwd`), so the
-    PV kernel is a plain GEMM (one extra read and write of P, and P rounded twice)."""
-    if pv not in ("rescale", "normalise"):
-        raise ValueError(f"pv must be 'rescale' or 'normalise', got {pv!r}")
+    out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy)."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
@@ -569,15 +527,11 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                     qg, kg, p, mt, lt, V, Vp, rows, i0, qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1),
                     p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket,
                     PREC=prec, TILE=STAT_TILE)
-                if pv == "normalise":
-                    _normalise_fwd[(triton.cdiv(rows, NORM_ROWS), gb)](
-                        p, mt, lt, lse[b0:], V, Vp, rows, valid, i0, p.stride(0), p.stride(1), mt.stride(0),
-                        mt.stride(1), nt, TILE=STAT_TILE, BLOCK_M=NORM_ROWS, num_warps=4)
                 ob = out[b0:b1]
                 _pv_fwd[_grid_2d(Cv, rows, gb, "BLOCK_CV", "BLOCK_M")](
                     vg, p, mt, lt, ob, lse[b0:], V, Vp, rows, valid, i0, vg.stride(0), vg.stride(1), p.stride(0),
                     p.stride(1), mt.stride(0), mt.stride(1), ob.stride(0), ob.stride(1), nt, CV=Cv,
-                    VP_BUCKET=bucket, PREC=prec, NORMALISED=pv == "normalise", TILE=STAT_TILE)
+                    VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
                 continue
             s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)        # (gb, rows, Vp)
             _softmax_fwd[(triton.cdiv(gb * rows, rows_t),)](s, p, lse[b0:], V, Vp, gb * rows, rows, valid, i0,
