@@ -248,8 +248,9 @@ def _cfg(num_warps, num_stages, **blocks):
 def _prune_by_dtype(configs, named_args, **kwargs):
     """float32 inputs (only when a caller forces ``fused=True``, as the tests do) get the last config, whose 4-byte
     tiles fit the H100's 227 KB of shared memory per block (the others need up to 384 KB); half inputs all the
-    others. Under the interpreter the PV kernel has one config per variant, so float32 runs SCALE_P=False and
-    float16 SCALE_P=True there (the tests cover both); the other kernels have one config."""
+    others. Under the interpreter the PV kernel has one config per variant, so float32 runs SCALE_P=False with
+    128-key steps and float16 SCALE_P=True with 64-key steps there (the tests cover both); the other kernels have
+    one config."""
     if len(configs) == 1:
         return configs
     first = next(a for a in named_args.values() if isinstance(a, torch.Tensor))
@@ -261,7 +262,7 @@ _BY_DTYPE = dict(prune_configs_by={"early_config_prune": _prune_by_dtype})
 if _flash._INTERPRET:
     _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16)]
     _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16)]
-    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, SCALE_P=p) for p in (True, False)]
+    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p) for k, p in ((64, True), (128, False))]
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
     # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. Not yet measured; the last config of each list is the
@@ -272,13 +273,21 @@ else:
         _cfg(4, 4, BLOCK_M=64, BLOCK_C=64),
         _cfg(4, 3, BLOCK_M=64, BLOCK_C=32),                   # float32: 72 KB
     ]
+    # The first six are the configs measured in the fourth session (PV at ~290 TFLOP/s inside the model, H200; the
+    # whole forward 318 on the H100, C = 1024); the rest step through the keys BLOCK_K = 64 at a time (half the shared
+    # memory per stage, so more stages or a wider output tile fit) and widen the output tile to 256 (the usual
+    # Hopper GEMM shapes). Unmeasured; the autotuner drops any that run out of resources.
     _PV_CONFIGS = [
-        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, SCALE_P=True),
-        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, SCALE_P=False),
-        _cfg(4, 4, BLOCK_M=64, BLOCK_CV=128, SCALE_P=True),
-        _cfg(8, 4, BLOCK_M=64, BLOCK_CV=128, SCALE_P=False),
-        _cfg(4, 4, BLOCK_M=128, BLOCK_CV=64, SCALE_P=True),
-        _cfg(4, 2, BLOCK_M=64, BLOCK_CV=64, SCALE_P=True),                   # float32: 128 KB
+        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=128, SCALE_P=True),
+        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=128, SCALE_P=False),
+        _cfg(4, 4, BLOCK_M=64, BLOCK_CV=128, BLOCK_K=128, SCALE_P=True),
+        _cfg(8, 4, BLOCK_M=64, BLOCK_CV=128, BLOCK_K=128, SCALE_P=False),
+        _cfg(4, 4, BLOCK_M=128, BLOCK_CV=64, BLOCK_K=128, SCALE_P=True),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64, SCALE_P=False),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64, SCALE_P=True),
+        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=256, BLOCK_K=64, SCALE_P=True),
+        _cfg(8, 3, BLOCK_M=256, BLOCK_CV=128, BLOCK_K=64, SCALE_P=True),
+        _cfg(4, 2, BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128, SCALE_P=True),      # float32: 128 KB
     ]
     # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
     # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
@@ -327,7 +336,8 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
 @triton.jit
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
             so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-            TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, SCALE_P: tl.constexpr):
+            TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, BLOCK_K: tl.constexpr,
+            SCALE_P: tl.constexpr):
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
     chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
     cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
@@ -350,14 +360,17 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
                                                               * 1.4426950408889634)
     lse = big + tl.log(tl.where(m_i, tot, 1.0))
     acc = tl.zeros((BLOCK_CV, BLOCK_M), tl.float32)
-    offs_t = tl.arange(0, TILE)
-    for t in range(0, n_tiles):
-        offs_j = t * TILE + offs_t
+    # Keys BLOCK_K at a time; BLOCK_K divides the statistics tile, so each step's keys share one tile's max.
+    tl.static_assert(TILE % BLOCK_K == 0)
+    offs_k = tl.arange(0, BLOCK_K)
+    for j0 in range(0, n_tiles * TILE, BLOCK_K):
+        t = j0 // TILE
+        offs_j = j0 + offs_k
         m_j = offs_j < Vp
         vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :], mask=m_c[:, None] & m_j[None, :],
                      other=0.0)
         pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
-                     mask=m_j[:, None] & m_i[None, :], other=0.0)          # (TILE, BLOCK_M): P'^T
+                     mask=m_j[:, None] & m_i[None, :], other=0.0)          # (BLOCK_K, BLOCK_M): P'^T
         alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
         if SCALE_P:
             # P = P' * alpha rounded to the input dtype before the MMA (as the GEMM path rounds P): the product
