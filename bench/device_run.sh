@@ -10,7 +10,7 @@
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 #   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu, the op timings
-#   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890 (bench/attention_chunked_gpu.py --quick)
+#   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -105,7 +105,8 @@ case "$phase" in
     step 70 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py -k "(gpu_error_within and 6890 and default) or large_logits" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # Needs warp: carry .whl/p1, .whl/p2 and .whl/p3 in this call and the two before it (any phase keeps a carried
-    # part; the calls must follow each other within ~30 s); this phase then joins and installs the wheel. The full architecture on a VERTICES-vertex template (default 2048: the
+    # part; the calls must follow each other within ~30 s); this phase then joins and installs the wheel. The full
+    # architecture on a VERTICES-vertex template (default 2048: the
     # fp32 reference runs ~52 TFLOP/s on the H100, so at 6,890 vertices 3,000 steps alone would take ~20 minutes);
     # STEPS (default 3000) per run. Checkpoints every 500 steps, so a run cut off by its time limit still evaluates.
     python -c "import warp" 2>/dev/null || source bench/warp_wheel.sh install || exit 1

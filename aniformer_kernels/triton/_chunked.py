@@ -265,18 +265,19 @@ if _flash._INTERPRET:
     _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p) for k, p in ((64, True), (128, False))]
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
-    # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. Not yet measured; the last config of each list is the
-    # float32 one (see _prune_by_dtype).
+    # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. The last config of each list is the float32 one (see
+    # _prune_by_dtype).
     _SFWD_CONFIGS = [
         _cfg(8, 3, BLOCK_M=128, BLOCK_C=64),
         _cfg(8, 4, BLOCK_M=128, BLOCK_C=32),
         _cfg(4, 4, BLOCK_M=64, BLOCK_C=64),
         _cfg(4, 3, BLOCK_M=64, BLOCK_C=32),                   # float32: 72 KB
     ]
-    # The first six are the configs measured in the fourth session (PV at ~290 TFLOP/s inside the model, H200; the
-    # whole forward 318 on the H100, C = 1024); the rest step through the keys BLOCK_K = 64 at a time (half the shared
-    # memory per stage, so more stages or a wider output tile fit) and widen the output tile to 256 (the usual
-    # Hopper GEMM shapes). Unmeasured; the autotuner drops any that run out of resources.
+    # The first five (and the float32 one, last) are the configs measured in the fourth session (PV at ~290 TFLOP/s
+    # inside the model, H200; the whole forward 318 on the H100, C = 1024); the other four step through the keys
+    # BLOCK_K = 64 at a time (half the shared memory per stage, so more stages or a wider output tile fit) and widen
+    # the output tile to 256 (the usual Hopper GEMM shapes). Unmeasured; the autotuner drops any that run out of
+    # resources.
     _PV_CONFIGS = [
         _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=128, SCALE_P=True),
         _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=128, SCALE_P=False),
