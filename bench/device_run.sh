@@ -20,6 +20,10 @@
 set -u
 phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|sweep|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
+# Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
+# first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
+# the chosen configs are printed into the logs.
+export TRITON_CACHE_AUTOTUNING=1 TRITON_PRINT_AUTOTUNING=1
 OUT=${OUT:-/tmp/aniformer-device}
 mkdir -p "$OUT"
 if compgen -G ".whl/p*/warp.part.*" > /dev/null; then bash bench/warp_wheel.sh stash; fi
@@ -88,7 +92,7 @@ case "$phase" in
     step 100 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
     step 70 gpu-changes $PYTEST_GPU tests/test_pointwise_conv.py tests/test_inference.py tests/test_attention_triton.py \
       tests/test_attention_chunked.py -k "pointwise or inference or cudnn or public_op or (long_sequence and 256) or (gpu_error_within and 6890 and default)"
-    step 45 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
+    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
     step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
       --out "$R/train"
     step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile" ;;
