@@ -108,12 +108,16 @@ case "$phase" in
     step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json"
     step 70 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py -k "(gpu_error_within and 6890 and default) or large_logits" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
-    # Needs warp: carry .whl/p1, .whl/p2 and .whl/p3 in this call and the two before it (any phase keeps a carried
-    # part; the calls must follow each other within ~30 s); this phase then joins and installs the wheel. The full
-    # architecture on a VERTICES-vertex template (default 2048: the
-    # fp32 reference runs ~52 TFLOP/s on the H100, so at 6,890 vertices 3,000 steps alone would take ~20 minutes);
-    # STEPS (default 3000) per run. Checkpoints every 500 steps, so a run cut off by its time limit still evaluates.
-    python -c "import warp" 2>/dev/null || source bench/warp_wheel.sh install || exit 1
+    # One call: without warp the data's skinning runs its numpy reference (aniformer.data.skinning; the same data
+    # for both runs). To use the warp kernel, carry .whl/p1, .whl/p2 and .whl/p3 in this call and the two before it
+    # (any phase keeps a carried part; the calls must follow each other within ~30 s): this phase then installs it.
+    # The full architecture on a VERTICES-vertex template (default 2048: the fp32 reference runs ~52 TFLOP/s on the
+    # H100, so at 6,890 vertices 3,000 steps alone would take ~20 minutes); STEPS (default 3000) per run.
+    # Checkpoints every 500 steps, so a run cut off by its time limit still evaluates.
+    if ! python -c "import warp" 2>/dev/null; then
+      if [ "$(ls ~/wparts/warp.part.* 2>/dev/null | wc -l)" -ge 3 ]; then source bench/warp_wheel.sh install || exit 1
+      else echo "== no warp: the synthetic data's skinning runs its numpy reference"; fi
+    fi
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
     # The schedule of `aniformer demo` on a GPU (lr 2e-4, targets in the rest pose; the paper's 5e-5 is for 800k steps)
     TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --lr 2e-4 --target-pose rest --no-progress \
