@@ -52,9 +52,16 @@ q = torch.randn(6, 1024, 6890, device="cuda", dtype=torch.bfloat16)
 print(ak.explain_backend("vertex_attention", q, q, q))
 PY
 PYTEST_GPU="python -m pytest -q -rf -m gpu -p no:cacheprovider"
+# Steps several phases share (argument: the time limit in seconds).
+spadain_tests() { step "$1" gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py; }
+attn_sweep() { step "$1" attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 \
+  --out "$R/attention_chunked_v3.json"; }
+model_6890() { step "$1" model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"; }
+train_6890() { step "$1" train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
+  --out "$R/train"; }
 case "$phase" in
   tests)
-    step 90 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
+    spadain_tests 90
     step 120 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
     step 150 gpu-triton $PYTEST_GPU tests/test_attention_triton.py ;;
   bench)
@@ -72,29 +79,27 @@ case "$phase" in
     # tests, the chunked attention variants (fused score backward vs GEMM scores), then the headline timings.
     step 100 gpu-attention $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
       -k "public_op or cudnn or long_sequence or (gpu_error and 6890) or memory_bound"
-    step 80 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json"
-    step 80 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
-    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
+    attn_sweep 80
+    spadain_tests 80
+    model_6890 80
     step 70 train python -m bench train --V 6890,27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt,lib-auto-graph \
       --out "$R/train"
     step 60 spadain python bench/spadain_gpu.py --out "$R"
     step 30 conv-layout python bench/conv_layout_gpu.py --out "$R" ;;
   quick)  # about 4 minutes: the model and train headlines at 6,890, then the GPU tests of what changed after the
     # first H100 run (cuDNN backward, 1x1 convs, SPAdaIN V = 1 and the dual's kink-free tests, the PV variants)
-    step 40 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
-    step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
-      --out "$R/train"
+    model_6890 40
+    train_6890 50
     step 100 gpu-tests $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
       tests/test_pointwise_conv.py tests/test_spadain_kernels.py tests/test_spadain_dual.py \
       -k "cudnn or (long_sequence and 256) or twice_conv1d or v1 or (gpu_dual and float32) or (gpu_error_within and 6890 and default)" ;;
   verify)  # the SPAdaIN GPU tests in full (issue 3), the GPU tests of the changes made after the first H100 run, the
     # model and train headlines at 6,890 and the profile breakdown (issue 7)
-    step 100 gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py
+    spadain_tests 100
     step 70 gpu-changes $PYTEST_GPU tests/test_pointwise_conv.py tests/test_inference.py tests/test_attention_triton.py \
       tests/test_attention_chunked.py -k "pointwise or inference or cudnn or public_op or (long_sequence and 256) or (gpu_error_within and 6890 and default)"
-    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"
-    step 50 train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
-      --out "$R/train"
+    model_6890 80
+    train_6890 50
     step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile" ;;
   attn)  # issue 6: every attention GPU test, then Nsight Compute on the tuned fused-score kernels, then the sweep
     step 130 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
@@ -102,10 +107,10 @@ case "$phase" in
     step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
-    step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json" ;;
+    attn_sweep 100 ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
-    step 100 attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 --out "$R/attention_chunked_v3.json"
+    attn_sweep 100
     step 70 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py -k "(gpu_error_within and 6890 and default) or large_logits" ;;
   train)  # issue 4's comparison: the same schedule and seed, fused kernels in bf16 vs the reference ops in fp32.
     # One call: without warp the data's skinning runs its numpy reference (aniformer.data.skinning; the same data
