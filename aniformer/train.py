@@ -262,12 +262,10 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
             # Leave together: rank 0 still writes the checkpoint and the curve when the others are done, and a gloo
             # rank that tears its group down while a peer is busy was seen to abort ("terminate called without an
             # active exception") in a loaded two-process CPU run.
-            import torch.distributed as dist
             dist.barrier()
         return summary
     finally:
         if world > 1:
-            import torch.distributed as dist
             dist.destroy_process_group()
 
 

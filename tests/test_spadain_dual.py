@@ -142,4 +142,3 @@ def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype):
         assert torch.isfinite(a).all(), name
         e, ep = (a.double() - w).abs().max().item(), (p.double() - w).abs().max().item()
         assert e <= 2 * ep + 1e-5 * max(1.0, w.abs().max().item()), f"{name}: {e:.3g} vs plain {ep:.3g}"
-
