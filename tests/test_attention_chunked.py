@@ -242,6 +242,136 @@ def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused):
     assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, True, chunk=chunk, fused=fused)
 
 
+def _channels_last(q, k, v, grad, layout):
+    """The same values in channels-last memory: "transposed" -- each the transpose of a contiguous (B, V, C) tensor;
+    "split" -- q and v (and k and grad) the two channel blocks of one transposed (B, V, C + Cv) buffer, as from a
+    fused projection (row stride C + Cv, batch stride V * (C + Cv)); "nan-margins" -- views of (B, V + 64, C + 8)
+    NaN-filled buffers (rows V.. and channels C.. NaN: any unmasked read past the keys, query rows or channels
+    turns the result NaN)."""
+    if layout == "nan-margins":
+        return tuple(_in_nan_margins(t) for t in (q, k, v, grad))
+    if layout == "transposed":
+        return tuple(_to_channels_last(t) for t in (q, k, v, grad))
+    C = q.shape[1]
+    qv, kg = _to_channels_last(torch.cat([q, v], dim=1)), _to_channels_last(torch.cat([k, grad], dim=1))
+    return qv[:, :C], kg[:, :C], qv[:, C:], kg[:, C:]
+
+
+def _to_channels_last(t):
+    """t's values in a fresh contiguous (B, V, C) tensor, transposed: strides (V*C, 1, C) at any V (.contiguous()
+    of the transpose would keep stride(2) = 1 at V = 1)."""
+    B, C, V = t.shape
+    return torch.empty(B, V, C, dtype=t.dtype, device=t.device).copy_(t.transpose(1, 2)).transpose(1, 2)
+
+
+def _in_nan_margins(t):
+    B, C, V = t.shape
+    buf = torch.full((B, V + 64, C + 8), float("nan"), dtype=t.dtype, device=t.device)
+    buf[:, :V, :C] = t.transpose(1, 2)
+    return buf[:, :V, :C].transpose(1, 2)
+
+
+def _no_padding(monkeypatch):
+    def refuse(x, Vp):
+        raise AssertionError(f"padded copy of a {tuple(x.shape)} tensor with strides {x.stride()}")
+    monkeypatch.setattr(_chunked, "_padded", refuse)
+
+
+def _assert_channels_last(t, name):
+    B, C, V = t.shape
+    assert t.stride() == (V * C, 1, C), (name, t.stride())   # a contiguous (B, V, C) tensor, transposed
+
+
+@pytest.mark.parametrize("layout", ["transposed", "split", "nan-margins"])
+@pytest.mark.parametrize("fused,dtype", [(False, torch.float32), (True, torch.float32), (True, torch.float16)],
+                         ids=["gemm-fp32", "fused-fp32", "fused-fp16"])
+@pytest.mark.parametrize("B,C,Cv,V,chunk", [
+    (2, 16, 16, 1, None),      # a single key
+    (2, 32, 32, 7, None),      # one group of both batch elements
+    (2, 16, 32, 37, None),     # Cv != C (row stride C + Cv = 48 when split)
+    (2, 32, 32, 100, 64),      # two chunks, the second with 36 rows
+    (2, 16, 16, 130, 64),      # three chunks, the last with 2 rows: dk/dv accumulated across chunks
+    (3, 32, 32, 130, None),    # whole batch elements grouped into one GEMM
+])
+def test_channels_last_in_place(B, C, Cv, V, chunk, fused, dtype, layout, monkeypatch):
+    """Channels-last q, k, v, dO are read in place (a padded copy raises) and out, dq, dk, dv come back channels-last,
+    written in place; NaN-poisoned buffers: the masked key tail and the never-written score columns V..Vp are
+    not read. Against float64 as the channels-first tests (float16 by the 2x rule against plain PyTorch)."""
+    q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0)
+    ql, kl, vl, gl = _channels_last(q, k, v, grad, layout)
+    assert all(_chunked.channels_last(t) for t in (ql, kl, vl, gl))
+    _no_padding(monkeypatch)
+    got = _run(ql, kl, vl, gl, 0.7, fused=fused, chunk=chunk)
+    want = _ref64(q, k, v, grad, 0.7)
+    plain = _plain(q, k, v, grad, 0.7) if dtype != torch.float32 else None
+    for idx, (name, a, b) in enumerate(zip(NAMES, got, want)):
+        assert a.dtype == (torch.float32 if name == "lse" else dtype) and a.shape == b.shape, name
+        assert torch.isfinite(a).all(), name
+        if name != "lse":
+            _assert_channels_last(a, name)
+        if dtype == torch.float32:
+            _close(a, b, 1e-4)
+        else:
+            e, ep = ((t.double() - b).abs().max().item() for t in (a, plain[idx]))
+            assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_channels_first_layout_unchanged(fused, monkeypatch):
+    """Channels-first inputs keep the padded path (V % 64 != 0: the copies are made) and contiguous outputs."""
+    calls = []
+    padded = _chunked._padded
+    monkeypatch.setattr(_chunked, "_padded", lambda x, Vp: calls.append(x.shape) or padded(x, Vp))
+    q, k, v, grad = _inputs(2, 16, 32, 37)
+    got = _run(q, k, v, grad, 1.0, fused=fused, chunk=64)
+    assert len(calls) == 2 * (3 + 4)                        # per batch element (one per group): q, k, v; + dO
+    for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 1.0)):
+        assert a.is_contiguous(), name
+        _close(a, b, 1e-4)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+@pytest.mark.parametrize("mixed", ["k", "grad", "misaligned-rows"])
+def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
+    """Not all operands channels-last: the padded channels-first path (today's), matching the reference. "k": k
+    channels-first, q, v, dO channels-last (forward and backward copy); "grad": only dO channels-first (the forward
+    runs in place, the backward copies); "misaligned-rows": q and v split from a (B, V, C + Cv + 4) buffer (row
+    stride not a multiple of 8)."""
+    calls = []
+    padded = _chunked._padded
+    monkeypatch.setattr(_chunked, "_padded", lambda x, Vp: calls.append(x.shape) or padded(x, Vp))
+    B, C, Cv, V = 2, 16, 32, 37
+    q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0)
+    ql, kl, vl, gl = _channels_last(q, k, v, grad, "transposed")
+    if mixed == "k":
+        args, fwd_copies = (ql, k, vl, gl), 3
+    elif mixed == "grad":
+        args, fwd_copies = (ql, kl, vl, grad), 0
+    else:
+        buf = _to_channels_last(torch.cat([q, v, torch.zeros(B, 4, V, device=DEV)], dim=1))
+        args, fwd_copies = (buf[:, :C], kl, buf[:, C:C + Cv], gl), 3
+        assert not _chunked.channels_last(args[0]) and args[0].stride(2) == C + Cv + 4
+    with _poisoned():
+        out, lse = _chunked.chunked_forward(*args[:3], 0.7, fused=fused, chunk=64)
+        assert len(calls) == B * fwd_copies                  # chunk=64: groups of one element
+        grads = _chunked.chunked_backward(args[3], *args[:3], out, lse, 0.7, fused=fused, chunk=64)
+        assert len(calls) == B * (fwd_copies + 4)
+    for name, a, b in zip(NAMES, (out, lse) + tuple(grads), _ref64(q, k, v, grad, 0.7)):
+        assert torch.isfinite(a).all(), name
+        _close(a, b, 1e-4)
+
+
+def test_channels_last_rule():
+    x = torch.randn(2, 7, 16).transpose(1, 2)               # (2, 16, 7), strides (112, 1, 16)
+    assert _chunked.channels_last(x)
+    assert not _chunked.channels_last(x.contiguous())       # channels-first
+    buf = torch.randn(2, 7, 40)
+    assert _chunked.channels_last(buf.transpose(1, 2)[:, 8:24])      # row stride 40, 32-byte offset
+    assert not _chunked.channels_last(buf.transpose(1, 2)[:, 2:18])  # 8-byte offset: not 16-byte aligned
+    assert not _chunked.channels_last(torch.randn(2, 7, 20).transpose(1, 2)[:, :16])   # row stride 20 % 8 != 0
+    assert not _chunked.channels_last(torch.randn(200).as_strided((2, 16, 7), (56, 1, 8)))  # overlapping rows
+
+
 def test_rejects_bad_score_dtype():
     q, k, v, _ = _inputs(1, 16, 16, 7)
     with pytest.raises(ValueError, match="score_dtype"):

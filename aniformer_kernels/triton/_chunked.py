@@ -135,21 +135,23 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
 
 def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
                     score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None,
-                    fused: bool = False) -> int:
+                    fused: bool = False, channels_last: bool = False) -> int:
     """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
-    along V: the chunk buffers (at most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the
-    zero-padded copies (when ``V % PAD != 0``; inputs not dense along V are copied at any V) and, in the backward,
-    the dk/dv accumulators and the (B, V) delta. ``fused``: the fused score kernels (no float32 score buffers;
-    see :func:`fused_scores`)."""
+    along V (``channels_last=False``) or all :func:`channels_last` (``channels_last=True``): the chunk buffers (at
+    most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the zero-padded copies (channels-first
+    only, when ``V % PAD != 0``; inputs not dense along V, or of mixed layouts, are copied at any V) and, in the
+    backward, the dk/dv accumulators ((C + Cv) x Vp channels-first, V x (C + Cv) channels-last, per element; only
+    with several chunks, but counted always) and the (B, V) delta. ``fused``: the fused score kernels (no float32
+    score buffers; see :func:`fused_scores`)."""
     g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk, fused)
     Vp = _round_up(V, PAD)
     e = _elt(dtype)
     a = _elt(_acc_dtype(dtype))
     total = g * n * _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype), fused)
-    if Vp != V:
+    if Vp != V and not channels_last:
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
-        total += g * Vp * a * (C + Cv) + B * V * 4
+        total += g * (V if channels_last else Vp) * a * (C + Cv) + B * V * 4
     return total
 
 
@@ -301,9 +303,10 @@ else:
     ]
 
 
-@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC"], **_BY_DTYPE)
+@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC", "sk_v"], **_BY_DTYPE)
 @triton.jit
-def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, sp_r, st_b, st_r, scale,
+def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_b, sp_r, st_b, st_r,
+                scale,
                 C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
                 BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr):
     """The forward's score tiles of one chunk, fused: for query rows i0 + i (i < rows), key tile t (keys
@@ -321,8 +324,8 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_j = t * TILE + tl.arange(0, TILE)
     m_i, m_j = offs_i < rows, offs_j < Vp
-    x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b + i0, sq_c, 1, offs_i, m_i,
-                            K + b * sk_b, sk_c, 1, offs_j, m_j, C, BLOCK_C, PREC) * scale
+    x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b + i0 * sq_v, sq_c, sq_v, offs_i,
+                            m_i, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < Vk, C, BLOCK_C, PREC) * scale
     x = tl.where((offs_j < V)[None, :], x, float("-inf"))
     m = tl.max(x, axis=1)                             # -inf for a tile without live keys: it then adds nothing
     e = tl.exp2((x - tl.where(m == float("-inf"), 0.0, m)[:, None]) * 1.4426950408889634)
@@ -333,10 +336,10 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, i0, sq_b, sq_c, sk_b, sk_c, sp_b, 
     tl.store(LT + so, tl.sum(e, axis=1), mask=m_i)
 
 
-@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC"], **_BY_DTYPE)
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v"], **_BY_DTYPE)
 @triton.jit
-def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp_b, sp_r, st_b, st_r,
-            so_b, so_c, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
+def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b, st_r,
+            so_b, so_c, so_v, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
             TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, BLOCK_K: tl.constexpr,
             SCALE_P: tl.constexpr):
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
@@ -368,8 +371,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
         t = j0 // TILE
         offs_j = j0 + offs_k
         m_j = offs_j < Vp
-        vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :], mask=m_c[:, None] & m_j[None, :],
-                     other=0.0)
+        vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
+                     mask=m_c[:, None] & (offs_j < Vk)[None, :], other=0.0)
         pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
                      mask=m_j[:, None] & m_i[None, :], other=0.0)          # (BLOCK_K, BLOCK_M): P'^T
         alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
@@ -383,16 +386,16 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, rows, rows_valid, i0, sv_b, sv_c, sp
             # a second accumulator-sized tile of registers. The autotuner picks between the two per shape.
             acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < rows_valid)
-    oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :]
+    oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :] * so_v
     tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
     if tl.program_id(0) == 0:
         tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
 
-@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC"], **_BY_DTYPE)
+@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v"], **_BY_DTYPE)
 @triton.jit
-def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, rows, rows_valid, i0,
-                sq_b, sq_c, sk_b, sk_c, sdo_b, sdo_c, sv_b, sv_c, sp_b, sp_r, scale,
+def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, rows, rows_valid, i0,
+                sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sdo_b, sdo_c, sdo_v, sv_b, sv_c, sv_v, sp_b, sp_r, scale,
                 C: tl.constexpr, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
                 BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_C: tl.constexpr):
     """The backward's score tiles of one chunk, fused: for query rows i0 + i (i < rows) and keys j < Vp of batch
@@ -411,10 +414,11 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, rows, rows_valid, i0,
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_j = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
     m_i, m_j = offs_i < rows, offs_j < Vp
-    s = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), Q + b * sq_b + i0, sq_c, 1, offs_i, m_i,
-                            K + b * sk_b, sk_c, 1, offs_j, m_j, C, BLOCK_C, PREC)
-    dp = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), DO + b * sdo_b + i0, sdo_c, 1, offs_i, m_i,
-                             VV + b * sv_b, sv_c, 1, offs_j, m_j, CV, BLOCK_C, PREC)
+    m_k = offs_j < Vk                                 # keys present in memory (Vp: padded copy; V: in place)
+    s = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), Q + b * sq_b + i0 * sq_v, sq_c, sq_v,
+                            offs_i, m_i, K + b * sk_b, sk_c, sk_v, offs_j, m_k, C, BLOCK_C, PREC)
+    dp = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), DO + b * sdo_b + i0 * sdo_v, sdo_c, sdo_v,
+                             offs_i, m_i, VV + b * sv_b, sv_c, sv_v, offs_j, m_k, CV, BLOCK_C, PREC)
     valid = m_i & (offs_i < rows_valid)
     stat = b * V + i0 + offs_i
     lse = tl.load(LSE + stat, mask=valid, other=0.0)
@@ -477,13 +481,41 @@ def _grid_2d(n0: int, n1: int, g: int, block0: str, block1: Optional[str]):
     return lambda meta: (triton.cdiv(n0, meta[block0]), triton.cdiv(n1, meta[block1] if block1 else STAT_TILE), g)
 
 
+def channels_last(x: torch.Tensor) -> bool:
+    """Whether a logical (B, C, V) tensor is *channels-last* and aligned enough to be used in place: its memory is
+    (B, V, C') rows (``stride(1) == 1``, row stride ``stride(2) >= C``, e.g. ``t.transpose(1, 2)`` of a contiguous
+    (B, V, C) tensor or a ``split`` along C of the transposed (B, V, 2C) output of a fused projection), the row
+    stride is a multiple of 8 elements (16 bytes in half precision: aligned rows for wide loads and cuBLAS leading
+    dimensions) and the data pointer is 16-byte aligned."""
+    return (x.dim() == 3 and x.stride(1) == 1 and x.stride(2) % 8 == 0 and x.stride(2) >= x.shape[1]
+            and x.data_ptr() % 16 == 0)
+
+
+def _empty_channels_last(B: int, C: int, V: int, like: torch.Tensor) -> torch.Tensor:
+    """A logical (B, C, V) tensor stored as a contiguous (B, V, C) one (strides (V*C, 1, C))."""
+    return torch.empty((B, V, C), dtype=like.dtype, device=like.device).transpose(1, 2)
+
+
 def _padded(x: torch.Tensor, Vp: int) -> torch.Tensor:
-    """(g, C, V) -> (g, C, Vp) with zero columns V..Vp (one copy kernel); the input itself when it is already aligned
-    and dense along V. The result is always dense along V (the fused score kernel relies on it)."""
+    """(g, C, V) -> (g, C, Vp) channels-first with zero columns V..Vp (one copy kernel); the input itself when it is
+    already aligned and dense along V. The result is always dense along V (the fused score kernels then take the
+    stride-1 path). Not used when every operand is :func:`channels_last` (those are read in place)."""
     V = x.shape[2]
     if V == Vp and x.stride(2) == 1 and x.stride(1) == V:
         return x
     return F.pad(x, (0, Vp - V)).contiguous()
+
+
+def _bmm_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
+    """out = a @ b in out's dtype, written through out's strides: out may be a view with a unit stride and an aligned
+    leading dimension (e.g. the first V columns of a (g, rows, Vp) buffer), which cuBLAS writes in place. Half
+    inputs stay on the tensor cores (float32 accumulation) on CUDA."""
+    if a.dtype == out.dtype:
+        torch.bmm(a, b, out=out)
+    elif a.is_cuda:
+        torch.bmm(a, b, out_dtype=out.dtype, out=out)
+    else:
+        torch.bmm(a.to(out.dtype), b.to(out.dtype), out=out)
 
 
 def _fwd_tiles(Vp: int):
@@ -511,7 +543,12 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     float64 inputs) or the input dtype, which halves the score traffic but rounds the logits to the input precision
     before the exponential, as plain PyTorch does. ``fused`` (default :func:`fused_scores`): per chunk one Triton
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
-    out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy)."""
+    out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
+
+    Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
+    channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
+    otherwise (channels-first or mixed) the inputs go through the zero-padded channels-first copies and ``out`` is a
+    contiguous (B, Cv, V) tensor."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
@@ -519,7 +556,12 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
     g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk, fused)
     rows_t, block, one_pass, warps = _fwd_tiles(Vp)
-    out = torch.empty((B, Cv, V), dtype=q.dtype, device=q.device)
+    cl = all(channels_last(t) for t in (q, k, v))
+    Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
+    if cl:
+        out = _empty_channels_last(B, Cv, V, q)          # (B, Cv, V), strides (V*Cv, 1, Cv)
+    else:
+        out = torch.empty((B, Cv, V), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P (or P') of one chunk, reused
     if fused:
@@ -531,33 +573,53 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
         gb = b1 - b0
-        qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
+        if cl:    # (gb, C, V) views, strides (s_b, 1, s_v)
+            qg, kg, vg = q[b0:b1], k[b0:b1], v[b0:b1]
+        else:     # (gb, C, Vp) zero-padded copies, strides (C*Vp, Vp, 1) (or the inputs when aligned and dense)
+            qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
         for i0 in range(0, V, n):
-            rows, valid = min(n, Vp - i0), min(n, V - i0)
+            # In place a chunk has only its valid query rows; the copies have padded rows up to Vp (computed, dropped).
+            valid = min(n, V - i0)
+            rows = valid if cl else min(n, Vp - i0)
             p = p_buf[:gb, :rows]
             if fused:
                 mt, lt = m_buf[:gb, :rows], l_buf[:gb, :rows]
                 _scores_fwd[_grid_2d(rows, nt * STAT_TILE, gb, "BLOCK_M", None)](
-                    qg, kg, p, mt, lt, V, Vp, rows, i0, qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1),
-                    p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket,
-                    PREC=prec, TILE=STAT_TILE)
+                    qg, kg, p, mt, lt, V, Vp, Vk, rows, i0, *qg.stride(), *kg.stride(), p.stride(0), p.stride(1),
+                    mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
                 ob = out[b0:b1]
                 _pv_fwd[_grid_2d(Cv, rows, gb, "BLOCK_CV", "BLOCK_M")](
-                    vg, p, mt, lt, ob, lse[b0:], V, Vp, rows, valid, i0, vg.stride(0), vg.stride(1), p.stride(0),
-                    p.stride(1), mt.stride(0), mt.stride(1), ob.stride(0), ob.stride(1), nt, CV=Cv,
-                    VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
+                    vg, p, mt, lt, ob, lse[b0:], V, Vp, Vk, rows, valid, i0, *vg.stride(), p.stride(0),
+                    p.stride(1), mt.stride(0), mt.stride(1), *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec,
+                    TILE=STAT_TILE)
                 continue
-            s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)        # (gb, rows, Vp)
+            if cl:
+                s = torch.empty((gb, rows, Vp), dtype=sd, device=q.device)   # columns V..Vp never written or read
+                _bmm_into(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, s[:, :, :V])
+            else:
+                s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)    # (gb, rows, Vp)
             _softmax_fwd[(triton.cdiv(gb * rows, rows_t),)](s, p, lse[b0:], V, Vp, gb * rows, rows, valid, i0,
                                                             s.stride(0), s.stride(1), p.stride(0), p.stride(1),
                                                             float(scale), ROWS=rows_t, BLOCK=block,
                                                             ONE_PASS=one_pass, num_warps=warps)
             del s
+            if cl:    # out^T rows (gb, valid, Cv) = P[:, :, :V] v^T, straight into out's (B, V, Cv) memory
+                torch.bmm(p[:, :, :V], vg.transpose(1, 2), out=_rows(out, b0, b1, i0, valid))
+                continue
             o = torch.bmm(vg, p.transpose(1, 2))                              # (gb, Cv, rows): rows % 64 == 0
             out[b0:b1, :, i0:i0 + valid] = o[:, :, :valid]
             del o
         del qg, kg, vg
     return out, lse
+
+
+def _rows(x: torch.Tensor, b0: int, b1: int, i0: int, rows: int) -> torch.Tensor:
+    """Rows i0..i0+rows of batch elements b0..b1 of a channels-last (B, C, V) tensor, as a (b1-b0, rows, C) view of
+    its (B, V, C) memory: contiguous, because a group of several elements always covers whole elements (see
+    :func:`plan`), so ``torch.bmm(..., out=)`` writes it in place."""
+    r = x.transpose(1, 2)[b0:b1, i0:i0 + rows]
+    assert r.is_contiguous(), (x.shape, x.stride(), b0, b1, i0, rows)
+    return r
 
 
 def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
@@ -568,7 +630,12 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     ``chunk`` and ``score_dtype`` (here: the dtype of S and dP; GEMM path only) as in :func:`chunked_forward`.
     ``fused`` (default :func:`fused_scores`): S, dP, P and dS of a chunk in one Triton kernel instead of two GEMMs
     and an elementwise kernel. With a single chunk per batch element dk and dv are one GEMM each; with several they
-    accumulate in float32 inside the GEMMs."""
+    accumulate in float32 inside the GEMMs.
+
+    Layout: when grad_out, q, k and v are all :func:`channels_last` they are read in place and dq, dk, dv are
+    channels-last (contiguous (B, V, C) memory, returned as (B, C, V) transposes), written in place; otherwise they
+    are copied (zero-padded, channels-first) as in the forward and dq, dk, dv are ``empty_like`` the inputs. ``out``
+    is only read by the delta reduction, in any layout."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
@@ -577,42 +644,69 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     g, n = plan(B, C, Cv, V, q.dtype, True, sd, chunk, fused)
     acc = _acc_dtype(q.dtype)
     dev = q.device
+    cl = all(channels_last(t) for t in (grad_out, q, k, v))
+    Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
     delta = torch.empty((B, V), dtype=torch.float32, device=dev)
     _delta_kernel[(B, triton.cdiv(V, 128))](grad_out, out, delta, Cv, V, *grad_out.stride(), *out.stride(),
                                             BLOCK_V=128, BLOCK_C=32, num_warps=4)
-    dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
+    if cl:    # (B, C, V) with strides (V*C, 1, C)
+        dq, dk, dv = (_empty_channels_last(B, t.shape[1], V, t) for t in (q, k, v))
+    else:
+        dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
     single = n >= Vp
     rows_t, block = _bwd_tiles(Vp)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=dev)        # P and dS of one chunk, reused
     ds_buf = torch.empty_like(p_buf)
-    if not single:
-        dk_acc = torch.empty((g, C, Vp), dtype=acc, device=dev)
-        dv_acc = torch.empty((g, Cv, Vp), dtype=acc, device=dev)
+    if not single:    # float32 dk, dv accumulators: (g, C, Vp) channels-first, or (g, V, C) channels-last
+        dk_acc = torch.empty((g, V, C) if cl else (g, C, Vp), dtype=acc, device=dev)
+        dv_acc = torch.empty((g, V, Cv) if cl else (g, Cv, Vp), dtype=acc, device=dev)
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
         gb = b1 - b0
-        qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
-        dog = _padded(grad_out[b0:b1], Vp)
+        if cl:    # (gb, C, V) views, strides (s_b, 1, s_v)
+            qg, kg, vg, dog = q[b0:b1], k[b0:b1], v[b0:b1], grad_out[b0:b1]
+        else:     # (gb, C, Vp) zero-padded copies, V dense
+            qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
+            dog = _padded(grad_out[b0:b1], Vp)
         if not single:
             dk_acc[:gb].zero_()
             dv_acc[:gb].zero_()
         for i0 in range(0, V, n):
-            rows, valid = min(n, Vp - i0), min(n, V - i0)
-            q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]
-            p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]
+            valid = min(n, V - i0)
+            rows = valid if cl else min(n, Vp - i0)
+            q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]      # (gb, C, rows), (gb, Cv, rows)
+            p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]                     # (gb, rows, Vp)
             if fused:
                 _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
-                    qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, rows, valid, i0,
-                    qg.stride(0), qg.stride(1), kg.stride(0), kg.stride(1), dog.stride(0), dog.stride(1),
-                    vg.stride(0), vg.stride(1), p.stride(0), p.stride(1), float(scale), C=C, CV=Cv,
-                    VP_BUCKET=min(triton.next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype))
+                    qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, rows, valid, i0,
+                    *qg.stride(), *kg.stride(), *dog.stride(), *vg.stride(), p.stride(0), p.stride(1), float(scale),
+                    C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype))
             else:
-                s = _bmm(q_c.transpose(1, 2), kg, sd)                         # (gb, rows, Vp)
-                dp = _bmm(do_c.transpose(1, 2), vg, sd)                       # (gb, rows, Vp)
+                if cl:    # (gb, rows, Vp) buffers, columns V..Vp never written or read
+                    s = torch.empty((gb, rows, Vp), dtype=sd, device=dev)
+                    _bmm_into(q_c.transpose(1, 2), kg, s[:, :, :V])
+                    dp = torch.empty_like(s)
+                    _bmm_into(do_c.transpose(1, 2), vg, dp[:, :, :V])
+                else:
+                    s = _bmm(q_c.transpose(1, 2), kg, sd)                     # (gb, rows, Vp)
+                    dp = _bmm(do_c.transpose(1, 2), vg, sd)                   # (gb, rows, Vp)
                 _softmax_bwd[(triton.cdiv(gb * rows, rows_t), triton.cdiv(Vp, block))](
                     s, dp, p, ds, lse[b0:], delta[b0:], V, Vp, gb * rows, rows, valid, i0, s.stride(0), s.stride(1),
                     p.stride(0), p.stride(1), float(scale), ROWS=rows_t, BLOCK=block, num_warps=4)
                 del s, dp
+            if cl:
+                # Transposed products, so that each lands in (B, V, C) memory: the key dimension is V (P and dS
+                # columns :V, leading dimension Vp), the others are channels-last views.
+                pt, dst = p[:, :, :V].transpose(1, 2), ds[:, :, :V].transpose(1, 2)   # (gb, V, rows)
+                if single:                                                    # the whole of dk, dv at once
+                    torch.bmm(pt, do_c.transpose(1, 2), out=_rows(dv, b0, b1, 0, V))   # dv^T = P^T dO^T
+                    torch.bmm(dst, q_c.transpose(1, 2), out=_rows(dk, b0, b1, 0, V))   # dk^T = dS^T q^T
+                else:
+                    _baddbmm_(dv_acc[:gb], pt, do_c.transpose(1, 2))
+                    _baddbmm_(dk_acc[:gb], dst, q_c.transpose(1, 2))
+                # dq^T rows (gb, valid, C) = scale dS_c k^T
+                torch.bmm(ds[:, :, :V], kg.transpose(1, 2), out=_rows(dq, b0, b1, i0, valid))
+                continue
             if single:                                                        # the whole of dk, dv at once
                 dv[b0:b1] = torch.bmm(do_c, p)[:, :, :V]
                 dk[b0:b1] = torch.bmm(q_c, ds)[:, :, :V]
@@ -623,7 +717,11 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             dq[b0:b1, :, i0:i0 + valid] = dq_c[:, :, :valid]
             del dq_c
         if not single:
-            dk[b0:b1] = dk_acc[:gb, :, :V]
-            dv[b0:b1] = dv_acc[:gb, :, :V]
+            if cl:
+                _rows(dk, b0, b1, 0, V).copy_(dk_acc[:gb])
+                _rows(dv, b0, b1, 0, V).copy_(dv_acc[:gb])
+            else:
+                dk[b0:b1] = dk_acc[:gb, :, :V]
+                dv[b0:b1] = dv_acc[:gb, :, :V]
         del qg, kg, vg, dog, q_c, do_c    # q_c, do_c are views of qg, dog: they would keep them alive
     return dq, dk, dv
