@@ -228,18 +228,22 @@ class _LiveBytes(TorchDispatchMode):
     (2, 512, 64, 70, 64),  # (C + Cv) * Vp > the score buffers: a padded copy kept alive past its group shows
 ])
 @pytest.mark.parametrize("fused", [False, True])
-def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused):
+@pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
+def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused, cl):
     """Peak bytes allocated beyond inputs and outputs <= workspace_bytes: several chunks with float32 dk/dv
-    accumulators and padded copies, and a group of whole batch elements."""
+    accumulators and padded copies (channels-first; none channels-last), and a group of whole batch elements."""
     q, k, v, grad = _inputs(B, C, Cv, V)
+    if cl:
+        q, k, v, grad = _channels_last(q, k, v, grad, "transposed")
+    ws = dict(chunk=chunk, fused=fused, channels_last=cl)
     with _LiveBytes((q, k, v)) as m:
         out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused)
     outputs = out.numel() * out.element_size() + lse.numel() * 4
-    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, chunk=chunk, fused=fused)
+    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, **ws)
     with _LiveBytes((q, k, v, grad, out, lse)) as m:
         grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk, fused=fused)
     outputs = sum(t.numel() * t.element_size() for t in grads)
-    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, True, chunk=chunk, fused=fused)
+    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, True, **ws)
 
 
 def _channels_last(q, k, v, grad, layout):
@@ -408,15 +412,24 @@ def _err(a, b):
 @pytest.mark.parametrize("V", [37, 3889, 6890])
 @pytest.mark.parametrize("C", [512, 1024])
 @pytest.mark.parametrize("fused", [None, False], ids=["default", "gemm-scores"])   # default: fused for half
-def test_gpu_error_within_twice_plain(C, V, dtype, fused):
+@pytest.mark.parametrize("layout", ["channels-first", "transposed", "split"])
+def test_gpu_error_within_twice_plain(C, V, dtype, fused, layout):
+    """Channels-first (padded copies), and channels-last inputs read in place ("transposed": (B, V, C) tensors;
+    "split": q, v and k, dO channel halves of (B, V, 2C) buffers)."""
     if fused is False and dtype == torch.float32:
         pytest.skip("float32 always takes the GEMM score path")
+    if layout != "channels-first" and V == 3889:
+        pytest.skip("channels-last: V = 37 and 6890 suffice")
     q, k, v, grad = _inputs(2, C, C, V, dtype=dtype, device="cuda", logit_std=4.0, seed=C + V)
-    got = _run(q, k, v, grad, 1.0, fused=fused)
+    args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
+    assert all(_chunked.channels_last(t) for t in args) == (layout != "channels-first")
+    got = _run(*args[:3], args[3], 1.0, fused=fused)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):
         assert torch.isfinite(a).all(), name
+        if name != "lse":
+            assert a.is_contiguous() if layout == "channels-first" else a.stride(1) == 1, (name, a.stride())
         assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
 
 
@@ -436,10 +449,14 @@ def test_gpu_large_logits(dtype):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("backward", [False, True])
-def test_gpu_memory_bound_long_sequence(backward):
-    """V = 27,554: peak memory beyond inputs and outputs stays within workspace_bytes (+ 8 MiB slack)."""
+@pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
+def test_gpu_memory_bound_long_sequence(backward, cl):
+    """V = 27,554: peak memory beyond inputs and outputs stays within workspace_bytes (+ 8 MiB slack); channels-last
+    inputs by the bound without padded copies."""
     B, C, V = 2, 1024, 27554
     q, k, v, grad = _inputs(B, C, C, V, dtype=torch.bfloat16, device="cuda", seed=3)
+    if cl:
+        q, k, v, grad = _channels_last(q, k, v, grad, "transposed")
     out, lse = _chunked.chunked_forward(q, k, v, 1.0)
     if backward:
         _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0)           # warm-up (cuBLAS workspace, kernels)
@@ -457,6 +474,7 @@ def test_gpu_memory_bound_long_sequence(backward):
         res = _chunked.chunked_forward(q, k, v, 1.0)
     torch.cuda.synchronize()
     extra = torch.cuda.max_memory_allocated() - base - outputs_bytes
-    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward, fused=_chunked.fused_scores(q.dtype, q.device))
+    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward, fused=_chunked.fused_scores(q.dtype, q.device),
+                                     channels_last=cl)
     assert all(torch.isfinite(t).all() for t in res)
     assert extra <= bound + 8 * 2**20, (extra, bound)
