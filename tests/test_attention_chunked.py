@@ -4,8 +4,11 @@ CPU (CI): the Triton kernels under TRITON_INTERPRET=1 (set by conftest), GEMMs a
 forced small chunks so that several chunks, a masked key tail and padded query rows all run. Every torch.empty /
 empty_like inside the launchers is poisoned with NaN, so an element left unwritten (or a padded element read
 without masking) shows up as NaN in the result.
+Channels-last inputs ((B, C, V) views of (B, V, C) memory) run the in-place path: no padded copy (a copy raises),
+channels-last outputs, NaN margins around the inputs' rows and channels never read; mixed layouts fall back.
 GPU (marked gpu): C in {512, 1024}, V in {37, 3889, 6890}, bf16/fp16/fp32: error vs float64 at most 2x that of plain
-PyTorch (bmm -> softmax -> bmm, autograd) in the same dtype; large logits; the memory bound at V = 27,554.
+PyTorch (bmm -> softmax -> bmm, autograd) in the same dtype, channels-first and channels-last; large logits; the
+memory bound at V = 27,554 in both layouts.
 """
 
 import contextlib
@@ -423,7 +426,7 @@ def test_gpu_error_within_twice_plain(C, V, dtype, fused, layout):
     q, k, v, grad = _inputs(2, C, C, V, dtype=dtype, device="cuda", logit_std=4.0, seed=C + V)
     args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
     assert all(_chunked.channels_last(t) for t in args) == (layout != "channels-first")
-    got = _run(*args[:3], args[3], 1.0, fused=fused)
+    got = _run(*args, 1.0, fused=fused)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):

@@ -25,20 +25,32 @@ score paths (:func:`fused_scores` picks one; both honour the same lse contract):
 Either way the backward then runs three GEMMs per chunk (dv, dk accumulated in float32 inside the GEMM across
 chunks; dq complete per chunk), and delta comes from one Triton reduction over dO * O.
 
-Padding: cuBLAS leaves its fast path when a leading dimension is not a multiple of 8 elements (measured on the H100:
-the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 6912). So V is padded to ``Vp``, a multiple of 64:
-when ``V % 64 != 0`` each group's q, k, v (and dO in the backward) are copied, zero-padded, into aligned buffers;
-padded keys are masked to -inf in the softmax (their probability is exactly 0) and padded query rows are computed and
-dropped. Every GEMM has aligned leading dimensions; chunk outputs are (C, n) blocks with n % 64 == 0, copied into
-the (B, C, V) results. Inputs of any strides are accepted (they are read by the padding copy, or used in place when
-V % 64 == 0 and V is the dense innermost axis).
+Layouts and padding: cuBLAS leaves its fast path when a leading dimension is not a multiple of 8 elements (measured
+on the H100: the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 6912). Our own buffers (P, dS, the
+score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V rounded up to a multiple of 64
+(columns V..Vp hold P = dS = 0, or are never written nor read). For the operands there are two paths:
+
+* channels-last (all of q, k, v, and dO in the backward, :func:`channels_last`: logical (B, C, V) views of (B, V, C')
+  memory with a row stride that is a multiple of 8): read in place at any V, no copy. Their leading dimension is the
+  row stride, so every GEMM is aligned as it is; the fused kernels take each operand's V stride and mask keys >= V
+  and query rows >= V on load (exactly what zero padding did). A chunk holds only valid query rows; the GEMMs'
+  key dimension is V (views ``P[:, :, :V]``). out, dq, dk, dv are allocated channels-last (contiguous (B, V, C)
+  memory, returned as the (B, C, V) transpose) and written in place (the GEMMs are computed transposed, e.g.
+  out^T = P v^T, straight into the rows of out).
+* otherwise (channels-first, or mixed layouts): when ``V % 64 != 0`` or V is not the dense innermost axis each
+  group's q, k, v (and dO) are copied, zero-padded, into channels-first (g, C, Vp) buffers; padded keys are masked
+  to -inf in the softmax (their probability is exactly 0) and padded query rows are computed and dropped. Every GEMM
+  has aligned leading dimensions; chunk outputs are (C, n) blocks with n % 64 == 0, copied into the contiguous
+  (B, C, V) results (dq, dk, dv ``empty_like`` the inputs). Inputs of any strides are accepted (they are read by the
+  padding copy, or used in place when V % 64 == 0 and V is the dense innermost axis).
 
 Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests): the chunk buffers (P and S or the
 tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chunk's output or dq rows) take at most
 ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
-padded copies (only when V % 64 != 0) and, in the backward, the float32 dk/dv accumulators. At B = 6, V = 27,554, C
-= 1024, bfloat16 (fused path) that is 224 MiB (forward) and 493 MiB (backward) beyond inputs and outputs. Nothing of
-size V x V ever exists.
+padded copies (channels-first only, when V % 64 != 0) and, in the backward with several chunks, the float32 dk/dv
+accumulators. At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 224 MiB (forward) and 493 MiB
+(backward) beyond inputs and outputs channels-first, 63 MiB and 278 MiB channels-last. Nothing of size V x V ever
+exists.
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
@@ -160,7 +172,8 @@ def _softmax_fwd(S, P, LSE, V, Vp, n_rows, rows, rows_valid, i0, stride_sb, stri
                  ROWS: tl.constexpr, BLOCK: tl.constexpr, ONE_PASS: tl.constexpr):
     """Rows of a (g, rows, Vp) score block, ROWS rows per program (grid cdiv(g*rows, ROWS)):
     x = scale*S, lse = max(x) + log sum_{j<V} exp(x - max(x)) in float32, P = exp(x - lse) for j < V and 0 for the
-    padded columns V <= j < Vp. Query rows i >= rows_valid (padding) get P but no lse. ONE_PASS (BLOCK >= Vp): each
+    padded columns V <= j < Vp (S's columns j >= V are never read: on the channels-last path they are never written).
+    Query rows i >= rows_valid (padding) get P but no lse. ONE_PASS (BLOCK >= Vp): each
     row is read once and held in registers; otherwise an online max/sum over BLOCK-wide steps and a second read.
     Differences are taken in natural units before the exp2 conversion, so logits in the hundreds lose no more than
     the rounding of scale*S itself (as in torch.softmax)."""
@@ -209,8 +222,8 @@ def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, 
                  stride_pr, scale, ROWS: tl.constexpr, BLOCK: tl.constexpr):
     """Tiles of ROWS x BLOCK of a (g, rows, Vp) block (grid (cdiv(g*rows, ROWS), cdiv(Vp, BLOCK))):
     P = exp(scale*S - lse), dS = scale*P*(dP - delta), both 0 for padded columns (j >= V) and padded query rows
-    (i >= rows_valid), written in the GEMM input dtype. S and dP share strides, as do P and dS. The scale of
-    dq = scale*k*dS^T and dk = scale*q*dS is folded in here."""
+    (i >= rows_valid), written in the GEMM input dtype; S and dP are read only for j < V. S and dP share strides, as
+    do P and dS. The scale of dq = scale*k*dS^T and dk = scale*q*dS is folded in here."""
     r = tl.program_id(0) * ROWS + tl.arange(0, ROWS)
     r_ok = r < n_rows
     bl = (r // rows).to(tl.int64)
@@ -313,12 +326,17 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
     t*TILE + j, j < TILE) of batch element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, TILE), g)),
 
         S = scale * q[:, i0+i]^T k[:, keys]   (tensor-core tile, float32 in registers; keys >= V masked to -inf)
-        m[i, t] = max_j S                  P'[i, keys] = exp(S - m[i, t])  (input dtype)
+        m[i, t] = max_j S                  P'[i, keys] = exp(S - m[i, t])  (input dtype; exactly 0 for keys >= V)
         l[i, t] = sum_j exp(S - m[i, t])   (float32, from the unrounded exponentials)
 
-    Shapes: Q (g, C, Vp), K (g, C, Vp) with V innermost and dense; P (g, rows, Vp); MT, LT (g, rows, cdiv(Vp, TILE))
-    float32. :func:`_pv_fwd` turns the per-tile statistics into lse and P' into P on the fly, so the scores are
-    never stored in float32 and no separate softmax pass reads them."""
+    Shapes and strides: Q (g, C, Vk) with strides (sq_b, sq_c, sq_v), K (g, C, Vk) likewise; Vk is the number of
+    keys in memory: either the zero-padded channels-first copies (Vk = Vp, sq_v = sk_v = 1, which Triton
+    specialises: V dense, wide loads along V) or channels-last inputs in place (Vk = V, sq_c = sk_c = 1, sq_v, sk_v
+    the row strides; rows = the chunk's valid rows, so no query row past V is read). Key loads are masked by
+    j < Vk, query loads by i < rows. P (g, rows, Vp) with row stride sp_r; MT, LT (g, rows, cdiv(Vp, TILE))
+    float32 with row stride st_r: our own buffers, all Vp columns written. :func:`_pv_fwd` turns the per-tile
+    statistics into lse and P' into P on the fly, so the scores are never stored in float32 and no separate softmax
+    pass reads them."""
     b = tl.program_id(2).to(tl.int64)
     t = tl.program_id(1)
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -346,9 +364,11 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c
     chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
     cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
     rather than once per channel block from memory). The BLOCK_CV x BLOCK_M output block is written straight into
-    out (B, CV, V) (strides so_b, so_c, V dense; rows i >= rows_valid are padding and are not written); the programs
-    of the first channel block write lse. VV (g, CV, Vp) with zero (or finite) padded columns: P' is 0 there, and 0
-    * finite = 0."""
+    out (B, CV, V) (strides so_b, so_c, so_v: so_v = 1 channels-first, so_c = 1 channels-last; rows i >= rows_valid
+    are padding and are not written); the programs of the first channel block write lse. VV (g, CV, Vk) with
+    strides (sv_b, sv_c, sv_v), Vk keys in memory (as in :func:`_scores_fwd`: the padded copy, Vk = Vp and
+    sv_v = 1, with zero padded columns; or channels-last in place, Vk = V, loads masked to 0 for keys >= V). P'
+    (g, rows, Vp) is exactly 0 for keys V..Vp, so those columns add 0 either way."""
     b = tl.program_id(2).to(tl.int64)
     offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
     offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -405,8 +425,11 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, rows, rows_valid, i0
         P = exp(scale*S - lse)       dS = scale * P * (dP - delta)   written in the input dtype; 0 where j >= V or
                                                                       the query row is padding (i >= rows_valid).
 
-    Shapes: Q (g, C, Vp) with channel stride sq_c, V innermost and dense; K likewise; DO, VV (g, CV, Vp); P, DS
-    (g, rows, Vp) with row stride sp_r; LSE, DELTA (g, V) float32 at the group's first element. Against the GEMM
+    Shapes and strides: Q, K (g, C, Vk) with strides (s*_b, s*_c, s*_v); DO, VV (g, CV, Vk) likewise; Vk keys in
+    memory as in :func:`_scores_fwd` (Vp in the padded channels-first copies, V dense: s*_v = 1; V in place for
+    channels-last inputs: s*_c = 1, rows = the chunk's valid rows); key loads masked by j < Vk, query loads by
+    i < rows. P, DS (g, rows, Vp) with row stride sp_r, all Vp columns written; LSE, DELTA (g, V) float32 at the
+    group's first element. Against the GEMM
     path this skips writing and re-reading S and dP in float32 (16 of its 26 bytes per score), and the smaller
     chunk buffers let a chunk hold over twice the rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the
     float32 dk/dv accumulators are read and written fewer times."""
