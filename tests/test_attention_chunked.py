@@ -164,11 +164,17 @@ def test_strided_inputs():
         _close(a, b, 1e-4)
 
 
+@pytest.mark.parametrize("layout", ["channels-first", "split"])
 @pytest.mark.parametrize("score_dtype", [torch.float32, torch.bfloat16])
-def test_bfloat16_within_twice_plain_error(score_dtype):
-    """bf16 inputs: error vs float64 at most 2x that of the reference computed from the same bf16 inputs."""
+def test_bfloat16_within_twice_plain_error(score_dtype, layout, monkeypatch):
+    """bf16 inputs: error vs float64 at most 2x that of the reference computed from the same bf16 inputs (GEMM path;
+    channels-last: float32 scores written into the aligned buffers from bf16 operands in place)."""
     q, k, v, grad = _inputs(2, 32, 32, 130, dtype=torch.bfloat16, logit_std=4.0)
-    got = _run(q, k, v, grad, 1.0, chunk=64, score_dtype=score_dtype)
+    args = (q, k, v, grad)
+    if layout != "channels-first":
+        args = _channels_last(q, k, v, grad, layout)
+        _no_padding(monkeypatch)
+    got = _run(*args, 1.0, chunk=64, score_dtype=score_dtype)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):
