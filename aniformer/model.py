@@ -56,7 +56,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from aniformer_kernels import Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv
+from aniformer_kernels import Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv, to_channels_last
 
 _EXTRACTOR_WIDTHS = (64, 128)
 
@@ -113,12 +113,17 @@ class AniFormer(nn.Module):
         extractor_norm: ``"instance"`` (any V) or ``"layer"`` (``LayerNorm(n_vertices)``, the public code's).
         n_vertices: ``None``, or the one vertex count this model accepts. When set the temporal embedding is per
             vertex, ``(1, max_frames, C, n_vertices)``, as in the public code. Needed by ``extractor_norm="layer"``.
+        channels_last: on CUDA, the encoders' activations are channels-last (``(B, C, V)`` tensors whose memory is
+            ``(B, V, C)``; one copy after the extractor): every 1x1 conv is then a GEMM on the activations in place
+            and the attention and SPAdaIN kernels read and write them without layout copies, whatever V is.
+            ``False`` keeps them channels-first, where each op pays its own copies (the alternative that
+            ``python -m bench model`` times as ``lib-auto-cfirst``). Same math either way; nothing changes on the CPU.
     """
 
     def __init__(self, feat_channels: int = 1024, encoder_channels: Sequence[int] = (1024, 512, 512, 256),
                  max_frames: int = 32, pool: Optional[str] = None, backend: Optional[str] = None,
                  checkpoint_encoders: bool = False, extractor_norm: str = "instance",
-                 n_vertices: Optional[int] = None):
+                 n_vertices: Optional[int] = None, channels_last: bool = True):
         super().__init__()
         encoder_channels = tuple(int(c) for c in encoder_channels)
         if len(encoder_channels) != 4 or min(encoder_channels) < 1 or feat_channels < 1:
@@ -143,6 +148,7 @@ class AniFormer(nn.Module):
         self.checkpoint_encoders = bool(checkpoint_encoders)
         self.extractor_norm = extractor_norm
         self.n_vertices = n_vertices
+        self.channels_last = bool(channels_last)
 
         self.extractor = FeatureExtractor(feat_channels, norm=extractor_norm, n_vertices=n_vertices)
         self.temporal_embed = nn.Parameter(torch.zeros(1, max_frames, feat_channels, n_vertices or 1))
@@ -192,6 +198,8 @@ class AniFormer(nn.Module):
             x = F.relu(from_code + from_target[:, None]).reshape(B, C, Vt)
 
         cond = target[:, None].expand(N, T, 3, Vt).reshape(B, 3, Vt)
+        if self.channels_last and x.is_cuda:
+            x = to_channels_last(x)
         for block in self.encoders:
             if self.checkpoint_encoders and torch.is_grad_enabled():
                 x = checkpoint(block, x, cond, use_reentrant=False)

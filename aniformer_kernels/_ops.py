@@ -37,21 +37,41 @@ def stat_dtype(dtype: torch.dtype) -> torch.dtype:
 _DEFINED: Dict[str, object] = {}
 
 
+def attention_out_like(q: torch.Tensor, cv: int) -> torch.Tensor:
+    """An empty ``(B, cv, V)`` output in the layout of q: channels-last (memory ``(B, V, cv)``) when q's channel
+    stride is the smaller one (a channels-last activation, see :func:`aniformer_kernels.is_channels_last`),
+    contiguous otherwise. The fake impl returns it, so it is the layout every backend's output has."""
+    B, C, V = q.shape
+    if C > 1 and V > 1 and q.stride(1) < q.stride(2):
+        return q.new_empty((B, V, cv)).transpose(1, 2)
+    return q.new_empty((B, cv, V))
+
+
 def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
-    """Register the forward/backward launchers of one backend; returns the forward op."""
+    """Register the forward/backward launchers of one backend; returns the forward op. The launchers may return
+    outputs in any layout; they are given the fake impl's (out like :func:`attention_out_like`, dq, dk, dv like
+    ``empty_like`` of q, k, v) here, a copy only where a launcher wrote another layout."""
     name = f"vertex_attention_{backend}"
+
+    def forward(q, k, v, scale):
+        out, lse = fwd(q, k, v, scale)
+        return like_fake(out, attention_out_like(q, v.shape[1]), empty=True), lse
+
+    def backward_launch(grad_out, q, k, v, out, lse, scale):
+        return tuple(like_fake(g, t) for g, t in zip(bwd(grad_out, q, k, v, out, lse, scale), (q, k, v)))
+
     fwd_op = torch.library.custom_op(
-        f"{_NS}::{name}", fwd, mutates_args=(),
+        f"{_NS}::{name}", forward, mutates_args=(),
         schema="(Tensor q, Tensor k, Tensor v, float scale) -> (Tensor, Tensor)")
     bwd_op = torch.library.custom_op(
-        f"{_NS}::{name}_backward", bwd, mutates_args=(),
+        f"{_NS}::{name}_backward", backward_launch, mutates_args=(),
         schema="(Tensor grad_out, Tensor q, Tensor k, Tensor v, Tensor out, Tensor lse, float scale)"
                " -> (Tensor, Tensor, Tensor)")
 
     @fwd_op.register_fake
     def _(q, k, v, scale):
         B, _, V = q.shape
-        return (q.new_empty((B, v.shape[1], V)), q.new_empty((B, V), dtype=stat_dtype(q.dtype)))
+        return attention_out_like(q, v.shape[1]), q.new_empty((B, V), dtype=stat_dtype(q.dtype))
 
     @bwd_op.register_fake
     def _(grad_out, q, k, v, out, lse, scale):
@@ -132,11 +152,12 @@ def define_spadain_op(backend: str, fwd: Callable, bwd: Callable, sets: int = 1)
     return fwd_op
 
 
-def like_fake(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """``t`` with the strides of ``torch.empty_like(ref)``, which the fake impls above return; torch.compile checks
-    that real outputs match them. Backends whose kernels write contiguous outputs pass them through this (a copy only
-    when ``ref`` is a permuted, e.g. channels-last, tensor)."""
-    strides = torch.empty_like(ref, device="meta").stride()
+def like_fake(t: torch.Tensor, ref: torch.Tensor, empty: bool = False) -> torch.Tensor:
+    """``t`` with the strides of ``torch.empty_like(ref)`` (or of ``ref`` itself when ``empty``: ref is then an
+    empty tensor in the wanted layout), which the fake impls above return; torch.compile checks that real outputs
+    match them. Backends whose kernels write contiguous outputs pass them through this (a copy only when the layouts
+    differ, e.g. a channels-last ``ref``)."""
+    strides = ref.stride() if empty else torch.empty_like(ref, device="meta").stride()
     if t.stride() == strides:
         return t
     return torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device).copy_(t)

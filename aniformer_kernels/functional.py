@@ -39,27 +39,45 @@ POINTWISE_GEMM_MIN_CHANNELS = 512
 
 
 def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """1x1 conv over vertices: ``(B, Cin, V)`` with ``weight`` ``(Cout, Cin)`` or ``(Cout, Cin, 1)`` -> contiguous
-    ``(B, Cout, V)``, ``out[b] = weight @ x[b] + bias``; the same math as ``F.conv1d(x, weight, bias)``.
+    """1x1 conv over vertices: ``(B, Cin, V)`` with ``weight`` ``(Cout, Cin)`` or ``(Cout, Cin, 1)`` -> ``(B, Cout,
+    V)``, ``out[b] = weight @ x[b] + bias``; the same math as ``F.conv1d(x, weight, bias)``.
 
-    On CUDA with Cin and Cout >= ``POINTWISE_GEMM_MIN_CHANNELS`` in half precision (or TF32; see
-    :func:`_pointwise_as_gemm`) it runs as one GEMM over all B*V vertices on a channels-last copy of x
-    (``F.linear``), then copies the result back: measured on the H100 (bf16, B = 6, V =
-    6,890, C = Cin = Cout = 1024, bench/conv_layout_gpu.py) cuDNN's conv1d ran at 189 TFLOP/s, the GEMM on
-    channels-last data at 703 (512: 121 vs 510; 256: 75 vs 143), because a row length of 6,890 elements takes
-    cuBLAS and cuDNN off their aligned paths. The two copies (2 x B*V*(Cin + Cout) elements read and written) are
-    cheaper than that difference from C = 512 up; elsewhere it is ``F.conv1d``."""
+    The layout follows x. A *channels-last* x (:func:`is_channels_last`: memory ``(B, V, Cin)``, as the fast model
+    keeps its activations) on CUDA in half precision (or TF32, see :func:`_pointwise_as_gemm`) is one ``F.linear``
+    over all B*V vertices read in place, and the result is channels-last too (a ``(B, V, Cout)`` tensor seen as
+    ``(B, Cout, V)``): no copy at any channel count. A channels-first x gives a contiguous result: from
+    ``POINTWISE_GEMM_MIN_CHANNELS`` channels (input and output) the same GEMM on a channels-last copy of x with the
+    result copied back, elsewhere ``F.conv1d``. Measured on the H100 (bf16, B = 6, V = 6,890, C = Cin = Cout =
+    1024, bench/conv_layout_gpu.py): cuDNN's conv1d ran at 189 TFLOP/s, the GEMM on channels-last data at 703
+    (512: 121 vs 510; 256: 75 vs 143), because a row length of 6,890 elements takes cuBLAS and cuDNN off their
+    aligned paths; the two copies (2 x B*V*(Cin + Cout) elements read and written) are cheaper than that difference
+    from C = 512 up."""
     w = weight[..., 0] if weight.dim() == 3 else weight
     if _pointwise_as_gemm(x, w):
-        return F.linear(x.transpose(1, 2), w, bias).transpose(1, 2).contiguous()
+        out = F.linear(x.transpose(1, 2), w, bias).transpose(1, 2)
+        return out if is_channels_last(x) else out.contiguous()
     return F.conv1d(x, w[:, :, None], bias)
 
 
+def is_channels_last(x: torch.Tensor) -> bool:
+    """Whether a ``(B, C, V)`` tensor is laid out as a dense ``(B, V, C)`` one (``x.transpose(1, 2)`` contiguous),
+    the layout in which every 1x1 conv is a GEMM with aligned leading dimensions whatever V is. A tensor with one
+    channel or one vertex counts as channels-first (both layouts coincide there)."""
+    B, C, V = x.shape
+    return C > 1 and V > 1 and x.stride(1) == 1 and x.stride(2) == C and (B == 1 or x.stride(0) == C * V)
+
+
+def to_channels_last(x: torch.Tensor) -> torch.Tensor:
+    """``x`` as a channels-last ``(B, C, V)`` tensor (:func:`is_channels_last`): one copy unless it already is."""
+    return x if is_channels_last(x) else x.transpose(1, 2).contiguous().transpose(1, 2)
+
+
 def _pointwise_as_gemm(x: torch.Tensor, w: torch.Tensor) -> bool:
-    """CUDA, both channel counts >= POINTWISE_GEMM_MIN_CHANNELS, and a half compute dtype (autocast's, if on) or
-    float32 with TF32 matmuls allowed. float32 without that flag stays on conv1d: cuDNN convs run TF32 by torch's
-    default (``torch.backends.cudnn.allow_tf32``) while a float32 GEMM would run at the true-float32 rate."""
-    if not x.is_cuda or min(w.shape) < POINTWISE_GEMM_MIN_CHANNELS:
+    """CUDA, a half compute dtype (autocast's, if on) or float32 with TF32 matmuls allowed, and either a
+    channels-last x or both channel counts >= POINTWISE_GEMM_MIN_CHANNELS. float32 without the TF32 flag stays on
+    conv1d: cuDNN convs run TF32 by torch's default (``torch.backends.cudnn.allow_tf32``) while a float32 GEMM would
+    run at the true-float32 rate."""
+    if not x.is_cuda or (min(w.shape) < POINTWISE_GEMM_MIN_CHANNELS and not is_channels_last(x)):
         return False
     dtype = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else x.dtype
     return dtype in (torch.float16, torch.bfloat16) or (dtype == torch.float32

@@ -565,6 +565,9 @@ class ModelWorkload:
             out.append(self._lib_impl("auto", "lib-auto-compile", transform=compiled))
         if self.device.type == "cuda":
             out.append(self._lib_impl("auto", "lib-auto-graph", graph=True))
+            # Channels-first activations, each op paying its own layout copies: the alternative to the default
+            # channels-last layout that issue 7 asks to measure.
+            out.append(self._lib_impl("auto", "lib-auto-cfirst", channels_last=False))
         if self.train:
             # Activation checkpointing per encoder: the memory-bound configuration of issue 7's V = 27,554 target.
             out.append(self._lib_impl("auto", "lib-auto-ckpt", checkpoint_encoders=True))

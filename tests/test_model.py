@@ -171,6 +171,57 @@ def test_checkpoint_encoders_same_outputs_and_grads():
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("backend", [REF, "triton"])
+def test_encoder_on_channels_last_activations(backend):
+    """An encoder (conv, attention, SPAdaIN block) on channels-last activations, as the model runs them on CUDA:
+    the same outputs and gradients as on channels-first ones, and the layout is kept to the end. CPU: the reference
+    ops, and the Triton kernels under the interpreter (float32; the conv GEMM rule is CUDA's, so the 1x1 convs are
+    conv1d here and the output layout comes from them)."""
+    torch.manual_seed(0)
+    block = AniFormer(feat_channels=32, encoder_channels=(32, 32, 32, 32), backend=backend).encoders[1]
+    with torch.no_grad():
+        block.attention.gamma.fill_(0.5)
+    x, cond = _randn(3, 32, 37, seed=1), _randn(3, 3, 37, seed=2)
+    results = []
+    for inp in (x, ak.to_channels_last(x)):
+        inp = inp.detach().requires_grad_()
+        block.zero_grad()
+        out = block(inp, cond)
+        out.square().sum().backward()
+        results.append((out.detach(), inp.grad, [p.grad.clone() for p in block.parameters()]))
+    (o1, d1, g1), (o2, d2, g2) = results
+    torch.testing.assert_close(o2, o1, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(d2, d1, rtol=1e-4, atol=1e-5)
+    for a, b in zip(g2, g1):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
+def test_gpu_channels_last_model_matches_channels_first(dtype):
+    """The default channels-last activations against channels-first ones (the same weights, V = 6,890, the paper's
+    widths): each within the 2x rule of the other's error against float64, forward and input gradient."""
+    torch.manual_seed(0)
+    cl = _small(feat_channels=1024, encoder_channels=PAPER, backend=None).cuda()
+    cf = _small(feat_channels=1024, encoder_channels=PAPER, backend=None, channels_last=False).cuda()
+    cf.load_state_dict(cl.state_dict())
+    ref = _small(feat_channels=1024, encoder_channels=PAPER, backend=REF).cuda().double()
+    ref.load_state_dict(cl.state_dict())
+    driving, target = (t.cuda() for t in _mesh_pair(N=2, T=3, Vd=6890))
+    with torch.no_grad():
+        want = ref(driving.double(), target.double())
+    errs = []
+    for m in (cl, cf):
+        d = driving.clone().requires_grad_()
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+            out = m(d, target)
+        out.float().square().sum().backward()
+        errs.append(((out.double() - want).abs().max().item(), d.grad))
+    (e_cl, g_cl), (e_cf, g_cf) = errs
+    assert e_cl <= 2 * e_cf + 1e-6 and e_cf <= 2 * e_cl + 1e-6, (e_cl, e_cf)
+    torch.testing.assert_close(g_cl, g_cf, rtol=5e-2, atol=5e-2 * g_cf.abs().max().item())
+
+
 # ---------------------------------------------------------------- options and errors
 
 def test_backend_is_passed_through():

@@ -30,6 +30,30 @@ def test_matches_conv1d(V, gemm, monkeypatch):
     torch.testing.assert_close(ak.pointwise_conv(x, w), F.conv1d(x, w), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("gemm", [False, True])
+def test_channels_last_layout(gemm, monkeypatch):
+    """The GEMM path keeps a channels-last x channels-last (no copy in or out); values equal conv1d's."""
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: gemm)
+    g = torch.Generator().manual_seed(1)
+    x = ak.to_channels_last(torch.randn(3, 12, 7, generator=g, dtype=torch.float64))
+    assert ak.is_channels_last(x) and ak.to_channels_last(x) is x
+    w, b = torch.randn(5, 12, generator=g, dtype=torch.float64), torch.randn(5, generator=g, dtype=torch.float64)
+    out = ak.pointwise_conv(x, w, b)
+    assert ak.is_channels_last(out) == gemm
+    torch.testing.assert_close(out, F.conv1d(x, w[..., None], b), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape,want", [((2, 4, 5), True), ((1, 4, 5), True), ((2, 1, 5), False),
+                                        ((2, 4, 1), False)])
+def test_is_channels_last(shape, want):
+    B, C, V = shape
+    x = torch.randn(B, V, C).transpose(1, 2)
+    assert ak.is_channels_last(x) == want
+    assert not ak.is_channels_last(torch.randn(B, V, 2 * C).transpose(1, 2)[:, :C])    # not dense: a view
+    y = ak.to_channels_last(torch.randn(shape))
+    assert y.shape == shape and (ak.is_channels_last(y) or not want)
+
+
 def test_gradients_through_the_gemm_path(monkeypatch):
     monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: True)
     x = torch.randn(2, 6, 9, dtype=torch.float64, requires_grad=True)
@@ -49,6 +73,22 @@ def test_module_is_a_conv1d_with_the_same_state():
 
 def test_rule_on_cpu():
     assert not functional._pointwise_as_gemm(torch.empty(1, 512, 3), torch.empty(512, 512))   # CPU: conv1d
+    x = ak.to_channels_last(torch.empty(1, 512, 3))
+    assert not functional._pointwise_as_gemm(x, torch.empty(512, 512))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
+def test_gpu_channels_last_is_a_gemm_at_any_width(dtype):
+    """Channels-last x: the GEMM path from the smallest widths (no copies to amortise), output channels-last."""
+    x = ak.to_channels_last(torch.randn(2, 64, 37, device="cuda", dtype=dtype))
+    w = torch.randn(3, 64, device="cuda", dtype=dtype)
+    assert functional._pointwise_as_gemm(x, w)
+    out = ak.pointwise_conv(x, w)
+    assert ak.is_channels_last(out)
+    want = F.conv1d(x.double(), w.double()[..., None])
+    e, ep = ((t.double() - want).abs().max().item() for t in (out, F.conv1d(x, w[..., None])))
+    assert e <= 2 * ep + 1e-6, (e, ep)
 
 
 @pytest.mark.gpu

@@ -186,6 +186,27 @@ def test_opcheck_attention():
     torch.library.opcheck(ref_attention.vertex_attention_reference, (q, k, v, 0.5))
 
 
+def test_attention_output_layout_follows_q():
+    """Channels-last q (memory (B, V, C), here a split view of one (B, V, C + Cv) buffer as the fused module makes
+    it) gives a channels-last output, channels-first q a contiguous one; the fake impl promises the same (opcheck),
+    and the values do not depend on the layout."""
+    q, k, v = attention_inputs(2, 4, 3, 5, seed=4)
+    qv = torch.cat([q, v], 1).transpose(1, 2).contiguous().transpose(1, 2)
+    q_cl, v_cl = qv.split([4, 3], dim=1)
+    k_cl = ak.to_channels_last(k)
+    assert not ak.is_channels_last(q_cl) and q_cl.stride(1) == 1 and ak.is_channels_last(k_cl)
+    out_cl = ak.vertex_attention(q_cl, k_cl, v_cl, backend="reference")
+    assert ak.is_channels_last(out_cl)
+    out = ak.vertex_attention(q, k, v, backend="reference")
+    assert out.is_contiguous()
+    torch.testing.assert_close(out_cl, out, rtol=1e-12, atol=1e-12)
+    q_cl, k_cl, v_cl = (t.detach().requires_grad_() for t in (q_cl, k_cl, v_cl))
+    torch.library.opcheck(ref_attention.vertex_attention_reference, (q_cl, k_cl, v_cl, 1.0))
+    dq, dk, dv = torch.autograd.grad(ak.vertex_attention(q_cl, k_cl, v_cl, backend="reference").sum(),
+                                     (q_cl, k_cl, v_cl))
+    assert dq.stride(1) == dk.stride(1) == dv.stride(1) == 1
+
+
 @pytest.mark.parametrize("relu", [False, True])
 def test_opcheck_spadain(relu):
     args = spadain_inputs(2, 4, 5, seed=6)

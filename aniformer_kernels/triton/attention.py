@@ -88,26 +88,27 @@ def _heads(x: torch.Tensor) -> torch.Tensor:
     return x.transpose(1, 2).unsqueeze(1).contiguous()
 
 
-def _channels_first(x: torch.Tensor) -> torch.Tensor:
-    """(B, 1, V, C) -> contiguous (B, C, V)."""
-    return x[:, 0].transpose(1, 2).contiguous()
+def _from_heads(x: torch.Tensor) -> torch.Tensor:
+    """(B, 1, V, C) -> the (B, C, V) view of it: channels-last, the layout of channels-last inputs; the op wrapper
+    (``_ops.define_attention_op``) copies it to contiguous only for channels-first inputs."""
+    return x[:, 0].transpose(1, 2)
 
 
 def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
-    """cuDNN's fused attention (through torch) on one head: (B, C, V) -> (B, 1, V, C) copies, out copied back to a
-    contiguous (B, C, V). Its log-sum-exp is natural-log float32 per query row (cuDNN's "stats"; checked against
+    """cuDNN's fused attention (through torch) on one head: q, k, v as (B, 1, V, C) (copies of channels-first
+    inputs; channels-last ones are read in place), out as the (B, C, V) view of its (B, 1, V, C) result. Its log-sum-exp is natural-log float32 per query row (cuDNN's "stats"; checked against
     float64 on the H100), the contract every backward here consumes. Extra memory: the three copies and the
     output."""
     B, C, V = q.shape
     out, lse = torch.ops.aten._scaled_dot_product_cudnn_attention(_heads(q), _heads(k), _heads(v), None, True, 0.0,
                                                                   False, False, scale=scale)[:2]
-    return _channels_first(out), lse.reshape(B, V).float()
+    return _from_heads(out), lse.reshape(B, V).float()
 
 
 def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
     """cuDNN's fused attention backward on the (B, 1, V, C) copies of dO, q, k, v, out and the (B, 1, V, 1) view of lse
     (cuDNN's stats layout: torch 2.11 refused (B, 1, V) with "The dim for input_names::Stats is invalid"); dq,
-    dk, dv copied back to (B, C, V). No dropout: the philox seed/offset are never read, so they are placeholders.
+    dk, dv as (B, C, V) views of cuDNN's (B, 1, V, C) results. No dropout: the philox seed/offset are never read, so they are placeholders.
     Extra memory: eight (B, V, C) copies plus cuDNN's own workspace (at most three (B, V, C) float32 buffers in
     the bound the GPU test checks, :func:`cudnn_backward_bytes`)."""
     B, C, V = q.shape
@@ -115,7 +116,7 @@ def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
     grads = torch.ops.aten._scaled_dot_product_cudnn_attention_backward(
         _heads(grad_out.to(q.dtype)), _heads(q), _heads(k), _heads(v), _heads(out), lse.reshape(B, 1, V, 1).float(),
         unused, unused, None, None, None, V, V, 0.0, False, scale=scale)
-    return tuple(_channels_first(g) for g in grads)
+    return tuple(_from_heads(g) for g in grads)
 
 
 def cudnn_backward_bytes(B: int, C: int, V: int, dtype: torch.dtype) -> int:

@@ -312,10 +312,19 @@ def _dcond_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DCOND, C, V,
              mask=(kk < CC) & vmask[None, :])
 
 
-def _row_tiling(C: int, V: int):
-    """(BLOCK_C, BLOCK_V, ONE_TILE, num_warps) for the row kernels: whole rows in registers when they fit."""
+def _row_tiling(C: int, V: int, channels_last: bool = False):
+    """(BLOCK_C, BLOCK_V, ONE_TILE, num_warps) for the row kernels: whole rows in registers when they fit.
+
+    Channels-first x (V dense): up to 16 rows per program, as long as the rows fit. Channels-last x (C dense, the
+    fast model's layout): a vertex holds one contiguous run of channels, so a program takes 32 channels (64 bytes
+    in half precision, two full 32-byte sectors per vertex) and walks V in steps; one channel per program, as the
+    channels-first rule would give at V = 6,890, would use 2 of every 32 bytes it reads."""
     vp = triton.next_power_of_2(V)
-    if vp <= _MAX_TILE:
+    if channels_last:
+        block_c = max(1, min(triton.next_power_of_2(C), 32, _MAX_TILE))
+        block_v = max(1, min(vp, _MAX_TILE // block_c))
+        one_tile = vp <= block_v
+    elif vp <= _MAX_TILE:
         block_v = vp
         block_c = max(1, min(triton.next_power_of_2(C), _MAX_TILE // vp, 16))
         one_tile = True
@@ -325,6 +334,11 @@ def _row_tiling(C: int, V: int):
         one_tile = False
     num_warps = max(1, min(16, block_c * block_v // 512))
     return block_c, block_v, one_tile, num_warps
+
+
+def _channels_last(x) -> bool:
+    """C is the dense axis of x (a channels-last activation)."""
+    return x.shape[1] > 1 and x.shape[2] > 1 and x.stride(1) == 1
 
 
 def _empty_like_fake(x):
@@ -351,7 +365,7 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
     ys = [_empty_like_fake(x) for _ in sets]
     mean = torch.empty((B, C), dtype=torch.float32, device=x.device)
     rstd = torch.empty((B, C), dtype=torch.float32, device=x.device)
-    block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
+    block_c, block_v, one_tile, num_warps = _row_tiling(C, V, _channels_last(x))
     dual = len(sets) == 2
     second = (*params[-1], ys[-1])   # unused by the kernel unless DUAL
     _fwd_kernel[(triton.cdiv(C, block_c), B)](
@@ -371,7 +385,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     mean, rstd = mean.contiguous(), rstd.contiguous()
     dx = _empty_like_fake(x)
     parts = [torch.empty((B, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
-    block_c, block_v, one_tile, num_warps = _row_tiling(C, V)
+    block_c, block_v, one_tile, num_warps = _row_tiling(C, V, _channels_last(x))
     x_cond_strides = (x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2))
     g2 = grads[-1]   # unused by the kernel unless DUAL
     _bwd_kernel[(triton.cdiv(C, block_c), B)](
