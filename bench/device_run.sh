@@ -11,6 +11,8 @@
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 #   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu, the op timings
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
+#   bash bench/device_run.sh layout  # channels-last vs channels-first activations: GPU tests, model/train at 6,890,
+#                                    #   the profile, the attention sweep (~7 min)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -18,7 +20,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|sweep|build|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|sweep|layout|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -108,6 +110,16 @@ case "$phase" in
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
     attn_sweep 100 ;;
+  layout)  # issue 7: the channels-last activation layout against channels-first (lib-auto-cfirst), same run
+    step 100 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
+      -k "channels_last"
+    step 90 model python -m bench model --V 6890 --batch 2 --dtype bf16 \
+      --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph --out "$R"
+    step 70 train python -m bench train --V 6890 --batch 2 --dtype bf16 \
+      --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph --out "$R/train"
+    step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-cfirst \
+      --out "$R/profile"
+    attn_sweep 100 ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
     attn_sweep 100
@@ -134,6 +146,6 @@ case "$phase" in
     step 25 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
     step 25 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
       --pairs 64 --out "$R/fused/eval-fp32.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|quick|verify|attn|sweep|build|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|quick|verify|attn|sweep|layout|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
