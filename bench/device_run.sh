@@ -139,7 +139,7 @@ case "$phase" in
     # The schedule of `aniformer demo` on a GPU (lr 2e-4, targets in the rest pose; the paper's 5e-5 is for 800k steps)
     TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --lr 2e-4 --target-pose rest --no-progress \
       --workers 8 --log-every 50 --save-every 500"
-    step 190 train-fused $TRAIN --bf16 --out "$R/fused"
+    step 260 train-fused $TRAIN --bf16 --out "$R/fused"
     step 240 train-reference $TRAIN --backend reference --out "$R/reference"
     step 25 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64 \
       --out "$R/fused/eval-bf16.json"
