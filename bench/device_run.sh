@@ -11,8 +11,8 @@
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 #   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu, the op timings
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
-#   bash bench/device_run.sh layout  # channels-last vs channels-first activations: GPU tests, model/train at 6,890,
-#                                    #   the profile, the attention sweep (~7 min)
+#   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
+#                                    #   the profile (~5 min)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -110,16 +110,16 @@ case "$phase" in
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
     attn_sweep 100 ;;
-  layout)  # issue 7: the channels-last activation layout against channels-first (lib-auto-cfirst), same run
-    step 100 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
-      -k "channels_last"
-    step 90 model python -m bench model --V 6890 --batch 2 --dtype bf16 \
+  layout)  # issue 7: the channels-last activation layout against channels-first (lib-auto-cfirst), same run;
+    # the model timings first (the least known), then the layout's GPU tests, training, the profile
+    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 \
       --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph --out "$R"
-    step 70 train python -m bench train --V 6890 --batch 2 --dtype bf16 \
+    step 70 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
+      -k "channels_last"
+    step 60 train python -m bench train --V 6890 --batch 2 --dtype bf16 \
       --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph --out "$R/train"
-    step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-cfirst \
-      --out "$R/profile"
-    attn_sweep 100 ;;
+    step 50 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-cfirst \
+      --out "$R/profile" ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
     attn_sweep 100
