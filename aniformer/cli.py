@@ -44,6 +44,8 @@ def _train_parser(sub) -> None:
     p.add_argument("--backend", default=d.backend, help="auto (fused kernels where available), reference, "
                                                        "triton or cuda")
     p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=d.lr_schedule,
+                   help="constant (the paper's) or cosine decay to 0 over the run's steps")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="per process")
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--steps", type=int, default=None, help="stop after this many optimizer steps in total")
@@ -63,7 +65,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         shuffle_vertices={"auto": None, "yes": True, "no": False}[a.shuffle], target_pose=a.target_pose,
         feat_channels=a.feat_channels, encoder_channels=tuple(a.encoder_channels), pool=a.pool,
         checkpoint_encoders=a.checkpoint_encoders,
-        backend=a.backend, lr=a.lr, batch_size=a.batch_size, epochs=a.epochs, steps=a.steps, bf16=a.bf16,
+        backend=a.backend, lr=a.lr, lr_schedule=a.lr_schedule, batch_size=a.batch_size, epochs=a.epochs, steps=a.steps, bf16=a.bf16,
         seed=a.seed, device=a.device, workers=a.workers, out=a.out, log_every=a.log_every,
         save_every=a.save_every, progress=not a.no_progress)
 

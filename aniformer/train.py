@@ -3,7 +3,8 @@
 Recipe (defaults of :class:`TrainConfig`): Adam, lr 5e-5, batch 2 (per process), windows of T = 3 frames,
 8,000 random pairs per epoch, 200 epochs; loss ``rec + 5e-4 edge + 5e-4 motion`` (:mod:`aniformer.losses`), the
 paper's architecture (``pool=None``: driving and target meshes in one template vertex order, so pairs are not
-shuffled; ``pool="max"`` is order-free and trains on independently shuffled vertex orders), constant learning rate.
+shuffled; ``pool="max"`` is order-free and trains on independently shuffled vertex orders), constant learning rate
+(``lr_schedule="cosine"`` decays it to 0 over the run).
 ``bf16`` runs the model's forward under ``torch.autocast(bfloat16)``; the losses are computed in float32. ``backend``
 ``auto`` lets aniformer_kernels take the fused kernels wherever they can run, ``reference`` forces plain PyTorch.
 
@@ -65,6 +66,7 @@ class TrainConfig:
     backend: str = "auto"
     # optimisation
     lr: float = 5e-5
+    lr_schedule: str = "constant"              # or "cosine": lr * (1 + cos(pi * step / total)) / 2
     batch_size: int = 2
     epochs: int = 200
     steps: Optional[int] = None                # stop after this many optimizer steps in total (None: run all epochs)
@@ -91,6 +93,21 @@ class TrainConfig:
         cfg.encoder_channels = tuple(cfg.encoder_channels)
         cfg.origin = None if cfg.origin is None else tuple(cfg.origin)
         return cfg
+
+
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def lr_at(cfg: "TrainConfig", step: int, total: int) -> float:
+    """The learning rate of optimizer step ``step`` (0-based) of ``total``: ``cfg.lr`` throughout (the paper's
+    recipe), or a cosine decay from ``cfg.lr`` towards 0 at ``total`` (a run's last checkpoint then sits at a
+    converged point rather than wherever the loss happened to swing: what compares two runs fairly). A function
+    of the step alone, so a resumed run continues the same curve."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    if cfg.lr_schedule == "cosine":
+        return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
+    raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {cfg.lr_schedule!r}")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -273,6 +290,7 @@ _RUNTIME_FIELDS = ("epochs", "steps", "device", "backend", "out", "log_every", "
 
 
 def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, device: torch.device) -> dict:
+    lr_at(cfg, 0, 1)   # an unknown schedule fails here, before any data is made
     main = rank == 0
     os.makedirs(cfg.out, exist_ok=True)
     ckpt_path = os.path.join(cfg.out, CHECKPOINT_NAME)
@@ -363,6 +381,8 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
                 losses = aniformer_loss(pred, gt, faces)
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
+                for group in optimizer.param_groups:
+                    group["lr"] = lr_at(cfg, step, total)
                 optimizer.step()
                 step += 1
                 done_in_epoch += 1

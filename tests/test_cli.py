@@ -15,7 +15,7 @@ from aniformer.animate import animate, load_mesh, windows, write_mesh, write_mes
 from aniformer.data import PairDataset, SyntheticBodies
 from aniformer.evaluate import EVAL_SEED, SPLITS, split_members
 from aniformer.metrics import pmd
-from aniformer.train import LOG_COLUMNS, load_checkpoint, load_model, predict, read_log
+from aniformer.train import LOG_COLUMNS, TrainConfig, load_checkpoint, load_model, lr_at, predict, read_log
 
 # 200 vertices, 6-frame motions, width 8: 3 steps per epoch, so a 4-step run crosses an epoch boundary.
 TINY = ["--vertices", "200", "--sequence-frames", "6", "--feat-channels", "8", "--encoder-channels", "8", "8", "8",
@@ -72,6 +72,21 @@ def test_resume_continues_exactly_where_it_stopped(run, tmp_path):
     a = load_checkpoint(str(run / "checkpoint.pt"))["model"]
     b = load_checkpoint(str(tmp_path / "checkpoint.pt"))["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_cosine_lr_schedule(tmp_path):
+    """lr * (1 + cos(pi s / total)) / 2 before optimizer step s (0-based): the log's lr column (the rate of the
+    step just taken) falls from the base rate towards 0; constant is the paper's default; a bad name fails."""
+    cfg = TrainConfig(lr=1e-3, lr_schedule="cosine")
+    assert lr_at(cfg, 0, 4) == 1e-3 and lr_at(cfg, 2, 4) == pytest.approx(5e-4) and lr_at(cfg, 4, 4) == 0.0
+    assert lr_at(TrainConfig(lr=1e-3), 3, 4) == 1e-3
+    with pytest.raises(ValueError, match="lr_schedule"):
+        lr_at(TrainConfig(lr_schedule="linear"), 0, 4)
+    assert cli.main(["train", "--out", str(tmp_path), "--steps", "4", "--lr", "1e-3", "--lr-schedule", "cosine",
+                     *TINY]) == 0
+    lrs = [r["lr"] for r in read_log(tmp_path / "log.csv")]
+    assert lrs == pytest.approx([1e-3 * (1 + np.cos(np.pi * s / 4)) / 2 for s in range(4)])
+    assert load_checkpoint(str(tmp_path / "checkpoint.pt"))["config"]["lr_schedule"] == "cosine"
 
 
 def test_eval_writes_json_report(run, tmp_path):
