@@ -113,17 +113,18 @@ class AniFormer(nn.Module):
         extractor_norm: ``"instance"`` (any V) or ``"layer"`` (``LayerNorm(n_vertices)``, the public code's).
         n_vertices: ``None``, or the one vertex count this model accepts. When set the temporal embedding is per
             vertex, ``(1, max_frames, C, n_vertices)``, as in the public code. Needed by ``extractor_norm="layer"``.
-        channels_last: on CUDA, the encoders' activations are channels-last (``(B, C, V)`` tensors whose memory is
-            ``(B, V, C)``; one copy after the extractor): every 1x1 conv is then a GEMM on the activations in place
-            and the attention and SPAdaIN kernels read and write them without layout copies, whatever V is.
-            ``False`` keeps them channels-first, where each op pays its own copies (the alternative that
-            ``python -m bench model`` times as ``lib-auto-cfirst``). Same math either way; nothing changes on the CPU.
+        channels_last: on CUDA, make the encoders' activations channels-last (``(B, C, V)`` tensors whose memory
+            is ``(B, V, C)``; one copy after the extractor): every 1x1 conv is then a GEMM on the activations in
+            place and the attention and SPAdaIN kernels read and write them without layout copies, whatever V is.
+            Off by default until it is measured on a GPU against the channels-first default, where each op pays
+            its own copies (``python -m bench model`` times it as ``lib-auto-clast``). Same math either way;
+            nothing changes on the CPU.
     """
 
     def __init__(self, feat_channels: int = 1024, encoder_channels: Sequence[int] = (1024, 512, 512, 256),
                  max_frames: int = 32, pool: Optional[str] = None, backend: Optional[str] = None,
                  checkpoint_encoders: bool = False, extractor_norm: str = "instance",
-                 n_vertices: Optional[int] = None, channels_last: bool = True):
+                 n_vertices: Optional[int] = None, channels_last: bool = False):
         super().__init__()
         encoder_channels = tuple(int(c) for c in encoder_channels)
         if len(encoder_channels) != 4 or min(encoder_channels) < 1 or feat_channels < 1:

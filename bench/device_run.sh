@@ -110,15 +110,15 @@ case "$phase" in
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
     attn_sweep 100 ;;
-  layout)  # issue 7: the channels-last activation layout against channels-first (lib-auto-cfirst), same run;
+  layout)  # issue 7: the channels-last activation layout (lib-auto-clast) against channels-first (lib-auto), same run;
     # the model timings first (the least known), then the layout's GPU tests, training, the profile
     step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 \
-      --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph --out "$R"
+      --only plain,lib-auto,lib-auto-clast,lib-auto-graph --out "$R"
     step 70 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
       -k "channels_last"
     step 60 train python -m bench train --V 6890 --batch 2 --dtype bf16 \
-      --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph --out "$R/train"
-    step 50 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-cfirst \
+      --only plain,lib-auto,lib-auto-clast,lib-auto-graph --out "$R/train"
+    step 50 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-clast \
       --out "$R/profile" ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes

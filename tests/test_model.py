@@ -199,11 +199,11 @@ def test_encoder_on_channels_last_activations(backend):
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_gpu_channels_last_model_matches_channels_first(dtype):
-    """The default channels-last activations against channels-first ones (the same weights, V = 6,890, the paper's
+    """Channels-last activations against the default channels-first ones (the same weights, V = 6,890, the paper's
     widths): each within the 2x rule of the other's error against float64, forward and input gradient."""
     torch.manual_seed(0)
-    cl = _small(feat_channels=1024, encoder_channels=PAPER, backend=None).cuda()
-    cf = _small(feat_channels=1024, encoder_channels=PAPER, backend=None, channels_last=False).cuda()
+    cl = _small(feat_channels=1024, encoder_channels=PAPER, backend=None, channels_last=True).cuda()
+    cf = _small(feat_channels=1024, encoder_channels=PAPER, backend=None).cuda()
     cf.load_state_dict(cl.state_dict())
     ref = _small(feat_channels=1024, encoder_channels=PAPER, backend=REF).cuda().double()
     ref.load_state_dict(cl.state_dict())
