@@ -196,6 +196,25 @@ def test_encoder_on_channels_last_activations(backend):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
+def test_encoder_compiles_on_channels_last_activations(monkeypatch):
+    """torch.compile (fullgraph) of an encoder on channels-last activations with the 1x1 convs on their GEMM path
+    (CUDA's rule, forced here): the ops' fake impls promise the layouts the kernels return (a wrong promise fails
+    Inductor's stride asserts), the result equals eager and stays channels-last."""
+    from aniformer_kernels import functional
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: True)
+    torch.manual_seed(0)
+    block = AniFormer(feat_channels=32, encoder_channels=(32, 32, 32, 32), backend=REF).encoders[1]
+    with torch.no_grad():
+        block.attention.gamma.fill_(0.5)
+    x, cond = ak.to_channels_last(_randn(3, 32, 37, seed=1)), _randn(3, 3, 37, seed=2)
+    with torch.no_grad():
+        want = block(x, cond)
+        torch._dynamo.reset()
+        got = torch.compile(block, fullgraph=True)(x, cond)
+    assert ak.is_channels_last(want)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_gpu_channels_last_model_matches_channels_first(dtype):
