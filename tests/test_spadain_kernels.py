@@ -101,6 +101,19 @@ def test_triton_strided_inputs_and_no_cond_grad(triton_path):
     assert y.stride() == dx.stride() == inputs[0].stride()
 
 
+def test_channels_last_tiling_keeps_sectors_full_and_the_grid_wide():
+    """Channels per program on channels-last x: 32 where the grid still has two programs per SM, fewer (never below
+    one 32-byte sector per vertex) where it would not; the row tiles then walk V."""
+    assert tri_spadain._cl_block_c(12, 1024, 2, 132) == 32          # 384 programs
+    assert tri_spadain._cl_block_c(6, 1024, 2, 132) == 16           # 32 would give 192, under two per SM
+    assert tri_spadain._cl_block_c(6, 256, 2, 132) == 16            # 32 would give 48 programs; 16 is one sector
+    assert tri_spadain._cl_block_c(6, 256, 4, 132) == 8             # float32: a sector is 8 channels
+    assert tri_spadain._cl_block_c(2, 64, 2, 1) == 32               # CPU (sms = 1): 2 programs are enough
+    assert tri_spadain._cl_block_c(1, 16, 4, 1) == 8                # one program: down to one sector
+    block_c, block_v, one_tile, _ = tri_spadain._row_tiling(1024, 6890, 32)
+    assert block_c == 32 and block_c * block_v <= tri_spadain._MAX_TILE and not one_tile
+
+
 def test_triton_large_offset_keeps_float32_accuracy(triton_path):
     inputs, grad_y = make_inputs(1, 4, 64, loc=1e3, scale=1e-2, seed=5)
     y, mean, rstd = tri_spadain.spadain_triton(*inputs, 1e-5, False)

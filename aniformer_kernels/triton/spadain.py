@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+from typing import Optional
 
 import torch
 import triton
@@ -312,16 +313,16 @@ def _dcond_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DCOND, C, V,
              mask=(kk < CC) & vmask[None, :])
 
 
-def _row_tiling(C: int, V: int, channels_last: bool = False):
+def _row_tiling(C: int, V: int, cl_block_c: Optional[int] = None):
     """(BLOCK_C, BLOCK_V, ONE_TILE, num_warps) for the row kernels: whole rows in registers when they fit.
 
-    Channels-first x (V dense): up to 16 rows per program, as long as the rows fit. Channels-last x (C dense, the
-    fast model's layout): a vertex holds one contiguous run of channels, so a program takes 32 channels (64 bytes
-    in half precision, two full 32-byte sectors per vertex) and walks V in steps; one channel per program, as the
-    channels-first rule would give at V = 6,890, would use 2 of every 32 bytes it reads."""
+    Channels-first x (V dense, ``cl_block_c`` None): up to 16 rows per program, as long as the rows fit.
+    Channels-last x (C dense): a vertex holds one contiguous run of channels, so a program takes ``cl_block_c``
+    channels (:func:`_cl_block_c`: whole 32-byte sectors per vertex) and walks V in steps; one channel per program,
+    as the channels-first rule would give at V = 6,890, would use 2 of every 32 bytes it reads."""
     vp = triton.next_power_of_2(V)
-    if channels_last:
-        block_c = max(1, min(triton.next_power_of_2(C), 32, _MAX_TILE))
+    if cl_block_c is not None:
+        block_c = max(1, min(triton.next_power_of_2(C), cl_block_c, _MAX_TILE))
         block_v = max(1, min(vp, _MAX_TILE // block_c))
         one_tile = vp <= block_v
     elif vp <= _MAX_TILE:
@@ -336,9 +337,24 @@ def _row_tiling(C: int, V: int, channels_last: bool = False):
     return block_c, block_v, one_tile, num_warps
 
 
-def _channels_last(x) -> bool:
-    """C is the dense axis of x (a channels-last activation)."""
-    return x.shape[1] > 1 and x.shape[2] > 1 and x.stride(1) == 1
+def _cl_block_c(B: int, C: int, elt: int, sms: int) -> int:
+    """Channels per program on channels-last x: 32 (64 bytes per vertex in half precision) while that still gives
+    two programs per SM (the grid is (cdiv(C, BLOCK_C), B): at B = 6, C = 256 it would be 48 programs on an H100's
+    132 SMs), else halved down to one 32-byte sector per vertex (16 half / 8 float32 channels)."""
+    sector = max(1, 32 // elt)
+    block_c = max(32, sector)
+    while block_c > sector and B * triton.cdiv(C, block_c) < 2 * sms:
+        block_c //= 2
+    return block_c
+
+
+def _tiling_for(x):
+    """:func:`_row_tiling` for x's layout: channels-last (C the dense axis) or not."""
+    B, C, V = x.shape
+    if C > 1 and V > 1 and x.stride(1) == 1:
+        sms = torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 1
+        return _row_tiling(C, V, _cl_block_c(B, C, x.element_size(), sms))
+    return _row_tiling(C, V)
 
 
 def _empty_like_fake(x):
@@ -365,7 +381,7 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
     ys = [_empty_like_fake(x) for _ in sets]
     mean = torch.empty((B, C), dtype=torch.float32, device=x.device)
     rstd = torch.empty((B, C), dtype=torch.float32, device=x.device)
-    block_c, block_v, one_tile, num_warps = _row_tiling(C, V, _channels_last(x))
+    block_c, block_v, one_tile, num_warps = _tiling_for(x)
     dual = len(sets) == 2
     second = (*params[-1], ys[-1])   # unused by the kernel unless DUAL
     _fwd_kernel[(triton.cdiv(C, block_c), B)](
@@ -385,7 +401,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     mean, rstd = mean.contiguous(), rstd.contiguous()
     dx = _empty_like_fake(x)
     parts = [torch.empty((B, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
-    block_c, block_v, one_tile, num_warps = _row_tiling(C, V, _channels_last(x))
+    block_c, block_v, one_tile, num_warps = _tiling_for(x)
     x_cond_strides = (x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2))
     g2 = grads[-1]   # unused by the kernel unless DUAL
     _bwd_kernel[(triton.cdiv(C, block_c), B)](
