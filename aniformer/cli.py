@@ -65,7 +65,8 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         shuffle_vertices={"auto": None, "yes": True, "no": False}[a.shuffle], target_pose=a.target_pose,
         feat_channels=a.feat_channels, encoder_channels=tuple(a.encoder_channels), pool=a.pool,
         checkpoint_encoders=a.checkpoint_encoders,
-        backend=a.backend, lr=a.lr, lr_schedule=a.lr_schedule, batch_size=a.batch_size, epochs=a.epochs, steps=a.steps, bf16=a.bf16,
+        backend=a.backend, lr=a.lr, lr_schedule=a.lr_schedule, batch_size=a.batch_size, epochs=a.epochs,
+        steps=a.steps, bf16=a.bf16,
         seed=a.seed, device=a.device, workers=a.workers, out=a.out, log_every=a.log_every,
         save_every=a.save_every, progress=not a.no_progress)
 

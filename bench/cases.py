@@ -15,7 +15,8 @@ Implementations (``kind`` comparator | library)
                 ``aniformer_kernels.patch`` applied to ``plain``); model suites also ``lib-auto-compile``
                 (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (CUDA graphs: inference, or
                 forward and backward of a training step), ``lib-auto-clast`` (GPU: channels-last activations,
-                ``AniFormer(channels_last=True)``) and ``lib-auto-ckpt`` (training with per-encoder checkpointing). A backend that cannot run here is recorded as skipped with the reason
+                ``AniFormer(channels_last=True)``) and ``lib-auto-ckpt`` (training with per-encoder
+                checkpointing). A backend that cannot run here is recorded as skipped with the reason
                 ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 

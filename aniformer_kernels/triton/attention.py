@@ -95,10 +95,10 @@ def _from_heads(x: torch.Tensor) -> torch.Tensor:
 
 
 def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
-    """cuDNN's fused attention (through torch) on one head: q, k, v as (B, 1, V, C) (copies of channels-first
-    inputs; channels-last ones are read in place), out as the (B, C, V) view of its (B, 1, V, C) result. Its log-sum-exp is natural-log float32 per query row (cuDNN's "stats"; checked against
-    float64 on the H100), the contract every backward here consumes. Extra memory: the three copies and the
-    output."""
+    """cuDNN's fused attention (through torch) on one head: q, k, v as (B, 1, V, C) (copies, except for dense
+    channels-last inputs, which are that already), out as the (B, C, V) view of its (B, 1, V, C) result. Its
+    log-sum-exp is natural-log float32 per query row (cuDNN's "stats"; checked against float64 on the H100), the
+    contract every backward here consumes. Extra memory: the copies and the output."""
     B, C, V = q.shape
     out, lse = torch.ops.aten._scaled_dot_product_cudnn_attention(_heads(q), _heads(k), _heads(v), None, True, 0.0,
                                                                   False, False, scale=scale)[:2]
@@ -108,7 +108,8 @@ def _cudnn_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: flo
 def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
     """cuDNN's fused attention backward on the (B, 1, V, C) copies of dO, q, k, v, out and the (B, 1, V, 1) view of lse
     (cuDNN's stats layout: torch 2.11 refused (B, 1, V) with "The dim for input_names::Stats is invalid"); dq,
-    dk, dv as (B, C, V) views of cuDNN's (B, 1, V, C) results. No dropout: the philox seed/offset are never read, so they are placeholders.
+    dk, dv as (B, C, V) views of cuDNN's (B, 1, V, C) results. No dropout: the philox seed/offset are never read,
+    so they are placeholders.
     Extra memory: eight (B, V, C) copies plus cuDNN's own workspace (at most three (B, V, C) float32 buffers in
     the bound the GPU test checks, :func:`cudnn_backward_bytes`)."""
     B, C, V = q.shape
