@@ -12,7 +12,7 @@
 #   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu, the op timings
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
-#                                    #   the profile (~5 min)
+#                                    #   the profile, SPAdaIN in both layouts (~7 min)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -119,7 +119,8 @@ case "$phase" in
     step 60 train python -m bench train --V 6890 --batch 2 --dtype bf16 \
       --only plain,lib-auto,lib-auto-clast,lib-auto-graph --out "$R/train"
     step 50 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-clast \
-      --out "$R/profile" ;;
+      --out "$R/profile"
+    step 110 spadain-layouts python bench/spadain_gpu.py --layouts first,last --out "$R" ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
     attn_sweep 100

@@ -1,6 +1,6 @@
 """GPU benchmark of the fused SPAdaIN (+ReLU) op: CUDA C++ and Triton against eager PyTorch, in one run.
 
-    python bench/spadain_gpu.py [--out DIR] [--install] [--variants] [--tests]
+    python bench/spadain_gpu.py [--out DIR] [--install] [--variants] [--tests] [--layouts first,last]
 
 Steps, in this order (each result is written to DIR as soon as it exists, so a run cut short keeps what it did):
 
@@ -13,7 +13,9 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
    triton and eager PyTorch (instance_norm, two 1x1 convs, mul, add, relu). CUDA events after warm-up, median of
    REPS runs, inputs rotated over enough copies to exceed 3x the 50 MB L2, random data. Bandwidth counts the
    minimum traffic: forward reads x and writes y, backward reads x and grad_y and writes dx. The ceiling is a
-   device-to-device copy of 1 GiB measured in the same run (bytes read + written).
+   device-to-device copy of 1 GiB measured in the same run (bytes read + written). ``--layouts first,last`` repeats
+   the timings with x and grad_y channels-last (memory (B, V, C), the model's ``channels_last=True`` layout): Triton
+   reads them in place, the CUDA kernels through a copy in and out (what ``auto`` avoids by taking Triton).
 4. Saved-activation bytes per op (torch.autograd.graph.saved_tensors_hooks, unique storages).
 5. ``--pairs``: the residual block's two SPAdaINs of one x, bf16, every shape: ``spadain_dual`` (Triton) against
    two single ops per backend (outputs summed, so both variants pay the same extra add), errors vs the reference.
@@ -64,13 +66,17 @@ def eager_spadain(x, cond, wg, bg, wb, bb, eps=1e-5, relu=True):
     return torch.relu(y) if relu else y
 
 
-def make_sets(B, C, V, dtype, n, seed=0):
+def make_sets(B, C, V, dtype, n, seed=0, layout="first"):
+    """n input sets (x, cond, grad_y) and one parameter set; ``layout="last"``: x and grad_y channels-last."""
+    from aniformer_kernels import to_channels_last
     g = torch.Generator(device="cuda").manual_seed(seed)
     sets = []
     for _ in range(n):
         x = torch.randn(B, C, V, device="cuda", dtype=torch.float32, generator=g).mul_(2).add_(1).to(dtype)
         cond = torch.randn(B, 3, V, device="cuda", generator=g).to(dtype)
         gy = torch.randn(B, C, V, device="cuda", generator=g).to(dtype)
+        if layout == "last":
+            x, gy = to_channels_last(x), to_channels_last(gy)
         sets.append((x, cond, gy))
     params = [torch.randn(C, 3, device="cuda", generator=g).mul_(0.5), torch.randn(C, device="cuda", generator=g),
               torch.randn(C, 3, device="cuda", generator=g).mul_(0.5), torch.randn(C, device="cuda", generator=g)]
@@ -199,6 +205,8 @@ def main():
     ap.add_argument("--tests", action="store_true")
     ap.add_argument("--variants", action="store_true", help="also time other Triton tile limits at C = 512")
     ap.add_argument("--tests-timeout", type=int, default=120)
+    ap.add_argument("--layouts", default="first",
+                    help="comma list of x layouts to time: first (contiguous), last (channels-last)")
     ap.add_argument("--pairs", action="store_true",
                     help="also time the residual block's pair (spadain_dual vs two single ops), bf16")
     args = ap.parse_args()
@@ -231,12 +239,15 @@ def main():
     save()
     rows = []
     result["cases"] = rows
-    for dname, dtype in DTYPES.items():
+    layouts = args.layouts.split(",")
+    if not set(layouts) <= {"first", "last"}:
+        ap.error(f"--layouts takes first and/or last, got {args.layouts!r}")
+    for layout, (dname, dtype) in ((lo, d) for lo in layouts for d in DTYPES.items()):
         for B, C, V in SHAPES:
             x_bytes = B * C * V * dtype.itemsize
             n_sets = max(2, math.ceil(3 * L2_BYTES / x_bytes))
-            sets, params = make_sets(B, C, V, dtype, n_sets)
-            row = {"dtype": dname, "B": B, "C": C, "V": V, "n_sets": n_sets}
+            sets, params = make_sets(B, C, V, dtype, n_sets, layout=layout)
+            row = {"layout": layout, "dtype": dname, "B": B, "C": C, "V": V, "n_sets": n_sets}
             for backend in backends + ["eager"]:
                 if backend != "eager":
                     row[f"{backend}_err"] = check(backend, *sets[0], params)
@@ -318,12 +329,12 @@ def main():
         print(f"install: rc {result['install']['returncode']} in {result['install']['seconds']} s")
     if "tests" in result:
         print(f"tests: rc {result['tests']['returncode']} in {result['tests']['seconds']} s: {result['tests']['summary']}")
-    head = f"{'dtype':5} {'C':>5} {'V':>6} |"
+    head = f"{'x':5} {'dtype':5} {'C':>5} {'V':>6} |"
     for b in backends + ["eager"]:
         head += f" {b + ' fwd ms (%cp)':>20} {b + ' bwd ms (%cp)':>20} {'MB':>6} |"
     print(head)
     for r in rows:
-        line = f"{r['dtype']:5} {r['C']:>5} {r['V']:>6} |"
+        line = f"{r['layout']:5} {r['dtype']:5} {r['C']:>5} {r['V']:>6} |"
         for b in backends + ["eager"]:
             line += (f" {r[b + '_fwd_ms']:>11.3f} ({100 * r[b + '_fwd_GBps'] / cp:>4.0f}%)"
                      f" {r[b + '_bwd_ms']:>11.3f} ({100 * r[b + '_bwd_GBps'] / cp:>4.0f}%) {r[b + '_saved_MB']:>6.0f} |")
