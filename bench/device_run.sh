@@ -114,8 +114,8 @@ case "$phase" in
     # the model timings first (the least known), then the layout's GPU tests, training, the profile
     step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 \
       --only plain,lib-auto,lib-auto-clast,lib-auto-graph --out "$R"
-    step 70 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
-      -k "channels_last"
+    step 90 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
+      -k "channels_last or channels-last or (6890 and default and (transposed or split))"
     step 60 train python -m bench train --V 6890 --batch 2 --dtype bf16 \
       --only plain,lib-auto,lib-auto-clast,lib-auto-graph --out "$R/train"
     step 50 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-clast \
