@@ -347,19 +347,20 @@ def test_channels_first_layout_unchanged(fused, monkeypatch):
 @pytest.mark.parametrize("mixed", ["k", "grad", "misaligned-rows"])
 def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
     """Not all operands channels-last: the padded channels-first path (today's), matching the reference. "k": k
-    channels-first, q, v, dO channels-last (forward and backward copy); "grad": only dO channels-first (the forward
-    runs in place, the backward copies); "misaligned-rows": q and v split from a (B, V, C + Cv + 4) buffer (row
-    stride not a multiple of 8)."""
+    channels-first, q, v, dO channels-last (forward and backward copy); "grad": only dO channels-first (both run in
+    place: the backward copies dO channels-last, no padded copy, outputs channels-last); "misaligned-rows": q and v
+    split from a (B, V, C + Cv + 4) buffer (row stride not a multiple of 8)."""
     calls = []
     padded = _chunked._padded
     monkeypatch.setattr(_chunked, "_padded", lambda x, Vp: calls.append(x.shape) or padded(x, Vp))
     B, C, Cv, V = 2, 16, 32, 37
     q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0)
     ql, kl, vl, gl = _channels_last(q, k, v, grad, "transposed")
+    bwd_copies = 4
     if mixed == "k":
         args, fwd_copies = (ql, k, vl, gl), 3
     elif mixed == "grad":
-        args, fwd_copies = (ql, kl, vl, grad), 0
+        args, fwd_copies, bwd_copies = (ql, kl, vl, grad), 0, 0
     else:
         buf = _to_channels_last(torch.cat([q, v, torch.zeros(B, 4, V, device=DEV)], dim=1))
         args, fwd_copies = (buf[:, :C], kl, buf[:, C:C + Cv], gl), 3
@@ -368,7 +369,10 @@ def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
         out, lse = _chunked.chunked_forward(*args[:3], 0.7, fused=fused, chunk=64)
         assert len(calls) == B * fwd_copies                  # chunk=64: groups of one element
         grads = _chunked.chunked_backward(args[3], *args[:3], out, lse, 0.7, fused=fused, chunk=64)
-        assert len(calls) == B * (fwd_copies + 4)
+        assert len(calls) == B * (fwd_copies + bwd_copies)
+    if mixed == "grad":
+        for name, t in zip(NAMES[2:], grads):
+            _assert_channels_last(t, name)
     for name, a, b in zip(NAMES, (out, lse) + tuple(grads), _ref64(q, k, v, grad, 0.7)):
         assert torch.isfinite(a).all(), name
         _close(a, b, 1e-4)

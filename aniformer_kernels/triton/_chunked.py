@@ -30,8 +30,9 @@ on the H100: the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 691
 score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V rounded up to a multiple of 64
 (columns V..Vp hold P = dS = 0, or are never written nor read). For the operands there are two paths:
 
-* channels-last (all of q, k, v, and dO in the backward, :func:`channels_last`: logical (B, C, V) views of (B, V, C')
-  memory with a row stride that is a multiple of 8): read in place at any V, no copy. Their leading dimension is the
+* channels-last (all of q, k, v, :func:`channels_last`: logical (B, C, V) views of (B, V, C') memory with a row
+  stride that is a multiple of 8): read in place at any V, no copy (dO in the backward too; a dO in another layout
+  is copied channels-last, one group at a time). Their leading dimension is the
   row stride, so every GEMM is aligned as it is; the fused kernels take each operand's V stride and mask keys >= V
   and query rows >= V on load (exactly what zero padding did). A chunk holds only valid query rows; the GEMMs'
   key dimension is V (views ``P[:, :, :V]``). out, dq, dk, dv are allocated channels-last (contiguous (B, V, C)
@@ -153,7 +154,8 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
     most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the zero-padded copies (channels-first
     only, when ``V % PAD != 0``; inputs not dense along V, or of mixed layouts, are copied at any V) and, in the
     backward, the dk/dv accumulators ((C + Cv) x Vp channels-first, V x (C + Cv) channels-last, per element; only
-    with several chunks, but counted always) and the (B, V) delta. ``fused``: the fused score kernels (no float32
+    with several chunks, but counted always) and the (B, V) delta. (A channels-last backward whose dO is in another
+    layout adds its per-group copy, g x Cv x V elements.) ``fused``: the fused score kernels (no float32
     score buffers; see :func:`fused_scores`)."""
     g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk, fused)
     Vp = _round_up(V, PAD)
@@ -655,9 +657,10 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     and an elementwise kernel. With a single chunk per batch element dk and dv are one GEMM each; with several they
     accumulate in float32 inside the GEMMs.
 
-    Layout: when grad_out, q, k and v are all :func:`channels_last` they are read in place and dq, dk, dv are
-    channels-last (contiguous (B, V, C) memory, returned as (B, C, V) transposes), written in place; otherwise they
-    are copied (zero-padded, channels-first) as in the forward and dq, dk, dv are ``empty_like`` the inputs. ``out``
+    Layout: when q, k and v are all :func:`channels_last` they are read in place (grad_out too, or a channels-last
+    copy of it per group when it is not) and dq, dk, dv are channels-last (contiguous (B, V, C) memory, returned as
+    (B, C, V) transposes), written in place; otherwise they are copied (zero-padded, channels-first) as in the
+    forward and dq, dk, dv are ``empty_like`` the inputs. ``out``
     is only read by the delta reduction, in any layout."""
     B, C, V = q.shape
     Cv = v.shape[1]
@@ -667,7 +670,10 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     g, n = plan(B, C, Cv, V, q.dtype, True, sd, chunk, fused)
     acc = _acc_dtype(q.dtype)
     dev = q.device
-    cl = all(channels_last(t) for t in (grad_out, q, k, v))
+    # With q, k, v channels-last (the forward ran in place) a gradient in another layout is copied channels-last per
+    # group rather than sending everything down the padded path: the chunks then have the forward's shapes (the
+    # float32 recompute rule of plan()), and one (g, Cv, V) copy replaces four padded ones.
+    cl = all(channels_last(t) for t in (q, k, v))
     Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
     delta = torch.empty((B, V), dtype=torch.float32, device=dev)
     _delta_kernel[(B, triton.cdiv(V, 128))](grad_out, out, delta, Cv, V, *grad_out.stride(), *out.stride(),
@@ -688,6 +694,8 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
         gb = b1 - b0
         if cl:    # (gb, C, V) views, strides (s_b, 1, s_v)
             qg, kg, vg, dog = q[b0:b1], k[b0:b1], v[b0:b1], grad_out[b0:b1]
+            if not channels_last(dog):
+                dog = _empty_channels_last(gb, Cv, V, dog).copy_(dog)
         else:     # (gb, C, Vp) zero-padded copies, V dense
             qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
             dog = _padded(grad_out[b0:b1], Vp)
