@@ -44,6 +44,11 @@ RULES = (
     ("conv", re.compile(r"conv|Convolution|aten::linear|aten::addmm|aten::mm\b|AddmmBackward|MmBackward")),
     ("optimizer", re.compile(r"Optimizer|adam|_foreach", re.IGNORECASE)),
 )
+#: Layout copies (a cross-cutting total, counted inside the categories too): CUDA kernels and CPU ops that move data
+#: from one layout to another (``.contiguous()``, ``F.pad``, ``torch.cat``, strided ``copy_``). The fourth session
+#: found a third of the model's device time in them; the channels-last layout exists to remove them.
+COPY = re.compile(r"direct_copy|copy_kernel|CatArrayBatchedCopy|constant_pad|aten::copy_|aten::contiguous|"
+                  r"aten::clone|aten::cat\b")
 #: Module class names whose forward gets a label range (used for ops that no rule claims).
 LABELS = (("attention", re.compile(r"Attention")), ("norm", re.compile(r"SPAdaIN(?!ResBlock)|InstanceNorm")))
 
@@ -98,6 +103,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
     """Per-category time in µs (kernels on CUDA; self CPU time on the CPU) and the top kernels."""
     per_cat: Dict[str, float] = defaultdict(float)
     per_kernel: Dict[tuple, float] = defaultdict(float)
+    copies = 0.0
     for evt in events:
         if device_type == "cuda":
             if not evt.kernels:
@@ -106,6 +112,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
             for k in evt.kernels:
                 per_cat[cat] += k.duration
                 per_kernel[(cat, k.name[:90])] += k.duration
+                copies += k.duration if COPY.search(k.name) else 0.0
         else:
             if evt.device_type != torch.autograd.DeviceType.CPU or evt.is_user_annotation:
                 continue
@@ -114,8 +121,9 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
             cat = categorize(_chain(evt))
             per_cat[cat] += evt.self_cpu_time_total
             per_kernel[(cat, evt.name[:90])] += evt.self_cpu_time_total
+            copies += evt.self_cpu_time_total if COPY.search(evt.name) else 0.0
     top = sorted(per_kernel.items(), key=lambda kv: -kv[1])[:12]
-    return {"us": {c: per_cat.get(c, 0.0) for c in CATEGORIES},
+    return {"us": {c: per_cat.get(c, 0.0) for c in CATEGORIES}, "copies_us": copies,
             "top": [{"category": c, "name": n, "us": us} for (c, n), us in top]}
 
 
@@ -147,7 +155,7 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
     per_call = {c: us / steps for c, us in res["us"].items()}
     return {"suite": suite, "impl": impl_name, "V": case.V, "B": case.B, "T": case.T, "C": case.C,
             "dtype": case.dtype, "frames": case.frames, "steps": steps, "wall_us": wall,
-            "busy_us": sum(per_call.values()), "us": per_call,
+            "busy_us": sum(per_call.values()), "us": per_call, "copies_us": res["copies_us"] / steps,
             "top": [dict(t, us=t["us"] / steps) for t in res["top"]], "device": harness.device_name(device)}
 
 
@@ -166,14 +174,15 @@ def _closure_modules(fn) -> List[torch.nn.Module]:
 
 def to_markdown(records: Sequence[Dict[str, object]]) -> str:
     lines = ["| suite | impl | V | B·T | dtype | wall ms/frame | busy ms/frame | "
-             + " | ".join(CATEGORIES) + " |",
-             "| --- | --- | --- | --- | --- | --- | --- | " + " | ".join("---" for _ in CATEGORIES) + " |"]
+             + " | ".join(CATEGORIES) + " | of which layout copies |",
+             "| --- | --- | --- | --- | --- | --- | --- | " + " | ".join("---" for _ in CATEGORIES) + " | --- |"]
     for r in records:
         f = r["frames"]
         busy = r["busy_us"] or 1.0
         cells = [f"{r['us'][c] / 1e3 / f:.3f} ({100 * r['us'][c] / busy:.0f} %)" for c in CATEGORIES]
         lines.append(f"| {r['suite']} | {r['impl']} | {r['V']} | {f} | {r['dtype']} | {r['wall_us'] / 1e3 / f:.3f} | "
-                     f"{r['busy_us'] / 1e3 / f:.3f} | " + " | ".join(cells) + " |")
+                     f"{r['busy_us'] / 1e3 / f:.3f} | " + " | ".join(cells)
+                     + f" | {r['copies_us'] / 1e3 / f:.3f} ({100 * r['copies_us'] / busy:.0f} %) |")
     lines.append("")
     for r in records:
         lines.append(f"Top kernels, {r['suite']} {r['impl']} V={r['V']} (µs per call):")

@@ -229,6 +229,19 @@ def test_precision_report_at_tiny_size(tmp_path):
     assert "| bf16 |" in (tmp_path / "precision_random.md").read_text()
 
 
+def test_profile_counts_layout_copies():
+    """The cross-cutting layout-copy total matches copy kernels and ops, not GEMMs or norms."""
+    import importlib
+    prof = importlib.import_module("bench.profile_model")
+    for name in ("void at::native::elementwise_kernel<128, 2, at::native::direct_copy_kernel_cuda(at::TensorIter",
+                 "void at::native::(anonymous namespace)::CatArrayBatchedCopy<float, unsigned int, 3, 128, 1>",
+                 "aten::contiguous", "aten::copy_", "aten::cat"):
+        assert prof.COPY.search(name), name
+    for name in ("sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x256x64", "_scores_fwd", "aten::bmm",
+                 "aten::instance_norm", "aten::catch_all"):
+        assert not prof.COPY.search(name), name
+
+
 def test_profile_breakdown_on_cpu(tmp_path):
     """bench/profile_model.py attributes time to categories: the plain model's bmm/softmax is attention, its
     instance norms are norms, its 1x1 convs (including q/k/v projections) convs, Adam the optimizer."""
@@ -245,6 +258,7 @@ def test_profile_breakdown_on_cpu(tmp_path):
             assert r["us"][cat] > 0, (r["suite"], r["impl"], cat)
         assert (r["us"]["optimizer"] > 0) == (r["suite"] == "train")
         assert math.isclose(r["busy_us"], sum(r["us"].values()), rel_tol=1e-9)
+        assert 0 <= r["copies_us"] <= r["busy_us"]
         for t in r["top"]:
             if t["name"] in ("aten::bmm", "aten::_softmax"):
                 assert t["category"] in ("attention", "norm"), t   # norm: our reference SPAdaIN's einsum
