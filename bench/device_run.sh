@@ -5,7 +5,6 @@
 #   bash bench/device_run.sh tests   # build, then the GPU tests of each kernel file (about 9 minutes at most)
 #   bash bench/device_run.sh bench   # build, then the SPAdaIN op timings and the model/train suites
 #   bash bench/device_run.sh core    # build, the main GPU tests and the headline timings (when one call is all)
-#   bash bench/device_run.sh quick   # build, model and train headlines, GPU tests of the latest changes (~4 min)
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
@@ -20,7 +19,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|quick|verify|attn|sweep|layout|build|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|sweep|layout|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -88,13 +87,6 @@ case "$phase" in
       --out "$R/train"
     step 60 spadain python bench/spadain_gpu.py --out "$R"
     step 30 conv-layout python bench/conv_layout_gpu.py --out "$R" ;;
-  quick)  # about 4 minutes: the model and train headlines at 6,890, then the GPU tests of what changed after the
-    # first H100 run (cuDNN backward, 1x1 convs, SPAdaIN V = 1 and the dual's kink-free tests, the PV variants)
-    model_6890 40
-    train_6890 50
-    step 100 gpu-tests $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
-      tests/test_pointwise_conv.py tests/test_spadain_kernels.py tests/test_spadain_dual.py \
-      -k "cudnn or (long_sequence and 256) or twice_conv1d or v1 or (gpu_dual and float32) or (gpu_error_within and 6890 and default)" ;;
   verify)  # the SPAdaIN GPU tests in full (issue 3), the GPU tests of the changes made after the first H100 run, the
     # model and train headlines at 6,890 and the profile breakdown (issue 7)
     spadain_tests 100
@@ -151,6 +143,6 @@ case "$phase" in
     step 25 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
     step 25 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
       --pairs 64 --out "$R/fused/eval-fp32.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|quick|verify|attn|sweep|layout|build|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|sweep|layout|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
