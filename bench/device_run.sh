@@ -53,13 +53,19 @@ q = torch.randn(6, 1024, 6890, device="cuda", dtype=torch.bfloat16)
 print(ak.explain_backend("vertex_attention", q, q, q))
 PY
 PYTEST_GPU="python -m pytest -q -rf -m gpu -p no:cacheprovider"
-# Steps several phases share (argument: the time limit in seconds).
+# Steps several phases share (first argument: the time limit in seconds; then what to run, where that varies).
 spadain_tests() { step "$1" gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py; }
 attn_sweep() { step "$1" attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 \
   --out "$R/attention_chunked_v3.json"; }
-model_6890() { step "$1" model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip '*compile' --out "$R"; }
-train_6890() { step "$1" train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
-  --out "$R/train"; }
+# model_6890 LIMIT [bench selection, default: --skip '*compile']
+model_6890() { local t=$1; shift; [ $# -gt 0 ] || set -- --skip '*compile'
+  step "$t" model python -m bench model --V 6890 --batch 2 --dtype bf16 "$@" --out "$R"; }
+# train_6890 LIMIT [impls, default plain,lib-auto,lib-auto-graph]
+train_6890() { step "$1" train python -m bench train --V 6890 --batch 2 --dtype bf16 \
+  --only "${2:-plain,lib-auto,lib-auto-graph}" --out "$R/train"; }
+# profile_6890 LIMIT IMPLS
+profile_6890() { step "$1" profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl "$2" \
+  --out "$R/profile"; }
 case "$phase" in
   tests)
     spadain_tests 90
@@ -70,8 +76,8 @@ case "$phase" in
     step 150 attn-chunked python bench/attention_chunked_gpu.py --reps 5 --out "$R/attention_chunked_v3.json"
     step 40 conv-layout python bench/conv_layout_gpu.py --out "$R"
     step 40 gpu-inference $PYTEST_GPU tests/test_inference.py
-    step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile"
-    step 100 model python -m bench model --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R"
+    profile_6890 60 lib-auto,plain
+    model_6890 100 --skip compile
     step 80 train python -m bench train --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R/train-6890"
     # plain: out of memory expected; plain-sdpa's backward takes seconds per step here (40 TFLOP/s): left out
     step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt,lib-auto-graph \
@@ -94,7 +100,7 @@ case "$phase" in
       tests/test_attention_chunked.py -k "pointwise or inference or cudnn or public_op or (long_sequence and 256) or (gpu_error_within and 6890 and default)"
     model_6890 80
     train_6890 50
-    step 60 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out "$R/profile" ;;
+    profile_6890 60 lib-auto,plain ;;
   attn)  # issue 6: every attention GPU test, then Nsight Compute on the tuned fused-score kernels, then the sweep
     step 130 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
     step 160 gpu-triton $PYTEST_GPU tests/test_attention_triton.py
@@ -104,14 +110,11 @@ case "$phase" in
     attn_sweep 100 ;;
   layout)  # issue 7: the channels-last activation layout (lib-auto-clast) against channels-first (lib-auto), same run;
     # the model timings first (the least known), then the layout's GPU tests, training, the profile
-    step 80 model python -m bench model --V 6890 --batch 2 --dtype bf16 \
-      --only plain,lib-auto,lib-auto-clast,lib-auto-graph --out "$R"
+    model_6890 80 --only plain,lib-auto,lib-auto-clast,lib-auto-graph
     step 90 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
       -k "channels_last or channels-last or (6890 and default and (transposed or split))"
-    step 60 train python -m bench train --V 6890 --batch 2 --dtype bf16 \
-      --only plain,lib-auto,lib-auto-clast,lib-auto-graph --out "$R/train"
-    step 50 profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,lib-auto-clast \
-      --out "$R/profile"
+    train_6890 60 plain,lib-auto,lib-auto-clast,lib-auto-graph
+    profile_6890 50 lib-auto,lib-auto-clast
     step 110 spadain-layouts python bench/spadain_gpu.py --layouts first,last --out "$R" ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
