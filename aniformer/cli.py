@@ -8,7 +8,7 @@ import os
 import sys
 from typing import List, Optional
 
-from .train import TrainConfig
+from .train import LR_SCHEDULES, TrainConfig
 
 #: Template vertex counts of the synthetic bodies when --vertices is not given (SMPL's and SMAL's).
 DEFAULT_VERTICES = {"humanoid": 6890, "quadruped": 3889}
@@ -44,7 +44,7 @@ def _train_parser(sub) -> None:
     p.add_argument("--backend", default=d.backend, help="auto (fused kernels where available), reference, "
                                                        "triton or cuda")
     p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=d.lr_schedule,
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=d.lr_schedule,
                    help="constant (the paper's) or cosine decay to 0 over the run's steps")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="per process")
     p.add_argument("--epochs", type=int, default=d.epochs)
