@@ -210,6 +210,9 @@ def main():
     ap.add_argument("--pairs", action="store_true",
                     help="also time the residual block's pair (spadain_dual vs two single ops), bf16")
     args = ap.parse_args()
+    layouts = args.layouts.split(",")
+    if not set(layouts) <= {"first", "last"}:   # checked before the install and the copy-bandwidth run
+        ap.error(f"--layouts takes first and/or last, got {args.layouts!r}")
     if args.out is None:
         args.out = ROOT / "bench" / "results" / torch.cuda.get_device_name().replace(" ", "_")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -239,9 +242,6 @@ def main():
     save()
     rows = []
     result["cases"] = rows
-    layouts = args.layouts.split(",")
-    if not set(layouts) <= {"first", "last"}:
-        ap.error(f"--layouts takes first and/or last, got {args.layouts!r}")
     for layout, (dname, dtype) in ((lo, d) for lo in layouts for d in DTYPES.items()):
         for B, C, V in SHAPES:
             x_bytes = B * C * V * dtype.itemsize
