@@ -55,7 +55,7 @@ def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
 
     def forward(q, k, v, scale):
         out, lse = fwd(q, k, v, scale)
-        return like_fake(out, attention_out_like(q, v.shape[1]), empty=True), lse
+        return like_fake(out, attention_out_like(q, v.shape[1])), lse
 
     def backward_launch(grad_out, q, k, v, out, lse, scale):
         return tuple(like_fake(g, t) for g, t in zip(bwd(grad_out, q, k, v, out, lse, scale), (q, k, v)))
@@ -152,12 +152,12 @@ def define_spadain_op(backend: str, fwd: Callable, bwd: Callable, sets: int = 1)
     return fwd_op
 
 
-def like_fake(t: torch.Tensor, ref: torch.Tensor, empty: bool = False) -> torch.Tensor:
-    """``t`` with the strides of ``torch.empty_like(ref)`` (or of ``ref`` itself when ``empty``: ref is then an
-    empty tensor in the wanted layout), which the fake impls above return; torch.compile checks that real outputs
-    match them. Backends whose kernels write contiguous outputs pass them through this (a copy only when the layouts
-    differ, e.g. a channels-last ``ref``)."""
-    strides = ref.stride() if empty else torch.empty_like(ref, device="meta").stride()
+def like_fake(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """``t`` with the strides of ``torch.empty_like(ref)``, which the fake impls above return (for a dense ``ref``,
+    such as :func:`attention_out_like`'s, those are ref's own); torch.compile checks that real outputs match them.
+    Backends whose kernels write contiguous outputs pass them through this (a copy only when the layouts differ,
+    e.g. a channels-last ``ref``)."""
+    strides = torch.empty_like(ref, device="meta").stride()
     if t.stride() == strides:
         return t
     return torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device).copy_(t)
