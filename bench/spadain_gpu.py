@@ -12,7 +12,11 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
    and backward alone (gradients of x and the four parameters; cond is the target's xyz and needs none), for cuda,
    triton and eager PyTorch (instance_norm, two 1x1 convs, mul, add, relu). CUDA events after warm-up, median of
    REPS runs, inputs rotated over enough copies to exceed 3x the 50 MB L2, random data. Bandwidth counts the
-   minimum traffic: forward reads x and writes y, backward reads x and grad_y and writes dx. The ceiling is a
+   minimum traffic: forward reads x and writes y, backward reads x and grad_y and writes dx. Each case is timed
+   twice: as eager calls (what a Python caller pays, host overhead included: at V = 6,890 the op's dispatch and
+   autograd cost more than its kernels) and as CUDA-graph replays (``*_graph_ms``: device time only, the way the
+   model's fast path runs; one graph per input set, the sets replayed back to back between two events so that
+   the GPU never waits for the host; backward = graph(forward + backward) - graph(forward)). The ceiling is a
    device-to-device copy of 1 GiB measured in the same run (bytes read + written). ``--layouts first,last`` repeats
    the timings with x and grad_y channels-last (memory (B, V, C), the model's ``channels_last=True`` layout): Triton
    reads them in place, the CUDA kernels through a copy in and out (what ``auto`` avoids by taking Triton).
@@ -97,6 +101,39 @@ def median_ms(fn, n_sets):
         times.append(start.elapsed_time(end))
     times.sort()
     return times[len(times) // 2]
+
+
+def graph_ms(fn, sets, params, backward: bool) -> float:
+    """Median device time of one call of ``fn`` (with ``backward``: forward and torch.autograd.grad of x and the
+    parameters), replayed from CUDA graphs captured once per input set; one timing covers a replay of every set
+    in turn (rotating past the L2) and is divided by their number."""
+    graphs, keep = [], []
+    for x, cond, gy in sets:
+        if backward:
+            leaves = [x.detach().requires_grad_()] + [p.detach().requires_grad_() for p in params]
+
+            def step(leaves=leaves, cond=cond, gy=gy):
+                return torch.autograd.grad(fn(leaves[0], cond, *leaves[1:]), leaves, gy)
+        else:
+            def step(x=x, cond=cond):
+                with torch.no_grad():
+                    return fn(x, cond, *params)
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):  # warm-up (autotuning, lazy init) off the capture, as torch.cuda.graph requires
+            for _ in range(2):
+                step()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            keep.append(step())  # the outputs live in the graph's pool; keep them referenced
+        graphs.append(graph)
+    n = len(graphs)
+
+    def replay_all(_):
+        for graph in graphs:
+            graph.replay()
+    return median_ms(replay_all, 1) / n
 
 
 def copy_bandwidth():
@@ -184,6 +221,19 @@ def time_case(backend, sets, params, fn=None):
     return fwd, bwd
 
 
+def time_case_graphs(backend, sets, params, fn=None) -> dict:
+    """:func:`graph_ms` of the forward and of forward + backward; the backward is their difference. A capture
+    that fails is recorded with its error, not raised (the eager timings of the case stand)."""
+    fn = fn or forward_fn(backend)
+    try:
+        fwd = graph_ms(fn, sets, params, backward=False)
+        both = graph_ms(fn, sets, params, backward=True)
+    except Exception as exc:  # noqa: BLE001 - reported in the results
+        torch.cuda.synchronize()
+        return {"graph_error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"}
+    return {"fwd_graph_ms": fwd, "bwd_graph_ms": both - fwd}
+
+
 def run_tests(out: Path, timeout: int) -> dict:
     t0 = time.time()
     try:
@@ -255,6 +305,11 @@ def main():
                 row[f"{backend}_fwd_ms"], row[f"{backend}_bwd_ms"] = fwd, bwd
                 row[f"{backend}_fwd_GBps"] = 2 * x_bytes / fwd / 1e6
                 row[f"{backend}_bwd_GBps"] = 3 * x_bytes / bwd / 1e6
+                for key, val in time_case_graphs(backend, sets, params).items():
+                    row[f"{backend}_{key}"] = val
+                if f"{backend}_fwd_graph_ms" in row:
+                    row[f"{backend}_fwd_graph_GBps"] = 2 * x_bytes / row[f"{backend}_fwd_graph_ms"] / 1e6
+                    row[f"{backend}_bwd_graph_GBps"] = 3 * x_bytes / row[f"{backend}_bwd_graph_ms"] / 1e6
                 row[f"{backend}_saved_MB"] = saved_bytes(forward_fn(backend), sets[0][0], sets[0][1], params) / 1e6
             rows.append(row)
             del sets
@@ -338,6 +393,17 @@ def main():
         for b in backends + ["eager"]:
             line += (f" {r[b + '_fwd_ms']:>11.3f} ({100 * r[b + '_fwd_GBps'] / cp:>4.0f}%)"
                      f" {r[b + '_bwd_ms']:>11.3f} ({100 * r[b + '_bwd_GBps'] / cp:>4.0f}%) {r[b + '_saved_MB']:>6.0f} |")
+        print(line)
+    print("CUDA-graph replays (device time only):")
+    print(head.replace(" fwd ms (%cp)", " fwd gr (%cp)").replace(" bwd ms (%cp)", " bwd gr (%cp)"))
+    for r in rows:
+        line = f"{r['layout']:5} {r['dtype']:5} {r['C']:>5} {r['V']:>6} |"
+        for b in backends + ["eager"]:
+            if b + "_fwd_graph_ms" not in r:
+                line += f" {r.get(b + '_graph_error', '?')[:48]:>48} |"
+                continue
+            line += (f" {r[b + '_fwd_graph_ms']:>11.3f} ({100 * r[b + '_fwd_graph_GBps'] / cp:>4.0f}%)"
+                     f" {r[b + '_bwd_graph_ms']:>11.3f} ({100 * r[b + '_bwd_graph_GBps'] / cp:>4.0f}%) {'':>6} |")
         print(line)
     for r in rows:
         errs = {b: f"{max(r[b + '_err'].values()):.1e}" for b in backends}
