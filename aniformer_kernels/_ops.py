@@ -35,6 +35,41 @@ def stat_dtype(dtype: torch.dtype) -> torch.dtype:
     """dtype of the saved softmax / normalisation statistics: float64 for float64 inputs, else float32."""
     return torch.float64 if dtype == torch.float64 else torch.float32
 _DEFINED: Dict[str, object] = {}
+_EAGER: Dict[object, type] = {}  # forward op -> the autograd.Function that runs it in plain eager calls
+
+
+def call(op, *args):
+    """``op(*args)`` for a forward op defined here. A plain eager call (real tensors, no torch.compile tracing, no
+    functorch transform or dispatch mode active) runs the same launchers, setup and backward through an
+    ``autograd.Function`` instead of the dispatcher: the custom op's Python machinery (argument binding, the
+    autograd wrapper, redispatch) measured ~100 us per forward on a CPU host, several times the launchers' own
+    cost at small shapes. Everything else (compile, export, fake tensors, vmap) goes through the op itself."""
+    fn = _EAGER.get(op)
+    if fn is not None and _plain_eager(args):
+        return fn.apply(*args)
+    return op(*args)
+
+
+def _plain_eager(args) -> bool:
+    if (torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active()
+            or torch._C._len_torch_dispatch_stack() > 0):
+        return False
+    return all(type(a) in (torch.Tensor, torch.nn.Parameter) for a in args if isinstance(a, torch.Tensor))
+
+
+def _eager_function(name: str, forward: Callable, setup_context: Callable, backward: Callable, n_stats: int):
+    """The autograd.Function behind :func:`call`: ``forward`` (the op's implementation), then the op's own
+    ``setup_context`` and ``backward``, so both paths save and differentiate identically. The last ``n_stats``
+    outputs (statistics) are not differentiable; missing output gradients arrive as zeros, as for the op."""
+
+    def fwd(ctx, *inputs):
+        outputs = forward(*inputs)
+        setup_context(ctx, inputs, outputs)
+        ctx.mark_non_differentiable(*outputs[len(outputs) - n_stats:])
+        return outputs
+
+    return type(f"{name}_eager", (torch.autograd.Function,),
+                {"forward": staticmethod(fwd), "backward": staticmethod(backward)})
 
 
 def attention_out_like(q: torch.Tensor, cv: int) -> torch.Tensor:
@@ -93,6 +128,7 @@ def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
 
     fwd_op.register_autograd(backward, setup_context=setup_context)
     _DEFINED[name] = fwd_op
+    _EAGER[fwd_op] = _eager_function(name, forward, setup_context, backward, n_stats=1)
     return fwd_op
 
 
@@ -149,6 +185,7 @@ def define_spadain_op(backend: str, fwd: Callable, bwd: Callable, sets: int = 1)
 
     fwd_op.register_autograd(backward, setup_context=setup_context)
     _DEFINED[name] = fwd_op
+    _EAGER[fwd_op] = _eager_function(name, fwd, setup_context, backward, n_stats=2)
     return fwd_op
 
 

@@ -8,7 +8,7 @@ from typing import Optional, Sequence, Tuple
 import torch
 import torch.nn.functional as F
 
-from . import _dispatch
+from . import _dispatch, _ops
 from ._checks import check_attention_args, check_spadain_args
 
 
@@ -30,7 +30,7 @@ def vertex_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, scale
     """
     check_attention_args(q, k, v)
     impl = _dispatch.resolve("vertex_attention", backend, q, k, v)
-    out, _ = impl.fn(q, k, v, float(scale))
+    out, _ = _ops.call(impl.fn, q, k, v, float(scale))
     return out
 
 
@@ -102,7 +102,7 @@ def spadain(x: torch.Tensor, cond: torch.Tensor, weight_gamma: torch.Tensor, bia
     """
     params = _checked_params(x, cond, (weight_gamma, bias_gamma, weight_beta, bias_beta))
     impl = _dispatch.resolve("spadain", backend, x, cond)
-    y, _, _ = impl.fn(x, cond, *params, float(eps), bool(relu))
+    y, _, _ = _ops.call(impl.fn, x, cond, *params, float(eps), bool(relu))
     return y
 
 
@@ -116,7 +116,7 @@ def spadain_dual(x: torch.Tensor, cond: torch.Tensor, params1: Sequence[torch.Te
     p1 = _checked_params(x, cond, tuple(params1))
     p2 = _checked_params(x, cond, tuple(params2))
     impl = _dispatch.resolve("spadain_dual", backend, x, cond)
-    y1, y2, _, _ = impl.fn(x, cond, *p1, *p2, float(eps), bool(relu))
+    y1, y2, _, _ = _ops.call(impl.fn, x, cond, *p1, *p2, float(eps), bool(relu))
     return y1, y2
 
 

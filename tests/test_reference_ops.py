@@ -460,3 +460,62 @@ def test_reference_attention_runs_the_cloth_resolution_in_bounded_memory():
     torch.testing.assert_close(out[:, :, rows], want, rtol=1e-4, atol=1e-5)
     assert torch.isfinite(q.grad).all() and torch.isfinite(k.grad).all() and torch.isfinite(v.grad).all()
     assert q.grad[:, :, 64:].abs().max() == 0 and q.grad[:, :, :64].abs().max() > 0
+
+
+def _op_and_fast_path(op_name, args, n_diff):
+    """Outputs and input gradients of the functional API's plain eager call (the autograd.Function of
+    ``_ops.call``) and of the registered custom op itself, on the same inputs and output gradients."""
+    impl = ak._dispatch.resolve(op_name, REF, *args[:3 if op_name == "vertex_attention" else 2])
+    results = []
+    for fn in (lambda *a: ak._ops.call(impl.fn, *a), impl.fn):
+        leaves = [a.detach().clone().requires_grad_() if isinstance(a, torch.Tensor) else a for a in args]
+        outs = fn(*leaves)
+        g = torch.Generator().manual_seed(1)
+        grads = torch.autograd.grad(outs[:n_diff], [t for t in leaves if isinstance(t, torch.Tensor)],
+                                    [torch.randn(o.shape, generator=g, dtype=o.dtype) for o in outs[:n_diff]],
+                                    allow_unused=True)
+        results.append((outs, grads, type(outs[0].grad_fn).__name__))
+    return results
+
+
+@pytest.mark.parametrize("op_name", ["vertex_attention", "spadain", "spadain_dual"])
+def test_eager_fast_path_equals_the_custom_op(op_name):
+    """``_ops.call`` bypasses the dispatcher in plain eager calls; it must compute, save and differentiate exactly
+    what the registered op does (same launchers, same setup_context and backward)."""
+    g = torch.Generator().manual_seed(0)
+    if op_name == "vertex_attention":
+        args, n_diff = [torch.randn(2, 8, 7, generator=g, dtype=torch.float64) for _ in range(3)] + [1.0], 1
+    else:
+        sets = 1 if op_name == "spadain" else 2
+        C = 5
+        params = [t for _ in range(sets) for t in (torch.randn(C, 3, generator=g), torch.randn(C, generator=g),
+                                                   torch.randn(C, 3, generator=g), torch.randn(C, generator=g))]
+        args = [torch.randn(2, C, 7, generator=g), torch.randn(2, 3, 7, generator=g)] + params + [1e-5, True]
+        n_diff = sets
+    (o1, g1, fn1), (o2, g2, fn2) = _op_and_fast_path(op_name, args, n_diff)
+    assert fn1.endswith("_eagerBackward") and "GeneratedBackwardFor" in fn2   # the two paths really differ
+    for a, b in zip(o1, o2):
+        assert torch.equal(a, b)
+    for a, b in zip(g1, g2):
+        assert (a is None and b is None) or torch.equal(a, b)
+
+
+def test_fast_path_leaves_dispatch_modes_and_compile_to_the_op():
+    """Under a dispatch mode (and under torch.compile, fake tensors, functorch) the functional API calls the custom
+    op, which such a mode must see as one op."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Record(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.ops = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.ops.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    x, cond = torch.randn(1, 4, 6), torch.randn(1, 3, 6)
+    params = (torch.randn(4, 3), torch.randn(4), torch.randn(4, 3), torch.randn(4))
+    with Record() as rec:
+        ak.spadain(x, cond, *params, backend=REF)
+    assert "aniformer_kernels.spadain_reference.default" in rec.ops
