@@ -41,6 +41,8 @@ def _train_parser(sub) -> None:
     p.add_argument("--encoder-channels", type=int, nargs=4, default=list(d.encoder_channels))
     p.add_argument("--pool", type=_pool, default=d.pool, help="'none' (shared vertex order) or 'max'")
     p.add_argument("--checkpoint-encoders", action="store_true", help="recompute encoders in the backward")
+    p.add_argument("--cuda-graph", action="store_true",
+                   help="replay the model's forward and backward from CUDA graphs (CUDA, one process)")
     p.add_argument("--backend", default=d.backend, help="auto (fused kernels where available), reference, "
                                                        "triton or cuda")
     p.add_argument("--lr", type=float, default=d.lr)
@@ -64,7 +66,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         data_seed=a.data_seed, frames=a.frames, pairs_per_epoch=a.pairs_per_epoch,
         shuffle_vertices={"auto": None, "yes": True, "no": False}[a.shuffle], target_pose=a.target_pose,
         feat_channels=a.feat_channels, encoder_channels=tuple(a.encoder_channels), pool=a.pool,
-        checkpoint_encoders=a.checkpoint_encoders,
+        checkpoint_encoders=a.checkpoint_encoders, cuda_graph=a.cuda_graph,
         backend=a.backend, lr=a.lr, lr_schedule=a.lr_schedule, batch_size=a.batch_size, epochs=a.epochs,
         steps=a.steps, bf16=a.bf16,
         seed=a.seed, device=a.device, workers=a.workers, out=a.out, log_every=a.log_every,

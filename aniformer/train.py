@@ -64,6 +64,7 @@ class TrainConfig:
     pool: Optional[str] = None
     checkpoint_encoders: bool = False
     backend: str = "auto"
+    cuda_graph: bool = False                   # replay the model's forward and backward from CUDA graphs
     # optimisation
     lr: float = 5e-5
     lr_schedule: str = "constant"              # or "cosine": lr * (1 + cos(pi * step / total)) / 2
@@ -286,11 +287,28 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
             dist.destroy_process_group()
 
 
-_RUNTIME_FIELDS = ("epochs", "steps", "device", "backend", "out", "log_every", "save_every", "progress", "workers")
+_RUNTIME_FIELDS = ("epochs", "steps", "device", "backend", "cuda_graph", "out", "log_every", "save_every", "progress",
+                   "workers")
+
+
+def _check_cuda_graph(cfg: TrainConfig, device: torch.device, world: int) -> None:
+    """``cuda_graph`` replays the model's forward and backward (``aniformer.inference.graphed_for_training``: one
+    capture at the first batch's shapes, which drop_last keeps fixed); the losses and the Adam step stay eager.
+    Combinations it was not built for fail here, before any data is made."""
+    if not cfg.cuda_graph:
+        return
+    if device.type != "cuda":
+        raise ValueError(f"cuda_graph needs a CUDA device, the run is on {device}")
+    if world > 1:
+        raise ValueError("cuda_graph is not supported with several processes (DistributedDataParallel's gradient "
+                         "hooks would run inside the captured backward)")
+    if cfg.checkpoint_encoders:
+        raise ValueError("cuda_graph and checkpoint_encoders together are not supported (never tested together)")
 
 
 def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, device: torch.device) -> dict:
     lr_at(cfg, 0, 1)   # an unknown schedule fails here, before any data is made
+    _check_cuda_graph(cfg, device, world)
     main = rank == 0
     os.makedirs(cfg.out, exist_ok=True)
     ckpt_path = os.path.join(cfg.out, CHECKPOINT_NAME)
@@ -357,6 +375,7 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
         plot_curve(csv_path, png_path)
 
     autocast = dict(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    graphed = None   # cuda_graph: the graphed model, captured at the first batch
     window: Dict[str, float] = {}
     last: Dict[str, float] = {}
     t0 = time.time()
@@ -376,8 +395,14 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
                 target = batch["target"].to(device, non_blocking=True).float()
                 gt = batch["gt"].to(device, non_blocking=True).float()
                 faces = batch["faces"].to(device, non_blocking=True)
+                if cfg.cuda_graph and graphed is None:
+                    from .inference import graphed_for_training
+                    # The precision policies of aniformer.inference: "bf16" is the eager path's autocast (plus
+                    # TF32 for what stays float32); "fp32" turns TF32 off in cuDNN convs too, which torch's default
+                    # (the eager path) leaves on.
+                    graphed = graphed_for_training(model, driving, target, "bf16" if cfg.bf16 else "fp32")
                 with torch.autocast(**autocast):
-                    pred = predict(net, driving, target, cfg.origin)
+                    pred = predict(graphed or net, driving, target, cfg.origin)
                 losses = aniformer_loss(pred, gt, faces)
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()

@@ -190,3 +190,35 @@ def test_bf16_autocast_and_the_paper_architecture_train(tmp_path):
     assert all(np.isfinite(r["loss"]) for r in read_log(tmp_path / "log.csv"))
     with pytest.raises(ValueError, match="pool='max'"):
         cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--shuffle", "yes", *args])
+
+
+def test_cuda_graph_training_refuses_what_it_cannot_do(tmp_path):
+    """--cuda-graph needs CUDA and one process, and is not combined with encoder checkpointing: each is a clear
+    error before any data is made."""
+    from aniformer.train import _check_cuda_graph
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        cli.main(["train", "--out", str(tmp_path), "--steps", "1", "--cuda-graph", *TINY])
+    cfg = TrainConfig(cuda_graph=True)
+    with pytest.raises(ValueError, match="several processes"):
+        _check_cuda_graph(cfg, torch.device("cuda"), world=2)
+    cfg.checkpoint_encoders = True
+    with pytest.raises(ValueError, match="checkpoint_encoders"):
+        _check_cuda_graph(cfg, torch.device("cuda"), world=1)
+    _check_cuda_graph(TrainConfig(), torch.device("cpu"), world=1)   # off: nothing to check
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("bf16", [False, True])
+def test_cuda_graph_training_follows_the_eager_run(tmp_path, bf16):
+    """The same seed and schedule with and without --cuda-graph: the replayed forward and backward train the same
+    model (losses step by step within the precision policies' difference), and the checkpoint resumes eagerly."""
+    args = [a if a != "cpu" else "cuda" for a in TINY] + (["--bf16"] if bf16 else [])
+    logs = []
+    for name, extra in (("eager", []), ("graph", ["--cuda-graph"])):
+        out = tmp_path / name
+        assert cli.main(["train", "--out", str(out), "--steps", "5", *extra, *args]) == 0
+        logs.append([r["loss"] for r in read_log(out / "log.csv")])
+    assert len(logs[0]) == len(logs[1]) == 5
+    np.testing.assert_allclose(logs[1], logs[0], rtol=5e-2 if bf16 else 1e-2)
+    assert cli.main(["train", "--out", str(tmp_path / "graph"), "--steps", "6", "--resume",
+                     str(tmp_path / "graph" / "checkpoint.pt"), *args]) == 0
