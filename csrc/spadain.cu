@@ -30,6 +30,8 @@
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 
+#include <atomic>
+
 namespace aniformer {
 namespace {
 
@@ -367,27 +369,57 @@ spadain_dcond_kernel(const T* __restrict__ g, const T* __restrict__ x, const flo
 // ---------------------------------------------------------------------------------------------------------------
 // Launchers.
 
-size_t smem_limit(cudaError_t& err) {
-  int device = 0, bytes = 0;
-  err = cudaGetDevice(&device);
-  if (err == cudaSuccess) err = cudaDeviceGetAttribute(&bytes, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
-  return static_cast<size_t>(bytes);
+constexpr int kMaxDevices = 64;  // devices past this are served uncached (the queries below on every launch)
+
+// Per kernel instantiation (a function-local static of each launcher): the largest dynamic shared memory it may
+// launch with, per device, or -1 until first asked.
+struct RowCacheLimit {
+  std::atomic<int> max_bytes[kMaxDevices];
+  RowCacheLimit() {
+    for (auto& m : max_bytes) m.store(-1, std::memory_order_relaxed);
+  }
+};
+
+// The largest row cache (dynamic shared memory) `kernel` can launch with on `device`, the current device: the
+// device's opt-in limit per block less the kernel's static shared memory (reduction scratch, parameters). The
+// kernel is opted in to all of it on first use, so later launches make no attribute queries (each is a driver call,
+// and the launch path runs on every eager op call, whose fixed host cost was measured at ~0.15 ms). Opting in to
+// more than a launch uses costs nothing: occupancy follows the bytes each launch asks for. Threads racing on the
+// first use do the same idempotent work and store the same value.
+template <typename Kernel>
+cudaError_t max_row_cache_bytes(Kernel kernel, RowCacheLimit& cache, int device, size_t& out) {
+  const bool cacheable = device >= 0 && device < kMaxDevices;
+  if (cacheable) {
+    const int known = cache.max_bytes[device].load(std::memory_order_acquire);
+    if (known >= 0) {
+      out = static_cast<size_t>(known);
+      return cudaSuccess;
+    }
+  }
+  int limit = 0;
+  cudaError_t err = cudaDeviceGetAttribute(&limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device);
+  if (err != cudaSuccess) return err;
+  cudaFuncAttributes attr;
+  err = cudaFuncGetAttributes(&attr, kernel);
+  if (err != cudaSuccess) return err;
+  const int bytes = limit > static_cast<int>(attr.sharedSizeBytes) ? limit - static_cast<int>(attr.sharedSizeBytes) : 0;
+  // The default dynamic limit is 48 KB minus the kernel's static shared memory, not 48 KB: opt in past it.
+  if (bytes > attr.maxDynamicSharedSizeBytes) {
+    err = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes);
+    if (err != cudaSuccess) return err;
+  }
+  if (cacheable) cache.max_bytes[device].store(bytes, std::memory_order_release);
+  out = static_cast<size_t>(bytes);
+  return cudaSuccess;
 }
 
 // Dynamic shared memory for a row cache of `bytes`, or 0 when it does not fit next to the kernel's static shared
-// memory (reduction scratch, parameters): then the kernel re-reads its rows from global memory.
+// memory: then the kernel re-reads its rows from global memory.
 template <typename Kernel>
-size_t row_cache_bytes(Kernel kernel, size_t bytes, cudaError_t& err) {
-  const size_t limit = smem_limit(err);
-  if (err != cudaSuccess) return 0;
-  cudaFuncAttributes attr;
-  err = cudaFuncGetAttributes(&attr, kernel);
-  if (err != cudaSuccess || bytes + attr.sharedSizeBytes > limit) return 0;
-  // Opt in past the kernel's current dynamic limit (by default 48 KB minus its static shared memory, not 48 KB).
-  if (bytes > static_cast<size_t>(attr.maxDynamicSharedSizeBytes)) {
-    err = cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(bytes));
-  }
-  return err == cudaSuccess ? bytes : 0;
+size_t row_cache_bytes(Kernel kernel, RowCacheLimit& cache, int device, size_t bytes, cudaError_t& err) {
+  size_t max_bytes = 0;
+  err = max_row_cache_bytes(kernel, cache, device, max_bytes);
+  return err == cudaSuccess && bytes <= max_bytes ? bytes : 0;
 }
 
 // Rows per block: more rows share the condition loads, fewer keep more blocks resident per SM. The cached rows of
@@ -401,8 +433,9 @@ int rows_per_block(int C, int64_t row_bytes, int max_rows) {
 template <typename T, int R, int CC>
 cudaError_t launch_fwd(const SpadainArgs& a, void* y, float* mean, float* rstd, float eps, cudaStream_t stream) {
   auto kernel = spadain_fwd_kernel<T, R, CC>;
+  static RowCacheLimit cache;
   cudaError_t err = cudaSuccess;
-  const size_t dyn = row_cache_bytes(kernel, static_cast<size_t>(R) * a.V * sizeof(T), err);
+  const size_t dyn = row_cache_bytes(kernel, cache, a.device, static_cast<size_t>(R) * a.V * sizeof(T), err);
   if (err != cudaSuccess) return err;
   const dim3 grid(static_cast<unsigned>((a.C + R - 1) / R), static_cast<unsigned>(a.B));
   kernel<<<grid, kThreads, dyn, stream>>>(static_cast<const T*>(a.x), a.cond, a.wg, a.bg, a.wb, a.bb,
@@ -414,8 +447,9 @@ template <typename T, int R, int CC>
 cudaError_t launch_bwd(const SpadainArgs& a, const void* g, const float* mean, const float* rstd, void* dx,
                        float* part, cudaStream_t stream) {
   auto kernel = spadain_bwd_kernel<T, R, CC>;
+  static RowCacheLimit cache;
   cudaError_t err = cudaSuccess;
-  const size_t dyn = row_cache_bytes(kernel, 2 * static_cast<size_t>(R) * a.V * sizeof(T), err);
+  const size_t dyn = row_cache_bytes(kernel, cache, a.device, 2 * static_cast<size_t>(R) * a.V * sizeof(T), err);
   if (err != cudaSuccess) return err;
   const dim3 grid(static_cast<unsigned>((a.C + R - 1) / R), static_cast<unsigned>(a.B));
   kernel<<<grid, kThreads, dyn, stream>>>(static_cast<const T*>(g), static_cast<const T*>(a.x), a.cond, a.wg, a.bg,

@@ -22,7 +22,8 @@ struct SpadainArgs {
   const float* bb;
   int B, C, V, cc;
   bool relu;
-  int rows;  // rows (channels) per block: 0 picks by the heuristic in spadain.cu; the benchmark sweeps it
+  int rows;    // rows (channels) per block: 0 picks by the heuristic in spadain.cu; the benchmark sweeps it
+  int device;  // the CUDA device the tensors are on (and the current one): keys the per-device launch cache
 };
 
 cudaError_t spadain_fwd_launch(DType dtype, const SpadainArgs& a, void* y, float* mean, float* rstd, float eps,

@@ -58,7 +58,7 @@ SpadainArgs make_args(const torch::Tensor& x, const torch::Tensor& cond, const t
   (void)dtype_of(x);
   return SpadainArgs{x.data_ptr(), cond.data_ptr<float>(), wg.data_ptr<float>(), bg.data_ptr<float>(),
                      wb.data_ptr<float>(), bb.data_ptr<float>(), static_cast<int>(B), static_cast<int>(C),
-                     static_cast<int>(V), static_cast<int>(cc), relu, static_cast<int>(rows)};
+                     static_cast<int>(V), static_cast<int>(cc), relu, static_cast<int>(rows), x.get_device()};
 }
 
 void check_backward(const torch::Tensor& g, const torch::Tensor& x, const torch::Tensor& mean,
