@@ -49,7 +49,7 @@ _BACKEND_MODULES = (
     "aniformer_kernels.triton.spadain",
     "aniformer_kernels.cuda.spadain",
 )
-# Ops: vertex_attention, spadain, and spadain_dual (two SPAdaINs of one x; reference and triton only).
+# Ops: vertex_attention, spadain, and spadain_dual (two SPAdaINs of one x; reference, triton and cuda).
 
 
 class BackendUnavailableError(RuntimeError):

@@ -6,9 +6,11 @@ built once with ``torch.utils.cpp_extension.load`` into ``$XDG_CACHE_HOME/anifor
 ``~/.cache``), in a folder keyed by the torch and CUDA versions and a hash of the sources, and loaded from there
 afterwards. :func:`load_extension` says why neither worked; the dispatcher reports that reason.
 
-Kernel design, grid and numerics: see the header of ``csrc/spadain.cu``. The launchers here make x and grad_y
-contiguous (a copy only for strided inputs), convert cond and the parameters (small) to contiguous float32, sum the
-kernel's per-(b, c) parameter-gradient partials over B, and cast the gradients back to the inputs' dtypes.
+Two ops: ``spadain`` and ``spadain_dual`` (two parameter sets on one normalisation of x: the residual block's
+spadain1 and spadain_res), the same kernels with the set count as a template parameter. Kernel design, grid and
+numerics: see the header of ``csrc/spadain.cu``. The launchers here make x and the upstream gradients contiguous (a
+copy only for strided inputs), convert cond and the parameters (small) to contiguous float32, sum the kernel's
+per-(b, c) parameter-gradient partials over B, and cast the gradients back to the inputs' dtypes.
 """
 
 from __future__ import annotations
@@ -98,20 +100,48 @@ def _fwd(x, cond, wg, bg, wb, bb, eps: float, relu: bool):
     return like_fake(y, x), mean, rstd
 
 
-def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
+def _fwd_dual(x, cond, wg1, bg1, wb1, bb1, wg2, bg2, wb2, bb2, eps: float, relu: bool):
+    params = [_f32(t) for t in (wg1, bg1, wb1, bb1, wg2, bg2, wb2, bb2)]
+    y1, y2, mean, rstd = load_extension().spadain_dual_fwd(x.contiguous(), _f32(cond), *params, float(eps),
+                                                           bool(relu), 0)
+    return like_fake(y1, x), like_fake(y2, x), mean, rstd
+
+
+def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool):
+    """``(dx, dcond, *per-set parameter gradients)`` for one parameter set (``spadain_bwd``) or two
+    (``spadain_dual_bwd``: one dx through both outputs, the two sets' partials side by side)."""
     ext = load_extension()
-    args = (grad_y.contiguous(), x.contiguous(), _f32(cond), _f32(wg), _f32(bg), _f32(wb), _f32(bb),
+    dual = len(sets) == 2
+    args = (*(g.contiguous() for g in grads), x.contiguous(), _f32(cond), *(_f32(t) for p in sets for t in p),
             mean.contiguous(), rstd.contiguous(), bool(relu))
-    dx, part = ext.spadain_bwd(*args, 0)
+    dx, part = (ext.spadain_dual_bwd if dual else ext.spadain_bwd)(*args, 0)
     Cc = cond.shape[1]
-    # (C, 2 Cc + 2): dwg | dwb | dbg | dbb, split into separate copies (custom-op outputs may not alias).
+    # (C, sets * (2 Cc + 2)): per set dwg | dwb | dbg | dbb, split into separate copies (custom-op outputs may not
+    # alias).
     sums = part.sum(dim=0)
-    dwg = sums[:, :Cc].to(wg.dtype, memory_format=torch.contiguous_format, copy=True)
-    dwb = sums[:, Cc:2 * Cc].to(wb.dtype, memory_format=torch.contiguous_format, copy=True)
-    dbg = sums[:, 2 * Cc].to(bg.dtype, memory_format=torch.contiguous_format, copy=True)
-    dbb = sums[:, 2 * Cc + 1].to(bb.dtype, memory_format=torch.contiguous_format, copy=True)
-    dcond = like_fake(ext.spadain_dcond(*args).to(cond.dtype), cond) if need_cond_grad else cond.new_empty((0,))
-    return like_fake(dx, x), dcond, like_fake(dwg, wg), like_fake(dbg, bg), like_fake(dwb, wb), like_fake(dbb, bb)
+    out = []
+    for i, (wg, bg, wb, bb) in enumerate(sets):
+        s = sums[:, i * (2 * Cc + 2):(i + 1) * (2 * Cc + 2)]
+        out += [like_fake(s[:, :Cc].to(wg.dtype, memory_format=torch.contiguous_format, copy=True), wg),
+                like_fake(s[:, 2 * Cc].to(bg.dtype, memory_format=torch.contiguous_format, copy=True), bg),
+                like_fake(s[:, Cc:2 * Cc].to(wb.dtype, memory_format=torch.contiguous_format, copy=True), wb),
+                like_fake(s[:, 2 * Cc + 1].to(bb.dtype, memory_format=torch.contiguous_format, copy=True), bb)]
+    if need_cond_grad:
+        dcond = (ext.spadain_dual_dcond if dual else ext.spadain_dcond)(*args)
+        dcond = like_fake(dcond.to(cond.dtype), cond)
+    else:
+        dcond = cond.new_empty((0,))
+    return (like_fake(dx, x), dcond, *out)
+
+
+def _bwd(grad_y, x, cond, wg, bg, wb, bb, mean, rstd, relu: bool, need_cond_grad: bool):
+    return _bwd_sets([grad_y], x, cond, [(wg, bg, wb, bb)], mean, rstd, relu, need_cond_grad)
+
+
+def _bwd_dual(grad_y1, grad_y2, x, cond, wg1, bg1, wb1, bb1, wg2, bg2, wb2, bb2, mean, rstd, relu: bool,
+              need_cond_grad: bool):
+    return _bwd_sets([grad_y1, grad_y2], x, cond, [(wg1, bg1, wb1, bb1), (wg2, bg2, wb2, bb2)], mean, rstd, relu,
+                     need_cond_grad)
 
 
 def supports(x, cond, *args) -> Optional[str]:
@@ -152,6 +182,12 @@ def defer(x, cond, *args) -> Optional[str]:
 
 
 spadain_cuda = define_spadain_op("cuda", _fwd, _bwd)
+spadain_dual_cuda = define_spadain_op("cuda", _fwd_dual, _bwd_dual, sets=2)
 
 _dispatch.register("spadain", "cuda", spadain_cuda, priority=20, available=_available, supports=supports,
                    defer=defer)
+# The dual takes the single op's rules: the same limits, and the same reasons to leave inputs to Triton (a permuted x
+# costs the dual a copy in and two copies out; the float32 long-row rule is the single op's measurement, not yet
+# re-measured for the dual).
+_dispatch.register("spadain_dual", "cuda", spadain_dual_cuda, priority=20, available=_available,
+                   supports=supports, defer=defer)
