@@ -17,8 +17,8 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
    the timings with x and grad_y channels-last (memory (B, V, C), the model's ``channels_last=True`` layout): Triton
    reads them in place, the CUDA kernels through a copy in and out (what ``auto`` avoids by taking Triton).
 4. Saved-activation bytes per op (torch.autograd.graph.saved_tensors_hooks, unique storages).
-5. ``--pairs``: the residual block's two SPAdaINs of one x, bf16, every shape: ``spadain_dual`` (Triton) against
-   two single ops per backend (outputs summed, so both variants pay the same extra add), errors vs the reference.
+5. ``--pairs``: the residual block's two SPAdaINs of one x, bf16, every shape: ``spadain_dual`` against two single
+   ops, per backend (outputs summed, so both variants pay the same extra add), errors vs the reference.
 6. ``--variants``: at C = 512, the Triton kernels with other register-tile limits and the CUDA kernels with each
    forced rows-per-block (for choosing the defaults).
 7. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
@@ -117,14 +117,14 @@ def forward_fn(backend):
 
 def pair_fn(kind):
     """The residual block's two SPAdaINs of one x (two parameter sets, 8 tensors), summed so that one output carries
-    both: ``dual`` = one ``spadain_dual`` (Triton), ``singles-<backend>`` = two ``spadain`` calls."""
+    both: ``dual-<backend>`` = one ``spadain_dual`` call, ``singles-<backend>`` = two ``spadain`` calls."""
     import aniformer_kernels as ak
-    if kind == "dual":
+    variant, backend = kind.split("-", 1)
+    if variant == "dual":
         def dual(x, cond, *p):
-            y1, y2 = ak.spadain_dual(x, cond, p[:4], p[4:], relu=True, backend="triton")
+            y1, y2 = ak.spadain_dual(x, cond, p[:4], p[4:], relu=True, backend=backend)
             return y1 + y2
         return dual
-    backend = kind.split("-", 1)[1]
 
     def singles(x, cond, *p):
         return (ak.spadain(x, cond, *p[:4], relu=True, backend=backend)
@@ -260,10 +260,10 @@ def main():
             del sets
             torch.cuda.empty_cache()
             save()
-    if args.pairs and "triton" in backends:
+    if args.pairs and backends:
         pairs = []
         result["pair_cases"] = pairs
-        kinds = ["dual"] + [f"singles-{b}" for b in backends]
+        kinds = [f"dual-{b}" for b in backends] + [f"singles-{b}" for b in backends]
         for B, C, V in SHAPES:
             dtype = DTYPES["bf16"]
             x_bytes = B * C * V * dtype.itemsize
@@ -345,7 +345,7 @@ def main():
     for r in result.get("pair_cases", []):
         print(f"pair bf16 C={r['C']} V={r['V']}: " + ", ".join(
             f"{k} fwd {r[k + '_fwd_ms']:.3f} bwd {r[k + '_bwd_ms']:.3f} ms (err {r[k + '_err']:.1e})"
-            for k in ["dual"] + [f"singles-{b}" for b in result["backends"]]))
+            for k in [f"{v}-{b}" for v in ("dual", "singles") for b in result["backends"]]))
     for v in result.get("cuda_rows_variants", []):
         print(f"cuda rows {v['rows']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms bwd {v['bwd_ms']}")
     for v in result.get("triton_tile_variants", []):
