@@ -186,8 +186,8 @@ spadain_dual_cuda = define_spadain_op("cuda", _fwd_dual, _bwd_dual, sets=2)
 
 _dispatch.register("spadain", "cuda", spadain_cuda, priority=20, available=_available, supports=supports,
                    defer=defer)
-# The dual takes the single op's rules: the same limits, and the same reasons to leave inputs to Triton (a permuted x
-# costs the dual a copy in and two copies out; the float32 long-row rule is the single op's measurement, not yet
-# re-measured for the dual).
-_dispatch.register("spadain_dual", "cuda", spadain_dual_cuda, priority=20, available=_available,
+# The dual takes the single op's limits and reasons to defer (a permuted x would cost it a copy in and two copies
+# out). Its priority is below Triton's dual (10) until it has been run and timed on a GPU: `auto` keeps the measured
+# Triton kernel for the residual block; backend="cuda" runs this one.
+_dispatch.register("spadain_dual", "cuda", spadain_dual_cuda, priority=5, available=_available,
                    supports=supports, defer=defer)
