@@ -14,8 +14,8 @@ Implementations (``kind`` comparator | library)
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
                 ``aniformer_kernels.patch`` applied to ``plain``); model suites also ``lib-auto-compile``
                 (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (CUDA graphs: inference, or
-                forward and backward of a training step), ``lib-auto-clast`` (GPU: channels-last activations,
-                ``AniFormer(channels_last=True)``) and ``lib-auto-ckpt`` (training with per-encoder
+                forward and backward of a training step), ``lib-auto-cfirst`` (GPU: channels-first activations,
+                ``AniFormer(channels_last=False)``; the default is channels-last) and ``lib-auto-ckpt`` (training with per-encoder
                 checkpointing). A backend that cannot run here is recorded as skipped with the reason
                 ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
@@ -568,7 +568,7 @@ class ModelWorkload:
             out.append(self._lib_impl("auto", "lib-auto-graph", graph=True))
             # Channels-last activations end to end (no per-op layout copies), against the default channels-first
             # ones: the two layouts issue 7 asks to measure against each other.
-            out.append(self._lib_impl("auto", "lib-auto-clast", channels_last=True))
+            out.append(self._lib_impl("auto", "lib-auto-cfirst", channels_last=False))
         if self.train:
             # Activation checkpointing per encoder: the memory-bound configuration of issue 7's V = 27,554 target.
             out.append(self._lib_impl("auto", "lib-auto-ckpt", checkpoint_encoders=True))

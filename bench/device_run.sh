@@ -108,13 +108,13 @@ case "$phase" in
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
     attn_sweep 100 ;;
-  layout)  # issue 7: the channels-last activation layout (lib-auto-clast) against channels-first (lib-auto), same run;
+  layout)  # issue 7: the channels-last activation layout (lib-auto-cfirst) against channels-first (lib-auto), same run;
     # the model timings first (the least known), then the layout's GPU tests, training, the profile
-    model_6890 80 --only plain,lib-auto,lib-auto-clast,lib-auto-graph
+    model_6890 80 --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph
     step 90 gpu-layout $PYTEST_GPU tests/test_pointwise_conv.py tests/test_model.py tests/test_attention_chunked.py \
       -k "channels_last or channels-last or (6890 and default and (transposed or split))"
-    train_6890 60 plain,lib-auto,lib-auto-clast,lib-auto-graph
-    profile_6890 50 lib-auto,lib-auto-clast
+    train_6890 60 plain,lib-auto,lib-auto-cfirst,lib-auto-graph
+    profile_6890 50 lib-auto,lib-auto-cfirst
     step 40 gpu-train-graph $PYTEST_GPU tests/test_cli.py -k cuda_graph
     step 140 spadain-layouts python bench/spadain_gpu.py --layouts first,last --out "$R" ;;
   build) ;;
