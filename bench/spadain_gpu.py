@@ -45,6 +45,7 @@ import torch
 import torch.nn.functional as F
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))   # run as a script from a checkout that is not installed (SKIP_BUILD device calls)
 REPS = 20
 WARMUP = 3
 L2_BYTES = 50 * 2 ** 20
