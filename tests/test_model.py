@@ -218,27 +218,33 @@ def test_encoder_compiles_on_channels_last_activations(monkeypatch):
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 def test_gpu_channels_last_model_matches_channels_first(dtype):
-    """Channels-last activations against the default channels-first ones (the same weights, V = 6,890, the paper's
-    widths): each within the 2x rule of the other's error against float64, forward and input gradient."""
+    """Channels-last activations against channels-first ones (the same weights, V = 6,890, the paper's widths):
+    each within the 2x rule of the other's error against float64, forward and input gradient. The gradient errors
+    are norm-wise (||g - g64|| / ||g64||): in bf16 a few of the 124,020 gradient entries sit where a ReLU or a
+    rounding flips between two evaluation orders (measured on the H100: 23 entries off by up to 4.6x between the
+    layouts), which no element-wise bound on the difference of two low-precision results can tell from a bug."""
     torch.manual_seed(0)
     cl = _small(feat_channels=1024, encoder_channels=PAPER, backend=None, channels_last=True).cuda()
-    cf = _small(feat_channels=1024, encoder_channels=PAPER, backend=None).cuda()
+    cf = _small(feat_channels=1024, encoder_channels=PAPER, backend=None, channels_last=False).cuda()
     cf.load_state_dict(cl.state_dict())
     ref = _small(feat_channels=1024, encoder_channels=PAPER, backend=REF).cuda().double()
     ref.load_state_dict(cl.state_dict())
     driving, target = (t.cuda() for t in _mesh_pair(N=2, T=3, Vd=6890))
-    with torch.no_grad():
-        want = ref(driving.double(), target.double())
+    d64 = driving.double().requires_grad_()
+    want = ref(d64, target.double())
+    want.square().sum().backward()
+    want, g64 = want.detach(), d64.grad
     errs = []
     for m in (cl, cf):
         d = driving.clone().requires_grad_()
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
             out = m(d, target)
         out.float().square().sum().backward()
-        errs.append(((out.double() - want).abs().max().item(), d.grad))
-    (e_cl, g_cl), (e_cf, g_cf) = errs
+        errs.append(((out.double() - want).abs().max().item(),
+                     ((d.grad.double() - g64).norm() / g64.norm()).item()))
+    (e_cl, ge_cl), (e_cf, ge_cf) = errs
     assert e_cl <= 2 * e_cf + 1e-6 and e_cf <= 2 * e_cl + 1e-6, (e_cl, e_cf)
-    torch.testing.assert_close(g_cl, g_cf, rtol=5e-2, atol=5e-2 * g_cf.abs().max().item())
+    assert ge_cl <= 2 * ge_cf + 1e-6 and ge_cf <= 2 * ge_cl + 1e-6, (ge_cl, ge_cf)
 
 
 # ---------------------------------------------------------------- options and errors
