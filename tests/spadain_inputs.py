@@ -7,9 +7,24 @@ V = 6,890 (one pre-activation of 8.7e-9; the error was 0.24 in that row and at p
 everywhere else). float32 inputs are therefore nudged until every pre-activation, computed in float64 from the
 values as rounded to float32, is at least ``margin`` from 0 (in half precision plain PyTorch's own rounding of the
 pre-activation, ~1e-2, dominates the 2x rule, and moving x cannot clear kinks where gamma is ~0 at that precision).
+
+Also the ``triton_path`` fixture that runs a Triton SPAdaIN test through each code path of the row kernels.
 """
 
+import pytest
 import torch
+
+
+@pytest.fixture(params=["registers", "chunked", "split"])
+def triton_path(request, monkeypatch):
+    """The code paths of the Triton row kernels: whole rows in registers, V walked in chunks of 4, or V cut into
+    slices of whole chunks with two launches per kernel (forced here; the rule is for channels-last x on CUDA)."""
+    from aniformer_kernels.triton import spadain as tri_spadain
+    if request.param != "registers":
+        monkeypatch.setattr(tri_spadain, "_MAX_TILE", 4)
+    if request.param == "split":
+        monkeypatch.setattr(tri_spadain, "_split_v", lambda x, block_c, block_v, one_tile: 1 if one_tile else 3)
+    return request.param
 
 
 def pre_activation(x, cond, wg, bg, wb, bb, eps=1e-5):

@@ -14,7 +14,7 @@ from aniformer_kernels import BackendUnavailableError
 from aniformer_kernels.cuda import spadain as cuda_spadain
 from aniformer_kernels.reference import spadain as ref_spadain
 from aniformer_kernels.triton import spadain as tri_spadain
-from spadain_inputs import away_from_relu_kinks, pre_activation
+from spadain_inputs import away_from_relu_kinks, pre_activation, triton_path  # noqa: F401 - a fixture
 
 DEV = "cuda" if torch.cuda.is_available() else "cpu"
 
@@ -57,13 +57,6 @@ def check_against_formula(backend, B, C, V, relu, tol, dtype=torch.float32, devi
 @pytest.mark.parametrize("V", [1, 7, 37])
 def test_reference_dual_matches_two_formulas(V, relu):
     check_against_formula("reference", 2, 5, V, relu, 1e-10, dtype=torch.float64)
-
-
-@pytest.fixture(params=["one_tile", "chunked"])
-def triton_path(request, monkeypatch):
-    if request.param == "chunked":   # rows longer than the register tile: the two-pass code path
-        monkeypatch.setattr(tri_spadain, "_MAX_TILE", 4)
-    return request.param
 
 
 @pytest.mark.parametrize("V", [1, 7, 37])

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 import aniformer_kernels as ak
 from aniformer_kernels import BackendUnavailableError
 from aniformer_kernels.triton import spadain as tri_spadain
+from spadain_inputs import triton_path  # noqa: F401 - a fixture
 
 GRAD_NAMES = ("x", "cond", "weight_gamma", "bias_gamma", "weight_beta", "bias_beta")
 
@@ -52,21 +53,13 @@ def assert_matches_oracle(inputs, grad_y, backend, relu, tol, cond_grad=True):
         torch.testing.assert_close(gk.double(), gr, rtol=tol, atol=tol * scale, msg=lambda m: f"d{name}: {m}")
 
 
-@pytest.fixture(params=["registers", "chunked"])
-def triton_path(request, monkeypatch):
-    """Both code paths of the Triton row kernels: whole rows in registers, or V walked in chunks of 4."""
-    if request.param == "chunked":
-        monkeypatch.setattr(tri_spadain, "_MAX_TILE", 4)
-    return request.param
-
-
 # ---------------------------------------------------------------- Triton (interpreter on CPU)
 
 @pytest.mark.parametrize("V", [1, 7])
 @pytest.mark.parametrize("relu", [False, True])
 def test_triton_matches_reference(V, relu, triton_path):
     inputs, grad_y = make_inputs(2, 5, V)
-    if triton_path == "chunked":
+    if triton_path != "registers":
         assert tri_spadain._row_tiling(5, V)[2] is (V <= 4)
     assert_matches_oracle(inputs, grad_y, "triton", relu, tol=2e-5)
 
@@ -112,6 +105,24 @@ def test_channels_last_tiling_keeps_sectors_full_and_the_grid_wide():
     assert tri_spadain._cl_block_c(1, 16, 4, 1) == 8                # one program: down to one sector
     block_c, block_v, one_tile, _ = tri_spadain._row_tiling(1024, 6890, 32)
     assert block_c == 32 and block_c * block_v <= tri_spadain._MAX_TILE and not one_tile
+
+
+def test_channels_last_grids_split_v_until_two_programs_per_sm(monkeypatch):
+    """Channels-last x with few channel groups: V is cut into slices of whole chunks so that the grid has two
+    programs per SM (an H100's 132 here); channels-first x and rows that fit one tile are never split."""
+    monkeypatch.setattr(tri_spadain, "_sms", lambda x: 132)
+    cl = torch.empty(6, 6890, 256, dtype=torch.bfloat16).transpose(1, 2)         # (B, C, V), channels-last
+    block_c, block_v, one_tile, _ = tri_spadain._tiling_for(cl)
+    n = tri_spadain._split_v(cl, block_c, block_v, one_tile)
+    assert (block_c, n) == (16, 3)                                                 # 96 programs -> 288
+    length, ns = tri_spadain._slices(6890, block_v, n)
+    assert length % block_v == 0 and ns == 3 and (ns - 1) * length < 6890 <= ns * length
+    wide = torch.empty(12, 6890, 1024, dtype=torch.bfloat16).transpose(1, 2)     # 384 programs: enough
+    assert tri_spadain._split_v(wide, *tri_spadain._tiling_for(wide)[:3]) == 1
+    cf = torch.empty(6, 256, 6890, dtype=torch.bfloat16)
+    assert tri_spadain._split_v(cf, 16, 512, False) == 1
+    assert tri_spadain._split_v(cl, 16, 512, True) == 1
+    assert tri_spadain._slices(6890, 512, 1) == (7168, 1)
 
 
 def test_triton_large_offset_keeps_float32_accuracy(triton_path):

@@ -10,14 +10,19 @@ Math (per batch b, channel c, vertex v; see ``reference/spadain.py`` for the ora
 gamma and beta are never materialised: each program recomputes them from the Cc condition values of its vertices
 (Cc FMAs each), so the forward moves x in and y out and nothing else of size (B, C, V).
 
-Forward, ``_fwd_kernel``, grid ``(cdiv(C, BLOCK_C), B)``: one program owns BLOCK_C channels of one batch item (the
-rows share the condition tile it loads) and the whole vertex axis.
+Forward, ``_fwd_kernel``, grid ``(cdiv(C, BLOCK_C), B, NS)``: one program owns BLOCK_C channels of one batch item
+(the rows share the condition tile it loads) and the whole vertex axis (NS = 1) or one of NS slices of it.
 
 * ``ONE_TILE`` (V <= BLOCK_V): the rows are loaded once into registers; exact two-pass statistics from registers,
   then y from the same registers: one read of x, one write of y.
 * otherwise: pass 1 walks V in BLOCK_V chunks and merges per-chunk (mean, M2) pairs (Chan et al.'s parallel
   Welford update: the chunk's own two-pass M2 plus ``delta^2 * n_a n_b / n``), which stays exact for large means
   (mean 1e3, std 1e-2); pass 2 re-reads the chunks (from L2 when the program's rows fit there) and writes y.
+* split V (``_split_v``; channels-last x whose grid would have fewer than two programs per SM): the grid gets a
+  third axis of NS vertex slices (whole chunks each) and the kernel runs twice: PHASE 1 writes each slice's
+  (n, mean, M2) to a (B, NS, 3, C) buffer, PHASE 2 merges them in slice order (the same update) and writes its
+  slice of y. The backward likewise: PHASE 1 the slice's two dx sums (B, NS, 2, C) and its parameter partials,
+  PHASE 2 the summed dx sums and its slice of dx. PHASE 0 is the one-launch kernel above.
 
 Backward (g = dL/dy, masked by the recomputed ``y > 0`` when relu; dxhat = g * gamma)::
 
@@ -25,9 +30,9 @@ Backward (g = dL/dy, masked by the recomputed ``y > 0`` when relu; dxhat = g * g
     dwg  = sum_{b,v} (g xhat) cond^T    dbg = sum_{b,v} g xhat    dwb = sum_{b,v} g cond^T    dbb = sum_{b,v} g
     dcond[b, k, v] = sum_c wg[c, k] g xhat + wb[c, k] g
 
-* ``_bwd_kernel``, same grid and the same ONE_TILE / two-pass structure as the forward: per row the two sums
-  for dx, then dx; the parameter gradients as per-(b, c) partials (B, 2 Cc + 2, C) float32 written by plain stores,
-  which the launcher sums over B (a (B, C, 2 Cc + 2) tensor, tiny): no atomics, deterministic.
+* ``_bwd_kernel``, same grid and the same ONE_TILE / two-pass / split structure as the forward: per row the two
+  sums for dx, then dx; the parameter gradients as per-(b, slice, c) partials (B NS, 2 Cc + 2, C) float32 written
+  by plain stores, which the launcher sums (tiny): no atomics, deterministic.
 * ``_dcond_kernel``, grid ``(cdiv(V, BLOCK_V), B)``, only when cond needs a gradient: one program owns BLOCK_V
   vertices and walks all C channels (a reduction over C), re-reading x and g.
 
@@ -99,12 +104,36 @@ def _chunk_stats(x, mask, n):
 
 
 @triton.jit
-def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, C, V,
+def _merge_stats(PSTAT, b, NS, C, offs_c, cmask, BLOCK_C: tl.constexpr):
+    """(mean, M2) of whole rows from the NS slices' (n, mean, M2) in PSTAT (B, NS, 3, C), merged in slice order
+    (Chan et al.'s update, as between the chunks of one slice): deterministic."""
+    mean = tl.zeros([BLOCK_C], tl.float32)
+    m2 = tl.zeros([BLOCK_C], tl.float32)
+    n = tl.zeros([BLOCK_C], tl.float32)
+    for s in range(0, NS):
+        base = PSTAT + ((b * NS + s) * 3) * C + offs_c
+        nb = tl.load(base, mask=cmask, other=1.0)
+        mb = tl.load(base + C, mask=cmask, other=0.0)
+        m2b = tl.load(base + 2 * C, mask=cmask, other=0.0)
+        delta = mb - mean
+        tot = n + nb
+        mean += delta * (nb / tot)
+        m2 += m2b + delta * delta * (n * nb / tot)
+        n = tot
+    return mean, m2
+
+
+@triton.jit
+def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, PSTAT, C, V, SLICE, NS,
                 sxb, sxc, sxv, scb, scc, scv, syb, syc, syv, eps,
                 CC: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr,
-                ONE_TILE: tl.constexpr, DUAL: tl.constexpr):
+                ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
+    # Program (c, b, s) owns vertices [v0, v1) (PHASE 0: all of them; see _split_v).
+    pid_s = tl.program_id(2)
+    v0 = pid_s * SLICE
+    v1 = tl.minimum(v0 + SLICE, V)
     offs_c = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
     cmask = offs_c < C
     ar = tl.arange(0, BLOCK_V)
@@ -125,33 +154,44 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
             _modulate_store(x, mean, rstd, c_base + ar * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
                             y2_rows + ar[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
     else:
-        mean = tl.zeros([BLOCK_C], tl.float32)
-        m2 = tl.zeros([BLOCK_C], tl.float32)
-        n = tl.zeros([BLOCK_C], tl.float32)
-        for start in range(0, V, BLOCK_V):
-            offs_v = start + ar
-            m = cmask[:, None] & (offs_v < V)[None, :]
-            x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-            nb = tl.minimum(V - start, BLOCK_V) * 1.0
-            mb, m2b = _chunk_stats(x, m, nb)
-            delta = mb - mean
-            tot = n + nb
-            mean += delta * (nb / tot)
-            m2 += m2b + delta * delta * (n * nb / tot)
-            n = tot
-        rstd = 1.0 / tl.sqrt(m2 / vf + eps)
-        for start in range(0, V, BLOCK_V):
-            offs_v = start + ar
-            vmask = offs_v < V
-            m = cmask[:, None] & vmask[None, :]
-            x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-            _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask,
-                            y_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
-            if DUAL:
-                _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c,
-                                cmask, y2_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
-    tl.store(MEAN + b * C + offs_c, mean, mask=cmask)
-    tl.store(RSTD + b * C + offs_c, rstd, mask=cmask)
+        if PHASE == 2:   # the statistics of whole rows, from the slices' partials of the PHASE 1 launch
+            mean, m2 = _merge_stats(PSTAT, b, NS, C, offs_c, cmask, BLOCK_C)
+        else:            # the slice's (PHASE 0: the row's) statistics, chunk by chunk
+            mean = tl.zeros([BLOCK_C], tl.float32)
+            m2 = tl.zeros([BLOCK_C], tl.float32)
+            n = tl.zeros([BLOCK_C], tl.float32)
+            for start in range(v0, v1, BLOCK_V):
+                offs_v = start + ar
+                m = cmask[:, None] & (offs_v < v1)[None, :]
+                x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+                nb = tl.minimum(v1 - start, BLOCK_V) * 1.0
+                mb, m2b = _chunk_stats(x, m, nb)
+                delta = mb - mean
+                tot = n + nb
+                mean += delta * (nb / tot)
+                m2 += m2b + delta * delta * (n * nb / tot)
+                n = tot
+        if PHASE == 1:
+            base = PSTAT + ((b * NS + pid_s) * 3) * C + offs_c
+            tl.store(base, n, mask=cmask)
+            tl.store(base + C, mean, mask=cmask)
+            tl.store(base + 2 * C, m2, mask=cmask)
+        else:
+            rstd = 1.0 / tl.sqrt(m2 / vf + eps)
+            for start in range(v0, v1, BLOCK_V):
+                offs_v = start + ar
+                vmask = offs_v < v1
+                m = cmask[:, None] & vmask[None, :]
+                x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+                _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask,
+                                y_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
+                if DUAL:
+                    _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c,
+                                    cmask, y2_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
+    if PHASE != 1:
+        smask = cmask & ((offs_c * 0 + pid_s) == 0)   # one slice's programs write the (B, C) statistics
+        tl.store(MEAN + b * C + offs_c, mean, mask=smask)
+        tl.store(RSTD + b * C + offs_c, rstd, mask=smask)
 
 
 @triton.jit
@@ -195,12 +235,16 @@ def _store_partials(PART, b, C, offs_c, cmask, acc_w, acc_b, s_gx, s_g, CC: tl.c
 
 
 @triton.jit
-def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, DX, PART, PART2, C, V,
-                sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv, sdb, sdc, sdv, sg2b, sg2c, sg2v,
+def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, DX, PART, PART2, PSUM, C, V,
+                SLICE, NS, sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv, sdb, sdc, sdv, sg2b, sg2c, sg2v,
                 CC: tl.constexpr, CCP: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr,
-                BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr, DUAL: tl.constexpr):
+                BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
+    # Program (c, b, s) owns vertices [v0, v1) (PHASE 0: all of them; see _split_v).
+    pid_s = tl.program_id(2)
+    v0 = pid_s * SLICE
+    v1 = tl.minimum(v0 + SLICE, V)
     offs_c = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
     cmask = offs_c < C
     ar = tl.arange(0, BLOCK_V)
@@ -225,9 +269,16 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         acc_b2 = tl.zeros([BLOCK_C, CCP], tl.float32)
     # Pass 1 (the only one when the rows fit in registers, ONE_TILE): the sums for dx and the parameter partials of
     # each set; the sets' dxhat add up (dx is linear in dxhat). Otherwise pass 2 recomputes dxhat chunk by chunk.
-    for start in range(0, BLOCK_V if ONE_TILE else V, BLOCK_V):
+    # PHASE 1 runs pass 1 over its slice and stores the sums; PHASE 2 adds up the slices' sums and runs pass 2.
+    if PHASE == 2:
+        p1_end = v0
+    elif ONE_TILE:
+        p1_end = BLOCK_V
+    else:
+        p1_end = v1
+    for start in range(v0, p1_end, BLOCK_V):
         offs_v = start + ar
-        vmask = offs_v < V
+        vmask = offs_v < v1
         m = cmask[:, None] & vmask[None, :]
         cptr = c_base + offs_v * scv
         x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
@@ -260,10 +311,19 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         if ONE_TILE:
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
-    if not ONE_TILE:
-        for start in range(0, V, BLOCK_V):
+    if PHASE == 1:
+        psum = PSUM + ((b * NS + pid_s) * 2) * C + offs_c
+        tl.store(psum, s_dxhat, mask=cmask)
+        tl.store(psum + C, s_dxhat_xhat, mask=cmask)
+    if PHASE == 2:
+        for s in range(0, NS):   # in slice order: deterministic
+            psum = PSUM + ((b * NS + s) * 2) * C + offs_c
+            s_dxhat += tl.load(psum, mask=cmask, other=0.0)
+            s_dxhat_xhat += tl.load(psum + C, mask=cmask, other=0.0)
+    if (not ONE_TILE) and PHASE != 1:
+        for start in range(v0, v1, BLOCK_V):
             offs_v = start + ar
-            vmask = offs_v < V
+            vmask = offs_v < v1
             m = cmask[:, None] & vmask[None, :]
             cptr = c_base + offs_v * scv
             x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
@@ -277,9 +337,10 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
                 dxhat += dxhat2
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
-    _store_partials(PART, b, C, offs_c, cmask, acc_w, acc_b, s_gx, s_g, CC, CCP)
-    if DUAL:
-        _store_partials(PART2, b, C, offs_c, cmask, acc_w2, acc_b2, s_gx2, s_g2, CC, CCP)
+    if PHASE != 2:   # parameter partials per (batch item, slice): rows b * NS + s of PART
+        _store_partials(PART, b * NS + pid_s, C, offs_c, cmask, acc_w, acc_b, s_gx, s_g, CC, CCP)
+        if DUAL:
+            _store_partials(PART2, b * NS + pid_s, C, offs_c, cmask, acc_w2, acc_b2, s_gx2, s_g2, CC, CCP)
 
 
 @triton.jit
@@ -348,13 +409,40 @@ def _cl_block_c(B: int, C: int, elt: int, sms: int) -> int:
     return block_c
 
 
+def _sms(x) -> int:
+    return torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 1
+
+
 def _tiling_for(x):
     """:func:`_row_tiling` for x's layout: channels-last (C the dense axis) or not."""
     B, C, V = x.shape
     if C > 1 and V > 1 and x.stride(1) == 1:
-        sms = torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 1
-        return _row_tiling(C, V, _cl_block_c(B, C, x.element_size(), sms))
+        return _row_tiling(C, V, _cl_block_c(B, C, x.element_size(), _sms(x)))
     return _row_tiling(C, V)
+
+
+def _split_v(x, block_c: int, block_v: int, one_tile: bool) -> int:
+    """Vertex slices per row (the grid's third axis; 1: each program owns whole rows).
+
+    Channels-last x at few channels gives few programs (B = 6, C = 256, bf16: 6 x 16 programs of 16 channels, for
+    132 SMs), each walking all of V twice. Then V is cut into slices of whole BLOCK_V chunks, so that the grid
+    reaches two programs per SM, and each kernel runs as two launches: PHASE 1 computes per-slice partials (the
+    forward's (n, mean, M2), the backward's two dx sums and parameter partials), PHASE 2 merges them and writes its
+    slice of y or dx. x (and grad_y) are read once more than with whole rows; at these sizes the second read
+    mostly hits L2 (B = 6, C = 256, V = 6,890, bf16: 21 MB). Channels-first rows keep one program per row group
+    (their grids are large: B x C / 16 programs)."""
+    B, C, V = x.shape
+    if one_tile or not (C > 1 and V > 1 and x.stride(1) == 1):
+        return 1
+    programs = B * triton.cdiv(C, block_c)
+    want = triton.cdiv(2 * _sms(x), programs)
+    return max(1, min(want, triton.cdiv(V, block_v)))
+
+
+def _slices(V: int, block_v: int, n: int):
+    """(slice length, slice count) for about n slices of whole BLOCK_V chunks."""
+    length = triton.cdiv(triton.cdiv(V, n), block_v) * block_v
+    return length, triton.cdiv(V, length)
 
 
 def _empty_like_fake(x):
@@ -384,11 +472,14 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
     block_c, block_v, one_tile, num_warps = _tiling_for(x)
     dual = len(sets) == 2
     second = (*params[-1], ys[-1])   # unused by the kernel unless DUAL
-    _fwd_kernel[(triton.cdiv(C, block_c), B)](
-        x, cond, *params[0], ys[0], *second, mean, rstd, C, V,
-        x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
-        float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile, DUAL=dual,
-        num_warps=num_warps)
+    length, ns = _slices(V, block_v, _split_v(x, block_c, block_v, one_tile))
+    pstat = torch.empty((B, ns, 3, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
+    for phase in ((1, 2) if ns > 1 else (0,)):
+        _fwd_kernel[(triton.cdiv(C, block_c), B, ns)](
+            x, cond, *params[0], ys[0], *second, mean, rstd, pstat, C, V, length, ns,
+            x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
+            float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile, DUAL=dual,
+            PHASE=phase, num_warps=num_warps)
     return (*ys, mean, rstd)
 
 
@@ -400,15 +491,19 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     params = [_launch_params(*p) for p in sets]
     mean, rstd = mean.contiguous(), rstd.contiguous()
     dx = _empty_like_fake(x)
-    parts = [torch.empty((B, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
     block_c, block_v, one_tile, num_warps = _tiling_for(x)
+    length, ns = _slices(V, block_v, _split_v(x, block_c, block_v, one_tile))
+    # Parameter partials per (batch item, slice), summed over both below; the dx sums per slice (PHASE 1 -> 2).
+    parts = [torch.empty((B * ns, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
+    psum = torch.empty((B, ns, 2, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
     x_cond_strides = (x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2))
     g2 = grads[-1]   # unused by the kernel unless DUAL
-    _bwd_kernel[(triton.cdiv(C, block_c), B)](
-        grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], C, V,
-        *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
-        CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-        DUAL=len(sets) == 2, num_warps=num_warps)
+    for phase in ((1, 2) if ns > 1 else (0,)):
+        _bwd_kernel[(triton.cdiv(C, block_c), B, ns)](
+            grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], psum, C, V,
+            length, ns, *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
+            CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
+            DUAL=len(sets) == 2, PHASE=phase, num_warps=num_warps)
     out = []
     for part, (wg, bg, wb, bb) in zip(parts, sets):
         # Separate copies: custom-op outputs may not alias one another.
