@@ -103,8 +103,9 @@ def test_channels_last_tiling_keeps_sectors_full_and_the_grid_wide():
     assert tri_spadain._cl_block_c(6, 256, 4, 132) == 8             # float32: a sector is 8 channels
     assert tri_spadain._cl_block_c(2, 64, 2, 1) == 32               # CPU (sms = 1): 2 programs are enough
     assert tri_spadain._cl_block_c(1, 16, 4, 1) == 8                # one program: down to one sector
-    block_c, block_v, one_tile, _ = tri_spadain._row_tiling(1024, 6890, 32)
-    assert block_c == 32 and block_c * block_v <= tri_spadain._MAX_TILE and not one_tile
+    block_c, block_v, one_tile, num_warps = tri_spadain._row_tiling(1024, 6890, 32)
+    assert block_c == 32 and block_c * block_v <= min(tri_spadain._MAX_TILE, tri_spadain._CL_TILE) and not one_tile
+    assert num_warps <= tri_spadain._CL_WARPS
 
 
 def test_channels_last_grids_split_v_until_two_programs_per_sm(monkeypatch):

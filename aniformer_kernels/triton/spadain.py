@@ -62,6 +62,11 @@ _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 MAX_COND_CHANNELS = 16
 # Largest tile (channels x vertices) held in registers by one program; past it the vertex axis is walked in chunks.
 _MAX_TILE = 1024 if _INTERPRET else 8192
+# Channels-last tiles (channels x vertices) are smaller, 8 elements per thread at 8 warps: ptxas (sm_90, triton
+# 3.9) spills 352 bytes per thread in the single-set backward and 1,648 in the dual's with 16 x 512 tiles at 16 warps
+# (the tile size of channels-first rows), none (single) and 8-48 bytes (dual) with 16 x 128 at 8 warps.
+_CL_TILE = 2048
+_CL_WARPS = 8
 
 
 @triton.jit
@@ -379,14 +384,17 @@ def _row_tiling(C: int, V: int, cl_block_c: Optional[int] = None):
 
     Channels-first x (V dense, ``cl_block_c`` None): up to 16 rows per program, as long as the rows fit.
     Channels-last x (C dense): a vertex holds one contiguous run of channels, so a program takes ``cl_block_c``
-    channels (:func:`_cl_block_c`: whole 32-byte sectors per vertex) and walks V in steps; one channel per program,
-    as the channels-first rule would give at V = 6,890, would use 2 of every 32 bytes it reads."""
+    channels (:func:`_cl_block_c`: whole 32-byte sectors per vertex) and walks V in steps of ``_CL_TILE //
+    BLOCK_C`` vertices; one channel per program, as the channels-first rule would give at V = 6,890, would use 2 of
+    every 32 bytes it reads."""
     vp = triton.next_power_of_2(V)
     if cl_block_c is not None:
-        block_c = max(1, min(triton.next_power_of_2(C), cl_block_c, _MAX_TILE))
-        block_v = max(1, min(vp, _MAX_TILE // block_c))
+        tile = min(_MAX_TILE, _CL_TILE)
+        block_c = max(1, min(triton.next_power_of_2(C), cl_block_c, tile))
+        block_v = max(1, min(vp, tile // block_c))
         one_tile = vp <= block_v
-    elif vp <= _MAX_TILE:
+        return block_c, block_v, one_tile, max(1, min(_CL_WARPS, block_c * block_v // 256))
+    if vp <= _MAX_TILE:
         block_v = vp
         block_c = max(1, min(triton.next_power_of_2(C), _MAX_TILE // vp, 16))
         one_tile = True
