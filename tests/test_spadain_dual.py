@@ -120,10 +120,14 @@ GPU_BACKENDS = ["triton", "cuda"]
 @pytest.mark.parametrize("backend", GPU_BACKENDS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=str)
 @pytest.mark.parametrize("C,V", [(64, 1), (256, 6890), (512, 27554)])
-def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype, backend):
+@pytest.mark.parametrize("layout", ["first", "last"])
+def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype, backend, layout):
     """The dual kernels against float64: each output and gradient within 2x the error of two plain-PyTorch
-    SPAdaINs in the dtype (inputs kept off the relu's kink, see tests/spadain_inputs.py)."""
+    SPAdaINs in the dtype (inputs kept off the relu's kink, see tests/spadain_inputs.py); channels-last x too
+    (Triton: V split into slices at these grids)."""
     x, cond, p1, p2 = inputs(2, C, V, dtype=dtype, device="cuda", seed=1)
+    if layout == "last":
+        x = ak.to_channels_last(x)
     leaves = [t.clone().requires_grad_() for t in (x, cond, *p1, *p2)]
     got = ak.spadain_dual(leaves[0], leaves[1], leaves[2:6], leaves[6:], relu=True, backend=backend)
     g = [torch.randn_like(t) for t in got]

@@ -220,9 +220,14 @@ DTYPES = [torch.float32, torch.bfloat16, torch.float16]
 @pytest.mark.parametrize("backend", GPU_BACKENDS)
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
 @pytest.mark.parametrize("B,C,V", [(2, 16, 2), (2, 24, 7), (3, 64, 6890), (2, 32, 27554)])
-def test_gpu_matches_reference_and_2x_rule(backend, dtype, B, C, V):
+@pytest.mark.parametrize("layout", ["first", "last"])
+def test_gpu_matches_reference_and_2x_rule(backend, dtype, B, C, V, layout):
+    """Channels-last x and grad_y too (the model's layout): the Triton kernels read them in place, with V split
+    into slices at these grids (few channel groups), the CUDA kernels through copies."""
     # V = 1 is test_gpu_v1_gives_beta: torch's instance_norm (the eager baseline) refuses a single vertex.
     inputs, grad_y = make_inputs(B, C, V, dtype=dtype, device="cuda", seed=V)
+    if layout == "last":
+        inputs[0], grad_y = ak.to_channels_last(inputs[0]), ak.to_channels_last(grad_y)
     relu = True
     y, grads = run(inputs, grad_y, backend, relu)
     y_ref, grads_ref = oracle(inputs, grad_y, relu)
