@@ -133,12 +133,14 @@ case "$phase" in
       if [ "$(ls ~/wparts/warp.part.* 2>/dev/null | wc -l)" -ge 3 ]; then source bench/warp_wheel.sh install || exit 1
       else echo "== no warp: the synthetic data's skinning runs its numpy reference"; fi
     fi
-    S=${STEPS:-3000}; NV=${VERTICES:-2048}
+    # SEED (default 0) seeds the model and the sampling (the data's own seed stays): SEED=1 measures the run-to-run
+    # spread of both paths' PMDs against the seed-0 pair.
+    S=${STEPS:-3000}; NV=${VERTICES:-2048}; SEED=${SEED:-0}
     # The schedule of `aniformer demo` on a GPU (lr 2e-4, targets in the rest pose; the paper's 5e-5 is for 800k steps),
     # decayed to 0 (cosine): at a constant 2e-4 the fifth session's two runs ended on a loss swing, and their seen-motion
     # PMDs differed by 47 % while their last-500-step mean losses were 1.7 % apart (bench/results/NVIDIA_H200/
     # 2026-12-13-train-cf647fb).
-    TRAIN="python -m aniformer train --steps $S --seed 0 --vertices $NV --lr 2e-4 --lr-schedule cosine \
+    TRAIN="python -m aniformer train --steps $S --seed $SEED --vertices $NV --lr 2e-4 --lr-schedule cosine \
       --target-pose rest --no-progress \
       --workers 8 --log-every 50 --save-every 500"
     step 260 train-fused $TRAIN --bf16 --out "$R/fused"

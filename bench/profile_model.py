@@ -12,7 +12,8 @@ kernels are attributed by their autograd node's name (``ConvolutionBackward0`` i
 ``SoftmaxBackward0`` the plain model's attention: nothing else in either model uses bmm or softmax outside the
 attention, as the tests check on the CPU). "wall" is the elapsed time of the profiled calls divided by their
 number; "busy" the summed device time of their kernels: wall - busy is time the GPU sat idle (launch gaps,
-host work). Writes ``profile.json`` and ``profile.md`` to ``--out``.
+host work). On CUDA the top kernels are also listed with the op that launched them and its input shapes. Writes
+``profile.json`` and ``profile.md`` to ``--out``.
 """
 
 from __future__ import annotations
@@ -103,15 +104,18 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
     """Per-category time in µs (kernels on CUDA; self CPU time on the CPU) and the top kernels."""
     per_cat: Dict[str, float] = defaultdict(float)
     per_kernel: Dict[tuple, float] = defaultdict(float)
+    per_launch: Dict[tuple, float] = defaultdict(float)   # (category, kernel, launching op, its input shapes)
     copies = 0.0
     for evt in events:
         if device_type == "cuda":
             if not evt.kernels:
                 continue
             cat = categorize(_chain(evt))
+            shapes = str([list(sh) for sh in (evt.input_shapes or []) if sh])[:120]
             for k in evt.kernels:
                 per_cat[cat] += k.duration
                 per_kernel[(cat, k.name[:90])] += k.duration
+                per_launch[(cat, k.name[:60], evt.name, shapes)] += k.duration
                 copies += k.duration if COPY.search(k.name) else 0.0
         else:
             if evt.device_type != torch.autograd.DeviceType.CPU or evt.is_user_annotation:
@@ -123,8 +127,11 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
             per_kernel[(cat, evt.name[:90])] += evt.self_cpu_time_total
             copies += evt.self_cpu_time_total if COPY.search(evt.name) else 0.0
     top = sorted(per_kernel.items(), key=lambda kv: -kv[1])[:12]
+    launches = sorted(per_launch.items(), key=lambda kv: -kv[1])[:12]
     return {"us": {c: per_cat.get(c, 0.0) for c in CATEGORIES}, "copies_us": copies,
-            "top": [{"category": c, "name": n, "us": us} for (c, n), us in top]}
+            "top": [{"category": c, "name": n, "us": us} for (c, n), us in top],
+            "top_launches": [{"category": c, "kernel": k, "op": op, "input_shapes": sh, "us": us}
+                             for (c, k, op, sh), us in launches]}
 
 
 def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch.device, steps: int,
@@ -145,7 +152,9 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
         with contextlib.ExitStack() as stack:
             for m in _closure_modules(fn):
                 stack.enter_context(module_labels(m))
-            with torch.profiler.profile(activities=acts) as prof:
+            # Shapes name the GEMM behind each kernel (e.g. which one of the attention backward's picks an
+            # unaligned cuBLAS kernel); recording them costs host time only.
+            with torch.profiler.profile(activities=acts, record_shapes=True) as prof:
                 t0 = time.perf_counter()
                 for i in range(steps):
                     fn(*inputs[i % 2])
@@ -156,7 +165,9 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
     return {"suite": suite, "impl": impl_name, "V": case.V, "B": case.B, "T": case.T, "C": case.C,
             "dtype": case.dtype, "frames": case.frames, "steps": steps, "wall_us": wall,
             "busy_us": sum(per_call.values()), "us": per_call, "copies_us": res["copies_us"] / steps,
-            "top": [dict(t, us=t["us"] / steps) for t in res["top"]], "device": harness.device_name(device)}
+            "top": [dict(t, us=t["us"] / steps) for t in res["top"]],
+            "top_launches": [dict(t, us=t["us"] / steps) for t in res["top_launches"]],
+            "device": harness.device_name(device)}
 
 
 def _closure_modules(fn) -> List[torch.nn.Module]:
@@ -188,6 +199,11 @@ def to_markdown(records: Sequence[Dict[str, object]]) -> str:
         lines.append(f"Top kernels, {r['suite']} {r['impl']} V={r['V']} (µs per call):")
         lines += [f"- {t['category']}: {t['us']:.0f} `{t['name']}`" for t in r["top"][:8]]
         lines.append("")
+        if r.get("top_launches"):
+            lines.append(f"Top kernel launches by op and input shapes, {r['suite']} {r['impl']} (µs per call):")
+            lines += [f"- {t['category']}: {t['us']:.0f} `{t['kernel']}` from `{t['op']}` {t['input_shapes']}"
+                      for t in r["top_launches"][:8]]
+            lines.append("")
     return "\n".join(lines)
 
 
