@@ -543,6 +543,21 @@ def _bmm_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
         torch.bmm(a.to(out.dtype), b.to(out.dtype), out=out)
 
 
+def _bmm_keys_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
+    """out = a @ b (all one dtype) where the depth K is the V keys of a channels-last operand in place: a is
+    (g, rows, K) with unit stride along K, b is (g, K, C). When K is not a multiple of 8 cuBLAS falls back to a
+    2-element-aligned kernel for the whole product (H100 profile of a channels-last training step at V = 6,890:
+    ``cutlass_80_tensorop_bf16_s16816gemm_bf16_256x128_64x3_nn_align2``, the dq GEMM, 5.4 ms per step). So the
+    first K - K % 8 keys go through one aligned GEMM and the last K % 8 are added by a second, K % 8 deep."""
+    K = a.shape[2]
+    k8 = K - K % 8
+    if k8 in (0, K):
+        torch.bmm(a, b, out=out)
+        return
+    torch.bmm(a[:, :, :k8], b[:, :k8], out=out)
+    out.baddbmm_(a[:, :, k8:], b[:, k8:])
+
+
 def _fwd_tiles(Vp: int):
     """(ROWS, BLOCK, ONE_PASS, num_warps) of the forward row kernel: one pass while a row fits 32768 float32
     registers of one program; short rows are packed ROWS to a program so that each handles >= 4096 elements."""
@@ -629,7 +644,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                                                             ONE_PASS=one_pass, num_warps=warps)
             del s
             if cl:    # out^T rows (gb, valid, Cv) = P[:, :, :V] v^T, straight into out's (B, V, Cv) memory
-                torch.bmm(p[:, :, :V], vg.transpose(1, 2), out=_rows(out, b0, b1, i0, valid))
+                _bmm_keys_into(p[:, :, :V], vg.transpose(1, 2), _rows(out, b0, b1, i0, valid))
                 continue
             o = torch.bmm(vg, p.transpose(1, 2))                              # (gb, Cv, rows): rows % 64 == 0
             out[b0:b1, :, i0:i0 + valid] = o[:, :, :valid]
@@ -736,7 +751,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                     _baddbmm_(dv_acc[:gb], pt, do_c.transpose(1, 2))
                     _baddbmm_(dk_acc[:gb], dst, q_c.transpose(1, 2))
                 # dq^T rows (gb, valid, C) = scale dS_c k^T
-                torch.bmm(ds[:, :, :V], kg.transpose(1, 2), out=_rows(dq, b0, b1, i0, valid))
+                _bmm_keys_into(ds[:, :, :V], kg.transpose(1, 2), _rows(dq, b0, b1, i0, valid))
                 continue
             if single:                                                        # the whole of dk, dv at once
                 dv[b0:b1] = torch.bmm(do_c, p)[:, :, :V]
