@@ -14,7 +14,8 @@ Implementations (``kind`` comparator | library)
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
                 ``aniformer_kernels.patch`` applied to ``plain``); model suites also ``lib-auto-compile``
                 (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (CUDA graphs: inference, or
-                forward and backward of a training step), ``lib-auto-cfirst`` (GPU: channels-first activations,
+                forward and backward of a training step; op suites: the op's calls replayed, one graph per input
+                set, i.e. device time without the host path), ``lib-auto-cfirst`` (GPU: channels-first activations,
                 ``AniFormer(channels_last=False)``; the default is channels-last) and ``lib-auto-ckpt`` (training with per-encoder
                 checkpointing). A backend that cannot run here is recorded as skipped with the reason
                 ``aniformer_kernels.explain_backend`` gives.
@@ -208,6 +209,45 @@ def _op_runner(f: Callable, precision: Precision, device_type: str, train: bool)
     return run_train
 
 
+class GraphedOp:
+    """An op call replayed from CUDA graphs, one captured per input set (its tensors' addresses are the key), so
+    that timed calls measure the op's device time without its host path (dispatch, autograd, launches: at the
+    SPAdaIN op's sizes that host path measured longer than the kernels). :func:`bench.harness.measure` calls
+    :meth:`prepare` with every input set before timing, so no capture happens inside the timed calls. The outputs
+    live in the graphs' memory pools; peak memory read on a replay excludes those pools."""
+
+    def __init__(self, run: Callable):
+        self.run, self.graphs = run, {}
+
+    @staticmethod
+    def _key(args) -> tuple:
+        return tuple(a.data_ptr() for a in args if isinstance(a, torch.Tensor))
+
+    def prepare(self, sets) -> None:
+        for args in sets:
+            self._graph(args)
+
+    def _graph(self, args):
+        key = self._key(args)
+        if key not in self.graphs:
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):   # warm-up off the capture (autotuning, lazy init), as torch requires
+                for _ in range(2):
+                    self.run(*args)
+            torch.cuda.current_stream().wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                out = self.run(*args)
+            self.graphs[key] = (graph, out)
+        return self.graphs[key]
+
+    def __call__(self, *args):
+        graph, out = self._graph(args)
+        graph.replay()
+        return out
+
+
 def _compiled(f):
     def build():
         torch._dynamo.reset()   # a fresh cache: no recompile limit hit, no graph from another shape reused
@@ -291,7 +331,16 @@ class OpWorkload:
         if (c.V, c.B, c.C, c.dtype) == head:
             out.append(Impl("compile", "comparator", self._compile_build()))
         out += [self._lib_impl(b) for b in LIB_BACKENDS]
+        out.append(self._graph_impl())
         return out
+
+    def _graph_impl(self) -> Impl:
+        """``lib-auto-graph``: the auto op replayed from CUDA graphs (:class:`GraphedOp`): device time only."""
+        def build():
+            if self.device.type != "cuda":
+                raise Skip("CUDA graphs need a CUDA device")
+            return GraphedOp(_op_runner(self.lib_fn("auto"), self.precision, self.device.type, self.train))
+        return Impl("lib-auto-graph", "library", build)
 
     def _compile_build(self):
         build = _compiled(self.plain)
@@ -566,7 +615,7 @@ class ModelWorkload:
             out.append(self._lib_impl("auto", "lib-auto-compile", transform=compiled))
         if self.device.type == "cuda":
             out.append(self._lib_impl("auto", "lib-auto-graph", graph=True))
-            # Channels-last activations end to end (no per-op layout copies), against the default channels-first
+            # Channels-first activations (each op pays its own layout copies), against the default channels-last
             # ones: the two layouts issue 7 asks to measure against each other.
             out.append(self._lib_impl("auto", "lib-auto-cfirst", channels_last=False))
         if self.train:

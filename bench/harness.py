@@ -203,6 +203,10 @@ def measure(fn: Callable, make_inputs: Callable[[int], tuple], cfg: TimingConfig
     per_set = max(1, tensor_bytes(sets[0]))
     n_sets = min(cfg.max_sets, max(2, math.ceil(2 * l2_bytes(dev) / per_set)))
     sets += [make_inputs(i) for i in range(1, n_sets)]
+    prepare = getattr(fn, "prepare", None)   # e.g. bench.cases.GraphedOp: per-set set-up kept out of the timing
+    if prepare is not None:
+        prepare(sets)
+        synchronize(dev)
     reps = int(min(cfg.max_reps, max(cfg.min_reps, math.ceil(cfg.target_s / max(one, 1e-6)))))
 
     if cuda:

@@ -116,6 +116,9 @@ def test_unavailable_backends_and_refused_sdpa_are_skipped_with_reasons(results)
             assert r["status"] == "skipped" and r["reason"], r
         assert all("TRITON_INTERPRET" in r["reason"] for r in by_impl["lib-triton"])
         assert all("reference" in r["detail"] for r in by_impl["lib-auto"])    # auto -> reference here
+        if suite in ("attention", "spadain"):   # the op suites list the CUDA-graph replay everywhere (skipped here)
+            graphed = by_impl.get("lib-auto-graph", [])
+            assert graphed and all(r["status"] == "skipped" and "CUDA" in r["reason"] for r in graphed), suite
     flash = [r for r in docs["attention"]["records"] if r["impl"] == "sdpa-flash"]
     assert flash and all(r["status"] == "skipped" and "SDPA flash" in r["reason"] for r in flash)
 
