@@ -117,7 +117,7 @@ case "$phase" in
     train_6890 60 plain,lib-auto,lib-auto-cfirst,lib-auto-graph
     profile_6890 50 lib-auto,lib-auto-cfirst
     step 40 gpu-train-graph $PYTEST_GPU tests/test_cli.py -k cuda_graph
-    step 140 spadain-layouts python bench/spadain_gpu.py --layouts first,last --out "$R" ;;
+    step 180 spadain-layouts python bench/spadain_gpu.py --layouts first,last --variants --out "$R" ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
     attn_sweep 100

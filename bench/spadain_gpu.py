@@ -24,7 +24,8 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
 5. ``--pairs``: the residual block's two SPAdaINs of one x, bf16, every shape: ``spadain_dual`` against two single
    ops, per backend (outputs summed, so both variants pay the same extra add), errors vs the reference.
 6. ``--variants``: at C = 512, the Triton kernels with other register-tile limits and the CUDA kernels with each
-   forced rows-per-block (for choosing the defaults).
+   forced rows-per-block; at C = 256 and 1024, V = 6,890, bf16, the channels-last Triton tiles and V split on or
+   off, as CUDA-graph replays (for choosing the defaults).
 7. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
 
 Writes DIR/spadain_gpu.json (DIR defaults to bench/results/<gpu name>/) and prints a table last.
@@ -354,6 +355,27 @@ def main():
                     del sets
                     save()
         tri_spadain._MAX_TILE = default
+        # Channels-last tiles (elements per program, warps) and V split on or off, device time (CUDA graphs), bf16,
+        # B = 6, V = 6,890: the configurations behind _CL_TILE, _CL_WARPS and _split_v (the sixth session's ptxas
+        # table: 8,192 / 16 spilled, 2,048 / 8 did not).
+        cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v)
+        cl_variants = []
+        result["triton_cl_variants"] = cl_variants
+        for tile, warps, split in ((8192, 16, False), (2048, 8, False), (2048, 8, True), (4096, 8, True),
+                                   (1024, 4, True)):
+            tri_spadain._CL_TILE, tri_spadain._CL_WARPS = tile, warps
+            tri_spadain._split_v = cl_default[2] if split else (lambda x, block_c, block_v, one_tile: 1)
+            for C in (256, 1024):
+                B, V, dtype = 6, 6890, DTYPES["bf16"]
+                x_bytes = B * C * V * dtype.itemsize
+                sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)), layout="last")
+                row = {"cl_tile": tile, "warps": warps, "split": split, "C": C, "V": V,
+                       "err": max(check("triton", *sets[0], params).values())}
+                row.update(time_case_graphs("triton", sets, params))
+                cl_variants.append(row)
+                del sets
+                save()
+        tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v = cl_default
         # The CUDA kernels' rows (channels) per block, forced, at C = 512 (0 = the heuristic the op uses).
         ext = cuda_spadain.load_extension()
         rows_variants = []
@@ -415,6 +437,11 @@ def main():
             for k in [f"{v}-{b}" for v in ("dual", "singles") for b in result["backends"]]))
     for v in result.get("cuda_rows_variants", []):
         print(f"cuda rows {v['rows']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms bwd {v['bwd_ms']}")
+    for v in result.get("triton_cl_variants", []):
+        times = (f"fwd {v['fwd_graph_ms']:.3f} bwd {v['bwd_graph_ms']:.3f} ms" if "fwd_graph_ms" in v
+                 else v.get("graph_error"))
+        print(f"triton channels-last tile {v['cl_tile']} warps {v['warps']} split {v['split']} bf16 C={v['C']} "
+              f"V={v['V']}: {times} (device time) err {v['err']:.1e}")
     for v in result.get("triton_tile_variants", []):
         print(f"triton max_tile {v['max_tile']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms "
               f"bwd {v['bwd_ms']:.3f} ms err {max(v['err'].values()):.1e}")
