@@ -149,7 +149,12 @@ case "$phase" in
       --out "$R/fused/eval-bf16.json"
     step 25 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
     step 25 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
-      --pairs 64 --out "$R/fused/eval-fp32.json" ;;
+      --pairs 64 --out "$R/fused/eval-fp32.json"
+    # Issue 7's precision policy on the GPU: each policy's output error against float64, on the trained
+    # checkpoint (with PMD) and on random weights at the paper's width and V = 6,890.
+    step 40 precision-checkpoint python bench/precision_report.py --checkpoint "$R/fused/checkpoint.pt" \
+      --device cuda --out "$R/precision"
+    step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision" ;;
   *) echo "unknown phase $phase (tests|bench|core|verify|attn|sweep|layout|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
