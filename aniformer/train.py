@@ -402,7 +402,7 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
                     # (the eager path) leaves on.
                     graphed = graphed_for_training(model, driving, target, "bf16" if cfg.bf16 else "fp32")
                 with torch.autocast(**autocast):
-                    pred = predict(graphed or net, driving, target, cfg.origin)
+                    pred = predict(net if graphed is None else graphed, driving, target, cfg.origin)
                 losses = aniformer_loss(pred, gt, faces)
                 optimizer.zero_grad(set_to_none=True)
                 losses["loss"].backward()
