@@ -189,6 +189,17 @@ def define_spadain_op(backend: str, fwd: Callable, bwd: Callable, sets: int = 1)
     return fwd_op
 
 
+def param_grads(sums: torch.Tensor, params) -> list:
+    """The four parameter gradients ``(dwg, dbg, dwb, dbb)`` of one SPAdaIN set from its partials summed over the
+    batch, a ``(C, 2 Cc + 2)`` float32 tensor (columns dwg | dwb | dbg | dbb, the kernels' order), each cast to
+    its parameter's dtype as a separate copy (custom-op outputs may not alias one another)."""
+    wg, bg, wb, bb = params
+    cc = wg.shape[1]
+    cols = (sums[:, :cc], sums[:, 2 * cc], sums[:, cc:2 * cc], sums[:, 2 * cc + 1])
+    return [like_fake(c.to(p.dtype, memory_format=torch.contiguous_format, copy=True), p)
+            for c, p in zip(cols, (wg, bg, wb, bb))]
+
+
 def like_fake(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """``t`` with the strides of ``torch.empty_like(ref)``, which the fake impls above return (for a dense ``ref``,
     such as :func:`attention_out_like`'s, those are ref's own); torch.compile checks that real outputs match them.

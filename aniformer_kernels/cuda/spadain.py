@@ -23,7 +23,7 @@ from typing import Optional, Tuple
 import torch
 
 from .. import _dispatch
-from .._ops import define_spadain_op, like_fake
+from .._ops import define_spadain_op, like_fake, param_grads
 
 _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 MAX_COND_CHANNELS = 8  # kMaxCondChannels in csrc/spadain.h
@@ -120,12 +120,8 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     # alias).
     sums = part.sum(dim=0)
     out = []
-    for i, (wg, bg, wb, bb) in enumerate(sets):
-        s = sums[:, i * (2 * Cc + 2):(i + 1) * (2 * Cc + 2)]
-        out += [like_fake(s[:, :Cc].to(wg.dtype, memory_format=torch.contiguous_format, copy=True), wg),
-                like_fake(s[:, 2 * Cc].to(bg.dtype, memory_format=torch.contiguous_format, copy=True), bg),
-                like_fake(s[:, Cc:2 * Cc].to(wb.dtype, memory_format=torch.contiguous_format, copy=True), wb),
-                like_fake(s[:, 2 * Cc + 1].to(bb.dtype, memory_format=torch.contiguous_format, copy=True), bb)]
+    for i, p in enumerate(sets):
+        out += param_grads(sums[:, i * (2 * Cc + 2):(i + 1) * (2 * Cc + 2)], p)
     if need_cond_grad:
         dcond = (ext.spadain_dual_dcond if dual else ext.spadain_dcond)(*args)
         dcond = like_fake(dcond.to(cond.dtype), cond)
