@@ -107,35 +107,26 @@ def median_ms(fn, n_sets):
 
 def graph_ms(fn, sets, params, backward: bool) -> float:
     """Median device time of one call of ``fn`` (with ``backward``: forward and torch.autograd.grad of x and the
-    parameters), replayed from CUDA graphs captured once per input set; one timing covers a replay of every set
-    in turn (rotating past the L2) and is divided by their number."""
-    graphs, keep = [], []
-    for x, cond, gy in sets:
-        if backward:
-            leaves = [x.detach().requires_grad_()] + [p.detach().requires_grad_() for p in params]
-
-            def step(leaves=leaves, cond=cond, gy=gy):
-                return torch.autograd.grad(fn(leaves[0], cond, *leaves[1:]), leaves, gy)
-        else:
-            def step(x=x, cond=cond):
-                with torch.no_grad():
-                    return fn(x, cond, *params)
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):  # warm-up (autotuning, lazy init) off the capture, as torch.cuda.graph requires
-            for _ in range(2):
-                step()
-        torch.cuda.current_stream().wait_stream(side)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            keep.append(step())  # the outputs live in the graph's pool; keep them referenced
-        graphs.append(graph)
-    n = len(graphs)
+    parameters), replayed from CUDA graphs captured once per input set (:class:`bench.cases.GraphedOp`); one
+    timing covers a replay of every set in turn (rotating past the L2) and is divided by their number."""
+    from bench.cases import GraphedOp
+    if backward:
+        def run(x, cond, gy, *ps):
+            return torch.autograd.grad(fn(x, cond, *ps), [x, *ps], gy)
+        calls = [(x.detach().requires_grad_(), cond, gy, *[p.detach().requires_grad_() for p in params])
+                 for x, cond, gy in sets]
+    else:
+        def run(x, cond, *ps):
+            with torch.no_grad():
+                return fn(x, cond, *ps)
+        calls = [(x, cond, *params) for x, cond, _ in sets]
+    op = GraphedOp(run)
+    op.prepare(calls)
 
     def replay_all(_):
-        for graph in graphs:
-            graph.replay()
-    return median_ms(replay_all, 1) / n
+        for args in calls:
+            op(*args)
+    return median_ms(replay_all, 1) / len(calls)
 
 
 def copy_bandwidth():
