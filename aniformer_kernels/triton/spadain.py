@@ -54,7 +54,7 @@ import triton
 import triton.language as tl
 
 from .. import _dispatch
-from .._ops import define_spadain_op, like_fake
+from .._ops import define_spadain_op, like_fake, param_grads
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
 _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
@@ -421,10 +421,16 @@ def _sms(x) -> int:
     return torch.cuda.get_device_properties(x.device).multi_processor_count if x.is_cuda else 1
 
 
+def _channel_dense(x) -> bool:
+    """Whether x's channels are its unit-stride axis (channels-last memory), the layout the tiling follows."""
+    B, C, V = x.shape
+    return C > 1 and V > 1 and x.stride(1) == 1
+
+
 def _tiling_for(x):
     """:func:`_row_tiling` for x's layout: channels-last (C the dense axis) or not."""
     B, C, V = x.shape
-    if C > 1 and V > 1 and x.stride(1) == 1:
+    if _channel_dense(x):
         return _row_tiling(C, V, _cl_block_c(B, C, x.element_size(), _sms(x)))
     return _row_tiling(C, V)
 
@@ -440,7 +446,7 @@ def _split_v(x, block_c: int, block_v: int, one_tile: bool) -> int:
     mostly hits L2 (B = 6, C = 256, V = 6,890, bf16: 21 MB). Channels-first rows keep one program per row group
     (their grids are large: B x C / 16 programs)."""
     B, C, V = x.shape
-    if one_tile or not (C > 1 and V > 1 and x.stride(1) == 1):
+    if one_tile or not _channel_dense(x):
         return 1
     programs = B * triton.cdiv(C, block_c)
     want = triton.cdiv(2 * _sms(x), programs)
@@ -451,6 +457,14 @@ def _slices(V: int, block_v: int, n: int):
     """(slice length, slice count) for about n slices of whole BLOCK_V chunks."""
     length = triton.cdiv(triton.cdiv(V, n), block_v) * block_v
     return length, triton.cdiv(V, length)
+
+
+def _launch_plan(x):
+    """What the forward and backward launchers share: ``(block_c, block_v, one_tile, num_warps, slice length,
+    slice count, phases)``; the phases are (0,) for whole rows, (1, 2) when V is split."""
+    block_c, block_v, one_tile, num_warps = _tiling_for(x)
+    length, ns = _slices(x.shape[2], block_v, _split_v(x, block_c, block_v, one_tile))
+    return block_c, block_v, one_tile, num_warps, length, ns, ((1, 2) if ns > 1 else (0,))
 
 
 def _empty_like_fake(x):
@@ -477,12 +491,11 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
     ys = [_empty_like_fake(x) for _ in sets]
     mean = torch.empty((B, C), dtype=torch.float32, device=x.device)
     rstd = torch.empty((B, C), dtype=torch.float32, device=x.device)
-    block_c, block_v, one_tile, num_warps = _tiling_for(x)
+    block_c, block_v, one_tile, num_warps, length, ns, phases = _launch_plan(x)
     dual = len(sets) == 2
     second = (*params[-1], ys[-1])   # unused by the kernel unless DUAL
-    length, ns = _slices(V, block_v, _split_v(x, block_c, block_v, one_tile))
     pstat = torch.empty((B, ns, 3, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
-    for phase in ((1, 2) if ns > 1 else (0,)):
+    for phase in phases:
         _fwd_kernel[(triton.cdiv(C, block_c), B, ns)](
             x, cond, *params[0], ys[0], *second, mean, rstd, pstat, C, V, length, ns,
             x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
@@ -499,27 +512,21 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     params = [_launch_params(*p) for p in sets]
     mean, rstd = mean.contiguous(), rstd.contiguous()
     dx = _empty_like_fake(x)
-    block_c, block_v, one_tile, num_warps = _tiling_for(x)
-    length, ns = _slices(V, block_v, _split_v(x, block_c, block_v, one_tile))
+    block_c, block_v, one_tile, num_warps, length, ns, phases = _launch_plan(x)
     # Parameter partials per (batch item, slice), summed over both below; the dx sums per slice (PHASE 1 -> 2).
     parts = [torch.empty((B * ns, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
     psum = torch.empty((B, ns, 2, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
     x_cond_strides = (x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2))
     g2 = grads[-1]   # unused by the kernel unless DUAL
-    for phase in ((1, 2) if ns > 1 else (0,)):
+    for phase in phases:
         _bwd_kernel[(triton.cdiv(C, block_c), B, ns)](
             grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], psum, C, V,
             length, ns, *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
             CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
             DUAL=len(sets) == 2, PHASE=phase, num_warps=num_warps)
     out = []
-    for part, (wg, bg, wb, bb) in zip(parts, sets):
-        # Separate copies: custom-op outputs may not alias one another.
-        sums = part.sum(dim=0)
-        out += [like_fake(sums[:Cc].t().to(wg.dtype, memory_format=torch.contiguous_format, copy=True), wg),
-                like_fake(sums[2 * Cc].to(bg.dtype, copy=True), bg),
-                like_fake(sums[Cc:2 * Cc].t().to(wb.dtype, memory_format=torch.contiguous_format, copy=True), wb),
-                like_fake(sums[2 * Cc + 1].to(bb.dtype, copy=True), bb)]
+    for part, p in zip(parts, sets):   # part: (B NS, 2 Cc + 2, C)
+        out += param_grads(part.sum(dim=0).t(), p)
     if need_cond_grad:
         # One reduction over C per vertex and per set (the sets' dcond add up); AniFormer's cond needs none.
         dcond = torch.zeros((B, Cc, V), dtype=torch.float32, device=x.device)
