@@ -99,6 +99,23 @@ class PolicyForward(torch.nn.Module):
             return self.model(driving, target)
 
 
+def capture_graph(run, args, warmup: int = 2):
+    """``(graph, out)``: ``run(*args)`` captured in a CUDA graph after ``warmup`` (at least one) eager calls on a
+    side stream, where lazy builds, autotuning and allocator growth happen, as ``torch.cuda.graph`` requires.
+    Replaying the graph recomputes ``out`` in place from the same ``args`` tensors."""
+    device = next(a.device for a in args if isinstance(a, torch.Tensor))
+    side = torch.cuda.Stream(device=device)
+    side.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(side):
+        for _ in range(max(1, warmup)):
+            run(*args)
+    torch.cuda.current_stream(device).wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out = run(*args)
+    return graph, out
+
+
 class GraphedModel:
     """``model(driving, target)`` replayed from one CUDA graph per input shape (module docstring).
 
@@ -114,15 +131,7 @@ class GraphedModel:
 
     def _capture(self, driving: torch.Tensor, target: torch.Tensor):
         static = (driving.clone(), target.clone())
-        side = torch.cuda.Stream(device=driving.device)
-        side.wait_stream(torch.cuda.current_stream(driving.device))
-        with torch.cuda.stream(side):
-            for _ in range(max(1, self.warmup)):   # lazy builds, autotuning and allocator growth happen here
-                self._run(*static)
-        torch.cuda.current_stream(driving.device).wait_stream(side)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            out = self._run(*static)
+        graph, out = capture_graph(self._run, static, self.warmup)
         return graph, static, out
 
     @torch.no_grad()

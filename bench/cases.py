@@ -230,16 +230,8 @@ class GraphedOp:
     def _graph(self, args):
         key = self._key(args)
         if key not in self.graphs:
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side):   # warm-up off the capture (autotuning, lazy init), as torch requires
-                for _ in range(2):
-                    self.run(*args)
-            torch.cuda.current_stream().wait_stream(side)
-            graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
-                out = self.run(*args)
-            self.graphs[key] = (graph, out)
+            from aniformer.inference import capture_graph
+            self.graphs[key] = capture_graph(self.run, args)
         return self.graphs[key]
 
     def __call__(self, *args):
