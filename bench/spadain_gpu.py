@@ -176,8 +176,16 @@ def saved_bytes(fn, x, cond, params):
 
 
 def check(backend, x, cond, gy, params, fn=None, ref=None):
-    """Max abs errors of y, dx and the parameter gradients against the reference op (float32 math); ``fn`` and
-    ``ref`` replace the backend's op and the reference op (the pair comparison)."""
+    """Normwise relative errors ||a - b|| / ||b|| of y, dx and the parameter gradients against the reference op
+    (float32 math); ``fn`` and ``ref`` replace the backend's op and the reference op (the pair comparison).
+
+    Not the max-abs error: with the ReLU on, a pre-activation within rounding of 0 takes the other branch in the
+    reference, and that one element's dx then differs by |dy * gamma / sigma|. Over 85 M elements some always do, so
+    max |dx - dx_ref| / max |dx_ref| read 0.2 in fp32 on the H200 (seventh session), bit-identical for the cuda and
+    triton backends (they round the pre-activation alike) and varying with the random data. Checked on the CPU
+    (reference op, fp32 against float64, B = 2, C = 256, V = 27,554): one element flipped, max-abs 0.023 of max |dx|,
+    1.5e-7 outside that element's (b, c) row. The GPU tests bound the error against float64 by twice plain
+    PyTorch's, which meets the same flips."""
     fn, ref = fn or forward_fn(backend), ref or forward_fn("reference")
     out = {}
     results = []
@@ -189,8 +197,7 @@ def check(backend, x, cond, gy, params, fn=None, ref=None):
         results.append([y] + list(grads))
     names = ["y", "dx"] + [f"dparam{i}" for i in range(len(params))]
     for name, a, b in zip(names, *results):
-        scale = b.abs().max().item() or 1.0
-        out[name] = (a.float() - b.float()).abs().max().item() / scale
+        out[name] = (a.float() - b.float()).norm().item() / (b.float().norm().item() or 1.0)
     return out
 
 
@@ -348,7 +355,7 @@ def main():
         tri_spadain._MAX_TILE = default
         # Channels-last tiles (elements per program, warps) and V split on or off, device time (CUDA graphs), bf16,
         # B = 6, V = 6,890: the configurations behind _CL_TILE, _CL_WARPS and _split_v (the sixth session's ptxas
-        # table: 8,192 / 16 spilled, 2,048 / 8 did not).
+        # table: 8,192 / 16 spilled, 2,048 / 8 did not; the seventh session's H200 run chose 4,096 / 8).
         cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v)
         cl_variants = []
         result["triton_cl_variants"] = cl_variants
@@ -380,11 +387,11 @@ def main():
                 c32 = [s_[1].float().contiguous() for s_ in sets]
                 stats = [ext.spadain_fwd(s_[0], c, *p32, 1e-5, True, 0)[1:] for s_, c in zip(sets, c32)]
                 n = len(sets)
-                for rows in (0, 1, 2, 4):
-                    fwd = median_ms(lambda i: ext.spadain_fwd(sets[i][0], c32[i], *p32, 1e-5, True, rows), n)
-                    bwd = None if rows == 4 else median_ms(
-                        lambda i: ext.spadain_bwd(sets[i][2], sets[i][0], c32[i], *p32, *stats[i], True, rows), n)
-                    rows_variants.append({"rows": rows, "dtype": dname, "C": C, "V": V, "fwd_ms": fwd, "bwd_ms": bwd})
+                for nrows in (0, 1, 2, 4):
+                    fwd = median_ms(lambda i: ext.spadain_fwd(sets[i][0], c32[i], *p32, 1e-5, True, nrows), n)
+                    bwd = None if nrows == 4 else median_ms(
+                        lambda i: ext.spadain_bwd(sets[i][2], sets[i][0], c32[i], *p32, *stats[i], True, nrows), n)
+                    rows_variants.append({"rows": nrows, "dtype": dname, "C": C, "V": V, "fwd_ms": fwd, "bwd_ms": bwd})
                 del sets, stats
                 save()
     if args.tests:
@@ -421,7 +428,7 @@ def main():
         print(line)
     for r in rows:
         errs = {b: f"{max(r[b + '_err'].values()):.1e}" for b in backends}
-        print(f"{r['dtype']} C={r['C']} V={r['V']} max rel err vs reference: {errs}")
+        print(f"{r['dtype']} C={r['C']} V={r['V']} normwise rel err vs reference (worst output): {errs}")
     for r in result.get("pair_cases", []):
         print(f"pair bf16 C={r['C']} V={r['V']}: " + ", ".join(
             f"{k} fwd {r[k + '_fwd_ms']:.3f} bwd {r[k + '_bwd_ms']:.3f} ms (err {r[k + '_err']:.1e})"

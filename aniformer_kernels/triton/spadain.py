@@ -62,10 +62,12 @@ _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 MAX_COND_CHANNELS = 16
 # Largest tile (channels x vertices) held in registers by one program; past it the vertex axis is walked in chunks.
 _MAX_TILE = 1024 if _INTERPRET else 8192
-# Channels-last tiles (channels x vertices) are smaller, 8 elements per thread at 8 warps: ptxas (sm_90, triton
-# 3.9) spills 352 bytes per thread in the single-set backward and 1,648 in the dual's with 16 x 512 tiles at 16 warps
-# (the tile size of channels-first rows), none (single) and 8-48 bytes (dual) with 16 x 128 at 8 warps.
-_CL_TILE = 2048
+# Channels-last tiles (channels x vertices) are smaller than channels-first rows: 4,096 elements at 8 warps. Measured
+# (H200, seventh session, `bench/spadain_gpu.py --variants`: single op, bf16, B = 6, V = 6,890, CUDA-graph device
+# time, fwd / bwd ms): C = 256 0.085 / 0.216 and C = 1024 0.280 / 0.607 here; 2,048 at 8 warps (spill-free under
+# ptxas sm_90) 0.086 / 0.273 and 0.307 / 0.805; 8,192 at 16 warps (the channels-first tile, which spills 352 bytes
+# per thread in the single-set backward and 1,648 in the dual's) 0.083 / 0.286 and 0.243 / 0.853.
+_CL_TILE = 4096
 _CL_WARPS = 8
 
 
