@@ -95,7 +95,7 @@ def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: h
             check = wl.checker(impl.family)
             with harness.Precision(case.dtype).flags():
                 harness.run_record(rec, impl.build, wl.make_inputs, cfg, check=check, flops=work.get("flops"),
-                                   nbytes=work.get("nbytes"), ceiling=ceiling)
+                                   nbytes=work.get("nbytes"), ceiling=ceiling, graph_capture=impl.graph_capture)
             _log(rec)
             records.append(rec)
         del wl

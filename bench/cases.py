@@ -185,6 +185,7 @@ class Impl:
     build: Callable[[], Callable]  # may raise Skip
     family: str = "plain"         # which reference its output is checked against (model suites)
     detail: Optional[str] = None
+    graph_capture: bool = False   # replays CUDA graphs: peak memory read over the capture (bench.harness)
 
 
 def _op_runner(f: Callable, precision: Precision, device_type: str, train: bool) -> Callable:
@@ -332,7 +333,7 @@ class OpWorkload:
             if self.device.type != "cuda":
                 raise Skip("CUDA graphs need a CUDA device")
             return GraphedOp(_op_runner(self.lib_fn("auto"), self.precision, self.device.type, self.train))
-        return Impl("lib-auto-graph", "library", build)
+        return Impl("lib-auto-graph", "library", build, graph_capture=True)
 
     def _compile_build(self):
         build = _compiled(self.plain)
@@ -584,7 +585,8 @@ class ModelWorkload:
             if why is not None:
                 raise Skip(why)
             return build()
-        return Impl(name or f"lib-{backend}", "library", checked_build, family="ours", detail=detail)
+        return Impl(name or f"lib-{backend}", "library", checked_build, family="ours", detail=detail,
+                    graph_capture=graph)
 
     def impls(self, head: Tuple[int, int, Optional[int], str]) -> List[Impl]:
         c = self.case

@@ -6,6 +6,9 @@ Timing (:func:`measure`)
     2. ``warmup - 1`` more calls (default none on a GPU: step 3 is the second warm-up call);
     3. one call alone after ``torch.cuda.reset_peak_memory_stats``: ``peak_mib`` is ``max_memory_allocated`` in it
        (absolute: weights, optimizer state and one input set included), ``base_mib`` what was allocated before it;
+       for a callable that replays CUDA graphs (``graph_capture=True``) the peak is also read over its build and
+       first call, where the capture allocates the graph's private pool: a replay allocates nothing, so the call
+       alone would report only the static tensors (428 MiB for a training step whose capture needs ~2.5 GiB);
        its duration sets the repetition count, ``reps = clamp(target_s / duration, min_reps, max_reps)``;
     4. more input sets are built until all sets together exceed twice the L2 (capped at ``max_sets``), so that
        consecutive calls do not find their inputs in cache;
@@ -173,23 +176,25 @@ def tensor_bytes(obj) -> int:
 
 
 def measure(fn: Callable, make_inputs: Callable[[int], tuple], cfg: TimingConfig,
-            check: Optional[Callable[[object], float]] = None):
+            check: Optional[Callable[[object], float]] = None, peak_over_first_call: bool = False):
     """Time ``fn(*make_inputs(i))`` as the module docstring says. Returns ``(Timing, err)``; ``err`` is
-    ``check(first output)`` or None."""
+    ``check(first output)`` or None. ``peak_over_first_call``: the caller reset the peak counter before building
+    ``fn``; the peak from there to the end of the first call counts too (CUDA-graph capture, module docstring)."""
     dev = cfg.device
+    cuda = dev.type == "cuda"
     sets = [make_inputs(0)]
     synchronize(dev)
     t0 = time.perf_counter()
     out = fn(*sets[0])
     synchronize(dev)
     first = time.perf_counter() - t0
+    capture_peak = torch.cuda.max_memory_allocated(dev) if cuda and peak_over_first_call else 0
     err = check(out) if check is not None else None
     del out
     for _ in range(cfg.warmup - 1):
         fn(*sets[0])
     synchronize(dev)
 
-    cuda = dev.type == "cuda"
     if cuda:
         release_memory()
         torch.cuda.reset_peak_memory_stats(dev)
@@ -198,7 +203,7 @@ def measure(fn: Callable, make_inputs: Callable[[int], tuple], cfg: TimingConfig
     fn(*sets[0])
     synchronize(dev)
     one = time.perf_counter() - t0
-    peak = torch.cuda.max_memory_allocated(dev) if cuda else None
+    peak = max(torch.cuda.max_memory_allocated(dev), capture_peak) if cuda else None
 
     per_set = max(1, tensor_bytes(sets[0]))
     n_sets = min(cfg.max_sets, max(2, math.ceil(2 * l2_bytes(dev) / per_set)))
@@ -267,12 +272,17 @@ def new_record(env: Dict[str, str], **fields) -> Dict[str, object]:
 def run_record(rec: Dict[str, object], build: Callable[[], Callable], make_inputs: Callable[[int], tuple],
                cfg: TimingConfig, *, check: Optional[Callable[[object], float]] = None,
                flops: Optional[float] = None, nbytes: Optional[float] = None,
-               ceiling: Optional[float] = None) -> Dict[str, object]:
+               ceiling: Optional[float] = None, graph_capture: bool = False) -> Dict[str, object]:
     """Build the callable, measure it and fill ``rec``. ``flops`` (per call) gives TFLOP/s, ``nbytes`` GB/s;
-    ``ceiling`` (TFLOP/s or GB/s, the same unit) gives ``ceiling_frac``. Never raises for a failing impl."""
+    ``ceiling`` (TFLOP/s or GB/s, the same unit) gives ``ceiling_frac``; ``graph_capture``: the callable replays
+    CUDA graphs captured in its build or first call (peak memory: module docstring). Never raises for a failing
+    impl."""
     try:
+        if graph_capture and cfg.device.type == "cuda":
+            release_memory()
+            torch.cuda.reset_peak_memory_stats(cfg.device)
         fn = build()
-        timing, err = measure(fn, make_inputs, cfg, check)
+        timing, err = measure(fn, make_inputs, cfg, check, peak_over_first_call=graph_capture)
     except Skip as exc:
         rec.update(status="skipped", reason=str(exc))
     except Exception as exc:  # noqa: BLE001 - one broken comparator must not end the suite

@@ -175,6 +175,26 @@ def test_a_wrong_result_is_flagged():
                                                                                         "commit")}, {})
 
 
+@pytest.mark.gpu
+def test_gpu_graph_replay_peak_counts_the_capture():
+    """A replay allocates nothing, so only the capture shows a graph's intermediates: a 64 MiB temporary must be in
+    the peak of a graph-replaying impl, and the eager peak of the same call must hold it too."""
+    dev = torch.device("cuda")
+    mib = 2 ** 20
+
+    def run(x):
+        return (x[:, None] * torch.ones(16 * mib // x.numel(), device=dev)).sum(1)   # a 64 MiB float32 temporary
+
+    def inputs(i):
+        return (torch.randn(4096, device=dev),)
+    cfg = harness.TimingConfig.for_device(dev, 3)
+    graphed = harness.run_record(_record(), lambda: cases.GraphedOp(run), inputs, cfg, graph_capture=True)
+    eager = harness.run_record(_record(), lambda: run, inputs, cfg)
+    assert graphed["status"] == eager["status"] == "ok"
+    assert eager["peak_mib"] - eager["base_mib"] >= 64
+    assert graphed["peak_mib"] >= eager["peak_mib"] - 1
+
+
 def test_targets_say_by_how_much_they_are_missed():
     recs = [_record(suite="model", op="aniformer", kind="library", impl="lib-a", dtype="bf16", B=2, T=3, V=6890,
                     status="ok", ms_per_frame=1.5, peak_mib=2048.0),
