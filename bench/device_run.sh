@@ -8,7 +8,7 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
-#   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu, the op timings
+#   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
 #                                    #   the profile, SPAdaIN in both layouts (~7 min)
@@ -102,13 +102,13 @@ case "$phase" in
     model_6890 80
     train_6890 50
     profile_6890 60 lib-auto,plain ;;
-  attn)  # issue 6: every attention GPU test, then Nsight Compute on the tuned fused-score kernels, then the sweep
-    step 130 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
-    step 160 gpu-triton $PYTEST_GPU tests/test_attention_triton.py
+  attn)  # issue 6: every attention GPU test, then Nsight Compute on the tuned fused-score kernels (the sweep is the
+    # `sweep` phase's). Cold, 6 chunked tests took 97 s (seventh session, H200): the limits allow for compiling.
+    step 200 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
+    step 200 gpu-triton $PYTEST_GPU tests/test_attention_triton.py
     step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
-      --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py
-    attn_sweep 100 ;;
+      --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py ;;
   layout)  # issue 7: the channels-last activation layout (lib-auto-cfirst) against channels-first (lib-auto), same run;
     # the model timings first (the least known), then the layout's GPU tests, training, the profile
     model_6890 80 --only plain,lib-auto,lib-auto-cfirst,lib-auto-graph
@@ -116,7 +116,7 @@ case "$phase" in
       -k "channels_last or channels-last or (6890 and default and (transposed or split))"
     train_6890 60 plain,lib-auto,lib-auto-cfirst,lib-auto-graph
     profile_6890 90 lib-auto,lib-auto-cfirst   # 50 s ran out on a cold H200 (seventh session)
-    step 40 gpu-train-graph $PYTEST_GPU tests/test_cli.py -k cuda_graph
+    step 40 gpu-train-graph $PYTEST_GPU tests/test_cli.py tests/test_bench_cli.py -k "cuda_graph or graph_replay"
     step 180 spadain-layouts python bench/spadain_gpu.py --layouts first,last --variants --out "$R" ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
