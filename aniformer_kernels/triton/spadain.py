@@ -64,23 +64,25 @@ MAX_COND_CHANNELS = 16
 _MAX_TILE = 1024 if _INTERPRET else 8192
 # Channels-last tiles (channels x vertices) are smaller than channels-first rows: 4,096 elements at 8 warps. Measured
 # (H200, seventh session, `bench/spadain_gpu.py --variants`: single op, bf16, B = 6, V = 6,890, CUDA-graph device
-# time, fwd / bwd ms): C = 256 0.085 / 0.216 and C = 1024 0.280 / 0.607 here; 2,048 at 8 warps (spill-free under
-# ptxas sm_90) 0.086 / 0.273 and 0.307 / 0.805; 8,192 at 16 warps (the channels-first tile, which spills 352 bytes
-# per thread in the single-set backward and 1,648 in the dual's) 0.083 / 0.286 and 0.243 / 0.853.
+# time, fwd / bwd ms): C = 256 0.085 / 0.216 and C = 1024 0.280 / 0.607 here; 2,048 at 8 warps 0.086 / 0.273 and
+# 0.307 / 0.805; 8,192 at 16 warps (the channels-first tile) 0.083 / 0.286 and 0.243 / 0.853. ptxas (sm_90, triton
+# 3.9, unit channel stride, bf16 16 x 256 at 8 warps): the single-set kernels do not spill (backward 247
+# registers); the dual's backward spills 432 / 496 bytes per thread in phases 0 / 1 (at 16 x 128: 360 / 400).
 _CL_TILE = 4096
 _CL_WARPS = 8
 
 
 @triton.jit
-def _gamma_beta(cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC: tl.constexpr,
+def _gamma_beta(cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC: tl.constexpr,
                 BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr):
-    """gamma, beta (BLOCK_C, BLOCK_V) float32 from the CC condition rows at ``cond_ptrs`` (vertex pointers)."""
+    """gamma, beta (BLOCK_C, BLOCK_V) float32 from the CC condition rows at ``cond_ptrs`` (vertex pointers).
+    WG, WB are (CC, C) (:func:`_launch_params`): each k reads BLOCK_C consecutive floats."""
     gamma = tl.zeros([BLOCK_C, BLOCK_V], tl.float32) + tl.load(BG + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None]
     beta = tl.zeros([BLOCK_C, BLOCK_V], tl.float32) + tl.load(BB + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None]
     for k in tl.static_range(CC):
         ck = tl.load(cond_ptrs + k * scc, mask=vmask, other=0.0).to(tl.float32)[None, :]
-        gamma += tl.load(WG + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None] * ck
-        beta += tl.load(WB + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None] * ck
+        gamma += tl.load(WG + k * C + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None] * ck
+        beta += tl.load(WB + k * C + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None] * ck
     return gamma, beta
 
 
@@ -93,11 +95,11 @@ def _modulate(x, mean, rstd, gamma, beta, RELU: tl.constexpr):
 
 
 @triton.jit
-def _modulate_store(x, mean, rstd, cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, out_ptrs, mask,
+def _modulate_store(x, mean, rstd, cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, out_ptrs, mask,
                     CC: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr, RELU: tl.constexpr):
     """One parameter set's output tile: gamma, beta recomputed from cond, the modulated (relu'd) x stored at
     ``out_ptrs`` in the output's dtype."""
-    gamma, beta = _gamma_beta(cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+    gamma, beta = _gamma_beta(cond_ptrs, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V)
     y = _modulate(x, mean, rstd, gamma, beta, RELU)
     tl.store(out_ptrs, y.to(out_ptrs.dtype.element_ty), mask=mask)
 
@@ -155,10 +157,10 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
         x = tl.load(x_rows + ar[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
         mean, m2 = _chunk_stats(x, m, vf)
         rstd = 1.0 / tl.sqrt(m2 / vf + eps)
-        _modulate_store(x, mean, rstd, c_base + ar * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask,
+        _modulate_store(x, mean, rstd, c_base + ar * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C,
                         y_rows + ar[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
         if DUAL:
-            _modulate_store(x, mean, rstd, c_base + ar * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
+            _modulate_store(x, mean, rstd, c_base + ar * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, C,
                             y2_rows + ar[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
     else:
         if PHASE == 2:   # the statistics of whole rows, from the slices' partials of the PHASE 1 launch
@@ -190,11 +192,11 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
                 vmask = offs_v < v1
                 m = cmask[:, None] & vmask[None, :]
                 x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-                _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask,
+                _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C,
                                 y_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
                 if DUAL:
                     _modulate_store(x, mean, rstd, c_base + offs_v * scv, scc, vmask, WG2, BG2, WB2, BB2, offs_c,
-                                    cmask, y2_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
+                                    cmask, C, y2_rows + offs_v[None, :] * syv, m, CC, BLOCK_C, BLOCK_V, RELU)
     if PHASE != 1:
         smask = cmask & ((offs_c * 0 + pid_s) == 0)   # one slice's programs write the (B, C) statistics
         tl.store(MEAN + b * C + offs_c, mean, mask=smask)
@@ -222,10 +224,10 @@ def _param_sums(gx, g, cond_ptrs, scc, vmask, acc_w, acc_b, CC: tl.constexpr, CC
 
 
 @triton.jit
-def _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC: tl.constexpr,
+def _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC: tl.constexpr,
               BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr, RELU: tl.constexpr):
     """xhat, the masked output gradient and dxhat of one parameter set on one tile (gamma, beta recomputed)."""
-    gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+    gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V)
     return _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
 
 
@@ -290,7 +292,7 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         cptr = c_base + offs_v * scv
         x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
         g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
-        xhat, g, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
+        xhat, g, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC,
                                    BLOCK_C, BLOCK_V, RELU)
         gx = g * xhat
         if DUAL:
@@ -299,8 +301,8 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
             s_g += tl.sum(g, axis=1)
             acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
             g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
-            _, g2, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, CC,
-                                      BLOCK_C, BLOCK_V, RELU)
+            _, g2, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, C,
+                                      CC, BLOCK_C, BLOCK_V, RELU)
             gx2 = g2 * xhat
             s_gx2 += tl.sum(gx2, axis=1)
             s_g2 += tl.sum(g2, axis=1)
@@ -335,12 +337,12 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
             cptr = c_base + offs_v * scv
             x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
             g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
-            xhat, _, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC,
+            xhat, _, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC,
                                        BLOCK_C, BLOCK_V, RELU)
             if DUAL:
                 g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
                 _, _, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
-                                         CC, BLOCK_C, BLOCK_V, RELU)
+                                         C, CC, BLOCK_C, BLOCK_V, RELU)
                 dxhat += dxhat2
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
@@ -370,12 +372,12 @@ def _dcond_kernel(G, X, COND, WG, BG, WB, BB, MEAN, RSTD, DCOND, C, V,
         g = tl.load(G + b * sgb + offs_c[:, None] * sgc + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
         mean = tl.load(MEAN + b * C + offs_c, mask=cmask, other=0.0)
         rstd = tl.load(RSTD + b * C + offs_c, mask=cmask, other=0.0)
-        gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, CC, BLOCK_C, BLOCK_V)
+        gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V)
         xhat, g, _ = _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
         gx = g * xhat
         for k in tl.static_range(CC):
-            wgk = tl.load(WG + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None]
-            wbk = tl.load(WB + offs_c * CC + k, mask=cmask, other=0.0).to(tl.float32)[:, None]
+            wgk = tl.load(WG + k * C + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None]
+            wbk = tl.load(WB + k * C + offs_c, mask=cmask, other=0.0).to(tl.float32)[:, None]
             acc += tl.where(kk == k, tl.sum(wgk * gx + wbk * g, axis=0)[None, :], 0.0)
     tl.store(DCOND + b * CC * V + kk * V + offs_v[None, :], acc.to(DCOND.dtype.element_ty),
              mask=(kk < CC) & vmask[None, :])
@@ -476,8 +478,11 @@ def _empty_like_fake(x):
 
 
 def _launch_params(wg, bg, wb, bb):
-    # The parameters are tiny (C x Cc); a contiguous copy makes the kernels' [c * CC + k] indexing valid.
-    return wg.contiguous(), bg.contiguous(), wb.contiguous(), bb.contiguous()
+    # The weights go transposed, (Cc, C) contiguous: a program reads condition channel k's weights for its BLOCK_C
+    # consecutive channels, which vectorises. Read as (C, Cc) rows the loads were scalar (stride Cc): on a
+    # channels-last tile 8 weight loads per channel per thread in every V chunk (ptxas sm_90, bf16 16 x 256 forward:
+    # 99 scalar 32-bit loads per chunk beside 12 vector ones). The copies are tiny (C x Cc floats).
+    return wg.t().contiguous(), bg.contiguous(), wb.t().contiguous(), bb.contiguous()
 
 
 def _on_device(x):
