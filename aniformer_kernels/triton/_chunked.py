@@ -356,7 +356,10 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
     tl.store(LT + so, tl.sum(e, axis=1), mask=m_i)
 
 
-@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v"], **_BY_DTYPE)
+# The chunk's row count is in the key: the grid is (Cv / BLOCK_CV) x (rows / BLOCK_M) x g, independent of V, so a
+# config tuned on V = 6,890's 3,456-row chunks (the H100 chose BLOCK_M 128 x BLOCK_CV 256: 108 programs) would be
+# reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36 programs for 132 SMs.
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows"], **_BY_DTYPE)
 @triton.jit
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b, st_r,
             so_b, so_c, so_v, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
