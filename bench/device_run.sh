@@ -12,6 +12,7 @@
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
 #                                    #   the profile, SPAdaIN in both layouts (~7 min)
+#   bash bench/device_run.sh long    # V = 27,554: model inference, its profile, the training step (~7 min)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -19,7 +20,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|sweep|layout|build|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|sweep|layout|long|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -118,6 +119,13 @@ case "$phase" in
     profile_6890 90 lib-auto,lib-auto-cfirst   # 50 s ran out on a cold H200 (seventh session)
     step 40 gpu-train-graph $PYTEST_GPU tests/test_cli.py tests/test_bench_cli.py -k "cuda_graph or graph_replay"
     step 180 spadain-layouts python bench/spadain_gpu.py --layouts first,last --variants --out "$R" ;;
+  long)  # issue 7 at V = 27,554: inference with and without graphs, the profile, the training step (lib-auto, ckpt)
+    step 150 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
+      --out "$R/model-27554"
+    step 120 profile-27554 python bench/profile_model.py --V 27554 --batch 2 --dtype bf16 --impl lib-auto \
+      --out "$R/profile-27554"
+    step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
+      --out "$R/train-27554" ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
     attn_sweep 100
@@ -155,6 +163,6 @@ case "$phase" in
     step 40 precision-checkpoint python bench/precision_report.py --checkpoint "$R/fused/checkpoint.pt" \
       --device cuda --out "$R/precision"
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision" ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|sweep|layout|build|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|sweep|layout|long|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
