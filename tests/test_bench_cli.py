@@ -288,3 +288,32 @@ def test_profile_breakdown_on_cpu(tmp_path):
             if r["impl"] == "plain" and t["name"] == "aten::bmm":
                 assert t["category"] == "attention", t
     assert "| model | plain | 37 |" in (tmp_path / "profile.md").read_text()
+
+
+def test_seed_spread_summary_math():
+    seed_spread = pytest.importorskip("bench.seed_spread")
+    runs = {"fp32": {"0": {"a": 10.0, "baseline:a": 50.0}, "1": {"a": 14.0, "baseline:a": 50.0}},
+            "bf16": {"0": {"a": 11.0, "baseline:a": 50.0}, "1": {"a": 14.0, "baseline:a": 50.0}}}
+    s = seed_spread.summarise(runs, [0, 1])
+    assert list(s) == ["a"]
+    assert s["a"]["fp32"]["mean"] == pytest.approx(12.0) and s["a"]["fp32"]["std"] == pytest.approx(8 ** 0.5)
+    assert s["a"]["same_seed_gap"] == pytest.approx([0.1, 0.0])
+    md = seed_spread.markdown(s, [0, 1], ["fp32", "bf16"])
+    assert "| a | 12.00 ± 2.83 (24 %) | 12.50 ± 2.12 (17 %) | 10.0 %, 0.0 % |" in md
+
+
+def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
+    """One seed, both paths, the CLI end to end (on the CPU the bf16 path is bfloat16 autocast)."""
+    tiny = ["--steps", "2", "--vertices", "200", "--sequence-frames", "8", "--feat-channels", "8",
+            "--encoder-channels", "8", "8", "8", "8", "--batch-size", "2", "--pairs-per-epoch", "6",
+            "--target-pose", "rest", "--save-every", "10000"]
+    root = pathlib.Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "bench/seed_spread.py", "--seeds", "0", "--pairs", "2", "--out",
+                        str(tmp_path), "--", *tiny], cwd=root, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = json.loads((tmp_path / "seed_spread.json").read_text())
+    assert set(report["runs"]) == {"fp32", "bf16"}
+    for split, row in report["summary"].items():
+        assert row["fp32"]["std"] is None and len(row["same_seed_gap"]) == 1
+        assert all(math.isfinite(v) and v > 0 for p in ("fp32", "bf16") for v in row[p]["values"])
+    assert (tmp_path / "seed_spread.md").read_text().startswith("PMD x 1e-4 per split")

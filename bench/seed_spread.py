@@ -1,0 +1,117 @@
+"""Run-to-run spread of PMD against the precision gap (issue 4's "within 3 %" criterion).
+
+Trains the same schedule once per (seed, path) with ``python -m aniformer train`` and evaluates each checkpoint
+with ``python -m aniformer eval``; a path is a name and the extra training flags, by default
+
+* ``fp32`` -- ``--backend reference`` in float32 (the oracle);
+* ``bf16`` -- ``--bf16`` with ``--backend auto`` (on a GPU the fused kernels; on a CPU the reference ops under
+  bfloat16 autocast, which measures bf16 rounding but not our kernels).
+
+The report gives, per split, each run's PMD, each path's mean and sample standard deviation over the seeds, and
+for every seed the relative gap |bf16 - fp32| / fp32 of that same-seed pair. A same-seed gap is only evidence about
+the fast path where it is clearly larger than the spread between seeds of one path. Everything after ``--`` goes to
+``aniformer train`` unchanged (the schedule).
+
+    python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32] -- --steps 500 --vertices 400 ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from typing import Dict, List
+
+PATHS = {"fp32": ["--backend", "reference"], "bf16": ["--bf16", "--backend", "auto"]}
+
+
+def _run(cmd: List[str], log: str) -> None:
+    with open(log, "w") as f:
+        rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+    if rc != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed with exit code {rc}; see {log}")
+
+
+def train_and_eval(out: str, seed: int, path: str, train_args: List[str], pairs: int) -> Dict[str, float]:
+    """PMD x 1e-4 per split (and the baseline's under ``baseline:<split>``) of one run."""
+    run_dir = os.path.join(out, f"seed{seed}-{path}")
+    t0 = time.time()
+    _run([sys.executable, "-m", "aniformer", "train", "--seed", str(seed), "--no-progress", "--out", run_dir,
+          *PATHS[path], *train_args], run_dir + ".train.log")
+    t_train = time.time() - t0
+    report = os.path.join(run_dir, "eval.json")
+    _run([sys.executable, "-m", "aniformer", "eval", "--checkpoint", os.path.join(run_dir, "checkpoint.pt"),
+          "--pairs", str(pairs), "--out", report], run_dir + ".eval.log")
+    with open(report) as f:
+        splits = json.load(f)["splits"]
+    pmd = {name: s["pmd_x1e-4"] for name, s in splits.items()}
+    pmd.update({f"baseline:{name}": s["baseline_pmd_x1e-4"] for name, s in splits.items()})
+    pmd["train_seconds"] = t_train
+    return pmd
+
+
+def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) -> dict:
+    """Per split: each path's mean and sample std over seeds, and the same-seed relative gaps bf16 vs fp32."""
+    splits = [k for k in next(iter(next(iter(runs.values())).values())) if ":" not in k and k != "train_seconds"]
+    out = {}
+    for split in splits:
+        row = {}
+        for path, by_seed in runs.items():
+            vals = [by_seed[str(s)][split] for s in seeds]
+            row[path] = {"mean": statistics.fmean(vals), "std": statistics.stdev(vals) if len(vals) > 1 else None,
+                         "values": vals}
+        if {"fp32", "bf16"} <= set(runs):
+            row["same_seed_gap"] = [abs(runs["bf16"][str(s)][split] - runs["fp32"][str(s)][split])
+                                    / runs["fp32"][str(s)][split] for s in seeds]
+        out[split] = row
+    return out
+
+
+def markdown(summary: dict, seeds: List[int], paths: List[str]) -> str:
+    lines = [f"PMD x 1e-4 per split; seeds {', '.join(map(str, seeds))}; mean ± sample std over seeds "
+             "(std / mean in brackets), and the same-seed gaps |bf16 - fp32| / fp32.", "",
+             "| split | " + " | ".join(paths) + " | same-seed gaps |", "| --- |" + " --: |" * (len(paths) + 1)]
+    for split, row in summary.items():
+        cells = []
+        for p in paths:
+            m, s = row[p]["mean"], row[p]["std"]
+            cells.append(f"{m:.2f}" + (f" ± {s:.2f} ({100 * s / m:.0f} %)" if s is not None else ""))
+        gaps = ", ".join(f"{100 * g:.1f} %" for g in row.get("same_seed_gap", []))
+        lines.append(f"| {split} | " + " | ".join(cells) + f" | {gaps or '—'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    train_args = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[:argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--paths", nargs="+", choices=sorted(PATHS), default=["fp32", "bf16"])
+    p.add_argument("--pairs", type=int, default=32, help="eval pairs per split")
+    p.add_argument("--out", required=True)
+    a = p.parse_args(own)
+    os.makedirs(a.out, exist_ok=True)
+    runs: Dict[str, Dict[str, Dict[str, float]]] = {path: {} for path in a.paths}
+    for seed in a.seeds:
+        for path in a.paths:
+            runs[path][str(seed)] = train_and_eval(a.out, seed, path, train_args, a.pairs)
+            print(f"seed {seed} {path}: " + ", ".join(f"{k} {v:.2f}" for k, v in runs[path][str(seed)].items()
+                                                       if ":" not in k), flush=True)
+    summary = summarise(runs, a.seeds)
+    with open(os.path.join(a.out, "seed_spread.json"), "w") as f:
+        json.dump({"seeds": a.seeds, "train_args": train_args, "pairs": a.pairs, "runs": runs,
+                   "summary": summary}, f, indent=1)
+    md = markdown(summary, a.seeds, a.paths)
+    with open(os.path.join(a.out, "seed_spread.md"), "w") as f:
+        f.write(md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
