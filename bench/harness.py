@@ -8,7 +8,8 @@ Timing (:func:`measure`)
        (absolute: weights, optimizer state and one input set included), ``base_mib`` what was allocated before it;
        for a callable that replays CUDA graphs (``graph_capture=True``) the peak is also read over its build and
        first call, where the capture allocates the graph's private pool: a replay allocates nothing, so the call
-       alone would report only the static tensors (428 MiB for a training step whose capture needs ~2.5 GiB);
+       alone would report only the static tensors (0.42 GiB for a graphed training step whose eager run peaks at
+       2.4 GiB, H200);
        its duration sets the repetition count, ``reps = clamp(target_s / duration, min_reps, max_reps)``;
     4. more input sets are built until all sets together exceed twice the L2 (capped at ``max_sets``), so that
        consecutive calls do not find their inputs in cache;
