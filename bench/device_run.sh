@@ -118,7 +118,7 @@ case "$phase" in
     train_6890 60 plain,lib-auto,lib-auto-cfirst,lib-auto-graph
     profile_6890 90 lib-auto,lib-auto-cfirst   # 50 s ran out on a cold H200 (seventh session)
     step 40 gpu-train-graph $PYTEST_GPU tests/test_cli.py tests/test_bench_cli.py -k "cuda_graph or graph_replay"
-    step 180 spadain-layouts python bench/spadain_gpu.py --layouts first,last --variants --out "$R" ;;
+    step 220 spadain-layouts python bench/spadain_gpu.py --layouts first,last --variants --out "$R" ;;
   long)  # issue 7 at V = 27,554: inference with and without graphs, the profile, the training step (lib-auto, ckpt)
     step 150 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
       --out "$R/model-27554"

@@ -358,27 +358,33 @@ def main():
         # table: 8,192 / 16 spilled, 2,048 / 8 did not; the seventh session's H200 run chose 4,096 / 8).
         # Channels per program (block_c; None: _cl_block_c's choice, 16 at these sizes) trades the backward's
         # shuffles against its cross-warp reductions (ptxas sm_90, single-set backward per chunk: 16 x 256 560
-        # shuffles / 62 barriers, 32 x 128 480 / 48, 64 x 64 400 / 88; seventh session), so it is swept too.
-        cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v, tri_spadain._cl_block_c)
+        # shuffles / 62 barriers, 32 x 128 480 / 48, 64 x 64 400 / 88; seventh session), so it is swept too, and
+        # so is _ACC_TILES (no shuffles in the chunk loop; spill-free for one set at 2,048 and 1,024, not 4,096).
+        cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v, tri_spadain._cl_block_c,
+                      tri_spadain._ACC_TILES)
         cl_variants = []
         result["triton_cl_variants"] = cl_variants
-        for tile, warps, split, block_c in ((8192, 16, False, None), (2048, 8, False, None), (2048, 8, True, None),
-                                            (4096, 8, True, None), (1024, 4, True, None), (4096, 8, True, 32),
-                                            (4096, 8, True, 64)):
-            tri_spadain._CL_TILE, tri_spadain._CL_WARPS = tile, warps
+        for tile, warps, split, block_c, acc in (
+                (8192, 16, False, None, False), (2048, 8, False, None, False), (2048, 8, True, None, False),
+                (4096, 8, True, None, False), (1024, 4, True, None, False), (4096, 8, True, 32, False),
+                (4096, 8, True, 64, False), (2048, 8, True, None, True), (1024, 8, True, None, True),
+                (1024, 4, True, None, True)):
+            tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._ACC_TILES = tile, warps, acc
             tri_spadain._split_v = cl_default[2] if split else (lambda x, block_c, block_v, one_tile: 1)
             tri_spadain._cl_block_c = cl_default[3] if block_c is None else (lambda B, C, elt, sms, n=block_c: n)
             for C in (256, 1024):
                 B, V, dtype = 6, 6890, DTYPES["bf16"]
                 x_bytes = B * C * V * dtype.itemsize
                 sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)), layout="last")
-                row = {"cl_tile": tile, "warps": warps, "split": split, "block_c": block_c, "C": C, "V": V,
+                row = {"cl_tile": tile, "warps": warps, "split": split, "block_c": block_c, "acc_tiles": acc,
+                       "C": C, "V": V,
                        "err": max(check("triton", *sets[0], params).values())}
                 row.update(time_case_graphs("triton", sets, params))
                 cl_variants.append(row)
                 del sets
                 save()
-        tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v, tri_spadain._cl_block_c = cl_default
+        (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v, tri_spadain._cl_block_c,
+         tri_spadain._ACC_TILES) = cl_default
         # The CUDA kernels' rows (channels) per block, forced, at C = 512 (0 = the heuristic the op uses).
         ext = cuda_spadain.load_extension()
         rows_variants = []
@@ -444,7 +450,8 @@ def main():
         times = (f"fwd {v['fwd_graph_ms']:.3f} bwd {v['bwd_graph_ms']:.3f} ms" if "fwd_graph_ms" in v
                  else v.get("graph_error"))
         print(f"triton channels-last tile {v['cl_tile']} warps {v['warps']} split {v['split']} block_c "
-              f"{v.get('block_c')} bf16 C={v['C']} V={v['V']}: {times} (device time) err {v['err']:.1e}")
+              f"{v.get('block_c')} acc_tiles {v.get('acc_tiles')} bf16 C={v['C']} V={v['V']}: {times} (device "
+              f"time) err {v['err']:.1e}")
     for v in result.get("triton_tile_variants", []):
         print(f"triton max_tile {v['max_tile']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms "
               f"bwd {v['bwd_ms']:.3f} ms err {max(v['err'].values()):.1e}")

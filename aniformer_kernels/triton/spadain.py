@@ -70,6 +70,11 @@ _MAX_TILE = 1024 if _INTERPRET else 8192
 # registers); the dual's backward spills 432 / 496 bytes per thread in phases 0 / 1 (at 16 x 128: 360 / 400).
 _CL_TILE = 4096
 _CL_WARPS = 8
+# Backward, V walked in chunks: keep the statistics' and parameter partials' sums as element-wise tiles across the
+# chunks and reduce over V once (ACC_TILES), instead of 2 (Cc + 2) cross-thread reductions in every chunk (the
+# 560 shuffles and 62 barriers per chunk counted in the channels-last PTX, seventh session), for 2 (Cc + 3) more
+# live tiles. Off until timed: `bench/spadain_gpu.py --variants` sweeps it.
+_ACC_TILES = False
 
 
 @triton.jit
@@ -247,7 +252,8 @@ def _store_partials(PART, b, C, offs_c, cmask, acc_w, acc_b, s_gx, s_g, CC: tl.c
 def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, DX, PART, PART2, PSUM, C, V,
                 SLICE, NS, sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv, sdb, sdc, sdv, sg2b, sg2c, sg2v,
                 CC: tl.constexpr, CCP: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr,
-                BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr):
+                BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr,
+                ACC_TILES: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
     # Program (c, b, s) owns vertices [v0, v1) (PHASE 0: all of them; see _split_v).
@@ -276,6 +282,19 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         s_g2 = tl.zeros([BLOCK_C], tl.float32)
         acc_w2 = tl.zeros([BLOCK_C, CCP], tl.float32)
         acc_b2 = tl.zeros([BLOCK_C, CCP], tl.float32)
+    if ACC_TILES:   # (never with ONE_TILE) element-wise sums over the chunks, reduced over V once after pass 1
+        kk3 = tl.arange(0, CCP)
+        t_dxhat = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+        t_dxhat_xhat = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+        t_gx = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+        t_g = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+        t_w = tl.zeros([BLOCK_C, BLOCK_V, CCP], tl.float32)
+        t_b = tl.zeros([BLOCK_C, BLOCK_V, CCP], tl.float32)
+        if DUAL:
+            t_gx2 = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+            t_g2 = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+            t_w2 = tl.zeros([BLOCK_C, BLOCK_V, CCP], tl.float32)
+            t_b2 = tl.zeros([BLOCK_C, BLOCK_V, CCP], tl.float32)
     # Pass 1 (the only one when the rows fit in registers, ONE_TILE): the sums for dx and the parameter partials of
     # each set; the sets' dxhat add up (dx is linear in dxhat). Otherwise pass 2 recomputes dxhat chunk by chunk.
     # PHASE 1 runs pass 1 over its slice and stores the sums; PHASE 2 adds up the slices' sums and runs pass 2.
@@ -295,7 +314,27 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         xhat, g, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC,
                                    BLOCK_C, BLOCK_V, RELU)
         gx = g * xhat
-        if DUAL:
+        if ACC_TILES:
+            # The condition rows of the chunk as one (BLOCK_V, CCP) tile: t_w[c, v, k] += gx[c, v] cond[k, v].
+            c3 = tl.load(cptr[:, None] + kk3[None, :] * scc, mask=vmask[:, None] & (kk3[None, :] < CC),
+                         other=0.0).to(tl.float32)[None, :, :]
+            t_gx += gx
+            t_g += g
+            t_w += gx[:, :, None] * c3
+            t_b += g[:, :, None] * c3
+            if DUAL:
+                g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
+                _, g2, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
+                                          C, CC, BLOCK_C, BLOCK_V, RELU)
+                gx2 = g2 * xhat
+                t_gx2 += gx2
+                t_g2 += g2
+                t_w2 += gx2[:, :, None] * c3
+                t_b2 += g2[:, :, None] * c3
+                dxhat += dxhat2
+            t_dxhat += dxhat
+            t_dxhat_xhat += dxhat * xhat
+        elif DUAL:
             # Set 1's parameter sums before set 2's tiles are loaded, so that g is dead by then (fewer live tiles).
             s_gx += tl.sum(gx, axis=1)
             s_g += tl.sum(g, axis=1)
@@ -320,6 +359,18 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         if ONE_TILE:
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
+    if ACC_TILES:
+        s_dxhat = tl.sum(t_dxhat, axis=1)
+        s_dxhat_xhat = tl.sum(t_dxhat_xhat, axis=1)
+        s_gx = tl.sum(t_gx, axis=1)
+        s_g = tl.sum(t_g, axis=1)
+        acc_w = tl.sum(t_w, axis=1)
+        acc_b = tl.sum(t_b, axis=1)
+        if DUAL:
+            s_gx2 = tl.sum(t_gx2, axis=1)
+            s_g2 = tl.sum(t_g2, axis=1)
+            acc_w2 = tl.sum(t_w2, axis=1)
+            acc_b2 = tl.sum(t_b2, axis=1)
     if PHASE == 1:
         psum = PSUM + ((b * NS + pid_s) * 2) * C + offs_c
         tl.store(psum, s_dxhat, mask=cmask)
@@ -530,7 +581,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
             grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], psum, C, V,
             length, ns, *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
             CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-            DUAL=len(sets) == 2, PHASE=phase, num_warps=num_warps)
+            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=_ACC_TILES and not one_tile, num_warps=num_warps)
     out = []
     for part, p in zip(parts, sets):   # part: (B NS, 2 Cc + 2, C)
         out += param_grads(part.sum(dim=0).t(), p)
