@@ -380,6 +380,10 @@ def main():
                        "C": C, "V": V,
                        "err": max(check("triton", *sets[0], params).values())}
                 row.update(time_case_graphs("triton", sets, params))
+                # The residual block's dual op too (its backward holds twice the sums, and spills sooner).
+                params2 = make_sets(B, C, 1, dtype, 1, seed=1)[1]
+                dual = time_case_graphs("dual-triton", sets, params + params2, fn=pair_fn("dual-triton"))
+                row.update({f"dual_{k}": v for k, v in dual.items()})
                 cl_variants.append(row)
                 del sets
                 save()
@@ -449,6 +453,8 @@ def main():
     for v in result.get("triton_cl_variants", []):
         times = (f"fwd {v['fwd_graph_ms']:.3f} bwd {v['bwd_graph_ms']:.3f} ms" if "fwd_graph_ms" in v
                  else v.get("graph_error"))
+        if "dual_fwd_graph_ms" in v:
+            times += f", dual fwd {v['dual_fwd_graph_ms']:.3f} bwd {v['dual_bwd_graph_ms']:.3f} ms"
         print(f"triton channels-last tile {v['cl_tile']} warps {v['warps']} split {v['split']} block_c "
               f"{v.get('block_c')} acc_tiles {v.get('acc_tiles')} bf16 C={v['C']} V={v['V']}: {times} (device "
               f"time) err {v['err']:.1e}")
