@@ -364,9 +364,9 @@ def main():
                       tri_spadain._ACC_TILES)
         cl_variants = []
         result["triton_cl_variants"] = cl_variants
+        # (The seventh session's 8,192 / 16 and unsplit rows are not repeated: the default and its neighbours are.)
         for tile, warps, split, block_c, acc in (
-                (8192, 16, False, None, False), (2048, 8, False, None, False), (2048, 8, True, None, False),
-                (4096, 8, True, None, False), (1024, 4, True, None, False), (4096, 8, True, 32, False),
+                (4096, 8, True, None, False), (2048, 8, True, None, False), (4096, 8, True, 32, False),
                 (4096, 8, True, 64, False), (2048, 8, True, None, True), (1024, 8, True, None, True),
                 (1024, 4, True, None, True)):
             tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._ACC_TILES = tile, warps, acc
