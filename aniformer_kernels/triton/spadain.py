@@ -70,10 +70,11 @@ _MAX_TILE = 1024 if _INTERPRET else 8192
 # registers); the dual's backward spills 432 / 496 bytes per thread in phases 0 / 1 (at 16 x 128: 360 / 400).
 _CL_TILE = 4096
 _CL_WARPS = 8
-# Backward, V walked in chunks: keep the statistics' and parameter partials' sums as element-wise tiles across the
-# chunks and reduce over V once (ACC_TILES), instead of 2 (Cc + 2) cross-thread reductions in every chunk (the
-# 560 shuffles and 62 barriers per chunk counted in the channels-last PTX, seventh session), for 2 (Cc + 3) more
-# live tiles. Off until timed: `bench/spadain_gpu.py --variants` sweeps it.
+# V walked in chunks: keep the sums as element-wise tiles across the chunks and reduce over V once (ACC_TILES),
+# instead of cross-thread reductions in every chunk: in the backward 2 (Cc + 2) of them (560 shuffles and 46
+# barriers in the chunk loop of the channels-last PTX, bf16 16 x 256, seventh session) for 2 (CCP + 2) live tiles;
+# in the forward's statistics pass the chunk's (mean, M2) (112 shuffles) for per-position Welford tiles merged
+# with Chan's formula at the end. Off until timed: `bench/spadain_gpu.py --variants` sweeps it.
 _ACC_TILES = False
 
 
@@ -118,6 +119,15 @@ def _chunk_stats(x, mask, n):
 
 
 @triton.jit
+def _chan_combine(n_a, mean_a, m2_a, n_b, mean_b, m2_b):
+    """Chan et al.'s merge of two (count, mean, M2) summaries; empty ones (count 0) leave the other unchanged."""
+    n = n_a + n_b
+    w = tl.where(n > 0, n_b / tl.maximum(n, 1.0), 0.0)
+    delta = mean_b - mean_a
+    return n, mean_a + delta * w, m2_a + m2_b + delta * delta * n_a * w
+
+
+@triton.jit
 def _merge_stats(PSTAT, b, NS, C, offs_c, cmask, BLOCK_C: tl.constexpr):
     """(mean, M2) of whole rows from the NS slices' (n, mean, M2) in PSTAT (B, NS, 3, C), merged in slice order
     (Chan et al.'s update, as between the chunks of one slice): deterministic."""
@@ -141,7 +151,7 @@ def _merge_stats(PSTAT, b, NS, C, offs_c, cmask, BLOCK_C: tl.constexpr):
 def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, PSTAT, C, V, SLICE, NS,
                 sxb, sxc, sxv, scb, scc, scv, syb, syc, syv, eps,
                 CC: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr,
-                ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr):
+                ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr, ACC_TILES: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
     # Program (c, b, s) owns vertices [v0, v1) (PHASE 0: all of them; see _split_v).
@@ -170,6 +180,21 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
     else:
         if PHASE == 2:   # the statistics of whole rows, from the slices' partials of the PHASE 1 launch
             mean, m2 = _merge_stats(PSTAT, b, NS, C, offs_c, cmask, BLOCK_C)
+        elif ACC_TILES:  # Welford per tile position across the chunks, then Chan's merge over the positions once
+            t_n = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+            t_mean = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+            t_m2 = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
+            for start in range(v0, v1, BLOCK_V):
+                offs_v = start + ar
+                m = cmask[:, None] & (offs_v < v1)[None, :]
+                x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
+                # A slice is whole chunks but its last, so a valid position's count is the chunk index + 1.
+                inv = 1.0 / ((start - v0) // BLOCK_V + 1.0)
+                t_n = tl.where(m, t_n + 1.0, t_n)
+                delta = tl.where(m, x - t_mean, 0.0)
+                t_mean += delta * inv
+                t_m2 += delta * (x - t_mean)
+            n, mean, m2 = tl.reduce((t_n, t_mean, t_m2), 1, _chan_combine)
         else:            # the slice's (PHASE 0: the row's) statistics, chunk by chunk
             mean = tl.zeros([BLOCK_C], tl.float32)
             m2 = tl.zeros([BLOCK_C], tl.float32)
@@ -558,7 +583,7 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
             x, cond, *params[0], ys[0], *second, mean, rstd, pstat, C, V, length, ns,
             x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
             float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile, DUAL=dual,
-            PHASE=phase, num_warps=num_warps)
+            PHASE=phase, ACC_TILES=_ACC_TILES and not one_tile, num_warps=num_warps)
     return (*ys, mean, rstd)
 
 
