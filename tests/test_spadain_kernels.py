@@ -1,6 +1,7 @@
 """The fused SPAdaIN kernels (Triton, CUDA C++) against the reference op in float64: forward, every gradient (dx,
 dcond, the four parameter gradients), relu on and off, V = 1 and 7, strided inputs, both Triton code paths (rows in
-registers, chunked rows), large constant offsets, argument errors and backend selection.
+registers, chunked rows), large constant offsets, argument errors and backend selection, and (compiled for sm_90
+without a GPU) that the ACC_TILES variant leaves no warp shuffle in its chunk loops.
 
 On CPU the Triton kernels run under TRITON_INTERPRET=1 (set by conftest.py); the tests marked ``gpu`` run both
 backends at real shapes in every dtype, with the 2x rule for low precision: a kernel's error against float64 may be
@@ -124,6 +125,34 @@ def test_channels_last_grids_split_v_until_two_programs_per_sm(monkeypatch):
     assert tri_spadain._split_v(cf, 16, 512, False) == 1
     assert tri_spadain._split_v(cl, 16, 512, True) == 1
     assert tri_spadain._slices(6890, 512, 1) == (7168, 1)
+
+
+@pytest.mark.parametrize("kind, dual", [("fwd", False), ("bwd", False), ("bwd", True)])
+def test_acc_tiles_leave_no_cross_thread_reduction_in_the_chunk_loops(kind, dual):
+    """The point of ``_ACC_TILES``, checked in the PTX Triton emits for sm_90 (compiled without a GPU, in a process
+    outside the interpreter): with it no loop over the V chunks holds a warp shuffle; without it the statistics
+    loop does (the control that shows the count finds the reductions)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import triton
+    ptxas = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+    if not os.path.exists(ptxas):
+        pytest.skip("this triton has no bundled ptxas (sm_90 compiles need it)")
+    from ptx_loops import API_MISMATCH as ptx_loops_api_mismatch_code
+    script = os.path.join(os.path.dirname(__file__), "ptx_loops.py")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    counts = {}
+    for acc in (False, True):
+        r = subprocess.run([sys.executable, script, kind, "16", "128", str(int(acc)), str(int(dual))],
+                           capture_output=True, text=True, env=env, timeout=600)
+        if r.returncode == ptx_loops_api_mismatch_code:
+            pytest.skip(r.stdout.strip())
+        assert r.returncode == 0, r.stderr[-2000:]
+        counts[acc] = json.loads(r.stdout.strip().splitlines()[-1])["loops"]
+    assert counts[False] and max(shfl for shfl, _ in counts[False]) > 0
+    assert counts[True] and all(shfl == 0 for shfl, _ in counts[True])
 
 
 def test_triton_large_offset_keeps_float32_accuracy(triton_path):
