@@ -119,15 +119,21 @@ def _chunk_stats(x, mask, n):
 
 
 @triton.jit
-def _chan_combine(n_a, mean_a, m2_a, n_b, mean_b, m2_b):
-    """Chan et al.'s merge of two (count, mean, M2) summaries: the one update of the chunk loop, the slice merge
-    and the ACC_TILES reduction. Two empty ones (count 0, only there) merge to an empty one."""
-    n = n_a + n_b
-    nz = tl.maximum(n, 1.0)
-    w_mean = tl.where(n > 0, n_b / nz, 0.0)
-    w_m2 = tl.where(n > 0, n_a * n_b / nz, 0.0)
+def _chan_update(n_a, mean_a, m2_a, n_b, mean_b, m2_b, n):
+    """(mean, M2) of two (count, mean, M2) summaries merged (Chan et al.), ``n`` their merged count: the one update
+    of the chunk loop, the slice merge and the ACC_TILES reduction."""
     delta = mean_b - mean_a
-    return n, mean_a + delta * w_mean, m2_a + (m2_b + delta * delta * w_m2)
+    return mean_a + delta * (n_b / n), m2_a + (m2_b + delta * delta * (n_a * n_b / n))
+
+
+@triton.jit
+def _chan_combine(n_a, mean_a, m2_a, n_b, mean_b, m2_b):
+    """:func:`_chan_update` as a ``tl.reduce`` combine over tile positions, where two empty ones (count 0) can
+    meet: their merged count stands in as 1 (counts are whole numbers, so nothing else changes). Only there: the
+    ``maximum`` costs the chunk loop 4 more barriers per chunk (sm_90 PTX)."""
+    n = n_a + n_b
+    mean, m2 = _chan_update(n_a, mean_a, m2_a, n_b, mean_b, m2_b, tl.maximum(n, 1.0))
+    return n, mean, m2
 
 
 @triton.jit
@@ -142,7 +148,9 @@ def _merge_stats(PSTAT, b, NS, C, offs_c, cmask, BLOCK_C: tl.constexpr):
         nb = tl.load(base, mask=cmask, other=1.0)
         mb = tl.load(base + C, mask=cmask, other=0.0)
         m2b = tl.load(base + 2 * C, mask=cmask, other=0.0)
-        n, mean, m2 = _chan_combine(n, mean, m2, nb, mb, m2b)
+        tot = n + nb
+        mean, m2 = _chan_update(n, mean, m2, nb, mb, m2b, tot)
+        n = tot
     return mean, m2
 
 
@@ -204,7 +212,9 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
                 x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
                 nb = tl.minimum(v1 - start, BLOCK_V) * 1.0
                 mb, m2b = _chunk_stats(x, m, nb)
-                n, mean, m2 = _chan_combine(n, mean, m2, nb, mb, m2b)
+                tot = n + nb
+                mean, m2 = _chan_update(n, mean, m2, nb, mb, m2b, tot)
+                n = tot
         if PHASE == 1:
             base = PSTAT + ((b * NS + pid_s) * 3) * C + offs_c
             tl.store(base, n, mask=cmask)
