@@ -215,7 +215,8 @@ class GraphedOp:
     that timed calls measure the op's device time without its host path (dispatch, autograd, launches: at the
     SPAdaIN op's sizes that host path measured longer than the kernels). :func:`bench.harness.measure` calls
     :meth:`prepare` with every input set before timing, so no capture happens inside the timed calls. The outputs
-    live in the graphs' memory pools; peak memory read on a replay excludes those pools."""
+    live in the graphs' memory pools, which a replay does not allocate: mark its Impl ``graph_capture`` so that
+    the harness reads the peak over the capture."""
 
     def __init__(self, run: Callable):
         self.run, self.graphs = run, {}

@@ -24,8 +24,8 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
 5. ``--pairs``: the residual block's two SPAdaINs of one x, bf16, every shape: ``spadain_dual`` against two single
    ops, per backend (outputs summed, so both variants pay the same extra add), errors vs the reference.
 6. ``--variants``: at C = 512, the Triton kernels with other register-tile limits and the CUDA kernels with each
-   forced rows-per-block; at C = 256 and 1024, V = 6,890, bf16, the channels-last Triton tiles and V split on or
-   off, as CUDA-graph replays (for choosing the defaults).
+   forced rows-per-block; at C = 256 and 1024, V = 6,890, bf16, the channels-last Triton tiles, channels per
+   program and ``_ACC_TILES``, single and dual op, as CUDA-graph replays (for choosing the defaults).
 7. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
 
 Writes DIR/spadain_gpu.json (DIR defaults to bench/results/<gpu name>/) and prints a table last.
@@ -353,31 +353,28 @@ def main():
                     del sets
                     save()
         tri_spadain._MAX_TILE = default
-        # Channels-last tiles (elements per program, warps) and V split on or off, device time (CUDA graphs), bf16,
-        # B = 6, V = 6,890: the configurations behind _CL_TILE, _CL_WARPS and _split_v (the sixth session's ptxas
-        # table: 8,192 / 16 spilled, 2,048 / 8 did not; the seventh session's H200 run chose 4,096 / 8).
+        # Channels-last tiles (elements per program, warps), V split as _split_v decides, device time (CUDA graphs),
+        # bf16, B = 6, V = 6,890: the configurations behind _CL_TILE and _CL_WARPS (the sixth session's ptxas table:
+        # 8,192 / 16 spilled, 2,048 / 8 did not; the seventh session's H200 run chose 4,096 / 8 and showed the split
+        # no slower than none).
         # Channels per program (block_c; None: _cl_block_c's choice, 16 at these sizes) trades the backward's
         # shuffles against its cross-warp reductions (ptxas sm_90, single-set backward per chunk: 16 x 256 560
         # shuffles / 62 barriers, 32 x 128 480 / 48, 64 x 64 400 / 88; seventh session), so it is swept too, and
         # so is _ACC_TILES (no shuffles in the chunk loop; spill-free for one set at 2,048 and 1,024, not 4,096).
-        cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v, tri_spadain._cl_block_c,
-                      tri_spadain._ACC_TILES)
+        cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._cl_block_c, tri_spadain._ACC_TILES)
         cl_variants = []
         result["triton_cl_variants"] = cl_variants
         # (The seventh session's 8,192 / 16 and unsplit rows are not repeated: the default and its neighbours are.)
-        for tile, warps, split, block_c, acc in (
-                (4096, 8, True, None, False), (2048, 8, True, None, False), (4096, 8, True, 32, False),
-                (4096, 8, True, 64, False), (2048, 8, True, None, True), (1024, 8, True, None, True),
-                (1024, 4, True, None, True)):
+        for tile, warps, block_c, acc in ((4096, 8, None, False), (2048, 8, None, False), (4096, 8, 32, False),
+                                          (4096, 8, 64, False), (2048, 8, None, True), (1024, 8, None, True),
+                                          (1024, 4, None, True)):
             tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._ACC_TILES = tile, warps, acc
-            tri_spadain._split_v = cl_default[2] if split else (lambda x, block_c, block_v, one_tile: 1)
-            tri_spadain._cl_block_c = cl_default[3] if block_c is None else (lambda B, C, elt, sms, n=block_c: n)
+            tri_spadain._cl_block_c = cl_default[2] if block_c is None else (lambda B, C, elt, sms, n=block_c: n)
             for C in (256, 1024):
                 B, V, dtype = 6, 6890, DTYPES["bf16"]
                 x_bytes = B * C * V * dtype.itemsize
                 sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)), layout="last")
-                row = {"cl_tile": tile, "warps": warps, "split": split, "block_c": block_c, "acc_tiles": acc,
-                       "C": C, "V": V,
+                row = {"cl_tile": tile, "warps": warps, "block_c": block_c, "acc_tiles": acc, "C": C, "V": V,
                        "err": max(check("triton", *sets[0], params).values())}
                 row.update(time_case_graphs("triton", sets, params))
                 # The residual block's dual op too (its backward holds twice the sums, and spills sooner).
@@ -387,8 +384,7 @@ def main():
                 cl_variants.append(row)
                 del sets
                 save()
-        (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._split_v, tri_spadain._cl_block_c,
-         tri_spadain._ACC_TILES) = cl_default
+        tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._cl_block_c, tri_spadain._ACC_TILES = cl_default
         # The CUDA kernels' rows (channels) per block, forced, at C = 512 (0 = the heuristic the op uses).
         ext = cuda_spadain.load_extension()
         rows_variants = []
@@ -455,9 +451,8 @@ def main():
                  else v.get("graph_error"))
         if "dual_fwd_graph_ms" in v:
             times += f", dual fwd {v['dual_fwd_graph_ms']:.3f} bwd {v['dual_bwd_graph_ms']:.3f} ms"
-        print(f"triton channels-last tile {v['cl_tile']} warps {v['warps']} split {v['split']} block_c "
-              f"{v.get('block_c')} acc_tiles {v.get('acc_tiles')} bf16 C={v['C']} V={v['V']}: {times} (device "
-              f"time) err {v['err']:.1e}")
+        print(f"triton channels-last tile {v['cl_tile']} warps {v['warps']} block_c {v['block_c']} acc_tiles "
+              f"{v['acc_tiles']} bf16 C={v['C']} V={v['V']}: {times} (device time) err {v['err']:.1e}")
     for v in result.get("triton_tile_variants", []):
         print(f"triton max_tile {v['max_tile']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms "
               f"bwd {v['bwd_ms']:.3f} ms err {max(v['err'].values()):.1e}")
