@@ -74,11 +74,12 @@ def _log(rec) -> None:
 
 
 def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: harness.TimingConfig,
-              env, ceilings) -> List[dict]:
+              env, ceilings, records: List[dict]) -> None:
+    """Append one record per (case, selected impl) to ``records`` as each finishes, so that a run cut short
+    (Ctrl-C, or ``timeout -s INT``) still has everything timed before it to write out."""
     case_list = cases_mod.build_cases(suite, device, dtypes=args.dtype, Vs=args.V, batches=args.batch,
                                       frames=args.frames, Cs=args.C)
     head = cases_mod.headline(case_list)
-    records: List[dict] = []
     for case in case_list:
         wl = cases_mod.WORKLOADS[suite](case, device)
         work = wl.work()
@@ -100,7 +101,6 @@ def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: h
             records.append(rec)
         del wl
         harness.release_memory()
-    return records
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -126,13 +126,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print("# ceilings: " + ", ".join(f"{k} {v:,.1f}" for k, v in ceilings.items()), flush=True)
     suites = cases_mod.SUITES if args.suite == "all" else (args.suite,)
     model_records = []
+    interrupted = False
     for suite in suites:
         ts = time.perf_counter()
-        records = run_suite(suite, args, device, cfg, env, ceilings)
+        records: List[dict] = []
+        try:
+            run_suite(suite, args, device, cfg, env, ceilings, records)
+        except KeyboardInterrupt:   # write what was timed, say so, and stop (exit status 130 as for a plain ^C)
+            interrupted = True
+            print(f"# {suite}: interrupted after {len(records)} records; writing those", flush=True)
         paths = harness.write_outputs(suite, records, env, ceilings, out_dir, cases_mod.TARGETS)
         print(f"# {suite}: {len(records)} records in {time.perf_counter() - ts:.0f} s -> {', '.join(paths)}",
               flush=True)
         model_records += [r for r in records if r["op"] == "aniformer"]
+        if interrupted:
+            break
     if model_records:
         # The headline table (the README's): one file for the model suites that ran in this invocation.
         path = os.path.join(out_dir, "summary.md" if args.suite == "all" else f"summary-{args.suite}.md")
@@ -140,7 +148,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             f.write(harness.summary_markdown(model_records, env))
         print(f"# headline table -> {path}", flush=True)
     print(f"# total {time.perf_counter() - t0:.0f} s", flush=True)
-    return 0
+    return 130 if interrupted else 0
 
 
 if __name__ == "__main__":

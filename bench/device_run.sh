@@ -13,6 +13,8 @@
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
 #                                    #   the profile, SPAdaIN in both layouts (~7 min)
 #   bash bench/device_run.sh long    # V = 27,554: model inference, its profile, the training step (~7 min)
+#   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite>` for each of $SUITES (default: all four),
+#                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -20,7 +22,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|sweep|layout|long|build|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|sweep|layout|long|suites|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -126,6 +128,9 @@ case "$phase" in
       --out "$R/profile-27554"
     step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
       --out "$R/train-27554" ;;
+  suites)
+    for s in ${SUITES:-attention spadain model train}; do
+      step "${LIMIT:-140}" "bench-$s" python -m bench "$s" --out "$R/bench"; done ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
     attn_sweep 100
@@ -163,6 +168,6 @@ case "$phase" in
     step 40 precision-checkpoint python bench/precision_report.py --checkpoint "$R/fused/checkpoint.pt" \
       --device cuda --out "$R/precision"
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision" ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|sweep|layout|long|build|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|sweep|layout|long|suites|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
