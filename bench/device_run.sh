@@ -8,7 +8,9 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
-#   bash bench/device_run.sh attn    # the attention GPU tests in full, the chosen configs under ncu
+#   bash bench/device_run.sh attn    # the chunked-attention GPU tests in full
+#   bash bench/device_run.sh attn2   # the attention sweep at 6,890, the flash kernels' GPU tests, model/train at 6,890
+#   bash bench/device_run.sh ncu     # the tuned fused-score kernels under Nsight Compute
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
 #                                    #   the profile, SPAdaIN in both layouts (~7 min)
@@ -22,7 +24,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|sweep|layout|long|suites|build|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|suites|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -105,10 +107,16 @@ case "$phase" in
     model_6890 80
     train_6890 50
     profile_6890 60 lib-auto,plain ;;
-  attn)  # issue 6: every attention GPU test, then Nsight Compute on the tuned fused-score kernels (the sweep is the
-    # `sweep` phase's). Cold, 6 chunked tests took 97 s (seventh session, H200): the limits allow for compiling.
-    step 200 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py
+  attn)  # issue 6: every chunked-attention GPU test (the flash kernels' are `attn2`'s). Cold, 6 chunked tests took
+    # 97 s (seventh session, H200: compiling and autotuning), so this step gets the whole call.
+    step 460 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py ;;
+  attn2)  # issue 6: the attention variants at V = 6,890 (the PV kernel's configs, P_IN_A among them, are tuned and
+    # printed here first), the flash kernels' GPU tests, then the model and the training step at 6,890
+    attn_sweep 110
     step 200 gpu-triton $PYTEST_GPU tests/test_attention_triton.py
+    model_6890 80 --only plain,lib-auto,lib-auto-graph
+    train_6890 70 ;;
+  ncu)  # Nsight Compute on the tuned fused-score kernels
     step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py ;;
@@ -168,6 +176,6 @@ case "$phase" in
     step 40 precision-checkpoint python bench/precision_report.py --checkpoint "$R/fused/checkpoint.pt" \
       --device cuda --out "$R/precision"
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision" ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|sweep|layout|long|suites|build|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|suites|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

@@ -407,6 +407,42 @@ def _plain(q, k, v, grad, scale):
     return out.detach(), lse, q.grad, k.grad, v.grad
 
 
+#: The PV kernel's three ways to form v P^T (see _chunked._pv_fwd); the autotuner picks one per shape on a GPU.
+PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False), "scale-acc": dict(SCALE_P=False, P_IN_A=False),
+               "p-in-a": dict(SCALE_P=True, P_IN_A=True)}
+
+
+@pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("variant", list(PV_VARIANTS))
+def test_fused_pv_variants(variant, dtype, cl, monkeypatch):
+    """Each PV variant forced as the only config (small tiles under the interpreter, a Hopper-sized one on a GPU):
+    the forward's out and lse against float64 (by the 2x rule for float16), three chunks with a masked key tail,
+    Cv > C, both output layouts (the channels-last store of P_IN_A walks rows x channels)."""
+    if CUDA:
+        blocks = dict(BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128) if dtype == torch.float32 else \
+            dict(BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64)
+        cfg = _chunked._cfg(4, 2, **blocks, **PV_VARIANTS[variant])
+    else:
+        cfg = _chunked._cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=64, **PV_VARIANTS[variant])
+    monkeypatch.setattr(_chunked._pv_fwd, "configs", [cfg])
+    B, C, Cv, V = 2, 32, 48, 300
+    q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=5)
+    args = _channels_last(q, k, v, grad, "transposed")[:3] if cl else (q, k, v)
+    with _poisoned():
+        got = _chunked.chunked_forward(*args, 0.7, chunk=128, fused=True)
+    assert got[0].stride(1) == 1 if cl else got[0].is_contiguous()
+    want = _ref64(q, k, v, grad, 0.7)[:2]
+    plain = _plain(q, k, v, grad, 0.7)[:2]
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
+        if dtype == torch.float32:
+            _close(a, b, 1e-4)
+        else:
+            e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
+            assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+
+
 def _close(a, b, tol):
     """a (any dtype) against the float64 b: |a - b| <= tol * (|b| + max(max|b|, 1)); the floor of 1 is the scale of
     the unit-variance data (at V = 1, dq and dk are 0 up to rounding of terms of that size)."""

@@ -265,9 +265,9 @@ def _cfg(num_warps, num_stages, **blocks):
 def _prune_by_dtype(configs, named_args, **kwargs):
     """float32 inputs (only when a caller forces ``fused=True``, as the tests do) get the last config, whose 4-byte
     tiles fit the H100's 227 KB of shared memory per block (the others need up to 384 KB); half inputs all the
-    others. Under the interpreter the PV kernel has one config per variant, so float32 runs SCALE_P=False with
-    128-key steps and float16 SCALE_P=True with 64-key steps there (the tests cover both); the other kernels have
-    one config."""
+    others. Under the interpreter the PV kernel has one config per dtype, so float32 runs SCALE_P=False with
+    128-key steps and float16 P_IN_A with 64-key steps there (a test forces each PV variant in turn); the other
+    kernels have one config."""
     if len(configs) == 1:
         return configs
     first = next(a for a in named_args.values() if isinstance(a, torch.Tensor))
@@ -279,7 +279,8 @@ _BY_DTYPE = dict(prune_configs_by={"early_config_prune": _prune_by_dtype})
 if _flash._INTERPRET:
     _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16)]
     _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16)]
-    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p) for k, p in ((64, True), (128, False))]
+    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a)
+                   for k, p, a in ((64, True, True), (128, False, False))]
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
     # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. The last config of each list is the float32 one (see
@@ -293,20 +294,26 @@ else:
     # The first five (and the float32 one, last) are the configs measured in the fourth session (PV at ~290 TFLOP/s
     # inside the model, H200; the whole forward 318 on the H100, C = 1024); the other four step through the keys
     # BLOCK_K = 64 at a time (half the shared memory per stage, so more stages or a wider output tile fit) and widen
-    # the output tile to 256 (the usual Hopper GEMM shapes). Unmeasured; the autotuner drops any that run out of
-    # resources.
-    _PV_CONFIGS = [
-        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=128, SCALE_P=True),
-        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=128, SCALE_P=False),
-        _cfg(4, 4, BLOCK_M=64, BLOCK_CV=128, BLOCK_K=128, SCALE_P=True),
-        _cfg(8, 4, BLOCK_M=64, BLOCK_CV=128, BLOCK_K=128, SCALE_P=False),
-        _cfg(4, 4, BLOCK_M=128, BLOCK_CV=64, BLOCK_K=128, SCALE_P=True),
-        _cfg(8, 4, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64, SCALE_P=False),
-        _cfg(8, 4, BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64, SCALE_P=True),
-        _cfg(8, 3, BLOCK_M=128, BLOCK_CV=256, BLOCK_K=64, SCALE_P=True),
-        _cfg(8, 3, BLOCK_M=256, BLOCK_CV=128, BLOCK_K=64, SCALE_P=True),
-        _cfg(4, 2, BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128, SCALE_P=True),      # float32: 128 KB
-    ]
+    # the output tile to 256 (the usual Hopper GEMM shapes); the P_IN_A ones (eighth session) put the scaled P tile
+    # in registers as wgmma's first operand. Unmeasured; the autotuner drops any that run out of resources.
+    _PV_CONFIGS = [_cfg(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a) for w, st, m, cv, k, sp, a in (
+        (8, 3, 128, 128, 128, True, False),
+        (8, 3, 128, 128, 128, False, False),
+        (4, 4, 64, 128, 128, True, False),
+        (8, 4, 64, 128, 128, False, False),
+        (4, 4, 128, 64, 128, True, False),
+        (8, 4, 128, 128, 64, False, False),
+        (8, 4, 128, 128, 64, True, False),
+        (8, 3, 128, 256, 64, True, False),
+        (8, 3, 256, 128, 64, True, False),
+        # P as the MMA's register operand (FlashAttention's PV step): the accumulator is rows x channels
+        (8, 3, 128, 128, 64, True, True),
+        (8, 4, 128, 128, 64, True, True),
+        (8, 3, 128, 256, 64, True, True),
+        (4, 3, 64, 256, 64, True, True),
+        (8, 3, 128, 128, 128, True, True),
+        (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
+    )]
     # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
     # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
     _SCORES_CONFIGS = [
@@ -364,7 +371,7 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b, st_r,
             so_b, so_c, so_v, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
             TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, BLOCK_K: tl.constexpr,
-            SCALE_P: tl.constexpr):
+            SCALE_P: tl.constexpr, P_IN_A: tl.constexpr):
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
     chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
     cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
@@ -373,7 +380,14 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c
     are padding and are not written); the programs of the first channel block write lse. VV (g, CV, Vk) with
     strides (sv_b, sv_c, sv_v), Vk keys in memory (as in :func:`_scores_fwd`: the padded copy, Vk = Vp and
     sv_v = 1, with zero padded columns; or channels-last in place, Vk = V, loads masked to 0 for keys >= V). P'
-    (g, rows, Vp) is exactly 0 for keys V..Vp, so those columns add 0 either way."""
+    (g, rows, Vp) is exactly 0 for keys V..Vp, so those columns add 0 either way.
+
+    Three ways to run the product (the autotuner picks per shape): P_IN_A computes the transposed block
+    out^T = (P' * alpha) v^T with the scaled P tile as the MMA's first operand, which Hopper's wgmma reads from
+    registers (FlashAttention's PV step), so the scaled tile never goes back to shared memory and the accumulator
+    is (BLOCK_M, BLOCK_CV), rows by channels: channels-last stores are then contiguous along the channels. Otherwise
+    the accumulator is (BLOCK_CV, BLOCK_M) = v P'^T, with P' scaled in registers before the MMA (SCALE_P, P as the
+    second operand must return to shared memory for wgmma) or the float32 product scaled after it."""
     b = tl.program_id(2).to(tl.int64)
     offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
     offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
@@ -388,7 +402,10 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c
         tot += tl.load(lt + t, mask=m_i, other=0.0) * tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - big)
                                                               * 1.4426950408889634)
     lse = big + tl.log(tl.where(m_i, tot, 1.0))
-    acc = tl.zeros((BLOCK_CV, BLOCK_M), tl.float32)
+    if P_IN_A:
+        acc = tl.zeros((BLOCK_M, BLOCK_CV), tl.float32)
+    else:
+        acc = tl.zeros((BLOCK_CV, BLOCK_M), tl.float32)
     # Keys BLOCK_K at a time; BLOCK_K divides the statistics tile, so each step's keys share one tile's max.
     tl.static_assert(TILE % BLOCK_K == 0)
     offs_k = tl.arange(0, BLOCK_K)
@@ -396,23 +413,36 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c
         t = j0 // TILE
         offs_j = j0 + offs_k
         m_j = offs_j < Vp
-        vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
-                     mask=m_c[:, None] & (offs_j < Vk)[None, :], other=0.0)
-        pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
-                     mask=m_j[:, None] & m_i[None, :], other=0.0)          # (BLOCK_K, BLOCK_M): P'^T
         alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
-        if SCALE_P:
-            # P = P' * alpha rounded to the input dtype before the MMA (as the GEMM path rounds P): the product
-            # accumulates inside the tensor-core instruction, but the P' tile passes through registers.
-            pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
-            acc = tl.dot(vt, pt, acc, input_precision=PREC)
+        if P_IN_A:
+            # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
+            pa = tl.load(P + b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :],
+                         mask=m_i[:, None] & m_j[None, :], other=0.0)      # (BLOCK_M, BLOCK_K): P'
+            pa = (pa.to(tl.float32) * alpha[:, None]).to(VV.dtype.element_ty)
+            vb = tl.load(VV + b * sv_b + offs_j[:, None] * sv_v + offs_c[None, :] * sv_c,
+                         mask=(offs_j < Vk)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
+            acc = tl.dot(pa, vb, acc, input_precision=PREC)
         else:
-            # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost of
-            # a second accumulator-sized tile of registers. The autotuner picks between the two per shape.
-            acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
+            vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
+                         mask=m_c[:, None] & (offs_j < Vk)[None, :], other=0.0)
+            pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
+                         mask=m_j[:, None] & m_i[None, :], other=0.0)      # (BLOCK_K, BLOCK_M): P'^T
+            if SCALE_P:
+                # P = P' * alpha rounded to the input dtype before the MMA: the product accumulates inside the
+                # tensor-core instruction, but the P' tile passes through registers.
+                pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
+                acc = tl.dot(vt, pt, acc, input_precision=PREC)
+            else:
+                # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost
+                # of a second accumulator-sized tile of registers.
+                acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < rows_valid)
-    oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :] * so_v
-    tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
+    if P_IN_A:
+        oo = OUT + b * so_b + (i0 + offs_i)[:, None].to(tl.int64) * so_v + offs_c[None, :] * so_c
+        tl.store(oo, acc.to(OUT.dtype.element_ty), mask=valid[:, None] & m_c[None, :])
+    else:
+        oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :] * so_v
+        tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
     if tl.program_id(0) == 0:
         tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
