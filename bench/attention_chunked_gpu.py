@@ -5,6 +5,9 @@
 Cases: B = 6, V in {3889, 6890, 27554}, C = Cv in {512, 1024}, bfloat16, and float32 with TF32 at C = 1024.
 Variants, forward and backward:
   chunked        the module's default (half dtypes: fused score kernels, scores in registers; TF32: GEMM path)
+  chunked-cl     the same on channels-last inputs ((B, C, V) views of (B, V, C) memory, as the model's
+                 activations), read in place
+  chunked-cl-old chunked-cl with the PV kernel tuned over its configs without P_IN_A (before the eighth session)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   plain          bmm -> softmax -> bmm in the input dtype (materialises B x V x V), autograd backward
@@ -140,31 +143,65 @@ def errors(q, k, v, do, **kw):
 
 # ------------------------------------------------------------------------------------------------------- main
 
+def _channels_last(t):
+    return t.transpose(1, 2).contiguous().transpose(1, 2)
+
+
+class _pv_configs:
+    """Within the block the PV kernel autotunes over the configs ``keep`` accepts (its tuning cache set aside)."""
+
+    def __init__(self, keep):
+        self.keep = keep
+
+    def __enter__(self):
+        pv = _chunked._pv_fwd
+        self.saved = pv.configs, dict(pv.cache)
+        pv.configs = [c for c in pv.configs if self.keep(c)]
+        pv.cache.clear()
+
+    def __exit__(self, *exc):
+        pv = _chunked._pv_fwd
+        pv.configs = self.saved[0]
+        pv.cache.clear()
+        pv.cache.update(self.saved[1])
+
+
+def _chunked_row(name, kw, sets, B, C, V, label, flops, reps):
+    e_c, e_p = errors(*sets[0], **kw)
+    t_f = _time(chunked_fwd(**kw), sets, reps)
+    m_f = _peak(chunked_fwd(**kw), sets[0])
+    prep, run = chunked_bwd(**kw)
+    bsets = [prep(*s) for s in sets]
+    t_b = _time(run, bsets, reps)
+    m_b = _peak(run, bsets[0])
+    del bsets
+    return dict(variant=name, dtype=label, B=B, C=C, V=V, fwd_ms=t_f, bwd_ms=t_b,
+                fwd_tflops=flops / t_f / 1e9, bwd_tflops=2.5 * flops / t_b / 1e9,
+                fwd_peak_mib=m_f / 2**20, bwd_peak_mib=m_b / 2**20,
+                err=dict(zip(("out", "dq", "dk", "dv"), e_c)), err_plain=dict(zip(("out", "dq", "dk", "dv"), e_p)))
+
+
 def run_case(B, C, V, dtype, reps, rows):
     tf32 = dtype == torch.float32
     torch.backends.cuda.matmul.allow_tf32 = tf32
     label = "tf32" if tf32 else str(dtype).replace("torch.", "")
     flops = 4 * B * V * V * C
     sets = [_inputs(B, C, V, dtype, seed) for seed in (1, 2)]
-    # (name, launcher options): the default path (fused score kernels for half dtypes), the GEMM score path they
+    # (name, launcher options, channels-last inputs, PV configs kept): the default path (fused score kernels for
+    # half dtypes) in both layouts, channels-last without the P_IN_A configs, the GEMM score path the fused kernels
     # replaced (v2), and that path with half-precision score blocks.
-    variants = [("chunked", {})] + ([] if tf32 else [("chunked-gemm", dict(fused=False)),
-                                                     ("chunked-s16", dict(score_dtype=dtype, fused=False))])
-    for name, kw in variants:
-        e_c, e_p = errors(*sets[0], **kw)
-        t_f = _time(chunked_fwd(**kw), sets, reps)
-        m_f = _peak(chunked_fwd(**kw), sets[0])
-        prep, run = chunked_bwd(**kw)
-        bsets = [prep(*s) for s in sets]
-        t_b = _time(run, bsets, reps)
-        m_b = _peak(run, bsets[0])
-        del bsets
-        rows.append(dict(variant=name, dtype=label, B=B, C=C, V=V, fwd_ms=t_f, bwd_ms=t_b,
-                         fwd_tflops=flops / t_f / 1e9, bwd_tflops=2.5 * flops / t_b / 1e9,
-                         fwd_peak_mib=m_f / 2**20, bwd_peak_mib=m_b / 2**20,
-                         err=dict(zip(("out", "dq", "dk", "dv"), e_c)),
-                         err_plain=dict(zip(("out", "dq", "dk", "dv"), e_p))))
+    every = (lambda c: True)
+    variants = [("chunked", {}, False, every)] + ([] if tf32 else [
+        ("chunked-cl", {}, True, every),
+        ("chunked-cl-old", {}, True, lambda c: not c.kwargs.get("P_IN_A")),
+        ("chunked-gemm", dict(fused=False), False, every),
+        ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
+    cl_sets = [[_channels_last(t) for t in st] for st in sets] if not tf32 else None
+    for name, kw, cl, keep in variants:
+        with _pv_configs(keep):
+            rows.append(_chunked_row(name, kw, cl_sets if cl else sets, B, C, V, label, flops, reps))
         print(json.dumps(rows[-1]), flush=True)
+    del cl_sets
     baselines = [("plain", V, plain_fwd, None)]
     if V == 6890:
         baselines.append(("plain-pad", -(-V // 64) * 64, plain_fwd, None))

@@ -8,8 +8,8 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
-#   bash bench/device_run.sh attn    # the chunked-attention GPU tests in full
-#   bash bench/device_run.sh attn2   # the attention sweep at 6,890, the flash kernels' GPU tests, model/train at 6,890
+#   bash bench/device_run.sh attn    # every attention GPU test (four processes at once), then the variants at 6,890
+#   bash bench/device_run.sh attn2   # model, training step and profile at 6,890
 #   bash bench/device_run.sh ncu     # the tuned fused-score kernels under Nsight Compute
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
@@ -107,15 +107,22 @@ case "$phase" in
     model_6890 80
     train_6890 50
     profile_6890 60 lib-auto,plain ;;
-  attn)  # issue 6: every chunked-attention GPU test (the flash kernels' are `attn2`'s). Cold, 6 chunked tests took
-    # 97 s (seventh session, H200: compiling and autotuning), so this step gets the whole call.
-    step 460 gpu-chunked $PYTEST_GPU tests/test_attention_chunked.py ;;
-  attn2)  # issue 6: the attention variants at V = 6,890 (the PV kernel's configs, P_IN_A among them, are tuned and
-    # printed here first), the flash kernels' GPU tests, then the model and the training step at 6,890
-    attn_sweep 110
-    step 200 gpu-triton $PYTEST_GPU tests/test_attention_triton.py
+  attn)  # issue 6: every attention GPU test, in four processes at once (cold, they are bound by compiling and
+    # autotuning on the host: 6 chunked tests took 97 s in the seventh session), then the variants at V = 6,890 (the
+    # PV kernel's configs, P_IN_A among them, tuned and printed) once the tests are done
+    T=${LIMIT:-330}; CH=tests/test_attention_chunked.py
+    step "$T" gpu-chunked-cf $PYTEST_GPU $CH -k "gpu_error_within and channels-first" &
+    step "$T" gpu-chunked-tr $PYTEST_GPU $CH -k "gpu_error_within and transposed" &
+    step "$T" gpu-chunked-split $PYTEST_GPU $CH -k "gpu_error_within and split" &
+    { step 120 gpu-chunked-rest python -m pytest -q -rf -p no:cacheprovider $CH \
+        -k "gpu_large_logits or gpu_memory_bound or pv_variants"
+      step $((T - 120)) gpu-triton $PYTEST_GPU tests/test_attention_triton.py; } &
+    wait
+    attn_sweep 150 ;;
+  attn2)  # issue 7 at 6,890 after the attention changes: the model and the training step, the profile
     model_6890 80 --only plain,lib-auto,lib-auto-graph
-    train_6890 70 ;;
+    train_6890 70
+    profile_6890 90 lib-auto ;;
   ncu)  # Nsight Compute on the tuned fused-score kernels
     step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
