@@ -9,7 +9,7 @@
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 #   bash bench/device_run.sh attn    # every attention GPU test (four processes at once), then the variants at 6,890
-#   bash bench/device_run.sh attn2   # model, training step and profile at 6,890
+#   bash bench/device_run.sh attn2   # model, training step, profile at 6,890; SPAdaIN channels-last variants; precision
 #   bash bench/device_run.sh ncu     # the tuned fused-score kernels under Nsight Compute
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
@@ -119,10 +119,14 @@ case "$phase" in
       step $((T - 120)) gpu-triton $PYTEST_GPU tests/test_attention_triton.py; } &
     wait
     attn_sweep 150 ;;
-  attn2)  # issue 7 at 6,890 after the attention changes: the model and the training step, the profile
+  attn2)  # issue 7 at 6,890 after the attention changes: the model and the training step, the profile; the
+    # channels-last SPAdaIN variants (ACC_TILES, the tile sizes: the default follows them); the precision policy's
+    # end-to-end errors on random weights at the paper's width, fused kernels on the GPU
     model_6890 80 --only plain,lib-auto,lib-auto-graph
     train_6890 70
-    profile_6890 90 lib-auto ;;
+    profile_6890 90 lib-auto
+    step 150 spadain-cl python bench/spadain_gpu.py --layouts last --variants --out "$R/spadain-cl"
+    step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision" ;;
   ncu)  # Nsight Compute on the tuned fused-score kernels
     step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
