@@ -3,7 +3,7 @@ process and write JSON records, a markdown table and PNG plots per suite.
 
 Examples::
 
-    python -m bench all                                   # the budgeted H100 lists (bench/cases.py), ~8 min
+    python -m bench all                                   # the budgeted lists (bench/cases.py), ~8 min estimated
     python -m bench model --dtype bf16 --V 6890 --batch 2 # one case
     python -m bench attention --device cpu                # tiny sizes: checks the harness, not speed
 """

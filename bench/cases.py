@@ -21,7 +21,7 @@ Implementations (``kind`` comparator | library)
                 ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
-Budget (the default GPU lists: a whole ``all`` run should stay near 8 minutes on an H100)
+Budget (the default GPU lists: a whole ``all`` run is estimated at ~8 minutes on an H100, not yet timed whole)
     * ``torch.compile`` costs 20-45 s of compilation per model shape, so ``compile`` runs only at the headline case of
       each suite (V = 6,890 where listed, the largest B and C, the first dtype);
     * SDPA comparators at V > 8,192 run in bf16 only (fp32 SDPA has only the ~35 TFLOP/s efficient/math kernels);
