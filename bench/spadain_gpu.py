@@ -360,14 +360,14 @@ def main():
         # Channels per program (block_c; None: _cl_block_c's choice, 16 at these sizes) trades the backward's
         # shuffles against its cross-warp reductions (ptxas sm_90, single-set backward per chunk: 16 x 256 560
         # shuffles / 62 barriers, 32 x 128 480 / 48, 64 x 64 400 / 88; seventh session), so it is swept too, and
-        # so is _ACC_TILES (no shuffles in the chunk loop; spill-free for one set at 2,048 and 1,024, not 4,096).
+        # so is _ACC_TILES (no shuffles in the chunk loop; spill-free for one set at 2,048 and 1,024, not 4,096). The
+        # eighth session's run chose 2,048 / 8 with ACC_TILES (the default since); its neighbours are swept now.
         cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._cl_block_c, tri_spadain._ACC_TILES)
         cl_variants = []
         result["triton_cl_variants"] = cl_variants
-        # (The seventh session's 8,192 / 16 and unsplit rows are not repeated: the default and its neighbours are.)
-        for tile, warps, block_c, acc in ((4096, 8, None, False), (2048, 8, None, False), (4096, 8, 32, False),
-                                          (4096, 8, 64, False), (2048, 8, None, True), (1024, 8, None, True),
-                                          (1024, 4, None, True)):
+        # (Earlier sessions' rows are not repeated: the default, the previous one and the neighbours are.)
+        for tile, warps, block_c, acc in ((2048, 8, None, True), (4096, 8, None, False), (2048, 8, 32, True),
+                                          (1024, 8, 32, True), (2048, 4, None, True), (1024, 8, None, True)):
             tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._ACC_TILES = tile, warps, acc
             tri_spadain._cl_block_c = cl_default[2] if block_c is None else (lambda B, C, elt, sms, n=block_c: n)
             for C in (256, 1024):

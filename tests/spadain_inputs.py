@@ -17,16 +17,16 @@ import torch
 
 @pytest.fixture(params=["registers", "chunked", "split", "split-acc-tiles"])
 def triton_path(request, monkeypatch):
-    """The code paths of the Triton row kernels: whole rows in registers, V walked in chunks of 4, or V cut into
-    slices of whole chunks with two launches per kernel (forced here; the rule is for channels-last x on CUDA),
-    and that with the backward's sums kept as tiles across the chunks (``_ACC_TILES``)."""
+    """The code paths of the Triton row kernels: whole rows in registers, V walked in chunks of 4 (the sums kept
+    as tiles across the chunks on channels-last x, ``_ACC_TILES``, per chunk otherwise), or V cut into slices of
+    whole chunks with two launches per kernel (forced here; the rule is for channels-last x on CUDA), with the sums
+    per chunk ("split", what channels-first x always does) or as tiles ("split-acc-tiles")."""
     from aniformer_kernels.triton import spadain as tri_spadain
     if request.param != "registers":
         monkeypatch.setattr(tri_spadain, "_MAX_TILE", 4)
     if request.param.startswith("split"):
         monkeypatch.setattr(tri_spadain, "_split_v", lambda x, block_c, block_v, one_tile: 1 if one_tile else 3)
-    if request.param == "split-acc-tiles":
-        monkeypatch.setattr(tri_spadain, "_ACC_TILES", True)
+        monkeypatch.setattr(tri_spadain, "_ACC_TILES", request.param == "split-acc-tiles")
     return request.param
 
 

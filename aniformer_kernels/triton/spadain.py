@@ -62,20 +62,23 @@ _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 MAX_COND_CHANNELS = 16
 # Largest tile (channels x vertices) held in registers by one program; past it the vertex axis is walked in chunks.
 _MAX_TILE = 1024 if _INTERPRET else 8192
-# Channels-last tiles (channels x vertices) are smaller than channels-first rows: 4,096 elements at 8 warps. Measured
-# (H200, seventh session, `bench/spadain_gpu.py --variants`: single op, bf16, B = 6, V = 6,890, CUDA-graph device
-# time, fwd / bwd ms): C = 256 0.085 / 0.216 and C = 1024 0.280 / 0.607 here; 2,048 at 8 warps 0.086 / 0.273 and
-# 0.307 / 0.805; 8,192 at 16 warps (the channels-first tile) 0.083 / 0.286 and 0.243 / 0.853. ptxas (sm_90, triton
-# 3.9, unit channel stride, bf16 16 x 256 at 8 warps): the single-set kernels do not spill (backward 247
-# registers); the dual's backward spills 432 / 496 bytes per thread in phases 0 / 1 (at 16 x 128: 360 / 400).
-_CL_TILE = 4096
+# Channels-last tiles (channels x vertices) are smaller than channels-first rows: 2,048 elements at 8 warps, with the
+# sums over V kept as tiles across the chunks (_ACC_TILES). Measured (H200, `bench/spadain_gpu.py --variants`,
+# bf16, B = 6, V = 6,890, CUDA-graph device time, fwd / bwd ms, C = 256 and C = 1,024): eighth session, 2,048 with
+# ACC_TILES 0.060 / 0.145 and 0.150 / 0.392 (the dual 0.102 / 0.329 and 0.312 / 0.818); 4,096 without it (the
+# seventh session's default) 0.072 / 0.217 and 0.229 / 0.595 (dual 0.132 / 0.393 and 0.371 / 1.225); 1,024 with it
+# 0.081 / 0.144 and 0.230 / 0.443 (dual 0.112 / 0.278 and 0.338 / 1.018). Seventh session: 2,048 without it 0.086 /
+# 0.273 and 0.307 / 0.805; 8,192 at 16 warps (the channels-first tile) 0.083 / 0.286 and 0.243 / 0.853.
+_CL_TILE = 2048
 _CL_WARPS = 8
-# V walked in chunks: keep the sums as element-wise tiles across the chunks and reduce over V once (ACC_TILES),
-# instead of cross-thread reductions in every chunk: in the backward 2 (Cc + 2) of them (560 shuffles and 46
-# barriers in the chunk loop of the channels-last PTX, bf16 16 x 256, seventh session) for 2 (CCP + 2) live tiles;
-# in the forward's statistics pass the chunk's (mean, M2) (112 shuffles) for per-position Welford tiles merged
-# with Chan's formula at the end. Off until timed: `bench/spadain_gpu.py --variants` sweeps it.
-_ACC_TILES = False
+# Channels-last x walking V in chunks: keep the sums as element-wise tiles across the chunks and reduce over V once
+# (ACC_TILES), instead of cross-thread reductions in every chunk: in the backward 2 (Cc + 2) of them (560 shuffles
+# and 46 barriers in the chunk loop of the channels-last PTX, bf16 16 x 256, seventh session) for 2 (CCP + 2) live
+# tiles; in the forward's statistics pass the chunk's (mean, M2) (112 shuffles) for per-position Welford tiles merged
+# with Chan's formula at the end. The live tiles cost registers: one set is spill-free at 2,048-element tiles and
+# spills at 4,096 (sm_90 ptxas). Channels-first rows walk V in 8,192-element chunks, too large for 2 (CCP + 2)
+# live tiles, and keep the per-chunk sums.
+_ACC_TILES = True
 
 
 @triton.jit
@@ -546,10 +549,12 @@ def _slices(V: int, block_v: int, n: int):
 
 def _launch_plan(x):
     """What the forward and backward launchers share: ``(block_c, block_v, one_tile, num_warps, slice length,
-    slice count, phases)``; the phases are (0,) for whole rows, (1, 2) when V is split."""
+    slice count, phases, acc_tiles)``; the phases are (0,) for whole rows, (1, 2) when V is split; ``acc_tiles``
+    (the kernels' ACC_TILES) for channels-last x walking V in chunks (see ``_ACC_TILES``)."""
     block_c, block_v, one_tile, num_warps = _tiling_for(x)
     length, ns = _slices(x.shape[2], block_v, _split_v(x, block_c, block_v, one_tile))
-    return block_c, block_v, one_tile, num_warps, length, ns, ((1, 2) if ns > 1 else (0,))
+    acc = _ACC_TILES and not one_tile and _channel_dense(x)
+    return block_c, block_v, one_tile, num_warps, length, ns, ((1, 2) if ns > 1 else (0,)), acc
 
 
 def _empty_like_fake(x):
@@ -579,7 +584,7 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
     ys = [_empty_like_fake(x) for _ in sets]
     mean = torch.empty((B, C), dtype=torch.float32, device=x.device)
     rstd = torch.empty((B, C), dtype=torch.float32, device=x.device)
-    block_c, block_v, one_tile, num_warps, length, ns, phases = _launch_plan(x)
+    block_c, block_v, one_tile, num_warps, length, ns, phases, acc = _launch_plan(x)
     dual = len(sets) == 2
     second = (*params[-1], ys[-1])   # unused by the kernel unless DUAL
     pstat = torch.empty((B, ns, 3, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
@@ -588,7 +593,7 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
             x, cond, *params[0], ys[0], *second, mean, rstd, pstat, C, V, length, ns,
             x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
             float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile, DUAL=dual,
-            PHASE=phase, ACC_TILES=_ACC_TILES and not one_tile, num_warps=num_warps)
+            PHASE=phase, ACC_TILES=acc, num_warps=num_warps)
     return (*ys, mean, rstd)
 
 
@@ -600,7 +605,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     params = [_launch_params(*p) for p in sets]
     mean, rstd = mean.contiguous(), rstd.contiguous()
     dx = _empty_like_fake(x)
-    block_c, block_v, one_tile, num_warps, length, ns, phases = _launch_plan(x)
+    block_c, block_v, one_tile, num_warps, length, ns, phases, acc = _launch_plan(x)
     # Parameter partials per (batch item, slice), summed over both below; the dx sums per slice (PHASE 1 -> 2).
     parts = [torch.empty((B * ns, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
     psum = torch.empty((B, ns, 2, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
@@ -611,7 +616,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
             grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], psum, C, V,
             length, ns, *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
             CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=_ACC_TILES and not one_tile, num_warps=num_warps)
+            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=acc, num_warps=num_warps)
     out = []
     for part, p in zip(parts, sets):   # part: (B NS, 2 Cc + 2, C)
         out += param_grads(part.sum(dim=0).t(), p)
