@@ -5,6 +5,7 @@ forward and all three gradients. GPU (marked ``gpu``): real sizes, with the rule
 error of plain PyTorch (bmm -> softmax -> bmm) in the same dtype, plus a tiny absolute slack".
 """
 
+import math
 import os
 
 import pytest
@@ -195,16 +196,35 @@ def _plain_torch(q, k, v, do, scale):
     return (out.detach(),) + torch.autograd.grad(out, leaves, do)
 
 
+def _ds_noise(q, k, v, do, scale):
+    """Float32 rounding noise of the backward's dS = P (dP - delta) carried into dq and dk: dP = dO^T v and delta =
+    rowsum(dO * O) are float32 sums over C whose difference is ~0 where P is ~1, and no kernel that does not sum in
+    plain PyTorch's order cancels them exactly (at V = 1, dq = dk = 0, which plain PyTorch's softmax backward
+    returns exactly). Both are bounded by R = max_i |dO_i| max_j |v_j| (norms over C), so dS_ij carries noise of
+    about u log2(2C) R P_ij (u = 2^-24), and dq_i = scale sum_j dS_ij k_j about that times max|k| times
+    sqrt(sum_j P_ij^2) (independent roundings; 1 at V = 1, small where the softmax is spread), with
+    sum_j P_ij^2 = exp(lse(2 scale S) - 2 lse(scale S)) from two float64 forwards. dk_j sums a column of dS against
+    q: the same bound with max|q| (a column of P sums to 1 at V = 1)."""
+    q64, k64, v64 = (t.detach().double() for t in (q, k, v))
+    r = do.double().norm(dim=1).max().item() * v64.norm(dim=1).max().item()
+    spread = torch.exp(0.5 * (ref._fwd(q64, k64, v64, 2 * scale)[1] - 2 * ref._fwd(q64, k64, v64, scale)[1]))
+    per_ds = 2.0 ** -24 * math.log2(2 * q.shape[1]) * r * abs(scale) * spread.max().item()
+    return {"dq": per_ds * k64.abs().max().item(), "dk": per_ds * q64.abs().max().item()}
+
+
 def _check_against_plain(got, q, k, v, do, scale):
-    """Each of out, dq, dk, dv: max error vs float64 at most 2x plain PyTorch's + 1e-5 * max(|reference|, 1) (the
-    slack covers summation-order noise where plain PyTorch is exact, e.g. dq = 0 at V = 1)."""
+    """Each of out, dq, dk, dv: max error vs float64 at most 2x plain PyTorch's + 1e-5 * max(|reference|, 1). Where
+    the exact dq or dk is zero to within the float32 noise of dS (:func:`_ds_noise`; V = 1), plain PyTorch's
+    error is exactly 0 and the rule says nothing: that noise is allowed there, and only there."""
     want = _reference64(q, k, v, do, scale)
     plain = _plain_torch(q, k, v, do, scale)
+    noise = _ds_noise(q, k, v, do, scale)
     for name, g, p, w in zip(("out", "dq", "dk", "dv"), got, plain, (want[0],) + want[2:]):
         assert torch.isfinite(g).all(), name
         e, ep = _max_err(g, w), _max_err(p, w)
-        tol = 2 * ep + 1e-5 * max(w.abs().max().item(), 1.0)
-        assert e <= tol, f"{name}: error {e:.3g} vs plain torch {ep:.3g}"
+        zero = w.abs().max().item() <= noise.get(name, 0.0)
+        tol = 2 * ep + 1e-5 * max(w.abs().max().item(), 1.0) + (noise[name] if zero else 0.0)
+        assert e <= tol, f"{name}: error {e:.3g} vs plain torch {ep:.3g} (slack {tol - 2 * ep:.3g})"
 
 
 GPU_DTYPES = [torch.float32, torch.bfloat16, torch.float16]
