@@ -110,13 +110,15 @@ case "$phase" in
   attn)  # issue 6: every attention GPU test, in four processes at once (cold, they are bound by compiling and
     # autotuning on the host: 6 chunked tests took 97 s in the seventh session), then the variants at V = 6,890 (the
     # PV kernel's configs, P_IN_A among them, tuned and printed) once the tests are done
-    T=${LIMIT:-330}; CH=tests/test_attention_chunked.py
-    step "$T" gpu-chunked-cf $PYTEST_GPU $CH -k "gpu_error_within and channels-first" &
-    step "$T" gpu-chunked-tr $PYTEST_GPU $CH -k "gpu_error_within and transposed" &
-    step "$T" gpu-chunked-split $PYTEST_GPU $CH -k "gpu_error_within and split" &
-    { step 120 gpu-chunked-rest python -m pytest -q -rf -p no:cacheprovider $CH \
+    # The tests tune under each other's load: their autotuning stays out of Triton's disk cache (in the eighth
+    # session it went in, and the timings after them ran on configs chosen under contention).
+    T=${LIMIT:-330}; CH=tests/test_attention_chunked.py; NC="env TRITON_CACHE_AUTOTUNING=0"
+    step "$T" gpu-chunked-cf $NC $PYTEST_GPU $CH -k "gpu_error_within and channels-first" &
+    step "$T" gpu-chunked-tr $NC $PYTEST_GPU $CH -k "gpu_error_within and transposed" &
+    step "$T" gpu-chunked-split $NC $PYTEST_GPU $CH -k "gpu_error_within and split" &
+    { step 120 gpu-chunked-rest $NC python -m pytest -q -rf -p no:cacheprovider $CH \
         -k "gpu_large_logits or gpu_memory_bound or pv_variants"
-      step $((T - 120)) gpu-triton $PYTEST_GPU tests/test_attention_triton.py; } &
+      step $((T - 120)) gpu-triton $NC $PYTEST_GPU tests/test_attention_triton.py; } &
     wait
     attn_sweep 150 ;;
   attn2)  # issue 7 at 6,890 after the attention changes: the model and the training step, the profile; the
