@@ -161,6 +161,36 @@ def test_failures_are_recorded_not_raised(exc, status):
     assert rec["status"] == status and rec["reason"] and rec["ms"] is None
 
 
+def test_an_interrupted_run_writes_what_it_timed(tmp_path, monkeypatch):
+    """Ctrl-C (or ``timeout -s INT``, as bench/device_run.sh stops a step) during the third record: the suite's files
+    hold the two records timed before it, the later suites do not run, and the exit status is 130."""
+    import gc
+
+    from bench import __main__ as cli
+    real, calls = harness.run_record, []
+
+    def run_record(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+    monkeypatch.setattr(harness, "run_record", run_record)
+    monkeypatch.setattr(harness, "measure_ceilings", lambda cfg: {"gemm_bf16_tflops": 1.0, "gemm_tf32_tflops": 1.0,
+                                                                  "gemm_fp32_tflops": 1.0, "copy_gbps": 1.0})
+    threads = torch.get_num_threads()
+    try:
+        rc = cli.main(["all", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--skip", "compile",
+                       "--out", str(tmp_path)])
+    finally:   # main() sets these for a whole CLI process
+        torch.set_num_threads(threads)
+        gc.unfreeze()
+    assert rc == 130
+    doc = json.loads((tmp_path / "attention.json").read_text())
+    recs = doc["records"]
+    assert len(recs) == 2 and recs[0]["impl"] == "plain" and recs[0]["status"] == "ok" and recs[0]["ms"] > 0
+    assert not (tmp_path / "spadain.json").exists()
+
+
 def test_a_wrong_result_is_flagged():
     cfg = harness.TimingConfig.for_device(torch.device("cpu"), 1)
     ref = torch.ones(3)
