@@ -26,13 +26,13 @@ def test_scripts_parse(script):
 
 def test_every_listed_phase_has_a_branch_and_back():
     text = RUN.read_text()
-    listed = set(re.search(r"usage: bash bench/device_run.sh ([a-z|]+)\}", text).group(1).split("|"))
+    listed = set(re.search(r"usage: bash bench/device_run.sh ([a-z0-9|]+)\}", text).group(1).split("|"))
     case = text[text.index('case "$phase" in'):text.index("esac")]
-    branches = set(re.findall(r"^  ([a-z]+)\)", case, flags=re.M))
+    branches = set(re.findall(r"^  ([a-z0-9]+)\)", case, flags=re.M))
     assert branches | {"stash"} == listed        # stash exits before the case statement
-    documented = set(re.findall(r"^#   bash bench/device_run.sh ([a-z]+)", text, flags=re.M))
+    documented = set(re.findall(r"^#   bash bench/device_run.sh ([a-z0-9]+)", text, flags=re.M))
     assert documented == listed
-    unknown = re.search(r"unknown phase \$phase \(([a-z|]+)\)", text).group(1).split("|")
+    unknown = re.search(r"unknown phase \$phase \(([a-z0-9|]+)\)", text).group(1).split("|")
     assert set(unknown) == listed
 
 
