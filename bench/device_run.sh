@@ -9,7 +9,8 @@
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
 #   bash bench/device_run.sh attn    # every attention GPU test (four processes at once), then the variants at 6,890
-#   bash bench/device_run.sh attn2   # model, training step, profile at 6,890; SPAdaIN channels-last variants; precision
+#   bash bench/device_run.sh attn2   # model, training step, profile at 6,890; SPAdaIN channels-last variants;
+#                                    #   precision; the backward's float32 accumulation GEMMs
 #   bash bench/device_run.sh ncu     # the tuned fused-score kernels under Nsight Compute
 #   bash bench/device_run.sh sweep   # build, the attention variants at V = 6,890, the chunked error tests there
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
@@ -128,7 +129,9 @@ case "$phase" in
     train_6890 70
     profile_6890 90 lib-auto
     step 150 spadain-cl python bench/spadain_gpu.py --layouts last --variants --out "$R/spadain-cl"
-    step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision" ;;
+    step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision"
+    # the backward's float32 dk/dv accumulation: cuBLAS's cutlass_80 kernels against the alternatives (issue 6)
+    step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
   ncu)  # Nsight Compute on the tuned fused-score kernels
     step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
@@ -188,7 +191,9 @@ case "$phase" in
     # checkpoint (with PMD) and on random weights at the paper's width and V = 6,890.
     step 40 precision-checkpoint python bench/precision_report.py --checkpoint "$R/fused/checkpoint.pt" \
       --device cuda --out "$R/precision"
-    step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision" ;;
+    step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision"
+    # the backward's float32 dk/dv accumulation: cuBLAS's cutlass_80 kernels against the alternatives (issue 6)
+    step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
   *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|suites|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

@@ -8,6 +8,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -54,3 +55,13 @@ def test_stash_keeps_a_carried_part_and_touches_no_gpu(tmp_path):
     assert res.returncode == 0, res.stderr
     assert (home / "wparts" / "warp.part.ab").read_bytes() == part.read_bytes()
     assert "nvidia-smi" not in res.stderr and "torch" not in res.stdout
+
+
+def test_acc_gemm_script_checks_its_kernel_on_the_cpu():
+    """bench/acc_gemm_gpu.py's Triton kernel (a candidate for the backward's float32 accumulation) under the
+    interpreter against float64, so that the device call timing it does not find it broken."""
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    res = subprocess.run([sys.executable, str(ROOT / "bench" / "acc_gemm_gpu.py"), "--smoke"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "worst relative error" in res.stdout
