@@ -15,7 +15,9 @@ Variants, forward and backward:
   sdpa           torch SDPA, scale = 1.0, mem-efficient backend (the only one accepting C > 256), autograd
 TFLOP/s count 4*B*V^2*C forward and 2.5x that backward (at the variant's own V). Timing: CUDA events, 3 warm-ups,
 median of >= 10 runs, two input sets alternated (each larger than the 50 MB L2), random normal data with logits of
-standard deviation 4. Peak = torch.cuda.max_memory_allocated during one call minus the memory held before it
+standard deviation 4; the chunked variants also as CUDA-graph replays (one graph per input set: device time, the
+"graph TF/s" column), since eager calls of the chunked launchers can be bound by the host. Peak =
+torch.cuda.max_memory_allocated during one call minus the memory held before it
 (so it includes the outputs). Errors: relative Frobenius error vs a float64 reference on batch element 0.
 """
 
@@ -63,6 +65,34 @@ def _time(fn, sets, reps):
         fn(*args)
         ends[i].record()
     torch.cuda.synchronize()
+    return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends))
+
+
+def _time_graphed(fn, sets, reps):
+    """Median milliseconds of one CUDA-graph replay of fn(*set), alternating one graph per input set: device time
+    without the host's launch path (the eager timings of the chunked launchers, two kernels per chunk, can be
+    bound by the host at C = 512). fn must already have run eagerly on these shapes (autotuning happens outside
+    the capture). None, with the reason printed, where capture fails."""
+    graphs = []
+    try:
+        for args in sets:
+            g = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(g):
+                fn(*args)
+            graphs.append(g)
+    except RuntimeError as exc:
+        print(f"# CUDA graph capture failed: {str(exc)[:160]}", flush=True)
+        return None
+    for g in graphs:
+        g.replay()
+    starts = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
+    ends = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
+    for i in range(reps):
+        starts[i].record()
+        graphs[i % len(graphs)].replay()
+        ends[i].record()
+    torch.cuda.synchronize()
+    del graphs
     return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends))
 
 
@@ -174,8 +204,10 @@ def _chunked_row(name, kw, sets, B, C, V, label, flops, reps):
     bsets = [prep(*s) for s in sets]
     t_b = _time(run, bsets, reps)
     m_b = _peak(run, bsets[0])
+    g_f = _time_graphed(chunked_fwd(**kw), sets, reps)
+    g_b = _time_graphed(run, bsets, reps)
     del bsets
-    return dict(variant=name, dtype=label, B=B, C=C, V=V, fwd_ms=t_f, bwd_ms=t_b,
+    return dict(variant=name, dtype=label, B=B, C=C, V=V, fwd_ms=t_f, bwd_ms=t_b, fwd_graph_ms=g_f, bwd_graph_ms=g_b,
                 fwd_tflops=flops / t_f / 1e9, bwd_tflops=2.5 * flops / t_b / 1e9,
                 fwd_peak_mib=m_f / 2**20, bwd_peak_mib=m_b / 2**20,
                 err=dict(zip(("out", "dq", "dk", "dv"), e_c)), err_plain=dict(zip(("out", "dq", "dk", "dv"), e_p)))
@@ -271,7 +303,7 @@ def main():
         with open(args.out, "w") as f:
             json.dump(dict(meta=meta, rows=rows), f, indent=1)
     print(f"\n{'variant':15} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
-          f"{'fwd MiB':>8} {'bwd MiB':>8}  err out/dq/dk/dv (plain)")
+          f"{'graph TF/s':>11} {'fwd MiB':>8} {'bwd MiB':>8}  err out/dq/dk/dv (plain)")
     for r in rows:
         if r.get("oom"):
             print(f"{r['variant']:15} {r['dtype']:8} {r['C']:5} {r['V']:6}  out of memory")
@@ -280,8 +312,12 @@ def main():
         if "err" in r:
             e = " ".join(f"{r['err'][x]:.1e}" for x in ("out", "dq", "dk", "dv")) + " (" + \
                 " ".join(f"{r['err_plain'][x]:.1e}" for x in ("out", "dq", "dk", "dv")) + ")"
+        flops = 4 * r["B"] * r["V"] ** 2 * r["C"]
+        graph = "/".join("-" if r.get(key) is None else f"{mult * flops / r[key] / 1e9:.0f}"
+                         for key, mult in (("fwd_graph_ms", 1.0), ("bwd_graph_ms", 2.5)))
         print(f"{r['variant']:15} {r['dtype']:8} {r['C']:5} {r['V']:6} {r['fwd_ms']:8.2f} {r['fwd_tflops']:6.0f} "
-              f"{r['bwd_ms']:8.2f} {r['bwd_tflops']:6.0f} {r['fwd_peak_mib']:8.0f} {r['bwd_peak_mib']:8.0f}  {e}")
+              f"{r['bwd_ms']:8.2f} {r['bwd_tflops']:6.0f} {graph:>11} {r['fwd_peak_mib']:8.0f} "
+              f"{r['bwd_peak_mib']:8.0f}  {e}")
 
 
 if __name__ == "__main__":
