@@ -6,6 +6,7 @@ Public API::
     spadain(x, cond, wg, bg, wb, bb, *, eps=1e-5, relu=False, backend=None)
     spadain_dual(x, cond, params1, params2, ...) -> (y1, y2)     # two SPAdaINs of one x, one normalisation
     pointwise_conv(x, weight, bias), Conv1x1                    # 1x1 conv; a channels-last GEMM on CUDA
+    pointwise_conv_split(x, weight, bias, sizes)                 # its output as channel blocks, no concat backward
     is_channels_last(x), to_channels_last(x)                     # the (B, V, C)-in-memory activation layout
     VertexSelfAttention, SPAdaIN, SPAdaINResBlock                # drop-in modules, public parameter names
     patch(model) -> int                                          # swap them into an existing model
@@ -15,8 +16,8 @@ Public API::
 from . import _dispatch
 from ._dispatch import ENV_VAR, BackendUnavailableError, available_backends
 from ._dispatch import explain as explain_backend
-from .functional import (is_channels_last, pointwise_conv, spadain, spadain_dual, to_channels_last,
-                         vertex_attention)
+from .functional import (is_channels_last, pointwise_conv, pointwise_conv_split, spadain, spadain_dual,
+                         to_channels_last, vertex_attention)
 from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexSelfAttention
 from .patch import patch
 
@@ -26,7 +27,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ENV_VAR", "BackendUnavailableError", "available_backends", "explain_backend",
-    "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "is_channels_last",
+    "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "pointwise_conv_split", "is_channels_last",
     "to_channels_last", "Conv1x1", "VertexSelfAttention", "SPAdaIN",
     "SPAdaINResBlock", "patch",
 ]

@@ -59,6 +59,68 @@ def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.T
     return F.conv1d(x, w[:, :, None], bias)
 
 
+def pointwise_conv_split(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
+                         sizes: Sequence[int]) -> Tuple[torch.Tensor, ...]:
+    """:func:`pointwise_conv` with its output returned as channel blocks of ``sizes`` (views of one result, as
+    ``pointwise_conv(x, weight, bias).split(sizes, dim=1)``), and a backward that takes the blocks' gradients as
+    they are. Through ``split`` autograd would concatenate them into one (B, sum(sizes), V) gradient first: on the
+    channels-last gradients of the fused attention projection that copy (``CatArrayBatchedCopy``) took 1.34 ms of
+    a 44 ms training step (H200, bf16, B·T = 6, V = 6,890, eighth session), ~7x its bytes at the copy rate. Here
+    ``dx = sum_i g_i^T W_i`` accumulates block by block in one buffer (an ``addmm`` per further block) and
+    ``dW_i = g_i x^T`` per block, so the FLOPs are those of the one GEMM and nothing of size (B, sum, V) is
+    written (in half precision dx is rounded to the dtype once per block, where the one GEMM rounds once: at the
+    model's two blocks one extra rounding, ~2^-9 relative in bf16). A block gradient autograd leaves undefined (an
+    unused output) is skipped."""
+    w = weight[..., 0] if weight.dim() == 3 else weight
+    if sum(sizes) != w.shape[0]:
+        raise ValueError(f"sizes must add up to the weight's {w.shape[0]} output channels, got {list(sizes)}")
+    return _SplitProjection.apply(x, w, bias, tuple(int(n) for n in sizes))
+
+
+def _rows(t: torch.Tensor) -> torch.Tensor:
+    """A (B, C, V) tensor as (B*V, C) rows: a view of channels-last memory, else one copy."""
+    return t.transpose(1, 2).reshape(-1, t.shape[1])
+
+
+class _SplitProjection(torch.autograd.Function):
+    """See :func:`pointwise_conv_split`. The backward computes in the gradients' dtype (the forward's compute dtype
+    under autocast) and returns each gradient in its input's dtype, as autograd through ``F.linear`` would."""
+
+    @staticmethod
+    def forward(ctx, x, w, bias, sizes):
+        ctx.save_for_backward(x, w)
+        ctx.sizes, ctx.has_bias = sizes, bias is not None
+        return pointwise_conv(x, w, bias).split(sizes, dim=1)
+
+    @staticmethod
+    def backward(ctx, *grads):
+        x, w = ctx.saved_tensors
+        B, cin, V = x.shape
+        live = [(i, g) for i, g in enumerate(grads) if g is not None]
+        dtype = live[0][1].dtype
+        xr, wd = _rows(x).to(dtype), w.to(dtype)
+        bounds = [0]
+        for n in ctx.sizes:
+            bounds.append(bounds[-1] + n)
+        dx = dw = db = None
+        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
+            dw = torch.zeros_like(wd)
+            db = torch.zeros(w.shape[0], dtype=dtype, device=w.device)
+        for i, g in live:
+            gr, lo, hi = _rows(g), bounds[i], bounds[i + 1]
+            if ctx.needs_input_grad[0]:
+                dx = gr @ wd[lo:hi] if dx is None else dx.addmm_(gr, wd[lo:hi])
+            if dw is not None:
+                torch.mm(gr.t(), xr, out=dw[lo:hi])
+                db[lo:hi] = gr.sum(0)
+        if dx is not None:
+            dx = dx.view(B, V, cin).transpose(1, 2).to(x.dtype)
+            if not is_channels_last(x):
+                dx = dx.contiguous()
+        return (dx, None if dw is None else dw.to(w.dtype),
+                db.to(w.dtype) if ctx.has_bias and ctx.needs_input_grad[2] else None, None)
+
+
 def is_channels_last(x: torch.Tensor) -> bool:
     """Whether a ``(B, C, V)`` tensor is laid out as a dense ``(B, V, C)`` one (``x.transpose(1, 2)`` contiguous),
     the layout in which every 1x1 conv is a GEMM with aligned leading dimensions whatever V is. A tensor with one

@@ -7,7 +7,7 @@ from typing import Optional
 import torch
 from torch import nn
 
-from .functional import pointwise_conv, spadain, spadain_dual, vertex_attention
+from .functional import pointwise_conv, pointwise_conv_split, spadain, spadain_dual, vertex_attention
 
 
 class Conv1x1(nn.Conv1d):
@@ -31,7 +31,8 @@ class VertexSelfAttention(nn.Module):
     over j drops it: the attention of (Wk^T q, x, v) equals that of (q, k, v). So one conv with the weights
     ``[Wk^T Wq ; Wv]`` and biases ``[Wk^T bq ; bv]`` (one GEMM over x instead of three; Wk^T Wq is C^3 FLOPs per
     call, computed in float32 or wider) gives the queries and the values, and x itself serves as the keys.
-    ``key_conv.bias`` gets an exactly zero gradient, its true one. The residual is one ``addcmul``.
+    ``key_conv.bias`` gets an exactly zero gradient, its true one. The projection's backward takes the gradients
+    of q and v as two blocks (:func:`pointwise_conv_split`), not concatenated. The residual is one ``addcmul``.
     """
 
     def __init__(self, channels: int, *, backend: Optional[str] = None):
@@ -53,7 +54,7 @@ class VertexSelfAttention(nn.Module):
             # the graph like every other parameter (DistributedDataParallel requires that), with that zero gradient.
             bq = wk_t @ self.query_conv.bias.to(acc) + 0 * self.key_conv.bias.to(acc)
             b = torch.cat([bq, self.value_conv.bias.to(acc)]).to(x.dtype)
-        q, v = pointwise_conv(x, w, b).split(self.channels, dim=1)
+        q, v = pointwise_conv_split(x, w, b, (self.channels, self.channels))
         # gamma in x's dtype: under bf16 autocast the block's output stays bf16 (a float32 1-element tensor would
         # promote it, doubling the bytes every later norm reads).
         return torch.addcmul(x, self.gamma.to(x.dtype), vertex_attention(q, x, v, scale=1.0, backend=self.backend))

@@ -152,6 +152,24 @@ def test_torch_compile_fullgraph():
         torch.testing.assert_close(compiled(driving, target), model(driving, target), rtol=1e-5, atol=1e-5)
 
 
+def test_attention_block_training_step_compiles_fullgraph():
+    """The block's backward (the projection's split backward, pointwise_conv_split, and the attention op's) under
+    torch.compile with fullgraph: gradients equal eager ones in float64."""
+    torch.manual_seed(0)
+    block = ak.VertexSelfAttention(16, backend="reference").double()
+    with torch.no_grad():
+        block.gamma.fill_(0.5)
+    x = torch.randn(2, 16, 9, dtype=torch.float64, requires_grad=True)
+    leaves = [x] + list(block.parameters())
+
+    def loss(x):
+        return block(x).square().sum()
+    want = torch.autograd.grad(loss(x), leaves)
+    got = torch.autograd.grad(torch.compile(loss, fullgraph=True)(x), leaves)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
 def test_checkpoint_encoders_same_outputs_and_grads():
     plain = _small(pool="max")
     ckpt = _small(pool="max", checkpoint_encoders=True)

@@ -62,6 +62,68 @@ def test_gradients_through_the_gemm_path(monkeypatch):
     assert torch.autograd.gradcheck(ak.pointwise_conv, (x, w, b))
 
 
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("layout", ["channels-first", "channels-last"])
+@pytest.mark.parametrize("gemm", [False, True])
+def test_split_matches_split_of_the_conv_and_its_gradients(gemm, layout, bias, monkeypatch):
+    """pointwise_conv_split: the blocks equal pointwise_conv(...).split(...) and its gradients those of autograd
+    through split (float64, exact up to rounding), x's gradient in x's layout; gradcheck; an unused block (its
+    gradient undefined) is skipped."""
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: gemm)
+    g = torch.Generator().manual_seed(3)
+    x0 = torch.randn(2, 6, 7, generator=g, dtype=torch.float64)
+    x0 = ak.to_channels_last(x0) if layout == "channels-last" else x0
+    w0 = torch.randn(9, 6, generator=g, dtype=torch.float64)
+    b0 = torch.randn(9, generator=g, dtype=torch.float64) if bias else None
+    sizes = (4, 2, 3)
+    grads = [torch.randn(2, n, 7, generator=g, dtype=torch.float64) for n in sizes]
+    results = []
+    for split in (True, False):
+        x, w = x0.clone().requires_grad_(), w0.clone().requires_grad_()
+        b = b0.clone().requires_grad_() if bias else None
+        outs = ak.pointwise_conv_split(x, w, b, sizes) if split else ak.pointwise_conv(x, w, b).split(sizes, 1)
+        torch.autograd.backward(outs, grads)
+        results.append((outs, x.grad, w.grad, b.grad if bias else None))
+        if split:
+            assert [o.shape[1] for o in outs] == list(sizes)
+            assert ak.is_channels_last(x.grad) == (layout == "channels-last")
+    (o1, *g1), (o2, *g2) = results
+    for a, c in zip(o1, o2):
+        torch.testing.assert_close(a, c, rtol=1e-12, atol=1e-12)
+    for a, c in zip(g1, g2):
+        if a is not None or c is not None:
+            torch.testing.assert_close(a, c, rtol=1e-12, atol=1e-12)
+    x, w = x0.clone().requires_grad_(), w0.clone().requires_grad_()
+    b = b0.clone().requires_grad_() if bias else None
+    torch.autograd.gradcheck(lambda x, w, *b: ak.pointwise_conv_split(x, w, b[0] if b else None, sizes),
+                             (x, w) + ((b,) if bias else ()))
+    first, _, _ = ak.pointwise_conv_split(x, w, b, sizes)      # the other blocks unused: undefined gradients
+    (first * grads[0]).sum().backward()
+    torch.testing.assert_close(w.grad[4:], torch.zeros_like(w.grad[4:]))
+    torch.testing.assert_close(x.grad, torch.einsum("bov,oc->bcv", grads[0], w0[:4]), rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="sizes"):
+        ak.pointwise_conv_split(x, w, b, (4, 4))
+
+
+def test_split_under_autocast_returns_gradients_in_the_inputs_dtypes():
+    """bf16 autocast with float32 x and weight: the blocks come out bf16, the gradients float32 (as through F.linear),
+    and equal autograd through split to bf16 rounding."""
+    g = torch.Generator().manual_seed(4)
+    x0, w0, b0 = torch.randn(2, 8, 5, generator=g), torch.randn(6, 8, generator=g), torch.randn(6, generator=g)
+    grads = [torch.randn(2, 3, 5, generator=g) for _ in range(2)]
+    results = []
+    for split in (True, False):
+        x, w, b = (t.clone().requires_grad_() for t in (x0, w0, b0))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            outs = ak.pointwise_conv_split(x, w, b, (3, 3)) if split else ak.pointwise_conv(x, w, b).split(3, 1)
+        assert all(o.dtype == torch.bfloat16 for o in outs)
+        torch.autograd.backward(outs, [t.bfloat16() for t in grads])
+        assert x.grad.dtype == w.grad.dtype == b.grad.dtype == torch.float32
+        results.append((x.grad, w.grad, b.grad))
+    for a, c in zip(*results):
+        torch.testing.assert_close(a, c, rtol=2e-2, atol=2e-2 * c.abs().max().item())
+
+
 def test_module_is_a_conv1d_with_the_same_state():
     ref = nn.Conv1d(8, 16, 1)
     mod = ak.Conv1x1(8, 16)
