@@ -1,5 +1,7 @@
-"""The public functional ops. Each validates its arguments, asks :mod:`._dispatch` for a backend, and calls that
-backend's ``torch.library`` op. Nothing else lives here."""
+"""The public functional ops. The attention and SPAdaIN ops validate their arguments, ask :mod:`._dispatch` for a
+backend, and call that backend's ``torch.library`` op; the 1x1 convs are plain PyTorch (``pointwise_conv``, and
+``pointwise_conv_split`` with its own autograd backward, which torch.compile traces whole). Nothing else lives
+here."""
 
 from __future__ import annotations
 
