@@ -69,31 +69,21 @@ def _time(fn, sets, reps):
 
 
 def _time_graphed(fn, sets, reps):
-    """Median milliseconds of one CUDA-graph replay of fn(*set), alternating one graph per input set: device time
-    without the host's launch path (the eager timings of the chunked launchers, two kernels per chunk, can be
-    bound by the host at C = 512). fn must already have run eagerly on these shapes (autotuning happens outside
-    the capture). None, with the reason printed, where capture fails."""
+    """:func:`_time` of CUDA-graph replays of fn(*set), one graph per input set: device time without the host's
+    launch path (the eager timings of the chunked launchers, two kernels per chunk, can be bound by the host at
+    C = 512). fn must already have run eagerly on these shapes (autotuning happens outside the capture). None,
+    with the reason printed, where capture fails."""
     graphs = []
     try:
         for args in sets:
             g = torch.cuda.CUDAGraph()
             with torch.cuda.graph(g):
                 fn(*args)
-            graphs.append(g)
+            graphs.append((g,))
     except RuntimeError as exc:
         print(f"# CUDA graph capture failed: {str(exc)[:160]}", flush=True)
         return None
-    for g in graphs:
-        g.replay()
-    starts = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
-    ends = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
-    for i in range(reps):
-        starts[i].record()
-        graphs[i % len(graphs)].replay()
-        ends[i].record()
-    torch.cuda.synchronize()
-    del graphs
-    return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends))
+    return _time(torch.cuda.CUDAGraph.replay, graphs, reps)
 
 
 def _peak(fn, args):
