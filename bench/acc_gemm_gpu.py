@@ -15,8 +15,8 @@ view of a (rows, Vp) buffer, B a transposed channels-last view):
   bf16+add     bf16 GEMM into a bf16 scratch, then ``acc += scratch`` (rounds each chunk's partial: less exact)
   triton       :func:`_acc_gemm` here: one Triton kernel loading the float32 accumulator tile, running the MMAs and
                storing it back (beta = 1 in the epilogue), autotuned
-Timing: CUDA events, warm-up, median of 20, two operand sets alternated; the kernels' names from the profiler; the
-error of the accumulator after 4 chunks against float64. Shapes: the chunk sizes the planner picks for C = 1,024 and
+Timing: :func:`bench.harness.measure` (CUDA events after warm-up, median, operand sets rotated past the L2); the
+kernels' names from the profiler; the error of the accumulator after 4 chunks against float64. Shapes: the chunk sizes the planner picks for C = 1,024 and
 512 at V = 6,890 (1,728 and 2,304 rows) and C = 1,024 at V = 27,554.
 """
 
@@ -25,11 +25,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
+import sys
 
 import torch
 import triton
 import triton.language as tl
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from bench import harness  # noqa: E402
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
 
@@ -108,19 +111,6 @@ def variants():
             "triton": acc_gemm_triton}
 
 
-def _time(fn, sets, acc, reps=20):
-    for i in range(3):
-        fn(acc, *sets[i % 2])
-    starts = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
-    ends = [torch.cuda.Event(enable_timing=True) for _ in range(reps)]
-    for i in range(reps):
-        starts[i].record()
-        fn(acc, *sets[i % 2])
-        ends[i].record()
-    torch.cuda.synchronize()
-    return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends))
-
-
 def _kernels(fn, acc, a, b):
     from torch.profiler import ProfilerActivity, profile
     with profile(activities=[ProfilerActivity.CUDA]) as p:
@@ -159,15 +149,16 @@ def main() -> int:
         return smoke()
     print(torch.cuda.get_device_name(), "torch", torch.__version__, "triton", triton.__version__, flush=True)
     rows_out = []
+    cfg = harness.TimingConfig.for_device(torch.device("cuda"), 20)
     for V, rows, C in ((6890, 1728, 1024), (6890, 2304, 512), (27554, 600, 1024)):
-        sets = [_operands(V, rows, C, s, "cuda") for s in (1, 2)]
+        def make_inputs(i, V=V, rows=rows, C=C):     # (acc, A, B): what each variant takes
+            return (torch.zeros(V, C, dtype=torch.float32, device="cuda"), *_operands(V, rows, C, i, "cuda"))
         flops = 2 * V * rows * C
         for name, fn in variants().items():
-            acc = torch.zeros(V, C, dtype=torch.float32, device="cuda")
             try:
-                ms = _time(fn, sets, acc)
+                ms = harness.measure(fn, make_inputs, cfg)[0].ms
                 row = dict(variant=name, V=V, rows=rows, C=C, ms=ms, tflops=flops / ms / 1e9,
-                           err=_error(fn, V, rows, C, "cuda"), kernels=_kernels(fn, acc, *sets[0]))
+                           err=_error(fn, V, rows, C, "cuda"), kernels=_kernels(fn, *make_inputs(0)))
             except (RuntimeError, TypeError) as exc:     # an API this torch lacks, or a cuBLAS refusal
                 row = dict(variant=name, V=V, rows=rows, C=C, error=str(exc)[:200])
             rows_out.append(row)
