@@ -5,6 +5,7 @@ here."""
 
 from __future__ import annotations
 
+import itertools
 from typing import Optional, Sequence, Tuple
 
 import torch
@@ -98,29 +99,28 @@ class _SplitProjection(torch.autograd.Function):
     def backward(ctx, *grads):
         x, w = ctx.saved_tensors
         B, cin, V = x.shape
+        want_x, want_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        want_b = ctx.has_bias and ctx.needs_input_grad[2]
         live = [(i, g) for i, g in enumerate(grads) if g is not None]
         dtype = live[0][1].dtype
         xr, wd = _rows(x).to(dtype), w.to(dtype)
-        bounds = [0]
-        for n in ctx.sizes:
-            bounds.append(bounds[-1] + n)
-        dx = dw = db = None
-        if ctx.needs_input_grad[1] or ctx.needs_input_grad[2]:
-            dw = torch.zeros_like(wd)
-            db = torch.zeros(w.shape[0], dtype=dtype, device=w.device)
+        bounds = (0, *itertools.accumulate(ctx.sizes))
+        dx = None
+        dw = torch.zeros_like(wd) if want_w else None
+        db = torch.zeros(w.shape[0], dtype=dtype, device=w.device) if want_b else None
         for i, g in live:
             gr, lo, hi = _rows(g), bounds[i], bounds[i + 1]
-            if ctx.needs_input_grad[0]:
+            if want_x:
                 dx = gr @ wd[lo:hi] if dx is None else dx.addmm_(gr, wd[lo:hi])
-            if dw is not None:
+            if want_w:
                 torch.mm(gr.t(), xr, out=dw[lo:hi])
+            if want_b:
                 db[lo:hi] = gr.sum(0)
         if dx is not None:
             dx = dx.view(B, V, cin).transpose(1, 2).to(x.dtype)
             if not is_channels_last(x):
                 dx = dx.contiguous()
-        return (dx, None if dw is None else dw.to(w.dtype),
-                db.to(w.dtype) if ctx.has_bias and ctx.needs_input_grad[2] else None, None)
+        return (dx, None if dw is None else dw.to(w.dtype), None if db is None else db.to(w.dtype), None)
 
 
 def is_channels_last(x: torch.Tensor) -> bool:
