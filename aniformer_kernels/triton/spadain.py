@@ -262,11 +262,35 @@ def _param_sums(gx, g, cond_ptrs, scc, vmask, acc_w, acc_b, CC: tl.constexpr, CC
 
 
 @triton.jit
-def _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC: tl.constexpr,
+def _set_tile(x, g_ptrs, m, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC: tl.constexpr,
               BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr, RELU: tl.constexpr):
-    """xhat, the masked output gradient and dxhat of one parameter set on one tile (gamma, beta recomputed)."""
+    """xhat, the masked output gradient (loaded from ``g_ptrs`` under mask ``m``) and dxhat of one parameter set
+    on one tile (gamma, beta recomputed)."""
+    g = tl.load(g_ptrs, mask=m, other=0.0).to(tl.float32)
     gamma, beta = _gamma_beta(cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V)
     return _bwd_terms(x, g, mean, rstd, gamma, beta, RELU)
+
+
+@triton.jit
+def _row_sums(gx, g, cptr, scc, vmask, s_gx, s_g, acc_w, acc_b, CC: tl.constexpr, CCP: tl.constexpr):
+    """One set's parameter sums of one chunk, reduced over V at once: sum_v gx, sum_v g and :func:`_param_sums`."""
+    s_gx += tl.sum(gx, axis=1)
+    s_g += tl.sum(g, axis=1)
+    acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
+    return s_gx, s_g, acc_w, acc_b
+
+
+@triton.jit
+def _tile_sums(gx, g, c3, t_gx, t_g, t_w, t_b):
+    """One set's parameter sums of one chunk kept element-wise (ACC_TILES): t_w[c, v, k] += gx[c, v] cond[k, v],
+    t_b likewise with g; ``c3`` is the chunk's condition rows as a (1, BLOCK_V, CCP) tile."""
+    return t_gx + gx, t_g + g, t_w + gx[:, :, None] * c3, t_b + g[:, :, None] * c3
+
+
+@triton.jit
+def _tiles_reduced(t_gx, t_g, t_w, t_b):
+    """The ACC_TILES tiles of one set reduced over V: (s_gx, s_g, acc_w, acc_b) as :func:`_row_sums` gives them."""
+    return tl.sum(t_gx, axis=1), tl.sum(t_g, axis=1), tl.sum(t_w, axis=1), tl.sum(t_b, axis=1)
 
 
 @triton.jit
@@ -343,42 +367,28 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
         m = cmask[:, None] & vmask[None, :]
         cptr = c_base + offs_v * scv
         x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-        g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
-        xhat, g, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC,
-                                   BLOCK_C, BLOCK_V, RELU)
+        xhat, g, dxhat = _set_tile(x, g_rows + offs_v[None, :] * sgv, m, mean, rstd, cptr, scc, vmask, WG, BG,
+                                   WB, BB, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V, RELU)
         gx = g * xhat
         if ACC_TILES:
-            # The condition rows of the chunk as one (BLOCK_V, CCP) tile: t_w[c, v, k] += gx[c, v] cond[k, v].
+            # The condition rows of the chunk as one (BLOCK_V, CCP) tile, shared by the sets.
             c3 = tl.load(cptr[:, None] + kk3[None, :] * scc, mask=vmask[:, None] & (kk3[None, :] < CC),
                          other=0.0).to(tl.float32)[None, :, :]
-            t_gx += gx
-            t_g += g
-            t_w += gx[:, :, None] * c3
-            t_b += g[:, :, None] * c3
+            t_gx, t_g, t_w, t_b = _tile_sums(gx, g, c3, t_gx, t_g, t_w, t_b)
             if DUAL:
-                g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
-                _, g2, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
-                                          C, CC, BLOCK_C, BLOCK_V, RELU)
-                gx2 = g2 * xhat
-                t_gx2 += gx2
-                t_g2 += g2
-                t_w2 += gx2[:, :, None] * c3
-                t_b2 += g2[:, :, None] * c3
+                _, g2, dxhat2 = _set_tile(x, g2_rows + offs_v[None, :] * sg2v, m, mean, rstd, cptr, scc, vmask,
+                                          WG2, BG2, WB2, BB2, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V, RELU)
+                t_gx2, t_g2, t_w2, t_b2 = _tile_sums(g2 * xhat, g2, c3, t_gx2, t_g2, t_w2, t_b2)
                 dxhat += dxhat2
             t_dxhat += dxhat
             t_dxhat_xhat += dxhat * xhat
         elif DUAL:
             # Set 1's parameter sums before set 2's tiles are loaded, so that g is dead by then (fewer live tiles).
-            s_gx += tl.sum(gx, axis=1)
-            s_g += tl.sum(g, axis=1)
-            acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
-            g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
-            _, g2, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask, C,
-                                      CC, BLOCK_C, BLOCK_V, RELU)
-            gx2 = g2 * xhat
-            s_gx2 += tl.sum(gx2, axis=1)
-            s_g2 += tl.sum(g2, axis=1)
-            acc_w2, acc_b2 = _param_sums(gx2, g2, cptr, scc, vmask, acc_w2, acc_b2, CC, CCP)
+            s_gx, s_g, acc_w, acc_b = _row_sums(gx, g, cptr, scc, vmask, s_gx, s_g, acc_w, acc_b, CC, CCP)
+            _, g2, dxhat2 = _set_tile(x, g2_rows + offs_v[None, :] * sg2v, m, mean, rstd, cptr, scc, vmask, WG2,
+                                      BG2, WB2, BB2, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V, RELU)
+            s_gx2, s_g2, acc_w2, acc_b2 = _row_sums(g2 * xhat, g2, cptr, scc, vmask, s_gx2, s_g2, acc_w2, acc_b2,
+                                                    CC, CCP)
             dxhat += dxhat2
             s_dxhat += tl.sum(dxhat, axis=1)
             s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
@@ -386,24 +396,16 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
             # One set: the dx sums, then the parameter sums (this order compiles without spills on sm_90).
             s_dxhat += tl.sum(dxhat, axis=1)
             s_dxhat_xhat += tl.sum(dxhat * xhat, axis=1)
-            s_gx += tl.sum(gx, axis=1)
-            s_g += tl.sum(g, axis=1)
-            acc_w, acc_b = _param_sums(gx, g, cptr, scc, vmask, acc_w, acc_b, CC, CCP)
+            s_gx, s_g, acc_w, acc_b = _row_sums(gx, g, cptr, scc, vmask, s_gx, s_g, acc_w, acc_b, CC, CCP)
         if ONE_TILE:
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
     if ACC_TILES:
         s_dxhat = tl.sum(t_dxhat, axis=1)
         s_dxhat_xhat = tl.sum(t_dxhat_xhat, axis=1)
-        s_gx = tl.sum(t_gx, axis=1)
-        s_g = tl.sum(t_g, axis=1)
-        acc_w = tl.sum(t_w, axis=1)
-        acc_b = tl.sum(t_b, axis=1)
+        s_gx, s_g, acc_w, acc_b = _tiles_reduced(t_gx, t_g, t_w, t_b)
         if DUAL:
-            s_gx2 = tl.sum(t_gx2, axis=1)
-            s_g2 = tl.sum(t_g2, axis=1)
-            acc_w2 = tl.sum(t_w2, axis=1)
-            acc_b2 = tl.sum(t_b2, axis=1)
+            s_gx2, s_g2, acc_w2, acc_b2 = _tiles_reduced(t_gx2, t_g2, t_w2, t_b2)
     if PHASE == 1:
         psum = PSUM + ((b * NS + pid_s) * 2) * C + offs_c
         tl.store(psum, s_dxhat, mask=cmask)
@@ -420,13 +422,11 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
             m = cmask[:, None] & vmask[None, :]
             cptr = c_base + offs_v * scv
             x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
-            g = tl.load(g_rows + offs_v[None, :] * sgv, mask=m, other=0.0).to(tl.float32)
-            xhat, _, dxhat = _set_tile(x, g, mean, rstd, cptr, scc, vmask, WG, BG, WB, BB, offs_c, cmask, C, CC,
-                                       BLOCK_C, BLOCK_V, RELU)
+            xhat, _, dxhat = _set_tile(x, g_rows + offs_v[None, :] * sgv, m, mean, rstd, cptr, scc, vmask, WG, BG,
+                                       WB, BB, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V, RELU)
             if DUAL:
-                g2 = tl.load(g2_rows + offs_v[None, :] * sg2v, mask=m, other=0.0).to(tl.float32)
-                _, _, dxhat2 = _set_tile(x, g2, mean, rstd, cptr, scc, vmask, WG2, BG2, WB2, BB2, offs_c, cmask,
-                                         C, CC, BLOCK_C, BLOCK_V, RELU)
+                _, _, dxhat2 = _set_tile(x, g2_rows + offs_v[None, :] * sg2v, m, mean, rstd, cptr, scc, vmask,
+                                         WG2, BG2, WB2, BB2, offs_c, cmask, C, CC, BLOCK_C, BLOCK_V, RELU)
                 dxhat += dxhat2
             dx = rstd[:, None] * (dxhat - (s_dxhat / vf)[:, None] - xhat * (s_dxhat_xhat / vf)[:, None])
             tl.store(dx_rows + offs_v[None, :] * sdv, dx.to(DX.dtype.element_ty), mask=m)
