@@ -607,6 +607,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     dx = _empty_like_fake(x)
     block_c, block_v, one_tile, num_warps, length, ns, phases, acc = _launch_plan(x)
     # Parameter partials per (batch item, slice), summed over both below; the dx sums per slice (PHASE 1 -> 2).
+    # PHASE 2 runs no pass 1, so it takes no ACC_TILES (its tiles would only be zeroed and summed).
     parts = [torch.empty((B * ns, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
     psum = torch.empty((B, ns, 2, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
     x_cond_strides = (x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2))
@@ -616,7 +617,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
             grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], psum, C, V,
             length, ns, *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
             CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=acc, num_warps=num_warps)
+            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=acc and phase != 2, num_warps=num_warps)
     out = []
     for part, p in zip(parts, sets):   # part: (B NS, 2 Cc + 2, C)
         out += param_grads(part.sum(dim=0).t(), p)
