@@ -196,18 +196,19 @@ def _plain_torch(q, k, v, do, scale):
     return (out.detach(),) + torch.autograd.grad(out, leaves, do)
 
 
-def _ds_noise(q, k, v, do, scale):
+def _ds_noise(q, k, v, do, scale, lse):
     """Float32 rounding noise of the backward's dS = P (dP - delta) carried into dq and dk: dP = dO^T v and delta =
     rowsum(dO * O) are float32 sums over C whose difference is ~0 where P is ~1, and no kernel that does not sum in
     plain PyTorch's order cancels them exactly (at V = 1, dq = dk = 0, which plain PyTorch's softmax backward
     returns exactly). Both are bounded by R = max_i |dO_i| max_j |v_j| (norms over C), so dS_ij carries noise of
     about u log2(2C) R P_ij (u = 2^-24), and dq_i = scale sum_j dS_ij k_j about that times max|k| times
     sqrt(sum_j P_ij^2) (independent roundings; 1 at V = 1, small where the softmax is spread), with
-    sum_j P_ij^2 = exp(lse(2 scale S) - 2 lse(scale S)) from two float64 forwards. dk_j sums a column of dS against
-    q: the same bound with max|q| (a column of P sums to 1 at V = 1)."""
+    sum_j P_ij^2 = exp(lse(2 scale S) - 2 lse(scale S)) (``lse``: the float64 reference's lse(scale S); one more
+    float64 forward gives the other). dk_j sums a column of dS against q: the same bound with max|q| (a column of P
+    sums to 1 at V = 1)."""
     q64, k64, v64 = (t.detach().double() for t in (q, k, v))
     r = do.double().norm(dim=1).max().item() * v64.norm(dim=1).max().item()
-    spread = torch.exp(0.5 * (ref._fwd(q64, k64, v64, 2 * scale)[1] - 2 * ref._fwd(q64, k64, v64, scale)[1]))
+    spread = torch.exp(0.5 * (ref._fwd(q64, k64, v64, 2 * scale)[1] - 2 * lse.double()))
     per_ds = 2.0 ** -24 * math.log2(2 * q.shape[1]) * r * abs(scale) * spread.max().item()
     return {"dq": per_ds * k64.abs().max().item(), "dk": per_ds * q64.abs().max().item()}
 
@@ -218,7 +219,7 @@ def _check_against_plain(got, q, k, v, do, scale):
     error is exactly 0 and the rule says nothing: that noise is allowed there, and only there."""
     want = _reference64(q, k, v, do, scale)
     plain = _plain_torch(q, k, v, do, scale)
-    noise = _ds_noise(q, k, v, do, scale)
+    noise = _ds_noise(q, k, v, do, scale, want[1])
     for name, g, p, w in zip(("out", "dq", "dk", "dv"), got, plain, (want[0],) + want[2:]):
         assert torch.isfinite(g).all(), name
         e, ep = _max_err(g, w), _max_err(p, w)
