@@ -1,11 +1,18 @@
-"""Compile a Triton SPAdaIN kernel for sm_90 (no GPU needed) and count, in each loop of its PTX, the cross-thread
-reduction instructions (``shfl.sync``, ``bar.sync``). Run as a script, outside TRITON_INTERPRET (the interpreter
-replaces the kernels); prints one JSON object: ``{"loops": [[shfl, bar], ...], "spill_bytes": int}``.
+"""Compile a Triton SPAdaIN kernel for sm_90 (no GPU needed) and report what its machine code holds: in each loop
+of the PTX the cross-thread reduction instructions (``shfl.sync``, ``bar.sync``), and from the cubin the registers
+and the stack (spill) bytes per thread. Run as a script, outside TRITON_INTERPRET (the interpreter replaces the
+kernels); prints JSON on its last line.
 
-    python tests/ptx_loops.py fwd|bwd BLOCK_C BLOCK_V ACC_TILES(0|1) DUAL(0|1)
+    python tests/ptx_loops.py fwd|bwd BLOCK_C BLOCK_V ACC_TILES(0|1) DUAL(0|1) [PHASE [NUM_WARPS [PARAMS]]]
+        -> {"loops": [[shfl, bar], ...], "regs": int, "spill_bytes": int}
+    python tests/ptx_loops.py plan fwd|bwd B C V SETS SMS [PARAMS]
+        -> {"plan": [block_c, block_v, num_warps, phases, acc], "phases": {phase: {"regs", "spill_bytes"}}}
 
 The kernels are specialised as they are at run time on a channels-last bf16 x: unit channel strides (constexpr 1),
-16-divisible pointers, row strides and C; phase 0 (whole rows), Cc = 3, ReLU on, 8 warps.
+16-divisible pointers, row strides and C; Cc = 3, ReLU on; by default phase 0 (whole rows), 8 warps and float32
+weights and condition (PARAMS ``fp32``; ``bf16`` as ``bench/spadain_gpu.py`` makes them), as AniFormer's modules
+hold them. ``plan`` takes the tiling the launcher chooses for a (B, C, V) channels-last bf16 x on a GPU of SMS
+multiprocessors (SETS parameter sets) and compiles every phase it launches.
 """
 
 import json
@@ -36,7 +43,23 @@ def loop_counts(ptx: str):
     return loops
 
 
-def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool) -> dict:
+def resource_usage(cubin: bytes):
+    """(registers, stack bytes) per thread from the bundled cuobjdump; (None, None) without one."""
+    import triton
+    cuobjdump = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "cuobjdump")
+    if not os.path.exists(cuobjdump):
+        return None, None
+    path = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"ptx_loops_{os.getpid()}.cubin")
+    with open(path, "wb") as f:
+        f.write(cubin)
+    out = subprocess.run([cuobjdump, "--dump-resource-usage", path], capture_output=True, text=True).stdout
+    os.remove(path)
+    regs, stack = re.search(r"REG:(\d+)", out), re.search(r"STACK:(\d+)", out)
+    return (int(regs.group(1)) if regs else None), (int(stack.group(1)) if stack else 0)
+
+
+def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool, phase: int = 0, num_warps: int = 8,
+         params: str = "fp32") -> dict:
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
@@ -45,10 +68,10 @@ def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool) -> dict:
     fn = ts._fwd_kernel if kind == "fwd" else ts._bwd_kernel
     names = fn.arg_names
     halves = {"X", "Y", "Y2", "G", "G2", "DX"}
-    pointers = {n: ("*bf16" if n in halves else "*fp32") for n in
-                halves | {"COND", "WG", "BG", "WB", "BB", "WG2", "BG2", "WB2", "BB2", "MEAN", "RSTD", "PSTAT",
-                          "PART", "PART2", "PSUM"}}
-    consts = dict(CC=3, RELU=True, BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=False, DUAL=dual, PHASE=0,
+    weights = {"COND", "WG", "BG", "WB", "BB", "WG2", "BG2", "WB2", "BB2"}
+    pointers = {n: ("*bf16" if n in halves else f"*{params}" if n in weights else "*fp32") for n in
+                halves | weights | {"MEAN", "RSTD", "PSTAT", "PART", "PART2", "PSUM"}}
+    consts = dict(CC=3, RELU=True, BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=False, DUAL=dual, PHASE=phase,
                   ACC_TILES=acc)
     if kind == "bwd":
         consts["CCP"] = 4
@@ -63,20 +86,35 @@ def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool) -> dict:
     except TypeError as exc:
         print(f"triton {triton.__version__}: ASTSource takes other arguments ({exc})")
         sys.exit(API_MISMATCH)
-    k = triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": 8})
-    spill = 0
-    cuobjdump = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "cuobjdump")
-    if os.path.exists(cuobjdump):
-        path = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"ptx_loops_{os.getpid()}.cubin")
-        with open(path, "wb") as f:
-            f.write(k.asm["cubin"])
-        out = subprocess.run([cuobjdump, "--dump-resource-usage", path], capture_output=True, text=True).stdout
-        os.remove(path)
-        m = re.search(r"STACK:(\d+)", out)
-        spill = int(m.group(1)) if m else 0
-    return {"loops": loop_counts(k.asm["ptx"]), "spill_bytes": spill}
+    k = triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": num_warps})
+    regs, spill = resource_usage(k.asm["cubin"])
+    return {"loops": loop_counts(k.asm["ptx"]), "regs": regs, "spill_bytes": spill}
+
+
+def plan(kind: str, B: int, C: int, V: int, sets: int, sms: int, params: str = "fp32") -> dict:
+    """The launcher's tiling for a channels-last bf16 x of (B, C, V) on ``sms`` multiprocessors, and every phase
+    it launches compiled as :func:`main` does (a backward's PHASE 2 without ACC_TILES, as the launcher runs it)."""
+    import torch
+
+    from aniformer_kernels.triton import spadain as ts
+    ts._sms = lambda x: sms
+    x = torch.empty(B, V, C, dtype=torch.bfloat16).transpose(1, 2)
+    block_c, block_v, _, num_warps, _, _, phases, acc = ts._launch_plan(
+        x, **({"tile_sets": sets} if kind == "bwd" else {}))
+    out = {}
+    for phase in phases:
+        r = main(kind, block_c, block_v, acc and not (kind == "bwd" and phase == 2), sets == 2, phase, num_warps,
+                 params)
+        out[phase] = {"regs": r["regs"], "spill_bytes": r["spill_bytes"]}
+    return {"plan": [block_c, block_v, num_warps, list(phases), acc], "phases": out}
 
 
 if __name__ == "__main__":
-    kind, bc, bv, acc, dual = sys.argv[1:6]
-    print(json.dumps(main(kind, int(bc), int(bv), acc == "1", dual == "1")))
+    if sys.argv[1] == "plan":
+        kind, B, C, V, sets, sms = sys.argv[2:8]
+        print(json.dumps(plan(kind, int(B), int(C), int(V), int(sets), int(sms), *sys.argv[8:9])))
+    else:
+        kind, bc, bv, acc, dual = sys.argv[1:6]
+        rest = sys.argv[6:]
+        print(json.dumps(main(kind, int(bc), int(bv), acc == "1", dual == "1",
+                              *(int(a) for a in rest[:2]), *rest[2:3])))

@@ -127,11 +127,9 @@ def test_channels_last_grids_split_v_until_two_programs_per_sm(monkeypatch):
     assert tri_spadain._slices(6890, 512, 1) == (7168, 1)
 
 
-@pytest.mark.parametrize("kind, dual", [("fwd", False), ("bwd", False), ("bwd", True)])
-def test_acc_tiles_leave_no_cross_thread_reduction_in_the_chunk_loops(kind, dual):
-    """The point of ``_ACC_TILES``, checked in the PTX Triton emits for sm_90 (compiled without a GPU, in a process
-    outside the interpreter): with it no loop over the V chunks holds a warp shuffle; without it the statistics
-    loop does (the control that shows the count finds the reductions)."""
+def _ptx_loops(*args):
+    """``tests/ptx_loops.py *args`` in a process outside the interpreter: its JSON, or a skip where this triton
+    cannot compile for sm_90 here."""
     import json
     import os
     import subprocess
@@ -140,19 +138,38 @@ def test_acc_tiles_leave_no_cross_thread_reduction_in_the_chunk_loops(kind, dual
     ptxas = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
     if not os.path.exists(ptxas):
         pytest.skip("this triton has no bundled ptxas (sm_90 compiles need it)")
-    from ptx_loops import API_MISMATCH as ptx_loops_api_mismatch_code
-    script = os.path.join(os.path.dirname(__file__), "ptx_loops.py")
+    from ptx_loops import API_MISMATCH
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    counts = {}
-    for acc in (False, True):
-        r = subprocess.run([sys.executable, script, kind, "16", "128", str(int(acc)), str(int(dual))],
-                           capture_output=True, text=True, env=env, timeout=600)
-        if r.returncode == ptx_loops_api_mismatch_code:
-            pytest.skip(r.stdout.strip())
-        assert r.returncode == 0, r.stderr[-2000:]
-        counts[acc] = json.loads(r.stdout.strip().splitlines()[-1])["loops"]
+    r = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "ptx_loops.py"), *map(str, args)],
+                       capture_output=True, text=True, env=env, timeout=600)
+    if r.returncode == API_MISMATCH:
+        pytest.skip(r.stdout.strip())
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("kind, dual", [("fwd", False), ("bwd", False), ("bwd", True)])
+def test_acc_tiles_leave_no_cross_thread_reduction_in_the_chunk_loops(kind, dual):
+    """The point of ``_ACC_TILES``, checked in the PTX Triton emits for sm_90 (compiled without a GPU, in a process
+    outside the interpreter): with it no loop over the V chunks holds a warp shuffle; without it the statistics
+    loop does (the control that shows the count finds the reductions)."""
+    counts = {acc: _ptx_loops(kind, 16, 128, int(acc), int(dual))["loops"] for acc in (False, True)}
     assert counts[False] and max(shfl for shfl, _ in counts[False]) > 0
     assert counts[True] and all(shfl == 0 for shfl, _ in counts[True])
+
+
+@pytest.mark.parametrize("C", [512, 1024])
+@pytest.mark.parametrize("sets", [1, 2])
+def test_backward_launch_plans_compile_without_spilling(sets, C):
+    """Every backward phase the launcher runs at AniFormer's shapes (B·T = 6, V = 6,890, channels-last bf16 x on
+    an H100's 132 SMs; C = 512 splits V, 1,024 does not), specialised as the model calls it (float32 weights and
+    condition), compiles for sm_90 with at most 128 bytes of stack per thread. The dual backward's 2,048-element
+    chunks before the ninth session spilled 576 bytes here (triton 3.9) and collapsed to 32 registers with 1,976
+    bytes of stack under triton 3.6 (the device's), which made it 5x slower in the training profile."""
+    out = _ptx_loops("plan", "bwd", 6, C, 6890, sets, 132, "fp32")
+    assert out["phases"], out
+    for phase, usage in out["phases"].items():
+        assert usage["spill_bytes"] is not None and usage["spill_bytes"] <= 128, (phase, out)
 
 
 def test_triton_large_offset_keeps_float32_accuracy(triton_path):

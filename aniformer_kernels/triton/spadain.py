@@ -547,13 +547,25 @@ def _slices(V: int, block_v: int, n: int):
     return length, triton.cdiv(V, length)
 
 
-def _launch_plan(x):
+def _launch_plan(x, tile_sets: int = 1):
     """What the forward and backward launchers share: ``(block_c, block_v, one_tile, num_warps, slice length,
     slice count, phases, acc_tiles)``; the phases are (0,) for whole rows, (1, 2) when V is split; ``acc_tiles``
-    (the kernels' ACC_TILES) for channels-last x walking V in chunks (see ``_ACC_TILES``)."""
+    (the kernels' ACC_TILES) for channels-last x walking V in chunks (see ``_ACC_TILES``).
+
+    ``tile_sets``: how many parameter sets' ACC_TILES sums a program keeps (the dual backward: 2, one set of
+    2 (CCP + 2) tiles each; the forward's statistics tiles serve both sets). Its chunks are that many times
+    shorter at the same warps, so that each thread holds the registers of one set. At the full 2,048-element
+    chunk the dual backward sat at the register limit, and on the model's specialisation (float32 weights and
+    condition, PHASE 1) triton 3.6's sm_90 allocation collapsed to 32 registers with 1,976 bytes of stack per
+    thread (bf16 weights: 255 and 608 bytes), i.e. every tile in local memory: the training profile's dual
+    backward took 3.16 ms per call at C = 512 (H100, ninth session) where the spill-free single set takes ~0.2.
+    At 1,024 elements and 8 warps both specialisations compile spill-free (254 / 240 registers, triton 3.6;
+    ``tests/ptx_loops.py plan`` prints the table, a test bounds the stack)."""
     block_c, block_v, one_tile, num_warps = _tiling_for(x)
-    length, ns = _slices(x.shape[2], block_v, _split_v(x, block_c, block_v, one_tile))
     acc = _ACC_TILES and not one_tile and _channel_dense(x)
+    if acc and tile_sets > 1:
+        block_v = max(1, block_v // tile_sets)
+    length, ns = _slices(x.shape[2], block_v, _split_v(x, block_c, block_v, one_tile))
     return block_c, block_v, one_tile, num_warps, length, ns, ((1, 2) if ns > 1 else (0,)), acc
 
 
@@ -605,7 +617,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     params = [_launch_params(*p) for p in sets]
     mean, rstd = mean.contiguous(), rstd.contiguous()
     dx = _empty_like_fake(x)
-    block_c, block_v, one_tile, num_warps, length, ns, phases, acc = _launch_plan(x)
+    block_c, block_v, one_tile, num_warps, length, ns, phases, acc = _launch_plan(x, tile_sets=len(sets))
     # Parameter partials per (batch item, slice), summed over both below; the dx sums per slice (PHASE 1 -> 2).
     # PHASE 2 runs no pass 1, so it takes no ACC_TILES (its tiles would only be zeroed and summed).
     parts = [torch.empty((B * ns, 2 * Cc + 2, C), dtype=torch.float32, device=x.device) for _ in sets]
