@@ -72,21 +72,25 @@ def eager_spadain(x, cond, wg, bg, wb, bb, eps=1e-5, relu=True):
     return torch.relu(y) if relu else y
 
 
-def make_sets(B, C, V, dtype, n, seed=0, layout="first"):
-    """n input sets (x, cond, grad_y) and one parameter set; ``layout="last"``: x and grad_y channels-last."""
+def make_sets(B, C, V, dtype, n, seed=0, layout="first", weights=None):
+    """n input sets (x, cond, grad_y) and one parameter set; ``layout="last"``: x and grad_y channels-last.
+    ``weights``: the dtype of cond and the parameters (default: x's); AniFormer's modules hold them in float32
+    under bf16 autocast, which the kernels are specialised on (a different register allocation: see
+    ``aniformer_kernels.triton.spadain._launch_plan``)."""
+    wdtype = weights or dtype
     from aniformer_kernels import to_channels_last
     g = torch.Generator(device="cuda").manual_seed(seed)
     sets = []
     for _ in range(n):
         x = torch.randn(B, C, V, device="cuda", dtype=torch.float32, generator=g).mul_(2).add_(1).to(dtype)
-        cond = torch.randn(B, 3, V, device="cuda", generator=g).to(dtype)
+        cond = torch.randn(B, 3, V, device="cuda", generator=g).to(wdtype)
         gy = torch.randn(B, C, V, device="cuda", generator=g).to(dtype)
         if layout == "last":
             x, gy = to_channels_last(x), to_channels_last(gy)
         sets.append((x, cond, gy))
     params = [torch.randn(C, 3, device="cuda", generator=g).mul_(0.5), torch.randn(C, device="cuda", generator=g),
               torch.randn(C, 3, device="cuda", generator=g).mul_(0.5), torch.randn(C, device="cuda", generator=g)]
-    return sets, [p.to(dtype) for p in params]
+    return sets, [p.to(wdtype) for p in params]
 
 
 def median_ms(fn, n_sets):
@@ -370,15 +374,16 @@ def main():
                                           (1024, 8, 32, True), (2048, 4, None, True), (1024, 8, None, True)):
             tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._ACC_TILES = tile, warps, acc
             tri_spadain._cl_block_c = cl_default[2] if block_c is None else (lambda B, C, elt, sms, n=block_c: n)
-            for C in (256, 1024):
+            for C in (256, 512, 1024):
                 B, V, dtype = 6, 6890, DTYPES["bf16"]
                 x_bytes = B * C * V * dtype.itemsize
-                sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)), layout="last")
+                sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)), layout="last",
+                                         weights=torch.float32)
                 row = {"cl_tile": tile, "warps": warps, "block_c": block_c, "acc_tiles": acc, "C": C, "V": V,
                        "err": max(check("triton", *sets[0], params).values())}
                 row.update(time_case_graphs("triton", sets, params))
                 # The residual block's dual op too (its backward holds twice the sums, and spills sooner).
-                params2 = make_sets(B, C, 1, dtype, 1, seed=1)[1]
+                params2 = make_sets(B, C, 1, dtype, 1, seed=1, weights=torch.float32)[1]
                 dual = time_case_graphs("dual-triton", sets, params + params2, fn=pair_fn("dual-triton"))
                 row.update({f"dual_{k}": v for k, v in dual.items()})
                 cl_variants.append(row)
