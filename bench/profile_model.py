@@ -50,6 +50,10 @@ RULES = (
 #: found a third of the model's device time in them; the channels-last layout exists to remove them.
 COPY = re.compile(r"direct_copy|copy_kernel|CatArrayBatchedCopy|constant_pad|aten::copy_|aten::contiguous|"
                   r"aten::clone|aten::cat\b")
+#: CUPTI's own activity records (a stalled launch queue, a buffer hand-over), which the profiler lists as CPU events
+#: owning kernels. Their kernel durations are not device time: at V = 27,554 (H100, ninth session) the kernels
+#: under "Command Buffer Full" summed to 26 s per step of a 176 ms step. They are left out and counted.
+CUPTI_MARKERS = ("Command Buffer Full", "Activity Buffer Request")
 #: Module class names whose forward gets a label range (used for ops that no rule claims).
 LABELS = (("attention", re.compile(r"Attention")), ("norm", re.compile(r"SPAdaIN(?!ResBlock)|InstanceNorm")))
 
@@ -106,9 +110,13 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
     per_kernel: Dict[tuple, float] = defaultdict(float)
     per_launch: Dict[tuple, float] = defaultdict(float)   # (category, kernel, launching op, its input shapes)
     copies = 0.0
+    markers = 0   # kernels listed under CUPTI_MARKERS, left out
     for evt in events:
         if device_type == "cuda":
             if not evt.kernels:
+                continue
+            if evt.name in CUPTI_MARKERS:
+                markers += len(evt.kernels)
                 continue
             cat = categorize(_chain(evt))
             shapes = str([list(sh) for sh in (evt.input_shapes or []) if sh])[:120]
@@ -128,7 +136,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
             copies += evt.self_cpu_time_total if COPY.search(evt.name) else 0.0
     top = sorted(per_kernel.items(), key=lambda kv: -kv[1])[:12]
     launches = sorted(per_launch.items(), key=lambda kv: -kv[1])[:12]
-    return {"us": {c: per_cat.get(c, 0.0) for c in CATEGORIES}, "copies_us": copies,
+    return {"us": {c: per_cat.get(c, 0.0) for c in CATEGORIES}, "copies_us": copies, "marker_kernels": markers,
             "top": [{"category": c, "name": n, "us": us} for (c, n), us in top],
             "top_launches": [{"category": c, "kernel": k, "op": op, "input_shapes": sh, "us": us}
                              for (c, k, op, sh), us in launches]}
@@ -165,6 +173,7 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
     return {"suite": suite, "impl": impl_name, "V": case.V, "B": case.B, "T": case.T, "C": case.C,
             "dtype": case.dtype, "frames": case.frames, "steps": steps, "wall_us": wall,
             "busy_us": sum(per_call.values()), "us": per_call, "copies_us": res["copies_us"] / steps,
+            "marker_kernels_left_out": res["marker_kernels"],
             "top": [dict(t, us=t["us"] / steps) for t in res["top"]],
             "top_launches": [dict(t, us=t["us"] / steps) for t in res["top_launches"]],
             "device": harness.device_name(device)}

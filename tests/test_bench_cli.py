@@ -295,6 +295,21 @@ def test_profile_counts_layout_copies():
         assert not prof.COPY.search(name), name
 
 
+def test_profile_breakdown_leaves_out_cupti_marker_kernels():
+    """Kernels the profiler lists under CUPTI's own records ("Command Buffer Full") carry no device time: at
+    V = 27,554 on the H100 they summed to 26 s per 176 ms step. They are left out of every total and counted."""
+    from types import SimpleNamespace as NS
+    prof = pytest.importorskip("bench.profile_model")
+    op = NS(name="vertex_attention_triton_eager", cpu_parent=None, input_shapes=[[6, 1024, 37]],
+            kernels=[NS(name="_pv_fwd", duration=120.0)])
+    marker = NS(name="Command Buffer Full", cpu_parent=None, input_shapes=[],
+                kernels=[NS(name="_pv_fwd", duration=1.8e7), NS(name="_scores_fwd", duration=7.7e6)])
+    res = prof.breakdown([op, marker], "cuda")
+    assert res["us"]["attention"] == 120.0 and sum(res["us"].values()) == 120.0
+    assert res["marker_kernels"] == 2
+    assert [t["us"] for t in res["top"]] == [120.0]
+
+
 def test_profile_breakdown_on_cpu(tmp_path):
     """bench/profile_model.py attributes time to categories: the plain model's bmm/softmax is attention, its
     instance norms are norms, its 1x1 convs (including q/k/v projections) convs, Adam the optimizer."""
