@@ -55,17 +55,19 @@ def sdpa_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, backend
     """The same attention through SDPA (one head, ``scale=1.0``), channels-first in and out.
 
     ``backend`` pins one SDPA backend (one of :data:`SDPA_BACKENDS`); ``None`` lets PyTorch choose. The
-    ``(B, C, V) -> (B, 1, V, C)`` transposes are views: SDPA copies them itself if a kernel needs it, and that
-    copy is part of what a channels-first user pays. A backend that refuses the shape or dtype raises
-    ``RuntimeError`` (PyTorch's "No available kernel").
+    ``(B, C, V) -> (B, 1, V, C)`` transposes are copied to contiguous memory here, as a channels-first user must:
+    the fused backends take only a unit-stride head dimension, and a pinned one refuses a transposed view instead
+    of copying it (the ninth session's suite on the H100 recorded "No available kernel" for the mem-efficient
+    backend at every shape that way, where it runs at C = 1,024 from contiguous inputs). A backend that refuses
+    the shape or dtype raises ``RuntimeError`` (PyTorch's "No available kernel").
     """
     ctx = contextlib.nullcontext()
     if backend is not None:
         from torch.nn.attention import sdpa_kernel
         ctx = sdpa_kernel([_sdpa_backend(backend)])
     with ctx:
-        out = F.scaled_dot_product_attention(q.transpose(1, 2)[:, None], k.transpose(1, 2)[:, None],
-                                             v.transpose(1, 2)[:, None], scale=1.0)
+        out = F.scaled_dot_product_attention(*(t.transpose(1, 2)[:, None].contiguous() for t in (q, k, v)),
+                                             scale=1.0)
     return out[:, 0].transpose(1, 2)
 
 

@@ -362,3 +362,16 @@ def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
         assert row["fp32"]["std"] is None and len(row["same_seed_gap"]) == 1
         assert all(math.isfinite(v) and v > 0 for p in ("fp32", "bf16") for v in row[p]["values"])
     assert (tmp_path / "seed_spread.md").read_text().startswith("PMD x 1e-4 per split")
+
+
+@pytest.mark.parametrize("backend", [None, "math"])
+def test_sdpa_comparator_matches_the_plain_attention_from_channels_first_views(backend):
+    """bench.baselines.sdpa_attention takes channels-first (B, C, V) tensors, also non-contiguous ones, and computes
+    the public code's attention (scale 1.0) in SDPA's layout, returned channels-first."""
+    from bench import baselines
+    g = torch.Generator().manual_seed(0)
+    q, k = (torch.randn(2, 37, 16, generator=g, dtype=torch.float64).transpose(1, 2) for _ in range(2))
+    v = torch.randn(2, 24, 37, generator=g, dtype=torch.float64)
+    out = baselines.sdpa_attention(q, k, v, backend=backend)
+    assert out.shape == (2, 24, 37)
+    torch.testing.assert_close(out, baselines.plain_attention(q, k, v), rtol=1e-10, atol=1e-12)
