@@ -245,10 +245,11 @@ def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused, cl):
     if cl:
         q, k, v, grad = _channels_last(q, k, v, grad, "transposed")
     ws = dict(chunk=chunk, fused=fused, channels_last=cl)
-    with _LiveBytes((q, k, v)) as m:
-        out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused)
-    outputs = out.numel() * out.element_size() + lse.numel() * 4
-    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, **ws)
+    for split in ((None, 2, 4) if fused else (None,)):    # the PV split's float32 partials count too
+        with _LiveBytes((q, k, v)) as m:
+            out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused, split=split)
+        outputs = out.numel() * out.element_size() + lse.numel() * 4
+        assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, **ws), split
     with _LiveBytes((q, k, v, grad, out, lse)) as m:
         grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk, fused=fused)
     outputs = sum(t.numel() * t.element_size() for t in grads)
@@ -412,13 +413,16 @@ PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False), "scale-acc": dict(SC
                "p-in-a": dict(SCALE_P=True, P_IN_A=True)}
 
 
+@pytest.mark.parametrize("split", [1, 2, 4])
 @pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
 @pytest.mark.parametrize("variant", list(PV_VARIANTS))
-def test_fused_pv_variants(variant, dtype, cl, monkeypatch):
+def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     """Each PV variant forced as the only config (small tiles under the interpreter, a Hopper-sized one on a GPU):
     the forward's out and lse against float64 (by the 2x rule for float16), three chunks with a masked key tail,
-    Cv > C, both output layouts (the channels-last store of P_IN_A walks rows x channels)."""
+    Cv > C, both output layouts (the channels-last store of P_IN_A walks rows x channels); with the key range
+    split over 1, 2 (uneven: 2 + 1 of the 3 statistics tiles) and 4 programs (one split without keys), summed by
+    _pv_reduce."""
     if CUDA:
         blocks = dict(BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128) if dtype == torch.float32 else \
             dict(BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64)
@@ -430,7 +434,7 @@ def test_fused_pv_variants(variant, dtype, cl, monkeypatch):
     q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=5)
     args = _channels_last(q, k, v, grad, "transposed")[:3] if cl else (q, k, v)
     with _poisoned():
-        got = _chunked.chunked_forward(*args, 0.7, chunk=128, fused=True)
+        got = _chunked.chunked_forward(*args, 0.7, chunk=128, fused=True, split=split)
     assert got[0].stride(1) == 1 if cl else got[0].is_contiguous()
     want = _ref64(q, k, v, grad, 0.7)[:2]
     plain = _plain(q, k, v, grad, 0.7)[:2]
@@ -441,6 +445,24 @@ def test_fused_pv_variants(variant, dtype, cl, monkeypatch):
         else:
             e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
             assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+
+
+def test_pv_split_fills_the_gpu_only_where_chunks_are_short():
+    """pv_split at AniFormer's chunks on an H100's 132 SMs: at V = 27,554 the workspace leaves 1,152 rows, 72
+    (C = 1,024) and 36 (C = 512) output blocks: split 3 (216 and 108 programs, 82 % of one and two waves, against
+    55 % and 27 % unsplit); at V = 6,890 (3,456 rows) none: C = 1,024 has 216 blocks, and C = 512's 108 fill 82 %
+    of the SMs at every split; a group of whole V = 3,889 elements none. The partials stay within PV_SPLIT_BYTES."""
+    assert _chunked.pv_split(1152, 1024, 1, 132) == 3
+    assert _chunked.pv_split(1152, 512, 1, 132) == 3
+    assert _chunked.pv_split(1058, 1024, 1, 132) == 3
+    assert _chunked.pv_split(3456, 1024, 1, 132) == 1
+    assert _chunked.pv_split(3456, 512, 1, 132) == 1
+    assert _chunked.pv_split(3904, 1024, 2, 132) == 1
+    assert _chunked.pv_split(64, 16, 1, 132) == 4                 # one block: as many splits as allowed
+    for rows, cv in ((1152, 1024), (64, 4096), (4096, 1024), (8192, 64)):
+        s = _chunked.pv_split(rows, cv, 1, 132)
+        assert s == 1 or s * rows * cv * 4 <= _chunked.PV_SPLIT_BYTES, (rows, cv, s)
+    assert _chunked.pv_split(4096, 1024, 1, 132) == 1           # 128 blocks: 97 %, and 2 splits would be 16 MiB
 
 
 def _close(a, b, tol):

@@ -16,7 +16,8 @@ score paths (:func:`fused_scores` picks one; both honour the same lse contract):
 
 * fused (half dtypes on CUDA): forward per chunk, :func:`_scores_fwd` writes P' = exp(S - tile max) in
   the input dtype and each 128-key tile's (max, sum), and :func:`_pv_fwd` forms lse from those and accumulates
-  out = v (P' * exp(tile max - lse))^T straight into the output; backward per chunk, :func:`_scores_bwd` computes
+  out = v (P' * exp(tile max - lse))^T straight into the output (or, split over key ranges where a chunk has few
+  output blocks, into float32 partials that :func:`_pv_reduce` adds up); backward per chunk, :func:`_scores_bwd` computes
   the S and dP tiles together and writes P and dS. The scores never leave registers in float32.
 * GEMM (float32, and the CPU): the score block S (g x n x Vp) is one batched GEMM with float32 output; a fused
   Triton row kernel turns it into P (input dtype) and lse; out = v P^T is one more GEMM. Backward: two GEMMs (S,
@@ -49,7 +50,8 @@ Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests):
 tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chunk's output or dq rows) take at most
 ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
 padded copies (channels-first only, when V % 64 != 0) and, in the backward with several chunks, the float32 dk/dv
-accumulators. At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 224 MiB (forward) and 493 MiB
+accumulators; and in the fused forward, when a chunk has too few output blocks to fill the GPU (:func:`pv_split`,
+V = 27,554), at most ``PV_SPLIT_BYTES`` = 16 MiB of float32 partial outputs of the PV kernel's key-range splits. At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 224 MiB (forward) and 493 MiB
 (backward) beyond inputs and outputs channels-first, 63 MiB and 278 MiB channels-last. Nothing of size V x V ever
 exists.
 
@@ -86,6 +88,30 @@ ONE_PASS_MAX = 32768
 TWO_PASS_BLOCK = 4096
 #: Key tile of the fused forward: P' and its (max, sum) statistics are kept per tile of this many keys.
 STAT_TILE = 128
+
+
+#: The PV kernel's key range is split over at most this many programs per output block (:func:`pv_split`), and
+#: their float32 partial blocks take at most PV_SPLIT_BYTES (beyond WORKSPACE_BYTES).
+PV_MAX_SPLIT = 4
+PV_SPLIT_BYTES = 16 * 2**20
+
+
+def pv_split(rows: int, Cv: int, g: int, sms: int) -> int:
+    """Key-range splits of the fused forward's PV kernel for a chunk of ``rows`` query rows and ``g`` batch
+    elements on ``sms`` multiprocessors. The kernel's output blocks (counted at 128 x 128, rows x channels, one
+    program per SM) are few when the workspace bound leaves few rows per chunk: at V = 27,554, C = 1,024 (1,152
+    rows) 72 blocks for an H100's 132 SMs, and `_pv_fwd` ran at ~161 TFLOP/s there against 408 at V = 6,890 (ninth
+    session's profile). Splitting each block's keys over s programs fills (blocks * s) / (waves * sms) of the
+    GPU; the smallest s <= PV_MAX_SPLIT with the best fill is taken when it beats no split by 25 % (at V = 6,890,
+    C = 512, 108 blocks fill 82 % at every s: no split), within PV_SPLIT_BYTES of partials."""
+    blocks = triton.cdiv(rows, 128) * triton.cdiv(Cv, 128) * g
+    cap = max(1, min(PV_MAX_SPLIT, PV_SPLIT_BYTES // (g * rows * Cv * 4)))
+
+    def fill(s):
+        n = blocks * s
+        return n / (triton.cdiv(n, sms) * sms)
+    best = max(range(1, cap + 1), key=lambda s: (fill(s), -s))
+    return best if fill(best) >= 1.25 * fill(1) else 1
 
 
 def _stat_tiles(Vp: int) -> int:
@@ -166,6 +192,8 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
         total += g * (V if channels_last else Vp) * a * (C + Cv) + B * V * 4
+    elif fused:   # the PV kernel's split partials (pv_split), at most
+        total += min(PV_SPLIT_BYTES, PV_MAX_SPLIT * g * n * Cv * a)
     return total
 
 
@@ -366,21 +394,25 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
 # The chunk's row count is in the key: the grid is (Cv / BLOCK_CV) x (rows / BLOCK_M) x g, independent of V, so a
 # config tuned on V = 6,890's 3,456-row chunks (the H100 chose BLOCK_M 128 x BLOCK_CV 256: 108 programs) would be
 # reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36 programs for 132 SMs.
-@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows"], **_BY_DTYPE)
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows", "SPLIT"], **_BY_DTYPE)
 @triton.jit
-def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b, st_r,
-            so_b, so_c, so_v, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-            TILE: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, BLOCK_K: tl.constexpr,
-            SCALE_P: tl.constexpr, P_IN_A: tl.constexpr):
+def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b,
+            st_r, so_b, so_c, so_v, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
+            TILE: tl.constexpr, SPLIT: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr,
+            BLOCK_K: tl.constexpr, SCALE_P: tl.constexpr, P_IN_A: tl.constexpr):
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
     chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
-    cdiv(rows, BLOCK_M), g): the channel blocks of one row block run side by side, so their P' rows come from L2
-    rather than once per channel block from memory). The BLOCK_CV x BLOCK_M output block is written straight into
-    out (B, CV, V) (strides so_b, so_c, so_v: so_v = 1 channels-first, so_c = 1 channels-last; rows i >= rows_valid
-    are padding and are not written); the programs of the first channel block write lse. VV (g, CV, Vk) with
-    strides (sv_b, sv_c, sv_v), Vk keys in memory (as in :func:`_scores_fwd`: the padded copy, Vk = Vp and
-    sv_v = 1, with zero padded columns; or channels-last in place, Vk = V, loads masked to 0 for keys >= V). P'
-    (g, rows, Vp) is exactly 0 for keys V..Vp, so those columns add 0 either way.
+    cdiv(rows, BLOCK_M), g * SPLIT): the channel blocks of one row block run side by side, so their P' rows come
+    from L2 rather than once per channel block from memory). SPLIT = 1: the BLOCK_CV x BLOCK_M output block is
+    written straight into out (B, CV, V) (strides so_b, so_c, so_v: so_v = 1 channels-first, so_c = 1 channels-last;
+    rows i >= rows_valid are padding and are not written). SPLIT > 1 (:func:`pv_split`: a chunk with too few row x
+    channel blocks to fill the GPU): program (c, r, b * SPLIT + s) sums the s-th of SPLIT contiguous runs of
+    statistics tiles only and stores its float32 block in PART (SPLIT, g, rows, CV) contiguous, which
+    :func:`_pv_reduce` adds up into out (one rounding to the output dtype, as without the split). The programs of
+    the first channel block (and split) write lse. VV (g, CV, Vk) with strides (sv_b, sv_c, sv_v), Vk keys in
+    memory (as in :func:`_scores_fwd`: the padded copy, Vk = Vp and sv_v = 1, with zero padded columns; or
+    channels-last in place, Vk = V, loads masked to 0 for keys >= V). P' (g, rows, Vp) is exactly 0 for keys
+    V..Vp, so those columns add 0 either way.
 
     Three ways to run the product (the autotuner picks per shape): P_IN_A computes the transposed block
     out^T = (P' * alpha) v^T with the scaled P tile as the MMA's first operand, which Hopper's wgmma reads from
@@ -388,7 +420,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c
     is (BLOCK_M, BLOCK_CV), rows by channels: channels-last stores are then contiguous along the channels. Otherwise
     the accumulator is (BLOCK_CV, BLOCK_M) = v P'^T, with P' scaled in registers before the MMA (SCALE_P, P as the
     second operand must return to shared memory for wgmma) or the float32 product scaled after it."""
-    b = tl.program_id(2).to(tl.int64)
+    b = (tl.program_id(2) // SPLIT).to(tl.int64)
+    split = tl.program_id(2) % SPLIT
     offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
     offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
     m_i, m_c = offs_i < rows, offs_c < CV
@@ -409,7 +442,10 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c
     # Keys BLOCK_K at a time; BLOCK_K divides the statistics tile, so each step's keys share one tile's max.
     tl.static_assert(TILE % BLOCK_K == 0)
     offs_k = tl.arange(0, BLOCK_K)
-    for j0 in range(0, n_tiles * TILE, BLOCK_K):
+    # Split s sums the statistics tiles [s * per, (s + 1) * per): with SPLIT = 1 the loop is the whole key range.
+    per = tl.cdiv(n_tiles, SPLIT)
+    t_hi = tl.minimum(n_tiles, (split + 1) * per)
+    for j0 in range(split * per * TILE, t_hi * TILE, BLOCK_K):
         t = j0 // TILE
         offs_j = j0 + offs_k
         m_j = offs_j < Vp
@@ -437,14 +473,41 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c
                 # of a second accumulator-sized tile of registers.
                 acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < rows_valid)
-    if P_IN_A:
+    if SPLIT > 1:   # the float32 block into PART[split, b]: (rows, CV) rows of CV floats
+        base = PART + ((split * (tl.num_programs(2) // SPLIT) + b) * rows).to(tl.int64) * CV
+        if P_IN_A:
+            tl.store(base + offs_i[:, None].to(tl.int64) * CV + offs_c[None, :], acc,
+                     mask=valid[:, None] & m_c[None, :])
+        else:
+            tl.store(base + offs_i[None, :].to(tl.int64) * CV + offs_c[:, None], acc,
+                     mask=m_c[:, None] & valid[None, :])
+    elif P_IN_A:
         oo = OUT + b * so_b + (i0 + offs_i)[:, None].to(tl.int64) * so_v + offs_c[None, :] * so_c
         tl.store(oo, acc.to(OUT.dtype.element_ty), mask=valid[:, None] & m_c[None, :])
     else:
         oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :] * so_v
         tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
-    if tl.program_id(0) == 0:
+    if tl.program_id(0) == 0 and split == 0:
         tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
+
+
+@triton.jit
+def _pv_reduce(PART, OUT, rows, rows_valid, i0, so_b, so_c, so_v, CV: tl.constexpr, SPLIT: tl.constexpr,
+               BLOCK_R: tl.constexpr, BLOCK_CV: tl.constexpr):
+    """out[b, :, i0 + i] = sum_s PART[s, b, i, :] in out's dtype, for the valid rows i < rows_valid of one chunk
+    (grid (cdiv(rows_valid, BLOCK_R), cdiv(CV, BLOCK_CV), g)). PART (SPLIT, g, rows, CV) float32 contiguous; the
+    splits are added in order (deterministic)."""
+    b = tl.program_id(2).to(tl.int64)
+    g = tl.num_programs(2)
+    offs_i = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
+    offs_c = tl.program_id(1) * BLOCK_CV + tl.arange(0, BLOCK_CV)
+    m = (offs_i < rows_valid)[:, None] & (offs_c < CV)[None, :]
+    tot = tl.zeros((BLOCK_R, BLOCK_CV), tl.float32)
+    for s in tl.static_range(SPLIT):
+        src = PART + ((s * g + b) * rows).to(tl.int64) * CV + offs_i[:, None].to(tl.int64) * CV + offs_c[None, :]
+        tot += tl.load(src, mask=m, other=0.0)
+    dst = OUT + b * so_b + (i0 + offs_i)[:, None].to(tl.int64) * so_v + offs_c[None, :] * so_c
+    tl.store(dst, tot.to(OUT.dtype.element_ty), mask=m)
 
 
 @triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v"], **_BY_DTYPE)
@@ -608,7 +671,7 @@ def _bwd_tiles(Vp: int):
 
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
                     chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None,
-                    fused: Optional[bool] = None):
+                    fused: Optional[bool] = None, split: Optional[int] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
     ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``; tests use it to run several
@@ -617,6 +680,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     before the exponential, as plain PyTorch does. ``fused`` (default :func:`fused_scores`): per chunk one Triton
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
     out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
+    ``split`` forces the PV kernel's key-range splits per chunk (default :func:`pv_split`, 1 on the CPU; tests).
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
     channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
@@ -642,6 +706,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
         m_buf = torch.empty((g, n, nt), dtype=torch.float32, device=q.device)
         l_buf = torch.empty_like(m_buf)
         bucket, prec = min(triton.next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
+        sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
+        part = None   # the PV split partials (float32), allocated when a chunk splits
     # Buffers are freed (del) as soon as they are dead: the caching allocator's peak is what workspace_bytes bounds.
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
@@ -661,10 +727,19 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                     qg, kg, p, mt, lt, V, Vp, Vk, rows, i0, *qg.stride(), *kg.stride(), p.stride(0), p.stride(1),
                     mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
                 ob = out[b0:b1]
-                _pv_fwd[_grid_2d(Cv, rows, gb, "BLOCK_CV", "BLOCK_M")](
-                    vg, p, mt, lt, ob, lse[b0:], V, Vp, Vk, rows, valid, i0, *vg.stride(), p.stride(0),
+                sp = split or (pv_split(rows, Cv, gb, sms) if sms else 1)
+                if sp > 1 and (part is None or part.numel() < sp * gb * rows * Cv):
+                    del part
+                    part = torch.empty(sp * gb * rows * Cv, dtype=torch.float32, device=q.device)
+                _pv_fwd[_grid_2d(Cv, rows, gb * sp, "BLOCK_CV", "BLOCK_M")](
+                    vg, p, mt, lt, ob, lse[b0:], lse if sp == 1 else part, V, Vp, Vk, rows, valid, i0,
+                    *vg.stride(), p.stride(0),
                     p.stride(1), mt.stride(0), mt.stride(1), *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec,
-                    TILE=STAT_TILE)
+                    TILE=STAT_TILE, SPLIT=sp)
+                if sp > 1:
+                    _pv_reduce[(triton.cdiv(valid, 32), triton.cdiv(Cv, 128), gb)](
+                        part, ob, rows, valid, i0, *ob.stride(), CV=Cv, SPLIT=sp, BLOCK_R=32, BLOCK_CV=128,
+                        num_warps=4)
                 continue
             if cl:
                 s = torch.empty((gb, rows, Vp), dtype=sd, device=q.device)   # columns V..Vp never written or read
