@@ -17,8 +17,8 @@ score paths (:func:`fused_scores` picks one; both honour the same lse contract):
 * fused (half dtypes on CUDA): forward per chunk, :func:`_scores_fwd` writes P' = exp(S - tile max) in
   the input dtype and each 128-key tile's (max, sum), and :func:`_pv_fwd` forms lse from those and accumulates
   out = v (P' * exp(tile max - lse))^T straight into the output (or, split over key ranges where a chunk has few
-  output blocks, into float32 partials that :func:`_pv_reduce` adds up); backward per chunk, :func:`_scores_bwd` computes
-  the S and dP tiles together and writes P and dS. The scores never leave registers in float32.
+  output blocks, into float32 partials that :func:`_pv_reduce` adds up); backward per chunk, :func:`_scores_bwd`
+  computes the S and dP tiles together and writes P and dS. The scores never leave registers in float32.
 * GEMM (float32, and the CPU): the score block S (g x n x Vp) is one batched GEMM with float32 output; a fused
   Triton row kernel turns it into P (input dtype) and lse; out = v P^T is one more GEMM. Backward: two GEMMs (S,
   dP; float32 output) and one fused elementwise Triton kernel (P, dS in the input dtype).
@@ -51,9 +51,9 @@ tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chun
 ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
 padded copies (channels-first only, when V % 64 != 0) and, in the backward with several chunks, the float32 dk/dv
 accumulators; and in the fused forward, when a chunk has too few output blocks to fill the GPU (:func:`pv_split`,
-V = 27,554), at most ``PV_SPLIT_BYTES`` = 16 MiB of float32 partial outputs of the PV kernel's key-range splits. At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 224 MiB (forward) and 493 MiB
-(backward) beyond inputs and outputs channels-first, 63 MiB and 278 MiB channels-last. Nothing of size V x V ever
-exists.
+V = 27,554), at most ``PV_SPLIT_BYTES`` = 16 MiB of float32 partial outputs of the PV kernel's key-range splits.
+At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 240 MiB (forward) and 493 MiB (backward) beyond
+inputs and outputs channels-first, 79 MiB and 278 MiB channels-last. Nothing of size V x V ever exists.
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
