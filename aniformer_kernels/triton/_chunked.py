@@ -192,8 +192,8 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
         total += g * (V if channels_last else Vp) * a * (C + Cv) + B * V * 4
-    elif fused:   # the PV kernel's split partials (pv_split), at most
-        total += min(PV_SPLIT_BYTES, PV_MAX_SPLIT * g * n * Cv * a)
+    elif fused:   # the PV kernel's split partials (pv_split; float32), at most
+        total += min(PV_SPLIT_BYTES, PV_MAX_SPLIT * g * n * Cv * 4)
     return total
 
 
@@ -393,7 +393,8 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
 
 # The chunk's row count is in the key: the grid is (Cv / BLOCK_CV) x (rows / BLOCK_M) x g, independent of V, so a
 # config tuned on V = 6,890's 3,456-row chunks (the H100 chose BLOCK_M 128 x BLOCK_CV 256: 108 programs) would be
-# reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36 programs for 132 SMs.
+# reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36 programs for 132 SMs. SPLIT (pv_split) is in the
+# key too: a split kernel's programs each walk 1 / SPLIT of the keys, so other tiles may win.
 @triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows", "SPLIT"], **_BY_DTYPE)
 @triton.jit
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b,
@@ -731,11 +732,11 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                 if sp > 1 and (part is None or part.numel() < sp * gb * rows * Cv):
                     del part
                     part = torch.empty(sp * gb * rows * Cv, dtype=torch.float32, device=q.device)
+                # (PART is not read unless SPLIT > 1: lse stands in for it.)
                 _pv_fwd[_grid_2d(Cv, rows, gb * sp, "BLOCK_CV", "BLOCK_M")](
                     vg, p, mt, lt, ob, lse[b0:], lse if sp == 1 else part, V, Vp, Vk, rows, valid, i0,
-                    *vg.stride(), p.stride(0),
-                    p.stride(1), mt.stride(0), mt.stride(1), *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec,
-                    TILE=STAT_TILE, SPLIT=sp)
+                    *vg.stride(), p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), *ob.stride(), nt, CV=Cv,
+                    VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, SPLIT=sp)
                 if sp > 1:
                     _pv_reduce[(triton.cdiv(valid, 32), triton.cdiv(Cv, 128), gb)](
                         part, ob, rows, valid, i0, *ob.stride(), CV=Cv, SPLIT=sp, BLOCK_R=32, BLOCK_CV=128,
