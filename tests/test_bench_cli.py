@@ -119,8 +119,9 @@ def test_unavailable_backends_and_refused_sdpa_are_skipped_with_reasons(results)
         if suite in ("attention", "spadain"):   # the op suites list the CUDA-graph replay everywhere (skipped here)
             graphed = by_impl.get("lib-auto-graph", [])
             assert graphed and all(r["status"] == "skipped" and "CUDA" in r["reason"] for r in graphed), suite
-    flash = [r for r in docs["attention"]["records"] if r["impl"] == "sdpa-flash"]
-    assert flash and all(r["status"] == "skipped" and "SDPA flash" in r["reason"] for r in flash)
+    # On the CPU SDPA's cuDNN backend refuses every case (its flash backend runs contiguous float32 there).
+    cudnn = [r for r in docs["attention"]["records"] if r["impl"] == "sdpa-cudnn"]
+    assert cudnn and all(r["status"] == "skipped" and "SDPA cudnn" in r["reason"] for r in cudnn)
 
 
 def test_speedups_are_comparator_over_library(results):
