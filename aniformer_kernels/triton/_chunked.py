@@ -24,7 +24,10 @@ score paths (:func:`fused_scores` picks one; both honour the same lse contract):
   dP; float32 output) and one fused elementwise Triton kernel (P, dS in the input dtype).
 
 Either way the backward then runs three GEMMs per chunk (dv, dk accumulated in float32 inside the GEMM across
-chunks; dq complete per chunk), and delta comes from one Triton reduction over dO * O.
+chunks; dq complete per chunk), and delta comes from one Triton reduction over dO * O. The fused path on
+channels-last inputs chunks the *keys* instead when a batch element needs several chunks
+(:func:`_key_chunked_backward`): dk and dv complete per chunk, dq accumulated in float32, one accumulator instead
+of two.
 
 Layouts and padding: cuBLAS leaves its fast path when a leading dimension is not a multiple of 8 elements (measured
 on the H100: the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 6912). Our own buffers (P, dS, the
@@ -513,7 +516,7 @@ def _pv_reduce(PART, OUT, rows, rows_valid, i0, so_b, so_c, so_v, CV: tl.constex
 
 @triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v"], **_BY_DTYPE)
 @triton.jit
-def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, rows, rows_valid, i0,
+def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid, i0,
                 sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sdo_b, sdo_c, sdo_v, sv_b, sv_c, sv_v, sp_b, sp_r, scale,
                 C: tl.constexpr, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
                 BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_C: tl.constexpr):
@@ -521,14 +524,16 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, rows, rows_valid, i0
     element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, BLOCK_N), g)),
 
         S = q[:, i0+i]^T k[:, j]    dP = dO[:, i0+i]^T v[:, j]     (two tensor-core GEMM tiles, float32 in registers)
-        P = exp(scale*S - lse)       dS = scale * P * (dP - delta)   written in the input dtype; 0 where j >= V or
-                                                                      the query row is padding (i >= rows_valid).
+        P = exp(scale*S - lse)       dS = scale * P * (dP - delta)   written in the input dtype; 0 where j >= Vl
+                                                                      (V, or the keys of a key chunk) or the query
+                                                                      row is padding (i >= rows_valid).
 
     Shapes and strides: Q, K (g, C, Vk) with strides (s*_b, s*_c, s*_v); DO, VV (g, CV, Vk) likewise; Vk keys in
     memory as in :func:`_scores_fwd` (Vp in the padded channels-first copies, V dense: s*_v = 1; V in place for
     channels-last inputs: s*_c = 1, rows = the chunk's valid rows); key loads masked by j < Vk, query loads by
     i < rows. P, DS (g, rows, Vp) with row stride sp_r, all Vp columns written; LSE, DELTA (g, V) float32 at the
-    group's first element. Against the GEMM
+    group's first element. The key-chunked backward (:func:`chunked_backward`) passes K and VV from a key chunk's
+    first key, all V query rows (i0 = 0) and Vp, Vk, Vl of the chunk. Against the GEMM
     path this skips writing and re-reading S and dP in float32 (16 of its 26 bytes per score), and the smaller
     chunk buffers let a chunk hold over twice the rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the
     float32 dk/dv accumulators are read and written fewer times."""
@@ -545,7 +550,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, rows, rows_valid, i0
     stat = b * V + i0 + offs_i
     lse = tl.load(LSE + stat, mask=valid, other=0.0)
     delta = tl.load(DELTA + stat, mask=valid, other=0.0)
-    live = valid[:, None] & (offs_j[None, :] < V)
+    live = valid[:, None] & (offs_j[None, :] < Vl)
     p = tl.where(live, tl.exp2((s * scale - lse[:, None]) * 1.4426950408889634), 0.0)
     ds = p * (dp - delta[:, None]) * scale
     po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
@@ -653,6 +658,19 @@ def _bmm_keys_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
         return
     torch.bmm(a[:, :, :k8], b[:, :k8], out=out)
     out.baddbmm_(a[:, :, k8:], b[:, k8:])
+
+
+def _baddbmm_keys_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """:func:`_baddbmm_` where the depth K is a key chunk of a channels-last operand in place, a (g, rows, K) with
+    unit stride along K: the first K - K % 8 keys in one aligned GEMM, the last K % 8 in a second (as
+    :func:`_bmm_keys_into`, for the same cuBLAS fallback)."""
+    K = a.shape[2]
+    k8 = K - K % 8
+    if k8 in (0, K):
+        _baddbmm_(acc, a, b)
+        return
+    _baddbmm_(acc, a[:, :, :k8], b[:, :k8])
+    _baddbmm_(acc, a[:, :, k8:], b[:, k8:])
 
 
 def _fwd_tiles(Vp: int):
@@ -810,6 +828,8 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     rows_t, block = _bwd_tiles(Vp)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=dev)        # P and dS of one chunk, reused
     ds_buf = torch.empty_like(p_buf)
+    if fused and cl and not single:
+        return _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_buf, n, scale)
     if not single:    # float32 dk, dv accumulators: (g, C, Vp) channels-first, or (g, V, C) channels-last
         dk_acc = torch.empty((g, V, C) if cl else (g, C, Vp), dtype=acc, device=dev)
         dv_acc = torch.empty((g, V, Cv) if cl else (g, Cv, Vp), dtype=acc, device=dev)
@@ -833,7 +853,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]                     # (gb, rows, Vp)
             if fused:
                 _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
-                    qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, rows, valid, i0,
+                    qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, V, rows, valid, i0,
                     *qg.stride(), *kg.stride(), *dog.stride(), *vg.stride(), p.stride(0), p.stride(1), float(scale),
                     C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype))
             else:
@@ -879,4 +899,47 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                 dk[b0:b1] = dk_acc[:gb, :, :V]
                 dv[b0:b1] = dv_acc[:gb, :, :V]
         del qg, kg, vg, dog, q_c, do_c    # q_c, do_c are views of qg, dog: they would keep them alive
+    return dq, dk, dv
+
+
+def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_buf, n: int, scale: float):
+    """The fused channels-last backward when a batch element needs several chunks: chunks of ``n`` *keys*, each
+    against all V queries. :func:`_scores_bwd` writes the chunk's P and dS as (1, V, n) blocks (the query-chunked
+    buffers, the same size, reused), then
+
+        dv^T[keys] = P^T dO^T,   dk^T[keys] = dS^T q^T   (complete: one GEMM over all V queries each, written once
+                                                          into dv, dk in the input dtype),
+        dq^T += dS k[keys]^T     (a float32 (V, C) accumulator, copied into dq after the last chunk).
+
+    Against query chunks (dk and dv accumulated in float32 across chunks, dq complete per chunk) one float32
+    accumulator is read and written per chunk instead of two, and two of the three GEMMs per chunk write the
+    input dtype (cuBLAS's sm90 kernels; its float32-output ones are sm80's: 293 TFLOP/s at 6,890 on the H100).
+    Same FLOPs; same roundings (every product accumulates in float32 and is rounded to the dtype once). One
+    batch element per group (``plan`` gives g = 1 whenever several chunks are needed)."""
+    B, C, V = q.shape
+    Cv = v.shape[1]
+    dq_acc = torch.empty((1, V, C), dtype=_acc_dtype(q.dtype), device=q.device)
+    prec = _flash.precision(q.dtype)
+    for b in range(B):
+        qg, kg, vg, dog = q[b:b + 1], k[b:b + 1], v[b:b + 1], grad_out[b:b + 1]
+        if not channels_last(dog):
+            dog = _empty_channels_last(1, Cv, V, dog).copy_(dog)
+        dq_acc.zero_()
+        for j0 in range(0, V, n):
+            nk = min(n, V - j0)
+            n_p = _round_up(nk, PAD)
+            # (1, V, n_p) views of the chunk buffers (n x Vp elements each, >= V x n_p)
+            p = p_buf.view(-1)[:V * n_p].view(1, V, n_p)
+            ds = ds_buf.view(-1)[:V * n_p].view(1, V, n_p)
+            kc, vc = kg[:, :, j0:], vg[:, :, j0:]     # keys from j0 on, in place; loads masked to the chunk's nk
+            _scores_bwd[_grid_2d(V, n_p, 1, "BLOCK_M", "BLOCK_N")](
+                qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, nk, V, V, 0,
+                *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
+                C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(n_p), 8192), PREC=prec)
+            pk, dsk = p[:, :, :nk], ds[:, :, :nk]                          # (1, V, nk)
+            torch.bmm(pk.transpose(1, 2), dog.transpose(1, 2), out=_rows(dv, b, b + 1, j0, nk))  # dv^T = P^T dO^T
+            torch.bmm(dsk.transpose(1, 2), qg.transpose(1, 2), out=_rows(dk, b, b + 1, j0, nk))  # dk^T = dS^T q^T
+            _baddbmm_keys_(dq_acc, dsk, kg[:, :, j0:j0 + nk].transpose(1, 2))  # dq^T += dS k^T
+        _rows(dq, b, b + 1, 0, V).copy_(dq_acc)
+        del qg, kg, vg, dog
     return dq, dk, dv
