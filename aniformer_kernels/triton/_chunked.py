@@ -532,11 +532,11 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     memory as in :func:`_scores_fwd` (Vp in the padded channels-first copies, V dense: s*_v = 1; V in place for
     channels-last inputs: s*_c = 1, rows = the chunk's valid rows); key loads masked by j < Vk, query loads by
     i < rows. P, DS (g, rows, Vp) with row stride sp_r, all Vp columns written; LSE, DELTA (g, V) float32 at the
-    group's first element. The key-chunked backward (:func:`chunked_backward`) passes K and VV from a key chunk's
-    first key, all V query rows (i0 = 0) and Vp, Vk, Vl of the chunk. Against the GEMM
-    path this skips writing and re-reading S and dP in float32 (16 of its 26 bytes per score), and the smaller
-    chunk buffers let a chunk hold over twice the rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the
-    float32 dk/dv accumulators are read and written fewer times."""
+    group's first element. :func:`_key_chunked_backward` passes K and VV from a key chunk's first key, all V
+    query rows (i0 = 0) and Vp, Vk, Vl of the chunk. Against the GEMM path this skips writing and re-reading S and
+    dP in float32 (16 of its 26 bytes per score), and the smaller chunk buffers let a chunk hold over twice the
+    rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the float32 accumulators are read and written fewer
+    times."""
     b = tl.program_id(2).to(tl.int64)
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_j = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
