@@ -16,6 +16,8 @@
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
 #                                    #   the profile, SPAdaIN in both layouts (~7 min)
 #   bash bench/device_run.sh long    # V = 27,554: model inference, its profile, the training step (~7 min)
+#   bash bench/device_run.sh fixes   # the ninth session's CPU-made changes on a GPU: their GPU tests, the model and
+#                                    #   training step at 6,890 and 27,554, the profile at 6,890 (~8 min)
 #   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite>` for each of $SUITES (default: all four),
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
@@ -25,7 +27,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|suites|build|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -152,6 +154,19 @@ case "$phase" in
       --out "$R/profile-27554"
     step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
       --out "$R/train-27554" ;;
+  fixes)  # the dual SPAdaIN backward's half chunks (training norms), the PV key-range split (27,554 forward), the
+    # key-chunked attention backward (6,890 and 27,554): the GPU tests that reach them, then the timings
+    # (not only -m gpu: the PV-variant and key-chunked tests run on CUDA when there is one)
+    step 200 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+      tests/test_spadain_dual.py \
+      -k "pv_variants or memory_bound or key_chunked or (gpu_error_within and 6890 and transposed) or (dual_error and triton)"
+    model_6890 60 --only plain,lib-auto,lib-auto-graph
+    train_6890 60
+    profile_6890 80 lib-auto
+    step 70 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
+      --out "$R/model-27554"
+    step 70 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto \
+      --out "$R/train-27554" ;;
   suites)
     for s in ${SUITES:-attention spadain model train}; do
       step "${LIMIT:-140}" "bench-$s" python -m bench "$s" --out "$R/bench"; done ;;
@@ -194,6 +209,6 @@ case "$phase" in
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision"
     # the backward's float32 dk/dv accumulation: cuBLAS's cutlass_80 kernels against the alternatives (issue 6)
     step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|suites|build|train|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
