@@ -10,6 +10,7 @@ Variants, forward and backward:
   chunked-cl-old chunked-cl with the PV kernel tuned over its configs without P_IN_A (before the eighth session)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
+  chunked-fused  TF32 only: channels-last, the fused score kernels forced on float32 (their float32 configs)
   plain          bmm -> softmax -> bmm in the input dtype (materialises B x V x V), autograd backward
   plain-pad      the same at V rounded up to a multiple of 64 (cuBLAS fast path), V = 6890 only
   sdpa           torch SDPA, scale = 1.0, mem-efficient backend (the only one accepting C > 256), autograd
@@ -213,12 +214,16 @@ def run_case(B, C, V, dtype, reps, rows):
     # half dtypes) in both layouts, channels-last without the P_IN_A configs, the GEMM score path the fused kernels
     # replaced (v2), and that path with half-precision score blocks.
     every = (lambda c: True)
-    variants = [("chunked", {}, False, every)] + ([] if tf32 else [
+    # TF32 (the GEMM score path by default, 123 TFLOP/s forward at C = 1,024 on the H100, ninth session, against a
+    # target of 330): also channels-last in place, and the fused score kernels forced on float32 (their float32
+    # configs, sized for the H100's shared memory; never timed before).
+    variants = [("chunked", {}, False, every)] + ([("chunked-cl", {}, True, every),
+                                                   ("chunked-fused", dict(fused=True), True, every)] if tf32 else [
         ("chunked-cl", {}, True, every),
         ("chunked-cl-old", {}, True, lambda c: not c.kwargs.get("P_IN_A")),
         ("chunked-gemm", dict(fused=False), False, every),
         ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
-    cl_sets = [[_channels_last(t) for t in st] for st in sets] if not tf32 else None
+    cl_sets = [[_channels_last(t) for t in st] for st in sets]
     for name, kw, cl, keep in variants:
         with _pv_configs(keep):
             rows.append(_chunked_row(name, kw, cl_sets if cl else sets, B, C, V, label, flops, reps))
