@@ -11,8 +11,8 @@ kernels); prints JSON on its last line.
 The kernels are specialised as they are at run time on a channels-last bf16 x: unit channel strides (constexpr 1),
 16-divisible pointers, row strides and C; Cc = 3, ReLU on; by default phase 0 (whole rows), 8 warps and float32
 weights and condition (PARAMS ``fp32``, as AniFormer's modules hold them; ``bf16``: in x's dtype, as a caller of
-the functional op may pass them). ``plan`` takes the tiling the launcher chooses for a (B, C, V) channels-last bf16 x on a GPU of SMS
-multiprocessors (SETS parameter sets) and compiles every phase it launches.
+the functional op may pass them). ``plan`` takes the tiling the launcher chooses for a (B, C, V) channels-last
+bf16 x on a GPU of SMS multiprocessors (SETS parameter sets) and compiles every phase it launches.
 """
 
 import json
