@@ -645,32 +645,21 @@ def _bmm_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
         torch.bmm(a.to(out.dtype), b.to(out.dtype), out=out)
 
 
-def _bmm_keys_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
-    """out = a @ b (all one dtype) where the depth K is the V keys of a channels-last operand in place: a is
-    (g, rows, K) with unit stride along K, b is (g, K, C). When K is not a multiple of 8 cuBLAS falls back to a
-    2-element-aligned kernel for the whole product (H100 profile of a channels-last training step at V = 6,890:
-    ``cutlass_80_tensorop_bf16_s16816gemm_bf16_256x128_64x3_nn_align2``, the dq GEMM, 5.4 ms per step). So the
-    first K - K % 8 keys go through one aligned GEMM and the last K % 8 are added by a second, K % 8 deep."""
+def _bmm_keys_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, accumulate: bool = False) -> None:
+    """out = a @ b (``accumulate``: out += a @ b through :func:`_baddbmm_`, in out's dtype) where the depth K is the
+    keys of a channels-last operand in place: a is (g, rows, K) with unit stride along K, b is (g, K, C). When K is
+    not a multiple of 8 cuBLAS falls back to a 2-element-aligned kernel for the whole product (H100 profile of a
+    channels-last training step at V = 6,890: ``cutlass_80_tensorop_bf16_s16816gemm_bf16_256x128_64x3_nn_align2``,
+    the dq GEMM, 5.4 ms per step). So the first K - K % 8 keys go through one aligned GEMM and the last K % 8 are
+    added by a second, K % 8 deep."""
     K = a.shape[2]
     k8 = K - K % 8
-    if k8 in (0, K):
-        torch.bmm(a, b, out=out)
-        return
-    torch.bmm(a[:, :, :k8], b[:, :k8], out=out)
-    out.baddbmm_(a[:, :, k8:], b[:, k8:])
-
-
-def _baddbmm_keys_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
-    """:func:`_baddbmm_` where the depth K is a key chunk of a channels-last operand in place, a (g, rows, K) with
-    unit stride along K: the first K - K % 8 keys in one aligned GEMM, the last K % 8 in a second (as
-    :func:`_bmm_keys_into`, for the same cuBLAS fallback)."""
-    K = a.shape[2]
-    k8 = K - K % 8
-    if k8 in (0, K):
-        _baddbmm_(acc, a, b)
-        return
-    _baddbmm_(acc, a[:, :, :k8], b[:, :k8])
-    _baddbmm_(acc, a[:, :, k8:], b[:, k8:])
+    parts = [(0, K)] if k8 in (0, K) else [(0, k8), (k8, K)]
+    for lo, hi in parts:
+        if accumulate or lo:
+            _baddbmm_(out, a[:, :, lo:hi], b[:, lo:hi])
+        else:
+            torch.bmm(a[:, :, lo:hi], b[:, lo:hi], out=out)
 
 
 def _fwd_tiles(Vp: int):
@@ -939,7 +928,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             pk, dsk = p[:, :, :nk], ds[:, :, :nk]                          # (1, V, nk)
             torch.bmm(pk.transpose(1, 2), dog.transpose(1, 2), out=_rows(dv, b, b + 1, j0, nk))  # dv^T = P^T dO^T
             torch.bmm(dsk.transpose(1, 2), qg.transpose(1, 2), out=_rows(dk, b, b + 1, j0, nk))  # dk^T = dS^T q^T
-            _baddbmm_keys_(dq_acc, dsk, kg[:, :, j0:j0 + nk].transpose(1, 2))  # dq^T += dS k^T
+            _bmm_keys_into(dsk, kg[:, :, j0:j0 + nk].transpose(1, 2), dq_acc, accumulate=True)  # dq^T += dS k^T
         _rows(dq, b, b + 1, 0, V).copy_(dq_acc)
         del qg, kg, vg, dog
     return dq, dk, dv
