@@ -478,19 +478,17 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
                 acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < rows_valid)
     if SPLIT > 1:   # the float32 block into PART[split, b]: (rows, CV) rows of CV floats
-        base = PART + ((split * (tl.num_programs(2) // SPLIT) + b) * rows).to(tl.int64) * CV
-        if P_IN_A:
-            tl.store(base + offs_i[:, None].to(tl.int64) * CV + offs_c[None, :], acc,
-                     mask=valid[:, None] & m_c[None, :])
-        else:
-            tl.store(base + offs_i[None, :].to(tl.int64) * CV + offs_c[:, None], acc,
-                     mask=m_c[:, None] & valid[None, :])
-    elif P_IN_A:
-        oo = OUT + b * so_b + (i0 + offs_i)[:, None].to(tl.int64) * so_v + offs_c[None, :] * so_c
-        tl.store(oo, acc.to(OUT.dtype.element_ty), mask=valid[:, None] & m_c[None, :])
+        dst = PART + ((split * (tl.num_programs(2) // SPLIT) + b) * rows).to(tl.int64) * CV
+        row, s_r, s_c = offs_i.to(tl.int64), CV, 1
+    else:           # straight into out's rows i0 + i
+        dst = OUT + b * so_b
+        row, s_r, s_c = (i0 + offs_i).to(tl.int64), so_v, so_c
+    if P_IN_A:
+        tl.store(dst + row[:, None] * s_r + offs_c[None, :] * s_c, acc.to(dst.dtype.element_ty),
+                 mask=valid[:, None] & m_c[None, :])
     else:
-        oo = OUT + b * so_b + offs_c[:, None].to(tl.int64) * so_c + (i0 + offs_i)[None, :] * so_v
-        tl.store(oo, acc.to(OUT.dtype.element_ty), mask=m_c[:, None] & valid[None, :])
+        tl.store(dst + offs_c[:, None] * s_c + row[None, :] * s_r, acc.to(dst.dtype.element_ty),
+                 mask=m_c[:, None] & valid[None, :])
     if tl.program_id(0) == 0 and split == 0:
         tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
 
