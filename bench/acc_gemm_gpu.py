@@ -32,6 +32,7 @@ import triton
 import triton.language as tl
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from aniformer_kernels.triton import _chunked  # noqa: E402
 from bench import harness  # noqa: E402
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
@@ -95,8 +96,8 @@ def _operands(V, rows, C, seed, device, dtype=torch.bfloat16):
 
 
 def variants():
-    def baddbmm(acc, a, b):
-        torch.ops.aten.baddbmm.dtype_out(acc[None], a[None], b[None], torch.float32, out=acc[None])
+    def baddbmm(acc, a, b):    # the library's call
+        _chunked._baddbmm_(acc[None], a[None], b[None])
 
     def addmm(acc, a, b):
         torch.ops.aten.addmm.dtype_out(acc, a, b, torch.float32, out=acc)

@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from aniformer_kernels import to_channels_last  # noqa: E402
 from aniformer_kernels.reference import attention as ref  # noqa: E402
 from aniformer_kernels.triton import _chunked  # noqa: E402
 
@@ -164,10 +165,6 @@ def errors(q, k, v, do, **kw):
 
 # ------------------------------------------------------------------------------------------------------- main
 
-def _channels_last(t):
-    return t.transpose(1, 2).contiguous().transpose(1, 2)
-
-
 class _pv_configs:
     """Within the block the PV kernel autotunes over the configs ``keep`` accepts (its tuning cache set aside)."""
 
@@ -217,13 +214,12 @@ def run_case(B, C, V, dtype, reps, rows):
     # TF32 (the GEMM score path by default, 123 TFLOP/s forward at C = 1,024 on the H100, ninth session, against a
     # target of 330): also channels-last in place, and the fused score kernels forced on float32 (their float32
     # configs, sized for the H100's shared memory; never timed before).
-    variants = [("chunked", {}, False, every)] + ([("chunked-cl", {}, True, every),
-                                                   ("chunked-fused", dict(fused=True), True, every)] if tf32 else [
-        ("chunked-cl", {}, True, every),
-        ("chunked-cl-old", {}, True, lambda c: not c.kwargs.get("P_IN_A")),
-        ("chunked-gemm", dict(fused=False), False, every),
-        ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
-    cl_sets = [[_channels_last(t) for t in st] for st in sets]
+    variants = [("chunked", {}, False, every), ("chunked-cl", {}, True, every)] + (
+        [("chunked-fused", dict(fused=True), True, every)] if tf32 else [
+            ("chunked-cl-old", {}, True, lambda c: not c.kwargs.get("P_IN_A")),
+            ("chunked-gemm", dict(fused=False), False, every),
+            ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
+    cl_sets = [[to_channels_last(t) for t in st] for st in sets]
     for name, kw, cl, keep in variants:
         with _pv_configs(keep):
             rows.append(_chunked_row(name, kw, cl_sets if cl else sets, B, C, V, label, flops, reps))
