@@ -7,7 +7,8 @@ Variants, forward and backward:
   chunked        the module's default (half dtypes: fused score kernels, scores in registers; TF32: GEMM path)
   chunked-cl     the same on channels-last inputs ((B, C, V) views of (B, V, C) memory, as the model's
                  activations), read in place
-  chunked-cl-old chunked-cl with the PV kernel tuned over its configs without P_IN_A (before the eighth session)
+  chunked-cl-notma chunked-cl with the forward's kernels tuned over their configs without TMA (before the tenth
+                 session)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   chunked-fused  TF32 only: channels-last, the fused score kernels forced on float32 (their float32 configs)
@@ -165,23 +166,26 @@ def errors(q, k, v, do, **kw):
 
 # ------------------------------------------------------------------------------------------------------- main
 
-class _pv_configs:
-    """Within the block the PV kernel autotunes over the configs ``keep`` accepts (its tuning cache set aside)."""
+class _forward_configs:
+    """Within the block the forward's two fused kernels (:func:`_scores_fwd`, :func:`_pv_fwd`) autotune over the
+    configs ``keep`` accepts (their tuning caches set aside)."""
+
+    KERNELS = (_chunked._scores_fwd, _chunked._pv_fwd)
 
     def __init__(self, keep):
         self.keep = keep
 
     def __enter__(self):
-        pv = _chunked._pv_fwd
-        self.saved = pv.configs, dict(pv.cache)
-        pv.configs = [c for c in pv.configs if self.keep(c)]
-        pv.cache.clear()
+        self.saved = [(k.configs, dict(k.cache)) for k in self.KERNELS]
+        for k in self.KERNELS:
+            k.configs = [c for c in k.configs if self.keep(c)]
+            k.cache.clear()
 
     def __exit__(self, *exc):
-        pv = _chunked._pv_fwd
-        pv.configs = self.saved[0]
-        pv.cache.clear()
-        pv.cache.update(self.saved[1])
+        for k, (configs, cache) in zip(self.KERNELS, self.saved):
+            k.configs = configs
+            k.cache.clear()
+            k.cache.update(cache)
 
 
 def _chunked_row(name, kw, sets, B, C, V, label, flops, reps):
@@ -207,21 +211,21 @@ def run_case(B, C, V, dtype, reps, rows):
     label = "tf32" if tf32 else str(dtype).replace("torch.", "")
     flops = 4 * B * V * V * C
     sets = [_inputs(B, C, V, dtype, seed) for seed in (1, 2)]
-    # (name, launcher options, channels-last inputs, PV configs kept): the default path (fused score kernels for
-    # half dtypes) in both layouts, channels-last without the P_IN_A configs, the GEMM score path the fused kernels
-    # replaced (v2), and that path with half-precision score blocks.
+    # (name, launcher options, channels-last inputs, forward configs kept): the default path (fused score kernels
+    # for half dtypes) in both layouts, channels-last without the TMA configs, the GEMM score path the fused
+    # kernels replaced (v2), and that path with half-precision score blocks.
     every = (lambda c: True)
     # TF32 (the GEMM score path by default, 123 TFLOP/s forward at C = 1,024 on the H100, ninth session, against a
     # target of 330): also channels-last in place, and the fused score kernels forced on float32 (their float32
     # configs, sized for the H100's shared memory; never timed before).
     variants = [("chunked", {}, False, every), ("chunked-cl", {}, True, every)] + (
         [("chunked-fused", dict(fused=True), True, every)] if tf32 else [
-            ("chunked-cl-old", {}, True, lambda c: not c.kwargs.get("P_IN_A")),
+            ("chunked-cl-notma", {}, True, lambda c: not c.kwargs.get("TMA")),
             ("chunked-gemm", dict(fused=False), False, every),
             ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
     cl_sets = [[to_channels_last(t) for t in st] for st in sets]
     for name, kw, cl, keep in variants:
-        with _pv_configs(keep):
+        with _forward_configs(keep):
             rows.append(_chunked_row(name, kw, cl_sets if cl else sets, B, C, V, label, flops, reps))
         print(json.dumps(rows[-1]), flush=True)
     del cl_sets
@@ -293,11 +297,11 @@ def main():
     if args.out:
         with open(args.out, "w") as f:
             json.dump(dict(meta=meta, rows=rows), f, indent=1)
-    print(f"\n{'variant':15} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
+    print(f"\n{'variant':16} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
           f"{'graph TF/s':>11} {'fwd MiB':>8} {'bwd MiB':>8}  err out/dq/dk/dv (plain)")
     for r in rows:
         if r.get("oom"):
-            print(f"{r['variant']:15} {r['dtype']:8} {r['C']:5} {r['V']:6}  out of memory")
+            print(f"{r['variant']:16} {r['dtype']:8} {r['C']:5} {r['V']:6}  out of memory")
             continue
         e = ""
         if "err" in r:
@@ -306,7 +310,7 @@ def main():
         flops = 4 * r["B"] * r["V"] ** 2 * r["C"]
         graph = "/".join("-" if r.get(key) is None else f"{mult * flops / r[key] / 1e9:.0f}"
                          for key, mult in (("fwd_graph_ms", 1.0), ("bwd_graph_ms", 2.5)))
-        print(f"{r['variant']:15} {r['dtype']:8} {r['C']:5} {r['V']:6} {r['fwd_ms']:8.2f} {r['fwd_tflops']:6.0f} "
+        print(f"{r['variant']:16} {r['dtype']:8} {r['C']:5} {r['V']:6} {r['fwd_ms']:8.2f} {r['fwd_tflops']:6.0f} "
               f"{r['bwd_ms']:8.2f} {r['bwd_tflops']:6.0f} {graph:>11} {r['fwd_peak_mib']:8.0f} "
               f"{r['bwd_peak_mib']:8.0f}  {e}")
 

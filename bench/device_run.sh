@@ -16,8 +16,9 @@
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
 #                                    #   the profile, SPAdaIN in both layouts (~7 min)
 #   bash bench/device_run.sh long    # V = 27,554: model inference, its profile, the training step (~7 min)
-#   bash bench/device_run.sh fixes   # the ninth session's CPU-made changes on a GPU: their GPU tests, the model and
-#                                    #   training step at 6,890 and 27,554, the profile at 6,890 (~8 min)
+#   bash bench/device_run.sh fixes   # the CPU-made changes since the ninth session's run on a GPU: their GPU tests,
+#                                    #   the model and training step at 6,890 and 27,554, the attention variants and
+#                                    #   the profile at 6,890 (~10 min)
 #   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite>` for each of $SUITES (default: all four),
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
@@ -155,14 +156,16 @@ case "$phase" in
     step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
       --out "$R/train-27554" ;;
   fixes)  # the dual SPAdaIN backward's half chunks (training norms), the PV key-range split (27,554 forward), the
-    # key-chunked attention backward (6,890 and 27,554): the GPU tests that reach them, then the timings
+    # key-chunked attention backward (6,890 and 27,554), the forward's TMA configs: the GPU tests that reach them,
+    # then the timings, the attention variants at 6,890 (chunked-cl against chunked-cl-notma) among them
     # (not only -m gpu: the PV-variant and key-chunked tests run on CUDA when there is one)
-    step 200 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+    step 140 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
       tests/test_spadain_dual.py \
       -k "pv_variants or memory_bound or key_chunked or (gpu_error_within and 6890 and transposed) or (dual_error and triton)"
     model_6890 60 --only plain,lib-auto,lib-auto-graph
     train_6890 60
-    profile_6890 80 lib-auto
+    attn_sweep 100
+    profile_6890 70 lib-auto
     step 70 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
       --out "$R/model-27554"
     step 70 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto \

@@ -425,8 +425,48 @@ def _plain(q, k, v, grad, scale):
 
 
 #: The PV kernel's three ways to form v P^T (see _chunked._pv_fwd); the autotuner picks one per shape on a GPU.
-PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False), "scale-acc": dict(SCALE_P=False, P_IN_A=False),
-               "p-in-a": dict(SCALE_P=True, P_IN_A=True)}
+def _force_tma_scores(monkeypatch):
+    """The fused score kernels (forward and backward) forced to one TMA config each: small tiles under the
+    interpreter, Hopper-sized ones on a GPU."""
+    stages, m = (2, 64) if CUDA else (1, 32)
+    monkeypatch.setattr(_chunked._scores_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16, TMA=True)])
+    monkeypatch.setattr(_chunked._scores_bwd, "configs",
+                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True)])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
+@pytest.mark.parametrize("B,C,Cv,V,chunk", [
+    (2, 16, 48, 130, 64),      # three chunks (query chunks channels-first, key chunks channels-last), Cv > C
+    (3, 32, 32, 37, None),     # one chunk, whole batch elements grouped, a masked key tail
+])
+def test_fused_tma_kernels(B, C, Cv, V, chunk, cl, dtype, monkeypatch):
+    """Every fused kernel's tiles through tensor descriptors (the TMA configs forced: scores forward and backward,
+    PV with P_IN_A): out, lse, dq, dk, dv against float64 (float16 by the 2x rule), buffers poisoned, both layouts;
+    the descriptors' zero fill past the rows and keys stands in for the masks, so a tail read past its extent
+    would show here."""
+    _force_tma_scores(monkeypatch)
+    stages, m = (2, 64) if CUDA else (1, 32)
+    monkeypatch.setattr(_chunked._pv_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_CV=m, BLOCK_K=64,
+                                                                     SCALE_P=True, P_IN_A=True, TMA=True)])
+    q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=7)
+    args = _channels_last(q, k, v, grad, "transposed") if cl else (q, k, v, grad)
+    got = _run(*args, 0.7, fused=True, chunk=chunk)
+    want = _ref64(q, k, v, grad, 0.7)
+    plain = _plain(q, k, v, grad, 0.7)
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
+        if dtype == torch.float32:
+            _close(a, b, 1e-4)
+        else:
+            e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
+            assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+
+
+PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False, TMA=False),
+               "scale-acc": dict(SCALE_P=False, P_IN_A=False, TMA=False),
+               "p-in-a": dict(SCALE_P=True, P_IN_A=True, TMA=False),
+               "p-in-a-tma": dict(SCALE_P=True, P_IN_A=True, TMA=True)}
 
 
 @pytest.mark.parametrize("split", [1, 2, 4])
@@ -436,9 +476,9 @@ PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False), "scale-acc": dict(SC
 def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     """Each PV variant forced as the only config (small tiles under the interpreter, a Hopper-sized one on a GPU):
     the forward's out and lse against float64 (by the 2x rule for float16), three chunks with a masked key tail,
-    Cv > C, both output layouts (the channels-last store of P_IN_A walks rows x channels); with the key range
-    split over 1, 2 (uneven: 2 + 1 of the 3 statistics tiles) and 4 programs (one split without keys), summed by
-    _pv_reduce."""
+    Cv > C, both output layouts (the channels-last store of P_IN_A walks rows x channels; the TMA variant reads
+    the score kernel's q and k tiles through descriptors too); with the key range split over 1, 2 (uneven: 2 + 1
+    of the 3 statistics tiles) and 4 programs (one split without keys), summed by _pv_reduce."""
     if CUDA:
         blocks = dict(BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128) if dtype == torch.float32 else \
             dict(BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64)
@@ -446,6 +486,8 @@ def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     else:
         cfg = _chunked._cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=64, **PV_VARIANTS[variant])
     monkeypatch.setattr(_chunked._pv_fwd, "configs", [cfg])
+    if cfg.kwargs["TMA"]:   # the whole forward through tensor descriptors: the score kernel's q and k tiles too
+        _force_tma_scores(monkeypatch)
     B, C, Cv, V = 2, 32, 48, 300
     q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=5)
     args = _channels_last(q, k, v, grad, "transposed")[:3] if cl else (q, k, v)

@@ -302,15 +302,52 @@ def _prune_by_dtype(configs, named_args, **kwargs):
     if len(configs) == 1:
         return configs
     first = next(a for a in named_args.values() if isinstance(a, torch.Tensor))
-    return configs[-1:] if first.dtype == torch.float32 else configs[:-1]
+    kept = configs[-1:] if first.dtype == torch.float32 else configs[:-1]
+    if not named_args.get("TMA_OK", kwargs.get("TMA_OK", False)):
+        kept = [c for c in kept if not c.kwargs.get("TMA", False)]
+    return kept
+
+
+def _tma_ok(*tensors: torch.Tensor) -> bool:
+    """Whether the Tensor Memory Accelerator can bring in tiles of each tensor (a kernel's TMA configs are pruned
+    otherwise): a CUDA device of compute capability 9.0 or later, a Triton with device-side tensor descriptors, and
+    per tensor a 16-byte-aligned start, a unit stride in one of its last two dimensions and every other stride a
+    multiple of 16 bytes (the descriptor's constraints; a batch element's start is then aligned too)."""
+    if _flash._INTERPRET or not hasattr(tl, "make_tensor_descriptor"):
+        return False
+    for t in tensors:
+        if not t.is_cuda or torch.cuda.get_device_capability(t.device) < (9, 0) or t.data_ptr() % 16:
+            return False
+        strides = list(t.stride())
+        unit = next((d for d in (t.dim() - 1, t.dim() - 2) if strides[d] == 1), None)
+        if unit is None or any(st * t.element_size() % 16 for d, st in enumerate(strides) if d != unit):
+            return False
+    return True
+
+
+def _set_tma_allocator() -> None:
+    """Device-side tensor descriptors take 128 bytes of global scratch per program, which Triton asks of the
+    allocator set in the calling context (a ContextVar: autograd's backward runs in threads of its own, so this
+    runs before each launch that may use TMA). A caller's own allocator is kept."""
+    from triton.runtime import _allocation
+    if isinstance(_allocation._allocator.get(), _allocation.NullAllocator):
+        triton.set_allocator(lambda size, alignment, stream: torch.empty(size, dtype=torch.int8, device="cuda"))
 
 
 _BY_DTYPE = dict(prune_configs_by={"early_config_prune": _prune_by_dtype})
 
+
+def _with_tma(configs, wanted):
+    """configs (TMA=False) followed by a TMA=True copy of each half-dtype config that ``wanted`` selects, the
+    float32 config kept last (see :func:`_prune_by_dtype`)."""
+    plain = [_cfg(c.num_warps, c.num_stages, **c.kwargs, TMA=False) for c in configs]
+    tma = [_cfg(c.num_warps, c.num_stages, **c.kwargs, TMA=True) for c in configs[:-1] if wanted(c)]
+    return plain[:-1] + tma + plain[-1:]
+
 if _flash._INTERPRET:
-    _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16)]
-    _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16)]
-    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a)
+    _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False)]
+    _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16, TMA=False)]
+    _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a, TMA=False)
                    for k, p, a in ((64, True, True), (128, False, False))]
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
@@ -345,6 +382,12 @@ else:
         (8, 3, 128, 128, 128, True, True),
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
+    # The same half tiles with their operand tiles brought in by the Tensor Memory Accelerator (sm_90+: one
+    # descriptor copy per tile instead of per-thread address arithmetic and masks; rows and keys out of range come
+    # back as zeros). Dropped by _prune_by_dtype where TMA cannot run (see _tma_ok). In the PV kernel only with
+    # P_IN_A (its other variants read transposed P' tiles).
+    _SFWD_CONFIGS = _with_tma(_SFWD_CONFIGS, lambda c: True)
+    _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"])
     # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
     # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
     _SCORES_CONFIGS = [
@@ -354,14 +397,37 @@ else:
         _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
         _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32),       # float32: 64 KB
     ]
+    _SCORES_CONFIGS = _with_tma(_SCORES_CONFIGS, lambda c: True)
 
 
-@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC", "sk_v"], **_BY_DTYPE)
+@triton.jit
+def _channel_dot_tma(acc, X, sx_c, sx_v, x0, Vx, Y, sy_c, sy_v, y0, Vy, C: tl.constexpr, CL: tl.constexpr,
+                     BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_C: tl.constexpr, PREC: tl.constexpr):
+    """acc[a, b] += sum_c x[c, x0 + a] * y[c, y0 + b] over C channels BLOCK_C at a time, x (C, Vx) and y (C, Vy)
+    with strides (s*_c, s*_v) read through tensor descriptors (zero past Vx, Vy): rows of channels when CL
+    (s*_c = 1), else channel rows of vertices (s*_v = 1); the MMA takes the transposed tiles from shared memory
+    either way."""
+    if CL:
+        xd = tl.make_tensor_descriptor(X, shape=[Vx, C], strides=[sx_v, 1], block_shape=[BLOCK_X, BLOCK_C])
+        yd = tl.make_tensor_descriptor(Y, shape=[Vy, C], strides=[sy_v, 1], block_shape=[BLOCK_Y, BLOCK_C])
+    else:
+        xd = tl.make_tensor_descriptor(X, shape=[C, Vx], strides=[sx_c, 1], block_shape=[BLOCK_C, BLOCK_X])
+        yd = tl.make_tensor_descriptor(Y, shape=[C, Vy], strides=[sy_c, 1], block_shape=[BLOCK_C, BLOCK_Y])
+    for c0 in range(0, C, BLOCK_C):
+        if CL:
+            acc = tl.dot(xd.load([x0, c0]), yd.load([y0, c0]).T, acc, input_precision=PREC)
+        else:
+            acc = tl.dot(xd.load([c0, x0]).T, yd.load([c0, y0]), acc, input_precision=PREC)
+    return acc
+
+
+@triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **_BY_DTYPE)
 @triton.jit
 def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_b, sp_r, st_b, st_r,
                 scale,
                 C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
-                BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr):
+                CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr,
+                TMA: tl.constexpr):
     """The forward's score tiles of one chunk, fused: for query rows i0 + i (i < rows), key tile t (keys
     t*TILE + j, j < TILE) of batch element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, TILE), g)),
 
@@ -376,14 +442,22 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
     j < Vk, query loads by i < rows. P (g, rows, Vp) with row stride sp_r; MT, LT (g, rows, cdiv(Vp, TILE))
     float32 with row stride st_r: our own buffers, all Vp columns written. :func:`_pv_fwd` turns the per-tile
     statistics into lse and P' into P on the fly, so the scores are never stored in float32 and no separate softmax
-    pass reads them."""
+    pass reads them. TMA (only where the launcher found TMA_OK, see :func:`_tma_ok`) loads the q and k tiles
+    through tensor descriptors of this batch element (q's first i0 + rows and k's Vk vertices; rows of channels
+    when CL, the channels-last layout with unit channel strides, else channel rows), whose zero fill replaces the
+    masks."""
     b = tl.program_id(2).to(tl.int64)
     t = tl.program_id(1)
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_j = t * TILE + tl.arange(0, TILE)
     m_i, m_j = offs_i < rows, offs_j < Vp
-    x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b + i0 * sq_v, sq_c, sq_v, offs_i,
-                            m_i, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < Vk, C, BLOCK_C, PREC) * scale
+    if TMA:
+        x = _channel_dot_tma(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b, sq_c, sq_v,
+                             i0 + tl.program_id(0) * BLOCK_M, i0 + rows, K + b * sk_b, sk_c, sk_v, t * TILE, Vk, C,
+                             CL, BLOCK_M, TILE, BLOCK_C, PREC) * scale
+    else:
+        x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b + i0 * sq_v, sq_c, sq_v,
+                                offs_i, m_i, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < Vk, C, BLOCK_C, PREC) * scale
     x = tl.where((offs_j < V)[None, :], x, float("-inf"))
     m = tl.max(x, axis=1)                             # -inf for a tile without live keys: it then adds nothing
     e = tl.exp2((x - tl.where(m == float("-inf"), 0.0, m)[:, None]) * 1.4426950408889634)
@@ -398,12 +472,14 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
 # config tuned on V = 6,890's 3,456-row chunks (the H100 chose BLOCK_M 128 x BLOCK_CV 256: 108 programs) would be
 # reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36 programs for 132 SMs. SPLIT (pv_split) is in the
 # key too: a split kernel's programs each walk 1 / SPLIT of the keys, so other tiles may win.
-@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows", "SPLIT"], **_BY_DTYPE)
+@triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows", "SPLIT", "TMA_OK"],
+                 **_BY_DTYPE)
 @triton.jit
 def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b,
             st_r, so_b, so_c, so_v, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-            TILE: tl.constexpr, SPLIT: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr,
-            BLOCK_K: tl.constexpr, SCALE_P: tl.constexpr, P_IN_A: tl.constexpr):
+            TILE: tl.constexpr, SPLIT: tl.constexpr, CL: tl.constexpr, TMA_OK: tl.constexpr,
+            BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, BLOCK_K: tl.constexpr, SCALE_P: tl.constexpr,
+            P_IN_A: tl.constexpr, TMA: tl.constexpr):
     """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
     chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
     cdiv(rows, BLOCK_M), g * SPLIT): the channel blocks of one row block run side by side, so their P' rows come
@@ -423,7 +499,10 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
     registers (FlashAttention's PV step), so the scaled tile never goes back to shared memory and the accumulator
     is (BLOCK_M, BLOCK_CV), rows by channels: channels-last stores are then contiguous along the channels. Otherwise
     the accumulator is (BLOCK_CV, BLOCK_M) = v P'^T, with P' scaled in registers before the MMA (SCALE_P, P as the
-    second operand must return to shared memory for wgmma) or the float32 product scaled after it."""
+    second operand must return to shared memory for wgmma) or the float32 product scaled after it. TMA (with
+    P_IN_A; only where the launcher found TMA_OK, see :func:`_tma_ok`) loads the P' and v tiles through tensor
+    descriptors of this batch element (P' (rows, Vp); v (Vk, CV) when CL, the channels-last layout with unit
+    channel strides, else (CV, Vk)), whose zero fill past rows and Vk replaces the masks."""
     b = (tl.program_id(2) // SPLIT).to(tl.int64)
     split = tl.program_id(2) % SPLIT
     offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
@@ -446,6 +525,15 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
     # Keys BLOCK_K at a time; BLOCK_K divides the statistics tile, so each step's keys share one tile's max.
     tl.static_assert(TILE % BLOCK_K == 0)
     offs_k = tl.arange(0, BLOCK_K)
+    if TMA:
+        pd = tl.make_tensor_descriptor(P + b * sp_b, shape=[rows, Vp], strides=[sp_r, 1],
+                                       block_shape=[BLOCK_M, BLOCK_K])
+        if CL:
+            vd = tl.make_tensor_descriptor(VV + b * sv_b, shape=[Vk, CV], strides=[sv_v, 1],
+                                           block_shape=[BLOCK_K, BLOCK_CV])
+        else:
+            vd = tl.make_tensor_descriptor(VV + b * sv_b, shape=[CV, Vk], strides=[sv_c, 1],
+                                           block_shape=[BLOCK_CV, BLOCK_K])
     # Split s sums the statistics tiles [s * per, (s + 1) * per): with SPLIT = 1 the loop is the whole key range.
     per = tl.cdiv(n_tiles, SPLIT)
     t_hi = tl.minimum(n_tiles, (split + 1) * per)
@@ -456,11 +544,18 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
         alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
         if P_IN_A:
             # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
-            pa = tl.load(P + b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :],
-                         mask=m_i[:, None] & m_j[None, :], other=0.0)      # (BLOCK_M, BLOCK_K): P'
+            if TMA:
+                pa = pd.load([tl.program_id(1) * BLOCK_M, j0])
+                if CL:
+                    vb = vd.load([j0, tl.program_id(0) * BLOCK_CV])
+                else:
+                    vb = vd.load([tl.program_id(0) * BLOCK_CV, j0]).T
+            else:
+                pa = tl.load(P + b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :],
+                             mask=m_i[:, None] & m_j[None, :], other=0.0)      # (BLOCK_M, BLOCK_K): P'
+                vb = tl.load(VV + b * sv_b + offs_j[:, None] * sv_v + offs_c[None, :] * sv_c,
+                             mask=(offs_j < Vk)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
             pa = (pa.to(tl.float32) * alpha[:, None]).to(VV.dtype.element_ty)
-            vb = tl.load(VV + b * sv_b + offs_j[:, None] * sv_v + offs_c[None, :] * sv_c,
-                         mask=(offs_j < Vk)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
             acc = tl.dot(pa, vb, acc, input_precision=PREC)
         else:
             vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
@@ -512,12 +607,13 @@ def _pv_reduce(PART, OUT, rows, rows_valid, i0, so_b, so_c, so_v, CV: tl.constex
     tl.store(dst, tot.to(OUT.dtype.element_ty), mask=m)
 
 
-@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v"], **_BY_DTYPE)
+@triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **_BY_DTYPE)
 @triton.jit
 def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid, i0,
                 sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sdo_b, sdo_c, sdo_v, sv_b, sv_c, sv_v, sp_b, sp_r, scale,
                 C: tl.constexpr, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-                BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_C: tl.constexpr):
+                CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
+                BLOCK_C: tl.constexpr, TMA: tl.constexpr):
     """The backward's score tiles of one chunk, fused: for query rows i0 + i (i < rows) and keys j < Vp of batch
     element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, BLOCK_N), g)),
 
@@ -534,16 +630,25 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     query rows (i0 = 0) and Vp, Vk, Vl of the chunk. Against the GEMM path this skips writing and re-reading S and
     dP in float32 (16 of its 26 bytes per score), and the smaller chunk buffers let a chunk hold over twice the
     rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the float32 accumulators are read and written fewer
-    times."""
+    times. TMA (only where the launcher found TMA_OK): the four operand tiles through tensor descriptors, as in
+    :func:`_scores_fwd` (CL likewise)."""
     b = tl.program_id(2).to(tl.int64)
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_j = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
     m_i, m_j = offs_i < rows, offs_j < Vp
     m_k = offs_j < Vk                                 # keys present in memory (Vp: padded copy; V: in place)
-    s = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), Q + b * sq_b + i0 * sq_v, sq_c, sq_v,
-                            offs_i, m_i, K + b * sk_b, sk_c, sk_v, offs_j, m_k, C, BLOCK_C, PREC)
-    dp = _flash._channel_dot(tl.zeros((BLOCK_M, BLOCK_N), tl.float32), DO + b * sdo_b + i0 * sdo_v, sdo_c, sdo_v,
-                             offs_i, m_i, VV + b * sv_b, sv_c, sv_v, offs_j, m_k, CV, BLOCK_C, PREC)
+    zero = tl.zeros((BLOCK_M, BLOCK_N), tl.float32)
+    if TMA:
+        r0, j0 = i0 + tl.program_id(0) * BLOCK_M, tl.program_id(1) * BLOCK_N
+        s = _channel_dot_tma(zero, Q + b * sq_b, sq_c, sq_v, r0, i0 + rows, K + b * sk_b, sk_c, sk_v, j0, Vk, C,
+                             CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
+        dp = _channel_dot_tma(zero, DO + b * sdo_b, sdo_c, sdo_v, r0, i0 + rows, VV + b * sv_b, sv_c, sv_v, j0, Vk,
+                              CV, CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
+    else:
+        s = _flash._channel_dot(zero, Q + b * sq_b + i0 * sq_v, sq_c, sq_v, offs_i, m_i, K + b * sk_b, sk_c, sk_v,
+                                offs_j, m_k, C, BLOCK_C, PREC)
+        dp = _flash._channel_dot(zero, DO + b * sdo_b + i0 * sdo_v, sdo_c, sdo_v, offs_i, m_i, VV + b * sv_b, sv_c,
+                                 sv_v, offs_j, m_k, CV, BLOCK_C, PREC)
     valid = m_i & (offs_i < rows_valid)
     stat = b * V + i0 + offs_i
     lse = tl.load(LSE + stat, mask=valid, other=0.0)
@@ -729,9 +834,13 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             p = p_buf[:gb, :rows]
             if fused:
                 mt, lt = m_buf[:gb, :rows], l_buf[:gb, :rows]
+                tma = _tma_ok(qg, kg, vg, p)
+                if tma:
+                    _set_tma_allocator()
                 _scores_fwd[_grid_2d(rows, nt * STAT_TILE, gb, "BLOCK_M", None)](
                     qg, kg, p, mt, lt, V, Vp, Vk, rows, i0, *qg.stride(), *kg.stride(), p.stride(0), p.stride(1),
-                    mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE)
+                    mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE,
+                    CL=cl, TMA_OK=tma)
                 ob = out[b0:b1]
                 sp = split or (pv_split(rows, Cv, gb, sms) if sms else 1)
                 if sp > 1 and (part is None or part.numel() < sp * gb * rows * Cv):
@@ -741,7 +850,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                 _pv_fwd[_grid_2d(Cv, rows, gb * sp, "BLOCK_CV", "BLOCK_M")](
                     vg, p, mt, lt, ob, lse[b0:], lse if sp == 1 else part, V, Vp, Vk, rows, valid, i0,
                     *vg.stride(), p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), *ob.stride(), nt, CV=Cv,
-                    VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, SPLIT=sp)
+                    VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, SPLIT=sp, CL=cl, TMA_OK=tma)
                 if sp > 1:
                     _pv_reduce[(triton.cdiv(valid, 32), triton.cdiv(Cv, 128), gb)](
                         part, ob, rows, valid, i0, *ob.stride(), CV=Cv, SPLIT=sp, BLOCK_R=32, BLOCK_CV=128,
@@ -839,10 +948,14 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]      # (gb, C, rows), (gb, Cv, rows)
             p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]                     # (gb, rows, Vp)
             if fused:
+                tma = _tma_ok(qg, kg, dog, vg, p, ds)
+                if tma:
+                    _set_tma_allocator()
                 _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
                     qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, V, rows, valid, i0,
                     *qg.stride(), *kg.stride(), *dog.stride(), *vg.stride(), p.stride(0), p.stride(1), float(scale),
-                    C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype))
+                    C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype),
+                    CL=cl, TMA_OK=tma)
             else:
                 if cl:    # (gb, rows, Vp) buffers, columns V..Vp never written or read
                     s = torch.empty((gb, rows, Vp), dtype=sd, device=dev)
@@ -919,10 +1032,13 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             p = p_buf.view(-1)[:V * n_p].view(1, V, n_p)
             ds = ds_buf.view(-1)[:V * n_p].view(1, V, n_p)
             kc, vc = kg[:, :, j0:], vg[:, :, j0:]     # keys from j0 on, in place; loads masked to the chunk's nk
+            tma = _tma_ok(qg, kc, dog, vc, p, ds)
+            if tma:
+                _set_tma_allocator()
             _scores_bwd[_grid_2d(V, n_p, 1, "BLOCK_M", "BLOCK_N")](
                 qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, nk, V, V, 0,
                 *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
-                C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(n_p), 8192), PREC=prec)
+                C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(n_p), 8192), PREC=prec, CL=True, TMA_OK=tma)
             pk, dsk = p[:, :, :nk], ds[:, :, :nk]                          # (1, V, nk)
             torch.bmm(pk.transpose(1, 2), dog.transpose(1, 2), out=_rows(dv, b, b + 1, j0, nk))  # dv^T = P^T dO^T
             torch.bmm(dsk.transpose(1, 2), qg.transpose(1, 2), out=_rows(dk, b, b + 1, j0, nk))  # dk^T = dS^T q^T
