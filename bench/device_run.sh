@@ -159,13 +159,13 @@ case "$phase" in
     # key-chunked attention backward (6,890 and 27,554), the forward's TMA configs: the GPU tests that reach them,
     # then the timings, the attention variants at 6,890 (chunked-cl against chunked-cl-notma) among them
     # (not only -m gpu: the PV-variant and key-chunked tests run on CUDA when there is one)
-    step 140 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+    step 130 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
       tests/test_spadain_dual.py \
       -k "pv_variants or memory_bound or key_chunked or (gpu_error_within and 6890 and transposed) or (dual_error and triton)"
     model_6890 60 --only plain,lib-auto,lib-auto-graph
     train_6890 60
-    attn_sweep 100
-    profile_6890 70 lib-auto
+    attn_sweep 90
+    profile_6890 60 lib-auto
     step 70 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
       --out "$R/model-27554"
     step 70 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto \
