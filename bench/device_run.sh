@@ -161,7 +161,7 @@ case "$phase" in
     # (not only -m gpu: the PV-variant and key-chunked tests run on CUDA when there is one)
     step 130 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
       tests/test_spadain_dual.py \
-      -k "pv_variants or memory_bound or key_chunked or (gpu_error_within and 6890 and transposed) or (dual_error and triton)"
+      -k "pv_variants or fused_tma or memory_bound or key_chunked or (gpu_error_within and 6890 and transposed) or (dual_error and triton)"
     model_6890 60 --only plain,lib-auto,lib-auto-graph
     train_6890 60
     attn_sweep 90
