@@ -165,11 +165,11 @@ case "$phase" in
     model_6890 60 --only plain,lib-auto,lib-auto-graph
     train_6890 60
     attn_sweep 90
-    profile_6890 60 lib-auto
     step 70 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
       --out "$R/model-27554"
     step 70 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto \
-      --out "$R/train-27554" ;;
+      --out "$R/train-27554"
+    profile_6890 60 lib-auto ;;
   suites)
     for s in ${SUITES:-attention spadain model train}; do
       step "${LIMIT:-140}" "bench-$s" python -m bench "$s" --out "$R/bench"; done ;;
