@@ -25,7 +25,7 @@
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
 # along with useful calls.
-# SKIP_BUILD=1 leaves the CUDA extension unbuilt (SPAdaIN then runs its Triton kernels).
+# SKIP_BUILD=1 leaves the CUDA extension unbuilt, JIT build included (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
 phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|stash}
@@ -50,6 +50,9 @@ git rev-parse --short HEAD 2>/dev/null || true
 export TORCH_CUDA_ARCH_LIST=$(python -c "import torch; print('%d.%d' % torch.cuda.get_device_capability())")
 if [ -n "${SKIP_BUILD:-}" ] || { [ "$phase" = train ] && python -c "import aniformer_kernels._C" 2>/dev/null; }; then
   echo "== install skipped (SKIP_BUILD, or the extension built by an earlier call is still there)"
+  # and no JIT build either: in the tenth session's first call every step's process started the extension's JIT
+  # build at import (SKIP_BUILD had left it unbuilt), and most steps ran out of time before timing anything.
+  [ -n "${SKIP_BUILD:-}" ] && export ANIFORMER_KERNELS_SKIP_JIT_BUILD=1
 else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
@@ -156,17 +159,18 @@ case "$phase" in
     step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
       --out "$R/train-27554" ;;
   fixes)  # the dual SPAdaIN backward's half chunks (training norms), the PV key-range split (27,554 forward), the
-    # key-chunked attention backward (6,890 and 27,554), the forward's TMA configs: the GPU tests that reach them,
-    # then the timings, the attention variants at 6,890 (chunked-cl against chunked-cl-notma) among them
-    # (not only -m gpu: the PV-variant and key-chunked tests run on CUDA when there is one)
+    # key-chunked attention backward (6,890 and 27,554), the forward's TMA configs: the model and training step
+    # first (limits for a cold machine: the first process tunes each kernel, ~17 s per PV key), then the GPU tests
+    # that reach the changes (not only -m gpu: the PV-variant, TMA and key-chunked tests run on CUDA when there is
+    # one), the attention variants at 6,890 (chunked-cl against chunked-cl-notma), the rest as far as time goes
+    model_6890 120 --only plain,lib-auto,lib-auto-graph
+    train_6890 120
+    step 90 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
+      --out "$R/model-27554"
     step 130 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
       tests/test_spadain_dual.py \
       -k "pv_variants or fused_tma or memory_bound or key_chunked or (gpu_error_within and 6890 and transposed) or (dual_error and triton)"
-    model_6890 60 --only plain,lib-auto,lib-auto-graph
-    train_6890 60
-    attn_sweep 90
-    step 70 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
-      --out "$R/model-27554"
+    attn_sweep 100
     step 70 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto \
       --out "$R/train-27554"
     profile_6890 60 lib-auto ;;

@@ -95,3 +95,23 @@ def test_setup_py_force_fails_loudly_without_cuda():
     assert "ANIFORMER_KERNELS_FORCE_CUDA=1 but the CUDA extension cannot be built" in res.stderr
     res = _setup_py("--name")
     assert res.returncode == 0 and "CPU build" in res.stderr, res.stderr
+
+
+def test_skip_jit_build_switch(monkeypatch):
+    """ANIFORMER_KERNELS_SKIP_JIT_BUILD=1: without a built aniformer_kernels._C the CUDA backend is unavailable with
+    that reason, and no JIT build is attempted (cpp_extension.load would raise here)."""
+    from torch.utils import cpp_extension
+
+    from aniformer_kernels.cuda import spadain as cs
+    try:
+        from aniformer_kernels import _C  # noqa: F401
+        pytest.skip("the extension is built: nothing to JIT-build")
+    except ImportError:
+        pass
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("a JIT build was attempted")
+    monkeypatch.setattr(cpp_extension, "load", no_build)
+    monkeypatch.setenv(cs.SKIP_JIT_ENV, "1")
+    ext, reason = cs._load()
+    assert ext is None and "is not built" in reason and "ANIFORMER_KERNELS_SKIP_JIT_BUILD=1" in reason

@@ -4,7 +4,8 @@ The extension is ``aniformer_kernels._C`` when setup.py built it (a CUDA toolkit
 install time). Otherwise, on a machine with a CUDA device, a CUDA build of torch and nvcc, the same sources are
 built once with ``torch.utils.cpp_extension.load`` into ``$XDG_CACHE_HOME/aniformer_kernels/`` (default
 ``~/.cache``), in a folder keyed by the torch and CUDA versions and a hash of the sources, and loaded from there
-afterwards. :func:`load_extension` says why neither worked; the dispatcher reports that reason.
+afterwards (unless ``ANIFORMER_KERNELS_SKIP_JIT_BUILD=1``). :func:`load_extension` says why neither worked; the
+dispatcher reports that reason.
 
 Two ops: ``spadain`` and ``spadain_dual`` (two parameter sets on one normalisation of x: the residual block's
 spadain1 and spadain_res), the same kernels with the set count as a template parameter. Kernel design, grid and
@@ -29,6 +30,9 @@ _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 MAX_COND_CHANNELS = 8  # kMaxCondChannels in csrc/spadain.h
 _SOURCES = ("spadain_bindings.cpp", "spadain.cu")
 _CSRC = Path(__file__).resolve().parents[2] / "csrc"
+# "1": never JIT-build the sources (the build takes minutes of nvcc, in whichever process first imports the package
+# on a CUDA machine); the backend is then available only where setup.py built aniformer_kernels._C.
+SKIP_JIT_ENV = "ANIFORMER_KERNELS_SKIP_JIT_BUILD"
 
 _ext = None
 _ext_error: Optional[str] = None
@@ -50,6 +54,8 @@ def _load() -> Tuple[object, Optional[str]]:
         return _C, None
     except ImportError as exc:
         not_built = f"aniformer_kernels._C is not built ({exc})"
+    if os.environ.get(SKIP_JIT_ENV) == "1":
+        return None, f"{not_built}, and {SKIP_JIT_ENV}=1 rules out a JIT build"
     if torch.version.cuda is None:
         return None, f"{not_built}, and torch {torch.__version__} is a CPU build (no JIT build possible)"
     if not torch.cuda.is_available():
