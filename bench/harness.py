@@ -543,7 +543,9 @@ def plot(records: Sequence[dict], path: str, title: str) -> None:
 
 def write_outputs(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
                   out_dir: str, targets: Iterable[dict] = ()) -> List[str]:
-    """Write ``<suite>.json`` (env, ceilings, records, speed-ups, targets), ``<suite>.md`` and ``<suite>.png``."""
+    """Write ``<suite>.json`` (env, ceilings, records, speed-ups, targets), ``<suite>.md`` and ``<suite>.png`` (no
+    plot without records: a run stopped before its first record still writes the other two). Returns the paths
+    written."""
     os.makedirs(out_dir, exist_ok=True)
     targets = list(targets)
     paths = [os.path.join(out_dir, f"{suite}.{ext}") for ext in ("json", "md", "png")]
@@ -554,6 +556,8 @@ def write_outputs(suite: str, records: Sequence[dict], env: Dict[str, str], ceil
         json.dump(doc, f, indent=1, default=str)
     with open(paths[1], "w") as f:
         f.write(markdown(suite, records, env, ceilings, targets))
+    if not records:
+        return paths[:2]
     plot(records, paths[2], f"{suite} — {env['gpu']}, torch {env['torch']}, triton {env['triton']}")
     return paths
 

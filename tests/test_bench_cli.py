@@ -162,9 +162,12 @@ def test_failures_are_recorded_not_raised(exc, status):
     assert rec["status"] == status and rec["reason"] and rec["ms"] is None
 
 
-def test_an_interrupted_run_writes_what_it_timed(tmp_path, monkeypatch):
+@pytest.mark.parametrize("stop_at", [3, 1])
+def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch):
     """Ctrl-C (or ``timeout -s INT``, as bench/device_run.sh stops a step) during the third record: the suite's files
-    hold the two records timed before it, the later suites do not run, and the exit status is 130."""
+    hold the two records timed before it, the later suites do not run, and the exit status is 130. During the
+    first: JSON and markdown without records, no plot (the tenth session's V = 27,554 step, stopped while it
+    autotuned, crashed plotting nothing)."""
     import gc
 
     from bench import __main__ as cli
@@ -172,7 +175,7 @@ def test_an_interrupted_run_writes_what_it_timed(tmp_path, monkeypatch):
 
     def run_record(*args, **kwargs):
         calls.append(1)
-        if len(calls) == 3:
+        if len(calls) == stop_at:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
     monkeypatch.setattr(harness, "run_record", run_record)
@@ -188,8 +191,13 @@ def test_an_interrupted_run_writes_what_it_timed(tmp_path, monkeypatch):
     assert rc == 130
     doc = json.loads((tmp_path / "attention.json").read_text())
     recs = doc["records"]
-    assert len(recs) == 2 and recs[0]["impl"] == "plain" and recs[0]["status"] == "ok" and recs[0]["ms"] > 0
     assert not (tmp_path / "spadain.json").exists()
+    assert (tmp_path / "attention.md").exists()
+    if stop_at == 1:
+        assert recs == [] and not (tmp_path / "attention.png").exists()
+        return
+    assert len(recs) == 2 and recs[0]["impl"] == "plain" and recs[0]["status"] == "ok" and recs[0]["ms"] > 0
+    assert (tmp_path / "attention.png").exists()
 
 
 def test_a_wrong_result_is_flagged():
