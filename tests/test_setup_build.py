@@ -115,3 +115,35 @@ def test_skip_jit_build_switch(monkeypatch):
     monkeypatch.setenv(cs.SKIP_JIT_ENV, "1")
     ext, reason = cs._load()
     assert ext is None and "is not built" in reason and "ANIFORMER_KERNELS_SKIP_JIT_BUILD=1" in reason
+
+
+def test_jit_build_says_so_first(tmp_path, monkeypatch):
+    """Without a built extension, on a (simulated) CUDA machine with nvcc: a warning names the build folder and the
+    switch before the JIT build starts, and the built module is returned; a second load from the cached build is
+    quiet."""
+    import warnings
+
+    from torch.utils import cpp_extension
+
+    from aniformer_kernels.cuda import spadain as cs
+    try:
+        from aniformer_kernels import _C  # noqa: F401
+        pytest.skip("the extension is built: nothing to JIT-build")
+    except ImportError:
+        pass
+    monkeypatch.delenv(cs.SKIP_JIT_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(torch.version, "cuda", "13.0")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(cpp_extension, "CUDA_HOME", "/opt/cuda")
+    built = object()
+
+    def fake_load(name, sources, build_directory, **kwargs):
+        (Path(build_directory) / f"{name}.so").write_bytes(b"")
+        return built
+    monkeypatch.setattr(cpp_extension, "load", fake_load)
+    with pytest.warns(UserWarning, match=r"JIT-building it once into .*ANIFORMER_KERNELS_SKIP_JIT_BUILD=1 skips"):
+        assert cs._load() == (built, None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert cs._load() == (built, None)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 from pathlib import Path
 from typing import Optional, Tuple
 
@@ -67,6 +68,9 @@ def _load() -> Tuple[object, Optional[str]]:
         return None, f"{not_built}, and the sources are not at {_CSRC} (a wheel install ships none)"
     build_dir = _jit_build_dir()
     build_dir.mkdir(parents=True, exist_ok=True)
+    if not (build_dir / "aniformer_kernels_C.so").is_file():   # say so before minutes of nvcc; a cached build is quiet
+        warnings.warn(f"aniformer_kernels: {not_built}; JIT-building it once into {build_dir} (minutes of nvcc). "
+                      f"{SKIP_JIT_ENV}=1 skips the build (SPAdaIN then runs its Triton kernels).", stacklevel=2)
     try:
         ext = cpp_extension.load(
             name="aniformer_kernels_C", sources=[str(_CSRC / n) for n in _SOURCES], build_directory=str(build_dir),
