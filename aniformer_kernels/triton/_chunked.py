@@ -303,16 +303,20 @@ def _prune_by_dtype(configs, named_args, **kwargs):
         return configs
     first = next(a for a in named_args.values() if isinstance(a, torch.Tensor))
     kept = configs[-1:] if first.dtype == torch.float32 else configs[:-1]
-    if not named_args.get("TMA_OK", kwargs.get("TMA_OK", False)):
+    if not kwargs.get("TMA_OK", False):   # a constexpr keyword of the launch (see _use_tma)
         kept = [c for c in kept if not c.kwargs.get("TMA", False)]
     return kept
 
 
-def _tma_ok(*tensors: torch.Tensor) -> bool:
-    """Whether the Tensor Memory Accelerator can bring in tiles of each tensor (a kernel's TMA configs are pruned
-    otherwise): a CUDA device of compute capability 9.0 or later, a Triton with device-side tensor descriptors, and
-    per tensor a 16-byte-aligned start, a unit stride in one of its last two dimensions and every other stride a
-    multiple of 16 bytes (the descriptor's constraints; a batch element's start is then aligned too)."""
+def _use_tma(*tensors: torch.Tensor) -> bool:
+    """The TMA_OK argument of a fused kernel's launch: whether the Tensor Memory Accelerator can bring in tiles of
+    each tensor (the kernel's TMA configs are pruned otherwise). It needs a CUDA device of compute capability 9.0
+    or later, a Triton with device-side tensor descriptors, and per tensor a 16-byte-aligned start, a unit stride in
+    one of its last two dimensions and every other stride a multiple of 16 bytes (the descriptor's constraints; a
+    batch element's start is then aligned too). When it can, the descriptors' global scratch (128 bytes per
+    program) must come from an allocator set in the calling context: Triton keeps it in a ContextVar, and
+    autograd's backward runs in threads of its own, so it is set here, before each such launch, unless the caller
+    has set one."""
     if _flash._INTERPRET or not hasattr(tl, "make_tensor_descriptor"):
         return False
     for t in tensors:
@@ -322,16 +326,10 @@ def _tma_ok(*tensors: torch.Tensor) -> bool:
         unit = next((d for d in (t.dim() - 1, t.dim() - 2) if strides[d] == 1), None)
         if unit is None or any(st * t.element_size() % 16 for d, st in enumerate(strides) if d != unit):
             return False
-    return True
-
-
-def _set_tma_allocator() -> None:
-    """Device-side tensor descriptors take 128 bytes of global scratch per program, which Triton asks of the
-    allocator set in the calling context (a ContextVar: autograd's backward runs in threads of its own, so this
-    runs before each launch that may use TMA). A caller's own allocator is kept."""
     from triton.runtime import _allocation
     if isinstance(_allocation._allocator.get(), _allocation.NullAllocator):
         triton.set_allocator(lambda size, alignment, stream: torch.empty(size, dtype=torch.int8, device="cuda"))
+    return True
 
 
 _BY_DTYPE = dict(prune_configs_by={"early_config_prune": _prune_by_dtype})
@@ -382,12 +380,6 @@ else:
         (8, 3, 128, 128, 128, True, True),
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
-    # The same half tiles with their operand tiles brought in by the Tensor Memory Accelerator (sm_90+: one
-    # descriptor copy per tile instead of per-thread address arithmetic and masks; rows and keys out of range come
-    # back as zeros). Dropped by _prune_by_dtype where TMA cannot run (see _tma_ok). In the PV kernel only with
-    # P_IN_A (its other variants read transposed P' tiles).
-    _SFWD_CONFIGS = _with_tma(_SFWD_CONFIGS, lambda c: True)
-    _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"])
     # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
     # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
     _SCORES_CONFIGS = [
@@ -397,6 +389,14 @@ else:
         _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
         _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32),       # float32: 64 KB
     ]
+    # Each kernel's half tiles also with their operand tiles brought in by the Tensor Memory Accelerator (sm_90+:
+    # one descriptor copy per tile instead of per-thread address arithmetic and masks; rows and keys out of range
+    # come back as zeros); dropped by _prune_by_dtype where TMA cannot run (see _use_tma). In the PV kernel only
+    # with P_IN_A (its other variants read transposed P' tiles). Measured on the H100 (tenth session, V = 6,890,
+    # C = 1,024, channels-last, graphed): forward 458 TFLOP/s with them against 427 without; the PV kernel took
+    # them for most keys, the score kernels never.
+    _SFWD_CONFIGS = _with_tma(_SFWD_CONFIGS, lambda c: True)
+    _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"])
     _SCORES_CONFIGS = _with_tma(_SCORES_CONFIGS, lambda c: True)
 
 
@@ -442,7 +442,7 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk
     j < Vk, query loads by i < rows. P (g, rows, Vp) with row stride sp_r; MT, LT (g, rows, cdiv(Vp, TILE))
     float32 with row stride st_r: our own buffers, all Vp columns written. :func:`_pv_fwd` turns the per-tile
     statistics into lse and P' into P on the fly, so the scores are never stored in float32 and no separate softmax
-    pass reads them. TMA (only where the launcher found TMA_OK, see :func:`_tma_ok`) loads the q and k tiles
+    pass reads them. TMA (only where the launcher found TMA_OK, see :func:`_use_tma`) loads the q and k tiles
     through tensor descriptors of this batch element (q's first i0 + rows and k's Vk vertices; rows of channels
     when CL, the channels-last layout with unit channel strides, else channel rows), whose zero fill replaces the
     masks."""
@@ -500,7 +500,7 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
     is (BLOCK_M, BLOCK_CV), rows by channels: channels-last stores are then contiguous along the channels. Otherwise
     the accumulator is (BLOCK_CV, BLOCK_M) = v P'^T, with P' scaled in registers before the MMA (SCALE_P, P as the
     second operand must return to shared memory for wgmma) or the float32 product scaled after it. TMA (with
-    P_IN_A; only where the launcher found TMA_OK, see :func:`_tma_ok`) loads the P' and v tiles through tensor
+    P_IN_A; only where the launcher found TMA_OK, see :func:`_use_tma`) loads the P' and v tiles through tensor
     descriptors of this batch element (P' (rows, Vp); v (Vk, CV) when CL, the channels-last layout with unit
     channel strides, else (CV, Vk)), whose zero fill past rows and Vk replaces the masks."""
     b = (tl.program_id(2) // SPLIT).to(tl.int64)
@@ -834,9 +834,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             p = p_buf[:gb, :rows]
             if fused:
                 mt, lt = m_buf[:gb, :rows], l_buf[:gb, :rows]
-                tma = _tma_ok(qg, kg, vg, p)
-                if tma:
-                    _set_tma_allocator()
+                tma = _use_tma(qg, kg, vg, p)
                 _scores_fwd[_grid_2d(rows, nt * STAT_TILE, gb, "BLOCK_M", None)](
                     qg, kg, p, mt, lt, V, Vp, Vk, rows, i0, *qg.stride(), *kg.stride(), p.stride(0), p.stride(1),
                     mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE,
@@ -948,9 +946,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]      # (gb, C, rows), (gb, Cv, rows)
             p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]                     # (gb, rows, Vp)
             if fused:
-                tma = _tma_ok(qg, kg, dog, vg, p, ds)
-                if tma:
-                    _set_tma_allocator()
+                tma = _use_tma(qg, kg, dog, vg)
                 _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
                     qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, V, rows, valid, i0,
                     *qg.stride(), *kg.stride(), *dog.stride(), *vg.stride(), p.stride(0), p.stride(1), float(scale),
@@ -1032,9 +1028,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             p = p_buf.view(-1)[:V * n_p].view(1, V, n_p)
             ds = ds_buf.view(-1)[:V * n_p].view(1, V, n_p)
             kc, vc = kg[:, :, j0:], vg[:, :, j0:]     # keys from j0 on, in place; loads masked to the chunk's nk
-            tma = _tma_ok(qg, kc, dog, vc, p, ds)
-            if tma:
-                _set_tma_allocator()
+            tma = _use_tma(qg, kc, dog, vc)
             _scores_bwd[_grid_2d(V, n_p, 1, "BLOCK_M", "BLOCK_N")](
                 qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, nk, V, V, 0,
                 *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
