@@ -425,6 +425,18 @@ def _plain(q, k, v, grad, scale):
 
 
 #: The PV kernel's three ways to form v P^T (see _chunked._pv_fwd); the autotuner picks one per shape on a GPU.
+def _assert_within(got, want, plain, dtype):
+    """Each output finite and against float64: float32 within 1e-4, half dtypes by the 2x rule against plain
+    PyTorch in the same dtype (max error; the floor covers rounding noise where the answer is 0)."""
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
+        if dtype == torch.float32:
+            _close(a, b, 1e-4)
+        else:
+            e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
+            assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+
+
 def _force_tma_scores(monkeypatch):
     """The fused score kernels (forward and backward) forced to one TMA config each: small tiles under the
     interpreter, Hopper-sized ones on a GPU."""
@@ -454,13 +466,7 @@ def test_fused_tma_kernels(B, C, Cv, V, chunk, cl, dtype, monkeypatch):
     got = _run(*args, 0.7, fused=True, chunk=chunk)
     want = _ref64(q, k, v, grad, 0.7)
     plain = _plain(q, k, v, grad, 0.7)
-    for name, a, b, p in zip(NAMES, got, want, plain):
-        assert torch.isfinite(a).all(), name
-        if dtype == torch.float32:
-            _close(a, b, 1e-4)
-        else:
-            e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
-            assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+    _assert_within(got, want, plain, dtype)
 
 
 PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False, TMA=False),
@@ -496,13 +502,7 @@ def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     assert got[0].stride(1) == 1 if cl else got[0].is_contiguous()
     want = _ref64(q, k, v, grad, 0.7)[:2]
     plain = _plain(q, k, v, grad, 0.7)[:2]
-    for name, a, b, p in zip(NAMES, got, want, plain):
-        assert torch.isfinite(a).all(), name
-        if dtype == torch.float32:
-            _close(a, b, 1e-4)
-        else:
-            e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
-            assert e <= 2 * ep + 1e-5 * max(b.abs().max().item(), 1.0), (name, e, ep)
+    _assert_within(got, want, plain, dtype)
 
 
 def test_pv_split_fills_the_gpu_only_where_chunks_are_short():
