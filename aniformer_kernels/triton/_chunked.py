@@ -71,6 +71,7 @@ GEMMs are torch matmuls in float32 (float64 stays float64). """
 
 from __future__ import annotations
 
+import functools
 from typing import Optional
 
 import torch
@@ -308,6 +309,12 @@ def _prune_by_dtype(configs, named_args, **kwargs):
     return kept
 
 
+@functools.lru_cache(maxsize=None)
+def _has_tma(device_index: Optional[int]) -> bool:
+    """Compute capability 9.0 or later (asked once per device: launchers call this per chunk)."""
+    return torch.cuda.get_device_capability(device_index) >= (9, 0)
+
+
 def _use_tma(*tensors: torch.Tensor) -> bool:
     """The TMA_OK argument of a fused kernel's launch: whether the Tensor Memory Accelerator can bring in tiles of
     each tensor (the kernel's TMA configs are pruned otherwise). It needs a CUDA device of compute capability 9.0
@@ -320,7 +327,7 @@ def _use_tma(*tensors: torch.Tensor) -> bool:
     if _flash._INTERPRET or not hasattr(tl, "make_tensor_descriptor"):
         return False
     for t in tensors:
-        if not t.is_cuda or torch.cuda.get_device_capability(t.device) < (9, 0) or t.data_ptr() % 16:
+        if not t.is_cuda or not _has_tma(t.device.index) or t.data_ptr() % 16:
             return False
         strides = list(t.stride())
         unit = next((d for d in (t.dim() - 1, t.dim() - 2) if strides[d] == 1), None)
