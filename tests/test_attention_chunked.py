@@ -424,7 +424,6 @@ def _plain(q, k, v, grad, scale):
     return out.detach(), lse, q.grad, k.grad, v.grad
 
 
-#: The PV kernel's three ways to form v P^T (see _chunked._pv_fwd); the autotuner picks one per shape on a GPU.
 def _assert_within(got, want, plain, dtype):
     """Each output finite and against float64: float32 within 1e-4, half dtypes by the 2x rule against plain
     PyTorch in the same dtype (max error; the floor covers rounding noise where the answer is 0)."""
@@ -469,6 +468,8 @@ def test_fused_tma_kernels(B, C, Cv, V, chunk, cl, dtype, monkeypatch):
     _assert_within(got, want, plain, dtype)
 
 
+#: The PV kernel's three ways to form v P^T, P_IN_A also with TMA loads (see _chunked._pv_fwd); the autotuner picks
+#: one per shape on a GPU.
 PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False, TMA=False),
                "scale-acc": dict(SCALE_P=False, P_IN_A=False, TMA=False),
                "p-in-a": dict(SCALE_P=True, P_IN_A=True, TMA=False),

@@ -97,17 +97,21 @@ def test_setup_py_force_fails_loudly_without_cuda():
     assert res.returncode == 0 and "CPU build" in res.stderr, res.stderr
 
 
+def _skip_if_built():
+    try:
+        from aniformer_kernels import _C  # noqa: F401
+    except ImportError:
+        return
+    pytest.skip("the extension is built: nothing to JIT-build")
+
+
 def test_skip_jit_build_switch(monkeypatch):
     """ANIFORMER_KERNELS_SKIP_JIT_BUILD=1: without a built aniformer_kernels._C the CUDA backend is unavailable with
     that reason, and no JIT build is attempted (cpp_extension.load would raise here)."""
     from torch.utils import cpp_extension
 
     from aniformer_kernels.cuda import spadain as cs
-    try:
-        from aniformer_kernels import _C  # noqa: F401
-        pytest.skip("the extension is built: nothing to JIT-build")
-    except ImportError:
-        pass
+    _skip_if_built()
 
     def no_build(*args, **kwargs):
         raise AssertionError("a JIT build was attempted")
@@ -126,11 +130,7 @@ def test_jit_build_says_so_first(tmp_path, monkeypatch):
     from torch.utils import cpp_extension
 
     from aniformer_kernels.cuda import spadain as cs
-    try:
-        from aniformer_kernels import _C  # noqa: F401
-        pytest.skip("the extension is built: nothing to JIT-build")
-    except ImportError:
-        pass
+    _skip_if_built()
     monkeypatch.delenv(cs.SKIP_JIT_ENV, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setattr(torch.version, "cuda", "13.0")
