@@ -322,8 +322,8 @@ def _use_tma(*tensors: torch.Tensor) -> bool:
     one of its last two dimensions and every other stride a multiple of 16 bytes (the descriptor's constraints; a
     batch element's start is then aligned too). When it can, the descriptors' global scratch (128 bytes per
     program) must come from an allocator set in the calling context: Triton keeps it in a ContextVar, and
-    autograd's backward runs in threads of its own, so it is set here, before each such launch, unless the caller
-    has set one."""
+    autograd's backward runs in threads of its own, so it is set here, in the launching thread, unless the caller
+    has set one. Launchers ask once per group of tensors, not per chunk."""
     if _flash._INTERPRET or not hasattr(tl, "make_tensor_descriptor"):
         return False
     for t in tensors:
@@ -834,6 +834,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             qg, kg, vg = q[b0:b1], k[b0:b1], v[b0:b1]
         else:     # (gb, C, Vp) zero-padded copies, strides (C*Vp, Vp, 1) (or the inputs when aligned and dense)
             qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
+        tma = fused and _use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
         for i0 in range(0, V, n):
             # In place a chunk has only its valid query rows; the copies have padded rows up to Vp (computed, dropped).
             valid = min(n, V - i0)
@@ -841,7 +842,6 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             p = p_buf[:gb, :rows]
             if fused:
                 mt, lt = m_buf[:gb, :rows], l_buf[:gb, :rows]
-                tma = _use_tma(qg, kg, vg, p)
                 _scores_fwd[_grid_2d(rows, nt * STAT_TILE, gb, "BLOCK_M", None)](
                     qg, kg, p, mt, lt, V, Vp, Vk, rows, i0, *qg.stride(), *kg.stride(), p.stride(0), p.stride(1),
                     mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE,
@@ -944,6 +944,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
         else:     # (gb, C, Vp) zero-padded copies, V dense
             qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
             dog = _padded(grad_out[b0:b1], Vp)
+        tma = fused and _use_tma(qg, kg, dog, vg)     # the group's tensors, read by every chunk's _scores_bwd
         if not single:
             dk_acc[:gb].zero_()
             dv_acc[:gb].zero_()
@@ -953,7 +954,6 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]      # (gb, C, rows), (gb, Cv, rows)
             p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]                     # (gb, rows, Vp)
             if fused:
-                tma = _use_tma(qg, kg, dog, vg)
                 _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
                     qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, V, rows, valid, i0,
                     *qg.stride(), *kg.stride(), *dog.stride(), *vg.stride(), p.stride(0), p.stride(1), float(scale),
@@ -1028,6 +1028,8 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
         if not channels_last(dog):
             dog = _empty_channels_last(1, Cv, V, dog).copy_(dog)
         dq_acc.zero_()
+        # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already.
+        tma = _use_tma(qg, kg, dog, vg)
         for j0 in range(0, V, n):
             nk = min(n, V - j0)
             n_p = _round_up(nk, PAD)
@@ -1035,7 +1037,6 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             p = p_buf.view(-1)[:V * n_p].view(1, V, n_p)
             ds = ds_buf.view(-1)[:V * n_p].view(1, V, n_p)
             kc, vc = kg[:, :, j0:], vg[:, :, j0:]     # keys from j0 on, in place; loads masked to the chunk's nk
-            tma = _use_tma(qg, kc, dog, vc)
             _scores_bwd[_grid_2d(V, n_p, 1, "BLOCK_M", "BLOCK_N")](
                 qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, nk, V, V, 0,
                 *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
