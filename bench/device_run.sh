@@ -8,6 +8,7 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
+#   bash bench/device_run.sh spread  # issue 4: the same schedule for seeds 0-2 on both paths, six runs at once
 #   bash bench/device_run.sh attn    # every attention GPU test (four processes at once), then the variants at 6,890
 #   bash bench/device_run.sh attn2   # model, training step, profile at 6,890; SPAdaIN channels-last variants;
 #                                    #   precision; the backward's float32 accumulation GEMMs
@@ -28,7 +29,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt, JIT build included (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|spread|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -57,7 +58,7 @@ else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
-[ "$phase" != train ] && step 40 backends python - <<'PY'
+[ "$phase" != train ] && [ "$phase" != spread ] && step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
 print(ak.explain_backend("spadain", x, c.bfloat16()))
@@ -216,6 +217,14 @@ case "$phase" in
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision"
     # the backward's float32 dk/dv accumulation: cuBLAS's cutlass_80 kernels against the alternatives (issue 6)
     step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|stash)"; exit 2 ;;
+  spread)  # issue 4's criterion against the run-to-run spread: `train`'s schedule for every seed in $SEEDS on both
+    # paths (fused bf16, reference fp32), $PARALLEL runs at once (default all six: at 2,048 vertices one run keeps
+    # the H100 busy for a fraction of each ~40 ms step, so six share it), each checkpoint evaluated in fp32 on 64
+    # pairs per split; bench/seed_spread.py writes the per-seed table after every finished run.
+    S=${STEPS:-3000}; NV=${VERTICES:-2048}
+    step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --parallel ${PARALLEL:-6} \
+      --pairs 64 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
+      --workers 2 --log-every 50 --save-every 500 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|spread|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

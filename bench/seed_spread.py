@@ -12,12 +12,17 @@ for every seed the relative gap |bf16 - fp32| / fp32 of that same-seed pair. A s
 the fast path where it is clearly larger than the spread between seeds of one path. Everything after ``--`` goes to
 ``aniformer train`` unchanged (the schedule).
 
-    python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32] -- --steps 500 --vertices 400 ...
+    python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32] [--parallel 6] -- --steps 500 --vertices 400 ...
+
+``--parallel N`` runs N of the (seed, path) jobs at once: on a GPU a small model's training step is bound by its
+kernel launches, so several processes sharing the card finish sooner than one after another (each job's own time
+is then not its time alone; the report says so). A job that fails is reported and left out of the summary.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import os
 import statistics
@@ -85,6 +90,26 @@ def markdown(summary: dict, seeds: List[int], paths: List[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def report(a, train_args: List[str], runs, failed, final: bool = True):
+    """Write seed_spread.json / .md over the seeds that finished on every path; the markdown, or None if none did."""
+    seeds = [s for s in a.seeds if all(str(s) in runs[p] for p in a.paths)]
+    if not seeds:
+        return None
+    summary = summarise({p: runs[p] for p in a.paths}, seeds)
+    with open(os.path.join(a.out, "seed_spread.json"), "w") as f:
+        json.dump({"seeds": seeds, "train_args": train_args, "pairs": a.pairs, "parallel": a.parallel,
+                   "complete": final, "runs": runs, "failed": failed, "summary": summary}, f, indent=1)
+    md = markdown(summary, seeds, a.paths)
+    if a.parallel > 1:
+        md += (f"\n{a.parallel} jobs ran at once: each run's train_seconds in the JSON shares the device with the "
+               "others.\n")
+    with open(os.path.join(a.out, "seed_spread.md"), "w") as f:
+        f.write(md)
+    if final:
+        print(md)
+    return md
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     train_args = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -93,23 +118,31 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--paths", nargs="+", choices=sorted(PATHS), default=["fp32", "bf16"])
     p.add_argument("--pairs", type=int, default=32, help="eval pairs per split")
+    p.add_argument("--parallel", type=int, default=1, help="(seed, path) jobs run at once")
     p.add_argument("--out", required=True)
     a = p.parse_args(own)
+    if a.parallel < 1:
+        p.error(f"--parallel must be >= 1, got {a.parallel}")
     os.makedirs(a.out, exist_ok=True)
     runs: Dict[str, Dict[str, Dict[str, float]]] = {path: {} for path in a.paths}
-    for seed in a.seeds:
-        for path in a.paths:
-            runs[path][str(seed)] = train_and_eval(a.out, seed, path, train_args, a.pairs)
+    jobs = [(seed, path) for seed in a.seeds for path in a.paths]
+    failed = []
+    with concurrent.futures.ThreadPoolExecutor(max_workers=a.parallel) as pool:   # threads wait on subprocesses
+        futures = {pool.submit(train_and_eval, a.out, seed, path, train_args, a.pairs): (seed, path)
+                   for seed, path in jobs}
+        for fut in concurrent.futures.as_completed(futures):
+            seed, path = futures[fut]
+            try:
+                runs[path][str(seed)] = fut.result()
+            except SystemExit as e:   # _run's message names the command and its log
+                failed.append({"seed": seed, "path": path, "error": str(e)})
+                print(f"seed {seed} {path}: FAILED: {e}", flush=True)
+                continue
             print(f"seed {seed} {path}: " + ", ".join(f"{k} {v:.2f}" for k, v in runs[path][str(seed)].items()
                                                        if ":" not in k), flush=True)
-    summary = summarise(runs, a.seeds)
-    with open(os.path.join(a.out, "seed_spread.json"), "w") as f:
-        json.dump({"seeds": a.seeds, "train_args": train_args, "pairs": a.pairs, "runs": runs,
-                   "summary": summary}, f, indent=1)
-    md = markdown(summary, a.seeds, a.paths)
-    with open(os.path.join(a.out, "seed_spread.md"), "w") as f:
-        f.write(md)
-    print(md)
+            report(a, train_args, runs, failed, final=False)   # a run cut off later still leaves these
+    if report(a, train_args, runs, failed) is None:
+        raise SystemExit(f"no seed finished on every path: {failed}")
     return 0
 
 

@@ -357,20 +357,34 @@ def test_seed_spread_summary_math():
 
 
 def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
-    """One seed, both paths, the CLI end to end (on the CPU the bf16 path is bfloat16 autocast)."""
+    """One seed, both paths at once (--parallel 2), the CLI end to end (on the CPU the bf16 path is bfloat16
+    autocast)."""
     tiny = ["--steps", "2", "--vertices", "200", "--sequence-frames", "8", "--feat-channels", "8",
             "--encoder-channels", "8", "8", "8", "8", "--batch-size", "2", "--pairs-per-epoch", "6",
             "--target-pose", "rest", "--save-every", "10000"]
     root = pathlib.Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "bench/seed_spread.py", "--seeds", "0", "--pairs", "2", "--out",
-                        str(tmp_path), "--", *tiny], cwd=root, capture_output=True, text=True, timeout=600)
+    r = subprocess.run([sys.executable, "bench/seed_spread.py", "--seeds", "0", "--pairs", "2", "--parallel", "2",
+                        "--out", str(tmp_path), "--", *tiny], cwd=root, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     report = json.loads((tmp_path / "seed_spread.json").read_text())
-    assert set(report["runs"]) == {"fp32", "bf16"}
+    assert set(report["runs"]) == {"fp32", "bf16"} and report["complete"] and report["failed"] == []
     for split, row in report["summary"].items():
         assert row["fp32"]["std"] is None and len(row["same_seed_gap"]) == 1
         assert all(math.isfinite(v) and v > 0 for p in ("fp32", "bf16") for v in row[p]["values"])
     assert (tmp_path / "seed_spread.md").read_text().startswith("PMD x 1e-4 per split")
+
+
+def test_seed_spread_reports_failed_runs(tmp_path):
+    """A training that fails is named with its log, and with no seed finished on every path the script fails
+    instead of writing an empty report."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "bench/seed_spread.py", "--seeds", "0", "1", "--parallel", "4", "--out",
+                        str(tmp_path), "--", "--steps", "1", "--vertices", "-5"],
+                       cwd=root, capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    assert r.stdout.count("FAILED") == 4 and "seed1-bf16.train.log" in r.stdout, r.stdout
+    assert "no seed finished on every path" in r.stderr, r.stderr
+    assert not (tmp_path / "seed_spread.json").exists()
 
 
 @pytest.mark.parametrize("backend", [None, "math"])
