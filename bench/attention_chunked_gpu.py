@@ -9,6 +9,8 @@ Variants, forward and backward:
                  activations), read in place
   chunked-cl-notma chunked-cl with the forward's kernels tuned over their configs without TMA (before the tenth
                  session)
+  chunked-cl-elem chunked-cl with the forward's chunks cut per batch element (equal chunks within each, as
+                 before the eleventh session's packed rows: 3,456 rows at V = 6,890)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   chunked-fused  TF32 only: channels-last, the fused score kernels forced on float32 (their float32 configs)
@@ -188,6 +190,26 @@ class _forward_configs:
             k.cache.update(cache)
 
 
+class _element_chunks:
+    """Within the block the fused forward cuts its chunks per batch element as before the packed rows (eleventh
+    session): each element's R packed rows in equal whole-block chunks of at most n rows, whatever the waves."""
+
+    def __init__(self, V):
+        self.R = -(-V // _chunked.ROW_BLOCK.value) * _chunked.ROW_BLOCK.value
+
+    def chunks(self, total, n, Cv, sms):
+        rb, R = _chunked.ROW_BLOCK.value, self.R
+        step = -(-(R // rb) // -(-R // n)) * rb          # equal chunks of whole blocks, at most n rows
+        return tuple((e + f, min(step, R - f)) for e in range(0, total, R) for f in range(0, R, step))
+
+    def __enter__(self):
+        self.saved = _chunked.forward_chunks
+        _chunked.forward_chunks = self.chunks
+
+    def __exit__(self, *exc):
+        _chunked.forward_chunks = self.saved
+
+
 def _chunked_row(name, kw, sets, B, C, V, label, flops, reps):
     e_c, e_p = errors(*sets[0], **kw)
     t_f = _time(chunked_fwd(**kw), sets, reps)
@@ -205,27 +227,31 @@ def _chunked_row(name, kw, sets, B, C, V, label, flops, reps):
                 err=dict(zip(("out", "dq", "dk", "dv"), e_c)), err_plain=dict(zip(("out", "dq", "dk", "dv"), e_p)))
 
 
-def run_case(B, C, V, dtype, reps, rows):
+def run_case(B, C, V, dtype, reps, rows, wanted=None):
+    """Time every variant (those named in ``wanted``, when given) and baseline at one shape into ``rows``."""
     tf32 = dtype == torch.float32
     torch.backends.cuda.matmul.allow_tf32 = tf32
     label = "tf32" if tf32 else str(dtype).replace("torch.", "")
     flops = 4 * B * V * V * C
     sets = [_inputs(B, C, V, dtype, seed) for seed in (1, 2)]
-    # (name, launcher options, channels-last inputs, forward configs kept): the default path (fused score kernels
-    # for half dtypes) in both layouts, channels-last without the TMA configs, the GEMM score path the fused
-    # kernels replaced (v2), and that path with half-precision score blocks.
-    every = (lambda c: True)
+    # (name, launcher options, channels-last inputs, the context it runs in): the default path (fused score kernels
+    # for half dtypes) in both layouts, channels-last without the TMA configs or with per-element forward chunks,
+    # the GEMM score path the fused kernels replaced (v2), and that path with half-precision score blocks.
+    every = (lambda: _forward_configs(lambda c: True))
     # TF32 (the GEMM score path by default, 123 TFLOP/s forward at C = 1,024 on the H100, ninth session, against a
     # target of 330): also channels-last in place, and the fused score kernels forced on float32 (their float32
     # configs, sized for the H100's shared memory; never timed before).
     variants = [("chunked", {}, False, every), ("chunked-cl", {}, True, every)] + (
         [("chunked-fused", dict(fused=True), True, every)] if tf32 else [
-            ("chunked-cl-notma", {}, True, lambda c: not c.kwargs.get("TMA")),
+            ("chunked-cl-notma", {}, True, lambda: _forward_configs(lambda c: not c.kwargs.get("TMA"))),
+            ("chunked-cl-elem", {}, True, lambda: _element_chunks(V)),
             ("chunked-gemm", dict(fused=False), False, every),
             ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
+    if wanted is not None:
+        variants = [v for v in variants if v[0] in wanted]
     cl_sets = [[to_channels_last(t) for t in st] for st in sets]
-    for name, kw, cl, keep in variants:
-        with _forward_configs(keep):
+    for name, kw, cl, context in variants:
+        with context():
             rows.append(_chunked_row(name, kw, cl_sets if cl else sets, B, C, V, label, flops, reps))
         print(json.dumps(rows[-1]), flush=True)
     del cl_sets
@@ -234,6 +260,8 @@ def run_case(B, C, V, dtype, reps, rows):
         baselines.append(("plain-pad", -(-V // 64) * 64, plain_fwd, None))
     if sdpa_kernel is not None:
         baselines.append(("sdpa", V, sdpa_fwd, _to_sdpa))
+    if wanted is not None:
+        baselines = [b for b in baselines if b[0] in wanted]
     for name, Vb, fwd, conv in baselines:
         if name == "plain" and V > 20000 and tf32:
             continue                               # B x V x V float32 scores and their gradients: > 80 GB
@@ -282,21 +310,26 @@ def main():
     ap.add_argument("--quick", action="store_true", help="V = 6890 only")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--variants", default=None, help="comma-separated variant and baseline names (default: all)")
+    ap.add_argument("--C", default="1024,512", help="comma-separated head dims of the bfloat16 cases")
+    ap.add_argument("--no-tf32", action="store_true", help="leave out the float32 (TF32) cases")
     args = ap.parse_args()
+    wanted = None if args.variants is None else set(args.variants.split(","))
     print(torch.cuda.get_device_name(), "torch", torch.__version__, "triton", __import__("triton").__version__)
     if args.profile:
         profile()
     rows = []
     Vs = [6890] if args.quick else [3889, 6890, 27554]
-    cases = [(6, C, V, torch.bfloat16) for V in Vs for C in (1024, 512)] + [(6, 1024, V, torch.float32) for V in Vs]
-    for B, C, V, dtype in cases:
-        run_case(B, C, V, dtype, args.reps, rows)
-    torch.backends.cuda.matmul.allow_tf32 = False
+    cases = [(6, int(C), V, torch.bfloat16) for V in Vs for C in args.C.split(",")] + (
+        [] if args.no_tf32 else [(6, 1024, V, torch.float32) for V in Vs])
     meta = dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
                 triton=__import__("triton").__version__, workspace_bytes=_chunked.WORKSPACE_BYTES)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(meta=meta, rows=rows), f, indent=1)
+    for B, C, V, dtype in cases:
+        run_case(B, C, V, dtype, args.reps, rows, wanted)
+        if args.out:   # after every case: a run cut off by its time limit keeps the cases it finished
+            with open(args.out, "w") as f:
+                json.dump(dict(meta=meta, rows=rows), f, indent=1)
+    torch.backends.cuda.matmul.allow_tf32 = False
     print(f"\n{'variant':16} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
           f"{'graph TF/s':>11} {'fwd MiB':>8} {'bwd MiB':>8}  err out/dq/dk/dv (plain)")
     for r in rows:

@@ -8,6 +8,7 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
+#   bash bench/device_run.sh packed  # the fused forward's packed rows: model, sweep vs per-element chunks, tests
 #   bash bench/device_run.sh spread  # issue 4: the same schedule for seeds 0-2 on both paths, six runs at once
 #   bash bench/device_run.sh attn    # every attention GPU test (four processes at once), then the variants at 6,890
 #   bash bench/device_run.sh attn2   # model, training step, profile at 6,890; SPAdaIN channels-last variants;
@@ -29,7 +30,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt, JIT build included (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|spread|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -217,6 +218,17 @@ case "$phase" in
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision"
     # the backward's float32 dk/dv accumulation: cuBLAS's cutlass_80 kernels against the alternatives (issue 6)
     step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
+  packed)  # the eleventh session's packed forward rows (chunks cut across batch elements in whole PV waves): the
+    # model at 6,890 first (it tunes the new chunk keys: 4,224 and 3,456 rows at C = 1,024, 4,608 at C = 512), the
+    # sweep's channels-last default against per-element chunks (chunked-cl-elem, the schedule before) with their
+    # errors vs float64, the fused forward's GPU tests, the training step and the profile
+    model_6890 110 --only plain,lib-auto,lib-auto-graph
+    step 150 attn-packed python bench/attention_chunked_gpu.py --quick --reps 5 --no-tf32 \
+      --variants chunked-cl,chunked-cl-elem,chunked --out "$R/attention_packed.json"
+    step 90 gpu-packed python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+      -k "across or (gpu_error_within and default and 6890 and bfloat16)"
+    train_6890 70 lib-auto,lib-auto-graph
+    profile_6890 50 lib-auto ;;
   spread)  # issue 4's criterion against the run-to-run spread: `train`'s schedule for every seed in $SEEDS on both
     # paths (fused bf16, reference fp32), $PARALLEL runs at once (default all six: at 2,048 vertices one run keeps
     # the H100 busy for a fraction of each ~40 ms step, so six share it), each checkpoint evaluated in fp32 on 64
@@ -225,6 +237,6 @@ case "$phase" in
     step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --parallel ${PARALLEL:-6} \
       --pairs 64 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
       --workers 2 --log-every 50 --save-every 500 ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|spread|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

@@ -126,8 +126,51 @@ def test_fused_scores_rule():
     # Its chunks are over twice as tall for the same workspace (S and dP never stored; equal chunks round it).
     assert _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True, fused=True)[1] >= \
         2 * _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True)[1]
-    assert _chunked.plan(6, 512, 512, 6890, torch.bfloat16, fused=True)[1] >= \
+    assert _chunked.forward_rows(6, 512, 512, 6890, torch.bfloat16)[1] >= \
         2 * _chunked.plan(6, 512, 512, 6890, torch.bfloat16)[1]
+
+
+def test_forward_chunks_tile_the_packed_rows_in_whole_waves():
+    """forward_chunks at AniFormer's shapes on an H100's 132 SMs, and that any plan tiles the packed rows exactly:
+    consecutive, whole row blocks, none longer than n. V = 6,890, B = 6 channels-last: 36 blocks of 128 rows fit
+    the workspace; 33 per chunk make ten chunks of whole waves at C = 1,024 and 512 (whole elements of 27 blocks:
+    twelve). V = 27,554: the workspace's 1,152 rows, one wave each whatever m, so the fewest chunks. V = 3,889:
+    three chunks of two whole elements, as the element groups before. The CPU (sms = 0) and forced chunks: n rows
+    each."""
+    def chunks(B, C, V, cl=True, sms=132):
+        g, n = _chunked.forward_rows(B, C, C, V, torch.bfloat16, channels_last=cl)
+        return g, n, _chunked.forward_chunks(g * _chunked._round_up(V, 128), n, C, sms)
+    g, n, ch = chunks(6, 1024, 6890)
+    assert (g, n) == (6, 36 * 128) and [r for _, r in ch] == [33 * 128] * 9 + [27 * 128]
+    assert [r for _, r in chunks(6, 512, 6890)[2]] == [33 * 128] * 9 + [27 * 128]
+    assert [r for _, r in chunks(6, 1024, 3889)[2]] == [62 * 128] * 3
+    g, n, ch = chunks(6, 1024, 6890, cl=False)             # copies per element: two chunks each, as before
+    assert g == 1 and [r for _, r in ch] == [27 * 128] * 2
+    g, n, ch = chunks(6, 1024, 27554)
+    assert n == 1152 and len(ch) == 6 * 216 // 9
+    assert [r for _, r in chunks(6, 1024, 6890, sms=0)[2]] == [36 * 128] * 9
+    for total, n, cv, sms in [(128, 128, 16, 0), (6 * 6912, 4608, 1024, 132), (3 * 256, 384, 48, 132),
+                              (5 * 128, 1 << 20, 512, 108), (7 * 384, 256, 64, 0)]:
+        ch = _chunked.forward_chunks(total, n, cv, sms)
+        assert [f for f, _ in ch] == [sum(r for _, r in ch[:i]) for i in range(len(ch))]
+        assert sum(r for _, r in ch) == total and all(r % 128 == 0 and r <= n for _, r in ch), (total, n, ch)
+
+
+@pytest.mark.parametrize("split", [None, 3])
+@pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
+def test_fused_forward_chunks_across_batch_elements(cl, split):
+    """Chunks of 384 packed rows at V = 130 (256 packed rows per element): a chunk holds the end of one element and
+    the start of the next (channels-last, where the group is the whole batch; channels-first groups of one element
+    each), every element's rows 130..256 padding; out and lse against float64, buffers poisoned, also with the PV
+    key range split."""
+    B, C, Cv, V = 3, 16, 48, 130
+    q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0, seed=11)
+    args = _channels_last(q, k, v, grad, "transposed")[:3] if cl else (q, k, v)
+    with _poisoned():
+        got = _chunked.chunked_forward(*args, 0.7, chunk=384, fused=True, split=split)
+    for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 0.7)[:2]):
+        assert torch.isfinite(a).all(), name
+        _close(a, b, 1e-4)
 
 
 def test_two_pass_softmax(monkeypatch):

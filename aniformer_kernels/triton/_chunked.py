@@ -11,8 +11,11 @@ Math (channels-first, one head, ``scale`` multiplies the logits; AniFormer uses 
     dk[:, j] = scale sum_i dS[i, j] q[:, i]           dv[:, j] = sum_i P[i, j] dO[:, i]
 
 Schedule: the queries of a group of batch elements are processed in chunks of ``n`` rows (see :func:`plan`: one
-element per group and equal chunks sized by the workspace; several whole elements per group when they fit). Two
-score paths (:func:`fused_scores` picks one; both honour the same lse contract):
+element per group and equal chunks sized by the workspace; several whole elements per group when they fit). The
+fused forward instead packs each element's rows to a multiple of ``ROW_BLOCK`` and cuts its chunks from the
+packed rows of the whole group (the whole batch channels-last), sized to whole waves of the PV kernel
+(:func:`forward_rows`, :func:`forward_chunks`). Two score paths (:func:`fused_scores` picks one; both honour the
+same lse contract):
 
 * fused (half dtypes on CUDA): forward per chunk, :func:`_scores_fwd` writes P' = exp(S - tile max) in
   the input dtype and each 128-key tile's (max, sum), and :func:`_pv_fwd` forms lse from those and accumulates
@@ -92,6 +95,14 @@ ONE_PASS_MAX = 32768
 TWO_PASS_BLOCK = 4096
 #: Key tile of the fused forward: P' and its (max, sum) statistics are kept per tile of this many keys.
 STAT_TILE = 128
+#: The fused forward packs each batch element's query rows to a multiple of this (its kernels' BLOCK_M divide it,
+#: so no row block straddles two elements) and cuts its chunks from the packed rows of a whole group.
+ROW_BLOCK = tl.constexpr(128)
+#: Output elements one multiprocessor holds per wave of the PV kernel, for :func:`forward_chunks`' wave count: the
+#: smallest tile the H100 ran one per SM, 128 x 128 (P_IN_A with 128-key steps: 132 KB of shared memory; its pick
+#: at C = 512, V = 6,890 in the eleventh session). Its picks at C = 1,024 (128 x 256 and 64 x 256, also one per SM)
+#: hold twice as much, so a whole even number of these waves is whole waves of theirs too.
+PV_WAVE_ELEMENTS = 128 * 128
 
 
 #: The PV kernel's key range is split over at most this many programs per output block (:func:`pv_split`), and
@@ -187,18 +198,68 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
     with several chunks, but counted always) and the (B, V) delta. (A channels-last backward whose dO is in another
     layout adds its per-group copy, g x Cv x V elements.) ``fused``: the fused score kernels (no float32
     score buffers; see :func:`fused_scores`)."""
-    g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk, fused)
     Vp = _round_up(V, PAD)
     e = _elt(dtype)
-    a = _elt(_acc_dtype(dtype))
-    total = g * n * _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype), fused)
+    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype), fused)
+    if fused and not backward:   # n packed rows of all g elements per chunk, and the PV split's float32 partials
+        g, n = forward_rows(B, C, Cv, V, dtype, chunk, channels_last)
+        total = n * per_row + min(PV_SPLIT_BYTES, PV_MAX_SPLIT * n * Cv * 4)
+    else:
+        g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk, fused)
+        total = g * n * per_row
     if Vp != V and not channels_last:
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
-        total += g * (V if channels_last else Vp) * a * (C + Cv) + B * V * 4
-    elif fused:   # the PV kernel's split partials (pv_split; float32), at most
-        total += min(PV_SPLIT_BYTES, PV_MAX_SPLIT * g * n * Cv * 4)
+        total += g * (V if channels_last else Vp) * _elt(_acc_dtype(dtype)) * (C + Cv) + B * V * 4
     return total
+
+
+def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Optional[int] = None,
+                 channels_last: bool = False):
+    """``(g, n)`` of the fused forward: batch elements per group and the most packed rows per chunk.
+
+    Each element's query rows are packed to R = V rounded up to ``ROW_BLOCK`` (see :func:`_scores_fwd`), and the
+    chunks are cut from the g * R packed rows of a group (:func:`forward_chunks`), so a chunk may hold the end of
+    one element and the start of the next. ``n`` is the multiple of ``ROW_BLOCK`` whose P' rows and tile
+    statistics fit ``WORKSPACE_BYTES`` (``chunk``, rounded up to ``ROW_BLOCK``, forces it: tests). Channels-last
+    inputs are read in place, so the group is the whole batch (g = B); the channels-first copies are made per group,
+    g = the whole elements n rows hold (at least one)."""
+    rb = ROW_BLOCK.value
+    R = _round_up(V, rb)
+    if chunk is not None:
+        n = _round_up(max(chunk, 1), rb)
+    else:
+        per_row = _per_row_bytes(_round_up(V, PAD), C, Cv, dtype, False, dtype, fused=True)
+        n = max(rb, WORKSPACE_BYTES // per_row // rb * rb)
+    g = B if channels_last else max(1, min(B, n // R))
+    return g, min(n, g * R)
+
+
+@functools.lru_cache(maxsize=4096)
+def forward_chunks(total: int, n: int, Cv: int, sms: int):
+    """The chunks ``((f0, rows), ...)`` of a group's ``total`` packed rows (a multiple of ``ROW_BLOCK``), each at most
+    ``n`` rows and a whole number of row blocks. On a GPU (``sms`` > 0) the row blocks per chunk, m, minimise the PV
+    kernel's waves, sum over chunks of ceil(rows * Cv / (PV_WAVE_ELEMENTS * sms)) (ties: fewer chunks): each chunk's
+    launch ends before the next chunk's scores start, so a chunk of 1.1 waves costs two; then the same number of
+    chunks evened out where that costs no wave (fewer distinct chunk shapes to tune, no thin last chunk). At
+    V = 6,890, B = 6 on an H100 (132 SMs; the workspace allows 36 blocks of 128 rows) that is m = 33 at C = 1,024
+    and 512: ten chunks of 132 or 264 programs (two or one per SM-wave of 128 x 256 or 128 x 128 tiles), where
+    whole-element chunks of 27 blocks, 108 or 216 programs, took twelve. ``sms`` = 0 (the CPU, and forced chunks):
+    chunks of ``n`` rows."""
+    rb = ROW_BLOCK.value
+    blocks, m_max = total // rb, max(1, min(n // rb, total // rb))
+    m = m_max
+    if sms > 0:
+        per_wave = PV_WAVE_ELEMENTS * sms
+
+        def waves(m):
+            full, rest = divmod(blocks, m)
+            return full * -(-m * rb * Cv // per_wave) + (-(-rest * rb * Cv // per_wave) if rest else 0)
+        m = min(range(1, m_max + 1), key=lambda m: (waves(m), -m))
+        even = -(-blocks // -(-blocks // m))     # as many chunks, of equal size where that costs no wave
+        m = even if waves(even) <= waves(m) else m
+    step = m * rb
+    return tuple((f0, min(step, total - f0)) for f0 in range(0, total, step))
 
 
 @triton.jit
@@ -365,9 +426,10 @@ else:
         _cfg(4, 3, BLOCK_M=64, BLOCK_C=32),                   # float32: 72 KB
     ]
     # The first five (and the float32 one, last) are the configs measured in the fourth session (PV at ~290 TFLOP/s
-    # inside the model, H200; the whole forward 318 on the H100, C = 1024); the other four step through the keys
+    # inside the model, H200; the whole forward 318 on the H100, C = 1024); the other three step through the keys
     # BLOCK_K = 64 at a time (half the shared memory per stage, so more stages or a wider output tile fit) and widen
-    # the output tile to 256 (the usual Hopper GEMM shapes); the P_IN_A ones (eighth session) put the scaled P tile
+    # the output tile to 256 (the usual Hopper GEMM shapes; a 256-row tile left when the forward's row blocks came
+    # to tile the packed rows, see ROW_BLOCK); the P_IN_A ones (eighth session) put the scaled P tile
     # in registers as wgmma's first operand. Unmeasured; the autotuner drops any that run out of resources.
     _PV_CONFIGS = [_cfg(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a) for w, st, m, cv, k, sp, a in (
         (8, 3, 128, 128, 128, True, False),
@@ -378,7 +440,6 @@ else:
         (8, 4, 128, 128, 64, False, False),
         (8, 4, 128, 128, 64, True, False),
         (8, 3, 128, 256, 64, True, False),
-        (8, 3, 256, 128, 64, True, False),
         # P as the MMA's register operand (FlashAttention's PV step): the accumulator is rows x channels
         (8, 3, 128, 128, 64, True, True),
         (8, 4, 128, 128, 64, True, True),
@@ -430,76 +491,81 @@ def _channel_dot_tma(acc, X, sx_c, sx_v, x0, Vx, Y, sy_c, sy_v, y0, Vy, C: tl.co
 
 @triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **_BY_DTYPE)
 @triton.jit
-def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, i0, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_b, sp_r, st_b, st_r,
-                scale,
+def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_r, st_r, scale,
                 C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
                 CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr,
                 TMA: tl.constexpr):
-    """The forward's score tiles of one chunk, fused: for query rows i0 + i (i < rows), key tile t (keys
-    t*TILE + j, j < TILE) of batch element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, TILE), g)),
+    """The forward's score tiles of one chunk, fused. A chunk is ``rows`` consecutive *packed rows* f0 ..
+    f0 + rows of its batch group: packed row f is query row i = f % R of batch element b = f // R, where R is V
+    rounded up to ROW_BLOCK, so a block of BLOCK_M rows (BLOCK_M divides ROW_BLOCK, f0 is a multiple of it) never
+    straddles two elements, and a chunk may span several (see :func:`forward_chunks`). For the chunk's rows r and
+    key tile t (keys t*TILE + j, j < TILE; grid (cdiv(rows, BLOCK_M), cdiv(Vp, TILE))):
 
-        S = scale * q[:, i0+i]^T k[:, keys]   (tensor-core tile, float32 in registers; keys >= V masked to -inf)
-        m[i, t] = max_j S                  P'[i, keys] = exp(S - m[i, t])  (input dtype; exactly 0 for keys >= V)
-        l[i, t] = sum_j exp(S - m[i, t])   (float32, from the unrounded exponentials)
+        S = scale * q[:, i]^T k[:, keys]   (tensor-core tile, float32 in registers; keys >= V masked to -inf)
+        m[r, t] = max_j S                  P'[r, keys] = exp(S - m[r, t])  (input dtype; exactly 0 for keys >= V)
+        l[r, t] = sum_j exp(S - m[r, t])   (float32, from the unrounded exponentials)
 
     Shapes and strides: Q (g, C, Vk) with strides (sq_b, sq_c, sq_v), K (g, C, Vk) likewise; Vk is the number of
     keys in memory: either the zero-padded channels-first copies (Vk = Vp, sq_v = sk_v = 1, which Triton
     specialises: V dense, wide loads along V) or channels-last inputs in place (Vk = V, sq_c = sk_c = 1, sq_v, sk_v
-    the row strides; rows = the chunk's valid rows, so no query row past V is read). Key loads are masked by
-    j < Vk, query loads by i < rows. P (g, rows, Vp) with row stride sp_r; MT, LT (g, rows, cdiv(Vp, TILE))
-    float32 with row stride st_r: our own buffers, all Vp columns written. :func:`_pv_fwd` turns the per-tile
-    statistics into lse and P' into P on the fly, so the scores are never stored in float32 and no separate softmax
-    pass reads them. TMA (only where the launcher found TMA_OK, see :func:`_use_tma`) loads the q and k tiles
-    through tensor descriptors of this batch element (q's first i0 + rows and k's Vk vertices; rows of channels
-    when CL, the channels-last layout with unit channel strides, else channel rows), whose zero fill replaces the
-    masks."""
-    b = tl.program_id(2).to(tl.int64)
+    the row strides). Key loads are masked by j < Vk, query loads by i < V (the rows V..R of an element are
+    computed from zeros and never stored by :func:`_pv_fwd`). P (rows, Vp) with row stride sp_r; MT, LT
+    (rows, cdiv(Vp, TILE)) float32 with row stride st_r: our own buffers, all Vp columns written.
+    :func:`_pv_fwd` turns the per-tile statistics into lse and P' into P on the fly, so the scores are never
+    stored in float32 and no separate softmax pass reads them. TMA (only where the launcher found TMA_OK, see
+    :func:`_use_tma`) loads the q and k tiles through tensor descriptors of the batch element (q's V and k's Vk
+    vertices; rows of channels when CL, the channels-last layout with unit channel strides, else channel rows),
+    whose zero fill replaces the masks."""
+    tl.static_assert(ROW_BLOCK % BLOCK_M == 0)
+    r0 = tl.program_id(0) * BLOCK_M
+    b = ((f0 + r0) // R).to(tl.int64)
+    i = (f0 + r0) % R                                 # the block's first query row in element b
     t = tl.program_id(1)
-    offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
+    offs_r = r0 + tl.arange(0, BLOCK_M)
+    offs_i = i + tl.arange(0, BLOCK_M)
     offs_j = t * TILE + tl.arange(0, TILE)
-    m_i, m_j = offs_i < rows, offs_j < Vp
+    m_r, m_j = offs_r < rows, offs_j < Vp
     if TMA:
-        x = _channel_dot_tma(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b, sq_c, sq_v,
-                             i0 + tl.program_id(0) * BLOCK_M, i0 + rows, K + b * sk_b, sk_c, sk_v, t * TILE, Vk, C,
-                             CL, BLOCK_M, TILE, BLOCK_C, PREC) * scale
+        x = _channel_dot_tma(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b, sq_c, sq_v, i, V,
+                             K + b * sk_b, sk_c, sk_v, t * TILE, Vk, C, CL, BLOCK_M, TILE, BLOCK_C, PREC) * scale
     else:
-        x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b + i0 * sq_v, sq_c, sq_v,
-                                offs_i, m_i, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < Vk, C, BLOCK_C, PREC) * scale
+        x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b, sq_c, sq_v, offs_i,
+                                offs_i < V, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < Vk, C, BLOCK_C, PREC) * scale
     x = tl.where((offs_j < V)[None, :], x, float("-inf"))
     m = tl.max(x, axis=1)                             # -inf for a tile without live keys: it then adds nothing
     e = tl.exp2((x - tl.where(m == float("-inf"), 0.0, m)[:, None]) * 1.4426950408889634)
-    po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
-    tl.store(P + po, e.to(P.dtype.element_ty), mask=m_i[:, None] & m_j[None, :])
-    so = b * st_b + offs_i.to(tl.int64) * st_r + t
-    tl.store(MT + so, m, mask=m_i)
-    tl.store(LT + so, tl.sum(e, axis=1), mask=m_i)
+    po = offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :]
+    tl.store(P + po, e.to(P.dtype.element_ty), mask=m_r[:, None] & m_j[None, :])
+    so = offs_r.to(tl.int64) * st_r + t
+    tl.store(MT + so, m, mask=m_r)
+    tl.store(LT + so, tl.sum(e, axis=1), mask=m_r)
 
 
-# The chunk's row count is in the key: the grid is (Cv / BLOCK_CV) x (rows / BLOCK_M) x g, independent of V, so a
-# config tuned on V = 6,890's 3,456-row chunks (the H100 chose BLOCK_M 128 x BLOCK_CV 256: 108 programs) would be
-# reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36 programs for 132 SMs. SPLIT (pv_split) is in the
-# key too: a split kernel's programs each walk 1 / SPLIT of the keys, so other tiles may win.
+# The chunk's row count is in the key: the grid is (Cv / BLOCK_CV) x (rows / BLOCK_M) x SPLIT, independent of V,
+# so a config tuned on V = 6,890's chunks would be reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36
+# programs for 132 SMs. SPLIT (pv_split) is in the key too: a split kernel's programs each walk 1 / SPLIT of the
+# keys, so other tiles may win.
 @triton.autotune(configs=_PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows", "SPLIT", "TMA_OK"],
                  **_BY_DTYPE)
 @triton.jit
-def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b, sv_c, sv_v, sp_b, sp_r, st_b,
-            st_r, so_b, so_c, so_v, n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
+def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, sv_v, sp_r, st_r, so_b, so_c, so_v,
+            n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
             TILE: tl.constexpr, SPLIT: tl.constexpr, CL: tl.constexpr, TMA_OK: tl.constexpr,
             BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, BLOCK_K: tl.constexpr, SCALE_P: tl.constexpr,
             P_IN_A: tl.constexpr, TMA: tl.constexpr):
-    """out[:, i0+i] = sum_t exp(m[i, t] - lse[i]) * v[:, tile t] P'[i, tile t]^T for the valid query rows of one
-    chunk, with lse[i] = M + log sum_t l[i, t] exp(m[i, t] - M), M = max_t m[i, t] (grid (cdiv(CV, BLOCK_CV),
-    cdiv(rows, BLOCK_M), g * SPLIT): the channel blocks of one row block run side by side, so their P' rows come
-    from L2 rather than once per channel block from memory). SPLIT = 1: the BLOCK_CV x BLOCK_M output block is
-    written straight into out (B, CV, V) (strides so_b, so_c, so_v: so_v = 1 channels-first, so_c = 1 channels-last;
-    rows i >= rows_valid are padding and are not written). SPLIT > 1 (:func:`pv_split`: a chunk with too few row x
-    channel blocks to fill the GPU): program (c, r, b * SPLIT + s) sums the s-th of SPLIT contiguous runs of
-    statistics tiles only and stores its float32 block in PART (SPLIT, g, rows, CV) contiguous, which
-    :func:`_pv_reduce` adds up into out (one rounding to the output dtype, as without the split). The programs of
-    the first channel block (and split) write lse. VV (g, CV, Vk) with strides (sv_b, sv_c, sv_v), Vk keys in
-    memory (as in :func:`_scores_fwd`: the padded copy, Vk = Vp and sv_v = 1, with zero padded columns; or
-    channels-last in place, Vk = V, loads masked to 0 for keys >= V). P' (g, rows, Vp) is exactly 0 for keys
-    V..Vp, so those columns add 0 either way.
+    """out[b, :, i] = sum_t exp(m[r, t] - lse[r]) * v[b, :, tile t] P'[r, tile t]^T for the chunk's packed rows r
+    (query row i of element b, as in :func:`_scores_fwd`; i < V only), with lse[r] = M + log sum_t l[r, t]
+    exp(m[r, t] - M), M = max_t m[r, t] (grid (cdiv(CV, BLOCK_CV), cdiv(rows, BLOCK_M), SPLIT): the channel blocks
+    of one row block run side by side, so their P' rows come from L2 rather than once per channel block from
+    memory). SPLIT = 1: the BLOCK_CV x BLOCK_M output block is written straight into out (g, CV, V) (strides so_b,
+    so_c, so_v: so_v = 1 channels-first, so_c = 1 channels-last; rows i >= V are padding and are not written).
+    SPLIT > 1 (:func:`pv_split`: a chunk with too few row x channel blocks to fill the GPU): program (c, r, s) sums
+    the s-th of SPLIT contiguous runs of statistics tiles only and stores its float32 block in PART (SPLIT, rows,
+    CV) contiguous, which :func:`_pv_reduce` adds up into out (one rounding to the output dtype, as without the
+    split). The programs of the first channel block (and split) write lse (g, V). VV (g, CV, Vk) with strides
+    (sv_b, sv_c, sv_v), Vk keys in memory (as in :func:`_scores_fwd`: the padded copy, Vk = Vp and sv_v = 1, with
+    zero padded columns; or channels-last in place, Vk = V, loads masked to 0 for keys >= V). P' (rows, Vp) is
+    exactly 0 for keys V..Vp, so those columns add 0 either way.
 
     Three ways to run the product (the autotuner picks per shape): P_IN_A computes the transposed block
     out^T = (P' * alpha) v^T with the scaled P tile as the MMA's first operand, which Hopper's wgmma reads from
@@ -508,15 +574,19 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
     the accumulator is (BLOCK_CV, BLOCK_M) = v P'^T, with P' scaled in registers before the MMA (SCALE_P, P as the
     second operand must return to shared memory for wgmma) or the float32 product scaled after it. TMA (with
     P_IN_A; only where the launcher found TMA_OK, see :func:`_use_tma`) loads the P' and v tiles through tensor
-    descriptors of this batch element (P' (rows, Vp); v (Vk, CV) when CL, the channels-last layout with unit
+    descriptors (the chunk's P' (rows, Vp); v (Vk, CV) of element b when CL, the channels-last layout with unit
     channel strides, else (CV, Vk)), whose zero fill past rows and Vk replaces the masks."""
-    b = (tl.program_id(2) // SPLIT).to(tl.int64)
-    split = tl.program_id(2) % SPLIT
+    tl.static_assert(ROW_BLOCK % BLOCK_M == 0)
+    r0 = tl.program_id(1) * BLOCK_M
+    b = ((f0 + r0) // R).to(tl.int64)
+    i = (f0 + r0) % R                                 # the block's first query row in element b
+    split = tl.program_id(2)
     offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
-    offs_i = tl.program_id(1) * BLOCK_M + tl.arange(0, BLOCK_M)
-    m_i, m_c = offs_i < rows, offs_c < CV
-    st = MT + b * st_b + offs_i.to(tl.int64) * st_r
-    lt = LT + b * st_b + offs_i.to(tl.int64) * st_r
+    offs_r = r0 + tl.arange(0, BLOCK_M)               # rows of P' and of the statistics
+    offs_i = i + tl.arange(0, BLOCK_M)                # query rows of element b
+    m_i, m_c = offs_r < rows, offs_c < CV
+    st = MT + offs_r.to(tl.int64) * st_r
+    lt = LT + offs_r.to(tl.int64) * st_r
     big = tl.full((BLOCK_M,), float("-inf"), tl.float32)
     for t in range(0, n_tiles):
         big = tl.maximum(big, tl.load(st + t, mask=m_i, other=0.0))
@@ -533,8 +603,7 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
     tl.static_assert(TILE % BLOCK_K == 0)
     offs_k = tl.arange(0, BLOCK_K)
     if TMA:
-        pd = tl.make_tensor_descriptor(P + b * sp_b, shape=[rows, Vp], strides=[sp_r, 1],
-                                       block_shape=[BLOCK_M, BLOCK_K])
+        pd = tl.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, BLOCK_K])
         if CL:
             vd = tl.make_tensor_descriptor(VV + b * sv_b, shape=[Vk, CV], strides=[sv_v, 1],
                                            block_shape=[BLOCK_K, BLOCK_CV])
@@ -552,13 +621,13 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
         if P_IN_A:
             # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
             if TMA:
-                pa = pd.load([tl.program_id(1) * BLOCK_M, j0])
+                pa = pd.load([r0, j0])
                 if CL:
                     vb = vd.load([j0, tl.program_id(0) * BLOCK_CV])
                 else:
                     vb = vd.load([tl.program_id(0) * BLOCK_CV, j0]).T
             else:
-                pa = tl.load(P + b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :],
+                pa = tl.load(P + offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :],
                              mask=m_i[:, None] & m_j[None, :], other=0.0)      # (BLOCK_M, BLOCK_K): P'
                 vb = tl.load(VV + b * sv_b + offs_j[:, None] * sv_v + offs_c[None, :] * sv_c,
                              mask=(offs_j < Vk)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
@@ -567,7 +636,7 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
         else:
             vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
                          mask=m_c[:, None] & (offs_j < Vk)[None, :], other=0.0)
-            pt = tl.load(P + b * sp_b + offs_i[None, :].to(tl.int64) * sp_r + offs_j[:, None],
+            pt = tl.load(P + offs_r[None, :].to(tl.int64) * sp_r + offs_j[:, None],
                          mask=m_j[:, None] & m_i[None, :], other=0.0)      # (BLOCK_K, BLOCK_M): P'^T
             if SCALE_P:
                 # P = P' * alpha rounded to the input dtype before the MMA: the product accumulates inside the
@@ -578,13 +647,13 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
                 # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost
                 # of a second accumulator-sized tile of registers.
                 acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
-    valid = m_i & (offs_i < rows_valid)
-    if SPLIT > 1:   # the float32 block into PART[split, b]: (rows, CV) rows of CV floats
-        dst = PART + ((split * (tl.num_programs(2) // SPLIT) + b) * rows).to(tl.int64) * CV
-        row, s_r, s_c = offs_i.to(tl.int64), CV, 1
-    else:           # straight into out's rows i0 + i
+    valid = m_i & (offs_i < V)
+    if SPLIT > 1:   # the float32 block into PART[split]: (rows, CV) rows of CV floats
+        dst = PART + (split * rows).to(tl.int64) * CV
+        row, s_r, s_c = offs_r.to(tl.int64), CV, 1
+    else:           # straight into element b's rows i of out
         dst = OUT + b * so_b
-        row, s_r, s_c = (i0 + offs_i).to(tl.int64), so_v, so_c
+        row, s_r, s_c = offs_i.to(tl.int64), so_v, so_c
     if P_IN_A:
         tl.store(dst + row[:, None] * s_r + offs_c[None, :] * s_c, acc.to(dst.dtype.element_ty),
                  mask=valid[:, None] & m_c[None, :])
@@ -592,25 +661,25 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, rows_valid, i0, sv_b
         tl.store(dst + offs_c[:, None] * s_c + row[None, :] * s_r, acc.to(dst.dtype.element_ty),
                  mask=m_c[:, None] & valid[None, :])
     if tl.program_id(0) == 0 and split == 0:
-        tl.store(LSE + b * V + i0 + offs_i, lse, mask=valid)
+        tl.store(LSE + b * V + offs_i, lse, mask=valid)
 
 
 @triton.jit
-def _pv_reduce(PART, OUT, rows, rows_valid, i0, so_b, so_c, so_v, CV: tl.constexpr, SPLIT: tl.constexpr,
+def _pv_reduce(PART, OUT, rows, f0, R, V, so_b, so_c, so_v, CV: tl.constexpr, SPLIT: tl.constexpr,
                BLOCK_R: tl.constexpr, BLOCK_CV: tl.constexpr):
-    """out[b, :, i0 + i] = sum_s PART[s, b, i, :] in out's dtype, for the valid rows i < rows_valid of one chunk
-    (grid (cdiv(rows_valid, BLOCK_R), cdiv(CV, BLOCK_CV), g)). PART (SPLIT, g, rows, CV) float32 contiguous; the
-    splits are added in order (deterministic)."""
-    b = tl.program_id(2).to(tl.int64)
-    g = tl.num_programs(2)
-    offs_i = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
+    """out[b, :, i] = sum_s PART[s, r, :] in out's dtype for the chunk's packed rows r (query row i = (f0 + r) % R
+    of element b = (f0 + r) // R, i < V only; grid (cdiv(rows, BLOCK_R), cdiv(CV, BLOCK_CV))). PART (SPLIT, rows,
+    CV) float32 contiguous; the splits are added in order (deterministic)."""
+    offs_r = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
     offs_c = tl.program_id(1) * BLOCK_CV + tl.arange(0, BLOCK_CV)
-    m = (offs_i < rows_valid)[:, None] & (offs_c < CV)[None, :]
+    b = ((f0 + offs_r) // R).to(tl.int64)
+    i = (f0 + offs_r) % R
+    m = ((offs_r < rows) & (i < V))[:, None] & (offs_c < CV)[None, :]
     tot = tl.zeros((BLOCK_R, BLOCK_CV), tl.float32)
     for s in tl.static_range(SPLIT):
-        src = PART + ((s * g + b) * rows).to(tl.int64) * CV + offs_i[:, None].to(tl.int64) * CV + offs_c[None, :]
+        src = PART + (s * rows + offs_r)[:, None].to(tl.int64) * CV + offs_c[None, :]
         tot += tl.load(src, mask=m, other=0.0)
-    dst = OUT + b * so_b + (i0 + offs_i)[:, None].to(tl.int64) * so_v + offs_c[None, :] * so_c
+    dst = OUT + b[:, None] * so_b + i[:, None].to(tl.int64) * so_v + offs_c[None, :] * so_c
     tl.store(dst, tot.to(OUT.dtype.element_ty), mask=m)
 
 
@@ -809,23 +878,18 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     Vp = _round_up(V, PAD)
     sd = _score_dtype(q.dtype, score_dtype)
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
-    g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk, fused)
-    rows_t, block, one_pass, warps = _fwd_tiles(Vp)
     cl = all(channels_last(t) for t in (q, k, v))
-    Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
     if cl:
         out = _empty_channels_last(B, Cv, V, q)          # (B, Cv, V), strides (V*Cv, 1, Cv)
     else:
         out = torch.empty((B, Cv, V), dtype=q.dtype, device=q.device)
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
-    p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P (or P') of one chunk, reused
     if fused:
-        nt = _stat_tiles(Vp)
-        m_buf = torch.empty((g, n, nt), dtype=torch.float32, device=q.device)
-        l_buf = torch.empty_like(m_buf)
-        bucket, prec = min(triton.next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
-        sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
-        part = None   # the PV split partials (float32), allocated when a chunk splits
+        _fused_forward(q, k, v, out, lse, scale, cl, chunk, split)
+        return out, lse
+    g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk)
+    rows_t, block, one_pass, warps = _fwd_tiles(Vp)
+    p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P of one chunk, reused
     # Buffers are freed (del) as soon as they are dead: the caching allocator's peak is what workspace_bytes bounds.
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
@@ -834,33 +898,11 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             qg, kg, vg = q[b0:b1], k[b0:b1], v[b0:b1]
         else:     # (gb, C, Vp) zero-padded copies, strides (C*Vp, Vp, 1) (or the inputs when aligned and dense)
             qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
-        tma = fused and _use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
         for i0 in range(0, V, n):
             # In place a chunk has only its valid query rows; the copies have padded rows up to Vp (computed, dropped).
             valid = min(n, V - i0)
             rows = valid if cl else min(n, Vp - i0)
             p = p_buf[:gb, :rows]
-            if fused:
-                mt, lt = m_buf[:gb, :rows], l_buf[:gb, :rows]
-                _scores_fwd[_grid_2d(rows, nt * STAT_TILE, gb, "BLOCK_M", None)](
-                    qg, kg, p, mt, lt, V, Vp, Vk, rows, i0, *qg.stride(), *kg.stride(), p.stride(0), p.stride(1),
-                    mt.stride(0), mt.stride(1), float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE,
-                    CL=cl, TMA_OK=tma)
-                ob = out[b0:b1]
-                sp = split or (pv_split(rows, Cv, gb, sms) if sms else 1)
-                if sp > 1 and (part is None or part.numel() < sp * gb * rows * Cv):
-                    del part
-                    part = torch.empty(sp * gb * rows * Cv, dtype=torch.float32, device=q.device)
-                # (PART is not read unless SPLIT > 1: lse stands in for it.)
-                _pv_fwd[_grid_2d(Cv, rows, gb * sp, "BLOCK_CV", "BLOCK_M")](
-                    vg, p, mt, lt, ob, lse[b0:], lse if sp == 1 else part, V, Vp, Vk, rows, valid, i0,
-                    *vg.stride(), p.stride(0), p.stride(1), mt.stride(0), mt.stride(1), *ob.stride(), nt, CV=Cv,
-                    VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, SPLIT=sp, CL=cl, TMA_OK=tma)
-                if sp > 1:
-                    _pv_reduce[(triton.cdiv(valid, 32), triton.cdiv(Cv, 128), gb)](
-                        part, ob, rows, valid, i0, *ob.stride(), CV=Cv, SPLIT=sp, BLOCK_R=32, BLOCK_CV=128,
-                        num_warps=4)
-                continue
             if cl:
                 s = torch.empty((gb, rows, Vp), dtype=sd, device=q.device)   # columns V..Vp never written or read
                 _bmm_into(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, s[:, :, :V])
@@ -879,6 +921,53 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             del o
         del qg, kg, vg
     return out, lse
+
+
+def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[int], split: Optional[int]) -> None:
+    """The fused forward into ``out`` (B, Cv, V) and ``lse`` (B, V): per chunk of packed rows
+    (:func:`forward_rows`, :func:`forward_chunks`) :func:`_scores_fwd` writes P' and its tile statistics and
+    :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse. Channels-last inputs
+    are read in place as one group of the whole batch; otherwise each group's zero-padded channels-first copies."""
+    B, C, V = q.shape
+    Cv = v.shape[1]
+    Vp = _round_up(V, PAD)
+    R = _round_up(V, ROW_BLOCK.value)
+    Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
+    g, n = forward_rows(B, C, Cv, V, q.dtype, chunk, cl)
+    nt = _stat_tiles(Vp)
+    p_buf = torch.empty((n, Vp), dtype=q.dtype, device=q.device)   # P' of one chunk's packed rows, reused
+    m_buf = torch.empty((n, nt), dtype=torch.float32, device=q.device)
+    l_buf = torch.empty_like(m_buf)
+    bucket, prec = min(triton.next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
+    sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
+    part = None   # the PV split partials (float32), allocated when a chunk splits
+    for b0 in range(0, B, g):
+        b1 = min(B, b0 + g)
+        gb = b1 - b0
+        if cl:    # (gb, C, V) views, strides (s_b, 1, s_v)
+            qg, kg, vg = q[b0:b1], k[b0:b1], v[b0:b1]
+        else:     # (gb, C, Vp) zero-padded copies, strides (C*Vp, Vp, 1) (or the inputs when aligned and dense)
+            qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
+        ob, lb = out[b0:b1], lse[b0:b1]
+        tma = _use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
+        for f0, rows in forward_chunks(gb * R, n, Cv, 0 if chunk else sms):
+            p, mt, lt = p_buf[:rows], m_buf[:rows], l_buf[:rows]
+            _scores_fwd[_grid_2d(rows, nt * STAT_TILE, 1, "BLOCK_M", None)](
+                qg, kg, p, mt, lt, V, Vp, Vk, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
+                float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, CL=cl, TMA_OK=tma)
+            sp = split or (pv_split(rows, Cv, 1, sms) if sms else 1)
+            if sp > 1 and (part is None or part.numel() < sp * rows * Cv):
+                del part
+                part = torch.empty(sp * rows * Cv, dtype=torch.float32, device=q.device)
+            # (PART is not read unless SPLIT > 1: lse stands in for it.)
+            _pv_fwd[_grid_2d(Cv, rows, sp, "BLOCK_CV", "BLOCK_M")](
+                vg, p, mt, lt, ob, lb, lse if sp == 1 else part, V, Vp, Vk, rows, f0, R, *vg.stride(),
+                p.stride(0), mt.stride(0), *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE,
+                SPLIT=sp, CL=cl, TMA_OK=tma)
+            if sp > 1:
+                _pv_reduce[(triton.cdiv(rows, 32), triton.cdiv(Cv, 128))](
+                    part, ob, rows, f0, R, V, *ob.stride(), CV=Cv, SPLIT=sp, BLOCK_R=32, BLOCK_CV=128, num_warps=4)
+        del qg, kg, vg
 
 
 def _rows(x: torch.Tensor, b0: int, b1: int, i0: int, rows: int) -> torch.Tensor:
