@@ -218,16 +218,17 @@ case "$phase" in
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision"
     # the backward's float32 dk/dv accumulation: cuBLAS's cutlass_80 kernels against the alternatives (issue 6)
     step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
-  packed)  # the eleventh session's packed forward rows (chunks cut across batch elements in whole PV waves): the
-    # model at 6,890 first (it tunes the new chunk keys: 4,224 and 3,456 rows at C = 1,024, 4,608 at C = 512), the
-    # sweep's channels-last default against per-element chunks (chunked-cl-elem, the schedule before) with their
-    # errors vs float64, the fused forward's GPU tests, the training step and the profile
-    model_6890 110 --only plain,lib-auto,lib-auto-graph
-    step 150 attn-packed python bench/attention_chunked_gpu.py --quick --reps 5 --no-tf32 \
-      --variants chunked-cl,chunked-cl-elem,chunked --out "$R/attention_packed.json"
-    step 90 gpu-packed python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
-      -k "across or (gpu_error_within and default and 6890 and bfloat16)"
-    train_6890 70 lib-auto,lib-auto-graph
+  packed)  # the eleventh session's packed forward rows (chunks cut across batch elements in whole PV waves), in the
+    # order of what is least known, so that a call cut short keeps the rest: the sweep's channels-last default
+    # against per-element chunks (chunked-cl-elem, the schedule before) at C = 1,024 and 512 with their errors vs
+    # float64 (it tunes the new chunk keys: 4,224 and 3,456 rows), the model at 6,890, the fused forward's GPU
+    # tests, the training step and the profile
+    step 130 attn-packed python bench/attention_chunked_gpu.py --quick --reps 5 --no-tf32 \
+      --variants chunked-cl,chunked-cl-elem --out "$R/attention_packed.json"
+    model_6890 100 --only plain,lib-auto,lib-auto-graph
+    step 60 gpu-packed python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+      -k "across or (gpu_error_within and default and 6890 and bfloat16 and transposed)"
+    train_6890 70 plain,lib-auto-graph
     profile_6890 50 lib-auto ;;
   spread)  # issue 4's criterion against the run-to-run spread: `train`'s schedule for every seed in $SEEDS on both
     # paths (fused bf16, reference fp32), $PARALLEL runs at once (default all six: at 2,048 vertices one run keeps
