@@ -891,13 +891,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     rows_t, block, one_pass, warps = _fwd_tiles(Vp)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P of one chunk, reused
     # Buffers are freed (del) as soon as they are dead: the caching allocator's peak is what workspace_bytes bounds.
-    for b0 in range(0, B, g):
-        b1 = min(B, b0 + g)
+    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
         gb = b1 - b0
-        if cl:    # (gb, C, V) views, strides (s_b, 1, s_v)
-            qg, kg, vg = q[b0:b1], k[b0:b1], v[b0:b1]
-        else:     # (gb, C, Vp) zero-padded copies, strides (C*Vp, Vp, 1) (or the inputs when aligned and dense)
-            qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
         for i0 in range(0, V, n):
             # In place a chunk has only its valid query rows; the copies have padded rows up to Vp (computed, dropped).
             valid = min(n, V - i0)
@@ -923,6 +918,19 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     return out, lse
 
 
+def _operand_groups(q, k, v, g: int, Vp: int, cl: bool):
+    """Per group of ``g`` batch elements ``(b0, b1, qg, kg, vg)``: channels-last, (b1 - b0, C, V) views with strides
+    (s_b, 1, s_v); otherwise (b1 - b0, C, Vp) zero-padded channels-first copies, strides (C*Vp, Vp, 1) (or the
+    inputs themselves when aligned and dense). A group's copies die when the caller moves on to the next."""
+    B = q.shape[0]
+    for b0 in range(0, B, g):
+        b1 = min(B, b0 + g)
+        if cl:
+            yield b0, b1, q[b0:b1], k[b0:b1], v[b0:b1]
+        else:
+            yield b0, b1, _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
+
+
 def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[int], split: Optional[int]) -> None:
     """The fused forward into ``out`` (B, Cv, V) and ``lse`` (B, V): per chunk of packed rows
     (:func:`forward_rows`, :func:`forward_chunks`) :func:`_scores_fwd` writes P' and its tile statistics and
@@ -941,13 +949,8 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     bucket, prec = min(triton.next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
     sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
     part = None   # the PV split partials (float32), allocated when a chunk splits
-    for b0 in range(0, B, g):
-        b1 = min(B, b0 + g)
+    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
         gb = b1 - b0
-        if cl:    # (gb, C, V) views, strides (s_b, 1, s_v)
-            qg, kg, vg = q[b0:b1], k[b0:b1], v[b0:b1]
-        else:     # (gb, C, Vp) zero-padded copies, strides (C*Vp, Vp, 1) (or the inputs when aligned and dense)
-            qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
         ob, lb = out[b0:b1], lse[b0:b1]
         tma = _use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
         for f0, rows in forward_chunks(gb * R, n, Cv, 0 if chunk else sms):
