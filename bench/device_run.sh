@@ -227,7 +227,7 @@ case "$phase" in
       --variants chunked-cl,chunked-cl-elem --out "$R/attention_packed.json"
     model_6890 100 --only plain,lib-auto,lib-auto-graph
     step 60 gpu-packed python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
-      -k "across or (gpu_error_within and default and 6890 and bfloat16 and transposed)"
+      -k "across or (gpu_error_within and default and 6890 and transposed and (bf16 or fp16))"
     train_6890 70 plain,lib-auto-graph
     profile_6890 50 lib-auto ;;
   spread)  # issue 4's criterion against the run-to-run spread: `train`'s schedule for every seed in $SEEDS on both

@@ -581,7 +581,7 @@ def _err(a, b):
 # --------------------------------------------------------------------------------------------------------------- GPU
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32], ids=["bf16", "fp16", "fp32"])
 @pytest.mark.parametrize("V", [37, 3889, 6890])
 @pytest.mark.parametrize("C", [512, 1024])
 @pytest.mark.parametrize("fused", [None, False], ids=["default", "gemm-scores"])   # default: fused for half

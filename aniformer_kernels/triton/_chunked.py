@@ -943,17 +943,20 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
     g, n = forward_rows(B, C, Cv, V, q.dtype, chunk, cl)
     nt = _stat_tiles(Vp)
-    p_buf = torch.empty((n, Vp), dtype=q.dtype, device=q.device)   # P' of one chunk's packed rows, reused
-    m_buf = torch.empty((n, nt), dtype=torch.float32, device=q.device)
+    sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
+    sms_plan = 0 if chunk else sms                       # forced chunks: n rows each
+    # The buffers hold the longest chunk of any group (full groups and a smaller last one), at most n rows.
+    longest = max(r for gb in {min(g, B), B % g or g} for _, r in forward_chunks(gb * R, n, Cv, sms_plan))
+    p_buf = torch.empty((longest, Vp), dtype=q.dtype, device=q.device)   # P' of one chunk's packed rows, reused
+    m_buf = torch.empty((longest, nt), dtype=torch.float32, device=q.device)
     l_buf = torch.empty_like(m_buf)
     bucket, prec = min(triton.next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
-    sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
     part = None   # the PV split partials (float32), allocated when a chunk splits
     for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
         gb = b1 - b0
         ob, lb = out[b0:b1], lse[b0:b1]
         tma = _use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
-        for f0, rows in forward_chunks(gb * R, n, Cv, 0 if chunk else sms):
+        for f0, rows in forward_chunks(gb * R, n, Cv, sms_plan):
             p, mt, lt = p_buf[:rows], m_buf[:rows], l_buf[:rows]
             _scores_fwd[_grid_2d(rows, nt * STAT_TILE, 1, "BLOCK_M", None)](
                 qg, kg, p, mt, lt, V, Vp, Vk, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
