@@ -28,7 +28,9 @@
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
 # along with useful calls.
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt, JIT build included (SPAdaIN then runs its Triton kernels).
-# Results: logs and results.tgz under $OUT (the device tool returns at most 8 files).
+# Results: logs and results.tgz under $OUT (the device tool returns at most 8 files). Here, after a call:
+# `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
+# to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
 set -u
 phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
@@ -41,9 +43,14 @@ mkdir -p "$OUT"
 if compgen -G ".whl/p*/warp.part.*" > /dev/null; then bash bench/warp_wheel.sh stash; fi
 [ "$phase" = stash ] && exit 0
 R=/tmp/aniformer-results; mkdir -p "$R"   # tarred into $OUT after every step (few files come back)
+# The autotuner's choices of earlier calls on this card model, when carried (.triton-tuning; see
+# bench/tuning_cache.sh), and this call's, saved into the results after every step.
+GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -n 1 | tr -c 'A-Za-z0-9\n' _)
+bash bench/tuning_cache.sh restore "$GPU"
 step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
   timeout -s INT -k 10 "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?   # INT: pytest still prints its summary
   echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"
+  bash bench/tuning_cache.sh save "$GPU" "$R/_autotune"
   tar czf "$OUT/results.tgz" --exclude='*.pt' -C "$R" . 2>/dev/null; }   # checkpoints stay (16 MiB a file)
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"

@@ -16,11 +16,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "bench" / "device_run.sh"
 WHEEL = ROOT / "bench" / "warp_wheel.sh"
+TUNING = ROOT / "bench" / "tuning_cache.sh"
 
 pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 
 
-@pytest.mark.parametrize("script", [RUN, WHEEL], ids=lambda p: p.name)
+@pytest.mark.parametrize("script", [RUN, WHEEL, TUNING], ids=lambda p: p.name)
 def test_scripts_parse(script):
     subprocess.run(["bash", "-n", str(script)], check=True)
 
@@ -55,6 +56,32 @@ def test_stash_keeps_a_carried_part_and_touches_no_gpu(tmp_path):
     assert res.returncode == 0, res.stderr
     assert (home / "wparts" / "warp.part.ab").read_bytes() == part.read_bytes()
     assert "nvidia-smi" not in res.stderr and "torch" not in res.stdout
+
+
+def test_tuning_cache_round_trip(tmp_path):
+    """The autotuner's choices from one call to the next: `save` packs only the *.autotune.json files of a Triton
+    cache (not the compiled kernels), `keep` moves a call's packs to .triton-tuning/, `restore` unpacks the pack of
+    the same card into a fresh cache, and does nothing for another card or with FRESH_TUNING."""
+    def sh(*args, cache, **env):
+        res = subprocess.run(["bash", str(TUNING), *args], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                             env=dict(os.environ, TRITON_CACHE_DIR=str(cache), **env))
+        assert res.returncode == 0, res.stderr
+        return res.stdout
+    old = tmp_path / "cache-old"
+    for rel, text in (("aa/_pv_fwd.autotune.json", '{"key": 1}'), ("bb/_scores_fwd.autotune.json", '{"key": 2}'),
+                      ("aa/_pv_fwd.cubin", "binary")):
+        (old / rel).parent.mkdir(parents=True, exist_ok=True)
+        (old / rel).write_text(text)
+    sh("save", "NVIDIA_H100", "results/_autotune", cache=old)
+    assert "NVIDIA_H100.tgz" in sh("keep", "results", cache=old)
+    assert (tmp_path / ".triton-tuning" / "NVIDIA_H100.tgz").is_file() and not (tmp_path / "results" / "_autotune").exists()
+    new = tmp_path / "cache-new"
+    assert "restored: 2" in sh("restore", "NVIDIA_H100", cache=new)
+    assert (new / "aa" / "_pv_fwd.autotune.json").read_text() == '{"key": 1}'
+    assert (new / "bb" / "_scores_fwd.autotune.json").is_file() and not (new / "aa" / "_pv_fwd.cubin").exists()
+    other = tmp_path / "cache-other"
+    assert "none carried" in sh("restore", "NVIDIA_H200", cache=other) and not other.exists()
+    assert "not restored" in sh("restore", "NVIDIA_H100", cache=other, FRESH_TUNING="1") and not other.exists()
 
 
 def test_acc_gemm_script_checks_its_kernel_on_the_cpu():
