@@ -861,8 +861,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                     fused: Optional[bool] = None, split: Optional[int] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
-    ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``; tests use it to run several
-    chunks). ``score_dtype`` is the dtype of the score block of the GEMM path: float32 (default; float64 for
+    ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``, on the fused path to packed
+    rows in multiples of ``ROW_BLOCK``, see :func:`forward_rows`; tests use it to run several chunks). ``score_dtype`` is the dtype of the score block of the GEMM path: float32 (default; float64 for
     float64 inputs) or the input dtype, which halves the score traffic but rounds the logits to the input precision
     before the exponential, as plain PyTorch does. ``fused`` (default :func:`fused_scores`): per chunk one Triton
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
