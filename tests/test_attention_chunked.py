@@ -156,6 +156,30 @@ def test_forward_chunks_tile_the_packed_rows_in_whole_waves():
         assert sum(r for _, r in ch) == total and all(r % 128 == 0 and r <= n for _, r in ch), (total, n, ch)
 
 
+def test_forward_chunks_never_cost_more_waves_than_element_chunks():
+    """By forward_chunks' own wave count, the packed plan never needs more PV waves than the plans it replaced
+    (equal chunks within each element, or groups of whole elements where one fits the workspace), nor more
+    launches for as many waves, over V up to 30,000, B up to 6, C = 512 and 1,024, 108 and 132 SMs."""
+    rb = 128
+
+    def waves(chunks, cv, sms):
+        return sum(-(-r * cv // (_chunked.PV_WAVE_ELEMENTS * sms)) for _, r in chunks)
+    for sms in (108, 132):
+        for C in (512, 1024):
+            for B in (1, 2, 6):
+                for V in [*range(1, 30000, 997), 3889, 6890, 27554]:
+                    g, n = _chunked.forward_rows(B, C, C, V, torch.bfloat16, channels_last=True)
+                    R = _chunked._round_up(V, rb)
+                    if n >= R:       # groups of k whole elements
+                        k = n // R
+                        old = [(e, min(k * R, B * R - e)) for e in range(0, B * R, k * R)]
+                    else:            # equal whole-block chunks within each element
+                        step = -(-(R // rb) // -(-R // n)) * rb
+                        old = [(e + f, min(step, R - f)) for e in range(0, B * R, R) for f in range(0, R, step)]
+                    new = _chunked.forward_chunks(B * R, n, C, sms)
+                    assert (waves(new, C, sms), len(new)) <= (waves(old, C, sms), len(old)), (sms, C, B, V)
+
+
 @pytest.mark.parametrize("split", [None, 3])
 @pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
 def test_fused_forward_chunks_across_batch_elements(cl, split):
