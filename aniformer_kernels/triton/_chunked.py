@@ -372,7 +372,7 @@ def _prune_by_dtype(configs, named_args, **kwargs):
 
 @functools.lru_cache(maxsize=None)
 def _has_tma(device_index: Optional[int]) -> bool:
-    """Compute capability 9.0 or later (asked once per device: launchers call this per chunk)."""
+    """Compute capability 9.0 or later (asked once per device: launchers call this per batch group)."""
     return torch.cuda.get_device_capability(device_index) >= (9, 0)
 
 
@@ -489,6 +489,15 @@ def _channel_dot_tma(acc, X, sx_c, sx_v, x0, Vx, Y, sy_c, sy_v, y0, Vy, C: tl.co
     return acc
 
 
+@triton.jit
+def _packed_block(f0, r0, R, BLOCK_M: tl.constexpr):
+    """(b, i) of the row block starting at a chunk's packed row r0: batch element b (int64) and its first query
+    row i, for a chunk starting at packed row f0 of a group packed R rows per element (see :func:`_scores_fwd`).
+    BLOCK_M divides ROW_BLOCK, which divides f0 and R, so the block lies in one element."""
+    tl.static_assert(ROW_BLOCK % BLOCK_M == 0)
+    return ((f0 + r0) // R).to(tl.int64), (f0 + r0) % R
+
+
 @triton.autotune(configs=_SFWD_CONFIGS, key=["C", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **_BY_DTYPE)
 @triton.jit
 def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_r, st_r, scale,
@@ -516,10 +525,8 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     :func:`_use_tma`) loads the q and k tiles through tensor descriptors of the batch element (q's V and k's Vk
     vertices; rows of channels when CL, the channels-last layout with unit channel strides, else channel rows),
     whose zero fill replaces the masks."""
-    tl.static_assert(ROW_BLOCK % BLOCK_M == 0)
     r0 = tl.program_id(0) * BLOCK_M
-    b = ((f0 + r0) // R).to(tl.int64)
-    i = (f0 + r0) % R                                 # the block's first query row in element b
+    b, i = _packed_block(f0, r0, R, BLOCK_M)          # the block's batch element and first query row in it
     t = tl.program_id(1)
     offs_r = r0 + tl.arange(0, BLOCK_M)
     offs_i = i + tl.arange(0, BLOCK_M)
@@ -576,10 +583,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     P_IN_A; only where the launcher found TMA_OK, see :func:`_use_tma`) loads the P' and v tiles through tensor
     descriptors (the chunk's P' (rows, Vp); v (Vk, CV) of element b when CL, the channels-last layout with unit
     channel strides, else (CV, Vk)), whose zero fill past rows and Vk replaces the masks."""
-    tl.static_assert(ROW_BLOCK % BLOCK_M == 0)
     r0 = tl.program_id(1) * BLOCK_M
-    b = ((f0 + r0) // R).to(tl.int64)
-    i = (f0 + r0) % R                                 # the block's first query row in element b
+    b, i = _packed_block(f0, r0, R, BLOCK_M)          # the block's batch element and first query row in it
     split = tl.program_id(2)
     offs_c = tl.program_id(0) * BLOCK_CV + tl.arange(0, BLOCK_CV)
     offs_r = r0 + tl.arange(0, BLOCK_M)               # rows of P' and of the statistics
@@ -1029,15 +1034,13 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     if not single:    # float32 dk, dv accumulators: (g, C, Vp) channels-first, or (g, V, C) channels-last
         dk_acc = torch.empty((g, V, C) if cl else (g, C, Vp), dtype=acc, device=dev)
         dv_acc = torch.empty((g, V, Cv) if cl else (g, Cv, Vp), dtype=acc, device=dev)
-    for b0 in range(0, B, g):
-        b1 = min(B, b0 + g)
+    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
         gb = b1 - b0
-        if cl:    # (gb, C, V) views, strides (s_b, 1, s_v)
-            qg, kg, vg, dog = q[b0:b1], k[b0:b1], v[b0:b1], grad_out[b0:b1]
+        if cl:    # dO read in place too, or copied channels-last
+            dog = grad_out[b0:b1]
             if not channels_last(dog):
                 dog = _empty_channels_last(gb, Cv, V, dog).copy_(dog)
-        else:     # (gb, C, Vp) zero-padded copies, V dense
-            qg, kg, vg = _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
+        else:     # (gb, Cv, Vp) zero-padded copy, V dense
             dog = _padded(grad_out[b0:b1], Vp)
         tma = fused and _use_tma(qg, kg, dog, vg)     # the group's tensors, read by every chunk's _scores_bwd
         if not single:
