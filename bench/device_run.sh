@@ -23,6 +23,7 @@
 #                                    #   the profile at 6,890 (~10 min)
 #   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite>` for each of $SUITES (default: all four),
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
+#   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -32,7 +33,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -50,7 +51,7 @@ bash bench/tuning_cache.sh restore "$GPU"
 step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
   timeout -s INT -k 10 "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?   # INT: pytest still prints its summary
   echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"
-  bash bench/tuning_cache.sh save "$GPU" "$R/_autotune"
+  [ -n "${NO_TUNING_SAVE:-}" ] || bash bench/tuning_cache.sh save "$GPU" "$R/_autotune"
   tar czf "$OUT/results.tgz" --exclude='*.pt' -C "$R" . 2>/dev/null; }   # checkpoints stay (16 MiB a file)
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
@@ -245,6 +246,21 @@ case "$phase" in
     step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --parallel ${PARALLEL:-6} \
       --pairs 64 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
       --workers 2 --log-every 50 --save-every 500 ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|stash)"; exit 2 ;;
+  gputests)  # every GPU test (`-m gpu`, all files) in one call: the node ids dealt round-robin to $SHARDS processes
+    # (default 5), so each shard gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the
+    # set (each phase ran a selection and ran out of time in autotuning). The tests tune under each other's load,
+    # so their choices live in a cache of their own (seeded from the carried pack, never saved into the results).
+    export TRITON_CACHE_DIR=/tmp/triton-tests NO_TUNING_SAVE=1
+    bash bench/tuning_cache.sh restore "$GPU"
+    N=${SHARDS:-5}
+    python -m pytest -q --collect-only -m gpu -p no:cacheprovider tests | grep '::' > "$R/gpu-ids.txt"
+    echo "== $(wc -l < "$R/gpu-ids.txt") GPU tests in $N shards"
+    for i in $(seq 0 $((N - 1))); do
+      awk -v n="$N" -v i="$i" 'NR % n == i' "$R/gpu-ids.txt" > "$R/gpu-shard$i.txt"
+      mapfile -t ids < "$R/gpu-shard$i.txt"   # node ids hold [ ]: an array, never glob-expanded
+      step "${LIMIT:-560}" "gpu-shard$i" $PYTEST_GPU --durations=15 "${ids[@]}" &
+    done
+    wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" . ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
