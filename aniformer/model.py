@@ -56,7 +56,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from aniformer_kernels import Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv, to_channels_last
+from aniformer_kernels import (Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv, spadain,
+                               to_channels_last)
 
 _EXTRACTOR_WIDTHS = (64, 128)
 
@@ -67,22 +68,46 @@ class FeatureExtractor(nn.Module):
 
     ``norm="instance"``: ``InstanceNorm1d`` (per channel over V, biased variance, eps 1e-5, no affine): any V.
     ``norm="layer"``: ``LayerNorm(n_vertices)`` over V with a per-vertex affine, as the public code; V is fixed.
-    ``forward(x, pre_act=None)``: ``pre_act`` (broadcastable to ``(B, C, V)``) is added before the last ReLU.
+
+    ``forward(x, frame_embed=None, channels_last=False)``. ``frame_embed`` ``(T, C)``, with the instance norm only:
+    x holds clips of T frames (``B = N * T``, element b is frame ``b % T``) and ``E[b % T]`` is added before the last
+    ReLU, ``relu(norm3(conv3(h)) + E[t])``. That is an adaptive instance norm whose condition is the frame index
+    (scale 1, shift ``E^T onehot(t)``), and it runs as the library's SPAdaIN op with a one-hot condition: one fused
+    normalise + shift + ReLU in the layout of its input. ``channels_last``: the 128-channel ``h`` is made
+    channels-last (``B * V * 128`` elements copied), so conv3 is a GEMM that writes the C-channel output
+    channels-last, which the norm then reads and writes in place: the model's activations start channels-last
+    without the transposing copy of the widest tensor (measured on the H100, bf16, B = 6, V = 6,890: that copy
+    took 342 µs, InstanceNorm1d and the separate add and ReLU ~0.35 ms more).
     """
 
-    def __init__(self, channels: int, *, norm: str = "instance", n_vertices: Optional[int] = None):
+    def __init__(self, channels: int, *, norm: str = "instance", n_vertices: Optional[int] = None,
+                 backend: Optional[str] = None):
         super().__init__()
         widths = (3,) + _EXTRACTOR_WIDTHS + (channels,)
         for i in range(3):
             setattr(self, f"conv{i + 1}", Conv1x1(widths[i], widths[i + 1]))
             setattr(self, f"norm{i + 1}", nn.InstanceNorm1d(widths[i + 1]) if norm == "instance"
                     else nn.LayerNorm(n_vertices))
+        self.backend = backend
 
-    def forward(self, x: torch.Tensor, pre_act: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, frame_embed: Optional[torch.Tensor] = None, *,
+                channels_last: bool = False) -> torch.Tensor:
         x = F.relu(self.norm1(self.conv1(x)))
         x = F.relu(self.norm2(self.conv2(x)))
-        x = self.norm3(self.conv3(x))
-        return F.relu(x if pre_act is None else x + pre_act)
+        x = self.conv3(to_channels_last(x) if channels_last else x)
+        if frame_embed is None:
+            return F.relu(self.norm3(x))
+        if not isinstance(self.norm3, nn.InstanceNorm1d):
+            raise ValueError("frame_embed is added after an instance norm; this extractor has a layer norm")
+        T, C = frame_embed.shape
+        B, _, V = x.shape
+        if B % T or C != x.shape[1]:
+            raise ValueError(f"frame_embed {tuple(frame_embed.shape)} must be (T, C) with T dividing the batch and "
+                             f"C the channels of the features {tuple(x.shape)}")
+        onehot = torch.eye(T, dtype=frame_embed.dtype, device=x.device).repeat(B // T, 1)    # (B, T): e_{b % T}
+        zeros = frame_embed.new_zeros(C)
+        return spadain(x, onehot[:, :, None].expand(B, T, V), frame_embed.new_zeros(C, T), zeros + 1,
+                       frame_embed.t(), zeros, eps=self.norm3.eps, relu=True, backend=self.backend)
 
 
 class EncoderBlock(nn.Module):
@@ -114,7 +139,8 @@ class AniFormer(nn.Module):
         n_vertices: ``None``, or the one vertex count this model accepts. When set the temporal embedding is per
             vertex, ``(1, max_frames, C, n_vertices)``, as in the public code. Needed by ``extractor_norm="layer"``.
         channels_last: on CUDA, make the encoders' activations channels-last (``(B, C, V)`` tensors whose memory
-            is ``(B, V, C)``; one copy after the extractor): every 1x1 conv is then a GEMM on the activations in
+            is ``(B, V, C)``; from the extractor's last conv on, see :class:`FeatureExtractor`, or one copy after
+            the extractor with ``pool="max"`` or ``n_vertices``): every 1x1 conv is then a GEMM on the activations in
             place and the attention and SPAdaIN kernels read and write them without layout copies, whatever V is.
             On by default: measured on the H100 (bf16, B = 2, T = 3, V = 6,890), inference 2.34 ms per frame
             against 3.43 channels-first, where each op pays its own layout copies; a training step 9.27 against
@@ -152,7 +178,7 @@ class AniFormer(nn.Module):
         self.n_vertices = n_vertices
         self.channels_last = bool(channels_last)
 
-        self.extractor = FeatureExtractor(feat_channels, norm=extractor_norm, n_vertices=n_vertices)
+        self.extractor = FeatureExtractor(feat_channels, norm=extractor_norm, n_vertices=n_vertices, backend=backend)
         self.temporal_embed = nn.Parameter(torch.zeros(1, max_frames, feat_channels, n_vertices or 1))
         if pool == "max":
             self.fuse = Conv1x1(2 * feat_channels, feat_channels)
@@ -185,12 +211,13 @@ class AniFormer(nn.Module):
         Vt = target.shape[2]
         B, C = N * T, self.feat_channels
 
-        embed = self.temporal_embed[:, :T].expand(N, T, C, self.temporal_embed.shape[-1]).reshape(B, C, -1)
         frames = driving.reshape(B, 3, Vd)
         if self.n_vertices is None:
-            x = self.extractor(frames, pre_act=embed)
+            # channels-last from the extractor's last conv on (the max-pool variant reduces and mixes first)
+            x = self.extractor(frames, self.temporal_embed[0, :T, :, 0],
+                               channels_last=self.channels_last and frames.is_cuda and self.pool is None)
         else:
-            x = self.extractor(frames) + embed
+            x = self.extractor(frames) + self.temporal_embed[:, :T].expand(N, T, C, Vd).reshape(B, C, Vd)
 
         if self.pool == "max":
             code = x.amax(dim=2)                                                        # (B, C)

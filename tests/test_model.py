@@ -117,6 +117,63 @@ def test_temporal_embedding_reaches_output(pool):
     assert (out[:, 1] - out[:, 0]).abs().max() > 1e-3
 
 
+def _extractor_formula(ex, frames, embed):
+    """relu(InstanceNorm1d(conv3(h)) + E[b % T]) written out with torch's own ops (the module as it was before
+    the tail became a SPAdaIN with a one-hot frame condition)."""
+    F = torch.nn.functional
+    h = F.relu(ex.norm2(ex.conv2(F.relu(ex.norm1(ex.conv1(frames))))))
+    return F.relu(F.instance_norm(ex.conv3(h), eps=ex.norm3.eps) + embed.repeat(frames.shape[0] // embed.shape[0],
+                                                                                  1)[:, :, None])
+
+
+@pytest.mark.parametrize("T", [1, 3])
+@pytest.mark.parametrize("channels_last", [False, True], ids=["cfirst", "clast"])
+@pytest.mark.parametrize("backend", [REF, "triton"])
+def test_extractor_frame_embed_matches_formula(backend, channels_last, T):
+    """The extractor's tail (the frame's embedding added after the last instance norm, then the ReLU) through the
+    SPAdaIN op against the same math in torch's ops: float64 for the reference op; float32 for the Triton kernels
+    (the interpreter on CPU), within 2x plain float32's error against float64, and the embedding's gradient too."""
+    model = _small(backend=backend, max_frames=4)
+    ex, dtype = model.extractor, (torch.float64 if backend == REF else torch.float32)
+    frames = _randn(2 * T, 3, 37, seed=3)
+    embed = _randn(T, 32, seed=4)
+    want = _extractor_formula(ex.double(), frames.double(), embed.double())
+    e = embed.double().requires_grad_()
+    _extractor_formula(ex, frames.double(), e).square().sum().backward()
+    g64 = e.grad
+    ex.to(dtype)
+    e = embed.to(dtype).clone().requires_grad_()
+    got = ex(frames.to(dtype), e, channels_last=channels_last)
+    got.square().sum().backward()
+    if dtype == torch.float64:
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(e.grad, g64, rtol=1e-10, atol=1e-10)
+        return
+    e32 = embed.clone().requires_grad_()  # embed itself never requires grad
+    plain = _extractor_formula(ex, frames, e32)
+    plain.square().sum().backward()
+    assert (got.double() - want).abs().max() <= 2 * (plain.double() - want).abs().max() + 1e-6
+    assert (e.grad.double() - g64).abs().max() <= 2 * (e32.grad.double() - g64).abs().max() + 1e-5
+
+
+def test_extractor_frame_embed_gradcheck():
+    """gradcheck (float64) of the extractor's output in its input frames and the frame embeddings."""
+    model = _small(max_frames=4).double()
+    frames = _randn(4, 3, 7, seed=5, dtype=torch.float64).requires_grad_()
+    embed = _randn(2, 32, seed=6, dtype=torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(lambda f, e: model.extractor(f, e), (frames, embed))
+
+
+@pytest.mark.parametrize("kw,pattern", [
+    (dict(embed=(2, 32), B=3), "T dividing"),
+    (dict(embed=(3, 16), B=3), "C the channels"),
+])
+def test_extractor_bad_frame_embed(kw, pattern):
+    model = _small()
+    with pytest.raises(ValueError, match=pattern):
+        model.extractor(_randn(kw["B"], 3, 7), _randn(*kw["embed"]))
+
+
 # ---------------------------------------------------------------- vertex-order symmetry
 
 def test_vertex_order_equivariance():
@@ -269,6 +326,7 @@ def test_gpu_channels_last_model_matches_channels_first(dtype):
 
 def test_backend_is_passed_through():
     model = _small()
+    assert model.extractor.backend == REF
     for block in model.encoders:
         assert block.attention.backend == REF
         assert all(s.backend == REF for s in (block.spadain_block.spadain1, block.spadain_block.spadain2,
