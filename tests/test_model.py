@@ -156,6 +156,39 @@ def test_extractor_frame_embed_matches_formula(backend, channels_last, T):
     assert (e.grad.double() - g64).abs().max() <= 2 * (e32.grad.double() - g64).abs().max() + 1e-5
 
 
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16], ids=str)
+def test_gpu_extractor_frame_embed_channels_last(dtype):
+    """On CUDA at the paper's width and V = 6,890, B = 6 (T = 3): the channels-last tail writes channels-last
+    features, within 2x plain PyTorch's error (same dtype, autocast for the half types) against float64, and so
+    does the embeddings' gradient (norm-wise)."""
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    model = _small(feat_channels=1024, encoder_channels=PAPER, backend=None).cuda()
+    ex = model.extractor
+    frames, embed = _randn(6, 3, 6890, seed=3).cuda(), _randn(3, 1024, seed=4).cuda()
+    e64 = embed.double().requires_grad_()
+    ex64 = AniFormer(feat_channels=1024, encoder_channels=PAPER, backend=REF).extractor.cuda().double()
+    ex64.load_state_dict(ex.state_dict())
+    want = _extractor_formula(ex64, frames.double(), e64)
+    want.square().sum().backward()
+    want, g64 = want.detach(), e64.grad
+    half = dtype != torch.float32
+    errs = []
+    for run in (lambda e: ex(frames, e, channels_last=True), lambda e: _extractor_formula(ex, frames, e)):
+        e = embed.clone().requires_grad_()
+        with torch.autocast("cuda", dtype=dtype, enabled=half):
+            out = run(e)
+        out.float().square().sum().backward()
+        errs.append(((out.double() - want).abs().max().item(), ((e.grad.double() - g64).norm() / g64.norm()).item(),
+                     out))
+    (err, gerr, out), (perr, pgerr, _) = errs
+    if half:
+        assert ak.is_channels_last(out)
+    assert err <= 2 * perr + 1e-6, (err, perr)
+    assert gerr <= 2 * pgerr + 1e-6, (gerr, pgerr)
+
+
 def test_extractor_frame_embed_gradcheck():
     """gradcheck (float64) of the extractor's output in its input frames and the frame embeddings."""
     model = _small(max_frames=4).double()
