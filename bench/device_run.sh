@@ -23,6 +23,7 @@
 #                                    #   the profile at 6,890 (~10 min)
 #   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite>` for each of $SUITES (default: all four),
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
+#   bash bench/device_run.sh headline # issues 5/7: model (bf16 with torch.compile, TF32), train, profile at 6,890
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
@@ -33,7 +34,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -246,6 +247,15 @@ case "$phase" in
     step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --parallel ${PARALLEL:-6} \
       --pairs 64 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
       --workers 2 --log-every 50 --save-every 500 ;;
+  headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
+    # torch.compile included; then TF32, never run before), the training step's suite, the profile breakdown
+    step 170 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 --out "$R/bench-model"
+    step 80 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 --skip '*compile' \
+      --out "$R/bench-model-tf32"
+    step 150 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 --out "$R/bench-train"
+    profile_6890 60 lib-auto
+    step 90 long python -m bench model --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
+      --out "$R/bench-model-27554" ;;
   gputests)  # every GPU test (`-m gpu`, all files) in one call: the node ids dealt round-robin to $SHARDS processes
     # (default 5), so each shard gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the
     # set (each phase ran a selection and ran out of time in autotuning). The tests tune under each other's load,
@@ -261,6 +271,6 @@ case "$phase" in
       step "${LIMIT:-560}" "gpu-shard$i" $PYTEST_GPU --durations=15 "${ids[@]}" &
     done
     wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" . ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
