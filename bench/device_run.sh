@@ -248,14 +248,14 @@ case "$phase" in
       --pairs 64 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
       --workers 2 --log-every 50 --save-every 500 ;;
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
-    # torch.compile included; then TF32, never run before), the training step's suite, the profile breakdown
-    step 170 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 --out "$R/bench-model"
-    step 80 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 --skip '*compile' \
-      --out "$R/bench-model-tf32"
-    step 150 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 --out "$R/bench-train"
-    profile_6890 60 lib-auto
-    step 90 long python -m bench model --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
-      --out "$R/bench-model-27554" ;;
+    # torch.compile included; then TF32, never run before), the training step against plain and torch.compile,
+    # the profile breakdown (V = 27,554: the `long` and `fixes` phases)
+    step 150 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 --out "$R/bench-model"
+    step 60 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 \
+      --only plain,lib-auto,lib-auto-graph --out "$R/bench-model-tf32"
+    step 120 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 \
+      --only plain,compile,lib-auto,lib-auto-graph --out "$R/bench-train"
+    profile_6890 50 lib-auto ;;
   gputests)  # every GPU test (`-m gpu`, all files) in one call: the node ids dealt round-robin to $SHARDS processes
     # (default 5), so each shard gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the
     # set (each phase ran a selection and ran out of time in autotuning). The tests tune under each other's load,
