@@ -24,6 +24,7 @@
 #   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite>` for each of $SUITES (default: all four),
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh headline # issues 5/7: model (bf16 with torch.compile, TF32), train, profile at 6,890
+#   bash bench/device_run.sh combo    # one call: attention and model GPU tests (~5 min), then the model at 6,890
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
@@ -34,7 +35,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -89,6 +90,21 @@ train_6890() { step "$1" train python -m bench train --V 6890 --batch 2 --dtype 
 # profile_6890 LIMIT IMPLS
 profile_6890() { step "$1" profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl "$2" \
   --out "$R/profile"; }
+# gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
+# (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
+# phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
+# choices live in a cache of their own (seeded from the carried pack, never saved into the results).
+gpu_shards() { local t=$1; shift; local n=${SHARDS:-5} i
+  export TRITON_CACHE_DIR=/tmp/triton-tests NO_TUNING_SAVE=1
+  bash bench/tuning_cache.sh restore "$GPU"
+  python -m pytest -q --collect-only -m gpu -p no:cacheprovider "$@" | grep '::' > "$R/gpu-ids.txt"
+  echo "== $(wc -l < "$R/gpu-ids.txt") GPU tests in $n shards"
+  for i in $(seq 0 $((n - 1))); do
+    awk -v n="$n" -v i="$i" 'NR % n == i' "$R/gpu-ids.txt" > "$R/gpu-shard$i.txt"
+    mapfile -t ids < "$R/gpu-shard$i.txt"   # node ids hold [ ]: an array, never glob-expanded
+    step "$t" "gpu-shard$i" $PYTEST_GPU --durations=15 "${ids[@]}" &
+  done
+  wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" .; }
 case "$phase" in
   tests)   # the SPAdaIN tests (both layouts, both backends: issue 3), then the model's. On a cold H200 (seventh
     # session) the SPAdaIN selection needed 147 s for 115 of its 117 tests (compiling), 43 s warm; the attention
@@ -256,21 +272,18 @@ case "$phase" in
     step 120 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 \
       --only plain,compile,lib-auto,lib-auto-graph --out "$R/bench-train"
     profile_6890 50 lib-auto ;;
-  gputests)  # every GPU test (`-m gpu`, all files) in one call: the node ids dealt round-robin to $SHARDS processes
-    # (default 5), so each shard gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the
-    # set (each phase ran a selection and ran out of time in autotuning). The tests tune under each other's load,
-    # so their choices live in a cache of their own (seeded from the carried pack, never saved into the results).
-    export TRITON_CACHE_DIR=/tmp/triton-tests NO_TUNING_SAVE=1
-    bash bench/tuning_cache.sh restore "$GPU"
-    N=${SHARDS:-5}
-    python -m pytest -q --collect-only -m gpu -p no:cacheprovider tests | grep '::' > "$R/gpu-ids.txt"
-    echo "== $(wc -l < "$R/gpu-ids.txt") GPU tests in $N shards"
-    for i in $(seq 0 $((N - 1))); do
-      awk -v n="$N" -v i="$i" 'NR % n == i' "$R/gpu-ids.txt" > "$R/gpu-shard$i.txt"
-      mapfile -t ids < "$R/gpu-shard$i.txt"   # node ids hold [ ]: an array, never glob-expanded
-      step "${LIMIT:-560}" "gpu-shard$i" $PYTEST_GPU --durations=15 "${ids[@]}" &
-    done
-    wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" . ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|stash)"; exit 2 ;;
+  gputests)  # every GPU test (`-m gpu`, all files) in one call (see gpu_shards)
+    gpu_shards "${LIMIT:-560}" tests ;;
+  combo)  # when one call is all there is: the GPU tests of the attention op and the model (sharded, see
+    # gpu_shards), then the headline's model rows at 6,890 (bf16 and TF32) and the graphed training step
+    gpu_shards "${LIMIT:-280}" tests/test_attention_chunked.py tests/test_attention_triton.py tests/test_model.py
+    unset TRITON_CACHE_DIR NO_TUNING_SAVE
+    step 120 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 \
+      --only plain,compile,lib-auto,lib-auto-graph --out "$R/bench-model"
+    step 50 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 \
+      --only plain,lib-auto,lib-auto-graph --out "$R/bench-model-tf32"
+    step 70 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto-graph \
+      --out "$R/bench-train" ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
