@@ -126,13 +126,17 @@ def _extractor_formula(ex, frames, embed):
                                                                                   1)[:, :, None])
 
 
-@pytest.mark.parametrize("T", [1, 3])
+@pytest.mark.parametrize("T", [1, 3, 10])   # 10: past the one-hot condition's frames, torch's ops
 @pytest.mark.parametrize("channels_last", [False, True], ids=["cfirst", "clast"])
 @pytest.mark.parametrize("backend", [REF, "triton"])
-def test_extractor_frame_embed_matches_formula(backend, channels_last, T):
+def test_extractor_frame_embed_matches_formula(backend, channels_last, T, monkeypatch):
     """The extractor's tail (the frame's embedding added after the last instance norm, then the ReLU) through the
     SPAdaIN op against the same math in torch's ops: float64 for the reference op; float32 for the Triton kernels
-    (the interpreter on CPU), within 2x plain float32's error against float64, and the embedding's gradient too."""
+    (the interpreter on CPU), within 2x plain float32's error against float64, and the embedding's gradient too.
+    Up to 8 frames the tail is one SPAdaIN call, beyond that torch's ops."""
+    import aniformer.model as model_module
+    calls = []
+    monkeypatch.setattr(model_module, "spadain", lambda *a, **k: calls.append(1) or ak.spadain(*a, **k))
     model = _small(backend=backend, max_frames=4)
     ex, dtype = model.extractor, (torch.float64 if backend == REF else torch.float32)
     frames = _randn(2 * T, 3, 37, seed=3)
@@ -145,6 +149,7 @@ def test_extractor_frame_embed_matches_formula(backend, channels_last, T):
     e = embed.to(dtype).clone().requires_grad_()
     got = ex(frames.to(dtype), e, channels_last=channels_last)
     got.square().sum().backward()
+    assert len(calls) == (T <= 8)
     if dtype == torch.float64:
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(e.grad, g64, rtol=1e-10, atol=1e-10)
