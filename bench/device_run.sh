@@ -276,7 +276,8 @@ case "$phase" in
     gpu_shards "${LIMIT:-560}" tests ;;
   combo)  # when one call is all there is: the GPU tests of the attention op and the model (sharded, see
     # gpu_shards), then the headline's model rows at 6,890 (bf16 and TF32) and the graphed training step
-    gpu_shards "${LIMIT:-280}" tests/test_attention_chunked.py tests/test_attention_triton.py tests/test_model.py
+    gpu_shards "${LIMIT:-280}" tests/test_attention_chunked.py tests/test_attention_triton.py tests/test_model.py \
+      tests/test_inference.py
     unset TRITON_CACHE_DIR NO_TUNING_SAVE
     step 120 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 \
       --only plain,compile,lib-auto,lib-auto-graph --out "$R/bench-model"
