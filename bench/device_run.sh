@@ -25,6 +25,7 @@
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh headline # issues 5/7: model (bf16 with torch.compile, TF32), train, profile at 6,890
 #   bash bench/device_run.sh combo    # one call: attention and model GPU tests (~5 min), then the model at 6,890
+#   bash bench/device_run.sh mini     # ~4 min: the extractor's GPU tests, inference at 6,890 in bf16 and TF32
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
@@ -35,7 +36,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -69,7 +70,7 @@ else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
-[ "$phase" != train ] && [ "$phase" != spread ] && step 40 backends python - <<'PY'
+[ "$phase" != train ] && [ "$phase" != spread ] && [ "$phase" != mini ] && step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
 print(ak.explain_backend("spadain", x, c.bfloat16()))
@@ -285,6 +286,13 @@ case "$phase" in
       --only plain,lib-auto,lib-auto-graph --out "$R/bench-model-tf32"
     step 70 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto-graph \
       --out "$R/bench-train" ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|stash)"; exit 2 ;;
+  mini)  # the least a short call can check (~4 min): the extractor tail's GPU tests and the channels-last model
+    # test, then inference at 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target)
+    step 70 gpu-extractor $PYTEST_GPU tests/test_model.py -k "gpu_extractor or gpu_channels_last_model"
+    step 80 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
+      --out "$R/bench-model"
+    step 60 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 --only plain,lib-auto-graph \
+      --out "$R/bench-model-tf32" ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
