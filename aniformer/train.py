@@ -5,7 +5,9 @@ Recipe (defaults of :class:`TrainConfig`): Adam, lr 5e-5, batch 2 (per process),
 paper's architecture (``pool=None``: driving and target meshes in one template vertex order, so pairs are not
 shuffled; ``pool="max"`` is order-free and trains on independently shuffled vertex orders), constant learning rate
 (``lr_schedule="cosine"`` decays it to 0 over the run).
-``bf16`` runs the model's forward under ``torch.autocast(bfloat16)``; the losses are computed in float32. ``backend``
+``bf16`` runs the model's forward under ``torch.autocast(bfloat16)``; the losses are computed in float32. ``fp64`` runs
+everything (model, data, losses, Adam) in float64: the oracle against which float32 and bf16 training are judged
+(how far a path's final PMD moves from float64's is what rounding alone does to a run). ``backend``
 ``auto`` lets aniformer_kernels take the fused kernels wherever they can run, ``reference`` forces plain PyTorch.
 
 What a run writes under ``out``:
@@ -72,6 +74,7 @@ class TrainConfig:
     epochs: int = 200
     steps: Optional[int] = None                # stop after this many optimizer steps in total (None: run all epochs)
     bf16: bool = False
+    fp64: bool = False                         # the whole run in float64 (slow; see the module docstring)
     seed: int = 0
     # run
     device: str = "auto"
@@ -309,6 +312,9 @@ def _check_cuda_graph(cfg: TrainConfig, device: torch.device, world: int) -> Non
 def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, device: torch.device) -> dict:
     lr_at(cfg, 0, 1)   # an unknown schedule fails here, before any data is made
     _check_cuda_graph(cfg, device, world)
+    if cfg.fp64 and (cfg.bf16 or cfg.cuda_graph):
+        raise ValueError("fp64 is the float64 oracle run: it cannot be combined with bf16 or cuda_graph")
+    dtype = torch.float64 if cfg.fp64 else torch.float32
     main = rank == 0
     os.makedirs(cfg.out, exist_ok=True)
     ckpt_path = os.path.join(cfg.out, CHECKPOINT_NAME)
@@ -330,7 +336,7 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
     if cfg.origin is None:
         cfg.origin = data_origin(bodies)
     dataset = training_set(cfg, bodies)
-    model = build_model(cfg).to(device)
+    model = build_model(cfg).to(device=device, dtype=dtype)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, epoch, done_in_epoch, elapsed0 = 0, 0, 0, 0.0
     if state is not None:
@@ -391,9 +397,9 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
                                 sampler=_SkipSampler(sampler, done_in_epoch * cfg.batch_size),
                                 pin_memory=device.type == "cuda")
             for batch in loader:
-                driving = batch["driving"].to(device, non_blocking=True).float()
-                target = batch["target"].to(device, non_blocking=True).float()
-                gt = batch["gt"].to(device, non_blocking=True).float()
+                driving = batch["driving"].to(device, dtype, non_blocking=True)
+                target = batch["target"].to(device, dtype, non_blocking=True)
+                gt = batch["gt"].to(device, dtype, non_blocking=True)
                 faces = batch["faces"].to(device, non_blocking=True)
                 if cfg.cuda_graph and graphed is None:
                     from .inference import graphed_for_training

@@ -5,11 +5,14 @@ with ``python -m aniformer eval``; a path is a name and the extra training flags
 
 * ``fp32`` -- ``--backend reference`` in float32 (the oracle);
 * ``bf16`` -- ``--bf16`` with ``--backend auto`` (on a GPU the fused kernels; on a CPU the reference ops under
-  bfloat16 autocast, which measures bf16 rounding but not our kernels).
+  bfloat16 autocast, which measures bf16 rounding but not our kernels);
+* ``fp64`` -- ``--fp64`` (the reference ops, everything in float64; ask for it with ``--paths``): how far float32
+  itself ends from exact arithmetic, the yardstick for any same-seed gap.
 
 The report gives, per split, each run's PMD, each path's mean and sample standard deviation over the seeds, and
-for every seed the relative gap |bf16 - fp32| / fp32 of that same-seed pair. A same-seed gap is only evidence about
-the fast path where it is clearly larger than the spread between seeds of one path. Everything after ``--`` goes to
+for every seed and every path but fp32 the relative gap |path - fp32| / fp32 of that same-seed pair. A same-seed
+gap is only evidence about the fast path where it is clearly larger than the spread between seeds of one path and
+than the fp64-fp32 gap (rounding alone). Everything after ``--`` goes to
 ``aniformer train`` unchanged (the schedule).
 
     python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32] [--parallel 6] -- --steps 500 --vertices 400 ...
@@ -31,7 +34,8 @@ import sys
 import time
 from typing import Dict, List
 
-PATHS = {"fp32": ["--backend", "reference"], "bf16": ["--bf16", "--backend", "auto"]}
+PATHS = {"fp32": ["--backend", "reference"], "bf16": ["--bf16", "--backend", "auto"],
+         "fp64": ["--fp64", "--backend", "reference"]}
 
 
 def _run(cmd: List[str], log: str) -> None:
@@ -60,7 +64,8 @@ def train_and_eval(out: str, seed: int, path: str, train_args: List[str], pairs:
 
 
 def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) -> dict:
-    """Per split: each path's mean and sample std over seeds, and the same-seed relative gaps bf16 vs fp32."""
+    """Per split: each path's mean and sample std over seeds, and each other path's same-seed relative gaps to
+    fp32 (``same_seed_gap[path]``, one per seed)."""
     splits = [k for k in next(iter(next(iter(runs.values())).values())) if ":" not in k and k != "train_seconds"]
     out = {}
     for split in splits:
@@ -69,24 +74,27 @@ def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) ->
             vals = [by_seed[str(s)][split] for s in seeds]
             row[path] = {"mean": statistics.fmean(vals), "std": statistics.stdev(vals) if len(vals) > 1 else None,
                          "values": vals}
-        if {"fp32", "bf16"} <= set(runs):
-            row["same_seed_gap"] = [abs(runs["bf16"][str(s)][split] - runs["fp32"][str(s)][split])
-                                    / runs["fp32"][str(s)][split] for s in seeds]
+        if "fp32" in runs:
+            ref = runs["fp32"]
+            row["same_seed_gap"] = {path: [abs(by_seed[str(s)][split] - ref[str(s)][split]) / ref[str(s)][split]
+                                           for s in seeds] for path, by_seed in runs.items() if path != "fp32"}
         out[split] = row
     return out
 
 
 def markdown(summary: dict, seeds: List[int], paths: List[str]) -> str:
+    others = [p for p in paths if p != "fp32"] if "fp32" in paths else []
     lines = [f"PMD x 1e-4 per split; seeds {', '.join(map(str, seeds))}; mean ± sample std over seeds "
-             "(std / mean in brackets), and the same-seed gaps |bf16 - fp32| / fp32.", "",
-             "| split | " + " | ".join(paths) + " | same-seed gaps |", "| --- |" + " --: |" * (len(paths) + 1)]
+             "(std / mean in brackets), and the same-seed gaps |path - fp32| / fp32.", "",
+             "| split | " + " | ".join(paths + [f"same-seed gaps, {p}" for p in others]) + " |",
+             "| --- |" + " --: |" * (len(paths) + len(others))]
     for split, row in summary.items():
         cells = []
         for p in paths:
             m, s = row[p]["mean"], row[p]["std"]
             cells.append(f"{m:.2f}" + (f" ± {s:.2f} ({100 * s / m:.0f} %)" if s is not None else ""))
-        gaps = ", ".join(f"{100 * g:.1f} %" for g in row.get("same_seed_gap", []))
-        lines.append(f"| {split} | " + " | ".join(cells) + f" | {gaps or '—'} |")
+        cells += [", ".join(f"{100 * g:.1f} %" for g in row["same_seed_gap"][p]) for p in others]
+        lines.append(f"| {split} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -351,9 +351,15 @@ def test_seed_spread_summary_math():
     s = seed_spread.summarise(runs, [0, 1])
     assert list(s) == ["a"]
     assert s["a"]["fp32"]["mean"] == pytest.approx(12.0) and s["a"]["fp32"]["std"] == pytest.approx(8 ** 0.5)
-    assert s["a"]["same_seed_gap"] == pytest.approx([0.1, 0.0])
+    assert s["a"]["same_seed_gap"] == {"bf16": pytest.approx([0.1, 0.0])}
     md = seed_spread.markdown(s, [0, 1], ["fp32", "bf16"])
     assert "| a | 12.00 ± 2.83 (24 %) | 12.50 ± 2.12 (17 %) | 10.0 %, 0.0 % |" in md
+    runs["fp64"] = {"0": {"a": 12.0, "baseline:a": 50.0}, "1": {"a": 7.0, "baseline:a": 50.0}}
+    s = seed_spread.summarise(runs, [0, 1])
+    assert s["a"]["same_seed_gap"] == {"bf16": pytest.approx([0.1, 0.0]), "fp64": pytest.approx([0.2, 0.5])}
+    md = seed_spread.markdown(s, [0, 1], ["fp32", "bf16", "fp64"])
+    assert "| split | fp32 | bf16 | fp64 | same-seed gaps, bf16 | same-seed gaps, fp64 |" in md
+    assert "| 10.0 %, 0.0 % | 20.0 %, 50.0 % |" in md
 
 
 def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
@@ -369,7 +375,7 @@ def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
     report = json.loads((tmp_path / "seed_spread.json").read_text())
     assert set(report["runs"]) == {"fp32", "bf16"} and report["complete"] and report["failed"] == []
     for split, row in report["summary"].items():
-        assert row["fp32"]["std"] is None and len(row["same_seed_gap"]) == 1
+        assert row["fp32"]["std"] is None and len(row["same_seed_gap"]["bf16"]) == 1
         assert all(math.isfinite(v) and v > 0 for p in ("fp32", "bf16") for v in row[p]["values"])
     assert (tmp_path / "seed_spread.md").read_text().startswith("PMD x 1e-4 per split")
 

@@ -192,6 +192,21 @@ def test_bf16_autocast_and_the_paper_architecture_train(tmp_path):
         cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--shuffle", "yes", *args])
 
 
+def test_fp64_training_runs_in_float64_and_loads_for_eval(tmp_path):
+    """--fp64 trains the model in float64 (its checkpoint's weights are float64) and the checkpoint evaluates like
+    any other (load_model casts it to float32); combined with --bf16 it is a clear error."""
+    args = [a for a in TINY if a not in ("--pool", "max")]
+    assert cli.main(["train", "--out", str(tmp_path), "--steps", "2", "--fp64", *args]) == 0
+    ckpt = load_checkpoint(str(tmp_path / "checkpoint.pt"))
+    assert ckpt["config"]["fp64"] and all(v.dtype == torch.float64 for v in ckpt["model"].values()
+                                          if v.is_floating_point())
+    assert all(np.isfinite(r["loss"]) for r in read_log(tmp_path / "log.csv"))
+    model, _, _ = load_model(str(tmp_path / "checkpoint.pt"))
+    assert next(model.parameters()).dtype == torch.float32
+    with pytest.raises(ValueError, match="fp64"):
+        cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--fp64", "--bf16", *args])
+
+
 def test_cuda_graph_training_refuses_what_it_cannot_do(tmp_path):
     """--cuda-graph needs CUDA and one process, and is not combined with encoder checkpointing: each is a clear
     error before any data is made."""
