@@ -111,8 +111,9 @@ def _is_available(impl: Impl) -> Optional[str]:
 
 
 def requested_backend(backend: Optional[str] = None) -> str:
-    """The backend asked for: the argument if given and not None, else the environment variable, else auto."""
-    choice = backend if backend is not None else os.environ.get(ENV_VAR, "auto")
+    """The backend asked for: the argument if given and not None, else the environment variable (set and not
+    blank; ``ANIFORMER_KERNELS_BACKEND=`` in a shell reads as unset), else auto."""
+    choice = backend if backend is not None else (os.environ.get(ENV_VAR, "").strip() or "auto")
     choice = choice.strip().lower()
     if choice not in _CHOICES:
         source = "backend" if backend is not None else ENV_VAR

@@ -139,6 +139,9 @@ def test_patched_model_runs_through_the_dispatcher(monkeypatch):
     monkeypatch.setenv(ak.ENV_VAR, "no-such-backend")
     with pytest.raises(ValueError, match=ak.ENV_VAR):
         model(driving, target)
+    monkeypatch.setenv(ak.ENV_VAR, " ")                          # blank, as `VAR= cmd` leaves it: auto
+    assert ak._dispatch.requested_backend() == "auto"
+    model(driving, target)
 
 
 def test_patch_recognises_structure_not_names():
