@@ -259,9 +259,11 @@ case "$phase" in
   spread)  # issue 4's criterion against the run-to-run spread: `train`'s schedule for every seed in $SEEDS on both
     # paths (fused bf16, reference fp32), $PARALLEL runs at once (default all six: at 2,048 vertices one run keeps
     # the H100 busy for a fraction of each ~40 ms step, so six share it), each checkpoint evaluated in fp32 on 64
-    # pairs per split; bench/seed_spread.py writes the per-seed table after every finished run.
+    # pairs per split; bench/seed_spread.py writes the per-seed table after every finished run. SPREAD_PATHS="fp32
+    # fp64 bf16" adds the float64 runs (the rounding floor of a same-seed gap).
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
-    step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --parallel ${PARALLEL:-6} \
+    step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --paths ${SPREAD_PATHS:-fp32 bf16} \
+      --parallel ${PARALLEL:-6} \
       --pairs 64 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
       --workers 2 --log-every 50 --save-every 500 ;;
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
