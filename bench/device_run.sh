@@ -91,6 +91,10 @@ train_6890() { step "$1" train python -m bench train --V 6890 --batch 2 --dtype 
 # profile_6890 LIMIT IMPLS
 profile_6890() { step "$1" profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl "$2" \
   --out "$R/profile"; }
+# suite_6890 LIMIT SUITE DTYPE [IMPLS]: `python -m bench SUITE` at V = 6,890, B = 2 (all impls unless IMPLS)
+suite_6890() { local t=$1 suite=$2 dtype=$3 only=${4:-}
+  step "$t" "bench-$suite-$dtype" python -m bench "$suite" --V 6890 --batch 2 --dtype "$dtype" \
+    ${only:+--only "$only"} --out "$R/bench-$suite-$dtype"; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
 # (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
 # phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
@@ -269,11 +273,9 @@ case "$phase" in
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
     # torch.compile included; then TF32, never run before), the training step against plain and torch.compile,
     # the profile breakdown (V = 27,554: the `long` and `fixes` phases)
-    step 150 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 --out "$R/bench-model"
-    step 60 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 \
-      --only plain,lib-auto,lib-auto-graph --out "$R/bench-model-tf32"
-    step 120 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 \
-      --only plain,compile,lib-auto,lib-auto-graph --out "$R/bench-train"
+    suite_6890 150 model bf16
+    suite_6890 60 model tf32 plain,lib-auto,lib-auto-graph
+    suite_6890 120 train bf16 plain,compile,lib-auto,lib-auto-graph
     profile_6890 50 lib-auto ;;
   gputests)  # every GPU test (`-m gpu`, all files) in one call (see gpu_shards)
     gpu_shards "${LIMIT:-560}" tests ;;
@@ -282,19 +284,14 @@ case "$phase" in
     gpu_shards "${LIMIT:-280}" tests/test_attention_chunked.py tests/test_attention_triton.py tests/test_model.py \
       tests/test_inference.py
     unset TRITON_CACHE_DIR NO_TUNING_SAVE
-    step 120 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 \
-      --only plain,compile,lib-auto,lib-auto-graph --out "$R/bench-model"
-    step 50 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 \
-      --only plain,lib-auto,lib-auto-graph --out "$R/bench-model-tf32"
-    step 70 bench-train python -m bench train --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto-graph \
-      --out "$R/bench-train" ;;
+    suite_6890 120 model bf16 plain,compile,lib-auto,lib-auto-graph
+    suite_6890 50 model tf32 plain,lib-auto,lib-auto-graph
+    suite_6890 70 train bf16 plain,lib-auto-graph ;;
   mini)  # the least a short call can check (~4 min): the extractor tail's GPU tests and the channels-last model
     # test, then inference at 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target)
     step 70 gpu-extractor $PYTEST_GPU tests/test_model.py -k "gpu_extractor or gpu_channels_last_model"
-    step 80 bench-model python -m bench model --V 6890 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
-      --out "$R/bench-model"
-    step 60 bench-model-tf32 python -m bench model --V 6890 --batch 2 --dtype tf32 --only plain,lib-auto-graph \
-      --out "$R/bench-model-tf32" ;;
+    suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
+    suite_6890 60 model tf32 plain,lib-auto-graph ;;
   *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
