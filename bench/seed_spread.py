@@ -7,7 +7,7 @@ with ``python -m aniformer eval``; a path is a name and the extra training flags
 * ``bf16`` -- ``--bf16`` with ``--backend auto`` (on a GPU the fused kernels; on a CPU the reference ops under
   bfloat16 autocast, which measures bf16 rounding but not our kernels);
 * ``fp64`` -- ``--fp64`` (the reference ops, everything in float64; ask for it with ``--paths``): how far float32
-  itself ends from exact arithmetic, the yardstick for any same-seed gap.
+  itself ends from nearly exact arithmetic, the yardstick for any same-seed gap.
 
 The report gives, per split, each run's PMD, each path's mean and sample standard deviation over the seeds, and
 for every seed and every path but fp32 the relative gap |path - fp32| / fp32 of that same-seed pair. A same-seed
