@@ -82,19 +82,20 @@ PYTEST_GPU="python -m pytest -q -rf -m gpu -p no:cacheprovider"
 spadain_tests() { step "$1" gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py; }
 attn_sweep() { step "$1" attn-chunked python bench/attention_chunked_gpu.py --quick --reps 5 \
   --out "$R/attention_chunked_v3.json"; }
+# bench_6890 LIMIT NAME SUITE OUT [ARGS...]: `python -m bench SUITE ARGS` at V = 6,890, B = 2, logged as NAME,
+# results under $R/OUT; the three below are its uses
+bench_6890() { local t=$1 name=$2 suite=$3 out=$4; shift 4
+  step "$t" "$name" python -m bench "$suite" --V 6890 --batch 2 "$@" --out "$R/$out"; }
 # model_6890 LIMIT [bench selection, default: --skip '*compile']
 model_6890() { local t=$1; shift; [ $# -gt 0 ] || set -- --skip '*compile'
-  step "$t" model python -m bench model --V 6890 --batch 2 --dtype bf16 "$@" --out "$R"; }
+  bench_6890 "$t" model model . --dtype bf16 "$@"; }
 # train_6890 LIMIT [impls, default plain,lib-auto,lib-auto-graph]
-train_6890() { step "$1" train python -m bench train --V 6890 --batch 2 --dtype bf16 \
-  --only "${2:-plain,lib-auto,lib-auto-graph}" --out "$R/train"; }
+train_6890() { bench_6890 "$1" train train train --dtype bf16 --only "${2:-plain,lib-auto,lib-auto-graph}"; }
 # profile_6890 LIMIT IMPLS
 profile_6890() { step "$1" profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl "$2" \
   --out "$R/profile"; }
-# suite_6890 LIMIT SUITE DTYPE [IMPLS]: `python -m bench SUITE` at V = 6,890, B = 2 (all impls unless IMPLS)
-suite_6890() { local t=$1 suite=$2 dtype=$3 only=${4:-}
-  step "$t" "bench-$suite-$dtype" python -m bench "$suite" --V 6890 --batch 2 --dtype "$dtype" \
-    ${only:+--only "$only"} --out "$R/bench-$suite-$dtype"; }
+# suite_6890 LIMIT SUITE DTYPE [IMPLS]: SUITE in DTYPE (all impls unless IMPLS), results under $R/bench-SUITE-DTYPE
+suite_6890() { bench_6890 "$1" "bench-$2-$3" "$2" "bench-$2-$3" --dtype "$3" ${4:+--only "$4"}; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
 # (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
 # phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
