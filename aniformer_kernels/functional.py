@@ -41,9 +41,11 @@ def vertex_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, scale
 POINTWISE_GEMM_MIN_CHANNELS = 512
 
 
-def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:
+def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None, *,
+                   residual: Optional[torch.Tensor] = None) -> torch.Tensor:
     """1x1 conv over vertices: ``(B, Cin, V)`` with ``weight`` ``(Cout, Cin)`` or ``(Cout, Cin, 1)`` -> ``(B, Cout,
-    V)``, ``out[b] = weight @ x[b] + bias``; the same math as ``F.conv1d(x, weight, bias)``.
+    V)``, ``out[b] = weight @ x[b] + bias (+ residual[b])``; the same math as ``F.conv1d(x, weight, bias)``, plus
+    ``residual`` (``(B, Cout, V)``) when given.
 
     The layout follows x. A *channels-last* x (:func:`is_channels_last`: memory ``(B, V, Cin)``, as the fast model
     keeps its activations) on CUDA in half precision (or TF32, see :func:`_pointwise_as_gemm`) is one ``F.linear``
@@ -54,12 +56,27 @@ def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.T
     1024, bench/conv_layout_gpu.py): cuDNN's conv1d ran at 189 TFLOP/s, the GEMM on channels-last data at 703
     (512: 121 vs 510; 256: 75 vs 143), because a row length of 6,890 elements takes cuBLAS and cuDNN off their
     aligned paths; the two copies (2 x B*V*(Cin + Cout) elements read and written) are cheaper than that difference
-    from C = 512 up."""
+    from C = 512 up.
+
+    ``residual``: on the GEMM path with x and residual both channels-last the add is the GEMM's own epilogue
+    (``addmm``: ``C = residual + x^T W^T``, one rounding to the dtype, no separate pass over the output); with a bias
+    as well the bias is one more pass (a caller that owns both folds the bias into whatever produced the residual,
+    as :class:`~aniformer_kernels.SPAdaINResBlock` does). Elsewhere it is an add after the conv."""
     w = weight[..., 0] if weight.dim() == 3 else weight
+    B, _, V = x.shape
+    if residual is not None and tuple(residual.shape) != (B, w.shape[0], V):
+        raise ValueError(f"residual must be (B, Cout, V) = {(B, w.shape[0], V)}, got {tuple(residual.shape)}")
     if _pointwise_as_gemm(x, w):
+        cl = is_channels_last(x)
+        if residual is not None and cl and is_channels_last(residual):
+            out = torch.addmm(_rows(residual), _rows(x), w.t())
+            out = (out if bias is None else out + bias).view(B, V, -1).transpose(1, 2)
+            return out
         out = F.linear(x.transpose(1, 2), w, bias).transpose(1, 2)
-        return out if is_channels_last(x) else out.contiguous()
-    return F.conv1d(x, w[:, :, None], bias)
+        out = out if cl else out.contiguous()
+    else:
+        out = F.conv1d(x, w[:, :, None], bias)
+    return out if residual is None else out + residual
 
 
 def pointwise_conv_split(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],

@@ -17,8 +17,8 @@ class Conv1x1(nn.Conv1d):
     def __init__(self, in_channels: int, out_channels: int, bias: bool = True):
         super().__init__(in_channels, out_channels, kernel_size=1, bias=bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return pointwise_conv(x, self.weight, self.bias)
+    def forward(self, x: torch.Tensor, residual: Optional[torch.Tensor] = None) -> torch.Tensor:
+        return pointwise_conv(x, self.weight, self.bias, residual=residual)
 
 
 class VertexSelfAttention(nn.Module):
@@ -85,7 +85,8 @@ class SPAdaINResBlock(nn.Module):
     """``conv2(relu(spadain2(conv1(relu(spadain1(x))))) + conv_res(relu(spadain_res(x)))``, all SPAdaINs on cond.
 
     spadain1 and spadain_res run as one :func:`spadain_dual` (one normalisation of x for both; spadain1's eps and
-    backend serve both, as the constructor gives them the same)."""
+    backend serve both, as the constructor gives them the same). The final add is conv2's GEMM epilogue
+    (:func:`pointwise_conv`'s ``residual``), with conv2's bias added in conv_res instead (the same sum)."""
 
     def __init__(self, cond_channels: int, channels: int, *, eps: float = 1e-5, backend: Optional[str] = None):
         super().__init__()
@@ -100,5 +101,10 @@ class SPAdaINResBlock(nn.Module):
         # spadain1 and spadain_res normalise the same x: one fused op serves both (x read once).
         a, r = self.spadain1, self.spadain_res
         h, res = spadain_dual(x, cond, a.params(), r.params(), eps=a.eps, relu=True, backend=a.backend)
-        out = self.conv2(self.spadain2(self.conv1(h), cond, relu=True))
-        return out + self.conv_res(res)
+        skip = pointwise_conv(res, self.conv_res.weight, _add(self.conv_res.bias, self.conv2.bias))
+        return pointwise_conv(self.spadain2(self.conv1(h), cond, relu=True), self.conv2.weight, residual=skip)
+
+
+def _add(a: Optional[torch.Tensor], b: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+    """a + b where None counts as zero (a bias that is absent)."""
+    return b if a is None else a if b is None else a + b

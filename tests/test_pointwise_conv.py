@@ -63,6 +63,64 @@ def test_gradients_through_the_gemm_path(monkeypatch):
 
 
 @pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("layouts", [("channels-last", "channels-last"), ("channels-last", "channels-first"),
+                                     ("channels-first", "channels-last"), ("channels-first", "channels-first")])
+@pytest.mark.parametrize("gemm", [False, True])
+def test_residual_equals_conv_plus_residual_and_its_gradients(gemm, layouts, bias, monkeypatch):
+    """``residual=r``: the value and every gradient (x, weight, bias, r) of conv1d(x) + r in float64, whichever
+    layouts x and r have (both channels-last on the GEMM path: the add inside ``addmm``; the others an add after);
+    the output keeps x's layout on the GEMM path; gradcheck through each path."""
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: gemm)
+    g = torch.Generator().manual_seed(len(layouts[0]) + 2 * bias + gemm)
+    make = {"channels-last": ak.to_channels_last, "channels-first": lambda t: t.contiguous()}
+    x = make[layouts[0]](torch.randn(3, 6, 11, generator=g, dtype=torch.float64)).requires_grad_()
+    r = make[layouts[1]](torch.randn(3, 4, 11, generator=g, dtype=torch.float64)).requires_grad_()
+    w = torch.randn(4, 6, 1, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(4, generator=g, dtype=torch.float64, requires_grad=True) if bias else None
+    out = ak.pointwise_conv(x, w, b, residual=r)
+    want = F.conv1d(x, w, b) + r
+    torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
+    if gemm:
+        assert ak.is_channels_last(out) == (layouts[0] == "channels-last")
+    leaves = [t for t in (x, w, b, r) if t is not None]
+    dy = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    for got, ref in zip(torch.autograd.grad(out, leaves, dy), torch.autograd.grad(want, leaves, dy)):
+        torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda x, w, r: ak.pointwise_conv(x, w, b, residual=r), (x, w, r))
+
+
+def test_residual_of_the_wrong_shape_is_an_error_naming_it():
+    x, w = torch.randn(2, 6, 5), torch.randn(4, 6)
+    for bad in (torch.randn(2, 6, 5), torch.randn(2, 4, 4), torch.randn(4, 5)):
+        with pytest.raises(ValueError, match="residual"):
+            ak.pointwise_conv(x, w, residual=bad)
+
+
+def test_residual_block_adds_inside_conv2_with_the_same_result(monkeypatch):
+    """SPAdaINResBlock's final add runs as conv2's residual (conv2's bias moved into conv_res): its output and
+    gradients equal the block's written-out formula, conv2(h2) + conv_res(res), in float64 (reference ops)."""
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: True)
+    torch.manual_seed(0)
+    block = ak.SPAdaINResBlock(3, 8, backend="reference").double()
+    x = ak.to_channels_last(torch.randn(2, 8, 13, dtype=torch.float64))
+    cond = torch.randn(2, 3, 13, dtype=torch.float64)
+    calls = []
+    monkeypatch.setattr(torch, "addmm", lambda *a, **k: calls.append(1) or torch.ops.aten.addmm(*a, **k))
+    out = block(x, cond)
+    assert calls, "conv2's GEMM took the residual"
+    h, res = (ak.spadain(x, cond, *m.params(), relu=True, backend="reference") for m in (block.spadain1,
+                                                                                         block.spadain_res))
+    h2 = ak.spadain(F.conv1d(h, block.conv1.weight, block.conv1.bias), cond, *block.spadain2.params(), relu=True,
+                    backend="reference")
+    want = F.conv1d(h2, block.conv2.weight, block.conv2.bias) + F.conv1d(res, block.conv_res.weight,
+                                                                        block.conv_res.bias)
+    torch.testing.assert_close(out, want, rtol=1e-10, atol=1e-10)
+    params = list(block.parameters())
+    for got, ref in zip(torch.autograd.grad(out.sum(), params), torch.autograd.grad(want.sum(), params)):
+        torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("bias", [True, False])
 @pytest.mark.parametrize("layout", ["channels-first", "channels-last"])
 @pytest.mark.parametrize("gemm", [False, True])
 def test_split_matches_split_of_the_conv_and_its_gradients(gemm, layout, bias, monkeypatch):
@@ -168,5 +226,25 @@ def test_gpu_error_at_most_twice_conv1d(C, V, dtype):
             assert functional._pointwise_as_gemm(x, w[..., 0]) == (C >= 512)
             got = ak.pointwise_conv(x, w, b)
     assert got.dtype == dtype and got.is_contiguous()
+    e, ep = ((t.double() - want).abs().max().item() for t in (got, plain))
+    assert e <= 2 * ep + 1e-6, (e, ep)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("C,V", [(512, 6890), (256, 37)])
+def test_gpu_residual_in_the_gemm_epilogue(C, V, dtype):
+    """Channels-last x and residual: the add in addmm's epilogue, error against float64 at most twice that of
+    conv1d + add in the same dtype (float32 with TF32 matmuls allowed, against TF32 conv1d), output
+    channels-last."""
+    g = torch.Generator().manual_seed(C + V)
+    x, r = (ak.to_channels_last(torch.randn(6, C, V, generator=g).cuda().to(dtype)) for _ in range(2))
+    w = (torch.randn(C, C, generator=g) / C ** 0.5).cuda().to(dtype)
+    want = F.conv1d(x.double(), w.double()[..., None]) + r.double()
+    with matmul_tf32(dtype == torch.float32):
+        assert functional._pointwise_as_gemm(x, w)
+        got = ak.pointwise_conv(x, w, residual=r)
+        plain = F.conv1d(x, w[..., None]) + r
+    assert got.dtype == dtype and ak.is_channels_last(got)
     e, ep = ((t.double() - want).abs().max().item() for t in (got, plain))
     assert e <= 2 * ep + 1e-6, (e, ep)
