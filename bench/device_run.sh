@@ -283,7 +283,7 @@ case "$phase" in
   combo)  # when one call is all there is: the GPU tests of the attention op and the model (sharded, see
     # gpu_shards), then the headline's model rows at 6,890 (bf16 and TF32) and the graphed training step
     gpu_shards "${LIMIT:-280}" tests/test_attention_chunked.py tests/test_attention_triton.py tests/test_model.py \
-      tests/test_inference.py
+      tests/test_inference.py tests/test_pointwise_conv.py
     unset TRITON_CACHE_DIR NO_TUNING_SAVE
     suite_6890 120 model bf16 plain,compile,lib-auto,lib-auto-graph
     suite_6890 50 model tf32 plain,lib-auto,lib-auto-graph
