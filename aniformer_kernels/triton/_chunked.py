@@ -1116,7 +1116,13 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     accumulator is read and written per chunk instead of two, and two of the three GEMMs per chunk write the
     input dtype (cuBLAS's sm90 kernels; its float32-output ones are sm80's: 293 TFLOP/s at 6,890 on the H100).
     Same FLOPs; same roundings (every product accumulates in float32 and is rounded to the dtype once). One
-    batch element per group (``plan`` gives g = 1 whenever several chunks are needed)."""
+    batch element per group (``plan`` gives g = 1 whenever several chunks are needed).
+
+    The short chunk (V not a multiple of n) comes first, and its dv and dk GEMMs run over its keys rounded up to
+    ``PAD`` rows: the extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
+    overwrite (stream order). In the eleventh session's H100 profile (bf16, V = 6,890) the short last chunk's
+    GEMMs, 2,282 rows, ran on cuBLAS's sm80 kernels at 90 µs per call against 64 µs for the 2,304-row ones on
+    its sm90 kernels: a row count that is not a multiple of 8 takes cuBLAS off its aligned path."""
     B, C, V = q.shape
     Cv = v.shape[1]
     dq_acc = torch.empty((1, V, C), dtype=_acc_dtype(q.dtype), device=q.device)
@@ -1128,9 +1134,11 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
         dq_acc.zero_()
         # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already.
         tma = _use_tma(qg, kg, dog, vg)
-        for j0 in range(0, V, n):
-            nk = min(n, V - j0)
+        first = V - (-(-V // n) - 1) * n                  # the short chunk's keys (n if V divides)
+        for j0 in (0, *range(first, V, n)):
+            nk = first if j0 == 0 else n
             n_p = _round_up(nk, PAD)
+            m = n_p if j0 == 0 and first < V else nk       # the dv, dk GEMMs' rows (see above)
             # (1, V, n_p) views of the chunk buffers (n x Vp elements each, >= V x n_p)
             p = p_buf.view(-1)[:V * n_p].view(1, V, n_p)
             ds = ds_buf.view(-1)[:V * n_p].view(1, V, n_p)
@@ -1139,10 +1147,11 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
                 qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, nk, V, V, 0,
                 *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
                 C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(n_p), 8192), PREC=prec, CL=True, TMA_OK=tma)
-            pk, dsk = p[:, :, :nk], ds[:, :, :nk]                          # (1, V, nk)
-            torch.bmm(pk.transpose(1, 2), dog.transpose(1, 2), out=_rows(dv, b, b + 1, j0, nk))  # dv^T = P^T dO^T
-            torch.bmm(dsk.transpose(1, 2), qg.transpose(1, 2), out=_rows(dk, b, b + 1, j0, nk))  # dk^T = dS^T q^T
-            _bmm_keys_into(dsk, kg[:, :, j0:j0 + nk].transpose(1, 2), dq_acc, accumulate=True)  # dq^T += dS k^T
+            pm, dsm = p[:, :, :m].transpose(1, 2), ds[:, :, :m].transpose(1, 2)     # (1, m, V)
+            torch.bmm(pm, dog.transpose(1, 2), out=_rows(dv, b, b + 1, j0, m))      # dv^T = P^T dO^T
+            torch.bmm(dsm, qg.transpose(1, 2), out=_rows(dk, b, b + 1, j0, m))      # dk^T = dS^T q^T
+            # dq^T += dS k^T over the chunk's nk keys
+            _bmm_keys_into(ds[:, :, :nk], kg[:, :, j0:j0 + nk].transpose(1, 2), dq_acc, accumulate=True)
         _rows(dq, b, b + 1, 0, V).copy_(dq_acc)
         del qg, kg, vg, dog
     return dq, dk, dv
