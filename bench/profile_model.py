@@ -109,6 +109,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
     per_cat: Dict[str, float] = defaultdict(float)
     per_kernel: Dict[tuple, float] = defaultdict(float)
     per_launch: Dict[tuple, float] = defaultdict(float)   # (category, kernel, launching op, its input shapes)
+    launch_calls: Dict[tuple, int] = defaultdict(int)     # kernel launches under each of those keys
     copies = 0.0
     markers = 0   # kernels listed under CUPTI_MARKERS, left out
     for evt in events:
@@ -124,6 +125,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
                 per_cat[cat] += k.duration
                 per_kernel[(cat, k.name[:90])] += k.duration
                 per_launch[(cat, k.name[:60], evt.name, shapes)] += k.duration
+                launch_calls[(cat, k.name[:60], evt.name, shapes)] += 1
                 copies += k.duration if COPY.search(k.name) else 0.0
         else:
             if evt.device_type != torch.autograd.DeviceType.CPU or evt.is_user_annotation:
@@ -134,12 +136,14 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
             per_cat[cat] += evt.self_cpu_time_total
             per_kernel[(cat, evt.name[:90])] += evt.self_cpu_time_total
             copies += evt.self_cpu_time_total if COPY.search(evt.name) else 0.0
+    # Kept in the JSON: the 12 costliest kernels, and the 40 costliest (kernel, op, shapes) launches with their
+    # launch counts, so a kernel's time per call can be read off (the markdown shows the first 8 of each).
     top = sorted(per_kernel.items(), key=lambda kv: -kv[1])[:12]
-    launches = sorted(per_launch.items(), key=lambda kv: -kv[1])[:12]
+    launches = sorted(per_launch.items(), key=lambda kv: -kv[1])[:40]
     return {"us": {c: per_cat.get(c, 0.0) for c in CATEGORIES}, "copies_us": copies, "marker_kernels": markers,
             "top": [{"category": c, "name": n, "us": us} for (c, n), us in top],
-            "top_launches": [{"category": c, "kernel": k, "op": op, "input_shapes": sh, "us": us}
-                             for (c, k, op, sh), us in launches]}
+            "top_launches": [{"category": c, "kernel": k, "op": op, "input_shapes": sh, "us": us,
+                              "launches": launch_calls[(c, k, op, sh)]} for (c, k, op, sh), us in launches]}
 
 
 def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch.device, steps: int,
@@ -175,7 +179,8 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
             "busy_us": sum(per_call.values()), "us": per_call, "copies_us": res["copies_us"] / steps,
             "marker_kernels_left_out": res["marker_kernels"],
             "top": [dict(t, us=t["us"] / steps) for t in res["top"]],
-            "top_launches": [dict(t, us=t["us"] / steps) for t in res["top_launches"]],
+            "top_launches": [dict(t, us=t["us"] / steps, launches=t["launches"] / steps)
+                             for t in res["top_launches"]],
             "device": harness.device_name(device)}
 
 
@@ -209,9 +214,10 @@ def to_markdown(records: Sequence[Dict[str, object]]) -> str:
         lines += [f"- {t['category']}: {t['us']:.0f} `{t['name']}`" for t in r["top"][:8]]
         lines.append("")
         if r.get("top_launches"):
-            lines.append(f"Top kernel launches by op and input shapes, {r['suite']} {r['impl']} (µs per call):")
-            lines += [f"- {t['category']}: {t['us']:.0f} `{t['kernel']}` from `{t['op']}` {t['input_shapes']}"
-                      for t in r["top_launches"][:8]]
+            lines.append(f"Top kernel launches by op and input shapes, {r['suite']} {r['impl']} (µs per call; "
+                         "launches per call in brackets):")
+            lines += [f"- {t['category']}: {t['us']:.0f} ({t.get('launches', 0):g}) `{t['kernel']}` from `{t['op']}` "
+                      f"{t['input_shapes']}" for t in r["top_launches"][:8]]
             lines.append("")
     return "\n".join(lines)
 

@@ -313,10 +313,13 @@ def test_profile_breakdown_leaves_out_cupti_marker_kernels():
             kernels=[NS(name="_pv_fwd", duration=120.0)])
     marker = NS(name="Command Buffer Full", cpu_parent=None, input_shapes=[],
                 kernels=[NS(name="_pv_fwd", duration=1.8e7), NS(name="_scores_fwd", duration=7.7e6)])
-    res = prof.breakdown([op, marker], "cuda")
-    assert res["us"]["attention"] == 120.0 and sum(res["us"].values()) == 120.0
+    again = NS(name="vertex_attention_triton_eager", cpu_parent=None, input_shapes=[[6, 1024, 37]],
+               kernels=[NS(name="_pv_fwd", duration=80.0)])
+    res = prof.breakdown([op, marker, again], "cuda")
+    assert res["us"]["attention"] == 200.0 and sum(res["us"].values()) == 200.0
     assert res["marker_kernels"] == 2
-    assert [t["us"] for t in res["top"]] == [120.0]
+    assert [t["us"] for t in res["top"]] == [200.0]
+    assert [(t["us"], t["launches"]) for t in res["top_launches"]] == [(200.0, 2)]   # two launches, one key
 
 
 def test_profile_breakdown_on_cpu(tmp_path):
