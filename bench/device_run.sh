@@ -25,7 +25,8 @@
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh headline # issues 5/7: model (bf16 with torch.compile, TF32), train, profile at 6,890
 #   bash bench/device_run.sh combo    # one call: attention and model GPU tests (~5 min), then the model at 6,890
-#   bash bench/device_run.sh mini     # ~4 min: the extractor's GPU tests, inference at 6,890 in bf16 and TF32
+#   bash bench/device_run.sh mini     # ~6 min: the CPU-made changes' GPU tests, inference at 6,890 in bf16 and
+#                                    #   TF32, the graphed training step
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
@@ -288,11 +289,14 @@ case "$phase" in
     suite_6890 120 model bf16 plain,compile,lib-auto,lib-auto-graph
     suite_6890 50 model tf32 plain,lib-auto,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph ;;
-  mini)  # the least a short call can check (~4 min): the extractor tail's GPU tests and the channels-last model
-    # test, then inference at 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target)
-    step 70 gpu-extractor $PYTEST_GPU tests/test_model.py -k "gpu_extractor or gpu_channels_last_model"
+  mini)  # the least a short call can check (~6 min): the GPU tests of the changes made without a GPU (the
+    # extractor tail, the residual epilogue, the key-chunked backward's short chunk at 6,890), then inference at
+    # 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target) and the graphed training step
+    step 120 gpu-mini $PYTEST_GPU tests/test_model.py tests/test_pointwise_conv.py tests/test_attention_chunked.py \
+      -k "gpu_extractor or gpu_channels_last_model or gpu_residual or (gpu_error_within and 6890 and transposed and default)"
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
-    suite_6890 60 model tf32 plain,lib-auto-graph ;;
+    suite_6890 60 model tf32 plain,lib-auto-graph
+    suite_6890 70 train bf16 plain,lib-auto-graph ;;
   *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
