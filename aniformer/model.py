@@ -57,12 +57,9 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from aniformer_kernels import (Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv, spadain,
-                               to_channels_last)
+                               to_channels_last, unsupported)
 
 _EXTRACTOR_WIDTHS = (64, 128)
-# Clips of up to this many frames run the extractor's tail as one SPAdaIN with a one-hot frame condition (T condition
-# channels: the CUDA kernels take 8, the Triton ones 16; the paper's T is 3); longer clips use torch's ops.
-_MAX_FRAME_CODES = 8
 
 
 class FeatureExtractor(nn.Module):
@@ -76,7 +73,9 @@ class FeatureExtractor(nn.Module):
     x holds clips of T frames (``B = N * T``, element b is frame ``b % T``) and ``E[b % T]`` is added before the last
     ReLU, ``relu(norm3(conv3(h)) + E[t])``. That is an adaptive instance norm whose condition is the frame index
     (scale 1, shift ``E^T onehot(t)``), and it runs as the library's SPAdaIN op with a one-hot condition: one fused
-    normalise + shift + ReLU in the layout of its input (for T <= 8; longer clips: ``InstanceNorm1d``, add, ReLU).
+    normalise + shift + ReLU in the layout of its input. (The condition has T channels; the CUDA kernels take up to 8, the
+    Triton ones 16, so auto moves to the next backend for longer clips. An explicit ``backend`` that cannot take T
+    channels runs the tail as ``InstanceNorm1d``, add, ReLU instead of failing.)
     ``channels_last``: the 128-channel ``h`` is made
     channels-last (``B * V * 128`` elements copied), so conv3 is a GEMM that writes the C-channel output
     channels-last, which the norm then reads and writes in place: the model's activations start channels-last
@@ -108,12 +107,13 @@ class FeatureExtractor(nn.Module):
         if B % T or C != x.shape[1]:
             raise ValueError(f"frame_embed {tuple(frame_embed.shape)} must be (T, C) with T dividing the batch and "
                              f"C the channels of the features {tuple(x.shape)}")
-        if T > _MAX_FRAME_CODES:
-            return F.relu(self.norm3(x) + frame_embed.repeat(B // T, 1)[:, :, None])
         onehot = torch.eye(T, dtype=frame_embed.dtype, device=x.device).repeat(B // T, 1)    # (B, T): e_{b % T}
+        cond = onehot[:, :, None].expand(B, T, V)
+        if unsupported("spadain", self.backend, x, cond) is not None:
+            return F.relu(self.norm3(x) + frame_embed.repeat(B // T, 1)[:, :, None])
         zeros = frame_embed.new_zeros(C)
-        return spadain(x, onehot[:, :, None].expand(B, T, V), frame_embed.new_zeros(C, T), zeros + 1,
-                       frame_embed.t(), zeros, eps=self.norm3.eps, relu=True, backend=self.backend)
+        return spadain(x, cond, frame_embed.new_zeros(C, T), zeros + 1, frame_embed.t(), zeros,
+                       eps=self.norm3.eps, relu=True, backend=self.backend)
 
 
 class EncoderBlock(nn.Module):

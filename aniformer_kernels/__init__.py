@@ -11,10 +11,11 @@ Public API::
     VertexSelfAttention, SPAdaIN, SPAdaINResBlock                # drop-in modules, public parameter names
     patch(model) -> int                                          # swap them into an existing model
     available_backends(), explain_backend(op, *tensors)          # what runs here, and what auto picks
+    unsupported(op, backend, *tensors)                           # why that backend cannot run them, or None
 """
 
 from . import _dispatch
-from ._dispatch import ENV_VAR, BackendUnavailableError, available_backends
+from ._dispatch import ENV_VAR, BackendUnavailableError, available_backends, unsupported
 from ._dispatch import explain as explain_backend
 from .functional import (is_channels_last, pointwise_conv, pointwise_conv_split, spadain, spadain_dual,
                          to_channels_last, vertex_attention)
@@ -26,7 +27,7 @@ _dispatch._load_backends()
 __version__ = "0.1.0"
 
 __all__ = [
-    "ENV_VAR", "BackendUnavailableError", "available_backends", "explain_backend",
+    "ENV_VAR", "BackendUnavailableError", "available_backends", "explain_backend", "unsupported",
     "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "pointwise_conv_split", "is_channels_last",
     "to_channels_last", "Conv1x1", "VertexSelfAttention", "SPAdaIN",
     "SPAdaINResBlock", "patch",

@@ -160,6 +160,18 @@ def resolve(op: str, backend: Optional[str], *args) -> Impl:
                                   f"{', '.join(i.backend for i, _ in candidates)})")
 
 
+def unsupported(op: str, backend: Optional[str], *args) -> Optional[str]:
+    """Why the backend that ``backend`` asks for (as :func:`resolve` reads it: argument, environment, auto) cannot
+    run ``op`` on these arguments, or ``None`` when it can. Under auto that is ``None`` whenever any backend can (the
+    reference always can): the question a caller asks before taking another route than the op, instead of letting
+    an explicit request fail."""
+    try:
+        resolve(op, backend, *args)
+    except BackendUnavailableError as exc:
+        return str(exc)
+    return None
+
+
 def _import_error_for(backend: str) -> Optional[str]:
     errs = [f"{m}: {e}" for m, e in _IMPORT_ERRORS.items() if f".{backend}." in m]
     return "; ".join(errs) if errs else None

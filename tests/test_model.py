@@ -126,14 +126,15 @@ def _extractor_formula(ex, frames, embed):
                                                                                   1)[:, :, None])
 
 
-@pytest.mark.parametrize("T", [1, 3, 10])   # 10: past the one-hot condition's frames, torch's ops
+@pytest.mark.parametrize("T", [1, 3, 10, 20])   # 10: past the CUDA kernels' condition channels; 20: the Triton ones
 @pytest.mark.parametrize("channels_last", [False, True], ids=["cfirst", "clast"])
 @pytest.mark.parametrize("backend", [REF, "triton"])
 def test_extractor_frame_embed_matches_formula(backend, channels_last, T, monkeypatch):
     """The extractor's tail (the frame's embedding added after the last instance norm, then the ReLU) through the
     SPAdaIN op against the same math in torch's ops: float64 for the reference op; float32 for the Triton kernels
     (the interpreter on CPU), within 2x plain float32's error against float64, and the embedding's gradient too.
-    Up to 8 frames the tail is one SPAdaIN call, beyond that torch's ops."""
+    The tail is one SPAdaIN call wherever the backend takes T condition channels (the reference: any T), else
+    torch's ops."""
     import aniformer.model as model_module
     calls = []
     monkeypatch.setattr(model_module, "spadain", lambda *a, **k: calls.append(1) or ak.spadain(*a, **k))
@@ -149,7 +150,8 @@ def test_extractor_frame_embed_matches_formula(backend, channels_last, T, monkey
     e = embed.to(dtype).clone().requires_grad_()
     got = ex(frames.to(dtype), e, channels_last=channels_last)
     got.square().sum().backward()
-    assert len(calls) == (T <= 8)
+    from aniformer_kernels.triton.spadain import MAX_COND_CHANNELS
+    assert len(calls) == (backend == REF or T <= MAX_COND_CHANNELS)
     if dtype == torch.float64:
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(e.grad, g64, rtol=1e-10, atol=1e-10)

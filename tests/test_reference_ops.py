@@ -377,6 +377,23 @@ def test_unavailable_backend_raises(backend, op, monkeypatch):
             ak.spadain(*sp, backend=backend)
 
 
+def test_unsupported_says_why_the_requested_backend_cannot_run():
+    """``unsupported(op, backend, *args)``: None where ``resolve`` would succeed (auto always, through the
+    reference), else the reason ``resolve`` would raise, naming the backend; the environment variable counts."""
+    x, cond = _spa()[:2]
+    assert ak.unsupported("spadain", None, x, cond) is None
+    assert ak.unsupported("spadain", REF, x, cond) is None
+    impl = ak._dispatch._REGISTRY["spadain"].get("cuda")
+    if impl is None or ak._dispatch._is_available(impl) is not None or impl.supports(x, cond) is not None:
+        why = ak.unsupported("spadain", "cuda", x, cond)
+        assert why is not None and "'cuda'" in why
+        with pytest.raises(BackendUnavailableError) as err:
+            ak.spadain(*_spa(), backend="cuda")
+        assert str(err.value) == why
+    with pytest.raises(ValueError, match="bogus"):                 # a misspelt backend is still an error
+        ak.unsupported("spadain", "bogus", x, cond)
+
+
 def test_explain_backend_names_the_choice():
     q, k, v = attention_inputs(1, 4, 4, 5)
     chosen = ak._dispatch.resolve("vertex_attention", "auto", q, k, v).backend
