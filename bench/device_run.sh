@@ -27,6 +27,8 @@
 #   bash bench/device_run.sh combo    # one call: attention and model GPU tests (~5 min), then the model at 6,890
 #   bash bench/device_run.sh mini     # ~6 min: the CPU-made changes' GPU tests, inference at 6,890 in bf16 and
 #                                    #   TF32, the graphed training step
+#   bash bench/device_run.sh tails    # issue 7's "padding done once" against in-kernel tails: the model and training
+#                                    #   step at V = 6,890 and at its padded 6,912 (~4 min), the TF32 profile
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
@@ -37,7 +39,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -297,6 +299,16 @@ case "$phase" in
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
     suite_6890 60 model tf32 plain,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|stash)"; exit 2 ;;
+  tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
+    # plus the pad and strip copies and masked reductions, so the model at 6,912 bounds that alternative from
+    # below: in-kernel tails (what the library does) win unless 6,890 is slower than 6,912. Then where TF32
+    # inference goes (never profiled).
+    step 150 tails-model python -m bench model --V 6890,6912 --batch 2 --dtype bf16 --only plain,lib-auto-graph \
+      --out "$R/tails-model"
+    step 120 tails-train python -m bench train --V 6890,6912 --batch 2 --dtype bf16 --only lib-auto-graph \
+      --out "$R/tails-train"
+    step 90 profile-tf32 python bench/profile_model.py --V 6890 --batch 2 --dtype tf32 --impl lib-auto \
+      --out "$R/profile-tf32" ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
