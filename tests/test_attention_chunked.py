@@ -514,7 +514,24 @@ def _force_tma_scores(monkeypatch):
     stages, m = (2, 64) if CUDA else (1, 32)
     monkeypatch.setattr(_chunked._scores_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16, TMA=True)])
     monkeypatch.setattr(_chunked._scores_bwd, "configs",
-                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True)])
+                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True, ROUNDED_P=False)])
+
+
+@pytest.mark.parametrize("rounded", [False, True], ids=["float32-p", "rounded-p"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
+def test_scores_bwd_p_variants(rounded, dtype, cl, monkeypatch):
+    """The backward's score kernel with P kept in float32 or in the input dtype (ROUNDED_P) while dP accumulates,
+    each forced as the only config (small tiles under the interpreter, Hopper-sized on a GPU): dq, dk, dv against
+    float64 (the 2x rule for float16; float32 within 1e-4), three query chunks channels-first and key chunks
+    channels-last, a masked key tail, Cv > C, buffers poisoned."""
+    stages, m, c = (3, 128, 64) if CUDA else (1, 32, 16)
+    monkeypatch.setattr(_chunked._scores_bwd, "configs",
+                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=c, TMA=False, ROUNDED_P=rounded)])
+    q, k, v, grad = _inputs(2, 32, 48, 300, dtype=dtype, logit_std=3.0, seed=11)
+    args = _channels_last(q, k, v, grad, "transposed") if cl else (q, k, v, grad)
+    got = _run(*args, 0.7, fused=True, chunk=128)
+    _assert_within(got, _ref64(q, k, v, grad, 0.7), _plain(q, k, v, grad, 0.7), dtype)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])

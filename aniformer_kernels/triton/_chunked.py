@@ -63,7 +63,8 @@ inputs and outputs channels-first, 79 MiB and 278 MiB channels-last. Nothing of 
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
-~2^-9 relative in bfloat16). On the GEMM path with float16/bfloat16 inputs the GEMMs run on the tensor cores with
+~2^-9 relative in bfloat16); the backward's score kernel may form dS from the rounded P (``ROUNDED_P``, an
+autotuned choice: one more rounding of the same size in dS). On the GEMM path with float16/bfloat16 inputs the GEMMs run on the tensor cores with
 float32 accumulation and float32 output for S and dP (``score_dtype`` may choose the input dtype instead: faster,
 but logits in the hundreds are then rounded by ~1 before the exponential, as in plain PyTorch), and P and dS are
 rounded to the input dtype before the GEMMs that consume them, as in FlashAttention. The softmax subtracts the row
@@ -411,7 +412,7 @@ def _with_tma(configs, wanted):
     return plain[:-1] + tma + plain[-1:]
 
 if _flash._INTERPRET:
-    _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False)]
+    _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False, ROUNDED_P=False)]
     _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16, TMA=False)]
     _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a, TMA=False)
                    for k, p, a in ((64, True, True), (128, False, False))]
@@ -448,14 +449,19 @@ else:
         (8, 3, 128, 128, 128, True, True),
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
-    # Two float32 accumulators of BLOCK_M x BLOCK_N live at once (S and dP): 128 x 128 is 128 registers per thread
-    # at 8 warps, the most that leaves room for the operands; not yet measured against the smaller tiles.
+    # While dP accumulates, P is live beside its float32 tile: float32 P (ROUNDED_P=False) makes two float32 tiles,
+    # 128 x 128 at 8 warps is 128 registers per thread, the most that leaves room for the operands (the first four,
+    # the tiles measured through the eleventh session, ~310-340 TFLOP/s at V = 6,890 on the H100); P in the input
+    # dtype takes half of that, which leaves room for 128 x 256 at 8 warps and 128 x 128 at 4 (192 registers).
     _SCORES_CONFIGS = [
-        _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
-        _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64),
-        _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64),
-        _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
-        _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32),       # float32: 64 KB
+        _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=False),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64, ROUNDED_P=False),
+        _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=False),
+        _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64, ROUNDED_P=False),
+        _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=True),
+        _cfg(8, 3, BLOCK_M=128, BLOCK_N=256, BLOCK_C=64, ROUNDED_P=True),
+        _cfg(4, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=True),
+        _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32, ROUNDED_P=False),       # float32: 64 KB
     ]
     # Each kernel's half tiles also with their operand tiles brought in by the Tensor Memory Accelerator (sm_90+:
     # one descriptor copy per tile instead of per-thread address arithmetic and masks; rows and keys out of range
@@ -694,7 +700,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
                 sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sdo_b, sdo_c, sdo_v, sv_b, sv_c, sv_v, sp_b, sp_r, scale,
                 C: tl.constexpr, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
                 CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
-                BLOCK_C: tl.constexpr, TMA: tl.constexpr):
+                BLOCK_C: tl.constexpr, TMA: tl.constexpr, ROUNDED_P: tl.constexpr):
     """The backward's score tiles of one chunk, fused: for query rows i0 + i (i < rows) and keys j < Vp of batch
     element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, BLOCK_N), g)),
 
@@ -712,34 +718,44 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     dP in float32 (16 of its 26 bytes per score), and the smaller chunk buffers let a chunk hold over twice the
     rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the float32 accumulators are read and written fewer
     times. TMA (only where the launcher found TMA_OK): the four operand tiles through tensor descriptors, as in
-    :func:`_scores_fwd` (CL likewise)."""
+    :func:`_scores_fwd` (CL likewise).
+
+    Order: S first, then P is formed and stored, then the dP tile is accumulated, so that the P stores drain while
+    the dP loop runs and only one float32 accumulator tile is live at a time besides P. ``ROUNDED_P`` keeps P in the
+    input dtype during that loop (the value just stored, half the registers of float32: room for larger tiles) and
+    forms dS from it, one rounding of P more in dS (2^-9 relative in bfloat16, the size of dS's own rounding);
+    otherwise P stays float32 and dS is the unrounded product. The autotuner picks per shape."""
     b = tl.program_id(2).to(tl.int64)
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_j = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
     m_i, m_j = offs_i < rows, offs_j < Vp
     m_k = offs_j < Vk                                 # keys present in memory (Vp: padded copy; V: in place)
     zero = tl.zeros((BLOCK_M, BLOCK_N), tl.float32)
+    r0, j0 = i0 + tl.program_id(0) * BLOCK_M, tl.program_id(1) * BLOCK_N
     if TMA:
-        r0, j0 = i0 + tl.program_id(0) * BLOCK_M, tl.program_id(1) * BLOCK_N
         s = _channel_dot_tma(zero, Q + b * sq_b, sq_c, sq_v, r0, i0 + rows, K + b * sk_b, sk_c, sk_v, j0, Vk, C,
                              CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
-        dp = _channel_dot_tma(zero, DO + b * sdo_b, sdo_c, sdo_v, r0, i0 + rows, VV + b * sv_b, sv_c, sv_v, j0, Vk,
-                              CV, CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
     else:
         s = _flash._channel_dot(zero, Q + b * sq_b + i0 * sq_v, sq_c, sq_v, offs_i, m_i, K + b * sk_b, sk_c, sk_v,
                                 offs_j, m_k, C, BLOCK_C, PREC)
-        dp = _flash._channel_dot(zero, DO + b * sdo_b + i0 * sdo_v, sdo_c, sdo_v, offs_i, m_i, VV + b * sv_b, sv_c,
-                                 sv_v, offs_j, m_k, CV, BLOCK_C, PREC)
     valid = m_i & (offs_i < rows_valid)
     stat = b * V + i0 + offs_i
     lse = tl.load(LSE + stat, mask=valid, other=0.0)
-    delta = tl.load(DELTA + stat, mask=valid, other=0.0)
     live = valid[:, None] & (offs_j[None, :] < Vl)
     p = tl.where(live, tl.exp2((s * scale - lse[:, None]) * 1.4426950408889634), 0.0)
-    ds = p * (dp - delta[:, None]) * scale
     po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
     store = m_i[:, None] & m_j[None, :]
     tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
+    if ROUNDED_P:
+        p = p.to(P.dtype.element_ty)
+    if TMA:
+        dp = _channel_dot_tma(zero, DO + b * sdo_b, sdo_c, sdo_v, r0, i0 + rows, VV + b * sv_b, sv_c, sv_v, j0, Vk,
+                              CV, CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
+    else:
+        dp = _flash._channel_dot(zero, DO + b * sdo_b + i0 * sdo_v, sdo_c, sdo_v, offs_i, m_i, VV + b * sv_b, sv_c,
+                                 sv_v, offs_j, m_k, CV, BLOCK_C, PREC)
+    delta = tl.load(DELTA + stat, mask=valid, other=0.0)
+    ds = p.to(tl.float32) * (dp - delta[:, None]) * scale
     tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
 
 
