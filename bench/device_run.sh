@@ -295,7 +295,7 @@ case "$phase" in
     # extractor tail, the residual epilogue, the key-chunked backward's short chunk at 6,890), then inference at
     # 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target) and the graphed training step
     step 120 gpu-mini $PYTEST_GPU tests/test_model.py tests/test_pointwise_conv.py tests/test_attention_chunked.py \
-      -k "gpu_extractor or gpu_channels_last_model or gpu_residual or (gpu_error_within and 6890 and transposed and default)"
+      -k "gpu_extractor or gpu_channels_last_model or gpu_residual or p_variants or (gpu_error_within and 6890 and transposed and default)"
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
     suite_6890 60 model tf32 plain,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph ;;
