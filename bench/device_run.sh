@@ -240,11 +240,12 @@ case "$phase" in
       --workers 8 --log-every 50 --save-every 500"
     step 260 train-fused $TRAIN --bf16 --out "$R/fused"
     step 240 train-reference $TRAIN --backend reference --out "$R/reference"
-    step 25 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 64 \
+    # 1,024 pairs per split: on 32 a split's PMD was up to 44 % off its 1,024-pair value (seed_spread.py's docstring)
+    step 60 eval-fused python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --precision bf16 --pairs 1024 \
       --out "$R/fused/eval-bf16.json"
-    step 25 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 64
-    step 25 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
-      --pairs 64 --out "$R/fused/eval-fp32.json"
+    step 60 eval-reference python -m aniformer eval --checkpoint "$R/reference/checkpoint.pt" --pairs 1024
+    step 60 eval-fused-fp32 python -m aniformer eval --checkpoint "$R/fused/checkpoint.pt" --backend reference \
+      --pairs 1024 --out "$R/fused/eval-fp32.json"
     # Issue 7's precision policy on the GPU: each policy's output error against float64, on the trained
     # checkpoint (with PMD) and on random weights at the paper's width and V = 6,890.
     step 40 precision-checkpoint python bench/precision_report.py --checkpoint "$R/fused/checkpoint.pt" \
@@ -267,12 +268,13 @@ case "$phase" in
   spread)  # issue 4's criterion against the run-to-run spread: `train`'s schedule for every seed in $SEEDS on both
     # paths (fused bf16, reference fp32), $PARALLEL runs at once (default all six: at 2,048 vertices one run keeps
     # the H100 busy for a fraction of each ~40 ms step, so six share it), each checkpoint evaluated in fp32 on 64
-    # pairs per split; bench/seed_spread.py writes the per-seed table after every finished run. SPREAD_PATHS="fp32
+    # (the earlier GPU runs' count) and 1,024 pairs per split; bench/seed_spread.py writes the per-seed table after
+    # every finished run. SPREAD_PATHS="fp32
     # fp64 bf16" adds the float64 runs (the rounding floor of a same-seed gap).
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
     step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --paths ${SPREAD_PATHS:-fp32 bf16} \
       --parallel ${PARALLEL:-6} \
-      --pairs 64 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
+      --pairs 64 1024 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
       --workers 2 --log-every 50 --save-every 500 ;;
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
     # torch.compile included; then TF32, never run before), the training step against plain and torch.compile,

@@ -15,7 +15,12 @@ gap is only evidence about the fast path where it is clearly larger than the spr
 than the fp64-fp32 gap (rounding alone). Everything after ``--`` goes to
 ``aniformer train`` unchanged (the schedule).
 
-    python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32] [--parallel 6] -- --steps 500 --vertices 400 ...
+    python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32 1024] [--parallel 6] -- --steps 500 ...
+
+``--pairs`` (default 256, the eval CLI's default) can list several counts. On the CPU (fourteenth session,
+float32 against float64, seeds 0-2, `bench/results/cpu/seed-spread-pairs-dcd1593/`) a split's PMD moved by up to
+44 % between 32 and 1,024 pairs, while the same-seed gaps moved less (0.1-4.6 % per split, mean 2.1 %, on 32 pairs;
+0.3-4.7 %, mean 1.6 %, on 1,024): every model is scored on the same pairs, so much of the draw cancels in a gap.
 
 ``--parallel N`` runs N of the (seed, path) jobs at once: on a GPU a small model's training step is bound by its
 kernel launches, so several processes sharing the card finish sooner than one after another (each job's own time
@@ -45,21 +50,24 @@ def _run(cmd: List[str], log: str) -> None:
         raise SystemExit(f"{' '.join(cmd)} failed with exit code {rc}; see {log}")
 
 
-def train_and_eval(out: str, seed: int, path: str, train_args: List[str], pairs: int) -> Dict[str, float]:
-    """PMD x 1e-4 per split (and the baseline's under ``baseline:<split>``) of one run."""
+def train_and_eval(out: str, seed: int, path: str, train_args: List[str], pairs: List[int]) -> Dict[str, float]:
+    """PMD x 1e-4 per split (and the baseline's under ``baseline:<split>``) of one run, evaluated on each count of
+    ``pairs`` (with several counts the keys are ``<split> @<count>``, one report ``eval-<count>.json`` each)."""
     run_dir = os.path.join(out, f"seed{seed}-{path}")
     t0 = time.time()
     _run([sys.executable, "-m", "aniformer", "train", "--seed", str(seed), "--no-progress", "--out", run_dir,
           *PATHS[path], *train_args], run_dir + ".train.log")
-    t_train = time.time() - t0
-    report = os.path.join(run_dir, "eval.json")
-    _run([sys.executable, "-m", "aniformer", "eval", "--checkpoint", os.path.join(run_dir, "checkpoint.pt"),
-          "--pairs", str(pairs), "--out", report], run_dir + ".eval.log")
-    with open(report) as f:
-        splits = json.load(f)["splits"]
-    pmd = {name: s["pmd_x1e-4"] for name, s in splits.items()}
-    pmd.update({f"baseline:{name}": s["baseline_pmd_x1e-4"] for name, s in splits.items()})
-    pmd["train_seconds"] = t_train
+    pmd = {"train_seconds": time.time() - t0}
+    for n in pairs:
+        tag = f"-{n}" if len(pairs) > 1 else ""
+        report = os.path.join(run_dir, f"eval{tag}.json")
+        _run([sys.executable, "-m", "aniformer", "eval", "--checkpoint", os.path.join(run_dir, "checkpoint.pt"),
+              "--pairs", str(n), "--out", report], run_dir + f".eval{tag}.log")
+        with open(report) as f:
+            splits = json.load(f)["splits"]
+        suffix = f" @{n}" if len(pairs) > 1 else ""
+        pmd.update({name + suffix: s["pmd_x1e-4"] for name, s in splits.items()})
+        pmd.update({f"baseline:{name}{suffix}": s["baseline_pmd_x1e-4"] for name, s in splits.items()})
     return pmd
 
 
@@ -125,7 +133,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--paths", nargs="+", choices=sorted(PATHS), default=["fp32", "bf16"])
-    p.add_argument("--pairs", type=int, default=32, help="eval pairs per split")
+    p.add_argument("--pairs", type=int, nargs="+", default=[256],
+                   help="eval pairs per split; several counts evaluate every checkpoint on each (rows per count)")
     p.add_argument("--parallel", type=int, default=1, help="(seed, path) jobs run at once")
     p.add_argument("--out", required=True)
     a = p.parse_args(own)

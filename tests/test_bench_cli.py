@@ -367,16 +367,24 @@ def test_seed_spread_summary_math():
 
 def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
     """One seed, both paths at once (--parallel 2), the CLI end to end (on the CPU the bf16 path is bfloat16
-    autocast)."""
+    autocast), every checkpoint evaluated on two pair counts: rows per (split, count), one report per count."""
     tiny = ["--steps", "2", "--vertices", "200", "--sequence-frames", "8", "--feat-channels", "8",
             "--encoder-channels", "8", "8", "8", "8", "--batch-size", "2", "--pairs-per-epoch", "6",
             "--target-pose", "rest", "--save-every", "10000"]
     root = pathlib.Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "bench/seed_spread.py", "--seeds", "0", "--pairs", "2", "--parallel", "2",
-                        "--out", str(tmp_path), "--", *tiny], cwd=root, capture_output=True, text=True, timeout=600)
+    r = subprocess.run([sys.executable, "bench/seed_spread.py", "--seeds", "0", "--pairs", "2", "3", "--parallel",
+                        "2", "--out", str(tmp_path), "--", *tiny], cwd=root, capture_output=True, text=True,
+                       timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     report = json.loads((tmp_path / "seed_spread.json").read_text())
     assert set(report["runs"]) == {"fp32", "bf16"} and report["complete"] and report["failed"] == []
+    splits = {k.rsplit(" @", 1)[0] for k in report["summary"]}
+    assert set(report["summary"]) == {f"{sp} @{n}" for sp in splits for n in (2, 3)} and len(splits) == 4
+    for path in ("fp32", "bf16"):
+        for n in (2, 3):
+            ev = json.loads((tmp_path / f"seed0-{path}" / f"eval-{n}.json").read_text())
+            assert all(s["pairs"] == n for s in ev["splits"].values())
+            assert report["runs"][path]["0"][f"seen_motions @{n}"] == ev["splits"]["seen_motions"]["pmd_x1e-4"]
     for split, row in report["summary"].items():
         assert row["fp32"]["std"] is None and len(row["same_seed_gap"]["bf16"]) == 1
         assert all(math.isfinite(v) and v > 0 for p in ("fp32", "bf16") for v in row[p]["values"])
