@@ -32,6 +32,8 @@ import torch
 from .train import TrainConfig, resolve_device
 
 #: name -> (TrainConfig overrides, eval pairs per split)
+#: 256 eval pairs on the CPU as on the GPU (~20 s there): on 32 the unseen-motion PMDs of this schedule's checkpoints
+#: were 27-77 % above their 1,024-pair values (bench/results/cpu/seed-spread-pairs-dcd1593/).
 #: The lr decays to 0 (cosine): on the CPU schedule it lowered the unseen-motion PMD from 116.0 to 84.1 (x1e-4,
 #: baseline 399.7; seen motions 19.8 -> 15.7, the identity splits within 10 %), and in the GPU runs at 2,048
 #: vertices (bench/results: constant lr on an H200, then cosine on an H100) every split's PMD (unseen motions
@@ -42,7 +44,7 @@ SCHEDULES = {
                  lr=2e-4, lr_schedule="cosine", bf16=True, steps=3000, pairs_per_epoch=8000, save_every=1000,
                  target_pose="rest"), 256),
     "cpu": (dict(vertices=400, feat_channels=64, encoder_channels=(64, 64, 32, 32), batch_size=4, lr=2e-3,
-                 lr_schedule="cosine", steps=500, pairs_per_epoch=2000, save_every=10_000, target_pose="rest"), 32),
+                 lr_schedule="cosine", steps=500, pairs_per_epoch=2000, save_every=10_000, target_pose="rest"), 256),
     "quick": (dict(vertices=200, sequence_frames=8, feat_channels=8, encoder_channels=(8, 8, 8, 8), batch_size=2,
                    lr=1e-3, steps=3, pairs_per_epoch=6, save_every=10_000, target_pose="rest", log_every=1), 2),
 }
