@@ -269,8 +269,8 @@ case "$phase" in
     # paths (fused bf16, reference fp32), $PARALLEL runs at once (default all six: at 2,048 vertices one run keeps
     # the H100 busy for a fraction of each ~40 ms step, so six share it), each checkpoint evaluated in fp32 on 64
     # (the earlier GPU runs' count) and 1,024 pairs per split; bench/seed_spread.py writes the per-seed table after
-    # every finished run. SPREAD_PATHS="fp32
-    # fp64 bf16" adds the float64 runs (the rounding floor of a same-seed gap).
+    # every finished run. SPREAD_PATHS="fp32 fp64 bf16" adds the float64 runs (the rounding floor of a same-seed
+    # gap).
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
     step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --paths ${SPREAD_PATHS:-fp32 bf16} \
       --parallel ${PARALLEL:-6} \
