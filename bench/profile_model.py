@@ -124,8 +124,9 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
             for k in evt.kernels:
                 per_cat[cat] += k.duration
                 per_kernel[(cat, k.name[:90])] += k.duration
-                per_launch[(cat, k.name[:60], evt.name, shapes)] += k.duration
-                launch_calls[(cat, k.name[:60], evt.name, shapes)] += 1
+                launch = (cat, k.name[:60], evt.name, shapes)
+                per_launch[launch] += k.duration
+                launch_calls[launch] += 1
                 copies += k.duration if COPY.search(k.name) else 0.0
         else:
             if evt.device_type != torch.autograd.DeviceType.CPU or evt.is_user_annotation:

@@ -68,11 +68,10 @@ autotuned choice: one more rounding of the same size in dS). On the GEMM path wi
 GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (``score_dtype`` may
 choose the input dtype instead: faster, but logits in the hundreds are then rounded by ~1 before the exponential,
 as in plain PyTorch), and P and dS are rounded to the input dtype before the GEMMs that consume them, as in
-FlashAttention. The softmax subtracts the row
-max (forward) or lse (backward) in natural units before converting to base 2, so the exponent's rounding is that of
-the difference, not of the logit. float32 inputs: the GEMMs follow ``torch.backends.cuda.matmul.allow_tf32``
-(torch's default False: true fp32; set it True for TF32). On CPU tensors (tests, under ``TRITON_INTERPRET=1``) the
-GEMMs are torch matmuls in float32 (float64 stays float64). """
+FlashAttention. The softmax subtracts the row max (forward) or lse (backward) in natural units before converting
+to base 2, so the exponent's rounding is that of the difference, not of the logit. float32 inputs: the GEMMs
+follow ``torch.backends.cuda.matmul.allow_tf32`` (torch's default False: true fp32; set it True for TF32). On CPU
+tensors (tests, under ``TRITON_INTERPRET=1``) the GEMMs are torch matmuls in float32 (float64 stays float64). """
 
 from __future__ import annotations
 
