@@ -522,10 +522,12 @@ def _force_tma_scores(monkeypatch):
 @pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
 def test_scores_bwd_p_variants(rounded, dtype, cl, monkeypatch):
     """The backward's score kernel with P kept in float32 or in the input dtype (ROUNDED_P) while dP accumulates,
-    each forced as the only config (small tiles under the interpreter, Hopper-sized on a GPU): dq, dk, dv against
-    float64 (the 2x rule for float16; float32 within 1e-4), three query chunks channels-first and key chunks
-    channels-last, a masked key tail, Cv > C, buffers poisoned."""
-    stages, m, c = (3, 128, 64) if CUDA else (1, 32, 16)
+    each forced as the only config (small tiles under the interpreter, Hopper-sized on a GPU, the float32
+    config's in float32): dq, dk, dv against float64 (the 2x rule for float16; float32 within 1e-4), three query
+    chunks channels-first and key chunks channels-last, a masked key tail, Cv > C, buffers poisoned."""
+    # float32 on a GPU: the float32 config's tiles (128 x 128 x 64 four-byte tiles in three stages would take
+    # ~192 KB of shared memory before the P tile's layout conversion, past the H100's 227 KB).
+    stages, m, c = ((3, 128, 64) if dtype != torch.float32 else (2, 64, 32)) if CUDA else (1, 32, 16)
     monkeypatch.setattr(_chunked._scores_bwd, "configs",
                         [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=c, TMA=False, ROUNDED_P=rounded)])
     q, k, v, grad = _inputs(2, 32, 48, 300, dtype=dtype, logit_std=3.0, seed=11)
