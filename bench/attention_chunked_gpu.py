@@ -14,6 +14,8 @@ Variants, forward and backward:
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   chunked-fused  TF32 only: channels-last, the fused score kernels forced on float32 (their float32 configs)
+  scaled-half    TF32 only: the op's TF32 path (triton/_scaled_half.py: the fused float16 kernels on q, k, v, dO
+                 scaled by powers of two, float32 outputs); scaled-half-cl on channels-last inputs
   plain          bmm -> softmax -> bmm in the input dtype (materialises B x V x V), autograd backward
   plain-pad      the same at V rounded up to a multiple of 64 (cuBLAS fast path), V = 6890 only
   sdpa           torch SDPA, scale = 1.0, mem-efficient backend (the only one accepting C > 256), autograd
@@ -40,7 +42,7 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from aniformer_kernels import to_channels_last  # noqa: E402
 from aniformer_kernels.reference import attention as ref  # noqa: E402
-from aniformer_kernels.triton import _chunked  # noqa: E402
+from aniformer_kernels.triton import _chunked, _scaled_half  # noqa: E402
 
 try:
     from torch.nn.attention import SDPBackend, sdpa_kernel
@@ -104,17 +106,28 @@ def _peak(fn, args):
 
 # ------------------------------------------------------------------------------------------------------- variants
 
+def _launchers(kw):
+    """(forward, backward) launchers: the chunked module's, or with ``scaled_half=True`` in ``kw`` (removed) the
+    TF32 path's."""
+    if kw.pop("scaled_half", False):
+        return _scaled_half.forward, _scaled_half.backward
+    return _chunked.chunked_forward, _chunked.chunked_backward
+
+
 def chunked_fwd(**kw):
-    return lambda q, k, v, do: _chunked.chunked_forward(q, k, v, 1.0, **kw)
+    fwd, _ = _launchers(kw)
+    return lambda q, k, v, do: fwd(q, k, v, 1.0, **kw)
 
 
 def chunked_bwd(**kw):
+    fwd, bwd = _launchers(kw)
+
     def prep(q, k, v, do):
-        out, lse = _chunked.chunked_forward(q, k, v, 1.0, **kw)
+        out, lse = fwd(q, k, v, 1.0, **kw)
         return (do, q, k, v, out, lse)
 
     def run(do, q, k, v, out, lse):
-        return _chunked.chunked_backward(do, q, k, v, out, lse, 1.0, **kw)
+        return bwd(do, q, k, v, out, lse, 1.0, **kw)
     return prep, run
 
 
@@ -158,8 +171,9 @@ def errors(q, k, v, do, **kw):
     q64, k64, v64, do64 = (t.double() for t in (q, k, v, do))
     o64, l64 = ref._fwd(q64, k64, v64, 1.0)
     want = [o64] + list(ref._bwd(do64, q64, k64, v64, o64, l64.double(), 1.0))
-    out, lse = _chunked.chunked_forward(q, k, v, 1.0, **kw)
-    got = [out] + list(_chunked.chunked_backward(do, q, k, v, out, lse, 1.0, **kw))
+    prep, run = chunked_bwd(**kw)
+    args = prep(q, k, v, do)
+    got = [args[4]] + list(run(*args))
     prep, run = autograd_bwd(plain_fwd)
     o, d, leaves = prep(q, k, v, do)
     plain = [o.detach()] + run(o, d, leaves)
@@ -242,7 +256,8 @@ def run_case(B, C, V, dtype, reps, rows, wanted=None):
     # target of 330): also channels-last in place, and the fused score kernels forced on float32 (their float32
     # configs, sized for the H100's shared memory; never timed before).
     variants = [("chunked", {}, False, every), ("chunked-cl", {}, True, every)] + (
-        [("chunked-fused", dict(fused=True), True, every)] if tf32 else [
+        [("chunked-fused", dict(fused=True), True, every), ("scaled-half", dict(scaled_half=True), False, every),
+         ("scaled-half-cl", dict(scaled_half=True), True, every)] if tf32 else [
             ("chunked-cl-notma", {}, True, lambda: _forward_configs(lambda c: not c.kwargs.get("TMA"))),
             ("chunked-cl-elem", {}, True, lambda: _element_chunks(V)),
             ("chunked-gemm", dict(fused=False), False, every),

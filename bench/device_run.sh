@@ -25,10 +25,11 @@
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh headline # issues 5/7: model (bf16 with torch.compile, TF32), train, profile at 6,890
 #   bash bench/device_run.sh combo    # one call: attention and model GPU tests (~5 min), then the model at 6,890
-#   bash bench/device_run.sh mini     # ~6 min: the CPU-made changes' GPU tests, inference at 6,890 in bf16 and
+#   bash bench/device_run.sh mini     # ~7 min: the CPU-made changes' GPU tests, inference at 6,890 in bf16 and
 #                                    #   TF32, the graphed training step
 #   bash bench/device_run.sh tails    # issue 7's "padding done once" against in-kernel tails: the model and training
-#                                    #   step at V = 6,890 and at its padded 6,912 (~4 min), the TF32 profile
+#                                    #   step at V = 6,890 and at its padded 6,912 (~4 min), the TF32 profile, the
+#                                    #   TF32 attention variants (~8 min in all)
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
@@ -293,13 +294,15 @@ case "$phase" in
     suite_6890 120 model bf16 plain,compile,lib-auto,lib-auto-graph
     suite_6890 50 model tf32 plain,lib-auto,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph ;;
-  mini)  # the least a short call can check (~6 min): the GPU tests of the changes made without a GPU (the
-    # extractor tail, the residual epilogue, the key-chunked backward's short chunk at 6,890), then inference at
-    # 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target) and the graphed training step
-    step 120 gpu-mini $PYTEST_GPU tests/test_model.py tests/test_pointwise_conv.py tests/test_attention_chunked.py \
-      -k "gpu_extractor or gpu_channels_last_model or gpu_residual or p_variants or (gpu_error_within and 6890 and transposed and default)"
+  mini)  # the least a short call can check (~7 min): the GPU tests of the changes made without a GPU (the
+    # extractor tail, the residual epilogue, the key-chunked backward's short chunk at 6,890, TF32 as scaled
+    # float16), then inference at 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target) and the
+    # graphed training step
+    step 170 gpu-mini $PYTEST_GPU tests/test_model.py tests/test_pointwise_conv.py tests/test_attention_chunked.py \
+      tests/test_attention_scaled_half.py -k "gpu_extractor or gpu_channels_last_model or gpu_residual or \
+      p_variants or (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half"
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
-    suite_6890 60 model tf32 plain,lib-auto-graph
+    suite_6890 90 model tf32 plain,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph ;;
   tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
     # plus the pad and strip copies and masked reductions, so the model at 6,912 bounds that alternative from
@@ -310,7 +313,10 @@ case "$phase" in
     step 120 tails-train python -m bench train --V 6890,6912 --batch 2 --dtype bf16 --only lib-auto-graph \
       --out "$R/tails-train"
     step 90 profile-tf32 python bench/profile_model.py --V 6890 --batch 2 --dtype tf32 --impl lib-auto \
-      --out "$R/profile-tf32" ;;
+      --out "$R/profile-tf32"
+    # TF32 as scaled float16 against the GEMM path it replaced and plain TF32 (C = 1,024; bf16 alongside)
+    step 110 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
+      --variants chunked-cl,scaled-half,scaled-half-cl,plain,plain-pad --out "$R/attention_tf32.json" ;;
   *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

@@ -347,7 +347,8 @@ def fused_scores(dtype: torch.dtype, device: torch.device) -> bool:
     dtypes only. Measured on the H100 (B = 6, V = 6,890, bf16): forward 284 vs 267 TFLOP/s at C = 1024 and 255 vs
     147 at C = 512, backward 376 vs 231 and 290 vs 118. float32 keeps the GEMMs: true float32 because its
     recomputed scores must be the forward's bit for bit (see :func:`plan`), TF32 because the fused kernels measured
-    41 against 154 TFLOP/s there (C = 1024) with 2.6x plain TF32's error. On the CPU the interpreter's bfloat16
+    41 against 154 TFLOP/s there (C = 1024) with 2.6x plain TF32's error (the op runs TF32 as scaled float16
+    through these kernels instead: :mod:`._scaled_half`). On the CPU the interpreter's bfloat16
     ``tl.dot`` is wrong, so the CPU keeps the GEMMs too (the tests force the fused kernels in float32 and float16)."""
     return device.type == "cuda" and dtype in (torch.float16, torch.bfloat16)
 
@@ -775,6 +776,15 @@ def _delta_kernel(DO, O, DELTA, C, V, s_db, s_dc, s_dv, s_ob, s_oc, s_ov, BLOCK_
     tl.store(DELTA + b * V + offs_v, acc, mask=offs_v < V)
 
 
+def delta_rows(grad_out: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """delta (B, V) float32 = sum_c dO[:, c, :] * O[:, c, :], the backward's row term (:func:`_delta_kernel`)."""
+    B, Cv, V = out.shape
+    delta = torch.empty((B, V), dtype=torch.float32, device=out.device)
+    _delta_kernel[(B, triton.cdiv(V, 128))](grad_out, out, delta, Cv, V, *grad_out.stride(), *out.stride(),
+                                            BLOCK_V=128, BLOCK_C=32, num_warps=4)
+    return delta
+
+
 def _score_dtype(dtype: torch.dtype, score_dtype: Optional[torch.dtype]) -> torch.dtype:
     acc = _acc_dtype(dtype)
     if score_dtype is None:
@@ -818,9 +828,11 @@ def channels_last(x: torch.Tensor) -> bool:
             and x.data_ptr() % 16 == 0)
 
 
-def _empty_channels_last(B: int, C: int, V: int, like: torch.Tensor) -> torch.Tensor:
-    """A logical (B, C, V) tensor stored as a contiguous (B, V, C) one (strides (V*C, 1, C))."""
-    return torch.empty((B, V, C), dtype=like.dtype, device=like.device).transpose(1, 2)
+def _empty_channels_last(B: int, C: int, V: int, like: torch.Tensor,
+                         dtype: Optional[torch.dtype] = None) -> torch.Tensor:
+    """A logical (B, C, V) tensor stored as a contiguous (B, V, C) one (strides (V*C, 1, C)), of ``like``'s device
+    and ``dtype`` (default ``like``'s)."""
+    return torch.empty((B, V, C), dtype=dtype or like.dtype, device=like.device).transpose(1, 2)
 
 
 def _padded(x: torch.Tensor, Vp: int) -> torch.Tensor:
@@ -859,7 +871,7 @@ def _bmm_keys_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, accumula
         if accumulate or lo:
             _baddbmm_(out, a[:, :, lo:hi], b[:, lo:hi])
         else:
-            torch.bmm(a[:, :, lo:hi], b[:, lo:hi], out=out)
+            _bmm_into(a[:, :, lo:hi], b[:, lo:hi], out)
 
 
 def _fwd_tiles(Vp: int):
@@ -879,7 +891,8 @@ def _bwd_tiles(Vp: int):
 
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
                     chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None,
-                    fused: Optional[bool] = None, split: Optional[int] = None):
+                    fused: Optional[bool] = None, split: Optional[int] = None,
+                    out_dtype: Optional[torch.dtype] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
     ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``, on the fused path to packed
@@ -889,6 +902,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
     out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
     ``split`` forces the PV kernel's key-range splits per chunk (default :func:`pv_split`, 1 on the CPU; tests).
+    ``out_dtype`` (default q's): the output's dtype, written from the float32 accumulation without passing through
+    q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`).
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
     channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
@@ -900,10 +915,11 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     sd = _score_dtype(q.dtype, score_dtype)
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
     cl = all(channels_last(t) for t in (q, k, v))
+    od = out_dtype or q.dtype
     if cl:
-        out = _empty_channels_last(B, Cv, V, q)          # (B, Cv, V), strides (V*Cv, 1, Cv)
+        out = _empty_channels_last(B, Cv, V, q, od)      # (B, Cv, V), strides (V*Cv, 1, Cv)
     else:
-        out = torch.empty((B, Cv, V), dtype=q.dtype, device=q.device)
+        out = torch.empty((B, Cv, V), dtype=od, device=q.device)
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
     if fused:
         _fused_forward(q, k, v, out, lse, scale, cl, chunk, split)
@@ -932,7 +948,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             if cl:    # out^T rows (gb, valid, Cv) = P[:, :, :V] v^T, straight into out's (B, V, Cv) memory
                 _bmm_keys_into(p[:, :, :V], vg.transpose(1, 2), _rows(out, b0, b1, i0, valid))
                 continue
-            o = torch.bmm(vg, p.transpose(1, 2))                              # (gb, Cv, rows): rows % 64 == 0
+            o = _bmm(vg, p.transpose(1, 2), od)                               # (gb, Cv, rows): rows % 64 == 0
             out[b0:b1, :, i0:i0 + valid] = o[:, :, :valid]
             del o
         del qg, kg, vg
@@ -1008,8 +1024,10 @@ def _rows(x: torch.Tensor, b0: int, b1: int, i0: int, rows: int) -> torch.Tensor
 
 def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                      out: torch.Tensor, lse: torch.Tensor, scale: float, *, chunk: Optional[int] = None,
-                     score_dtype: Optional[torch.dtype] = None, fused: Optional[bool] = None):
-    """Backward: ``(grad_out, q, k, v, out, lse, scale) -> (dq, dk, dv)`` in the inputs' dtypes.
+                     score_dtype: Optional[torch.dtype] = None, fused: Optional[bool] = None,
+                     grad_dtype: Optional[torch.dtype] = None, delta: Optional[torch.Tensor] = None):
+    """Backward: ``(grad_out, q, k, v, out, lse, scale) -> (dq, dk, dv)`` in the inputs' dtypes (``grad_dtype``:
+    in that dtype instead, written from the float32 accumulation, as ``out_dtype`` in :func:`chunked_forward`).
 
     ``chunk`` and ``score_dtype`` (here: the dtype of S and dP; GEMM path only) as in :func:`chunked_forward`.
     ``fused`` (default :func:`fused_scores`): S, dP, P and dS of a chunk in one Triton kernel instead of two GEMMs
@@ -1020,7 +1038,8 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     copy of it per group when it is not) and dq, dk, dv are channels-last (contiguous (B, V, C) memory, returned as
     (B, C, V) transposes), written in place; otherwise they are copied (zero-padded, channels-first) as in the
     forward and dq, dk, dv are ``empty_like`` the inputs. ``out``
-    is only read by the delta reduction, in any layout."""
+    is only read by the delta reduction, in any layout; ``delta`` (B, V) float32, when given, is that reduction's
+    result (``sum_c dO[c, i] out[c, i]`` in the units of ``grad_out`` and ``v``) and ``out`` is not read."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
@@ -1034,13 +1053,13 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     # float32 recompute rule of plan()), and one (g, Cv, V) copy replaces four padded ones.
     cl = all(channels_last(t) for t in (q, k, v))
     Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
-    delta = torch.empty((B, V), dtype=torch.float32, device=dev)
-    _delta_kernel[(B, triton.cdiv(V, 128))](grad_out, out, delta, Cv, V, *grad_out.stride(), *out.stride(),
-                                            BLOCK_V=128, BLOCK_C=32, num_warps=4)
+    if delta is None:
+        delta = delta_rows(grad_out, out)
+    gd = grad_dtype or q.dtype
     if cl:    # (B, C, V) with strides (V*C, 1, C)
-        dq, dk, dv = (_empty_channels_last(B, t.shape[1], V, t) for t in (q, k, v))
+        dq, dk, dv = (_empty_channels_last(B, t.shape[1], V, t, gd) for t in (q, k, v))
     else:
-        dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
+        dq, dk, dv = (torch.empty_like(t, dtype=gd) for t in (q, k, v))
     single = n >= Vp
     rows_t, block = _bwd_tiles(Vp)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=dev)        # P and dS of one chunk, reused
@@ -1091,8 +1110,8 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                 # columns :V, leading dimension Vp), the others are channels-last views.
                 pt, dst = p[:, :, :V].transpose(1, 2), ds[:, :, :V].transpose(1, 2)   # (gb, V, rows)
                 if single:                                                    # the whole of dk, dv at once
-                    torch.bmm(pt, do_c.transpose(1, 2), out=_rows(dv, b0, b1, 0, V))   # dv^T = P^T dO^T
-                    torch.bmm(dst, q_c.transpose(1, 2), out=_rows(dk, b0, b1, 0, V))   # dk^T = dS^T q^T
+                    _bmm_into(pt, do_c.transpose(1, 2), _rows(dv, b0, b1, 0, V))   # dv^T = P^T dO^T
+                    _bmm_into(dst, q_c.transpose(1, 2), _rows(dk, b0, b1, 0, V))   # dk^T = dS^T q^T
                 else:
                     _baddbmm_(dv_acc[:gb], pt, do_c.transpose(1, 2))
                     _baddbmm_(dk_acc[:gb], dst, q_c.transpose(1, 2))
@@ -1100,12 +1119,12 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                 _bmm_keys_into(ds[:, :, :V], kg.transpose(1, 2), _rows(dq, b0, b1, i0, valid))
                 continue
             if single:                                                        # the whole of dk, dv at once
-                dv[b0:b1] = torch.bmm(do_c, p)[:, :, :V]
-                dk[b0:b1] = torch.bmm(q_c, ds)[:, :, :V]
+                dv[b0:b1] = _bmm(do_c, p, gd)[:, :, :V]
+                dk[b0:b1] = _bmm(q_c, ds, gd)[:, :, :V]
             else:
                 _baddbmm_(dv_acc[:gb], do_c, p)                               # dv += dO_c P_c
                 _baddbmm_(dk_acc[:gb], q_c, ds)                               # dk += scale q_c dS_c
-            dq_c = torch.bmm(kg, ds.transpose(1, 2))                          # (gb, C, rows) = scale k dS_c^T
+            dq_c = _bmm(kg, ds.transpose(1, 2), gd)                           # (gb, C, rows) = scale k dS_c^T
             dq[b0:b1, :, i0:i0 + valid] = dq_c[:, :, :valid]
             del dq_c
         if not single:
@@ -1164,8 +1183,8 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
                 *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
                 C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(n_p), 8192), PREC=prec, CL=True, TMA_OK=tma)
             pm, dsm = p[:, :, :m].transpose(1, 2), ds[:, :, :m].transpose(1, 2)     # (1, m, V)
-            torch.bmm(pm, dog.transpose(1, 2), out=_rows(dv, b, b + 1, j0, m))      # dv^T = P^T dO^T
-            torch.bmm(dsm, qg.transpose(1, 2), out=_rows(dk, b, b + 1, j0, m))      # dk^T = dS^T q^T
+            _bmm_into(pm, dog.transpose(1, 2), _rows(dv, b, b + 1, j0, m))          # dv^T = P^T dO^T
+            _bmm_into(dsm, qg.transpose(1, 2), _rows(dk, b, b + 1, j0, m))          # dk^T = dS^T q^T
             # dq^T += dS k^T over the chunk's nk keys
             _bmm_keys_into(ds[:, :, :nk], kg[:, :, j0:j0 + nk].transpose(1, 2), dq_acc, accumulate=True)
         _rows(dq, b, b + 1, 0, V).copy_(dq_acc)

@@ -36,7 +36,10 @@ measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md,
     channel split; it stays in ``_flash`` for the bench and as the reference for the lse contract).
 
 float32 inputs run on TF32 tensor cores only when ``torch.backends.cuda.matmul.allow_tf32`` is true (torch's
-default: false, so true float32); the flag is read at every call. Inputs of any strides are accepted; each algorithm
+default: false, so true float32); the flag is read at every call (forward and backward must see the same). On
+CUDA, TF32 runs as ``"scaled-half"`` (:mod:`._scaled_half`): the chunked attention's fused float16 kernels on q, k,
+v (and dO) scaled by powers of two, which keeps TF32's 10-bit mantissa and float32 accumulation at the float16
+tensor-core rate, with float32 outputs; true float32 stays on the chunked GEMM path. Inputs of any strides are accepted; each algorithm
 copies those it cannot read fast (rows not aligned for wide loads) into aligned buffers, and documents the memory.
 """
 
@@ -53,10 +56,10 @@ from .. import _dispatch
 from .._ops import define_attention_op
 
 try:
-    from . import _chunked, _flash
+    from . import _chunked, _flash, _scaled_half
     _IMPORT_ERROR: Optional[str] = None
 except ImportError as exc:  # triton missing or broken: the backend reports itself unavailable
-    _chunked = _flash = None
+    _chunked = _flash = _scaled_half = None
     _IMPORT_ERROR = f"triton cannot be imported ({type(exc).__name__}: {exc})"
 
 _MAX_C = 1024
@@ -76,9 +79,11 @@ def _cudnn_usable(device: torch.device) -> bool:
 
 
 def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype, device: torch.device) -> str:
-    """``"cudnn"``, ``"flash"`` or ``"chunked"`` for the forward of this problem (the measured rule in the module
-    docstring)."""
-    if dtype == torch.float32 or max(C, Cv) > 256:
+    """``"cudnn"``, ``"flash"``, ``"chunked"`` or ``"scaled-half"`` (TF32 on CUDA) for the forward of this problem
+    (the measured rule in the module docstring); the backward follows it."""
+    if dtype == torch.float32:
+        return "scaled-half" if device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32 else "chunked"
+    if max(C, Cv) > 256:
         return "chunked"
     return "cudnn" if C == Cv and _cudnn_usable(device) else "flash"
 
@@ -156,6 +161,8 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
                                lambda: _cudnn_forward(q, k, v, scale), lambda: _flash.flash_forward(q, k, v, scale))
         if alg == "flash":
             return _flash.flash_forward(q, k, v, scale)
+        if alg == "scaled-half":
+            return _scaled_half.forward(q, k, v, scale)
         return _chunked.chunked_forward(q, k, v, scale)
 
 
@@ -165,9 +172,12 @@ def _bwd(grad_out, q, k, v, out, lse, scale: float):
     # than the flash one at every C (table above). Each runs on the lse of any forward.
     with _on_device(q):
         chunked = lambda: _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)  # noqa: E731
-        if forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device) == "cudnn":
+        alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
+        if alg == "cudnn":
             return _with_cudnn("backward", _CUDNN_REFUSED_BWD, (q.shape, q.dtype),
                                lambda: _cudnn_backward(grad_out, q, k, v, out, lse, scale), chunked)
+        if alg == "scaled-half":
+            return _scaled_half.backward(grad_out, q, k, v, out, lse, scale)
         return chunked()
 
 

@@ -1,0 +1,183 @@
+"""TF32 attention as scaled float16 (aniformer_kernels/triton/_scaled_half.py) against float64 and plain TF32.
+
+CPU (CI): the launchers under TRITON_INTERPRET=1 (set by conftest; the fused float16 kernels forced, and the GEMM
+path), small shapes with several chunks and a masked key tail, buffers poisoned. The peer is plain PyTorch in TF32,
+emulated: every GEMM operand rounded to TF32 (10 mantissa bits, to nearest even), float32 products, softmax in
+float32, gradients by autograd through the same rounded GEMMs. The rule: error against float64 at most 2x the
+peer's. Operand ranges beyond float16's (q x 2^20 with k x 2^-20, v x 1e6, dO x 1e-12) must not change that.
+GPU (marked gpu): C in {256, 1024}, V = 6,890, channels-last and channels-first, against cuBLAS TF32, large
+logits, and under CUDA-graph capture (no host synchronisation).
+"""
+
+import pytest
+import torch
+
+import aniformer_kernels as ak
+from aniformer_kernels.triton import _chunked, _scaled_half
+from aniformer_kernels.triton import attention as tri_attn
+from test_attention_chunked import NAMES, _channels_last, _inputs, _poisoned, _ref64
+from torch_flags import matmul_tf32
+
+CUDA = torch.cuda.is_available()
+
+
+def _tf32(x: torch.Tensor) -> torch.Tensor:
+    """x (float32) rounded to TF32's 10 mantissa bits, to nearest even (the 13 low bits of the float32 cleared)."""
+    b = x.contiguous().view(torch.int32).to(torch.int64) & 0xFFFFFFFF
+    r = ((b + 0xFFF + ((b >> 13) & 1)) & ~0x1FFF) & 0xFFFFFFFF
+    return torch.where(r >= 2**31, r - 2**32, r).to(torch.int32).view(torch.float32).view(x.shape)
+
+
+class _TF32MM(torch.autograd.Function):
+    """a @ b as a TF32 GEMM: both operands rounded to TF32, float32 products; the backward's GEMMs likewise."""
+
+    @staticmethod
+    def forward(ctx, a, b):
+        ctx.save_for_backward(a, b)
+        return _tf32(a) @ _tf32(b)
+
+    @staticmethod
+    def backward(ctx, g):
+        a, b = ctx.saved_tensors
+        return _tf32(g) @ _tf32(b).transpose(-1, -2), _tf32(a).transpose(-1, -2) @ _tf32(g)
+
+
+def _plain_tf32(q, k, v, grad, scale):
+    """Plain PyTorch's bmm -> softmax -> bmm with TF32 GEMMs (emulated on the CPU; cuBLAS's on a GPU)."""
+    q, k, v = (t.detach().float().clone().requires_grad_(True) for t in (q, k, v))
+    if q.is_cuda:
+        with matmul_tf32(True):
+            s = torch.bmm(q.transpose(1, 2), k) * scale
+            out = torch.bmm(v, torch.softmax(s, dim=-1).transpose(1, 2))
+            out.backward(grad)
+    else:
+        s = _TF32MM.apply(q.transpose(1, 2), k) * scale
+        out = _TF32MM.apply(v, torch.softmax(s, dim=-1).transpose(1, 2))
+        out.backward(grad)
+    return out.detach(), torch.logsumexp(s.detach(), dim=-1), q.grad, k.grad, v.grad
+
+
+def _assert_2x(got, want, plain):
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert a.dtype == torch.float32 and a.shape == b.shape, name
+        assert torch.isfinite(a).all(), name
+        e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
+        assert e <= 2 * ep + 1e-6 * b.abs().max().item(), (name, e, ep)
+
+
+def _run(q, k, v, grad, scale, **kw):
+    with _poisoned():
+        out, lse = _scaled_half.forward(q, k, v, scale, **kw)
+        return (out, lse) + tuple(_scaled_half.backward(grad, q, k, v, out, lse, scale, **kw))
+
+
+#: Operand ranges: "unit" as _inputs makes them; "wide" q and k scaled apart far past float16's range (2^20 and
+#: 2^-20: q^T k unchanged), v above float16's largest value, dO deep in its subnormals.
+RANGES = {"unit": (1.0, 1.0, 1.0, 1.0), "wide": (2.0**20, 2.0**-20, 1e6, 1e-12)}
+
+
+@pytest.mark.parametrize("rng", list(RANGES))
+@pytest.mark.parametrize("layout", ["channels-first", "transposed", "split"])
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "gemm"])
+@pytest.mark.parametrize("B,C,Cv,V,chunk,scale", [
+    (2, 16, 48, 130, 64, 0.7),     # three chunks with a masked key tail (key chunks channels-last), Cv > C
+    (3, 32, 16, 37, None, -1.0),   # one chunk of whole batch elements, a negative scale, Cv < C
+])
+def test_matches_float64_within_2x_of_tf32(B, C, Cv, V, chunk, scale, fused, layout, rng):
+    """out, lse, dq, dk, dv against float64 within 2x of plain TF32's error, float32 results in every layout, the
+    operand ranges of RANGES included (the scales make them fit float16 and undo themselves exactly)."""
+    q, k, v, grad = (t * s for t, s in zip(_inputs(B, C, Cv, V, logit_std=3.0, seed=5), RANGES[rng]))
+    args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
+    got = _run(*args, scale, fused=fused, chunk=chunk)
+    if layout != "channels-first":
+        assert all(_chunked.channels_last(t) for t in (got[0], *got[2:]))
+    _assert_2x(got, _ref64(q, k, v, grad, scale), _plain_tf32(q, k, v, grad, scale))
+
+
+def test_scales_fit_float16():
+    """The scaled operands' ranges: q' and k' maxima within a factor 2 of each other (q'^T k' = q^T k); v' and
+    dO' column norms in [2^6, 2^7), and |scale| folded into dO's; zero tensors get finite scales."""
+    q, k, v, grad = (t * s for t, s in zip(_inputs(2, 32, 16, 37, seed=2), RANGES["wide"]))
+    q16, k16, v16, sq, sk, sv = _scaled_half._operands(q, k, v)
+    assert (sq * sk).item() == 1.0
+    mq, mk = q16.abs().max().item(), k16.abs().max().item()
+    assert 0.5 <= mq / mk <= 2.0 and mq < 2**15
+    for x, x16 in ((v, v16),):
+        n = torch.linalg.vector_norm(x16.float(), dim=1).max().item()
+        assert 2**6 <= n < 2**7
+    s = _scaled_half._pow2_scale(torch.linalg.vector_norm(grad, dim=1).amax() * 3.0, _scaled_half.TOP)
+    assert 2**6 <= (torch.linalg.vector_norm(grad, dim=1).amax() * 3.0 * s).item() < 2**7
+    assert torch.isfinite(_scaled_half._pow2_scale(torch.zeros(()), _scaled_half.TOP))
+    z = torch.zeros(1, 16, 5)
+    out, lse = _scaled_half.forward(z, z, z, 1.0, fused=True)
+    assert (out == 0).all() and torch.allclose(lse, torch.full_like(lse, 5.0).log())
+
+
+def test_nan_is_not_hidden():
+    """A NaN in v reaches the output and dv (the scales stay finite), as in plain attention."""
+    q, k, v, grad = _inputs(2, 16, 16, 37, seed=3)
+    v[1, 3, 7] = float("nan")
+    out, lse, dq, dk, dv = _run(q, k, v, grad, 1.0, fused=True)
+    assert torch.isnan(out[1]).any() and torch.isfinite(out[0]).all() and torch.isnan(dq[1]).any()
+
+
+def test_forward_algorithm_tf32_rule():
+    """float32 on CUDA: scaled float16 under torch's TF32 flag, the chunked GEMMs (true float32) without it; on the
+    CPU always the chunked GEMMs."""
+    cuda, cpu = torch.device("cuda"), torch.device("cpu")
+    with matmul_tf32(False):
+        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "chunked"
+    with matmul_tf32(True):
+        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "scaled-half"
+        assert tri_attn.forward_algorithm(256, 256, 6890, torch.float32, cuda) == "scaled-half"
+        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cpu) == "chunked"
+        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.bfloat16, cuda) == "chunked"
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("logit_std", [1.0, 150.0], ids=["unit-logits", "large-logits"])
+@pytest.mark.parametrize("layout", ["channels-first", "transposed"])
+@pytest.mark.parametrize("C", [256, 1024])
+def test_gpu_op_tf32_within_2x_of_cublas_tf32(C, layout, logit_std):
+    """The public op in float32 under TF32 (the scaled float16 path) at V = 6,890, B = 2: out and the three
+    gradients within 2x of cuBLAS TF32's error against float64, finite at logits in the hundreds."""
+    if not CUDA:
+        pytest.skip("needs CUDA")
+    q, k, v, grad = _inputs(2, C, C, 6890, device="cuda", logit_std=logit_std, seed=C)
+    args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
+    with matmul_tf32(True):
+        assert tri_attn.forward_algorithm(C, C, 6890, torch.float32, q.device) == "scaled-half"
+        leaves = [t.clone().requires_grad_() for t in args[:3]]
+        out = ak.vertex_attention(*leaves, backend="triton")
+        grads = torch.autograd.grad(out, leaves, args[3])
+        plain = _plain_tf32(q, k, v, grad, 1.0)
+    want = _ref64(q, k, v, grad, 1.0)
+    got = (out.detach(), want[1].float()) + grads    # lse is not returned by the op: its own entry passes
+    _assert_2x(got, want, (plain[0], want[1].float()) + plain[2:])
+
+
+@pytest.mark.gpu
+def test_gpu_scaled_half_captures_in_a_cuda_graph():
+    """Forward and backward captured in a CUDA graph (the scales never reach the host) replay the eager results
+    on new inputs copied into the static ones."""
+    if not CUDA:
+        pytest.skip("needs CUDA")
+    q, k, v, grad = _inputs(2, 512, 512, 3889, device="cuda", seed=1)
+    static = [t.clone() for t in (q, k, v, grad)]
+    with matmul_tf32(True):
+        run = lambda a, b, c, d: _scaled_half.backward(d, a, b, c, *_scaled_half.forward(a, b, c, 1.0), 1.0)  # noqa: E731
+        s = torch.cuda.Stream()
+        s.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(s):
+            run(*static)                       # warm-up (autotuning) outside the capture
+        torch.cuda.current_stream().wait_stream(s)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            outs = run(*static)
+        fresh = [t * 2.0 for t in (q, k, v, grad)]
+        for dst, src in zip(static, fresh):
+            dst.copy_(src)
+        graph.replay()
+        want = run(*fresh)
+    for a, b in zip(outs, want):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
