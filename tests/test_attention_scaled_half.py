@@ -57,8 +57,8 @@ def _plain_tf32(q, k, v, grad, scale):
     return out.detach(), torch.logsumexp(s.detach(), dim=-1), q.grad, k.grad, v.grad
 
 
-def _assert_2x(got, want, plain):
-    for name, a, b, p in zip(NAMES, got, want, plain):
+def _assert_2x(got, want, plain, names=NAMES):
+    for name, a, b, p in zip(names, got, want, plain):
         assert a.dtype == torch.float32 and a.shape == b.shape, name
         assert torch.isfinite(a).all(), name
         e, ep = ((t.double() - b).abs().max().item() for t in (a, p))
@@ -152,8 +152,8 @@ def test_gpu_op_tf32_within_2x_of_cublas_tf32(C, layout, logit_std):
         grads = torch.autograd.grad(out, leaves, args[3])
         plain = _plain_tf32(q, k, v, grad, 1.0)
     want = _ref64(q, k, v, grad, 1.0)
-    got = (out.detach(), want[1].float()) + grads    # lse is not returned by the op: its own entry passes
-    _assert_2x(got, want, (plain[0], want[1].float()) + plain[2:])
+    drop_lse = lambda t: (t[0],) + tuple(t[2:])    # noqa: E731  (the op does not return lse)
+    _assert_2x((out.detach(),) + grads, drop_lse(want), drop_lse(plain), ("out", "dq", "dk", "dv"))
 
 
 @pytest.mark.gpu
