@@ -159,7 +159,7 @@ def test_gpu_op_tf32_within_2x_of_cublas_tf32(C, layout, logit_std):
 @pytest.mark.gpu
 def test_gpu_scaled_half_captures_in_a_cuda_graph():
     """Forward and backward captured in a CUDA graph (the scales never reach the host) replay the eager results
-    on new inputs copied into the static ones."""
+    on new inputs (twice the captured ones: every scale moves by one power of two) copied into the static ones."""
     if not CUDA:
         pytest.skip("needs CUDA")
     q, k, v, grad = _inputs(2, 512, 512, 3889, device="cuda", seed=1)
@@ -179,5 +179,7 @@ def test_gpu_scaled_half_captures_in_a_cuda_graph():
             dst.copy_(src)
         graph.replay()
         want = run(*fresh)
+    # Not bit for bit: cuBLAS may pick other kernels under capture. A scale captured from the warm-up's inputs
+    # would be off by 2x here.
     for a, b in zip(outs, want):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3 * b.abs().max().item())
