@@ -102,11 +102,9 @@ def test_scales_fit_float16():
     assert (sq * sk).item() == 1.0
     mq, mk = q16.abs().max().item(), k16.abs().max().item()
     assert 0.5 <= mq / mk <= 2.0 and mq < 2**15
-    for x, x16 in ((v, v16),):
-        n = torch.linalg.vector_norm(x16.float(), dim=1).max().item()
-        assert 2**6 <= n < 2**7
-    s = _scaled_half._pow2_scale(torch.linalg.vector_norm(grad, dim=1).amax() * 3.0, _scaled_half.TOP)
-    assert 2**6 <= (torch.linalg.vector_norm(grad, dim=1).amax() * 3.0 * s).item() < 2**7
+    assert 2**6 <= torch.linalg.vector_norm(v16.float(), dim=1).max().item() < 2**7
+    n = torch.linalg.vector_norm(grad, dim=1).amax() * 3.0      # dO's norm with |scale| = 3 folded in
+    assert 2**6 <= (n * _scaled_half._pow2_scale(n, _scaled_half.TOP)).item() < 2**7
     assert torch.isfinite(_scaled_half._pow2_scale(torch.zeros(()), _scaled_half.TOP))
     z = torch.zeros(1, 16, 5)
     out, lse = _scaled_half.forward(z, z, z, 1.0, fused=True)
