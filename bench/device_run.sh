@@ -30,6 +30,8 @@
 #   bash bench/device_run.sh tails    # issue 7's "padding done once" against in-kernel tails: the model and training
 #                                    #   step at V = 6,890 and at its padded 6,912 (~4 min), the TF32 profile, the
 #                                    #   TF32 attention variants (~8 min in all)
+#   bash bench/device_run.sh tf32     # ~5 min: TF32 as scaled float16 only: its GPU tests, the attention variants
+#                                    #   at C = 1,024, inference at 6,890 in TF32
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
@@ -40,7 +42,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -74,7 +76,7 @@ else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
-[ "$phase" != train ] && [ "$phase" != spread ] && [ "$phase" != mini ] && step 40 backends python - <<'PY'
+[ "$phase" != train ] && [ "$phase" != spread ] && [ "$phase" != mini ] && [ "$phase" != tf32 ] && step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
 print(ak.explain_backend("spadain", x, c.bfloat16()))
@@ -317,6 +319,12 @@ case "$phase" in
     # TF32 as scaled float16 against the GEMM path it replaced and plain TF32 (C = 1,024; bf16 alongside)
     step 110 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain,plain-pad --out "$R/attention_tf32.json" ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|stash)"; exit 2 ;;
+  tf32)  # when less than a mini call is left: the never-run TF32-as-float16 path first (correctness), then its
+    # speed against the GEMM path it replaced and plain PyTorch, then the model in TF32
+    step 150 gpu-tf32 $PYTEST_GPU tests/test_attention_scaled_half.py
+    step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
+      --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
+    suite_6890 60 model tf32 plain,lib-auto-graph ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
