@@ -326,7 +326,7 @@ def main():
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--variants", default=None, help="comma-separated variant and baseline names (default: all)")
-    ap.add_argument("--C", default="1024,512", help="comma-separated head dims of the bfloat16 cases")
+    ap.add_argument("--C", default="1024,512", help="comma-separated head dims of the bfloat16 cases (\"\": none)")
     ap.add_argument("--no-tf32", action="store_true", help="leave out the float32 (TF32) cases")
     args = ap.parse_args()
     wanted = None if args.variants is None else set(args.variants.split(","))
@@ -335,7 +335,7 @@ def main():
         profile()
     rows = []
     Vs = [6890] if args.quick else [3889, 6890, 27554]
-    cases = [(6, int(C), V, torch.bfloat16) for V in Vs for C in args.C.split(",")] + (
+    cases = [(6, int(C), V, torch.bfloat16) for V in Vs for C in args.C.split(",") if C] + (
         [] if args.no_tf32 else [(6, 1024, V, torch.float32) for V in Vs])
     meta = dict(device=torch.cuda.get_device_name(), torch=torch.__version__,
                 triton=__import__("triton").__version__, workspace_bytes=_chunked.WORKSPACE_BYTES)
