@@ -1,6 +1,7 @@
 """Compile the fused attention's Triton kernels for sm_90 without a GPU, as the launchers call them, and report what
-each autotune config becomes: registers and stack (spill) bytes per thread, shared memory per program, or the
-compile error. Run as a script, outside TRITON_INTERPRET (the interpreter replaces the kernels and their config
+each autotune config becomes: registers and stack (spill) bytes per thread, shared memory per program, the
+tensor-core instructions in its PTX (Hopper's ``wgmma.mma_async`` against the sm_80 ``mma.sync``), or the compile
+error. Run as a script, outside TRITON_INTERPRET (the interpreter replaces the kernels and their config
 lists); prints JSON on its last line.
 
     python tests/ptx_attention.py DTYPE LAYOUT [C [V [CONFIGS]]]
@@ -8,8 +9,9 @@ lists); prints JSON on its last line.
                 that write float32 outputs)
         LAYOUT  cl (channels-last, read in place) | cf (channels-first, padded copies)
         CONFIGS all (default) | paths (per kernel the first config of each combination of its boolean
-                meta-parameters, TMA, ROUNDED_P, SCALE_P, P_IN_A: every code path compiled once)
-        -> {"kernels": {name: [{"config": str, "regs": int, "spill_bytes": int, "shared": int} or
+                meta-parameters, TMA, SCALE_P, P_IN_A: every code path compiled once)
+        -> {"kernels": {name: [{"config": str, "regs": int, "spill_bytes": int, "shared": int, "wgmma": int,
+                               "mma_sync": int} or
                                {"config": str, "error": str}, ...]}, "shared_limit": int}
 
 How: the launchers (``_chunked.chunked_forward``/``chunked_backward``, ``_scaled_half.forward``/``backward``) run on
@@ -27,8 +29,8 @@ import json
 import os
 import sys
 
-# Exit status when this triton's compiler API is not the one written against: the test skips then.
-API_MISMATCH = 3
+from ptx_loops import API_MISMATCH, resource_usage   # (this folder is on sys.path: run as a script or by pytest)
+
 #: The H100's (and H200's) opt-in shared memory per block, bytes.
 SHARED_LIMIT = 227 * 1024
 
@@ -126,8 +128,6 @@ def _compile(fn, bound, cfg):
 
 def main(dtype: str, layout: str, C: int = 1024, V: int = 370, configs: str = "all") -> dict:
     import triton
-
-    from ptx_loops import resource_usage
     try:
         from triton.runtime.jit import native_specialize_impl  # noqa: F401
         from triton.compiler import ASTSource  # noqa: F401
@@ -151,8 +151,10 @@ def main(dtype: str, layout: str, C: int = 1024, V: int = 370, configs: str = "a
                 report.setdefault(name, []).append({"config": label, "error": f"{type(exc).__name__}: {exc}"[:2000]})
                 continue
             regs, spill = resource_usage(k.asm["cubin"])
+            ptx = k.asm["ptx"]
             report.setdefault(name, []).append({"config": label, "regs": regs, "spill_bytes": spill,
-                                                "shared": k.metadata.shared})
+                                                "shared": k.metadata.shared, "wgmma": ptx.count("wgmma.mma_async"),
+                                                "mma_sync": ptx.count("mma.sync")})
     return {"kernels": report, "shared_limit": SHARED_LIMIT}
 
 

@@ -26,6 +26,24 @@ import sys
 API_MISMATCH = 3
 
 
+def run_script(script: str, *args):
+    """``tests/<script> *args`` in a process outside the interpreter (for the tests): its JSON, or a pytest skip
+    where this triton cannot compile for sm_90 here (no bundled ptxas, or another compiler API)."""
+    import pytest
+    import triton
+    ptxas = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+    if not os.path.exists(ptxas):
+        pytest.skip("this triton has no bundled ptxas (sm_90 compiles need it)")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env.setdefault("TRITON_DEFAULT_FP_FUSION", "1")     # triton 3.9 warns when unset; 1 is every version's default
+    r = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), script), *map(str, args)],
+                       capture_output=True, text=True, env=env, timeout=900)
+    if r.returncode == API_MISMATCH:
+        pytest.skip(r.stdout.strip())
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def loop_counts(ptx: str):
     """[shfl.sync, bar.sync] between each backward branch and its target label."""
     lines = ptx.splitlines()

@@ -514,22 +514,21 @@ def _force_tma_scores(monkeypatch):
     stages, m = (2, 64) if CUDA else (1, 32)
     monkeypatch.setattr(_chunked._scores_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16, TMA=True)])
     monkeypatch.setattr(_chunked._scores_bwd, "configs",
-                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True, ROUNDED_P=False)])
+                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True)])
 
 
-@pytest.mark.parametrize("rounded", [False, True], ids=["float32-p", "rounded-p"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
 @pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
-def test_scores_bwd_p_variants(rounded, dtype, cl, monkeypatch):
-    """The backward's score kernel with P kept in float32 or in the input dtype (ROUNDED_P) while dP accumulates,
-    each forced as the only config (small tiles under the interpreter, Hopper-sized on a GPU, the float32
-    config's in float32): dq, dk, dv against float64 (the 2x rule for float16; float32 within 1e-4), three query
-    chunks channels-first and key chunks channels-last, a masked key tail, Cv > C, buffers poisoned."""
+def test_scores_bwd_forced_config(dtype, cl, monkeypatch):
+    """The backward's score kernel (P stored before the dP loop) forced as the only config (small tiles under the
+    interpreter, Hopper-sized on a GPU, the float32 config's in float32): dq, dk, dv against float64 (the 2x rule
+    for float16; float32 within 1e-4), three query chunks channels-first and key chunks channels-last, a masked key
+    tail, Cv > C, buffers poisoned."""
     # float32 on a GPU: the float32 config's tiles (128 x 128 x 64 four-byte tiles in three stages would take
     # ~192 KB of shared memory before the P tile's layout conversion, past the H100's 227 KB).
     stages, m, c = ((3, 128, 64) if dtype != torch.float32 else (2, 64, 32)) if CUDA else (1, 32, 16)
     monkeypatch.setattr(_chunked._scores_bwd, "configs",
-                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=c, TMA=False, ROUNDED_P=rounded)])
+                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=c, TMA=False)])
     q, k, v, grad = _inputs(2, 32, 48, 300, dtype=dtype, logit_std=3.0, seed=11)
     args = _channels_last(q, k, v, grad, "transposed") if cl else (q, k, v, grad)
     got = _run(*args, 0.7, fused=True, chunk=128)

@@ -128,24 +128,9 @@ def test_channels_last_grids_split_v_until_two_programs_per_sm(monkeypatch):
 
 
 def _ptx_loops(*args):
-    """``tests/ptx_loops.py *args`` in a process outside the interpreter: its JSON, or a skip where this triton
-    cannot compile for sm_90 here."""
-    import json
-    import os
-    import subprocess
-    import sys
-    import triton
-    ptxas = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
-    if not os.path.exists(ptxas):
-        pytest.skip("this triton has no bundled ptxas (sm_90 compiles need it)")
-    from ptx_loops import API_MISMATCH
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    r = subprocess.run([sys.executable, os.path.join(os.path.dirname(__file__), "ptx_loops.py"), *map(str, args)],
-                       capture_output=True, text=True, env=env, timeout=600)
-    if r.returncode == API_MISMATCH:
-        pytest.skip(r.stdout.strip())
-    assert r.returncode == 0, r.stderr[-2000:]
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    """``tests/ptx_loops.py *args`` outside the interpreter: its JSON (a skip where sm_90 compiles cannot run)."""
+    from ptx_loops import run_script
+    return run_script("ptx_loops.py", *args)
 
 
 @pytest.mark.parametrize("kind, dual", [("fwd", False), ("bwd", False), ("bwd", True)])

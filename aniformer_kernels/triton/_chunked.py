@@ -63,8 +63,7 @@ inputs and outputs channels-first, 79 MiB and 278 MiB channels-last. Nothing of 
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
-~2^-9 relative in bfloat16); the backward's score kernel may form dS from the rounded P (``ROUNDED_P``, an
-autotuned choice: one more rounding of the same size in dS). On the GEMM path with float16/bfloat16 inputs the
+~2^-9 relative in bfloat16); the backward's score kernel forms dS from the float32 P. On the GEMM path with float16/bfloat16 inputs the
 GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (``score_dtype`` may
 choose the input dtype instead: faster, but logits in the hundreds are then rounded by ~1 before the exponential,
 as in plain PyTorch), and P and dS are rounded to the input dtype before the GEMMs that consume them, as in
@@ -413,7 +412,7 @@ def _with_tma(configs, wanted):
     return plain[:-1] + tma + plain[-1:]
 
 if _flash._INTERPRET:
-    _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False, ROUNDED_P=False)]
+    _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False)]
     _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16, TMA=False)]
     _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a, TMA=False)
                    for k, p, a in ((64, True, True), (128, False, False))]
@@ -450,19 +449,21 @@ else:
         (8, 3, 128, 128, 128, True, True),
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
-    # While dP accumulates, P is live beside its float32 tile: float32 P (ROUNDED_P=False) makes two float32 tiles,
-    # 128 x 128 at 8 warps is 128 registers per thread, the most that leaves room for the operands (the first four,
-    # the tiles measured through the eleventh session, ~310-340 TFLOP/s at V = 6,890 on the H100); P in the input
-    # dtype takes half of that, which leaves room for 128 x 256 at 8 warps and 128 x 128 at 4 (192 registers).
+    # The first four: the tiles measured through the eleventh session (~310-340 TFLOP/s at V = 6,890 on the H100).
+    # Compiled for sm_90 without a GPU (tests/ptx_attention.py, triton 3.6 and 3.9, bf16, C = 1,024, channels-last):
+    # 128 x 128 at 8 warps takes 226 registers per thread (186 with TMA), and a 128 x 256 tile spills at 8 and at
+    # 16 warps (272-968 bytes of stack per thread), as does 128 x 128 at 4: the fourteenth session's configs of
+    # those shapes are gone (sixteenth session), with the option of keeping P in the input dtype during the dP loop
+    # that was to make room for them (it moved no register count by more than 7). 128 x 128 at 16 warps fits in
+    # 115 (103 with TMA): twice the warps per SM, so one warpgroup's exp and P, dS stores can overlap another's
+    # MMAs (unmeasured).
     _SCORES_CONFIGS = [
-        _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=False),
-        _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64, ROUNDED_P=False),
-        _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=False),
-        _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64, ROUNDED_P=False),
-        _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=True),
-        _cfg(8, 3, BLOCK_M=128, BLOCK_N=256, BLOCK_C=64, ROUNDED_P=True),
-        _cfg(4, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64, ROUNDED_P=True),
-        _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32, ROUNDED_P=False),       # float32: 64 KB
+        _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64),
+        _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64),
+        _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
+        _cfg(16, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
+        _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32),       # float32: 64 KB
     ]
     # Each kernel's half tiles also with their operand tiles brought in by the Tensor Memory Accelerator (sm_90+:
     # one descriptor copy per tile instead of per-thread address arithmetic and masks; rows and keys out of range
@@ -701,7 +702,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
                 sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sdo_b, sdo_c, sdo_v, sv_b, sv_c, sv_v, sp_b, sp_r, scale,
                 C: tl.constexpr, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
                 CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
-                BLOCK_C: tl.constexpr, TMA: tl.constexpr, ROUNDED_P: tl.constexpr):
+                BLOCK_C: tl.constexpr, TMA: tl.constexpr):
     """The backward's score tiles of one chunk, fused: for query rows i0 + i (i < rows) and keys j < Vp of batch
     element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, BLOCK_N), g)),
 
@@ -722,10 +723,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     :func:`_scores_fwd` (CL likewise).
 
     Order: S first, then P is formed and stored, then the dP tile is accumulated, so that the P stores drain while
-    the dP loop runs and only one float32 accumulator tile is live at a time besides P. ``ROUNDED_P`` keeps P in the
-    input dtype during that loop (the value just stored, half the registers of float32: room for larger tiles) and
-    forms dS from it, one rounding of P more in dS (2^-9 relative in bfloat16, the size of dS's own rounding);
-    otherwise P stays float32 and dS is the unrounded product. The autotuner picks per shape."""
+    the dP loop runs; P stays float32 in registers for dS."""
     b = tl.program_id(2).to(tl.int64)
     offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_j = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
@@ -747,8 +745,6 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
     store = m_i[:, None] & m_j[None, :]
     tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
-    if ROUNDED_P:
-        p = p.to(P.dtype.element_ty)
     if TMA:
         dp = _channel_dot_tma(zero, DO + b * sdo_b, sdo_c, sdo_v, r0, i0 + rows, VV + b * sv_b, sv_c, sv_v, j0, Vk,
                               CV, CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
@@ -756,7 +752,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
         dp = _flash._channel_dot(zero, DO + b * sdo_b + i0 * sdo_v, sdo_c, sdo_v, offs_i, m_i, VV + b * sv_b, sv_c,
                                  sv_v, offs_j, m_k, CV, BLOCK_C, PREC)
     delta = tl.load(DELTA + stat, mask=valid, other=0.0)
-    ds = p.to(tl.float32) * (dp - delta[:, None]) * scale
+    ds = p * (dp - delta[:, None]) * scale
     tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
 
 
