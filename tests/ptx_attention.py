@@ -20,7 +20,8 @@ so every launch's real arguments are captured (nothing is computed; the buffers 
 argument is specialised as Triton's runtime would (``native_specialize_impl``: 16-divisible pointers and integers,
 integers equal to 1 as constants) and each config the kernel's pruning keeps for an sm_90 device is compiled for
 ``GPUTarget("cuda", 90, 32)``, TMA configs included (the launchers ask a CUDA device for TMA; here they are kept as
-an H100 would keep them). The PV kernel's key split (``SPLIT`` > 1, with the reduce kernel) is forced once.
+an H100 would keep them). The PV kernel's key split (``SPLIT`` > 1, with the reduce kernel) and a backward in
+several chunks are forced once each.
 A config whose shared memory exceeds the H100's 227 KB per block is reported with its size: the autotuner drops
 those at run time (OutOfResources); only a compile error is a failure.
 """
@@ -49,7 +50,8 @@ def _capture(module, names):
 
 
 def _launches(dtype: str, layout: str, C: int, V: int):
-    """The recorded launches of one forward and one backward (and a forward with its key range split in two)."""
+    """The recorded launches of one forward and one backward, a forward with its key range split in two and a
+    backward in several chunks (query chunks channels-first, the key-chunked path channels-last)."""
     import torch
 
     from aniformer_kernels.triton import _chunked, _scaled_half
@@ -64,14 +66,14 @@ def _launches(dtype: str, layout: str, C: int, V: int):
     for t in (q, k, v, g):
         t.normal_()
     if dtype == "bf16":
-        out, lse = _chunked.chunked_forward(q, k, v, 1.0, fused=True)
-        _chunked.chunked_forward(q, k, v, 1.0, fused=True, split=2)
-        _chunked.chunked_backward(g, q, k, v, out, lse, 1.0, fused=True)
+        fwd, bwd = _chunked.chunked_forward, _chunked.chunked_backward
     else:
         torch.backends.cuda.matmul.allow_tf32 = True     # the scaled-half path's precision flag ("tf32")
-        out, lse = _scaled_half.forward(q, k, v, 1.0, fused=True)
-        _scaled_half.forward(q, k, v, 1.0, fused=True, split=2)
-        _scaled_half.backward(g, q, k, v, out, lse, 1.0, fused=True)
+        fwd, bwd = _scaled_half.forward, _scaled_half.backward
+    out, lse = fwd(q, k, v, 1.0, fused=True)
+    fwd(q, k, v, 1.0, fused=True, split=2)
+    bwd(g, q, k, v, out, lse, 1.0, fused=True)
+    bwd(g, q, k, v, out, lse, 1.0, fused=True, chunk=128)   # several chunks: key chunks when channels-last
     return calls
 
 
