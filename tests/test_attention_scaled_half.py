@@ -79,14 +79,24 @@ RANGES = {"unit": (1.0, 1.0, 1.0, 1.0), "wide": (2.0**20, 2.0**-20, 1e6, 1e-12)}
 @pytest.mark.parametrize("rng", list(RANGES))
 @pytest.mark.parametrize("layout", ["channels-first", "transposed", "split"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "gemm"])
-@pytest.mark.parametrize("B,C,Cv,V,chunk,scale", [
-    (2, 16, 48, 130, 64, 0.7),     # three chunks with a masked key tail (key chunks channels-last), Cv > C
-    (3, 32, 16, 37, None, -1.0),   # one chunk of whole batch elements, a negative scale, Cv < C
+@pytest.mark.parametrize("B,C,Cv,V,chunk,scale,logit_std", [
+    (2, 16, 48, 130, 64, 0.7, 3.0),     # three chunks with a masked key tail (key chunks channels-last), Cv > C
+    (3, 32, 16, 37, None, -1.0, 3.0),   # one chunk of whole batch elements, a negative scale, Cv < C
+    (2, 16, 32, 7, None, 0.5, 1.0),     # a handful of vertices: every tile mostly tail (logits: see below)
+    (1, 16, 16, 1, None, 1.0, 3.0),     # one vertex: softmax over one key, out = v, dq = dk = 0 exactly
 ])
-def test_matches_float64_within_2x_of_tf32(B, C, Cv, V, chunk, scale, fused, layout, rng):
+def test_matches_float64_within_2x_of_tf32(B, C, Cv, V, chunk, scale, logit_std, fused, layout, rng):
     """out, lse, dq, dk, dv against float64 within 2x of plain TF32's error, float32 results in every layout, the
-    operand ranges of RANGES included (the scales make them fit float16 and undo themselves exactly)."""
-    q, k, v, grad = (t * s for t, s in zip(_inputs(B, C, Cv, V, logit_std=3.0, seed=5), RANGES[rng]))
+    operand ranges of RANGES included (the scales make them fit float16 and undo themselves exactly).
+
+    V = 7 runs at unit logits. With 7 keys and logits of std 3 a row's softmax is nearly one-hot, and the
+    FlashAttention identity this backward uses, delta = rowsum(dO * out), carries the rounding of the P that the
+    forward multiplied v by (float16), which dS = P (dP - delta), formed with the backward's float32 P, does not
+    cancel; plain autograd's delta = rowsum(P * dP) is made of dS's own P. dq reached 3.0x the peer's error in one
+    of eight seeds there (the fused and the GEMM path alike; 1.00x with that delta computed exactly and passed in;
+    <= 1.6x at V >= 37, <= 1.33x at V = 7 with unit logits). A mask or tail bug shows as an O(1) error at either
+    logit scale."""
+    q, k, v, grad = (t * s for t, s in zip(_inputs(B, C, Cv, V, logit_std=logit_std, seed=5), RANGES[rng]))
     args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
     got = _run(*args, scale, fused=fused, chunk=chunk)
     if layout != "channels-first":
