@@ -419,37 +419,34 @@ if _flash._INTERPRET:
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
     # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. The last config of each list is the float32 one (see
-    # _prune_by_dtype).
+    # _prune_by_dtype). The half configs are those the autotuner ever chose in the committed GPU logs
+    # (`python bench/autotune_choices.py`: 146 tunings of these three kernels, H100 and H200, sessions 4-11) plus
+    # the untried ones added since; each config never chosen there was dropped (sixteenth session), since every
+    # one costs a compile of ~1 s per tuning key on each fresh machine (12-15 s per cold PV key before). Forward
+    # scores: 128 x 64 at 8 warps (24 choices) and 128 x 32 (7); 64-row tiles never.
     _SFWD_CONFIGS = [
         _cfg(8, 3, BLOCK_M=128, BLOCK_C=64),
         _cfg(8, 4, BLOCK_M=128, BLOCK_C=32),
-        _cfg(4, 4, BLOCK_M=64, BLOCK_C=64),
         _cfg(4, 3, BLOCK_M=64, BLOCK_C=32),                   # float32: 72 KB
     ]
-    # The first five (and the float32 one, last) are the configs measured in the fourth session (PV at ~290 TFLOP/s
-    # inside the model, H200; the whole forward 318 on the H100, C = 1024); the other three step through the keys
-    # BLOCK_K = 64 at a time (half the shared memory per stage, so more stages or a wider output tile fit) and widen
-    # the output tile to 256 (the usual Hopper GEMM shapes; a 256-row tile left when the forward's row blocks came
-    # to tile the packed rows, see ROW_BLOCK); the P_IN_A ones (eighth session) put the scaled P tile
-    # in registers as wgmma's first operand. Unmeasured; the autotuner drops any that run out of resources.
+    # PV (SCALE_P, P_IN_A as in _pv_fwd; the P_IN_A ones also with TMA, below): v P'^T scaled after the MMA with
+    # 128-key steps (21 choices; 64 rows x 128 channels at 8 warps: 6), P scaled before it with a 256-channel tile
+    # (8), and P as wgmma's register operand (eighth session) at 128 x 256 (24), 64 x 256 at 4 warps with TMA (12)
+    # and 128 x 128 with 128-key steps (11). Never chosen, dropped: 128 x 128 and 64 x 128 with P scaled before
+    # the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key steps.
     _PV_CONFIGS = [_cfg(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a) for w, st, m, cv, k, sp, a in (
-        (8, 3, 128, 128, 128, True, False),
         (8, 3, 128, 128, 128, False, False),
-        (4, 4, 64, 128, 128, True, False),
         (8, 4, 64, 128, 128, False, False),
-        (4, 4, 128, 64, 128, True, False),
-        (8, 4, 128, 128, 64, False, False),
-        (8, 4, 128, 128, 64, True, False),
         (8, 3, 128, 256, 64, True, False),
-        # P as the MMA's register operand (FlashAttention's PV step): the accumulator is rows x channels
-        (8, 3, 128, 128, 64, True, True),
-        (8, 4, 128, 128, 64, True, True),
         (8, 3, 128, 256, 64, True, True),
         (4, 3, 64, 256, 64, True, True),
         (8, 3, 128, 128, 128, True, True),
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
-    # The first four: the tiles measured through the eleventh session (~310-340 TFLOP/s at V = 6,890 on the H100).
+    # Backward scores: the first three are the tiles measured through the eleventh session (~310-340 TFLOP/s at
+    # V = 6,890 on the H100; the autotuner chose 64 x 128 at 4 warps in 28 of 29 tunings, 128 x 64 once, 128 x 128
+    # never: kept for the P-first kernel of the fourteenth session, whose point was room for larger tiles; 64 x 64
+    # never, dropped).
     # Compiled for sm_90 without a GPU (tests/ptx_attention.py, triton 3.6 and 3.9, bf16, C = 1,024, channels-last):
     # 128 x 128 at 8 warps takes 226 registers per thread (186 with TMA), and a 128 x 256 tile spills at 8 and at
     # 16 warps (272-968 bytes of stack per thread), as does 128 x 128 at 4: the fourteenth session's configs of
@@ -461,7 +458,6 @@ else:
         _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
         _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64),
         _cfg(4, 4, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64),
-        _cfg(4, 3, BLOCK_M=64, BLOCK_N=64, BLOCK_C=64),
         _cfg(16, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
         _cfg(4, 2, BLOCK_M=64, BLOCK_N=64, BLOCK_C=32),       # float32: 64 KB
     ]
