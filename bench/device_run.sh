@@ -40,7 +40,7 @@
 # SKIP_BUILD=1 leaves the CUDA extension unbuilt, JIT build included (SPAdaIN then runs its Triton kernels).
 # Results: logs and results.tgz under $OUT (the device tool returns at most 8 files). Here, after a call:
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
-# to .triton-tuning/; carry that folder in the next call (carry: [".triton-tuning"]) and its tuning is skipped.
+# to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
 phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
@@ -53,8 +53,8 @@ mkdir -p "$OUT"
 if compgen -G ".whl/p*/warp.part.*" > /dev/null; then bash bench/warp_wheel.sh stash; fi
 [ "$phase" = stash ] && exit 0
 R=/tmp/aniformer-results; mkdir -p "$R"   # tarred into $OUT after every step (few files come back)
-# The autotuner's choices of earlier calls on this card model, when carried (.triton-tuning; see
-# bench/tuning_cache.sh), and this call's, saved into the results after every step.
+# The autotuner's choices of earlier calls on this card model, kept in bench/tuning/ (see bench/tuning_cache.sh),
+# and this call's, saved into the results after every step.
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -n 1 | tr -c 'A-Za-z0-9\n' _)
 bash bench/tuning_cache.sh restore "$GPU"
 step() { local t=$1 name=$2; shift 2; local t0=$SECONDS

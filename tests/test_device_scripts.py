@@ -60,7 +60,7 @@ def test_stash_keeps_a_carried_part_and_touches_no_gpu(tmp_path):
 
 def test_tuning_cache_round_trip(tmp_path):
     """The autotuner's choices from one call to the next: `save` packs only the *.autotune.json files of a Triton
-    cache (not the compiled kernels), `keep` moves a call's packs to .triton-tuning/, `restore` unpacks the pack of
+    cache (not the compiled kernels), `keep` moves a call's packs to bench/tuning/, `restore` unpacks the pack of
     the same card into a fresh cache, and does nothing for another card or with FRESH_TUNING."""
     def sh(*args, cache, **env):
         res = subprocess.run(["bash", str(TUNING), *args], cwd=tmp_path, capture_output=True, text=True, timeout=60,
@@ -74,13 +74,14 @@ def test_tuning_cache_round_trip(tmp_path):
         (old / rel).write_text(text)
     sh("save", "NVIDIA_H100", "results/_autotune", cache=old)
     assert "NVIDIA_H100.tgz" in sh("keep", "results", cache=old)
-    assert (tmp_path / ".triton-tuning" / "NVIDIA_H100.tgz").is_file() and not (tmp_path / "results" / "_autotune").exists()
+    assert (tmp_path / "bench" / "tuning" / "NVIDIA_H100.tgz").is_file()
+    assert not (tmp_path / "results" / "_autotune").exists()
     new = tmp_path / "cache-new"
     assert "restored: 2" in sh("restore", "NVIDIA_H100", cache=new)
     assert (new / "aa" / "_pv_fwd.autotune.json").read_text() == '{"key": 1}'
     assert (new / "bb" / "_scores_fwd.autotune.json").is_file() and not (new / "aa" / "_pv_fwd.cubin").exists()
     other = tmp_path / "cache-other"
-    assert "none carried" in sh("restore", "NVIDIA_H200", cache=other) and not other.exists()
+    assert "none kept" in sh("restore", "NVIDIA_H200", cache=other) and not other.exists()
     assert "not restored" in sh("restore", "NVIDIA_H100", cache=other, FRESH_TUNING="1") and not other.exists()
 
 
