@@ -93,3 +93,41 @@ def test_acc_gemm_script_checks_its_kernel_on_the_cpu():
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "worst relative error" in res.stdout
+
+
+def _pytest_invocations():
+    """The pytest runs of device_run.sh's phases: (phase line, files, -m gpu or not, -k expression or None), with
+    the script's $PYTEST_GPU and $CH substituted; the sharded runs (node ids computed on the device) left out."""
+    import shlex
+    text = RUN.read_text().replace("\\\n", " ")
+    env = {"PYTEST_GPU": re.search(r'^PYTEST_GPU="([^"]*)"', text, re.M).group(1),
+           "CH": re.search(r"\bCH=(\S+);", text).group(1), "NC": ""}
+    out = []
+    for line in text.splitlines():
+        if ("$PYTEST_GPU" not in line and "python -m pytest" not in line) or "PYTEST_GPU=" in line \
+                or "--collect-only" in line or "${ids[@]}" in line:
+            continue
+        line = re.sub(r"\$(PYTEST_GPU|CH|NC)\b", lambda m: env[m.group(1)], line.split("#")[0])
+        words = shlex.split(re.sub(r"[&;{}]", " ", line))
+        files = [w for w in words if w.startswith("tests/") and w.endswith(".py")]
+        k = words[words.index("-k") + 1] if "-k" in words else None
+        gpu = any(a == "-m" and b == "gpu" for a, b in zip(words, words[1:]))
+        out.append((line.strip()[:80], files, gpu, k))
+    return out
+
+
+def test_every_pytest_selection_of_the_phases_selects_tests():
+    """Each pytest run in device_run.sh selects at least one test, and so does every top-level `or` term of its -k
+    (matched on the CPU with pytest's own keyword matching: a term that matches nothing, like a renamed test or an
+    unmarked one under -m gpu, would otherwise be found only on the device, its time spent)."""
+    import json
+    invs = _pytest_invocations()
+    assert len(invs) >= 15 and all(files for _, files, _, _ in invs), invs
+    res = subprocess.run([sys.executable, str(ROOT / "tests" / "pytest_selection.py")], cwd=ROOT, text=True,
+                         input=json.dumps([{"files": f, "gpu": g, "k": k} for _, f, g, k in invs]),
+                         capture_output=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    counts = json.loads(res.stdout.strip().splitlines()[-1])
+    dead = [(line, k, c) for (line, _, _, k), c in zip(invs, counts)
+            if c["total"] == 0 or any(n == 0 for n in c["terms"].values())]
+    assert not dead, dead
