@@ -200,6 +200,28 @@ def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch)
     assert (tmp_path / "attention.png").exists()
 
 
+def test_an_only_name_that_matches_nothing_is_an_error(tmp_path, monkeypatch, capsys):
+    """--only with a name no suite offers (a typo) exits 2 naming it and the offered names, after writing the
+    records of the names that did match; a pattern that matches is no error."""
+    import gc
+
+    from bench import __main__ as cli
+    monkeypatch.setattr(harness, "measure_ceilings", lambda cfg: {"gemm_bf16_tflops": 1.0, "gemm_tf32_tflops": 1.0,
+                                                                  "gemm_fp32_tflops": 1.0, "copy_gbps": 1.0})
+    threads = torch.get_num_threads()
+    try:
+        args = ["spadain", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--out", str(tmp_path)]
+        assert cli.main(args + ["--only", "plain,lib-aoto"]) == 2
+        err = capsys.readouterr().err
+        assert "--only lib-aoto" in err and "lib-auto" in err and "plain," not in err.split("(")[0]
+        recs = json.loads((tmp_path / "spadain.json").read_text())["records"]
+        assert recs and {r["impl"] for r in recs} == {"plain"}
+        assert cli.main(args + ["--only", "plain,lib-*"]) == 0
+    finally:   # main() sets these for a whole CLI process
+        torch.set_num_threads(threads)
+        gc.unfreeze()
+
+
 def test_a_wrong_result_is_flagged():
     cfg = harness.TimingConfig.for_device(torch.device("cpu"), 1)
     ref = torch.ones(3)
