@@ -63,8 +63,8 @@ inputs and outputs channels-first, 79 MiB and 278 MiB channels-last. Nothing of 
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
-~2^-9 relative in bfloat16); the backward's score kernel forms dS from the float32 P. On the GEMM path with float16/bfloat16 inputs the
-GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (``score_dtype`` may
+~2^-9 relative in bfloat16); the backward's score kernel forms dS from the float32 P. On the GEMM path with
+float16/bfloat16 inputs the GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (``score_dtype`` may
 choose the input dtype instead: faster, but logits in the hundreds are then rounded by ~1 before the exponential,
 as in plain PyTorch), and P and dS are rounded to the input dtype before the GEMMs that consume them, as in
 FlashAttention. The softmax subtracts the row max (forward) or lse (backward) in natural units before converting
@@ -445,15 +445,13 @@ else:
     )]
     # Backward scores: the first three are the tiles measured through the eleventh session (~310-340 TFLOP/s at
     # V = 6,890 on the H100; the autotuner chose 64 x 128 at 4 warps in 28 of 29 tunings, 128 x 64 once, 128 x 128
-    # never: kept for the P-first kernel of the fourteenth session, whose point was room for larger tiles; 64 x 64
-    # never, dropped).
-    # Compiled for sm_90 without a GPU (tests/ptx_attention.py, triton 3.6 and 3.9, bf16, C = 1,024, channels-last):
-    # 128 x 128 at 8 warps takes 226 registers per thread (186 with TMA), and a 128 x 256 tile spills at 8 and at
-    # 16 warps (272-968 bytes of stack per thread), as does 128 x 128 at 4: the fourteenth session's configs of
-    # those shapes are gone (sixteenth session), with the option of keeping P in the input dtype during the dP loop
-    # that was to make room for them (it moved no register count by more than 7). 128 x 128 at 16 warps fits in
-    # 115 (103 with TMA): twice the warps per SM, so one warpgroup's exp and P, dS stores can overlap another's
-    # MMAs (unmeasured).
+    # never, 64 x 64 never: dropped). 128 x 128 at 8 warps stays for the P-first kernel (fourteenth session), which
+    # was to make room for larger tiles. Compiled for sm_90 without a GPU (tests/ptx_attention.py, triton 3.6 and
+    # 3.9, bf16, C = 1,024, channels-last) it takes 226 registers per thread (186 with TMA), and 128 x 256 spills
+    # at 8 and at 16 warps (272-968 bytes of stack per thread), as does 128 x 128 at 4: the fourteenth session's
+    # configs of those shapes are gone, with its option of keeping P in the input dtype during the dP loop (it moved
+    # no register count by more than 7). 128 x 128 at 16 warps fits in 115 (103 with TMA): twice the warps per SM,
+    # so one warpgroup's exp and P, dS stores can overlap another's MMAs (unmeasured).
     _SCORES_CONFIGS = [
         _cfg(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
         _cfg(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64),
