@@ -131,3 +131,12 @@ def test_every_pytest_selection_of_the_phases_selects_tests():
     dead = [(line, k, c) for (line, _, _, k), c in zip(invs, counts)
             if c["total"] == 0 or any(n == 0 for n in c["terms"].values())]
     assert not dead, dead
+
+
+@pytest.mark.parametrize("script", sorted(set(re.findall(r"python (bench/\w+\.py)", RUN.read_text()))))
+def test_each_script_of_the_phases_imports_and_parses_on_the_cpu(script):
+    """Every `python bench/<script>.py` a phase runs imports and builds its argument parser here (`--help`): an
+    import error would otherwise cost a device step."""
+    res = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"})
+    assert res.returncode == 0 and "usage" in res.stdout, res.stderr[-2000:]
