@@ -154,6 +154,27 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path):
     assert np.isfinite(res["animation_pmd_x1e-4"]) and res["animation_baseline_pmd_x1e-4"] > 0
 
 
+def test_demo_gpu_schedule_is_the_paper_model_with_the_fused_kernels(tmp_path):
+    """The GPU demo schedule (never run on a GPU yet) builds: the full 6,890-vertex template and the paper's widths,
+    bf16 with backend auto, 3,000 steps; its model runs forward and backward (here on the CPU, at a few vertices)."""
+    from aniformer.demo import demo_config
+    from aniformer.train import build_model
+    cfg, pairs, name = demo_config(str(tmp_path), torch.device("cuda"))
+    assert name == "gpu" and cfg.device == "cuda" and pairs == 256
+    assert (cfg.vertices, cfg.feat_channels, tuple(cfg.encoder_channels)) == (6890, 1024, (1024, 512, 512, 256))
+    assert cfg.bf16 and cfg.backend == "auto" and cfg.steps == 3000 and cfg.frames == 3
+    model = build_model(cfg)
+    d, t = torch.randn(1, cfg.frames, 3, 24), torch.randn(1, 3, 24)
+    with torch.no_grad():   # gamma starts at 0: give the attention a say in the gradient check below
+        for m in model.modules():
+            if hasattr(m, "gamma"):
+                m.gamma.fill_(0.1)
+    out = model(d, t)
+    assert out.shape == (1, cfg.frames, 3, 24) and torch.isfinite(out).all()
+    out.square().sum().backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+
+
 def test_errors_name_the_file(tmp_path):
     missing = str(tmp_path / "nope.pt")
     with pytest.raises(FileNotFoundError, match="nope.pt"):
