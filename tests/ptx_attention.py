@@ -86,7 +86,7 @@ def _configs(kern, bound, configs: str):
     kw = dict(bound)
     if "TMA_OK" in kw:
         kw["TMA_OK"] = hasattr(triton.language, "make_tensor_descriptor")
-    prune = (kern.early_config_prune if getattr(kern, "early_config_prune", None) else None)
+    prune = getattr(kern, "early_config_prune", None)
     kept = prune(kern.configs, kw, **kw) if prune else kern.configs
     if configs == "all":
         return kept
@@ -97,6 +97,8 @@ def _configs(kern, bound, configs: str):
 
 
 def _compile(fn, bound, cfg):
+    """``fn`` compiled for sm_90 with the launch's arguments ``bound`` (name -> value) and ``cfg``'s
+    meta-parameters, each argument specialised as Triton's runtime specialises it."""
     import triton
     from triton.backends.compiler import BaseBackend, GPUTarget
     from triton.compiler import ASTSource
