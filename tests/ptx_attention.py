@@ -1,6 +1,7 @@
 """Compile the fused attention's Triton kernels for sm_90 without a GPU, as the launchers call them, and report what
 each autotune config becomes: registers and stack (spill) bytes per thread, shared memory per program, the
-tensor-core instructions in its PTX (Hopper's ``wgmma.mma_async`` against the sm_80 ``mma.sync``), or the compile
+tensor-core instructions in its PTX (Hopper's ``wgmma.mma_async`` against the sm_80 ``mma.sync``), its Tensor Memory
+Accelerator copies (``cp.async.bulk.tensor`` instructions, global to shared and shared to global), or the compile
 error. Run as a script, outside TRITON_INTERPRET (the interpreter replaces the kernels and their config
 lists); prints JSON on its last line.
 
@@ -11,7 +12,7 @@ lists); prints JSON on its last line.
         CONFIGS all (default) | paths (per kernel the first config of each combination of its boolean
                 meta-parameters, TMA, SCALE_P, P_IN_A: every code path compiled once)
         -> {"kernels": {name: [{"config": str, "regs": int, "spill_bytes": int, "shared": int, "wgmma": int,
-                               "mma_sync": int} or
+                               "mma_sync": int, "tma_loads": int, "tma_stores": int} or
                                {"config": str, "error": str}, ...]}, "shared_limit": int}
 
 How: the launchers (``_chunked.chunked_forward``/``chunked_backward``, ``_scaled_half.forward``/``backward``) run on
@@ -28,12 +29,16 @@ those at run time (OutOfResources); only a compile error is a failure.
 
 import json
 import os
+import re
 import sys
 
 from ptx_loops import API_MISMATCH, resource_usage   # (this folder is on sys.path: run as a script or by pytest)
 
 #: The H100's (and H200's) opt-in shared memory per block, bytes.
 SHARED_LIMIT = 227 * 1024
+#: A tensor copy's direction in its PTX: global to shared (shared::cta or ::cluster by version), shared to global.
+_TMA_LOAD = re.compile(r"cp\.async\.bulk\.tensor\.\dd\.shared::\w+\.global")
+_TMA_STORE = re.compile(r"cp\.async\.bulk\.tensor\.\dd\.global\.shared::")
 
 
 def _capture(module, names):
@@ -156,9 +161,12 @@ def main(dtype: str, layout: str, C: int = 1024, V: int = 370, configs: str = "a
                 continue
             regs, spill = resource_usage(k.asm["cubin"])
             ptx = k.asm["ptx"]
+            bulk = [ln for ln in ptx.splitlines() if "cp.async.bulk.tensor" in ln]
             report.setdefault(name, []).append({"config": label, "regs": regs, "spill_bytes": spill,
                                                 "shared": k.metadata.shared, "wgmma": ptx.count("wgmma.mma_async"),
-                                                "mma_sync": ptx.count("mma.sync")})
+                                                "mma_sync": ptx.count("mma.sync"),
+                                                "tma_loads": sum(bool(_TMA_LOAD.search(ln)) for ln in bulk),
+                                                "tma_stores": sum(bool(_TMA_STORE.search(ln)) for ln in bulk)})
     return {"kernels": report, "shared_limit": SHARED_LIMIT}
 
 

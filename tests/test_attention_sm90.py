@@ -9,6 +9,9 @@ import pytest
 from ptx_loops import run_script
 
 KERNELS = {"_scores_fwd", "_pv_fwd", "_pv_reduce", "_scores_bwd", "_delta_kernel"}
+#: The tiles each kernel's TMA configs store through tensor descriptors (P'; P and dS); the PV kernel's output
+#: goes out by plain stores (channels-first or -last, and its split partials).
+TMA_STORES = {"_scores_fwd": 1, "_scores_bwd": 2, "_pv_fwd": 0}
 
 
 @pytest.mark.parametrize("layout", ["cl", "cf"])
@@ -16,7 +19,8 @@ KERNELS = {"_scores_fwd", "_pv_fwd", "_pv_reduce", "_scores_bwd", "_delta_kernel
 def test_fused_attention_kernels_compile_for_sm90(dtype, layout):
     """Each kernel's first config per combination of its boolean meta-parameters (TMA, SCALE_P,
     P_IN_A) compiles for sm_90 at C = 1,024; each kernel keeps at least one config within the H100's 227 KB of
-    shared memory per block, and one without register spills."""
+    shared memory per block, and one without register spills; a TMA config's loads (and the score kernels' P', P
+    and dS stores) are tensor copies in its PTX, and the other configs have none."""
     out = run_script("ptx_attention.py", dtype, layout, 1024, 370, "paths")
     kernels, limit = out["kernels"], out["shared_limit"]
     assert set(kernels) == KERNELS, sorted(kernels)
@@ -25,3 +29,7 @@ def test_fused_attention_kernels_compile_for_sm90(dtype, layout):
     for name, rs in kernels.items():
         assert any(r["shared"] <= limit for r in rs), (name, rs)
         assert any(r["spill_bytes"] == 0 and r["shared"] <= limit for r in rs), (name, rs)
+        for r in rs:
+            tma = "TMA=True" in r["config"]
+            assert (r["tma_loads"] > 0) == tma, (name, r)
+            assert r["tma_stores"] == (TMA_STORES[name] if tma else 0), (name, r)

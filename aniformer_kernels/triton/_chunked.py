@@ -526,7 +526,8 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     stored in float32 and no separate softmax pass reads them. TMA (only where the launcher found TMA_OK, see
     :func:`_use_tma`) loads the q and k tiles through tensor descriptors of the batch element (q's V and k's Vk
     vertices; rows of channels when CL, the channels-last layout with unit channel strides, else channel rows),
-    whose zero fill replaces the masks."""
+    whose zero fill replaces the masks, and stores the P' tile through one of P (clipped at rows and Vp): a bulk
+    copy from shared memory that drains without the threads, where plain stores hold them in the epilogue."""
     r0 = tl.program_id(0) * BLOCK_M
     b, i = _packed_block(f0, r0, R, BLOCK_M)          # the block's batch element and first query row in it
     t = tl.program_id(1)
@@ -543,8 +544,12 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     x = tl.where((offs_j < V)[None, :], x, float("-inf"))
     m = tl.max(x, axis=1)                             # -inf for a tile without live keys: it then adds nothing
     e = tl.exp2((x - tl.where(m == float("-inf"), 0.0, m)[:, None]) * 1.4426950408889634)
-    po = offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :]
-    tl.store(P + po, e.to(P.dtype.element_ty), mask=m_r[:, None] & m_j[None, :])
+    if TMA:     # one bulk copy from shared memory, issued and left to drain (rows and keys past the end clipped)
+        pd = tl.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, TILE])
+        pd.store([r0, t * TILE], e.to(P.dtype.element_ty))
+    else:
+        po = offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :]
+        tl.store(P + po, e.to(P.dtype.element_ty), mask=m_r[:, None] & m_j[None, :])
     so = offs_r.to(tl.int64) * st_r + t
     tl.store(MT + so, m, mask=m_r)
     tl.store(LT + so, tl.sum(e, axis=1), mask=m_r)
@@ -714,7 +719,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     dP in float32 (16 of its 26 bytes per score), and the smaller chunk buffers let a chunk hold over twice the
     rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the float32 accumulators are read and written fewer
     times. TMA (only where the launcher found TMA_OK): the four operand tiles through tensor descriptors, as in
-    :func:`_scores_fwd` (CL likewise).
+    :func:`_scores_fwd` (CL likewise), and the P and dS tiles stored through two (clipped at rows and Vp).
 
     Order: S first, then P is formed and stored, then the dP tile is accumulated, so that the P stores drain while
     the dP loop runs; P stays float32 in registers for dS."""
@@ -736,9 +741,17 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     lse = tl.load(LSE + stat, mask=valid, other=0.0)
     live = valid[:, None] & (offs_j[None, :] < Vl)
     p = tl.where(live, tl.exp2((s * scale - lse[:, None]) * 1.4426950408889634), 0.0)
-    po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
-    store = m_i[:, None] & m_j[None, :]
-    tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
+    if TMA:     # P and dS as bulk copies from shared memory (rows and keys past the end clipped): the P copy
+        # drains while the dP loop runs, without the threads that issued it
+        pd = tl.make_tensor_descriptor(P + b * sp_b, shape=[rows, Vp], strides=[sp_r, 1],
+                                       block_shape=[BLOCK_M, BLOCK_N])
+        dsd = tl.make_tensor_descriptor(DS + b * sp_b, shape=[rows, Vp], strides=[sp_r, 1],
+                                        block_shape=[BLOCK_M, BLOCK_N])
+        pd.store([tl.program_id(0) * BLOCK_M, j0], p.to(P.dtype.element_ty))
+    else:
+        po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
+        store = m_i[:, None] & m_j[None, :]
+        tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
     if TMA:
         dp = _channel_dot_tma(zero, DO + b * sdo_b, sdo_c, sdo_v, r0, i0 + rows, VV + b * sv_b, sv_c, sv_v, j0, Vk,
                               CV, CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
@@ -747,7 +760,10 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
                                  sv_v, offs_j, m_k, CV, BLOCK_C, PREC)
     delta = tl.load(DELTA + stat, mask=valid, other=0.0)
     ds = p * (dp - delta[:, None]) * scale
-    tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
+    if TMA:
+        dsd.store([tl.program_id(0) * BLOCK_M, j0], ds.to(DS.dtype.element_ty))
+    else:
+        tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
 
 
 @triton.jit
@@ -1067,7 +1083,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                 dog = _empty_channels_last(gb, Cv, V, dog).copy_(dog)
         else:     # (gb, Cv, Vp) zero-padded copy, V dense
             dog = _padded(grad_out[b0:b1], Vp)
-        tma = fused and _use_tma(qg, kg, dog, vg)     # the group's tensors, read by every chunk's _scores_bwd
+        tma = fused and _use_tma(qg, kg, dog, vg, p_buf, ds_buf)   # read and written by every chunk's _scores_bwd
         if not single:
             dk_acc[:gb].zero_()
             dv_acc[:gb].zero_()
@@ -1157,8 +1173,9 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
         if not channels_last(dog):
             dog = _empty_channels_last(1, Cv, V, dog).copy_(dog)
         dq_acc.zero_()
-        # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already.
-        tma = _use_tma(qg, kg, dog, vg)
+        # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already;
+        # the P and dS views start at their buffers with rows of n_p (a multiple of PAD) elements.
+        tma = _use_tma(qg, kg, dog, vg, p_buf, ds_buf)
         first = V - (-(-V // n) - 1) * n                  # the short chunk's keys (n if V divides)
         for j0 in (0, *range(first, V, n)):
             nk = first if j0 == 0 else n
