@@ -104,6 +104,19 @@ def test_matches_float64_within_2x_of_tf32(B, C, Cv, V, chunk, scale, logit_std,
     _assert_2x(got, _ref64(q, k, v, grad, scale), _plain_tf32(q, k, v, grad, scale))
 
 
+@pytest.mark.parametrize("layout", ["channels-first", "transposed"])
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "gemm"])
+def test_large_logits_within_2x_of_tf32(fused, layout):
+    """Logits of std 150 (AniFormer's unscaled 1,024-dim features): every row's softmax is one-hot to float32,
+    so the forward's float16 P and the backward's delta = rowsum(dO * out) are at their worst, yet TF32's own
+    rounding of the logits (|s| * 2^-11, ~0.1 here) dominates both errors: the kernels must stay within 2x of the
+    peer (measured 0.95-1.03x, V = 64 and 130, three seeds) and finite. The CPU twin of the GPU test's
+    large-logit case at V = 6,890."""
+    q, k, v, grad = _inputs(2, 16, 32, 130, logit_std=150.0, seed=6)
+    args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
+    _assert_2x(_run(*args, 1.0, fused=fused, chunk=64), _ref64(q, k, v, grad, 1.0), _plain_tf32(q, k, v, grad, 1.0))
+
+
 def test_scales_fit_float16():
     """The scaled operands' ranges: q' and k' maxima within a factor 2 of each other (q'^T k' = q^T k); v' and
     dO' column norms in [2^6, 2^7), and |scale| folded into dO's; zero tensors get finite scales."""
