@@ -404,11 +404,13 @@ def _use_tma(*tensors: torch.Tensor) -> bool:
 _BY_DTYPE = dict(prune_configs_by={"early_config_prune": _prune_by_dtype})
 
 
-def _with_tma(configs, wanted):
-    """configs (TMA=False) followed by a TMA=True copy of each half-dtype config that ``wanted`` selects, the
+def _with_tma(configs, wanted, tma_only=()):
+    """configs (TMA=False) followed by a TMA=True copy of each half-dtype config that ``wanted`` selects and by
+    the ``tma_only`` configs (TMA=True only: tiles that fit their registers only through tensor descriptors), the
     float32 config kept last (see :func:`_prune_by_dtype`)."""
     plain = [_cfg(c.num_warps, c.num_stages, **c.kwargs, TMA=False) for c in configs]
-    tma = [_cfg(c.num_warps, c.num_stages, **c.kwargs, TMA=True) for c in configs[:-1] if wanted(c)]
+    tma = [_cfg(c.num_warps, c.num_stages, **c.kwargs, TMA=True)
+           for c in [c for c in configs[:-1] if wanted(c)] + list(tma_only)]
     return plain[:-1] + tma + plain[-1:]
 
 if _flash._INTERPRET:
@@ -467,7 +469,12 @@ else:
     # them for most keys, the score kernels never.
     _SFWD_CONFIGS = _with_tma(_SFWD_CONFIGS, lambda c: True)
     _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"])
-    _SCORES_CONFIGS = _with_tma(_SCORES_CONFIGS, lambda c: True)
+    # The backward's 64 x 128 tile at 4 warps with TMA takes 140 registers (246 without) since its P and dS go out
+    # through descriptors (seventeenth session, compiled for sm_90): three programs per SM fit its registers, and in
+    # three stages (72 KB instead of the four stages' 96) their shared memory too; twelve warps per SM instead of
+    # eight to overlap one program's exp and stores with another's MMAs (unmeasured).
+    _SCORES_CONFIGS = _with_tma(_SCORES_CONFIGS, lambda c: True,
+                                tma_only=[_cfg(4, 3, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64)])
 
 
 @triton.jit
