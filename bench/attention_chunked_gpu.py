@@ -7,8 +7,9 @@ Variants, forward and backward:
   chunked        the module's default (half dtypes: fused score kernels, scores in registers; TF32: GEMM path)
   chunked-cl     the same on channels-last inputs ((B, C, V) views of (B, V, C) memory, as the model's
                  activations), read in place
-  chunked-cl-notma chunked-cl with the forward's kernels tuned over their configs without TMA (before the tenth
-                 session)
+  chunked-cl-notma chunked-cl with the fused kernels (forward and backward) tuned over their configs without TMA
+                 (before the tenth session; since the seventeenth the score kernels' TMA configs also store
+                 through descriptors)
   chunked-cl-elem chunked-cl with the forward's chunks cut per batch element (equal chunks within each, as
                  before the eleventh session's packed rows: 3,456 rows at V = 6,890)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
@@ -182,11 +183,11 @@ def errors(q, k, v, do, **kw):
 
 # ------------------------------------------------------------------------------------------------------- main
 
-class _forward_configs:
-    """Within the block the forward's two fused kernels (:func:`_scores_fwd`, :func:`_pv_fwd`) autotune over the
-    configs ``keep`` accepts (their tuning caches set aside)."""
+class _fused_configs:
+    """Within the block the autotuned fused kernels (:func:`_scores_fwd`, :func:`_pv_fwd`, :func:`_scores_bwd`)
+    tune over the configs ``keep`` accepts (their tuning caches set aside, so each variant tunes afresh)."""
 
-    KERNELS = (_chunked._scores_fwd, _chunked._pv_fwd)
+    KERNELS = (_chunked._scores_fwd, _chunked._pv_fwd, _chunked._scores_bwd)
 
     def __init__(self, keep):
         self.keep = keep
@@ -251,14 +252,14 @@ def run_case(B, C, V, dtype, reps, rows, wanted=None):
     # (name, launcher options, channels-last inputs, the context it runs in): the default path (fused score kernels
     # for half dtypes) in both layouts, channels-last without the TMA configs or with per-element forward chunks,
     # the GEMM score path the fused kernels replaced (v2), and that path with half-precision score blocks.
-    every = (lambda: _forward_configs(lambda c: True))
+    every = (lambda: _fused_configs(lambda c: True))
     # TF32 (the GEMM score path by default, 123 TFLOP/s forward at C = 1,024 on the H100, ninth session, against a
     # target of 330): also channels-last in place, and the fused score kernels forced on float32 (their float32
     # configs, sized for the H100's shared memory; never timed before).
     variants = [("chunked", {}, False, every), ("chunked-cl", {}, True, every)] + (
         [("chunked-fused", dict(fused=True), True, every), ("scaled-half", dict(scaled_half=True), False, every),
          ("scaled-half-cl", dict(scaled_half=True), True, every)] if tf32 else [
-            ("chunked-cl-notma", {}, True, lambda: _forward_configs(lambda c: not c.kwargs.get("TMA"))),
+            ("chunked-cl-notma", {}, True, lambda: _fused_configs(lambda c: not c.kwargs.get("TMA"))),
             ("chunked-cl-elem", {}, True, lambda: _element_chunks(V)),
             ("chunked-gemm", dict(fused=False), False, every),
             ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])

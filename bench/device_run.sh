@@ -318,9 +318,10 @@ case "$phase" in
       --out "$R/tails-train"
     step 90 profile-tf32 python bench/profile_model.py --V 6890 --batch 2 --dtype tf32 --impl lib-auto \
       --out "$R/profile-tf32"
-    # TF32 as scaled float16 against the GEMM path it replaced and plain TF32 (C = 1,024; bf16 alongside)
-    step 110 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
-      --variants chunked-cl,scaled-half,scaled-half-cl,plain,plain-pad --out "$R/attention_tf32.json" ;;
+    # TF32 as scaled float16 against the GEMM path it replaced and plain TF32 (C = 1,024; bf16 alongside, with
+    # and without the TMA configs: since the seventeenth session the score kernels' ones also store by TMA)
+    step 130 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
+      --variants chunked-cl,chunked-cl-notma,scaled-half,scaled-half-cl,plain,plain-pad --out "$R/attention_tf32.json" ;;
   tf32)  # when less than a mini call is left: the never-run TF32-as-float16 path first (correctness), then its
     # speed against the GEMM path it replaced and plain PyTorch, then the model in TF32
     step 150 gpu-tf32 $PYTEST_GPU tests/test_attention_scaled_half.py
