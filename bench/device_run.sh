@@ -177,8 +177,10 @@ case "$phase" in
     step 40 precision-random python bench/precision_report.py --device cuda --out "$R/precision"
     # the backward's float32 dk/dv accumulation: cuBLAS's cutlass_80 kernels against the alternatives (issue 6)
     step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
-  ncu)  # Nsight Compute on the tuned fused-score kernels
-    step 90 ncu ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
+  ncu)  # Nsight Compute on the tuned fused-score kernels (--clock-control none: ncu's default locks the clocks,
+    # and the card's settings are to be left as found)
+    step 90 ncu ncu --clock-control none --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" \
+      --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py ;;
   layout)  # issue 7: the channels-last activation layout (lib-auto-cfirst) against channels-first (lib-auto), same run;

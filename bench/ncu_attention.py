@@ -1,6 +1,6 @@
 """One forward and backward of the fused-score chunked attention for Nsight Compute, after autotuning.
 
-    ncu --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" \
+    ncu --clock-control none --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" \
         --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
         python bench/ncu_attention.py [--C 1024] [--V 6890] [--batch 6]
 

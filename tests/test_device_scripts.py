@@ -133,6 +133,14 @@ def test_every_pytest_selection_of_the_phases_selects_tests():
     assert not dead, dead
 
 
+def test_profilers_leave_the_clocks_alone():
+    """Every Nsight Compute run of the phases passes --clock-control none: by default ncu locks the GPU's clocks
+    while it profiles, and a lent card's settings are to be left as found (device/METHOD.md)."""
+    runs = [line for line in RUN.read_text().replace("\\\n", " ").splitlines()
+            if re.search(r"(^|[\s;])ncu\s", line.split("#")[0])]
+    assert runs and all("--clock-control none" in line for line in runs), runs
+
+
 @pytest.mark.parametrize("script", sorted(set(re.findall(r"python (bench/\w+\.py)", RUN.read_text()))))
 def test_each_script_of_the_phases_imports_and_parses_on_the_cpu(script):
     """Every `python bench/<script>.py` a phase runs imports and builds its argument parser here (`--help`): an
