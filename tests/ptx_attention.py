@@ -1,8 +1,8 @@
 """Compile the fused attention's Triton kernels for sm_90 without a GPU, as the launchers call them, and report what
 each autotune config becomes: registers and stack (spill) bytes per thread, shared memory per program, the
 tensor-core instructions in its PTX (Hopper's ``wgmma.mma_async`` against the sm_80 ``mma.sync``), its Tensor Memory
-Accelerator copies (``cp.async.bulk.tensor`` instructions, global to shared and shared to global), or the compile
-error. Run as a script, outside TRITON_INTERPRET (the interpreter replaces the kernels and their config
+Accelerator copies (``cp.async.bulk.tensor`` instructions, global to shared and shared to global), how many of its
+programs one H100 multiprocessor holds (:func:`programs_per_sm`), or the compile error. Run as a script, outside TRITON_INTERPRET (the interpreter replaces the kernels and their config
 lists); prints JSON on its last line.
 
     python tests/ptx_attention.py DTYPE LAYOUT [C [V [CONFIGS]]]
@@ -12,7 +12,7 @@ lists); prints JSON on its last line.
         CONFIGS all (default) | paths (per kernel the first config of each combination of its boolean
                 meta-parameters, TMA, SCALE_P, P_IN_A: every code path compiled once)
         -> {"kernels": {name: [{"config": str, "regs": int, "spill_bytes": int, "shared": int, "wgmma": int,
-                               "mma_sync": int, "tma_loads": int, "tma_stores": int} or
+                               "mma_sync": int, "tma_loads": int, "tma_stores": int, "per_sm": int} or
                                {"config": str, "error": str}, ...]}, "shared_limit": int}
 
 How: the launchers (``_chunked.chunked_forward``/``chunked_backward``, ``_scaled_half.forward``/``backward``) run on
@@ -36,6 +36,20 @@ from ptx_loops import API_MISMATCH, resource_usage   # (this folder is on sys.pa
 
 #: The H100's (and H200's) opt-in shared memory per block, bytes.
 SHARED_LIMIT = 227 * 1024
+#: An H100 multiprocessor: registers, shared memory (the 1 KB each resident block reserves counted per block),
+#: warps, and resident blocks at most.
+SM_REGISTERS, SM_SHARED, SM_BLOCK_RESERVED, SM_WARPS, SM_BLOCKS = 65536, 228 * 1024, 1024, 64, 32
+
+
+def programs_per_sm(regs: int, num_warps: int, shared: int) -> int:
+    """How many programs of a kernel one H100 multiprocessor holds at once: the least of what its registers
+    allow (allocated per warp in units of 256, i.e. per thread in multiples of 8), its shared memory (each block
+    also reserves 1 KB), its 64 warps and 32 blocks."""
+    per_block_regs = -(-regs // 8) * 8 * 32 * num_warps
+    return min(SM_REGISTERS // per_block_regs, SM_SHARED // (shared + SM_BLOCK_RESERVED), SM_WARPS // num_warps,
+               SM_BLOCKS)
+
+
 #: A tensor copy's direction in its PTX: global to shared (shared::cta or ::cluster by version), shared to global.
 _TMA_LOAD = re.compile(r"cp\.async\.bulk\.tensor\.\dd\.shared::\w+\.global")
 _TMA_STORE = re.compile(r"cp\.async\.bulk\.tensor\.\dd\.global\.shared::")
@@ -166,7 +180,9 @@ def main(dtype: str, layout: str, C: int = 1024, V: int = 370, configs: str = "a
                                                 "shared": k.metadata.shared, "wgmma": ptx.count("wgmma.mma_async"),
                                                 "mma_sync": ptx.count("mma.sync"),
                                                 "tma_loads": sum(bool(_TMA_LOAD.search(ln)) for ln in bulk),
-                                                "tma_stores": sum(bool(_TMA_STORE.search(ln)) for ln in bulk)})
+                                                "tma_stores": sum(bool(_TMA_STORE.search(ln)) for ln in bulk),
+                                                "per_sm": programs_per_sm(regs, k.metadata.num_warps,
+                                                                          k.metadata.shared)})
     return {"kernels": report, "shared_limit": SHARED_LIMIT}
 
 

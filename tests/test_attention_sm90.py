@@ -6,6 +6,7 @@ float32 outputs) and both layouts. The interpreter checks the arithmetic but not
 compile stops the autotuner at its first launch on the device."""
 
 import pytest
+from ptx_attention import programs_per_sm
 from ptx_loops import run_script
 
 KERNELS = {"_scores_fwd", "_pv_fwd", "_pv_reduce", "_scores_bwd", "_delta_kernel"}
@@ -33,3 +34,17 @@ def test_fused_attention_kernels_compile_for_sm90(dtype, layout):
             tma = "TMA=True" in r["config"]
             assert (r["tma_loads"] > 0) == tma, (name, r)
             assert r["tma_stores"] == (TMA_STORES[name] if tma else 0), (name, r)
+
+
+@pytest.mark.parametrize("regs,warps,shared,want", [
+    (142, 4, 73752, 3),     # the backward's three-stage 64 x 128 TMA tile: registers and shared memory allow 3
+    (140, 4, 98336, 2),     # the same tile in four stages: shared memory allows 2
+    (246, 4, 98304, 2),     # without TMA: 248 x 128 registers allow 2
+    (255, 8, 132656, 1),    # a 128 x 256 PV tile: all registers
+    (92, 16, 98328, 1),     # 16 warps at 96 registers: 49,152 of 65,536
+    (52, 4, 0, 9),          # the PV reduce kernel: 56 x 128 registers allow 9 (the warps would allow 16)
+])
+def test_programs_per_sm(regs, warps, shared, want):
+    """The occupancy arithmetic the compile reports carry (per_sm), at the register counts and shared memory sizes
+    the sixteenth and seventeenth sessions' sm_90 compiles reported."""
+    assert programs_per_sm(regs, warps, shared) == want
