@@ -2,8 +2,8 @@
 each autotune config becomes: registers and stack (spill) bytes per thread, shared memory per program, the
 tensor-core instructions in its PTX (Hopper's ``wgmma.mma_async`` against the sm_80 ``mma.sync``), its Tensor Memory
 Accelerator copies (``cp.async.bulk.tensor`` instructions, global to shared and shared to global), how many of its
-programs one H100 multiprocessor holds (:func:`programs_per_sm`), or the compile error. Run as a script, outside TRITON_INTERPRET (the interpreter replaces the kernels and their config
-lists); prints JSON on its last line.
+programs one H100 multiprocessor holds (:func:`programs_per_sm`), or the compile error. Run as a script, outside
+TRITON_INTERPRET (the interpreter replaces the kernels and their config lists); prints JSON on its last line.
 
     python tests/ptx_attention.py DTYPE LAYOUT [C [V [CONFIGS]]]
         DTYPE   bf16 (the half path as the model runs it) | tf32 (float32 through ._scaled_half: float16 kernels
