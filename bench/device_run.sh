@@ -179,8 +179,8 @@ case "$phase" in
     step 60 acc-gemm python bench/acc_gemm_gpu.py --out "$R/acc_gemm.json" ;;
   ncu)  # Nsight Compute on the tuned fused-score kernels (--clock-control none: ncu's default locks the clocks,
     # and the card's settings are to be left as found)
-    step 90 ncu ncu --clock-control none --profile-from-start off --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" \
-      --launch-count 6 \
+    step 90 ncu ncu --clock-control none --profile-from-start off \
+      --kernel-name regex:"_scores_fwd|_pv_fwd|_scores_bwd" --launch-count 6 \
       --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
       --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis python bench/ncu_attention.py ;;
   layout)  # issue 7: the channels-last activation layout (lib-auto-cfirst) against channels-first (lib-auto), same run;
@@ -323,7 +323,8 @@ case "$phase" in
     # TF32 as scaled float16 against the GEMM path it replaced and plain TF32 (C = 1,024; bf16 alongside, with
     # and without the TMA configs: since the seventeenth session the score kernels' ones also store by TMA)
     step 130 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
-      --variants chunked-cl,chunked-cl-notma,scaled-half,scaled-half-cl,plain,plain-pad --out "$R/attention_tf32.json" ;;
+      --variants chunked-cl,chunked-cl-notma,scaled-half,scaled-half-cl,plain,plain-pad \
+      --out "$R/attention_tf32.json" ;;
   tf32)  # when less than a mini call is left: the never-run TF32-as-float16 path first (correctness), then its
     # speed against the GEMM path it replaced and plain PyTorch, then the model in TF32
     step 150 gpu-tf32 $PYTEST_GPU tests/test_attention_scaled_half.py
