@@ -175,12 +175,11 @@ def main(dtype: str, layout: str, C: int = 1024, V: int = 370, configs: str = "a
                 continue
             regs, spill = resource_usage(k.asm["cubin"])
             ptx = k.asm["ptx"]
-            bulk = [ln for ln in ptx.splitlines() if "cp.async.bulk.tensor" in ln]
             report.setdefault(name, []).append({"config": label, "regs": regs, "spill_bytes": spill,
                                                 "shared": k.metadata.shared, "wgmma": ptx.count("wgmma.mma_async"),
                                                 "mma_sync": ptx.count("mma.sync"),
-                                                "tma_loads": sum(bool(_TMA_LOAD.search(ln)) for ln in bulk),
-                                                "tma_stores": sum(bool(_TMA_STORE.search(ln)) for ln in bulk),
+                                                "tma_loads": len(_TMA_LOAD.findall(ptx)),
+                                                "tma_stores": len(_TMA_STORE.findall(ptx)),
                                                 "per_sm": programs_per_sm(regs, k.metadata.num_warps,
                                                                           k.metadata.shared)})
     return {"kernels": report, "shared_limit": SHARED_LIMIT}

@@ -410,7 +410,7 @@ def _with_tma(configs, wanted, tma_only=()):
     float32 config kept last (see :func:`_prune_by_dtype`)."""
     plain = [_cfg(c.num_warps, c.num_stages, **c.kwargs, TMA=False) for c in configs]
     tma = [_cfg(c.num_warps, c.num_stages, **c.kwargs, TMA=True)
-           for c in [c for c in configs[:-1] if wanted(c)] + list(tma_only)]
+           for c in [*filter(wanted, configs[:-1]), *tma_only]]
     return plain[:-1] + tma + plain[-1:]
 
 if _flash._INTERPRET:
@@ -731,12 +731,13 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     Order: S first, then P is formed and stored, then the dP tile is accumulated, so that the P stores drain while
     the dP loop runs; P stays float32 in registers for dS."""
     b = tl.program_id(2).to(tl.int64)
-    offs_i = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
-    offs_j = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
+    m0, j0 = tl.program_id(0) * BLOCK_M, tl.program_id(1) * BLOCK_N   # the tile's first chunk row and key
+    offs_i = m0 + tl.arange(0, BLOCK_M)
+    offs_j = j0 + tl.arange(0, BLOCK_N)
     m_i, m_j = offs_i < rows, offs_j < Vp
     m_k = offs_j < Vk                                 # keys present in memory (Vp: padded copy; V: in place)
     zero = tl.zeros((BLOCK_M, BLOCK_N), tl.float32)
-    r0, j0 = i0 + tl.program_id(0) * BLOCK_M, tl.program_id(1) * BLOCK_N
+    r0 = i0 + m0                                      # its first query row
     if TMA:
         s = _channel_dot_tma(zero, Q + b * sq_b, sq_c, sq_v, r0, i0 + rows, K + b * sk_b, sk_c, sk_v, j0, Vk, C,
                              CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
@@ -754,7 +755,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
                                        block_shape=[BLOCK_M, BLOCK_N])
         dsd = tl.make_tensor_descriptor(DS + b * sp_b, shape=[rows, Vp], strides=[sp_r, 1],
                                         block_shape=[BLOCK_M, BLOCK_N])
-        pd.store([tl.program_id(0) * BLOCK_M, j0], p.to(P.dtype.element_ty))
+        pd.store([m0, j0], p.to(P.dtype.element_ty))
     else:
         po = b * sp_b + offs_i[:, None].to(tl.int64) * sp_r + offs_j[None, :]
         store = m_i[:, None] & m_j[None, :]
@@ -768,7 +769,7 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     delta = tl.load(DELTA + stat, mask=valid, other=0.0)
     ds = p * (dp - delta[:, None]) * scale
     if TMA:
-        dsd.store([tl.program_id(0) * BLOCK_M, j0], ds.to(DS.dtype.element_ty))
+        dsd.store([m0, j0], ds.to(DS.dtype.element_ty))
     else:
         tl.store(DS + po, ds.to(DS.dtype.element_ty), mask=store)
 
