@@ -25,8 +25,8 @@
 #                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
 #   bash bench/device_run.sh headline # issues 5/7: model (bf16 with torch.compile, TF32), train, profile at 6,890
 #   bash bench/device_run.sh combo    # one call: attention and model GPU tests (~5 min), then the model at 6,890
-#   bash bench/device_run.sh mini     # ~7 min: the CPU-made changes' GPU tests, inference at 6,890 in bf16 and
-#                                    #   TF32, the graphed training step
+#   bash bench/device_run.sh mini     # ~9 min: the CPU-made changes' GPU tests, inference at 6,890 in bf16 and
+#                                    #   TF32, the graphed training step, the TMA A/B at C = 1,024
 #   bash bench/device_run.sh tails    # issue 7's "padding done once" against in-kernel tails: the model and training
 #                                    #   step at V = 6,890 and at its padded 6,912 (~4 min), the TF32 profile, the
 #                                    #   TF32 attention variants (~8 min in all)
@@ -309,7 +309,11 @@ case "$phase" in
       (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half"
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
     suite_6890 90 model tf32 plain,lib-auto-graph
-    suite_6890 70 train bf16 plain,lib-auto-graph ;;
+    suite_6890 70 train bf16 plain,lib-auto-graph
+    # the score kernels' TMA path (loads and, since the seventeenth session, stores) against none, and TF32 as
+    # scaled float16, at C = 1,024 (the `tails` phase's sweep, shorter)
+    step 130 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
+      --variants chunked-cl,chunked-cl-notma,scaled-half-cl,plain-pad --out "$R/attention_tma.json" ;;
   tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
     # plus the pad and strip copies and masked reductions, so the model at 6,912 bounds that alternative from
     # below: in-kernel tails (what the library does) win unless 6,890 is slower than 6,912. Then where TF32
