@@ -298,7 +298,7 @@ case "$phase" in
     suite_6890 120 model bf16 plain,compile,lib-auto,lib-auto-graph
     suite_6890 50 model tf32 plain,lib-auto,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph ;;
-  mini)  # the least a short call can check (~7 min): the GPU tests of the changes made without a GPU (the
+  mini)  # the least a short call can check (~9 min): the GPU tests of the changes made without a GPU (the
     # extractor tail, the residual epilogue, the key-chunked backward's short chunk at 6,890, TF32 as scaled
     # float16, the score kernels' TMA stores, large logits), then inference at 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target) and the
     # graphed training step
