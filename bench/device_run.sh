@@ -300,11 +300,12 @@ case "$phase" in
     suite_6890 70 train bf16 plain,lib-auto-graph ;;
   mini)  # the least a short call can check (~9 min): the GPU tests of the changes made without a GPU (the
     # extractor tail, the residual epilogue, the key-chunked backward's short chunk at 6,890, TF32 as scaled
-    # float16, the score kernels' TMA stores, large logits), then inference at 6,890 against plain PyTorch in bf16 and in TF32 (issue 7's TF32 target) and the
-    # graphed training step
-    # (No -m gpu: scores_bwd_forced runs everywhere, with Hopper-sized tiles on a GPU.)
-    step 170 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_model.py tests/test_pointwise_conv.py \
-      tests/test_attention_chunked.py tests/test_attention_scaled_half.py -k "gpu_extractor or \
+    # float16, the score kernels' TMA stores, large logits), then inference at 6,890 against plain PyTorch in bf16
+    # and in TF32 (issue 7's TF32 target) and the graphed training step
+    # (No -m gpu: scores_bwd_forced runs everywhere, with Hopper-sized tiles on a GPU.) The files run in the order
+    # given, the never-run ones first, so a step cut off by its limit has checked those.
+    step 170 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_scaled_half.py \
+      tests/test_attention_chunked.py tests/test_model.py tests/test_pointwise_conv.py -k "gpu_extractor or \
       gpu_channels_last_model or gpu_residual or scores_bwd_forced or fused_tma or gpu_large_logits or \
       (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half"
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
