@@ -667,6 +667,40 @@ def test_gpu_large_logits(dtype):
         assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
 
 
+#: The PV kernel's pick at C = Cv = 256 in float16, channels-last, B = 2, V = 6,890 on the H100 (2026-12-21,
+#: 4d1868e: three chunks of 4,608 packed rows, the second across the batch elements, keys split in three).
+_PV_PICK_256 = dict(BLOCK_M=64, BLOCK_CV=256, BLOCK_K=64, SCALE_P=True, P_IN_A=True)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("layout,variant", [
+    ("channels-first", "tuned"), ("transposed", "tuned"), ("transposed", "pick"), ("transposed", "pick-no-tma"),
+    ("transposed", "pick-no-split"), ("transposed", "pick-whole-elements")])
+def test_gpu_fused_forward_c256(layout, variant, monkeypatch):
+    """The fused float16 forward at C = Cv = 256, V = 6,890, B = 2: out and lse within 2x of plain PyTorch's error.
+    Through the TF32 path on the H100 (2026-12-21, 4d1868e) out was wrong here channels-last (max error 4.9 against
+    |out| <= 0.11) and right channels-first, so TF32 no longer takes these kernels at C <= 256; the variants
+    isolate the cause: the autotuner's choice, its PV pick forced, the pick without TMA, without the key split, and
+    with chunks of whole batch elements."""
+    if not CUDA:
+        pytest.skip("needs CUDA")
+    if variant not in ("tuned", "pick-no-tma") and torch.cuda.get_device_capability() < (9, 0):
+        pytest.skip("the pick reads by TMA (sm_90+)")
+    kw = {}
+    if variant != "tuned":
+        monkeypatch.setattr(_chunked._pv_fwd, "configs", [_chunked._cfg(4, 3, **_PV_PICK_256,
+                                                                         TMA=variant != "pick-no-tma")])
+        kw = {"pick-no-split": dict(split=1), "pick-whole-elements": dict(chunk=6912)}.get(variant, {})
+    q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
+    args = (q, k, v) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)[:3]
+    with _poisoned():
+        got = _chunked.chunked_forward(*args, 1.0, fused=True, **kw)
+    want, plain = _ref64(q, k, v, grad, 1.0)[:2], _plain(q, k, v, grad, 1.0)[:2]
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
+        assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("backward", [False, True])
 @pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
