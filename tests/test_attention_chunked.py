@@ -680,8 +680,8 @@ def test_gpu_fused_forward_c256(layout, variant, monkeypatch):
     """The fused float16 forward at C = Cv = 256, V = 6,890, B = 2: out and lse within 2x of plain PyTorch's error.
     Through the TF32 path on the H100 (2026-12-21, 4d1868e) out was wrong here channels-last (max error 4.9 against
     |out| <= 0.11) and right channels-first, so TF32 no longer takes these kernels at C <= 256; the variants
-    isolate the cause: the autotuner's choice, its PV pick forced, the pick without TMA, without the key split, and
-    with chunks of whole batch elements."""
+    isolate the cause: the autotuner's choice, its PV pick forced, and the pick without TMA, without the key split,
+    or with chunks of whole batch elements."""
     if not CUDA:
         pytest.skip("needs CUDA")
     if variant not in ("tuned", "pick-no-tma") and torch.cuda.get_device_capability() < (9, 0):
@@ -690,7 +690,9 @@ def test_gpu_fused_forward_c256(layout, variant, monkeypatch):
     if variant != "tuned":
         monkeypatch.setattr(_chunked._pv_fwd, "configs", [_chunked._cfg(4, 3, **_PV_PICK_256,
                                                                          TMA=variant != "pick-no-tma")])
-        kw = {"pick-no-split": dict(split=1), "pick-whole-elements": dict(chunk=6912)}.get(variant, {})
+        # Each variant leaves out one of the pick's conditions: TMA, the key split (the tuned run's chunks kept),
+        # or chunks across elements (split kept: chunks of 6,912 rows would not split by themselves).
+        kw = {"pick-no-split": dict(split=1), "pick-whole-elements": dict(chunk=6912, split=3)}.get(variant, {})
     q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
     args = (q, k, v) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)[:3]
     with _poisoned():
