@@ -684,7 +684,7 @@ def test_gpu_fused_forward_c256(layout, variant, monkeypatch):
     or with chunks of whole batch elements."""
     if not CUDA:
         pytest.skip("needs CUDA")
-    if variant not in ("tuned", "pick-no-tma") and torch.cuda.get_device_capability() < (9, 0):
+    if variant not in ("tuned", "pick-no-tma") and not _chunked._has_tma(None):
         pytest.skip("the pick reads by TMA (sm_90+)")
     kw = {}
     if variant != "tuned":
