@@ -304,10 +304,11 @@ case "$phase" in
     # and in TF32 (issue 7's TF32 target) and the graphed training step
     # (No -m gpu: scores_bwd_forced runs everywhere, with Hopper-sized tiles on a GPU.) The files run in the order
     # given, the least known first (since 2026-12-21: the fused float16 forward at C = 256, whose channels-last
-    # output was wrong there, in the variants that isolate why), so a step cut off by its limit has checked those.
-    step 170 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+    # output was wrong there, and every PV config under the load that made one of them race), so a step cut off by
+    # its limit has checked those.
+    step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
       tests/test_attention_scaled_half.py tests/test_model.py tests/test_pointwise_conv.py -k "gpu_fused_forward_c256 \
-      or gpu_extractor or gpu_channels_last_model or gpu_residual or scores_bwd_forced or fused_tma or \
+      or gpu_pv_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or scores_bwd_forced or fused_tma or \
       gpu_large_logits or (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half"
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
     suite_6890 90 model tf32 plain,lib-auto-graph

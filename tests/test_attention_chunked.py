@@ -669,38 +669,54 @@ def test_gpu_large_logits(dtype):
 
 #: The PV kernel's pick at C = Cv = 256 in float16, channels-last, B = 2, V = 6,890 on the H100 (2026-12-21,
 #: 4d1868e: three chunks of 4,608 packed rows, the second across the batch elements, keys split in three).
-_PV_PICK_256 = dict(BLOCK_M=64, BLOCK_CV=256, BLOCK_K=64, SCALE_P=True, P_IN_A=True)
-
-
 @pytest.mark.gpu
-@pytest.mark.parametrize("layout,variant", [
-    ("channels-first", "tuned"), ("transposed", "tuned"), ("transposed", "pick"), ("transposed", "pick-no-tma"),
-    ("transposed", "pick-no-split"), ("transposed", "pick-whole-elements")])
-def test_gpu_fused_forward_c256(layout, variant, monkeypatch):
-    """The fused float16 forward at C = Cv = 256, V = 6,890, B = 2: out and lse within 2x of plain PyTorch's error.
-    Through the TF32 path on the H100 (2026-12-21, 4d1868e) out was wrong here channels-last (max error 4.9 against
-    |out| <= 0.11) and right channels-first, so TF32 no longer takes these kernels at C <= 256; the variants
-    isolate the cause: the autotuner's choice, its PV pick forced, and the pick without TMA, without the key split,
-    or with chunks of whole batch elements."""
+@pytest.mark.parametrize("layout", ["channels-first", "transposed"])
+def test_gpu_fused_forward_c256(layout):
+    """The fused float16 forward at C = Cv = 256, V = 6,890, B = 2 as the autotuner runs it: out and lse within 2x
+    of plain PyTorch's error. On the H100 (2026-12-21, 4d1868e) channels-last out was wrong here (max error 4.9
+    against |out| <= 0.11): the PV pick of that shape raced (see test_gpu_pv_config_under_load)."""
     if not CUDA:
         pytest.skip("needs CUDA")
-    if variant not in ("tuned", "pick-no-tma") and not _chunked._has_tma(None):
-        pytest.skip("the pick reads by TMA (sm_90+)")
-    kw = {}
-    if variant != "tuned":
-        monkeypatch.setattr(_chunked._pv_fwd, "configs", [_chunked._cfg(4, 3, **_PV_PICK_256,
-                                                                         TMA=variant != "pick-no-tma")])
-        # Each variant leaves out one of the pick's conditions: TMA, the key split (the tuned run's chunks kept),
-        # or chunks across elements (split kept: chunks of 6,912 rows would not split by themselves).
-        kw = {"pick-no-split": dict(split=1), "pick-whole-elements": dict(chunk=6912, split=3)}.get(variant, {})
     q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
     args = (q, k, v) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)[:3]
     with _poisoned():
-        got = _chunked.chunked_forward(*args, 1.0, fused=True, **kw)
+        got = _chunked.chunked_forward(*args, 1.0, fused=True)
     want, plain = _ref64(q, k, v, grad, 1.0)[:2], _plain(q, k, v, grad, 1.0)[:2]
     for name, a, b, p in zip(NAMES, got, want, plain):
         assert torch.isfinite(a).all(), name
         assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
+
+
+def _cfg_id(c):
+    kw = c.kwargs
+    flags = "-".join(f for f in ("SCALE_P", "P_IN_A", "TMA") if kw.get(f))
+    return f"{kw['BLOCK_M']}x{kw['BLOCK_CV']}x{kw['BLOCK_K']}-w{c.num_warps}-s{c.num_stages}-{flags}"
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("config", _chunked._PV_CONFIGS[:-1], ids=_cfg_id)   # the half configs (last: float32)
+def test_gpu_pv_config_under_load(config, monkeypatch):
+    """Every half config of the PV kernel, forced, on the shape that exposed a race (H100, triton 3.6, 2026-12-21):
+    C = Cv = 256 channels-last float16, B = 2, V = 6,890, all 13,824 packed rows in one chunk (several waves of
+    programs), the key range unsplit and split in three, each run twice; out and lse within 2x of plain PyTorch's
+    error. The config 64 x 256 x 64, 4 warps, 3 stages, P_IN_A with both tiles by TMA failed here in every run
+    (a few scattered rows wrong in every channel, different rows each run, NaN once; right with 2 or 4 stages, 8
+    warps, or either tile by plain loads) and is no longer in the list: this test keeps any config like it out."""
+    if not CUDA:
+        pytest.skip("needs CUDA")
+    if config.kwargs["TMA"] and not _chunked._has_tma(None):
+        pytest.skip("a TMA config (sm_90+)")
+    monkeypatch.setattr(_chunked._pv_fwd, "configs", [config])
+    q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
+    args = _channels_last(q, k, v, grad, "transposed")[:3]
+    want, plain = _ref64(q, k, v, grad, 1.0)[:2], _plain(q, k, v, grad, 1.0)[:2]
+    for split in (1, 3):
+        for _ in range(2):
+            with _poisoned():
+                got = _chunked.chunked_forward(*args, 1.0, fused=True, chunk=13824, split=split)
+            for name, a, b, p in zip(NAMES, got, want, plain):
+                assert torch.isfinite(a).all(), (name, split)
+                assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, split, _err(a, b), _err(p, b))
 
 
 @pytest.mark.gpu

@@ -5,9 +5,8 @@ path), small shapes with several chunks and a masked key tail, buffers poisoned.
 emulated: every GEMM operand rounded to TF32 (10 mantissa bits, to nearest even), float32 products, softmax in
 float32, gradients by autograd through the same rounded GEMMs. The rule: error against float64 at most 2x the
 peer's. Operand ranges beyond float16's (q x 2^20 with k x 2^-20, v x 1e6, dO x 1e-12) must not change that.
-GPU (marked gpu): the op under TF32 at C in {256, 1024} (scaled float16 at 1,024, the GEMM path at 256), V = 6,890,
-channels-last and channels-first, against cuBLAS TF32, large logits, and under CUDA-graph capture (no host
-synchronisation).
+GPU (marked gpu): C in {256, 1024}, V = 6,890, channels-last and channels-first, against cuBLAS TF32, large
+logits, and under CUDA-graph capture (no host synchronisation).
 """
 
 import pytest
@@ -144,16 +143,15 @@ def test_nan_is_not_hidden():
 
 
 def test_forward_algorithm_tf32_rule():
-    """float32 on CUDA: scaled float16 under torch's TF32 flag where C and Cv exceed 256, the chunked GEMMs (TF32
-    or true float32) otherwise; on the CPU always the chunked GEMMs."""
+    """float32 on CUDA: scaled float16 under torch's TF32 flag, the chunked GEMMs (true float32) without it; on the
+    CPU always the chunked GEMMs."""
     cuda, cpu = torch.device("cuda"), torch.device("cpu")
     with matmul_tf32(False):
         assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "chunked"
     with matmul_tf32(True):
         assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "scaled-half"
-        assert tri_attn.forward_algorithm(272, 272, 6890, torch.float32, cuda) == "scaled-half"
-        assert tri_attn.forward_algorithm(256, 256, 6890, torch.float32, cuda) == "chunked"
-        assert tri_attn.forward_algorithm(1024, 256, 6890, torch.float32, cuda) == "chunked"
+        assert tri_attn.forward_algorithm(256, 256, 6890, torch.float32, cuda) == "scaled-half"
+        assert tri_attn.forward_algorithm(1024, 256, 6890, torch.float32, cuda) == "scaled-half"
         assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cpu) == "chunked"
         assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.bfloat16, cuda) == "chunked"
 
@@ -163,17 +161,16 @@ def test_forward_algorithm_tf32_rule():
 @pytest.mark.parametrize("layout", ["channels-first", "transposed"])
 @pytest.mark.parametrize("C", [256, 1024])
 def test_gpu_op_tf32_within_2x_of_cublas_tf32(C, layout, logit_std):
-    """The public op in float32 under TF32 at V = 6,890, B = 2 (C = 1,024: the scaled float16 path; C = 256: the
-    chunked GEMMs, since the scaled path's float16 kernels gave a wrong out there on the H100, channels-last, on
-    2026-12-21): out and the three gradients within 2x of cuBLAS TF32's error against float64, finite at logits in
-    the hundreds."""
+    """The public op in float32 under TF32 (the scaled float16 path) at V = 6,890, B = 2: out and the three
+    gradients within 2x of cuBLAS TF32's error against float64, finite at logits in the hundreds. (C = 256
+    channels-last failed here on the H100 on 2026-12-21 while the PV kernel had a config that raced: see
+    test_attention_chunked.py::test_gpu_pv_config_under_load.)"""
     if not CUDA:
         pytest.skip("needs CUDA")
     q, k, v, grad = _inputs(2, C, C, 6890, device="cuda", logit_std=logit_std, seed=C)
     args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
     with matmul_tf32(True):
-        want_alg = "scaled-half" if C > 256 else "chunked"
-        assert tri_attn.forward_algorithm(C, C, 6890, torch.float32, q.device) == want_alg
+        assert tri_attn.forward_algorithm(C, C, 6890, torch.float32, q.device) == "scaled-half"
         leaves = [t.clone().requires_grad_() for t in args[:3]]
         out = ak.vertex_attention(*leaves, backend="triton")
         grads = torch.autograd.grad(out, leaves, args[3])

@@ -433,9 +433,10 @@ else:
     ]
     # PV (SCALE_P, P_IN_A as in _pv_fwd; the P_IN_A ones also with TMA, below): v P'^T scaled after the MMA with
     # 128-key steps (21 choices; 64 rows x 128 channels at 8 warps: 6), P scaled before it with a 256-channel tile
-    # (8), and P as wgmma's register operand (eighth session) at 128 x 256 (24), 64 x 256 at 4 warps with TMA (12)
-    # and 128 x 128 with 128-key steps (11). Never chosen, dropped: 128 x 128 and 64 x 128 with P scaled before
-    # the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key steps.
+    # (8), and P as wgmma's register operand (eighth session) at 128 x 256 (24), 64 x 256 at 4 warps with TMA (12;
+    # since 2026-12-21 without TMA only, below) and 128 x 128 with 128-key steps (11). Never chosen, dropped:
+    # 128 x 128 and 64 x 128 with P scaled before the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key
+    # steps.
     _PV_CONFIGS = [_cfg(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a) for w, st, m, cv, k, sp, a in (
         (8, 3, 128, 128, 128, False, False),
         (8, 4, 64, 128, 128, False, False),
@@ -468,7 +469,13 @@ else:
     # C = 1,024, channels-last, graphed): forward 458 TFLOP/s with them against 427 without; the PV kernel took
     # them for most keys, the score kernels never.
     _SFWD_CONFIGS = _with_tma(_SFWD_CONFIGS, lambda c: True)
-    _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"])
+    # Not 64 x 256 at 4 warps and 3 stages: with both tiles by TMA it raced on the H100 (triton 3.6, 2026-12-21),
+    # a few scattered rows wrong in every channel (NaN once), other rows each run, wherever its programs took more
+    # than one wave (C = 256, 512, 1,024, channels-last; tests/test_attention_chunked.py::
+    # test_gpu_pv_config_under_load); right with 2 or 4 stages, 8 warps, or either tile by plain loads. Its place
+    # costs ~1 % at C = 1,024 (forward with it on every chunk 435 TFLOP/s, 128 x 256 at 8 warps 434-437).
+    _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"] and not (
+        c.num_warps == 4 and c.num_stages == 3 and (c.kwargs["BLOCK_M"], c.kwargs["BLOCK_CV"]) == (64, 256)))
     # The backward's 64 x 128 tile at 4 warps with TMA takes 140 registers (246 without) since its P and dS go out
     # through descriptors (seventeenth session, compiled for sm_90): three programs per SM fit its registers, and in
     # three stages (72 KB instead of the four stages' 96) their shared memory too; twelve warps per SM instead of

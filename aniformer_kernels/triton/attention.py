@@ -37,12 +37,11 @@ measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md,
 
 float32 inputs run on TF32 tensor cores only when ``torch.backends.cuda.matmul.allow_tf32`` is true (torch's
 default: false, so true float32); the flag is read at every call (forward and backward must see the same). On
-CUDA, TF32 at C, Cv > 256 runs as ``"scaled-half"`` (:mod:`._scaled_half`): the chunked attention's fused float16
-kernels on q, k, v (and dO) scaled by powers of two, which keeps TF32's 10-bit mantissa and float32 accumulation at
-the float16 tensor-core rate, with float32 outputs (H100, C = 1,024, V = 6,890, B = 6, channels-last: 375 TFLOP/s
-forward, 354 backward, against 100 and 97 for the GEMM path; errors within 1.03x of cuBLAS TF32's). At C <= 256
-those kernels gave a wrong output on the H100 (see :func:`forward_algorithm`), so TF32 there, and true float32
-everywhere, stays on the chunked GEMM path. Inputs of any strides are accepted; each algorithm
+CUDA, TF32 runs as ``"scaled-half"`` (:mod:`._scaled_half`): the chunked attention's fused float16 kernels on q, k,
+v (and dO) scaled by powers of two, which keeps TF32's 10-bit mantissa and float32 accumulation at the float16
+tensor-core rate, with float32 outputs (H100, C = 1,024, V = 6,890, B = 6, channels-last: 375 TFLOP/s forward, 354
+backward, against 100 and 97 for the GEMM path; errors within 1.03x of cuBLAS TF32's); true float32 stays on the
+chunked GEMM path. Inputs of any strides are accepted; each algorithm
 copies those it cannot read fast (rows not aligned for wide loads) into aligned buffers, and documents the memory.
 """
 
@@ -66,8 +65,6 @@ except ImportError as exc:  # triton missing or broken: the backend reports itse
     _IMPORT_ERROR = f"triton cannot be imported ({type(exc).__name__}: {exc})"
 
 _MAX_C = 1024
-#: TF32 runs as scaled float16 only above this many channels (q/k and v): see :func:`forward_algorithm`.
-_SCALED_HALF_MIN_C = 256
 _MAX_NUMEL = 2**31
 #: (shape, dtype) whose forward / backward cuDNN refused in this process; they run our kernels instead.
 _CUDNN_REFUSED: set = set()
@@ -87,11 +84,7 @@ def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype, device: torch
     """``"cudnn"``, ``"flash"``, ``"chunked"`` or ``"scaled-half"`` (TF32 on CUDA) for the forward of this problem
     (the measured rule in the module docstring); the backward follows it."""
     if dtype == torch.float32:
-        # TF32 as scaled float16 only where the fused float16 kernels have passed on a GPU: C, Cv > 256. At C = Cv =
-        # 256 (channels-last, B = 2, V = 6,890) the H100 run of 2026-12-21 (4d1868e) got a wrong output from them
-        # (max error 4.9 against |out| <= 0.11; channels-first passed), and no other path runs them at C <= 256.
-        tf32 = device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32
-        return "scaled-half" if tf32 and min(C, Cv) > _SCALED_HALF_MIN_C else "chunked"
+        return "scaled-half" if device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32 else "chunked"
     if max(C, Cv) > 256:
         return "chunked"
     return "cudnn" if C == Cv and _cudnn_usable(device) else "flash"
