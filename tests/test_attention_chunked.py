@@ -674,7 +674,7 @@ def test_gpu_large_logits(dtype):
 def test_gpu_fused_forward_c256(layout):
     """The fused float16 forward at C = Cv = 256, V = 6,890, B = 2 as the autotuner runs it: out and lse within 2x
     of plain PyTorch's error. On the H100 (2026-12-21, 4d1868e) channels-last out was wrong here (max error 4.9
-    against |out| <= 0.11): the PV pick of that shape raced (see test_gpu_pv_config_under_load)."""
+    against |out| <= 0.11): the PV pick of that shape raced (see test_gpu_fused_config_under_load)."""
     if not CUDA:
         pytest.skip("needs CUDA")
     q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
@@ -687,36 +687,49 @@ def test_gpu_fused_forward_c256(layout):
         assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
 
 
-def _cfg_id(c):
-    kw = c.kwargs
-    flags = "-".join(f for f in ("SCALE_P", "P_IN_A", "TMA") if kw.get(f))
-    return f"{kw['BLOCK_M']}x{kw['BLOCK_CV']}x{kw['BLOCK_K']}-w{c.num_warps}-s{c.num_stages}-{flags}"
+#: The fused kernels whose autotuner picks per shape; each list's last config is the float32 one.
+_FUSED_KERNELS = {"scores_fwd": _chunked._scores_fwd, "pv_fwd": _chunked._pv_fwd, "scores_bwd": _chunked._scores_bwd}
+_HALF_CONFIGS = [(name, c) for name, kernel in _FUSED_KERNELS.items() for c in kernel.configs[:-1]]
+
+
+def _config_id(case):
+    name, c = case
+    dims = "x".join(str(v) for key, v in c.kwargs.items() if key.startswith("BLOCK"))
+    flags = "-".join(key for key, v in c.kwargs.items() if v is True)
+    return f"{name}-{dims}-w{c.num_warps}-s{c.num_stages}" + (f"-{flags}" if flags else "")
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("config", _chunked._PV_CONFIGS[:-1], ids=_cfg_id)   # the half configs (last: float32)
-def test_gpu_pv_config_under_load(config, monkeypatch):
-    """Every half config of the PV kernel, forced, on the shape that exposed a race (H100, triton 3.6, 2026-12-21):
-    C = Cv = 256 channels-last float16, B = 2, V = 6,890, all 13,824 packed rows in one chunk (several waves of
-    programs), the key range unsplit and split in three, each run twice; out and lse within 2x of plain PyTorch's
-    error. The config 64 x 256 x 64, 4 warps, 3 stages, P_IN_A with both tiles by TMA failed here in every run
-    (a few scattered rows wrong in every channel, different rows each run, NaN once; right with 2 or 4 stages, 8
-    warps, or either tile by plain loads) and is no longer in the list: this test keeps any config like it out."""
+@pytest.mark.parametrize("case", _HALF_CONFIGS, ids=_config_id)
+def test_gpu_fused_config_under_load(case, monkeypatch):
+    """Every half config of the three fused kernels, forced, on the shape that exposed a race (H100, triton 3.6,
+    2026-12-21): C = Cv = 256 channels-last float16, B = 2, V = 6,890; the forward kernels with all 13,824 packed rows
+    in one chunk (several waves of programs; the PV kernel with its key range unsplit and split in three), the
+    backward's score kernel on the default chunks; each run twice, the outputs within 2x of plain PyTorch's error.
+    The PV config 64 x 256 x 64, 4 warps, 3 stages, P_IN_A with both tiles by TMA failed here in every run (a few
+    scattered rows wrong in every channel, different rows each run, NaN once; right with 2 or 4 stages, 8 warps, or
+    either tile by plain loads, and in the correctness tests of smaller loads) and is no longer in the list: this
+    test keeps any config like it out."""
+    name, config = case
     if not CUDA:
         pytest.skip("needs CUDA")
     if config.kwargs["TMA"] and not _chunked._has_tma(None):
         pytest.skip("a TMA config (sm_90+)")
-    monkeypatch.setattr(_chunked._pv_fwd, "configs", [config])
+    monkeypatch.setattr(_FUSED_KERNELS[name], "configs", [config])
     q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
-    args = _channels_last(q, k, v, grad, "transposed")[:3]
-    want, plain = _ref64(q, k, v, grad, 1.0)[:2], _plain(q, k, v, grad, 1.0)[:2]
-    for split in (1, 3):
+    args = _channels_last(q, k, v, grad, "transposed")
+    want, plain = _ref64(q, k, v, grad, 1.0), _plain(q, k, v, grad, 1.0)
+    runs = {"pv_fwd": [dict(chunk=13824, split=1), dict(chunk=13824, split=3)],
+            "scores_fwd": [dict(chunk=13824)]}.get(name, [{}])
+    for kw in runs:
         for _ in range(2):
             with _poisoned():
-                got = _chunked.chunked_forward(*args, 1.0, fused=True, chunk=13824, split=split)
-            for name, a, b, p in zip(NAMES, got, want, plain):
-                assert torch.isfinite(a).all(), (name, split)
-                assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, split, _err(a, b), _err(p, b))
+                out, lse = _chunked.chunked_forward(*args[:3], 1.0, fused=True, **kw)
+                grads = (_chunked.chunked_backward(args[3], *args[:3], out, lse, 1.0, fused=True)
+                         if name == "scores_bwd" else ())
+            for n, a, b, p in zip(NAMES, (out, lse, *grads), want, plain):
+                assert torch.isfinite(a).all(), (n, kw)
+                assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (n, kw, _err(a, b), _err(p, b))
 
 
 @pytest.mark.gpu

@@ -472,7 +472,7 @@ else:
     # Not 64 x 256 at 4 warps and 3 stages: with both tiles by TMA it raced on the H100 (triton 3.6, 2026-12-21),
     # a few scattered rows wrong in every channel (NaN once), other rows each run, wherever its programs took more
     # than one wave (C = 256, 512, 1,024, channels-last; tests/test_attention_chunked.py::
-    # test_gpu_pv_config_under_load); right with 2 or 4 stages, 8 warps, or either tile by plain loads. Its place
+    # test_gpu_fused_config_under_load); right with 2 or 4 stages, 8 warps, or either tile by plain loads. Its place
     # costs ~1 % at C = 1,024 (forward with it on every chunk 435 TFLOP/s, 128 x 256 at 8 warps 434-437).
     _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"] and not (
         c.num_warps == 4 and c.num_stages == 3 and (c.kwargs["BLOCK_M"], c.kwargs["BLOCK_CV"]) == (64, 256)))
