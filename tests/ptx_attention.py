@@ -1,7 +1,8 @@
 """Compile the fused attention's Triton kernels for sm_90 without a GPU, as the launchers call them, and report what
 each autotune config becomes: registers and stack (spill) bytes per thread, shared memory per program, the
 tensor-core instructions in its PTX (Hopper's ``wgmma.mma_async`` against the sm_80 ``mma.sync``), its Tensor Memory
-Accelerator copies (``cp.async.bulk.tensor`` instructions, global to shared and shared to global), how many of its
+Accelerator copies (``cp.async.bulk.tensor`` instructions, global to shared and shared to global), the writes of
+its SASS loops into registers an in-flight wgmma still reads (:func:`sass_hazards.hazards`), how many of its
 programs one H100 multiprocessor holds (:func:`programs_per_sm`), or the compile error. Run as a script, outside
 TRITON_INTERPRET (the interpreter replaces the kernels and their config lists); prints JSON on its last line.
 
@@ -12,7 +13,8 @@ TRITON_INTERPRET (the interpreter replaces the kernels and their config lists); 
         CONFIGS all (default) | paths (per kernel the first config of each combination of its boolean
                 meta-parameters, TMA, SCALE_P, P_IN_A: every code path compiled once)
         -> {"kernels": {name: [{"config": str, "regs": int, "spill_bytes": int, "shared": int, "wgmma": int,
-                               "mma_sync": int, "tma_loads": int, "tma_stores": int, "per_sm": int} or
+                               "mma_sync": int, "tma_loads": int, "tma_stores": int, "wgmma_hazards": int,
+                               "per_sm": int} or
                                {"config": str, "error": str}, ...]}, "shared_limit": int}
 
 How: the launchers (``_chunked.chunked_forward``/``chunked_backward``, ``_scaled_half.forward``/``backward``) run on
@@ -32,7 +34,8 @@ import os
 import re
 import sys
 
-from ptx_loops import API_MISMATCH, resource_usage   # (this folder is on sys.path: run as a script or by pytest)
+from ptx_loops import API_MISMATCH, disassemble, resource_usage   # (this folder is on sys.path)
+from sass_hazards import hazards
 
 #: The H100's (and H200's) opt-in shared memory per block, bytes.
 SHARED_LIMIT = 227 * 1024
@@ -180,6 +183,7 @@ def main(dtype: str, layout: str, C: int = 1024, V: int = 370, configs: str = "a
                                                 "mma_sync": ptx.count("mma.sync"),
                                                 "tma_loads": len(_TMA_LOAD.findall(ptx)),
                                                 "tma_stores": len(_TMA_STORE.findall(ptx)),
+                                                "wgmma_hazards": len(hazards(disassemble(k.asm["cubin"]))),
                                                 "per_sm": programs_per_sm(regs, k.metadata.num_warps,
                                                                           k.metadata.shared)})
     return {"kernels": report, "shared_limit": SHARED_LIMIT}

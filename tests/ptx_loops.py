@@ -76,6 +76,20 @@ def resource_usage(cubin: bytes):
     return (int(regs.group(1)) if regs else None), (int(stack.group(1)) if stack else 0)
 
 
+def disassemble(cubin: bytes) -> str:
+    """The cubin's SASS from the bundled nvdisasm ("" without one)."""
+    import triton
+    nvdisasm = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "nvdisasm")
+    if not os.path.exists(nvdisasm):
+        return ""
+    path = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"ptx_loops_{os.getpid()}.cubin")
+    with open(path, "wb") as f:
+        f.write(cubin)
+    out = subprocess.run([nvdisasm, "-c", path], capture_output=True, text=True).stdout
+    os.remove(path)
+    return out
+
+
 def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool, phase: int = 0, num_warps: int = 8,
          params: str = "fp32") -> dict:
     import triton

@@ -563,7 +563,10 @@ def test_fused_tma_kernels(B, C, Cv, V, chunk, cl, dtype, monkeypatch):
 PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False, TMA=False),
                "scale-acc": dict(SCALE_P=False, P_IN_A=False, TMA=False),
                "p-in-a": dict(SCALE_P=True, P_IN_A=True, TMA=False),
-               "p-in-a-tma": dict(SCALE_P=True, P_IN_A=True, TMA=True)}
+               "p-in-a-tma": dict(SCALE_P=True, P_IN_A=True, TMA=True),
+               # one step per 128-key tile, two per iteration: an odd tile count leaves the last second step
+               # without keys (its alpha 0)
+               "p-in-a-k128": dict(SCALE_P=True, P_IN_A=True, TMA=False, BLOCK_K=128)}
 
 
 @pytest.mark.parametrize("split", [1, 2, 4])
@@ -579,9 +582,9 @@ def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     if CUDA:
         blocks = dict(BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128) if dtype == torch.float32 else \
             dict(BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64)
-        cfg = _chunked._cfg(4, 2, **blocks, **PV_VARIANTS[variant])
+        cfg = _chunked._cfg(4, 2, **{**blocks, **PV_VARIANTS[variant]})
     else:
-        cfg = _chunked._cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=64, **PV_VARIANTS[variant])
+        cfg = _chunked._cfg(4, 1, **{**dict(BLOCK_M=32, BLOCK_CV=32, BLOCK_K=64), **PV_VARIANTS[variant]})
     monkeypatch.setattr(_chunked._pv_fwd, "configs", [cfg])
     if cfg.kwargs["TMA"]:   # the whole forward through tensor descriptors: the score kernel's q and k tiles too
         _force_tma_scores(monkeypatch)
@@ -708,8 +711,9 @@ def test_gpu_fused_config_under_load(case, monkeypatch):
     backward's score kernel on the default chunks; each run twice, the outputs within 2x of plain PyTorch's error.
     The PV config 64 x 256 x 64, 4 warps, 3 stages, P_IN_A with both tiles by TMA failed here in every run (a few
     scattered rows wrong in every channel, different rows each run, NaN once; right with 2 or 4 stages, 8 warps, or
-    either tile by plain loads, and in the correctness tests of smaller loads) and is no longer in the list: this
-    test keeps any config like it out."""
+    either tile by plain loads, and in the correctness tests of smaller loads): its loop rewrote the P registers of
+    wgmmas still in flight, as every P_IN_A loop did in its SASS (tests/sass_hazards.py finds that on the CPU), until
+    the kernel took two MMAs per iteration."""
     name, config = case
     if not CUDA:
         pytest.skip("needs CUDA")

@@ -21,7 +21,9 @@ def test_fused_attention_kernels_compile_for_sm90(dtype, layout):
     """Each kernel's first config per combination of its boolean meta-parameters (TMA, SCALE_P,
     P_IN_A) compiles for sm_90 at C = 1,024; each kernel keeps at least one config within the H100's 227 KB of
     shared memory per block, and one without register spills; a TMA config's loads (and the score kernels' P', P
-    and dS stores) are tensor copies in its PTX, and the other configs have none."""
+    and dS stores) are tensor copies in its PTX, and the other configs have none; and no loop of its SASS writes a
+    register that an in-flight wgmma still reads (tests/sass_hazards.py: the PV kernel's P_IN_A loop did, through
+    triton 3.6, until it took two MMAs per iteration)."""
     out = run_script("ptx_attention.py", dtype, layout, 1024, 370, "paths")
     kernels, limit = out["kernels"], out["shared_limit"]
     assert set(kernels) == KERNELS, sorted(kernels)
@@ -31,6 +33,7 @@ def test_fused_attention_kernels_compile_for_sm90(dtype, layout):
         assert any(r["shared"] <= limit for r in rs), (name, rs)
         assert any(r["spill_bytes"] == 0 and r["shared"] <= limit for r in rs), (name, rs)
         for r in rs:
+            assert r["wgmma_hazards"] == 0, (name, r)
             tma = "TMA=True" in r["config"]
             assert (r["tma_loads"] > 0) == tma, (name, r)
             assert r["tma_stores"] == (TMA_STORES[name] if tma else 0), (name, r)

@@ -433,17 +433,18 @@ else:
     ]
     # PV (SCALE_P, P_IN_A as in _pv_fwd; the P_IN_A ones also with TMA, below): v P'^T scaled after the MMA with
     # 128-key steps (21 choices; 64 rows x 128 channels at 8 warps: 6), P scaled before it with a 256-channel tile
-    # (8), and P as wgmma's register operand (eighth session) at 128 x 256 (24), 64 x 256 at 4 warps with TMA (12;
-    # since 2026-12-21 without TMA only, below) and 128 x 128 with 128-key steps (11). Never chosen, dropped:
-    # 128 x 128 and 64 x 128 with P scaled before the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key
-    # steps.
+    # (8), and P as wgmma's register operand (eighth session) at 128 x 256 (24), 64 x 256 at 4 warps with TMA (12)
+    # and 128 x 128 with 128-key steps (11), all in 3 stages then. Never chosen, dropped: 128 x 128 and 64 x 128
+    # with P scaled before the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key steps. Since the
+    # twentieth session the P_IN_A kernels take two steps per loop iteration (see _pv_fwd) in 2 stages: as many
+    # tiles in flight, 148-198 KB of shared memory, no spills (sm_90 compile, triton 3.6).
     _PV_CONFIGS = [_cfg(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a) for w, st, m, cv, k, sp, a in (
         (8, 3, 128, 128, 128, False, False),
         (8, 4, 64, 128, 128, False, False),
         (8, 3, 128, 256, 64, True, False),
-        (8, 3, 128, 256, 64, True, True),
-        (4, 3, 64, 256, 64, True, True),
-        (8, 3, 128, 128, 128, True, True),
+        (8, 2, 128, 256, 64, True, True),      # P_IN_A at 2 stages: each iteration loads two steps' tiles
+        (4, 2, 64, 256, 64, True, True),
+        (8, 2, 128, 128, 128, True, True),
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
     # Backward scores: the first three are the tiles measured through the eleventh session (~310-340 TFLOP/s at
@@ -469,13 +470,7 @@ else:
     # C = 1,024, channels-last, graphed): forward 458 TFLOP/s with them against 427 without; the PV kernel took
     # them for most keys, the score kernels never.
     _SFWD_CONFIGS = _with_tma(_SFWD_CONFIGS, lambda c: True)
-    # Not 64 x 256 at 4 warps and 3 stages: with both tiles by TMA it raced on the H100 (triton 3.6, 2026-12-21),
-    # a few scattered rows wrong in every channel (NaN once), other rows each run, wherever its programs took more
-    # than one wave (C = 256, 512, 1,024, channels-last; tests/test_attention_chunked.py::
-    # test_gpu_fused_config_under_load); right with 2 or 4 stages, 8 warps, or either tile by plain loads. Its place
-    # costs ~1 % at C = 1,024 (forward with it on every chunk 435 TFLOP/s, 128 x 256 at 8 warps 434-437).
-    _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"] and not (
-        c.num_warps == 4 and c.num_stages == 3 and (c.kwargs["BLOCK_M"], c.kwargs["BLOCK_CV"]) == (64, 256)))
+    _PV_CONFIGS = _with_tma(_PV_CONFIGS, lambda c: c.kwargs["P_IN_A"])
     # The backward's 64 x 128 tile at 4 warps with TMA takes 140 registers (246 without) since its P and dS go out
     # through descriptors (seventeenth session, compiled for sm_90): three programs per SM fit its registers, and in
     # three stages (72 KB instead of the four stages' 96) their shared memory too; twelve warps per SM instead of
@@ -638,41 +633,51 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
                                            block_shape=[BLOCK_CV, BLOCK_K])
     # Split s sums the statistics tiles [s * per, (s + 1) * per): with SPLIT = 1 the loop is the whole key range.
     per = tl.cdiv(n_tiles, SPLIT)
-    t_hi = tl.minimum(n_tiles, (split + 1) * per)
-    for j0 in range(split * per * TILE, t_hi * TILE, BLOCK_K):
-        t = j0 // TILE
-        offs_j = j0 + offs_k
-        m_j = offs_j < Vp
-        alpha = tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - lse) * 1.4426950408889634)
-        if P_IN_A:
-            # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
-            if TMA:
-                pa = pd.load([r0, j0])
-                if CL:
-                    vb = vd.load([j0, tl.program_id(0) * BLOCK_CV])
+    hi = tl.minimum(n_tiles, (split + 1) * per) * TILE
+    # P_IN_A: two MMAs per iteration, each with its own P registers. Triton (3.6, sm_90) leaves the last wgmma
+    # groups of an iteration in flight across the loop's back edge while the next iteration writes the same
+    # registers (P's A fragments); with two MMAs the next iteration's first one rewrites the registers of an MMA
+    # that the previous wait has retired (tests/sass_hazards.py checks the SASS; bench/NOTES.md, twentieth session).
+    UNROLL: tl.constexpr = 2 if P_IN_A else 1
+    for j00 in range(split * per * TILE, hi, BLOCK_K * UNROLL):
+        for h in tl.static_range(UNROLL):
+            j0 = j00 + h * BLOCK_K
+            t = j0 // TILE
+            offs_j = j0 + offs_k
+            m_j = offs_j < Vp
+            # (BLOCK_M,) all false only for a second step past an odd tile count: its alpha 0, its keys add nothing.
+            live = j0 + 0 * offs_r < hi
+            alpha = tl.exp2((tl.load(st + t, mask=m_i & live, other=0.0) - lse) * 1.4426950408889634)
+            alpha = tl.where(live, alpha, 0.0)
+            if P_IN_A:
+                # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
+                if TMA:
+                    pa = pd.load([r0, j0])
+                    if CL:
+                        vb = vd.load([j0, tl.program_id(0) * BLOCK_CV])
+                    else:
+                        vb = vd.load([tl.program_id(0) * BLOCK_CV, j0]).T
                 else:
-                    vb = vd.load([tl.program_id(0) * BLOCK_CV, j0]).T
+                    pa = tl.load(P + offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :],
+                                 mask=m_i[:, None] & m_j[None, :], other=0.0)      # (BLOCK_M, BLOCK_K): P'
+                    vb = tl.load(VV + b * sv_b + offs_j[:, None] * sv_v + offs_c[None, :] * sv_c,
+                                 mask=(offs_j < Vk)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
+                pa = (pa.to(tl.float32) * alpha[:, None]).to(VV.dtype.element_ty)
+                acc = tl.dot(pa, vb, acc, input_precision=PREC)
             else:
-                pa = tl.load(P + offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :],
-                             mask=m_i[:, None] & m_j[None, :], other=0.0)      # (BLOCK_M, BLOCK_K): P'
-                vb = tl.load(VV + b * sv_b + offs_j[:, None] * sv_v + offs_c[None, :] * sv_c,
-                             mask=(offs_j < Vk)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
-            pa = (pa.to(tl.float32) * alpha[:, None]).to(VV.dtype.element_ty)
-            acc = tl.dot(pa, vb, acc, input_precision=PREC)
-        else:
-            vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
-                         mask=m_c[:, None] & (offs_j < Vk)[None, :], other=0.0)
-            pt = tl.load(P + offs_r[None, :].to(tl.int64) * sp_r + offs_j[:, None],
-                         mask=m_j[:, None] & m_i[None, :], other=0.0)      # (BLOCK_K, BLOCK_M): P'^T
-            if SCALE_P:
-                # P = P' * alpha rounded to the input dtype before the MMA: the product accumulates inside the
-                # tensor-core instruction, but the P' tile passes through registers.
-                pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
-                acc = tl.dot(vt, pt, acc, input_precision=PREC)
-            else:
-                # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost
-                # of a second accumulator-sized tile of registers.
-                acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
+                vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
+                             mask=m_c[:, None] & (offs_j < Vk)[None, :], other=0.0)
+                pt = tl.load(P + offs_r[None, :].to(tl.int64) * sp_r + offs_j[:, None],
+                             mask=m_j[:, None] & m_i[None, :], other=0.0)      # (BLOCK_K, BLOCK_M): P'^T
+                if SCALE_P:
+                    # P = P' * alpha rounded to the input dtype before the MMA: the product accumulates inside the
+                    # tensor-core instruction, but the P' tile passes through registers.
+                    pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
+                    acc = tl.dot(vt, pt, acc, input_precision=PREC)
+                else:
+                    # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost
+                    # of a second accumulator-sized tile of registers.
+                    acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < V)
     if SPLIT > 1:   # the float32 block into PART[split]: (rows, CV) rows of CV floats
         dst = PART + (split * rows).to(tl.int64) * CV

@@ -1,0 +1,34 @@
+"""tests/sass_hazards.py on SASS loops written out by hand: a write into the A fragment or the accumulator of an HGMMA
+that the last ``WARPGROUP.DEPBAR`` leaves in flight is found, across the loop's back edge too; one after a wait
+that retires it, or into an operand read from shared memory, is not."""
+
+import pytest
+from sass_hazards import hazards
+
+LOOP = """
+.L_x_7:
+        /*0010*/                   {prologue}
+        /*0020*/                   WARPGROUP.ARRIVE ;
+        /*0030*/                   HGMMA.64x256x16.F32 R24, {a}, gdesc[UR20].tnspB, R24, gsb0 ;
+        /*0040*/                   WARPGROUP.DEPBAR.LE gsb0, {left} ;
+        /*0050*/                   {epilogue}
+        /*0060*/              @!P0 BRA `(.L_x_7) ;
+"""
+
+
+def _loop(a="R152", left="0x1", prologue="LDSM.16.M88.4 R152, [R228+UR12+0x18000] ;", epilogue="NOP ;"):
+    return LOOP.format(a=a, left=left, prologue=prologue, epilogue=epilogue)
+
+
+@pytest.mark.parametrize("sass,found", [
+    (_loop(), 1),                                           # next iteration's LDSM into a pending A fragment
+    (_loop(left="0x0"), 0),                                 # the wait retires the MMA first
+    (_loop(prologue="NOP ;", epilogue="FMUL R30, R30, 2 ;"), 1),      # the pending accumulator (R24..R151)
+    (_loop(prologue="NOP ;", epilogue="IMAD.WIDE R23, R1, 0x4, R2 ;"), 1),    # two registers: R23 and R24
+    (_loop(prologue="NOP ;", epilogue="IMAD.WIDE R22, R1, 0x4, R2 ;"), 0),    # R22 and R23: neither held
+    (_loop(a="gdesc[UR16]"), 0),                            # A from shared memory: only the accumulator is held
+    (_loop(prologue="NOP ;", epilogue="STS [R152], R9 ;"), 0),   # a store reads R152, writes no register
+    (_loop().replace("@!P0 BRA `(.L_x_7)", "@!P0 BRA `(.L_x_9)"), 0),   # no back edge: no loop
+])
+def test_hazards(sass, found):
+    assert len(hazards(sass)) == found
