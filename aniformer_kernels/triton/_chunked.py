@@ -593,7 +593,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     Three ways to run the product (the autotuner picks per shape): P_IN_A computes the transposed block
     out^T = (P' * alpha) v^T with the scaled P tile as the MMA's first operand, which Hopper's wgmma reads from
     registers (FlashAttention's PV step), so the scaled tile never goes back to shared memory and the accumulator
-    is (BLOCK_M, BLOCK_CV), rows by channels: channels-last stores are then contiguous along the channels. Otherwise
+    is (BLOCK_M, BLOCK_CV), rows by channels: channels-last stores are then contiguous along the channels (two key
+    steps per loop iteration, each with its own P registers: see the loop). Otherwise
     the accumulator is (BLOCK_CV, BLOCK_M) = v P'^T, with P' scaled in registers before the MMA (SCALE_P, P as the
     second operand must return to shared memory for wgmma) or the float32 product scaled after it. TMA (with
     P_IN_A; only where the launcher found TMA_OK, see :func:`_use_tma`) loads the P' and v tiles through tensor
