@@ -309,7 +309,8 @@ case "$phase" in
     # its limit has checked those.
     step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
       tests/test_attention_scaled_half.py tests/test_model.py tests/test_pointwise_conv.py -k "gpu_fused_forward_c256 \
-      or gpu_fused_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or scores_bwd_forced or fused_tma or \
+      or gpu_fused_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or \
+      scores_bwd_forced or fused_tma or \
       gpu_large_logits or (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half"
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
     suite_6890 90 model tf32 plain,lib-auto-graph

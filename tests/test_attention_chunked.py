@@ -670,8 +670,6 @@ def test_gpu_large_logits(dtype):
         assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
 
 
-#: The PV kernel's pick at C = Cv = 256 in float16, channels-last, B = 2, V = 6,890 on the H100 (2026-12-21,
-#: 4d1868e: three chunks of 4,608 packed rows, the second across the batch elements, keys split in three).
 @pytest.mark.gpu
 @pytest.mark.parametrize("layout", ["channels-first", "transposed"])
 def test_gpu_fused_forward_c256(layout):
