@@ -1,6 +1,7 @@
 """Where the fused float16 forward goes wrong at C = 256 channels-last (H100, 2026-12-21): per case (layout, out
 dtype, forced PV config, chunk, split) the errors of out and lse against float64 and which rows / channels of out
 are wrong. Run on a GPU: python bench/diag_fwd_c256.py"""
+import contextlib
 import os
 import sys
 
@@ -30,9 +31,9 @@ def cl(t):
     return t.transpose(1, 2).contiguous().transpose(1, 2)
 
 
-def runs(lo, hi):
+def runs(mask):
     """'a-b' ranges of the sorted indices in a boolean mask."""
-    idx = torch.nonzero(lo).flatten().tolist()
+    idx = torch.nonzero(mask).flatten().tolist()
     out, start = [], None
     for j, x in enumerate(idx):
         if start is None:
@@ -43,20 +44,27 @@ def runs(lo, hi):
     return out[:8] + (["..."] if len(out) > 8 else [])
 
 
+@contextlib.contextmanager
+def forced_pv(cfg):
+    """The PV kernel with cfg as its only config inside the block (cfg None: the autotuner's list)."""
+    saved = _chunked._pv_fwd.configs
+    if cfg is not None:
+        _chunked._pv_fwd.configs = [cfg]
+    try:
+        yield
+    finally:
+        _chunked._pv_fwd.configs = saved
+
+
 def case(name, C, layout, out_dtype, cfg=None, **kw):
     q, k, v = inputs(C)
     want, lse_want = ref64(q, k, v)
     plain = torch.bmm(v, torch.softmax(torch.bmm(q.transpose(1, 2), k), -1).transpose(1, 2))
     args = (q, k, v) if layout == "cf" else tuple(cl(t) for t in (q, k, v))
-    saved = _chunked._pv_fwd.configs
-    if cfg is not None:
-        _chunked._pv_fwd.configs = [cfg]
-    try:
+    with forced_pv(cfg):
         out, lse = _chunked.chunked_forward(*args, 1.0, fused=True, out_dtype=out_dtype, **kw)
         if DEV == "cuda":
             torch.cuda.synchronize()
-    finally:
-        _chunked._pv_fwd.configs = saved
     best = getattr(_chunked._pv_fwd, "best_config", None)
     err = (out.double() - want).abs()
     perr = (plain.double() - want).abs().max().item()
@@ -69,8 +77,8 @@ def case(name, C, layout, out_dtype, cfg=None, **kw):
           f" nan {torch.isnan(out).sum().item()}")
     for b in range(B):
         if rows[b].any():
-            print(f"    element {b}: {rows[b].sum().item()} bad rows {runs(rows[b], None)};"
-                  f" {chans[b].sum().item()} bad channels {runs(chans[b], None)}")
+            print(f"    element {b}: {rows[b].sum().item()} bad rows {runs(rows[b])};"
+                  f" {chans[b].sum().item()} bad channels {runs(chans[b])}")
     if cfg is None and best is not None:
         print(f"    tuned pick: {best}")
     sys.stdout.flush()
@@ -84,7 +92,6 @@ def main():
         print(f"C={C} channels-last: g={g} n={n} chunks={chunks} splits="
               f"{[_chunked.pv_split(r, C, 1, n_sm) if n_sm else 1 for _, r in chunks]}")
     pick = dict(BLOCK_M=64, BLOCK_CV=256, BLOCK_K=64, SCALE_P=True, P_IN_A=True)
-    cfg = lambda tma, w=4, **b: _chunked._cfg(w, 3, **{**pick, **b}, TMA=tma)
     f32, f16 = torch.float32, torch.float16
     cfg = lambda tma, w=4, st=3, **b: _chunked._cfg(w, st, **{**pick, **b}, TMA=tma)
     if "time" not in sys.argv[1:]:
@@ -96,7 +103,8 @@ def main():
         case("cl f16 pick 8 warps one chunk s3", 256, "cl", f16, cfg(True, w=8), chunk=13824, split=3)
         return
     # The forward at the benchmark's shape (C = 1,024, channels-last, B = 6, bf16) with each PV config forced on
-    # every chunk: CUDA events, 3 warm-up calls, median of 30, three input sets in turn.
+    # every chunk: the attention bench's timer (CUDA events, 3 warm-up calls, median of 30, three input sets in turn).
+    from attention_chunked_gpu import _time     # bench/, on sys.path when run as a script
     Bt, C = 6, 1024
     sets = []
     for s in range(3):
@@ -110,30 +118,15 @@ def main():
     perr = ((plain.float() - want).norm() / want.norm()).item()
     flop = 4 * Bt * V * V * C
     print(f"C={C} channels-last bf16 B={Bt}: plain bf16 rel err {perr:.3g}")
-    for name, c in (("tuned", None), ("64x256x64 4w 3st tma (racy)", cfg(True)), ("64x256x64 4w 2st tma", cfg(True, st=2)),
-                    ("64x256x64 4w 4st tma", cfg(True, st=4)), ("64x256x64 8w 3st tma", cfg(True, w=8)),
+    fn = lambda q, k, v: _chunked.chunked_forward(q, k, v, 1.0, fused=True)
+    for name, c in (("tuned", None), ("64x256x64 4w 3st tma (the racy pick)", cfg(True)),
+                    ("64x256x64 4w 2st tma", cfg(True, st=2)), ("64x256x64 4w 4st tma", cfg(True, st=4)),
+                    ("64x256x64 8w 3st tma", cfg(True, w=8)),
                     ("64x256x64 4w 3st", cfg(False)), ("128x256x64 8w 3st tma", cfg(True, 8, BLOCK_M=128)),
                     ("128x256x64 8w 3st", cfg(False, 8, BLOCK_M=128))):
-        saved = _chunked._pv_fwd.configs
-        if c is not None:
-            _chunked._pv_fwd.configs = [c]
-        try:
-            fn = lambda q, k, v: _chunked.chunked_forward(q, k, v, 1.0, fused=True)
-            out = fn(*sets[0])[0]
-            err = ((out.float() - want).norm() / want.norm()).item()
-            for s in sets:
-                fn(*s)
-            ts = []
-            for r in range(30):
-                e0, e1 = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-                e0.record()
-                fn(*sets[r % 3])
-                e1.record()
-                e1.synchronize()
-                ts.append(e0.elapsed_time(e1))
-        finally:
-            _chunked._pv_fwd.configs = saved
-        ms = sorted(ts)[len(ts) // 2]
+        with forced_pv(c):
+            err = ((fn(*sets[0])[0].float() - want).norm() / want.norm()).item()
+            ms = _time(fn, sets, 30)
         print(f"  {name:30s} {ms:7.3f} ms  {flop / ms / 1e9:6.1f} TFLOP/s  rel err {err:.3g}")
         sys.stdout.flush()
 

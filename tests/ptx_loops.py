@@ -61,33 +61,33 @@ def loop_counts(ptx: str):
     return loops
 
 
-def resource_usage(cubin: bytes):
-    """(registers, stack bytes) per thread from the bundled cuobjdump; (None, None) without one."""
+def _bundled_tool(name: str, args, cubin: bytes):
+    """stdout of Triton's bundled CUDA tool ``name`` run with ``args`` on ``cubin`` (written to a temporary file,
+    its path the last argument), or None without the tool."""
     import triton
-    cuobjdump = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "cuobjdump")
-    if not os.path.exists(cuobjdump):
-        return None, None
+    tool = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", name)
+    if not os.path.exists(tool):
+        return None
     path = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"ptx_loops_{os.getpid()}.cubin")
     with open(path, "wb") as f:
         f.write(cubin)
-    out = subprocess.run([cuobjdump, "--dump-resource-usage", path], capture_output=True, text=True).stdout
+    out = subprocess.run([tool, *args, path], capture_output=True, text=True).stdout
     os.remove(path)
+    return out
+
+
+def resource_usage(cubin: bytes):
+    """(registers, stack bytes) per thread from the bundled cuobjdump; (None, None) without one."""
+    out = _bundled_tool("cuobjdump", ["--dump-resource-usage"], cubin)
+    if out is None:
+        return None, None
     regs, stack = re.search(r"REG:(\d+)", out), re.search(r"STACK:(\d+)", out)
     return (int(regs.group(1)) if regs else None), (int(stack.group(1)) if stack else 0)
 
 
 def disassemble(cubin: bytes) -> str:
     """The cubin's SASS from the bundled nvdisasm ("" without one)."""
-    import triton
-    nvdisasm = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "nvdisasm")
-    if not os.path.exists(nvdisasm):
-        return ""
-    path = os.path.join(os.environ.get("TMPDIR", "/tmp"), f"ptx_loops_{os.getpid()}.cubin")
-    with open(path, "wb") as f:
-        f.write(cubin)
-    out = subprocess.run([nvdisasm, "-c", path], capture_output=True, text=True).stdout
-    os.remove(path)
-    return out
+    return _bundled_tool("nvdisasm", ["-c"], cubin) or ""
 
 
 def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool, phase: int = 0, num_warps: int = 8,

@@ -23,7 +23,7 @@ import re
 _INSTR = re.compile(r"^\s*/\*[0-9a-f]+\*/\s+(?P<pred>@!?U?P\w+\s+)?(?P<op>[A-Z][A-Za-z0-9_.]*)\s*(?P<args>[^;]*);")
 _LABEL = re.compile(r"^(?P<name>\.L_x_\d+):")
 _REG = re.compile(r"^R(\d+)$")
-#: Opcodes whose first operand is not a destination register.
+#: Opcode prefixes whose first operand is not a destination register.
 _NO_DEST = ("ST", "STS", "STG", "STL", "RED", "BAR", "BRA", "EXIT", "WARPGROUP", "SYNCS", "UTMA", "UBLKCP", "MEMBAR",
             "FENCE", "DEPBAR", "LDGDEPBAR", "NOP", "CCTL", "ERRBAR", "CALL", "RET", "ARRIVES", "BSYNC", "BSSY",
             "WARPSYNC", "HGMMA")
@@ -54,7 +54,7 @@ def _width(op: str) -> int:
 
 def _dest(op: str, args):
     """The registers an instruction writes (empty for stores, barriers, MMAs and predicate-only results)."""
-    if op.split(".")[0] in _NO_DEST or op.startswith(_NO_DEST) or not args:
+    if op.startswith(_NO_DEST) or not args:
         return set()
     m = _REG.match(args[0])
     if not m:

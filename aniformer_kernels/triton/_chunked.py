@@ -646,10 +646,10 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
             t = j0 // TILE
             offs_j = j0 + offs_k
             m_j = offs_j < Vp
-            # (BLOCK_M,) all false only for a second step past an odd tile count: its alpha 0, its keys add nothing.
-            live = j0 + 0 * offs_r < hi
-            alpha = tl.exp2((tl.load(st + t, mask=m_i & live, other=0.0) - lse) * 1.4426950408889634)
-            alpha = tl.where(live, alpha, 0.0)
+            # Rows past the chunk, and every row of a second step past an odd tile count, get the max -inf: alpha
+            # 0, so such a step's keys add nothing.
+            live = m_i & (j0 + 0 * offs_r < hi)
+            alpha = tl.exp2((tl.load(st + t, mask=live, other=float("-inf")) - lse) * 1.4426950408889634)
             if P_IN_A:
                 # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
                 if TMA:
