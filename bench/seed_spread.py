@@ -22,6 +22,9 @@ float32 against float64, seeds 0-2, `bench/results/cpu/seed-spread-pairs-dcd1593
 44 % between 32 and 1,024 pairs, while the same-seed gaps moved less (0.1-4.6 % per split, mean 2.1 %, on 32 pairs;
 0.3-4.7 %, mean 1.6 %, on 1,024): every model is scored on the same pairs, so much of the draw cancels in a gap.
 
+``--collect DIR [DIR ...]`` trains nothing and reports the runs already under those folders (earlier ``--out``
+folders, e.g. one per path when each path needs its own device call).
+
 ``--parallel N`` runs N of the (seed, path) jobs at once: on a GPU a small model's training step is bound by its
 kernel launches, so several processes sharing the card finish sooner than one after another (each job's own time
 is then not its time alone; the report says so). A job that fails is reported and left out of the summary.
@@ -57,13 +60,28 @@ def train_and_eval(out: str, seed: int, path: str, train_args: List[str], pairs:
     t0 = time.time()
     _run([sys.executable, "-m", "aniformer", "train", "--seed", str(seed), "--no-progress", "--out", run_dir,
           *PATHS[path], *train_args], run_dir + ".train.log")
-    pmd = {"train_seconds": time.time() - t0}
+    train_seconds = time.time() - t0
     for n in pairs:
-        tag = f"-{n}" if len(pairs) > 1 else ""
-        report = os.path.join(run_dir, f"eval{tag}.json")
         _run([sys.executable, "-m", "aniformer", "eval", "--checkpoint", os.path.join(run_dir, "checkpoint.pt"),
-              "--pairs", str(n), "--out", report], run_dir + f".eval{tag}.log")
-        with open(report) as f:
+              "--pairs", str(n), "--out", _report_path(run_dir, n, pairs)], run_dir + f".eval{_tag(n, pairs)}.log")
+    return {"train_seconds": train_seconds, **read_reports(run_dir, pairs)}
+
+
+def _tag(n: int, pairs: List[int]) -> str:
+    return f"-{n}" if len(pairs) > 1 else ""
+
+
+def _report_path(run_dir: str, n: int, pairs: List[int]) -> str:
+    return os.path.join(run_dir, f"eval{_tag(n, pairs)}.json")
+
+
+def read_reports(run_dir: str, pairs: List[int], found: Dict[int, str] = None) -> Dict[str, float]:
+    """PMD x 1e-4 per split (the baseline's under ``baseline:<split>``) from a run's eval reports, one per count of
+    ``pairs`` (with several counts the keys are ``<split> @<count>``); ``found`` maps a count to its report where
+    it is not the file this script would name (see :func:`find_report`)."""
+    pmd = {}
+    for n in pairs:
+        with open((found or {}).get(n) or _report_path(run_dir, n, pairs)) as f:
             splits = json.load(f)["splits"]
         suffix = f" @{n}" if len(pairs) > 1 else ""
         pmd.update({name + suffix: s["pmd_x1e-4"] for name, s in splits.items()})
@@ -71,10 +89,45 @@ def train_and_eval(out: str, seed: int, path: str, train_args: List[str], pairs:
     return pmd
 
 
+def find_report(run_dir: str, n: int):
+    """A run's eval report on ``n`` pairs per split: ``eval-<n>.json`` (a run evaluated on several counts) or
+    ``eval.json`` (one count), checked against the pair count the report records; None if there is none."""
+    for name in (f"eval-{n}.json", "eval.json"):
+        path = os.path.join(run_dir, name)
+        if os.path.isfile(path):
+            with open(path) as f:
+                splits = json.load(f)["splits"]
+            if splits and all(s.get("pairs") == n for s in splits.values()):
+                return path
+    return None
+
+
+def collect(dirs: List[str], seeds: List[int], paths: List[str], pairs: List[int]):
+    """The runs of earlier calls: for each (seed, path) the first of ``dirs`` holding ``seed<S>-<path>`` with an
+    eval report on each count of ``pairs`` (the layout this script writes), so paths trained in separate calls,
+    or on separate machines, are compared without training again. Returns (runs, failed) as the training loop
+    builds them, each run with its folder under ``source``."""
+    runs: Dict[str, Dict[str, Dict[str, float]]] = {path: {} for path in paths}
+    failed = []
+    for seed in seeds:
+        for path in paths:
+            names = [os.path.join(d, f"seed{seed}-{path}") for d in dirs]
+            for run_dir in names:
+                found = {n: find_report(run_dir, n) for n in pairs}
+                if all(found.values()):
+                    runs[path][str(seed)] = {"source": run_dir, **read_reports(run_dir, pairs, found)}
+                    break
+            else:
+                failed.append({"seed": seed, "path": path,
+                               "error": f"no eval report on {' and '.join(map(str, pairs))} pairs in any of {names}"})
+    return runs, failed
+
+
 def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) -> dict:
     """Per split: each path's mean and sample std over seeds, and each other path's same-seed relative gaps to
     fp32 (``same_seed_gap[path]``, one per seed)."""
-    splits = [k for k in next(iter(next(iter(runs.values())).values())) if ":" not in k and k != "train_seconds"]
+    splits = [k for k in next(iter(next(iter(runs.values())).values()))
+              if ":" not in k and k not in ("train_seconds", "source")]
     out = {}
     for split in splits:
         row = {}
@@ -137,10 +190,22 @@ def main(argv=None) -> int:
                    help="eval pairs per split; several counts evaluate every checkpoint on each (rows per count)")
     p.add_argument("--parallel", type=int, default=1, help="(seed, path) jobs run at once")
     p.add_argument("--out", required=True)
+    p.add_argument("--collect", nargs="+", metavar="DIR",
+                   help="train nothing: report the runs found in these earlier --out folders (see collect)")
     a = p.parse_args(own)
     if a.parallel < 1:
         p.error(f"--parallel must be >= 1, got {a.parallel}")
     os.makedirs(a.out, exist_ok=True)
+    if a.collect:
+        if train_args:
+            p.error("--collect trains nothing: drop the training flags after --")
+        a.parallel = 1     # the runs' own records say how they ran
+        runs, failed = collect(a.collect, a.seeds, a.paths, a.pairs)
+        for f in failed:
+            print(f"seed {f['seed']} {f['path']}: {f['error']}", flush=True)
+        if report(a, train_args, runs, failed) is None:
+            raise SystemExit(f"no seed found on every path: {failed}")
+        return 0
     runs: Dict[str, Dict[str, Dict[str, float]]] = {path: {} for path in a.paths}
     jobs = [(seed, path) for seed in a.seeds for path in a.paths]
     failed = []

@@ -426,6 +426,38 @@ def test_seed_spread_reports_failed_runs(tmp_path):
     assert not (tmp_path / "seed_spread.json").exists()
 
 
+def test_seed_spread_collects_runs_of_separate_calls(tmp_path):
+    """--collect reads the eval reports of runs trained elsewhere (each path in its own folder, one evaluated on
+    several counts, one on a single count), takes a report only for the pair count it records, and names what is
+    missing."""
+    seed_spread = pytest.importorskip("bench.seed_spread")
+
+    def write(folder, name, file, values, pairs):
+        run = tmp_path / folder / name
+        run.mkdir(parents=True, exist_ok=True)
+        splits = {sp: {"pmd_x1e-4": v, "baseline_pmd_x1e-4": 100.0, "pairs": pairs} for sp, v in values.items()}
+        (run / file).write_text(json.dumps({"splits": splits}))
+
+    for s, (a, b) in enumerate([(10.0, 11.0), (20.0, 18.0)]):
+        write("one", f"seed{s}-fp32", "eval.json", {"x": a, "y": 2 * a}, 64)
+        write("two", f"seed{s}-bf16", "eval-64.json", {"x": b, "y": 2 * a}, 64)
+        write("two", f"seed{s}-bf16", "eval-1024.json", {"x": 1.0, "y": 1.0}, 1024)
+    write("two", "seed0-fp32", "eval.json", {"x": 99.0, "y": 99.0}, 1024)      # another count: skipped
+    out = tmp_path / "out"
+    assert seed_spread.main(["--collect", str(tmp_path / "two"), str(tmp_path / "one"), "--pairs", "64",
+                             "--out", str(out)]) == 0
+    report = json.loads((out / "seed_spread.json").read_text())
+    assert report["runs"]["fp32"]["0"]["source"] == str(tmp_path / "one" / "seed0-fp32")
+    assert report["summary"]["x"]["same_seed_gap"]["bf16"] == pytest.approx([0.1, 0.1])
+    assert report["summary"]["y"]["same_seed_gap"]["bf16"] == pytest.approx([0.0, 0.0])
+    assert report["summary"]["x"]["fp32"]["mean"] == pytest.approx(15.0)
+    assert "| x | 15.00 ± 7.07 (47 %) | 14.50 ± 4.95 (34 %) | 10.0 %, 10.0 % |" in (out / "seed_spread.md").read_text()
+    with pytest.raises(SystemExit, match="no seed found on every path"):
+        seed_spread.main(["--collect", str(tmp_path / "one"), "--pairs", "1024", "--out", str(out / "none")])
+    with pytest.raises(SystemExit):
+        seed_spread.main(["--collect", str(tmp_path / "one"), "--out", str(out), "--", "--steps", "1"])
+
+
 @pytest.mark.parametrize("backend", [None, "math"])
 def test_sdpa_comparator_matches_the_plain_attention_from_channels_first_views(backend):
     """bench.baselines.sdpa_attention takes channels-first (B, C, V) tensors, also non-contiguous ones, and computes
