@@ -2,7 +2,8 @@
 each autotune config becomes: registers and stack (spill) bytes per thread, shared memory per program, the
 tensor-core instructions in its PTX (Hopper's ``wgmma.mma_async`` against the sm_80 ``mma.sync``), its Tensor Memory
 Accelerator copies (``cp.async.bulk.tensor`` instructions, global to shared and shared to global), the writes of
-its SASS loops into registers an in-flight wgmma still reads (:func:`sass_hazards.hazards`), how many of its
+its SASS loops into registers an in-flight wgmma still reads (:func:`sass_hazards.hazards`), the most wgmmas its
+loops keep in flight (1: serialised, :func:`sass_hazards.max_in_flight`), how many of its
 programs one H100 multiprocessor holds (:func:`programs_per_sm`), or the compile error. Run as a script, outside
 TRITON_INTERPRET (the interpreter replaces the kernels and their config lists); prints JSON on its last line.
 
@@ -13,7 +14,7 @@ TRITON_INTERPRET (the interpreter replaces the kernels and their config lists); 
         CONFIGS all (default) | paths (per kernel the first config of each combination of its boolean
                 meta-parameters, TMA, SCALE_P, P_IN_A: every code path compiled once)
         -> {"kernels": {name: [{"config": str, "regs": int, "spill_bytes": int, "shared": int, "wgmma": int,
-                               "mma_sync": int, "tma_loads": int, "tma_stores": int, "wgmma_hazards": int,
+                               "mma_sync": int, "tma_loads": int, "tma_stores": int, "wgmma_hazards": int, "wgmma_in_flight": int,
                                "per_sm": int} or
                                {"config": str, "error": str}, ...]}, "shared_limit": int}
 
@@ -35,7 +36,7 @@ import re
 import sys
 
 from ptx_loops import API_MISMATCH, disassemble, resource_usage   # (this folder is on sys.path)
-from sass_hazards import hazards
+from sass_hazards import hazards, max_in_flight
 
 #: The H100's (and H200's) opt-in shared memory per block, bytes.
 SHARED_LIMIT = 227 * 1024
@@ -177,13 +178,15 @@ def main(dtype: str, layout: str, C: int = 1024, V: int = 370, configs: str = "a
                 report.setdefault(name, []).append({"config": label, "error": f"{type(exc).__name__}: {exc}"[:2000]})
                 continue
             regs, spill = resource_usage(k.asm["cubin"])
+            sass = disassemble(k.asm["cubin"])
             ptx = k.asm["ptx"]
             report.setdefault(name, []).append({"config": label, "regs": regs, "spill_bytes": spill,
                                                 "shared": k.metadata.shared, "wgmma": ptx.count("wgmma.mma_async"),
                                                 "mma_sync": ptx.count("mma.sync"),
                                                 "tma_loads": len(_TMA_LOAD.findall(ptx)),
                                                 "tma_stores": len(_TMA_STORE.findall(ptx)),
-                                                "wgmma_hazards": len(hazards(disassemble(k.asm["cubin"]))),
+                                                "wgmma_hazards": len(hazards(sass)),
+                                                "wgmma_in_flight": max_in_flight(sass),
                                                 "per_sm": programs_per_sm(regs, k.metadata.num_warps,
                                                                           k.metadata.shared)})
     return {"kernels": report, "shared_limit": SHARED_LIMIT}

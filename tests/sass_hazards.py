@@ -106,3 +106,22 @@ def hazards(sass: str):
                         if hit and sweep == 1:
                             found.append((start, text, sorted(hit), mma))
     return found
+
+
+def max_in_flight(sass: str) -> int:
+    """The most HGMMAs pending at once in any loop that issues them (the queue :func:`hazards` keeps, over two
+    passes of each loop): 1 where every HGMMA is waited for before the next is issued, as ptxas does when it
+    serialises a kernel's wgmmas (its note C7513: an input register defined inside a pipeline stage); 0 without
+    such a loop."""
+    instrs, labels = parse(sass)
+    most = 0
+    for start, end in loops(instrs, labels):
+        pending = 0
+        for _ in range(2):
+            for op, args, _text in instrs[start:end + 1]:
+                if op.startswith("HGMMA"):
+                    pending += 1
+                    most = max(most, pending)
+                elif op.startswith("WARPGROUP.DEPBAR"):
+                    pending = min(pending, int(args[-1], 0))
+    return most

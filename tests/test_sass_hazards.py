@@ -1,9 +1,9 @@
 """tests/sass_hazards.py on SASS loops written out by hand: a write into the A fragment or the accumulator of an HGMMA
 that the last ``WARPGROUP.DEPBAR`` leaves in flight is found, across the loop's back edge too; one after a wait
-that retires it, or into an operand read from shared memory, is not."""
+that retires it, or into an operand read from shared memory, is not. How many HGMMAs a loop keeps in flight."""
 
 import pytest
-from sass_hazards import hazards
+from sass_hazards import hazards, max_in_flight
 
 LOOP = """
 .L_x_7:
@@ -32,3 +32,19 @@ def _loop(a="R152", left="0x1", prologue="LDSM.16.M88.4 R152, [R228+UR12+0x18000
 ])
 def test_hazards(sass, found):
     assert len(hazards(sass)) == found
+
+
+_TWO = _loop(left="{left1}").replace("        /*0050*/", """        /*0048*/                   HGMMA.64x256x16.F32 R24, R160, gdesc[UR24].tnspB, R24, gsb0 ;
+        /*0049*/                   WARPGROUP.DEPBAR.LE gsb0, {left2} ;
+        /*0050*/""")
+
+
+@pytest.mark.parametrize("left1,left2,most", [
+    ("0x0", "0x0", 1),      # serialised: each HGMMA waited for before the next
+    ("0x1", "0x1", 2),      # one left in flight after each: two pending at the second issue
+    ("0x1", "0x0", 2),
+    ("0x2", "0x2", 3),      # across the back edge: the first HGMMA of the next pass finds two pending
+])
+def test_max_in_flight(left1, left2, most):
+    assert max_in_flight(_TWO.format(left1=left1, left2=left2)) == most
+    assert max_in_flight(_loop().replace("HGMMA", "IMMA")) == 0     # no HGMMA: no loop counted

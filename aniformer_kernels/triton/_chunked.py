@@ -445,6 +445,7 @@ else:
         (8, 2, 128, 256, 64, True, True),      # P_IN_A at 2 stages: each iteration loads two steps' tiles
         (4, 2, 64, 256, 64, True, True),
         (8, 2, 128, 128, 128, True, True),
+        (8, 4, 128, 256, 32, True, True),      # 32-key steps: 4 stages fit (184 KB; 64-key ones need 265 KB)
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
     # Backward scores: the first three are the tiles measured through the eleventh session (~310-340 TFLOP/s at
