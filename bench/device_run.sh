@@ -278,11 +278,12 @@ case "$phase" in
     # gap). On the H100 (2026-12-21) six at once did not fit one call at 3,000 steps: the bf16 runs took 305 s, the
     # fp32 ones had reached step 2,000 at the 530 s limit; give each path its own call (SPREAD_PATHS=fp32; three
     # fp32 runs at once took 451 s on an H200, the 1,024-pair evaluations then cut) and compare the calls' folders
-    # here with `python bench/seed_spread.py --collect DIR DIR --pairs 64 --out DIR`.
+    # here with `python bench/seed_spread.py --collect DIR DIR --pairs 64 --out DIR` (PAIRS=64 skips the 1,024-pair
+    # evaluations, which the H200 call's limit cut).
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
     step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --paths ${SPREAD_PATHS:-fp32 bf16} \
       --parallel ${PARALLEL:-6} \
-      --pairs 64 1024 --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
+      --pairs ${PAIRS:-64 1024} --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
       --workers 2 --log-every 50 --save-every 500 ;;
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
     # torch.compile included; then TF32, never run before), the training step against plain and torch.compile,
