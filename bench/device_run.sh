@@ -276,10 +276,10 @@ case "$phase" in
     # (the earlier GPU runs' count) and 1,024 pairs per split; bench/seed_spread.py writes the per-seed table after
     # every finished run. SPREAD_PATHS="fp32 fp64 bf16" adds the float64 runs (the rounding floor of a same-seed
     # gap). On the H100 (2026-12-21) six at once did not fit one call at 3,000 steps: the bf16 runs took 305 s, the
-    # fp32 ones had reached step 2,000 at the 530 s limit; give each path its own call (SPREAD_PATHS=fp32; three
-    # fp32 runs at once took 451 s on an H200, the 1,024-pair evaluations then cut) and compare the calls' folders
-    # here with `python bench/seed_spread.py --collect DIR DIR --pairs 64 --out DIR` (PAIRS=64 skips the 1,024-pair
-    # evaluations, which the H200 call's limit cut).
+    # fp32 ones had reached step 2,000 at the 530 s limit; give each path its own call (SPREAD_PATHS=fp32: three
+    # fp32 runs at once trained in 451 s on an H200, and the call's limit then cut the 1,024-pair evaluations;
+    # PAIRS=64 skips them) and compare the calls' folders here with
+    # `python bench/seed_spread.py --collect DIR DIR --pairs 64 --out DIR`.
     S=${STEPS:-3000}; NV=${VERTICES:-2048}
     step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --paths ${SPREAD_PATHS:-fp32 bf16} \
       --parallel ${PARALLEL:-6} \

@@ -14,8 +14,8 @@ TRITON_INTERPRET (the interpreter replaces the kernels and their config lists); 
         CONFIGS all (default) | paths (per kernel the first config of each combination of its boolean
                 meta-parameters, TMA, SCALE_P, P_IN_A: every code path compiled once)
         -> {"kernels": {name: [{"config": str, "regs": int, "spill_bytes": int, "shared": int, "wgmma": int,
-                               "mma_sync": int, "tma_loads": int, "tma_stores": int, "wgmma_hazards": int, "wgmma_in_flight": int,
-                               "per_sm": int} or
+                               "mma_sync": int, "tma_loads": int, "tma_stores": int, "wgmma_hazards": int,
+                               "wgmma_in_flight": int, "per_sm": int} or
                                {"config": str, "error": str}, ...]}, "shared_limit": int}
 
 How: the launchers (``_chunked.chunked_forward``/``chunked_backward``, ``_scaled_half.forward``/``backward``) run on

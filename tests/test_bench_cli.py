@@ -451,7 +451,8 @@ def test_seed_spread_collects_runs_of_separate_calls(tmp_path):
     assert report["summary"]["x"]["same_seed_gap"]["bf16"] == pytest.approx([0.1, 0.1])
     assert report["summary"]["y"]["same_seed_gap"]["bf16"] == pytest.approx([0.0, 0.0])
     assert report["summary"]["x"]["fp32"]["mean"] == pytest.approx(15.0)
-    assert "| x | 15.00 ± 7.07 (47 %) | 14.50 ± 4.95 (34 %) | 10.0 %, 10.0 % |" in (out / "seed_spread.md").read_text()
+    md = (out / "seed_spread.md").read_text()
+    assert "| x | 15.00 ± 7.07 (47 %) | 14.50 ± 4.95 (34 %) | 10.0 %, 10.0 % |" in md
     with pytest.raises(SystemExit, match="no seed found on every path"):
         seed_spread.main(["--collect", str(tmp_path / "one"), "--pairs", "1024", "--out", str(out / "none")])
     with pytest.raises(SystemExit):

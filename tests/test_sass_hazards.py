@@ -34,9 +34,9 @@ def test_hazards(sass, found):
     assert len(hazards(sass)) == found
 
 
-_TWO = _loop(left="{left1}").replace("        /*0050*/", """        /*0048*/                   HGMMA.64x256x16.F32 R24, R160, gdesc[UR24].tnspB, R24, gsb0 ;
-        /*0049*/                   WARPGROUP.DEPBAR.LE gsb0, {left2} ;
-        /*0050*/""")
+_SECOND = "        /*0048*/                   HGMMA.64x256x16.F32 R24, R160, gdesc[UR24].tnspB, R24, gsb0 ;\n" \
+          "        /*0049*/                   WARPGROUP.DEPBAR.LE gsb0, {left2} ;\n"
+_TWO = _loop(left="{left1}").replace("        /*0050*/", _SECOND + "        /*0050*/")
 
 
 @pytest.mark.parametrize("left1,left2,most", [
@@ -47,4 +47,7 @@ _TWO = _loop(left="{left1}").replace("        /*0050*/", """        /*0048*/    
 ])
 def test_max_in_flight(left1, left2, most):
     assert max_in_flight(_TWO.format(left1=left1, left2=left2)) == most
-    assert max_in_flight(_loop().replace("HGMMA", "IMMA")) == 0     # no HGMMA: no loop counted
+
+
+def test_max_in_flight_without_hgmma():
+    assert max_in_flight(_loop().replace("HGMMA", "IMMA")) == 0
