@@ -437,7 +437,8 @@ else:
     # and 128 x 128 with 128-key steps (11), all in 3 stages then. Never chosen, dropped: 128 x 128 and 64 x 128
     # with P scaled before the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key steps. Since the
     # twentieth session the P_IN_A kernels take two steps per loop iteration (see _pv_fwd) in 2 stages: as many
-    # tiles in flight, 148-198 KB of shared memory, no spills (sm_90 compile, triton 3.6). Compiled for sm_90
+    # tiles in flight, 148-198 KB of shared memory, no spills (sm_90 compile, triton 3.6; since one alpha per
+    # iteration, 8 bytes in one launch of 64 x 256 without TMA). Compiled for sm_90
     # (tests/ptx_attention.py, triton 3.6 and 3.9) every TMA P_IN_A config comes out with its wgmmas serialised
     # by ptxas (each waited for before the next; note C7513), the plain-load ones mostly keep 4-16 in flight; the
     # autotuner still chose 128 x 256 with TMA at C = 1,024 on the H200 (twenty-first session).
@@ -568,6 +569,13 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     tl.store(LT + so, tl.sum(e, axis=1), mask=m_r)
 
 
+@triton.jit
+def _tile_alpha(st, t, live, lse):
+    """exp(m[r, t] - lse[r]) per row r of the block (st points at the rows' statistics), 0 where not ``live``
+    (its max read as -inf)."""
+    return tl.exp2((tl.load(st + t, mask=live, other=float("-inf")) - lse) * 1.4426950408889634)
+
+
 # The chunk's row count is in the key: the grid is (Cv / BLOCK_CV) x (rows / BLOCK_M) x SPLIT, independent of V,
 # so a config tuned on V = 6,890's chunks would be reused for V = 27,554's 1,152-row chunks (same VP_BUCKET), 36
 # programs for 132 SMs. SPLIT (pv_split) is in the key too: a split kernel's programs each walk 1 / SPLIT of the
@@ -644,16 +652,21 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     # registers (P's A fragments); with two MMAs the next iteration's first one rewrites the registers of an MMA
     # that the previous wait has retired (tests/sass_hazards.py checks the SASS; bench/NOTES.md, twentieth session).
     UNROLL: tl.constexpr = 2 if P_IN_A else 1
+    # An iteration within one statistics tile (the range starts and ends on tile boundaries) has one alpha for all
+    # its steps: computed once, since each computation moves it through shared memory into the MMA operand's row
+    # layout between two block-wide barriers (sm_90 SASS, twenty-first session).
+    ONE_TILE: tl.constexpr = TILE % (BLOCK_K * UNROLL) == 0
     for j00 in range(split * per * TILE, hi, BLOCK_K * UNROLL):
+        if ONE_TILE:
+            alpha = _tile_alpha(st, j00 // TILE, m_i, lse)
         for h in tl.static_range(UNROLL):
             j0 = j00 + h * BLOCK_K
-            t = j0 // TILE
             offs_j = j0 + offs_k
             m_j = offs_j < Vp
-            # Rows past the chunk, and every row of a second step past an odd tile count, get the max -inf: alpha
-            # 0, so such a step's keys add nothing.
-            live = m_i & (j0 + 0 * offs_r < hi)
-            alpha = tl.exp2((tl.load(st + t, mask=live, other=float("-inf")) - lse) * 1.4426950408889634)
+            if not ONE_TILE:
+                # Rows past the chunk, and every row of a second step past an odd tile count, get alpha 0, so
+                # such a step's keys add nothing.
+                alpha = _tile_alpha(st, j0 // TILE, m_i & (j0 + 0 * offs_r < hi), lse)
             if P_IN_A:
                 # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
                 if TMA:
