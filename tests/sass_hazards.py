@@ -10,9 +10,10 @@ stages, P_IN_A with TMA loads left three HGMMAs pending across its loop's back e
 each run, only once the GPU was busy enough (bench/NOTES.md, twentieth session).
 
 :func:`hazards` walks each loop of the disassembly twice in program order (the second pass starts with the first's
-pending MMAs, as the back edge does), keeping the queue of pending HGMMAs (oldest first: each HGMMA appends, each
-``WARPGROUP.DEPBAR.LE gsb0, N`` drops the oldest until N remain), and reports every non-HGMMA instruction whose
-destination registers meet a pending HGMMA's A fragment or accumulator. Forward branches inside a loop body are
+pending MMAs, as the back edge does), keeping the queue of pending wgmma groups (oldest first: HGMMAs join the open
+group until one marked ``gsb0`` commits it, each ``WARPGROUP.DEPBAR.LE gsb0, N`` drops the oldest until N remain),
+and reports every non-HGMMA instruction whose destination registers meet a pending HGMMA's A fragment or
+accumulator. Forward branches inside a loop body are
 followed in line (their out-of-line targets, retry loops of barrier waits, write no MMA registers here). Each
 destination's width comes from the opcode (``.64`` 2 registers, ``.128`` and ``LDSM .4`` 4, ``.WIDE`` 2): a
 heuristic for the instructions these kernels use, not a full SASS grammar.
@@ -83,6 +84,24 @@ def loops(instrs, labels):
     return out
 
 
+def _pending_groups(body, sweeps=2):
+    """Walk a loop body ``sweeps`` times in program order, yielding (sweep, op, args, text, groups) before each
+    instruction, where groups is the queue of in-flight wgmma groups (oldest first), each a list of its HGMMAs'
+    (A registers, accumulator registers, text). An HGMMA joins the open group; one marked ``gsb0`` closes it (a
+    commit); ``WARPGROUP.DEPBAR.LE gsb0, N`` leaves the newest N committed groups."""
+    groups, open_group = [], []
+    for sweep in range(sweeps):
+        for op, args, text in body:
+            yield sweep, op, args, text, groups + ([open_group] if open_group else [])
+            if op.startswith("HGMMA"):
+                open_group.append((*_hgmma_regs(op, args), text))
+                if "gsb0" in args:
+                    groups.append(open_group)
+                    open_group = []
+            elif op.startswith("WARPGROUP.DEPBAR"):
+                del groups[:max(0, len(groups) - int(args[-1], 0))]      # gsb0, 0xN
+
+
 def hazards(sass: str):
     """[(loop label index, instruction text, registers, the pending HGMMA's text)] for every write into a pending
     HGMMA's A fragment or accumulator inside a loop that issues HGMMAs."""
@@ -92,19 +111,14 @@ def hazards(sass: str):
         body = instrs[start:end + 1]
         if not any(op.startswith("HGMMA") for op, _, _ in body):
             continue
-        pending = []
-        for sweep in range(2):
-            for op, args, text in body:
-                if op.startswith("HGMMA"):
-                    pending.append((*_hgmma_regs(op, args), text))
-                elif op.startswith("WARPGROUP.DEPBAR"):
-                    del pending[:max(0, len(pending) - int(args[-1], 0))]      # gsb0, 0xN
-                else:
-                    wrote = _dest(op, args)
-                    for a, acc, mma in pending:
-                        hit = wrote & (a | acc)
-                        if hit and sweep == 1:
-                            found.append((start, text, sorted(hit), mma))
+        for sweep, op, args, text, groups in _pending_groups(body):
+            if sweep == 0 or op.startswith(("HGMMA", "WARPGROUP.DEPBAR")):
+                continue
+            wrote = _dest(op, args)
+            for a, acc, mma in (m for g in groups for m in g):
+                hit = wrote & (a | acc)
+                if hit:
+                    found.append((start, text, sorted(hit), mma))
     return found
 
 
@@ -116,12 +130,7 @@ def max_in_flight(sass: str) -> int:
     instrs, labels = parse(sass)
     most = 0
     for start, end in loops(instrs, labels):
-        pending = 0
-        for _ in range(2):
-            for op, args, _text in instrs[start:end + 1]:
-                if op.startswith("HGMMA"):
-                    pending += 1
-                    most = max(most, pending)
-                elif op.startswith("WARPGROUP.DEPBAR"):
-                    pending = min(pending, int(args[-1], 0))
+        for _sweep, op, args, _text, groups in _pending_groups(instrs[start:end + 1]):
+            if op.startswith("HGMMA"):
+                most = max(most, 1 + sum(len(g) for g in groups))
     return most

@@ -51,3 +51,14 @@ def test_max_in_flight(left1, left2, most):
 
 def test_max_in_flight_without_hgmma():
     assert max_in_flight(_loop().replace("HGMMA", "IMMA")) == 0
+
+
+def test_a_committed_group_stays_pending_whole():
+    """Four HGMMAs committed as one group (only the last marked gsb0): ``DEPBAR.LE 1`` leaves all four in flight,
+    so the next iteration's write into the first one's A fragment is a hazard, and eight are pending at once."""
+    group = "".join(f"        /*00{30 + i}*/                   HGMMA.64x256x16.F32 R24, R{152 + 4 * i}, gdesc[UR20]"
+                    f".tnspB, R24{', gsb0' if i == 3 else ''} ;\n" for i in range(4))
+    sass = _loop().replace(
+        "        /*0030*/                   HGMMA.64x256x16.F32 R24, R152, gdesc[UR20].tnspB, R24, gsb0 ;\n", group)
+    assert len(hazards(sass)) == 1 and max_in_flight(sass) == 8
+    assert hazards(sass.replace("DEPBAR.LE gsb0, 0x1", "DEPBAR.LE gsb0, 0x0")) == []
