@@ -440,7 +440,7 @@ else:
     # tiles in flight, 148-198 KB of shared memory, no spills (sm_90 compile, triton 3.6; since one alpha per
     # iteration, 8 bytes in one launch of 64 x 256 without TMA). Compiled for sm_90
     # (tests/ptx_attention.py, triton 3.6 and 3.9) every TMA P_IN_A config comes out with its wgmmas serialised
-    # by ptxas (each waited for before the next; note C7513), the plain-load ones keep 4-16 in flight; the
+    # by ptxas (each waited for before the next; note C7513), the plain-load ones 4-16 (one launch of 128 x 128: 1); the
     # autotuner still chose 128 x 256 with TMA at C = 1,024 on the H200 (twenty-first session).
     _PV_CONFIGS = [_cfg(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a) for w, st, m, cv, k, sp, a in (
         (8, 3, 128, 128, 128, False, False),
