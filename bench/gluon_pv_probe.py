@@ -134,31 +134,20 @@ def compile_report(variant, rows=3456, vp=6912, cv=1024):
     """The sm_90 build of one variant (no GPU needed): registers, spills, shared memory, the most wgmmas in flight
     and the register hazards of its loops (tests/sass_hazards.py)."""
     sys.path.insert(0, os.path.join(ROOT, "tests"))
+    from ptx_attention import _compile
     from ptx_loops import disassemble, resource_usage
     from sass_hazards import hazards, max_in_flight
-    from triton.backends.compiler import BaseBackend, GPUTarget
     from triton.experimental.gluon._runtime import GluonASTSource
-    from triton.runtime.jit import native_specialize_impl
 
     bm, bk, bcv, nb, unroll, warps = variant
     p = torch.empty(rows, vp, dtype=torch.bfloat16)
     v2d = torch.empty(vp, cv, dtype=torch.bfloat16)
     mt = torch.empty(rows, vp // _chunked.STAT_TILE)
     pd, vd = _descriptors(p, v2d, bm, bk, bcv)
-    args = dict(p_desc=pd, v_desc=vd, MT=mt, LSE=torch.empty(rows), OUT=torch.empty(rows, cv, dtype=torch.bfloat16),
-                rows=rows, n_steps=vp // bk, st_r=mt.stride(0), so_r=cv)
-    consts = dict(TILE=_chunked.STAT_TILE, NUM_BUF=nb, UNROLL=unroll, num_warps=warps)
-    sig, cx, attrs = {}, {}, {}
-    for i, name in enumerate(_pv_probe.arg_names):
-        if name in consts:
-            sig[name], cx[(i,)] = "constexpr", consts[name]
-            continue
-        ty, spec = native_specialize_impl(BaseBackend, args[name], False, True, True)
-        sig[name] = ty
-        if spec == "D":
-            attrs[(i,)] = [["tt.divisibility", 16]]
-    k = triton.compile(GluonASTSource(fn=_pv_probe, signature=sig, constexprs=cx, attrs=attrs),
-                       target=GPUTarget("cuda", 90, 32), options={"num_warps": warps})
+    bound = dict(p_desc=pd, v_desc=vd, MT=mt, LSE=torch.empty(rows), OUT=torch.empty(rows, cv, dtype=torch.bfloat16),
+                 rows=rows, n_steps=vp // bk, st_r=mt.stride(0), so_r=cv,
+                 TILE=_chunked.STAT_TILE, NUM_BUF=nb, UNROLL=unroll, num_warps=warps)
+    k = _compile(_pv_probe, bound, None, source=GluonASTSource)
     regs, spill = resource_usage(k.asm["cubin"])
     sass = disassemble(k.asm["cubin"])
     return {"variant": list(variant), "regs": regs, "spill_bytes": spill, "shared": k.metadata.shared,

@@ -119,9 +119,10 @@ def _configs(kern, bound, configs: str):
     return list(paths.values())
 
 
-def _compile(fn, bound, cfg):
+def _compile(fn, bound, cfg, source=None):
     """``fn`` compiled for sm_90 with the launch's arguments ``bound`` (name -> value) and ``cfg``'s
-    meta-parameters, each argument specialised as Triton's runtime specialises it."""
+    meta-parameters, each argument specialised as Triton's runtime specialises it. ``source`` is the AST source
+    class (Triton's by default; Gluon's for a ``gluon.jit`` kernel, whose ``num_warps`` is also a parameter)."""
     import triton
     from triton.backends.compiler import BaseBackend, GPUTarget
     from triton.compiler import ASTSource
@@ -134,7 +135,7 @@ def _compile(fn, bound, cfg):
         options = {"num_warps": cfg.num_warps, "num_stages": cfg.num_stages}
     for key in ("num_warps", "num_stages"):
         if key in values:
-            options[key] = values.pop(key)
+            options[key] = values[key] if key in fn.arg_names else values.pop(key)
     sig, consts, attrs = {}, {}, {}
     for i, (name, p) in enumerate(zip(fn.arg_names, fn.params)):
         val = values[name]
@@ -149,7 +150,7 @@ def _compile(fn, bound, cfg):
         sig[name] = ty
         if spec == "D":
             attrs[(i,)] = [["tt.divisibility", 16]]
-    src = ASTSource(fn=fn, signature=sig, constexprs=consts, attrs=attrs)
+    src = (source or ASTSource)(fn=fn, signature=sig, constexprs=consts, attrs=attrs)
     return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=options)
 
 

@@ -438,9 +438,9 @@ else:
     # with P scaled before the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key steps. Since the
     # twentieth session the P_IN_A kernels take two steps per loop iteration (see _pv_fwd) in 2 stages: as many
     # tiles in flight, 148-198 KB of shared memory, no spills (sm_90 compile, triton 3.6; since one alpha per
-    # iteration, 8 bytes in one launch of 64 x 256 without TMA). Compiled for sm_90
-    # (tests/ptx_attention.py, triton 3.6 and 3.9) every TMA P_IN_A config comes out with its wgmmas serialised
-    # by ptxas (each waited for before the next; note C7513), the plain-load ones 4-16 (one launch of 128 x 128: 1); the
+    # iteration, 8 bytes in one launch of 64 x 256 without TMA). Compiled for sm_90 (tests/ptx_attention.py,
+    # triton 3.6 and 3.9) every TMA P_IN_A config comes out with its wgmmas serialised by ptxas (each waited for
+    # before the next; note C7513), the plain-load ones keep 4-16 in flight (one launch of 128 x 128: 1); the
     # autotuner still chose 128 x 256 with TMA at C = 1,024 on the H200 (twenty-first session).
     _PV_CONFIGS = [_cfg(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a) for w, st, m, cv, k, sp, a in (
         (8, 3, 128, 128, 128, False, False),
@@ -668,7 +668,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
                 # such a step's keys add nothing.
                 alpha = _tile_alpha(st, j0 // TILE, m_i & (j0 + 0 * offs_r < hi), lse)
             if P_IN_A:
-                # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for the MMA.
+                # P = P' * alpha rounded to the input dtype (as the GEMM path rounds P), kept in registers for
+                # the MMA.
                 if TMA:
                     pa = pd.load([r0, j0])
                     if CL:
@@ -693,8 +694,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
                     pt = (pt.to(tl.float32) * alpha[None, :]).to(VV.dtype.element_ty)
                     acc = tl.dot(vt, pt, acc, input_precision=PREC)
                 else:
-                    # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at the cost
-                    # of a second accumulator-sized tile of registers.
+                    # The float32 product scaled instead: P' goes from shared memory straight into the MMA, at
+                    # the cost of a second accumulator-sized tile of registers.
                     acc += tl.dot(vt, pt, input_precision=PREC) * alpha[None, :]
     valid = m_i & (offs_i < V)
     if SPLIT > 1:   # the float32 block into PART[split]: (rows, CV) rows of CV floats
