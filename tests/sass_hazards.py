@@ -3,8 +3,8 @@ fragment (or the accumulator) of a warpgroup MMA that may still be in flight.
 
 ``wgmma.mma_async`` with A in registers reads those registers asynchronously, until a ``wgmma.wait_group`` that
 covers it (PTX ISA: touching them before is undefined). In SASS, ``HGMMA ... R24, R152, gdesc[...]`` is issued,
-``WARPGROUP.DEPBAR.LE gsb0, N`` leaves at most N of them pending, and nothing orders a later write to R152 after the
-MMA's read. On the H100 (triton 3.6, 2026-12-21) the fused attention's PV kernel at 64 x 256 x 64, 4 warps, 3
+``WARPGROUP.DEPBAR.LE gsb0, N`` leaves at most N commit groups of them pending (an HGMMA marked ``gsb0`` closes a
+group), and nothing orders a later write to R152 after the MMA's read. On the H100 (triton 3.6, 2026-12-21) the fused attention's PV kernel at 64 x 256 x 64, 4 warps, 3
 stages, P_IN_A with TMA loads left three HGMMAs pending across its loop's back edge, and the next iteration's
 ``LDSM`` of the P tile (and an address computation) wrote their A registers: scattered wrong rows, different ones
 each run, only once the GPU was busy enough (bench/NOTES.md, twentieth session).
@@ -13,10 +13,10 @@ each run, only once the GPU was busy enough (bench/NOTES.md, twentieth session).
 pending MMAs, as the back edge does), keeping the queue of pending wgmma groups (oldest first: HGMMAs join the open
 group until one marked ``gsb0`` commits it, each ``WARPGROUP.DEPBAR.LE gsb0, N`` drops the oldest until N remain),
 and reports every non-HGMMA instruction whose destination registers meet a pending HGMMA's A fragment or
-accumulator. Forward branches inside a loop body are
-followed in line (their out-of-line targets, retry loops of barrier waits, write no MMA registers here). Each
-destination's width comes from the opcode (``.64`` 2 registers, ``.128`` and ``LDSM .4`` 4, ``.WIDE`` 2): a
-heuristic for the instructions these kernels use, not a full SASS grammar.
+accumulator. Forward branches inside a loop body are followed in line (their out-of-line targets, retry loops of
+barrier waits, write no MMA registers here). Each destination's width comes from the opcode (``.64`` 2 registers,
+``.128`` and ``LDSM .4`` 4, ``.WIDE`` 2): a heuristic for the instructions these kernels use, not a full SASS
+grammar.
 """
 
 import re
@@ -112,9 +112,9 @@ def hazards(sass: str):
         if not any(op.startswith("HGMMA") for op, _, _ in body):
             continue
         for sweep, op, args, text, groups in _pending_groups(body):
-            if sweep == 0 or op.startswith(("HGMMA", "WARPGROUP.DEPBAR")):
+            if sweep == 0:
                 continue
-            wrote = _dest(op, args)
+            wrote = _dest(op, args)       # nothing for HGMMAs and waits (_NO_DEST)
             for a, acc, mma in (m for g in groups for m in g):
                 hit = wrote & (a | acc)
                 if hit:
