@@ -28,6 +28,7 @@ import sys
 
 import torch
 import triton
+import triton.language as tl
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
@@ -110,6 +111,20 @@ def _pv_probe(p_desc, v_desc, MT, LSE, OUT, rows, n_steps, st_r, so_r,
     offs_c = c0 + gl.arange(0, BLOCK_CV, layout=gl.SliceLayout(0, mma))
     gl.store(OUT + offs_o.to(gl.int64)[:, None] * so_r + offs_c[None, :], acc.to(OUT.dtype.element_ty),
              mask=(offs_o < rows)[:, None])
+
+
+@triton.jit
+def _normalise(P, MT, LSE, rows, sp_r, st_r, BLOCK_M: tl.constexpr, TILE: tl.constexpr):
+    # P (rows, Vp) in place: P'[r, j] * exp(m[r, j // TILE] - lse[r]) in float32, rounded to P's dtype; MT (rows,
+    # n_tiles) float32 row stride st_r; LSE (rows,). Grid (cdiv(rows, BLOCK_M), n_tiles). The alternative to scaling
+    # in the PV kernel: a pass over P (read and written once), then PV is a plain GEMM.
+    r = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
+    t = tl.program_id(1)
+    live = r < rows
+    alpha = tl.exp(tl.load(MT + r.to(tl.int64) * st_r + t, mask=live, other=0.0) - tl.load(LSE + r, mask=live))
+    ptr = P + r.to(tl.int64)[:, None] * sp_r + t * TILE + tl.arange(0, TILE)[None, :]
+    tl.store(ptr, (tl.load(ptr, mask=live[:, None]).to(tl.float32) * alpha[:, None]).to(P.dtype.element_ty),
+             mask=live[:, None])
 
 
 def _descriptors(p, v2d, bm, bk, bcv):
@@ -200,9 +215,23 @@ def gpu_probe(C, V, reps):
     flop = 2 * V * V * C
     rec = [{"impl": "library _pv_fwd", "config": str(_chunked._pv_fwd.best_config), "err": err(lib),
             "ms": _time(lambda: run(*args, **kwargs), reps)}]
-    pb = (p.double() * alpha).to(p.dtype)
-    rec.append({"impl": "cuBLAS P @ v (P pre-scaled; the plain-GEMM ceiling)", "err": None,
-                "ms": _time(lambda: torch.mm(pb[:V, :V], v2d), reps)})
+    # The other way to the same numbers: normalise P' in place (one memory-bound pass), then a plain GEMM.
+    # cuBLAS on the odd key count reads v in place; on the padded one it needs v padded with zero rows (P' is
+    # zero past V), which the library would have to keep.
+    vp = p.shape[1]
+    v_pad = torch.nn.functional.pad(v2d, (0, 0, 0, vp - V))
+    p_n = p.clone()
+    norm = lambda: _normalise[(triton.cdiv(rows, 64), vp // _chunked.STAT_TILE)](   # noqa: E731
+        p_n, mt, lse, rows, p_n.stride(0), mt.stride(0), BLOCK_M=64, TILE=_chunked.STAT_TILE)
+    norm()
+    rec.append({"impl": "normalise P' in place (Triton pass)", "err": None, "ms": _time(norm, reps),
+                "gbps_rw": 2 * rows * vp * p.element_size() / 1e6})   # MB moved; divided by ms below
+    p_n.copy_(p)
+    norm()
+    rec.append({"impl": "cuBLAS normalised P @ v, K = V (odd)", "err": err(torch.mm(p_n[:V, :V], v2d)),
+                "ms": _time(lambda: torch.mm(p_n[:V, :V], v2d), reps)})
+    rec.append({"impl": "cuBLAS normalised P @ v, K = Vp (v zero-padded)", "err": err(torch.mm(p_n[:V], v_pad)),
+                "ms": _time(lambda: torch.mm(p_n[:V], v_pad), reps)})
     for variant in VARIANTS:
         out = torch.full((rows, C), float("nan"), device="cuda", dtype=torch.bfloat16)
         try:
@@ -214,7 +243,9 @@ def gpu_probe(C, V, reps):
         except Exception as exc:   # a variant that does not build or run on this card: reported, not fatal
             rec.append({"impl": "gluon", "variant": list(variant), "error": f"{type(exc).__name__}: {exc}"[:500]})
     for r in rec:
-        if "ms" in r:
+        if "gbps_rw" in r:
+            r["gbps_rw"] /= r["ms"]
+        elif "ms" in r:
             r["tflops"] = flop / r["ms"] / 1e9
     return rec
 
