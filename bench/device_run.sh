@@ -34,6 +34,7 @@
 #                                    #   at C = 1,024, inference at 6,890 in TF32
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
+#   bash bench/device_run.sh probe    # ~8 min: mini's GPU tests, the Gluon probe, mini's C = 1,024 attention sweep
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -43,7 +44,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -103,6 +104,21 @@ profile_6890() { step "$1" profile python bench/profile_model.py --V 6890 --batc
   --out "$R/profile"; }
 # suite_6890 LIMIT SUITE DTYPE [IMPLS]: SUITE in DTYPE (all impls unless IMPLS), results under $R/bench-SUITE-DTYPE
 suite_6890() { bench_6890 "$1" "bench-$2-$3" "$2" "bench-$2-$3" --dtype "$3" ${4:+--only "$4"}; }
+# mini's GPU tests of the CPU-made changes. (No -m gpu: scores_bwd_forced runs everywhere, with Hopper-sized tiles
+# on a GPU.) The files run in the order given, the least known first (since 2026-12-21: the fused float16 forward at
+# C = 256, whose channels-last output was wrong there, and every PV config under the load that made one of them
+# race), so a step cut off by its limit has checked those.
+mini_tests() { step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+  tests/test_attention_scaled_half.py tests/test_model.py tests/test_pointwise_conv.py -k "gpu_fused_forward_c256 \
+  or gpu_fused_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or \
+  scores_bwd_forced or fused_tma or \
+  gpu_large_logits or (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half"; }
+# the score kernels' TMA path (loads and, since the seventeenth session, stores) against none, and TF32 as scaled
+# float16, at C = 1,024 (the `tails` phase's sweep, shorter)
+attn_tma() { step 130 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
+  --variants chunked-cl,chunked-cl-notma,scaled-half-cl,plain-pad --out "$R/attention_tma.json"; }
+# gluon_probe LIMIT: bench/gluon_pv_probe.py on the GPU (the `gluon` phase)
+gluon_probe() { step "$1" gluon python bench/gluon_pv_probe.py --out "$R/gluon_pv.json"; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
 # (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
 # phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
@@ -307,22 +323,16 @@ case "$phase" in
     # extractor tail, the residual epilogue, the key-chunked backward's short chunk at 6,890, TF32 as scaled
     # float16, the score kernels' TMA stores, large logits), then inference at 6,890 against plain PyTorch in bf16
     # and in TF32 (issue 7's TF32 target) and the graphed training step
-    # (No -m gpu: scores_bwd_forced runs everywhere, with Hopper-sized tiles on a GPU.) The files run in the order
-    # given, the least known first (since 2026-12-21: the fused float16 forward at C = 256, whose channels-last
-    # output was wrong there, and every PV config under the load that made one of them race), so a step cut off by
-    # its limit has checked those.
-    step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
-      tests/test_attention_scaled_half.py tests/test_model.py tests/test_pointwise_conv.py -k "gpu_fused_forward_c256 \
-      or gpu_fused_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or \
-      scores_bwd_forced or fused_tma or \
-      gpu_large_logits or (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half"
+    mini_tests
     suite_6890 80 model bf16 plain,lib-auto,lib-auto-graph
     suite_6890 90 model tf32 plain,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph
-    # the score kernels' TMA path (loads and, since the seventeenth session, stores) against none, and TF32 as
-    # scaled float16, at C = 1,024 (the `tails` phase's sweep, shorter)
-    step 130 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
-      --variants chunked-cl,chunked-cl-notma,scaled-half-cl,plain-pad --out "$R/attention_tma.json" ;;
+    attn_tma ;;
+  probe)  # mini's GPU tests, the Gluon probe, then mini's C = 1,024 sweep: mini without the model suites, for a
+    # call when little device time is left (~8 min)
+    mini_tests
+    gluon_probe 150
+    attn_tma ;;
   tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
     # plus the pad and strip copies and masked reductions, so the model at 6,912 bounds that alternative from
     # below: in-kernel tails (what the library does) win unless 6,890 is slower than 6,912. Then where TF32
@@ -340,13 +350,13 @@ case "$phase" in
       --out "$R/attention_tf32.json" ;;
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
-    step 240 gluon python bench/gluon_pv_probe.py --out "$R/gluon_pv.json" ;;
+    gluon_probe 240 ;;
   tf32)  # when less than a mini call is left: the never-run TF32-as-float16 path first (correctness), then its
     # speed against the GEMM path it replaced and plain PyTorch, then the model in TF32
     step 150 gpu-tf32 $PYTEST_GPU tests/test_attention_scaled_half.py
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
