@@ -169,13 +169,27 @@ def compile_report(variant, rows=3456, vp=6912, cv=1024):
             "wgmma_in_flight": max_in_flight(sass), "wgmma_hazards": len(hazards(sass))}
 
 
+#: Input copies the timed runs cycle through: three of P' (48 MB at C = 1,024, V = 6,890) and v (14 MB) are well
+#: past the 50 MB L2, so no run finds its operands left there by the one before.
+ROT = 3
+
+
+def _dense_copy(t):
+    """A copy of ``t`` with its strides (P' rows and v's channels-last view stay as the kernels expect them)."""
+    return torch.empty_strided(t.shape, t.stride(), dtype=t.dtype, device=t.device).copy_(t)
+
+
 def _time(fn, reps):
-    for _ in range(3):
-        fn()
+    """Median ms of ``fn(i)`` (i: the input copy, cycled) over ``reps`` runs, CUDA events around each. A ~1 ms
+    sleep kernel before each start event keeps the GPU behind the host, so Python's launch overhead (the
+    autotuner's dispatch, building TMA descriptors) never shows up as GPU time."""
+    for i in range(3):
+        fn(i % ROT)
     ev = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(reps)]
-    for s, e in ev:
+    for n, (s, e) in enumerate(ev):
+        torch.cuda._sleep(2_000_000)
         s.record()
-        fn()
+        fn(n % ROT)
         e.record()
     torch.cuda.synchronize()
     return statistics.median(s.elapsed_time(e) for s, e in ev)
@@ -183,8 +197,9 @@ def _time(fn, reps):
 
 def gpu_probe(C, V, reps):
     """One element's forward chunk (B = 1: rows = V rounded up to the row block, one chunk): the library's
-    _scores_fwd and _pv_fwd run by chunked_forward (recorded), then the library PV kernel and each variant on the
-    same P', statistics and v, against float64 and each other. v and out channels-last, bf16."""
+    _scores_fwd and _pv_fwd run by chunked_forward (recorded), then the library PV kernel, the normalise-then-GEMM
+    alternative and each Gluon variant on the same P', statistics and v, against float64 and each other. v and out
+    channels-last, bf16. Timed on ``ROT`` copies of P' and v in turn."""
     g = torch.Generator(device="cpu").manual_seed(6)
     amp = 2.0 / C ** 0.25                     # logits ~ N(0, 4^2), as bench/attention_chunked_gpu.py
     q, k = ((torch.randn(1, V, C, generator=g) * amp).cuda().bfloat16().transpose(1, 2) for _ in range(2))
@@ -203,35 +218,43 @@ def gpu_probe(C, V, reps):
         _chunked._pv_fwd.run = run
     assert len(calls) == 1, f"expected one chunk, got {len(calls)}"
     args, kwargs = calls[0]
-    bound = dict(zip(_chunked._pv_fwd.fn.arg_names, args), **kwargs)
+    names = _chunked._pv_fwd.fn.arg_names
+    bound = dict(zip(names, args), **kwargs)
     p, mt, lt, rows = bound["P"], bound["MT"], bound["LT"], bound["rows"]
     big = mt.max(1, keepdim=True).values                 # lse as _pv_fwd forms it from the tile statistics
     lse = (big + torch.log((lt * torch.exp(mt - big)).sum(1, keepdim=True))).squeeze(1).contiguous()
+    vp = p.shape[1]
     v2d = v[0].t()                                        # (V, C) channels-last memory
-    alpha = torch.exp(mt.double() - lse.double()[:, None]).repeat_interleave(_chunked.STAT_TILE, 1)[:, :p.shape[1]]
-    ref = (p.double() * alpha)[:V] @ torch.nn.functional.pad(v2d.double(), (0, 0, 0, p.shape[1] - V))
+    alpha = torch.exp(mt.double() - lse.double()[:, None]).repeat_interleave(_chunked.STAT_TILE, 1)[:, :vp]
+    ref = (p.double() * alpha)[:V] @ torch.nn.functional.pad(v2d.double(), (0, 0, 0, vp - V))
     lib = out_lib[0].t()
     err = lambda o: ((o[:V].double() - ref).abs().max() / ref.abs().max()).item()   # noqa: E731
     flop = 2 * V * V * C
+    ps = [p] + [_dense_copy(p) for _ in range(ROT - 1)]
+    vvs = [bound["VV"]] + [_dense_copy(bound["VV"]) for _ in range(ROT - 1)]
+    v2ds = [x[0].t() for x in vvs]
+    lib_args = [tuple(ps[i] if n == "P" else vvs[i] if n == "VV" else a for n, a in zip(names, args))
+                for i in range(ROT)]
     rec = [{"impl": "library _pv_fwd", "config": str(_chunked._pv_fwd.best_config), "err": err(lib),
-            "ms": _time(lambda: run(*args, **kwargs), reps)}]
+            "ms": _time(lambda i: run(*lib_args[i], **kwargs), reps)}]
     # The other way to the same numbers: normalise P' in place (one memory-bound pass), then a plain GEMM.
     # cuBLAS on the odd key count reads v in place; on the padded one it needs v padded with zero rows (P' is
     # zero past V), which the library would have to keep.
-    vp = p.shape[1]
-    v_pad = torch.nn.functional.pad(v2d, (0, 0, 0, vp - V))
-    p_n = p.clone()
-    norm = lambda: _normalise[(triton.cdiv(rows, 64), vp // _chunked.STAT_TILE)](   # noqa: E731
-        p_n, mt, lse, rows, p_n.stride(0), mt.stride(0), BLOCK_M=64, TILE=_chunked.STAT_TILE)
-    norm()
+    v_pads = [torch.nn.functional.pad(x, (0, 0, 0, vp - V)) for x in v2ds]
+    p_ns = [_dense_copy(x) for x in ps]
+    norm = lambda i: _normalise[(triton.cdiv(rows, 64), vp // _chunked.STAT_TILE)](   # noqa: E731
+        p_ns[i], mt, lse, rows, vp, mt.stride(0), BLOCK_M=64, TILE=_chunked.STAT_TILE)
     rec.append({"impl": "normalise P' in place (Triton pass)", "err": None, "ms": _time(norm, reps),
                 "gbps_rw": 2 * rows * vp * p.element_size() / 1e6})   # MB moved; divided by ms below
-    p_n.copy_(p)
-    norm()
-    rec.append({"impl": "cuBLAS normalised P @ v, K = V (odd)", "err": err(torch.mm(p_n[:V, :V], v2d)),
-                "ms": _time(lambda: torch.mm(p_n[:V, :V], v2d), reps)})
-    rec.append({"impl": "cuBLAS normalised P @ v, K = Vp (v zero-padded)", "err": err(torch.mm(p_n[:V], v_pad)),
-                "ms": _time(lambda: torch.mm(p_n[:V], v_pad), reps)})
+    for i in range(ROT):   # the timing rescaled them over and over: normalised once from P' again
+        p_ns[i].copy_(ps[i])
+        norm(i)
+    rec.append({"impl": "cuBLAS normalised P @ v, K = V (odd)", "err": err(torch.mm(p_ns[0][:V, :V], v2ds[0])),
+                "ms": _time(lambda i: torch.mm(p_ns[i][:V, :V], v2ds[i]), reps)})
+    rec.append({"impl": "cuBLAS normalised P @ v, K = Vp (v zero-padded)",
+                "err": err(torch.mm(p_ns[0][:V], v_pads[0])),
+                "ms": _time(lambda i: torch.mm(p_ns[i][:V], v_pads[i]), reps)})
+    del p_ns, v_pads
     for variant in VARIANTS:
         out = torch.full((rows, C), float("nan"), device="cuda", dtype=torch.bfloat16)
         try:
@@ -239,7 +262,7 @@ def gpu_probe(C, V, reps):
             torch.cuda.synchronize()
             rec.append({"impl": "gluon", "variant": list(variant), "err": err(out),
                         "max_diff_to_library": (out[:V].float() - lib.float()).abs().max().item(),
-                        "ms": _time(lambda: launch(p, mt, lse, v2d, out, variant), reps)})
+                        "ms": _time(lambda i: launch(ps[i], mt, lse, v2ds[i], out, variant), reps)})
         except Exception as exc:   # a variant that does not build or run on this card: reported, not fatal
             rec.append({"impl": "gluon", "variant": list(variant), "error": f"{type(exc).__name__}: {exc}"[:500]})
     for r in rec:
