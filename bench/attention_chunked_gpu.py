@@ -12,6 +12,8 @@ Variants, forward and backward:
                  through descriptors)
   chunked-cl-elem chunked-cl with the forward's chunks cut per batch element (equal chunks within each, as
                  before the eleventh session's packed rows: 3,456 rows at V = 6,890)
+  chunked-cl-gemmpv chunked-cl with the forward's PV step as P' normalised in place, then cuBLAS (pv="gemm";
+                 its backward is chunked-cl's)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   chunked-fused  TF32 only: channels-last, the fused score kernels forced on float32 (their float32 configs)
@@ -120,15 +122,20 @@ def chunked_fwd(**kw):
     return lambda q, k, v, do: fwd(q, k, v, 1.0, **kw)
 
 
+#: Options of the forward launcher only (the backward takes the rest of a variant's options).
+FORWARD_ONLY = ("pv",)
+
+
 def chunked_bwd(**kw):
     fwd, bwd = _launchers(kw)
+    bkw = {k: v for k, v in kw.items() if k not in FORWARD_ONLY}
 
     def prep(q, k, v, do):
         out, lse = fwd(q, k, v, 1.0, **kw)
         return (do, q, k, v, out, lse)
 
     def run(do, q, k, v, out, lse):
-        return bwd(do, q, k, v, out, lse, 1.0, **kw)
+        return bwd(do, q, k, v, out, lse, 1.0, **bkw)
     return prep, run
 
 
@@ -261,6 +268,7 @@ def run_case(B, C, V, dtype, reps, rows, wanted=None):
          ("scaled-half-cl", dict(scaled_half=True), True, every)] if tf32 else [
             ("chunked-cl-notma", {}, True, lambda: _fused_configs(lambda c: not c.kwargs.get("TMA"))),
             ("chunked-cl-elem", {}, True, lambda: _element_chunks(V)),
+            ("chunked-cl-gemmpv", dict(pv="gemm"), True, every),
             ("chunked-gemm", dict(fused=False), False, every),
             ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
     if wanted is not None:

@@ -197,6 +197,45 @@ def test_fused_forward_chunks_across_batch_elements(cl, split):
         _close(a, b, 1e-4)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("B,C,Cv,V,chunk,layout", [
+    (3, 16, 48, 130, 384, "transposed"),    # chunks holding the end of one element and the start of the next
+    (2, 32, 16, 37, None, "nan-margins"),   # NaN past the keys, rows and channels: the GEMM reads V keys only
+    (2, 16, 32, 1, None, "split"),          # a single key; q and v channel blocks of one buffer
+    (2, 64, 32, 7, 128, "transposed"),      # a chunk per element
+    (1, 16, 16, 1100, None, "transposed"),  # 9 statistics tiles: two of _pv_normalise's tile groups
+])
+def test_pv_gemm_matches_float64_and_the_pv_kernel(B, C, Cv, V, chunk, layout, dtype):
+    """pv="gemm" (P' rescaled in place by _pv_normalise, then torch.mm per batch element of each chunk) against
+    float64 and against the default PV kernel on the same inputs; buffers poisoned, so an unwritten element of out
+    or lse or a P' tile left unscaled shows."""
+    q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=5)
+    args = _channels_last(q, k, v, grad, layout)[:3]
+    with _poisoned():
+        got = _chunked.chunked_forward(*args, 0.7, chunk=chunk, fused=True, pv="gemm")
+        kern = _chunked.chunked_forward(*args, 0.7, chunk=chunk, fused=True)
+    want = _ref64(q, k, v, grad, 0.7)[:2]
+    assert _chunked.channels_last(got[0])
+    tol = 1e-4 if dtype == torch.float32 else 2e-3
+    for name, a, b, c in zip(NAMES, got, want, kern):
+        assert a.dtype == c.dtype and a.shape == b.shape, name
+        assert torch.isfinite(a).all(), name
+        _close(a, b, tol)
+        _close(a, c, tol)
+
+
+def test_pv_gemm_rejects_what_it_cannot_run():
+    """pv names the PV step; "gemm" needs the fused path on channels-last inputs with out in q's dtype."""
+    q, k, v, grad = _inputs(2, 16, 16, 7)
+    cq, ck, cv = _channels_last(q, k, v, grad, "transposed")[:3]
+    with pytest.raises(ValueError, match="pv must be"):
+        _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="cublas")
+    for kw, args in ((dict(fused=True), (q, k, v)), (dict(fused=False), (cq, ck, cv)),
+                     (dict(fused=True, out_dtype=torch.float64), (cq, ck, cv))):
+        with pytest.raises(ValueError, match="pv='gemm' needs"):
+            _chunked.chunked_forward(*args, 1.0, pv="gemm", **kw)
+
+
 def test_two_pass_softmax(monkeypatch):
     """Rows longer than ONE_PASS_MAX take the online two-pass softmax (forced here at a small V)."""
     monkeypatch.setattr(_chunked, "ONE_PASS_MAX", 64)
@@ -653,6 +692,25 @@ def test_gpu_error_within_twice_plain(C, V, dtype, fused, layout):
         assert torch.isfinite(a).all(), name
         if name != "lse":
             assert a.is_contiguous() if layout == "channels-first" else a.stride(1) == 1, (name, a.stride())
+        assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=["bf16", "fp16"])
+@pytest.mark.parametrize("V,logit_std", [(37, 4.0), (6890, 4.0), (3889, 200.0)])
+@pytest.mark.parametrize("C", [256, 1024])
+@pytest.mark.parametrize("layout", ["transposed", "split"])
+def test_gpu_pv_gemm_error_within_twice_plain(C, V, logit_std, dtype, layout):
+    """The forward with pv="gemm" (P' normalised in place, cuBLAS per batch element; B = 3, so chunks span
+    elements): out and lse within 2x plain PyTorch's error, finite with logits in the hundreds."""
+    q, k, v, grad = _inputs(3, C, C, V, dtype=dtype, device="cuda", logit_std=logit_std, seed=C + V)
+    args = _channels_last(q, k, v, grad, layout)[:3]
+    with _poisoned():
+        got = _chunked.chunked_forward(*args, 1.0, fused=True, pv="gemm")
+    want = _ref64(q, k, v, grad, 1.0)
+    plain = _plain(q, k, v, grad, 1.0)
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
         assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
 
 

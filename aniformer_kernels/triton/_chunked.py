@@ -733,6 +733,52 @@ def _pv_reduce(PART, OUT, rows, f0, R, V, so_b, so_c, so_v, CV: tl.constexpr, SP
     tl.store(dst, tot.to(OUT.dtype.element_ty), mask=m)
 
 
+@triton.jit
+def _pv_normalise(P, MT, LT, LSE, V, Vp, rows, f0, R, sp_r, st_r, n_tiles, TILE: tl.constexpr,
+                  BLOCK_R: tl.constexpr, TILES: tl.constexpr):
+    """P = P' * exp(m[r, t] - lse[r]) in place (scaled in float32, rounded to P's dtype) for the chunk's packed rows
+    r and key tiles t, lse[r] = M + log sum_t l[r, t] exp(m[r, t] - M), M = max_t m[r, t], as :func:`_pv_fwd`
+    forms it; grid (cdiv(rows, BLOCK_R), cdiv(n_tiles, TILES)): each program rescales TILES statistics tiles of
+    BLOCK_R rows (each forms its rows' lse from the ~n_tiles statistics, a few % of the bytes it moves, from L2),
+    those of the first tile group write lse (g, V) for the valid rows (query row i = (f0 + r) % R < V of element
+    b = (f0 + r) // R). P (rows, Vp) row stride sp_r; MT, LT (rows, n_tiles) float32, row stride st_r. A
+    memory-bound pass (P read and written once), after which out = P v^T is a plain GEMM (``pv="gemm"`` in
+    :func:`chunked_forward`): the same roundings as _pv_fwd's P_IN_A / SCALE_P configs."""
+    offs_r = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
+    m_i = offs_r < rows
+    st = MT + offs_r.to(tl.int64) * st_r
+    lt = LT + offs_r.to(tl.int64) * st_r
+    big = tl.full((BLOCK_R,), float("-inf"), tl.float32)
+    for t in range(0, n_tiles):
+        big = tl.maximum(big, tl.load(st + t, mask=m_i, other=0.0))
+    tot = tl.zeros((BLOCK_R,), tl.float32)
+    for t in range(0, n_tiles):
+        tot += tl.load(lt + t, mask=m_i, other=0.0) * tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - big)
+                                                              * 1.4426950408889634)
+    lse = big + tl.log(tl.where(m_i, tot, 1.0))
+    offs_j = tl.arange(0, TILE)
+    t0 = tl.program_id(1) * TILES
+    for t in range(t0, tl.minimum(t0 + TILES, n_tiles)):
+        alpha = _tile_alpha(st, t, m_i, lse)
+        ptr = P + offs_r[:, None].to(tl.int64) * sp_r + t * TILE + offs_j[None, :]
+        m = m_i[:, None] & (t * TILE + offs_j < Vp)[None, :]
+        tl.store(ptr, (tl.load(ptr, mask=m, other=0.0).to(tl.float32) * alpha[:, None]).to(P.dtype.element_ty),
+                 mask=m)
+    if tl.program_id(1) == 0:
+        b = ((f0 + offs_r) // R).to(tl.int64)
+        i = (f0 + offs_r) % R
+        tl.store(LSE + b * V + i, lse, mask=m_i & (i < V))
+
+
+def _chunk_elements(f0: int, rows: int, R: int, V: int):
+    """The batch elements of a chunk of packed rows f0 .. f0 + rows (see :func:`_scores_fwd`) as
+    ``(b, r0, r1, i0)``: element b's valid query rows i0 .. i0 + r1 - r0 are the chunk's rows r0 .. r1."""
+    for b in range(f0 // R, -(-(f0 + rows) // R)):
+        lo, hi = max(f0, b * R), min(f0 + rows, b * R + V)
+        if hi > lo:
+            yield b, lo - f0, hi - f0, lo - b * R
+
+
 @triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **_BY_DTYPE)
 @triton.jit
 def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid, i0,
@@ -940,7 +986,7 @@ def _bwd_tiles(Vp: int):
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
                     chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None,
                     fused: Optional[bool] = None, split: Optional[int] = None,
-                    out_dtype: Optional[torch.dtype] = None):
+                    out_dtype: Optional[torch.dtype] = None, pv: str = "kernel"):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
     ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``, on the fused path to packed
@@ -951,7 +997,11 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
     ``split`` forces the PV kernel's key-range splits per chunk (default :func:`pv_split`, 1 on the CPU; tests).
     ``out_dtype`` (default q's): the output's dtype, written from the float32 accumulation without passing through
-    q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`).
+    q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
+    ``"kernel"`` (default) :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gemm"``
+    rescales P' into P in place (:func:`_pv_normalise`, a memory-bound pass) and multiplies with cuBLAS
+    (``torch.mm`` per batch element of the chunk, keys V read in place, rows written straight into out), which
+    needs channels-last inputs and out in q's dtype.
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
     channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
@@ -969,8 +1019,13 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     else:
         out = torch.empty((B, Cv, V), dtype=od, device=q.device)
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
+    if pv not in ("kernel", "gemm"):
+        raise ValueError(f"pv must be 'kernel' or 'gemm', got {pv!r}")
+    if pv == "gemm" and not (fused and cl and od == q.dtype):
+        raise ValueError("pv='gemm' needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
+                         f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
     if fused:
-        _fused_forward(q, k, v, out, lse, scale, cl, chunk, split)
+        _fused_forward(q, k, v, out, lse, scale, cl, chunk, split, pv)
         return out, lse
     g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk)
     rows_t, block, one_pass, warps = _fwd_tiles(Vp)
@@ -1016,7 +1071,8 @@ def _operand_groups(q, k, v, g: int, Vp: int, cl: bool):
             yield b0, b1, _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
 
 
-def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[int], split: Optional[int]) -> None:
+def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[int], split: Optional[int],
+                   pv: str = "kernel") -> None:
     """The fused forward into ``out`` (B, Cv, V) and ``lse`` (B, V): per chunk of packed rows
     (:func:`forward_rows`, :func:`forward_chunks`) :func:`_scores_fwd` writes P' and its tile statistics and
     :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse. Channels-last inputs
@@ -1046,6 +1102,13 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
             _scores_fwd[_grid_2d(rows, nt * STAT_TILE, 1, "BLOCK_M", None)](
                 qg, kg, p, mt, lt, V, Vp, Vk, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
                 float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, CL=cl, TMA_OK=tma)
+            if pv == "gemm":     # channels-last (checked by the caller): out rows are (V, Cv) rows of memory
+                _pv_normalise[(triton.cdiv(rows, 32), triton.cdiv(nt, 8))](
+                    p, mt, lt, lb, V, Vp, rows, f0, R, p.stride(0), mt.stride(0), nt, TILE=STAT_TILE,
+                    BLOCK_R=32, TILES=8, num_warps=4)
+                for b, r0, r1, i0 in _chunk_elements(f0, rows, R, V):
+                    torch.mm(p[r0:r1, :V], vg[b].t(), out=ob[b].t()[i0:i0 + r1 - r0])
+                continue
             sp = split or (pv_split(rows, Cv, 1, sms) if sms else 1)
             if sp > 1 and (part is None or part.numel() < sp * rows * Cv):
                 del part
