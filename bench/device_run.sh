@@ -116,7 +116,7 @@ mini_tests() { step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tes
   or gpu_pv_gemm"; }
 # the score kernels' TMA path (loads and, since the seventeenth session, stores) against none, and TF32 as scaled
 # float16, at C = 1,024 (the `tails` phase's sweep, shorter)
-attn_tma() { step 130 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
+attn_tma() { step 160 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
   --variants chunked-cl,chunked-cl-notma,chunked-cl-gemmpv,scaled-half-cl,plain-pad --out "$R/attention_tma.json"; }
 # gluon_probe LIMIT: bench/gluon_pv_probe.py on the GPU (the `gluon` phase)
 gluon_probe() { step "$1" gluon python bench/gluon_pv_probe.py --out "$R/gluon_pv.json"; }
