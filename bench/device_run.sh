@@ -34,7 +34,7 @@
 #                                    #   at C = 1,024, inference at 6,890 in TF32
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
-#   bash bench/device_run.sh probe    # ~8 min: mini's GPU tests, the Gluon probe, mini's C = 1,024 attention sweep
+#   bash bench/device_run.sh probe    # ~8 min: the Gluon probe, mini's C = 1,024 attention sweep, mini's GPU tests
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -329,11 +329,12 @@ case "$phase" in
     suite_6890 90 model tf32 plain,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph
     attn_tma ;;
-  probe)  # mini's GPU tests, the Gluon probe, then mini's C = 1,024 sweep: mini without the model suites, for a
-    # call when little device time is left (~8 min)
-    mini_tests
+  probe)  # mini without the model suites, for a call when little device time is left (~8 min): the Gluon probe
+    # (and the normalise-then-cuBLAS PV step on one chunk), mini's C = 1,024 sweep (errors against float64 in
+    # every row), then mini's GPU tests, so a call cut short has the timings
     gluon_probe 150
-    attn_tma ;;
+    attn_tma
+    mini_tests ;;
   tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
     # plus the pad and strip copies and masked reductions, so the model at 6,912 bounds that alternative from
     # below: in-kernel tails (what the library does) win unless 6,890 is slower than 6,912. Then where TF32
