@@ -279,11 +279,18 @@ def main():
     ap.add_argument("--C", type=int, default=1024)
     ap.add_argument("--V", type=int, default=6890)
     ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--lib-pick", action="store_true",
+                    help="tune the library's _pv_fwd over its 128 x 256 x 64 TMA P_IN_A configs only (the H200's "
+                         "pick at C = 1,024, twenty-first session): no minutes of tuning on a short call")
     ap.add_argument("--out", help="JSON file for the records")
     a = ap.parse_args()
     if a.compile_only:
         rec = [compile_report(v) for v in VARIANTS]
     else:
+        if a.lib_pick:
+            _chunked._pv_fwd.configs = [c for c in _chunked._pv_fwd.configs if c.kwargs.get("TMA") and (
+                c.kwargs["BLOCK_M"], c.kwargs["BLOCK_CV"], c.kwargs["BLOCK_K"]) == (128, 256, 64)]
+            assert _chunked._pv_fwd.configs, "no 128 x 256 x 64 TMA config"
         rec = gpu_probe(a.C, a.V, a.reps)
     for r in rec:
         print(json.dumps(r))
