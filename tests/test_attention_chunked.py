@@ -351,11 +351,13 @@ def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused, cl):
     if cl:
         q, k, v, grad = _channels_last(q, k, v, grad, "transposed")
     ws = dict(chunk=chunk, fused=fused, channels_last=cl)
-    for split in ((None, 2, 4) if fused else (None,)):    # the PV split's float32 partials count too
+    # The PV split's float32 partials count too; so would any buffer of the GEMM PV step (channels-last).
+    for split, pv in ([(None, "kernel"), (2, "kernel"), (4, "kernel")] + [(None, "gemm")] * cl if fused
+                      else [(None, "kernel")]):
         with _LiveBytes((q, k, v)) as m:
-            out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused, split=split)
+            out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused, split=split, pv=pv)
         outputs = out.numel() * out.element_size() + lse.numel() * 4
-        assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, **ws), split
+        assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, **ws), (split, pv)
     with _LiveBytes((q, k, v, grad, out, lse)) as m:
         grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk, fused=fused)
     outputs = sum(t.numel() * t.element_size() for t in grads)
