@@ -570,6 +570,20 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
 
 
 @triton.jit
+def _row_lse(st, lt, live, n_tiles, BLOCK: tl.constexpr):
+    """lse = M + log sum_t l[r, t] exp(m[r, t] - M), M = max_t m[r, t], per row r of the block from its n_tiles
+    statistics (st, lt point at the rows' m and l); 0 where not ``live``."""
+    big = tl.full((BLOCK,), float("-inf"), tl.float32)
+    for t in range(0, n_tiles):
+        big = tl.maximum(big, tl.load(st + t, mask=live, other=0.0))
+    tot = tl.zeros((BLOCK,), tl.float32)
+    for t in range(0, n_tiles):
+        tot += tl.load(lt + t, mask=live, other=0.0) * tl.exp2((tl.load(st + t, mask=live, other=0.0) - big)
+                                                               * 1.4426950408889634)
+    return big + tl.log(tl.where(live, tot, 1.0))
+
+
+@triton.jit
 def _tile_alpha(st, t, live, lse):
     """exp(m[r, t] - lse[r]) per row r of the block (st points at the rows' statistics), 0 where not ``live``
     (its max read as -inf)."""
@@ -620,15 +634,7 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     offs_i = i + tl.arange(0, BLOCK_M)                # query rows of element b
     m_i, m_c = offs_r < rows, offs_c < CV
     st = MT + offs_r.to(tl.int64) * st_r
-    lt = LT + offs_r.to(tl.int64) * st_r
-    big = tl.full((BLOCK_M,), float("-inf"), tl.float32)
-    for t in range(0, n_tiles):
-        big = tl.maximum(big, tl.load(st + t, mask=m_i, other=0.0))
-    tot = tl.zeros((BLOCK_M,), tl.float32)
-    for t in range(0, n_tiles):
-        tot += tl.load(lt + t, mask=m_i, other=0.0) * tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - big)
-                                                              * 1.4426950408889634)
-    lse = big + tl.log(tl.where(m_i, tot, 1.0))
+    lse = _row_lse(st, LT + offs_r.to(tl.int64) * st_r, m_i, n_tiles, BLOCK_M)
     if P_IN_A:
         acc = tl.zeros((BLOCK_M, BLOCK_CV), tl.float32)
     else:
@@ -737,25 +743,17 @@ def _pv_reduce(PART, OUT, rows, f0, R, V, so_b, so_c, so_v, CV: tl.constexpr, SP
 def _pv_normalise(P, MT, LT, LSE, V, Vp, rows, f0, R, sp_r, st_r, n_tiles, TILE: tl.constexpr,
                   BLOCK_R: tl.constexpr, TILES: tl.constexpr):
     """P = P' * exp(m[r, t] - lse[r]) in place (scaled in float32, rounded to P's dtype) for the chunk's packed rows
-    r and key tiles t, lse[r] = M + log sum_t l[r, t] exp(m[r, t] - M), M = max_t m[r, t], as :func:`_pv_fwd`
-    forms it; grid (cdiv(rows, BLOCK_R), cdiv(n_tiles, TILES)): each program rescales TILES statistics tiles of
-    BLOCK_R rows (each forms its rows' lse from the ~n_tiles statistics, a few % of the bytes it moves, from L2),
-    those of the first tile group write lse (g, V) for the valid rows (query row i = (f0 + r) % R < V of element
-    b = (f0 + r) // R). P (rows, Vp) row stride sp_r; MT, LT (rows, n_tiles) float32, row stride st_r. A
-    memory-bound pass (P read and written once), after which out = P v^T is a plain GEMM (``pv="gemm"`` in
-    :func:`chunked_forward`): the same roundings as _pv_fwd's P_IN_A / SCALE_P configs."""
+    r and key tiles t, lse from the tile statistics (:func:`_row_lse`, as :func:`_pv_fwd` forms it); grid
+    (cdiv(rows, BLOCK_R), cdiv(n_tiles, TILES)): each program rescales TILES statistics tiles of BLOCK_R rows (each
+    forms its rows' lse from the ~n_tiles statistics, a few % of the bytes it moves, from L2), those of the first
+    tile group write lse (g, V) for the valid rows (query row i = (f0 + r) % R < V of element b = (f0 + r) // R). P
+    (rows, Vp) row stride sp_r; MT, LT (rows, n_tiles) float32, row stride st_r. A memory-bound pass (P read and
+    written once), after which out = P v^T is a plain GEMM (``pv="gemm"`` in :func:`chunked_forward`): the same
+    roundings as _pv_fwd's P_IN_A / SCALE_P configs."""
     offs_r = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
     m_i = offs_r < rows
     st = MT + offs_r.to(tl.int64) * st_r
-    lt = LT + offs_r.to(tl.int64) * st_r
-    big = tl.full((BLOCK_R,), float("-inf"), tl.float32)
-    for t in range(0, n_tiles):
-        big = tl.maximum(big, tl.load(st + t, mask=m_i, other=0.0))
-    tot = tl.zeros((BLOCK_R,), tl.float32)
-    for t in range(0, n_tiles):
-        tot += tl.load(lt + t, mask=m_i, other=0.0) * tl.exp2((tl.load(st + t, mask=m_i, other=0.0) - big)
-                                                              * 1.4426950408889634)
-    lse = big + tl.log(tl.where(m_i, tot, 1.0))
+    lse = _row_lse(st, LT + offs_r.to(tl.int64) * st_r, m_i, n_tiles, BLOCK_R)
     offs_j = tl.arange(0, TILE)
     t0 = tl.program_id(1) * TILES
     for t in range(t0, tl.minimum(t0 + TILES, n_tiles)):
@@ -1075,7 +1073,8 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
                    pv: str = "kernel") -> None:
     """The fused forward into ``out`` (B, Cv, V) and ``lse`` (B, V): per chunk of packed rows
     (:func:`forward_rows`, :func:`forward_chunks`) :func:`_scores_fwd` writes P' and its tile statistics and
-    :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse. Channels-last inputs
+    :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse, or with
+    ``pv="gemm"`` :func:`_pv_normalise` and cuBLAS do (see :func:`chunked_forward`). Channels-last inputs
     are read in place as one group of the whole batch; otherwise each group's zero-padded channels-first copies."""
     B, C, V = q.shape
     Cv = v.shape[1]
