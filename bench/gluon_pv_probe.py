@@ -28,7 +28,6 @@ import sys
 
 import torch
 import triton
-import triton.language as tl
 from triton.experimental import gluon
 from triton.experimental.gluon import language as gl
 from triton.experimental.gluon.language.nvidia.hopper import mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
@@ -111,20 +110,6 @@ def _pv_probe(p_desc, v_desc, MT, LSE, OUT, rows, n_steps, st_r, so_r,
     offs_c = c0 + gl.arange(0, BLOCK_CV, layout=gl.SliceLayout(0, mma))
     gl.store(OUT + offs_o.to(gl.int64)[:, None] * so_r + offs_c[None, :], acc.to(OUT.dtype.element_ty),
              mask=(offs_o < rows)[:, None])
-
-
-@triton.jit
-def _normalise(P, MT, LSE, rows, sp_r, st_r, BLOCK_M: tl.constexpr, TILE: tl.constexpr):
-    # P (rows, Vp) in place: P'[r, j] * exp(m[r, j // TILE] - lse[r]) in float32, rounded to P's dtype; MT (rows,
-    # n_tiles) float32 row stride st_r; LSE (rows,). Grid (cdiv(rows, BLOCK_M), n_tiles). The alternative to scaling
-    # in the PV kernel: a pass over P (read and written once), then PV is a plain GEMM.
-    r = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
-    t = tl.program_id(1)
-    live = r < rows
-    alpha = tl.exp(tl.load(MT + r.to(tl.int64) * st_r + t, mask=live, other=0.0) - tl.load(LSE + r, mask=live))
-    ptr = P + r.to(tl.int64)[:, None] * sp_r + t * TILE + tl.arange(0, TILE)[None, :]
-    tl.store(ptr, (tl.load(ptr, mask=live[:, None]).to(tl.float32) * alpha[:, None]).to(P.dtype.element_ty),
-             mask=live[:, None])
 
 
 def _descriptors(p, v2d, bm, bk, bcv):
@@ -242,9 +227,12 @@ def gpu_probe(C, V, reps):
     # zero past V), which the library would have to keep.
     v_pads = [torch.nn.functional.pad(x, (0, 0, 0, vp - V)) for x in v2ds]
     p_ns = [_dense_copy(x) for x in ps]
-    norm = lambda i: _normalise[(triton.cdiv(rows, 64), vp // _chunked.STAT_TILE)](   # noqa: E731
-        p_ns[i], mt, lse, rows, vp, mt.stride(0), BLOCK_M=64, TILE=_chunked.STAT_TILE)
-    rec.append({"impl": "normalise P' in place (Triton pass)", "err": None, "ms": _time(norm, reps),
+    nt = mt.shape[1]
+    lse_n = torch.empty(1, V, device="cuda")
+    norm = lambda i: _chunked._pv_normalise[(triton.cdiv(rows, 32), triton.cdiv(nt, 8))](   # noqa: E731
+        p_ns[i], mt, lt, lse_n, V, vp, rows, bound["f0"], bound["R"], vp, mt.stride(0), nt,
+        TILE=_chunked.STAT_TILE, BLOCK_R=32, TILES=8, num_warps=4)     # as the library's pv="gemm" launches it
+    rec.append({"impl": "normalise P' in place (the library's _pv_normalise)", "err": None, "ms": _time(norm, reps),
                 "gbps_rw": 2 * rows * vp * p.element_size() / 1e6})   # MB moved; divided by ms below
     for i in range(ROT):   # the timing rescaled them over and over: normalised once from P' again
         p_ns[i].copy_(ps[i])
