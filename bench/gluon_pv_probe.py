@@ -227,11 +227,8 @@ def gpu_probe(C, V, reps):
     # zero past V), which the library would have to keep.
     v_pads = [torch.nn.functional.pad(x, (0, 0, 0, vp - V)) for x in v2ds]
     p_ns = [_dense_copy(x) for x in ps]
-    nt = mt.shape[1]
     lse_n = torch.empty(1, V, device="cuda")
-    norm = lambda i: _chunked._pv_normalise[(triton.cdiv(rows, 32), triton.cdiv(nt, 8))](   # noqa: E731
-        p_ns[i], mt, lt, lse_n, V, vp, rows, bound["f0"], bound["R"], vp, mt.stride(0), nt,
-        TILE=_chunked.STAT_TILE, BLOCK_R=32, TILES=8, num_warps=4)     # as the library's pv="gemm" launches it
+    norm = lambda i: _chunked.pv_normalise(p_ns[i], mt, lt, lse_n, V, bound["f0"], bound["R"])   # noqa: E731
     rec.append({"impl": "normalise P' in place (the library's _pv_normalise)", "err": None, "ms": _time(norm, reps),
                 "gbps_rw": 2 * rows * vp * p.element_size() / 1e6})   # MB moved; divided by ms below
     for i in range(ROT):   # the timing rescaled them over and over: normalised once from P' again

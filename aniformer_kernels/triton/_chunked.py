@@ -768,6 +768,16 @@ def _pv_normalise(P, MT, LT, LSE, V, Vp, rows, f0, R, sp_r, st_r, n_tiles, TILE:
         tl.store(LSE + b * V + i, lse, mask=m_i & (i < V))
 
 
+def pv_normalise(p, mt, lt, lse, V: int, f0: int, R: int) -> None:
+    """:func:`_pv_normalise` on a chunk's P' ``p`` (rows, Vp) and statistics ``mt``, ``lt`` (rows, n_tiles), lse
+    into ``lse`` (g, V): 32-row programs of up to 8 statistics tiles each (4 warps)."""
+    rows, Vp = p.shape
+    nt = mt.shape[1]
+    _pv_normalise[(triton.cdiv(rows, 32), triton.cdiv(nt, 8))](
+        p, mt, lt, lse, V, Vp, rows, f0, R, p.stride(0), mt.stride(0), nt, TILE=STAT_TILE, BLOCK_R=32, TILES=8,
+        num_warps=4)
+
+
 def _chunk_elements(f0: int, rows: int, R: int, V: int):
     """The batch elements of a chunk of packed rows f0 .. f0 + rows (see :func:`_scores_fwd`) as
     ``(b, r0, r1, i0)``: element b's valid query rows i0 .. i0 + r1 - r0 are the chunk's rows r0 .. r1."""
@@ -1102,9 +1112,7 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
                 qg, kg, p, mt, lt, V, Vp, Vk, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
                 float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, CL=cl, TMA_OK=tma)
             if pv == "gemm":     # channels-last (checked by the caller): out rows are (V, Cv) rows of memory
-                _pv_normalise[(triton.cdiv(rows, 32), triton.cdiv(nt, 8))](
-                    p, mt, lt, lb, V, Vp, rows, f0, R, p.stride(0), mt.stride(0), nt, TILE=STAT_TILE,
-                    BLOCK_R=32, TILES=8, num_warps=4)
+                pv_normalise(p, mt, lt, lb, V, f0, R)
                 for b, r0, r1, i0 in _chunk_elements(f0, rows, R, V):
                     torch.mm(p[r0:r1, :V], vg[b].t(), out=ob[b].t()[i0:i0 + r1 - r0])
                 continue
