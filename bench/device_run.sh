@@ -118,8 +118,8 @@ mini_tests() { step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tes
 # float16, at C = 1,024 (the `tails` phase's sweep, shorter)
 attn_tma() { step 160 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
   --variants chunked-cl,chunked-cl-notma,chunked-cl-gemmpv,scaled-half-cl,plain-pad --out "$R/attention_tma.json"; }
-# gluon_probe LIMIT: bench/gluon_pv_probe.py on the GPU (the `gluon` phase)
-gluon_probe() { step "$1" gluon python bench/gluon_pv_probe.py --out "$R/gluon_pv.json"; }
+# gluon_probe LIMIT [ARGS...]: bench/gluon_pv_probe.py ARGS on the GPU (the `gluon` phase)
+gluon_probe() { local t=$1; shift; step "$t" gluon python bench/gluon_pv_probe.py "$@" --out "$R/gluon_pv.json"; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
 # (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
 # phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
@@ -332,7 +332,7 @@ case "$phase" in
   probe)  # mini without the model suites, for a call when little device time is left (~8 min): the Gluon probe
     # (and the normalise-then-cuBLAS PV step on one chunk), mini's C = 1,024 sweep (errors against float64 in
     # every row), then mini's GPU tests, so a call cut short has the timings
-    gluon_probe 150
+    gluon_probe 150 --lib-pick
     attn_tma
     mini_tests ;;
   tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
