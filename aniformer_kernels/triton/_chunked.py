@@ -1022,16 +1022,16 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
     cl = all(channels_last(t) for t in (q, k, v))
     od = out_dtype or q.dtype
-    if cl:
-        out = _empty_channels_last(B, Cv, V, q, od)      # (B, Cv, V), strides (V*Cv, 1, Cv)
-    else:
-        out = torch.empty((B, Cv, V), dtype=od, device=q.device)
-    lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
     if pv not in ("kernel", "gemm"):
         raise ValueError(f"pv must be 'kernel' or 'gemm', got {pv!r}")
     if pv == "gemm" and not (fused and cl and od == q.dtype):
         raise ValueError("pv='gemm' needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
                          f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
+    if cl:
+        out = _empty_channels_last(B, Cv, V, q, od)      # (B, Cv, V), strides (V*Cv, 1, Cv)
+    else:
+        out = torch.empty((B, Cv, V), dtype=od, device=q.device)
+    lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
     if fused:
         _fused_forward(q, k, v, out, lse, scale, cl, chunk, split, pv)
         return out, lse
