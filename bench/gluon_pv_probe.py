@@ -239,7 +239,12 @@ def gpu_probe(C, V, reps):
     rec.append({"impl": "cuBLAS normalised P @ v, K = Vp (v zero-padded)",
                 "err": err(torch.mm(p_ns[0][:V], v_pads[0])),
                 "ms": _time(lambda i: torch.mm(p_ns[i][:V], v_pads[i]), reps)})
-    del p_ns, v_pads
+    o_g = torch.empty(V, C, device="cuda", dtype=torch.bfloat16)
+    gemm = lambda i: _chunked.pv_gemm(p_ns[i][:V], v2ds[i], o_g)   # noqa: E731
+    gemm(0)
+    rec.append({"impl": "library pv_gemm: the tail keys, then the aligned depth accumulated (v in place)",
+                "err": err(o_g), "ms": _time(gemm, reps)})
+    del p_ns, v_pads, o_g
     for variant in VARIANTS:
         out = torch.full((rows, C), float("nan"), device="cuda", dtype=torch.bfloat16)
         try:

@@ -204,6 +204,7 @@ def test_fused_forward_chunks_across_batch_elements(cl, split):
     (2, 16, 32, 1, None, "split"),          # a single key; q and v channel blocks of one buffer
     (2, 64, 32, 7, 128, "transposed"),      # a chunk per element
     (1, 16, 16, 1100, None, "transposed"),  # 9 statistics tiles: two of _pv_normalise's tile groups
+    (2, 16, 16, 128, None, "transposed"),   # V a multiple of GEMM_K: pv_gemm's single aligned GEMM
 ])
 def test_pv_gemm_matches_float64_and_the_pv_kernel(B, C, Cv, V, chunk, layout, dtype):
     """pv="gemm" (P' rescaled in place by _pv_normalise, then torch.mm per batch element of each chunk) against
@@ -222,6 +223,34 @@ def test_pv_gemm_matches_float64_and_the_pv_kernel(B, C, Cv, V, chunk, layout, d
         assert torch.isfinite(a).all(), name
         _close(a, b, tol)
         _close(a, c, tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("V", [1, 63, 64, 65, 130, 191])
+def test_pv_gemm_splits_the_depth_without_losing_keys(V, dtype):
+    """pv_gemm's tail-then-aligned split (depths that are not multiples of GEMM_K) against a float64 product, on
+    P with nonzero columns past V (they must not be read) into a NaN-poisoned, strided view of a larger output:
+    every row written, no key lost or counted twice, and, relative to |p| |v| (the tail's partial sum may exceed the
+    result), within twice the error of one plain torch.mm in the dtype or one ulp (the tail's rounding adds one)."""
+    g = torch.Generator().manual_seed(V)
+    n, Cv, Vp = 9, 24, V + 13
+    p = torch.rand(n, Vp, generator=g).to(dtype)
+    vt_full = torch.randn(Cv, V + 3, generator=g).to(dtype)        # value rows read through a strided view
+    vt = vt_full[:, :V].t()
+    big = torch.full((n + 4, Cv), float("nan"), dtype=dtype)
+    o = big[2:2 + n]
+    _chunked.pv_gemm(p, vt, o)
+    want = p[:, :V].double() @ vt.double()
+    assert torch.isfinite(big[2:2 + n]).all() and torch.isnan(big[:2]).all() and torch.isnan(big[2 + n:]).all()
+    scale = p[:, :V].double().abs() @ vt.double().abs()   # a GEMM's error scales with |p| |v|, not |p v|
+    rel = lambda x: ((x.double() - want).abs() / scale).max().item()   # noqa: E731
+    ulp = torch.finfo(dtype).eps
+    bound = max(2 * rel(torch.mm(p[:, :V], vt)), ulp)
+    assert rel(o) <= bound, (rel(o), bound)
+    # a split that dropped the tail misses by about a tail key's share, far above the bound
+    if V % _chunked.GEMM_K and V > _chunked.GEMM_K:
+        k1 = V - V % _chunked.GEMM_K
+        assert rel(p[:, :k1] @ vt[:k1]) > 4 * bound
 
 
 def test_pv_gemm_rejects_what_it_cannot_run():

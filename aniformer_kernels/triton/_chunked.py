@@ -778,6 +778,28 @@ def pv_normalise(p, mt, lt, lse, V: int, f0: int, R: int) -> None:
         num_warps=4)
 
 
+GEMM_K = 64   # the depth alignment of pv_gemm's main GEMM (whole K tiles of cuBLAS's half kernels)
+
+
+def pv_gemm(p: torch.Tensor, vt: torch.Tensor, o: torch.Tensor) -> None:
+    """``o (n, Cv) = p[:, :V] @ vt``, vt (V, Cv) (one batch element's value rows), with cuBLAS at an aligned depth.
+
+    cuBLAS's half GEMMs leave their fast path at a depth that is not a multiple of 8: on one H200 chunk (bf16,
+    C = 1,024, 6,912 rows) P @ v ran at 254 TFLOP/s at depth V = 6,890 and at 747 at the padded 6,912, with a
+    larger error at 6,890 (0.0061 against 0.0036 relative to float64 in the Gluon probe). v has no zero rows past
+    V to pad the depth with (channels-last rows are read in place), so the keys split: the tail keys
+    K1 = V - V % GEMM_K .. V first, written into o, then the aligned keys 0 .. K1 accumulated onto it
+    (``addmm_``, beta = 1: cuBLAS adds the rounded tail in float32 before its one rounding of the sum, so the
+    tail's own rounding is the only extra one, and it is that of a partial sum over fewer than GEMM_K keys)."""
+    V = vt.shape[0]
+    k1 = V - V % GEMM_K
+    if k1 in (0, V):       # aligned already, or fewer keys than GEMM_K: one GEMM
+        torch.mm(p[:, :V], vt, out=o)
+        return
+    torch.mm(p[:, k1:V], vt[k1:], out=o)
+    o.addmm_(p[:, :k1], vt[:k1])
+
+
 def _chunk_elements(f0: int, rows: int, R: int, V: int):
     """The batch elements of a chunk of packed rows f0 .. f0 + rows (see :func:`_scores_fwd`) as
     ``(b, r0, r1, i0)``: element b's valid query rows i0 .. i0 + r1 - r0 are the chunk's rows r0 .. r1."""
@@ -1008,7 +1030,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
     ``"kernel"`` (default) :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gemm"``
     rescales P' into P in place (:func:`_pv_normalise`, a memory-bound pass) and multiplies with cuBLAS
-    (``torch.mm`` per batch element of the chunk, keys V read in place, rows written straight into out), which
+    (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out), which
     needs channels-last inputs and out in q's dtype.
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
@@ -1114,7 +1136,7 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
             if pv == "gemm":     # channels-last (checked by the caller): out rows are (V, Cv) rows of memory
                 pv_normalise(p, mt, lt, lb, V, f0, R)
                 for b, r0, r1, i0 in _chunk_elements(f0, rows, R, V):
-                    torch.mm(p[r0:r1, :V], vg[b].t(), out=ob[b].t()[i0:i0 + r1 - r0])
+                    pv_gemm(p[r0:r1], vg[b].t(), ob[b].t()[i0:i0 + r1 - r0])
                 continue
             sp = split or (pv_split(rows, Cv, 1, sms) if sms else 1)
             if sp > 1 and (part is None or part.numel() < sp * rows * Cv):
