@@ -14,6 +14,8 @@ Variants, forward and backward:
                  before the eleventh session's packed rows: 3,456 rows at V = 6,890)
   chunked-cl-gemmpv chunked-cl with the forward's PV step as P' normalised in place, then cuBLAS (pv="gemm";
                  its backward is chunked-cl's)
+  chunked-cl-gluonpv chunked-cl with the forward's PV step by the Gluon kernel (pv="gluon"; Hopper; backward as
+                 chunked-cl's)
   chunked-gemm   the GEMM score path for half dtypes (float32 score block from cuBLAS + softmax kernels; v2)
   chunked-s16    the GEMM path with the score block in the input dtype (logits rounded before exp)
   chunked-fused  TF32 only: channels-last, the fused score kernels forced on float32 (their float32 configs)
@@ -269,14 +271,19 @@ def run_case(B, C, V, dtype, reps, rows, wanted=None):
             ("chunked-cl-notma", {}, True, lambda: _fused_configs(lambda c: not c.kwargs.get("TMA"))),
             ("chunked-cl-elem", {}, True, lambda: _element_chunks(V)),
             ("chunked-cl-gemmpv", dict(pv="gemm"), True, every),
+            ("chunked-cl-gluonpv", dict(pv="gluon"), True, every),
             ("chunked-gemm", dict(fused=False), False, every),
             ("chunked-s16", dict(score_dtype=dtype, fused=False), False, every)])
     if wanted is not None:
         variants = [v for v in variants if v[0] in wanted]
     cl_sets = [[to_channels_last(t) for t in st] for st in sets]
     for name, kw, cl, context in variants:
-        with context():
-            rows.append(_chunked_row(name, kw, cl_sets if cl else sets, B, C, V, label, flops, reps))
+        try:
+            with context():
+                rows.append(_chunked_row(name, kw, cl_sets if cl else sets, B, C, V, label, flops, reps))
+        except (ValueError, RuntimeError) as exc:   # a path this card or Triton cannot run (or a failed build):
+            # recorded, and the sweep goes on to the other variants and the baselines
+            rows.append(dict(variant=name, dtype=label, B=B, C=C, V=V, failed=f"{type(exc).__name__}: {exc}"[:400]))
         print(json.dumps(rows[-1]), flush=True)
     del cl_sets
     baselines = [("plain", V, plain_fwd, None)]
@@ -357,8 +364,8 @@ def main():
     print(f"\n{'variant':16} {'dtype':8} {'C':>5} {'V':>6} {'fwd ms':>8} {'TF/s':>6} {'bwd ms':>8} {'TF/s':>6} "
           f"{'graph TF/s':>11} {'fwd MiB':>8} {'bwd MiB':>8}  err out/dq/dk/dv (plain)")
     for r in rows:
-        if r.get("oom"):
-            print(f"{r['variant']:16} {r['dtype']:8} {r['C']:5} {r['V']:6}  out of memory")
+        if r.get("oom") or r.get("failed"):
+            print(f"{r['variant']:16} {r['dtype']:8} {r['C']:5} {r['V']:6}  {r.get('failed') or 'out of memory'}")
             continue
         e = ""
         if "err" in r:

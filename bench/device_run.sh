@@ -113,11 +113,11 @@ mini_tests() { step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tes
   or gpu_fused_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or \
   scores_bwd_forced or fused_tma or \
   gpu_large_logits or (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half \
-  or gpu_pv_gemm"; }
+  or gpu_pv_options"; }
 # the score kernels' TMA path (loads and, since the seventeenth session, stores) against none, and TF32 as scaled
 # float16, at C = 1,024 (the `tails` phase's sweep, shorter)
 attn_tma() { step 160 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
-  --variants chunked-cl,chunked-cl-notma,chunked-cl-gemmpv,scaled-half-cl,plain-pad --out "$R/attention_tma.json"; }
+  --variants chunked-cl,chunked-cl-notma,chunked-cl-gemmpv,chunked-cl-gluonpv,scaled-half-cl,plain-pad --out "$R/attention_tma.json"; }
 # gluon_probe LIMIT [ARGS...]: bench/gluon_pv_probe.py ARGS on the GPU (the `gluon` phase)
 gluon_probe() { local t=$1; shift; step "$t" gluon python bench/gluon_pv_probe.py "$@" --out "$R/gluon_pv.json"; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes

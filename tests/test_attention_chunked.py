@@ -23,7 +23,7 @@ from torch.utils._pytree import tree_leaves
 
 import aniformer_kernels  # noqa: F401  (registers the reference op)
 from aniformer_kernels.reference import attention as ref
-from aniformer_kernels.triton import _chunked
+from aniformer_kernels.triton import _chunked, _pv_gluon
 from torch_flags import matmul_tf32
 
 CUDA = torch.cuda.is_available()
@@ -253,16 +253,21 @@ def test_pv_gemm_splits_the_depth_without_losing_keys(V, dtype):
         assert rel(p[:, :k1] @ vt[:k1]) > 4 * bound
 
 
-def test_pv_gemm_rejects_what_it_cannot_run():
-    """pv names the PV step; "gemm" needs the fused path on channels-last inputs with out in q's dtype."""
+@pytest.mark.parametrize("pv", ["gemm", "gluon"])
+def test_pv_options_reject_what_they_cannot_run(pv):
+    """pv names the PV step; "gemm" and "gluon" need the fused path on channels-last inputs with out in q's dtype,
+    and "gluon" a Hopper GPU, half inputs and Cv a multiple of 256: each refusal says which."""
     q, k, v, grad = _inputs(2, 16, 16, 7)
     cq, ck, cv = _channels_last(q, k, v, grad, "transposed")[:3]
     with pytest.raises(ValueError, match="pv must be"):
         _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="cublas")
     for kw, args in ((dict(fused=True), (q, k, v)), (dict(fused=False), (cq, ck, cv)),
                      (dict(fused=True, out_dtype=torch.float64), (cq, ck, cv))):
-        with pytest.raises(ValueError, match="pv='gemm' needs"):
-            _chunked.chunked_forward(*args, 1.0, pv="gemm", **kw)
+        with pytest.raises(ValueError, match=f"pv='{pv}' needs"):
+            _chunked.chunked_forward(*args, 1.0, pv=pv, **kw)
+    if pv == "gluon":   # the channels-last fused request itself: on this CPU tensor, no Hopper (or no Gluon)
+        with pytest.raises(ValueError, match="pv='gluon': (it needs a Hopper|triton .* has no Gluon)"):
+            _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="gluon")
 
 
 def test_two_pass_softmax(monkeypatch):
@@ -731,13 +736,17 @@ def test_gpu_error_within_twice_plain(C, V, dtype, fused, layout):
 @pytest.mark.parametrize("V,logit_std", [(37, 4.0), (6890, 4.0), (3889, 200.0)])
 @pytest.mark.parametrize("C", [256, 1024])
 @pytest.mark.parametrize("layout", ["transposed", "split"])
-def test_gpu_pv_gemm_error_within_twice_plain(C, V, logit_std, dtype, layout):
-    """The forward with pv="gemm" (P' normalised in place, cuBLAS per batch element; B = 3, so chunks span
-    elements): out and lse within 2x plain PyTorch's error, finite with logits in the hundreds."""
+@pytest.mark.parametrize("pv", ["gemm", "gluon"])
+def test_gpu_pv_options_error_within_twice_plain(C, V, logit_std, dtype, layout, pv):
+    """The forward with pv="gemm" (P' normalised in place, cuBLAS per batch element) and pv="gluon" (the Gluon PV
+    kernel; Hopper only), B = 3 so chunks span elements: out and lse within 2x plain PyTorch's error, finite with
+    logits in the hundreds, every element of the poisoned outputs written."""
     q, k, v, grad = _inputs(3, C, C, V, dtype=dtype, device="cuda", logit_std=logit_std, seed=C + V)
     args = _channels_last(q, k, v, grad, layout)[:3]
+    if pv == "gluon" and not _pv_gluon.supported(args[0], args[2])[0]:
+        pytest.skip(f"pv='gluon': {_pv_gluon.supported(args[0], args[2])[1]}")
     with _poisoned():
-        got = _chunked.chunked_forward(*args, 1.0, fused=True, pv="gemm")
+        got = _chunked.chunked_forward(*args, 1.0, fused=True, pv=pv)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):

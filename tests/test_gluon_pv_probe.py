@@ -1,4 +1,5 @@
-"""bench/gluon_pv_probe.py's Gluon PV kernel compiled for sm_90 on the CPU (its GPU check and timing run on the
+"""The library's Gluon PV kernel (aniformer_kernels/triton/_pv_gluon.py, pv="gluon"), as bench/gluon_pv_probe.py
+builds its variants, compiled for sm_90 on the CPU (its GPU check and timing run on the
 device): every variant builds within the H100's shared memory and registers, keeps wgmmas in flight (the
 library's TMA P_IN_A configs are serialised by ptxas) and has no loop that writes a register an in-flight wgmma
 still reads (tests/sass_hazards.py)."""

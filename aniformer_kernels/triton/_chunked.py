@@ -82,7 +82,7 @@ import torch.nn.functional as F
 import triton
 import triton.language as tl
 
-from . import _flash
+from . import _flash, _pv_gluon
 
 #: Bound on the per-chunk buffers (P, and S or the tile statistics; P, dS and dP, S on the GEMM path in the
 #: backward; the chunk's output or dq rows).
@@ -1030,8 +1030,10 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
     ``"kernel"`` (default) :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gemm"``
     rescales P' into P in place (:func:`_pv_normalise`, a memory-bound pass) and multiplies with cuBLAS
-    (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out), which
-    needs channels-last inputs and out in q's dtype.
+    (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out);
+    ``"gluon"`` runs :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half
+    dtypes, Cv a multiple of 256). Both need channels-last inputs and out in q's dtype; a request that cannot be
+    met raises ValueError.
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
     channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
@@ -1044,11 +1046,15 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
     cl = all(channels_last(t) for t in (q, k, v))
     od = out_dtype or q.dtype
-    if pv not in ("kernel", "gemm"):
-        raise ValueError(f"pv must be 'kernel' or 'gemm', got {pv!r}")
-    if pv == "gemm" and not (fused and cl and od == q.dtype):
-        raise ValueError("pv='gemm' needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
+    if pv not in ("kernel", "gemm", "gluon"):
+        raise ValueError(f"pv must be 'kernel', 'gemm' or 'gluon', got {pv!r}")
+    if pv != "kernel" and not (fused and cl and od == q.dtype):
+        raise ValueError(f"pv={pv!r} needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
                          f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
+    if pv == "gluon":
+        ok, why = _pv_gluon.supported(q, v)
+        if not ok:
+            raise ValueError(f"pv='gluon': {why}")
     if cl:
         out = _empty_channels_last(B, Cv, V, q, od)      # (B, Cv, V), strides (V*Cv, 1, Cv)
     else:
@@ -1106,7 +1112,8 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     """The fused forward into ``out`` (B, Cv, V) and ``lse`` (B, V): per chunk of packed rows
     (:func:`forward_rows`, :func:`forward_chunks`) :func:`_scores_fwd` writes P' and its tile statistics and
     :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse, or with
-    ``pv="gemm"`` :func:`_pv_normalise` and cuBLAS do (see :func:`chunked_forward`). Channels-last inputs
+    ``pv="gemm"`` :func:`_pv_normalise` and cuBLAS do, or with ``pv="gluon"`` :mod:`._pv_gluon`'s kernel (see
+    :func:`chunked_forward`). Channels-last inputs
     are read in place as one group of the whole batch; otherwise each group's zero-padded channels-first copies."""
     B, C, V = q.shape
     Cv = v.shape[1]
@@ -1137,6 +1144,9 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
                 pv_normalise(p, mt, lt, lb, V, f0, R)
                 for b, r0, r1, i0 in _chunk_elements(f0, rows, R, V):
                     pv_gemm(p[r0:r1], vg[b].t(), ob[b].t()[i0:i0 + r1 - r0])
+                continue
+            if pv == "gluon":    # channels-last, Hopper, TMA-ready (checked by the caller)
+                _pv_gluon.pv_gluon(vg, p, mt, lt, ob, lb, V, f0, R)
                 continue
             sp = split or (pv_split(rows, Cv, 1, sms) if sms else 1)
             if sp > 1 and (part is None or part.numel() < sp * rows * Cv):

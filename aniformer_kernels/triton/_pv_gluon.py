@@ -1,0 +1,182 @@
+"""The fused forward's PV step written in Gluon for Hopper (``pv="gluon"`` of :func:`._chunked.chunked_forward`).
+
+Why a second PV kernel: Triton (3.6, sm_90) cannot keep a register-operand wgmma in flight while the next P tile is
+scaled. Its one-MMA loop rewrote the P registers of a wgmma still in flight (the twentieth session's race), and the
+race-free two-MMA loop of :func:`._chunked._pv_fwd` is serialised by ptxas in its TMA configs. Gluon places the
+waits by hand. On one H200 chunk (V = 6,890, C = 1,024, bf16; bench/gluon_pv_probe.py, twenty-third session) this
+loop ran at 499 TFLOP/s against the Triton kernel's 334, with the same error against float64.
+
+Math (as :func:`._chunked._pv_fwd`, SPLIT = 1, channels-last): for the chunk's packed rows r (query row
+i = (f0 + r) % R of element b = (f0 + r) // R) and output channels c,
+
+    lse[r] = M + log sum_t l[r, t] exp(m[r, t] - M),  M = max_t m[r, t]
+    out[b, c, i] = sum_t exp(m[r, t] - lse[r]) * sum_{j in tile t} P'[r, j] v[b, c, j]
+
+from P' (rows, Vp) and the tile statistics m, l (rows, n_tiles) that ``_scores_fwd`` wrote. Grid
+(CV / BLOCK_CV, cdiv(rows, BLOCK_M)); BLOCK_M divides the packed row block, so a program's rows belong to one
+element. Numerics: P = P' * exp(m - lse) in float32, rounded to the input dtype (the Triton kernel's and the GEMM
+path's rounding), accumulated in float32 by wgmma with P from registers and v from shared memory, one rounding to
+the output dtype; lse in float32.
+
+Pipeline: BLOCK_K-key steps through a ring of NUM_BUF TMA buffers (descriptors made on the device: the chunk's P'
+and element b's v rows, zero fill past Vp and past element b's V keys). UNROLL steps per loop iteration, each with
+its own P registers: step u's P is scaled while step u - 1's MMA runs, and each iteration ends with no MMA in
+flight, so no register tensor an MMA reads crosses the loop's back edge (a loop-carried copy let ptxas reuse such
+registers in a first version, found by tests/sass_hazards.py).
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Tuple
+
+import torch
+import triton
+
+try:
+    from triton.experimental import gluon
+    from triton.experimental.gluon import language as gl
+    from triton.experimental.gluon.language.nvidia.hopper import mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
+except ImportError:        # a Triton without Gluon for Hopper: pv="gluon" is then unavailable (see supported)
+    gluon = None
+
+#: (BLOCK_M, BLOCK_K, BLOCK_CV, NUM_BUF, UNROLL, num_warps): the fastest of the probe's five variants on the H200
+#: (499 TFLOP/s; 192 KB of shared memory). UNROLL is lowered to a divisor of the step count (see pv_gluon).
+CONFIG = (128, 64, 256, 4, 4, 8)
+
+
+def supported(q: torch.Tensor, v: torch.Tensor, p: Optional[torch.Tensor] = None) -> Tuple[bool, str]:
+    """Whether :func:`pv_gluon` can run on these operands, and if not, why (for the caller's error message)."""
+    from . import _chunked   # the TMA checks live there (_chunked imports this module)
+    if gluon is None:
+        return False, f"triton {triton.__version__} has no Gluon for Hopper"
+    if not q.is_cuda or torch.cuda.get_device_capability(q.device) != (9, 0):
+        return False, "it needs a Hopper GPU (compute capability 9.0: wgmma)"
+    if q.dtype not in (torch.bfloat16, torch.float16):
+        return False, f"it needs bf16 or fp16 inputs, got {q.dtype}"
+    if v.shape[1] % CONFIG[2]:
+        return False, f"it needs the value channels Cv to be a multiple of {CONFIG[2]}, got {v.shape[1]}"
+    if not _chunked._use_tma(v, *(() if p is None else (p,))):
+        return False, "it needs TMA-ready operands (16-byte aligned start and row stride)"
+    return True, ""
+
+
+if gluon is not None:
+    # Renamed after triton 3.6 (the lent GPUs have 3.6, CI a later one).
+    _barrier = gl.barrier if hasattr(gl, "barrier") else gl.thread_barrier
+    _tma_load = getattr(tma, "async_load", None) or tma.async_copy_global_to_shared
+
+    @gluon.jit
+    def _refill(pd, vd, p_s, v_s, bars, r0, c0, s, n_steps, BLOCK_K: gl.constexpr, NUM_BUF: gl.constexpr):
+        """Step s's P' and v tiles into buffer s % NUM_BUF (whose step s - NUM_BUF's MMA has been waited for), if
+        s < n_steps."""
+        _barrier()   # every warp is past its register loads of that buffer
+        if s < n_steps:
+            nb = s % NUM_BUF
+            mbarrier.expect(bars.index(nb), pd.block_type.nbytes + vd.block_type.nbytes)
+            _tma_load(pd, [r0, s * BLOCK_K], bars.index(nb), p_s.index(nb))
+            _tma_load(vd, [s * BLOCK_K, c0], bars.index(nb), v_s.index(nb))
+
+    @gluon.jit
+    def _pv_fwd_gluon(VV, P, MT, LT, OUT, LSE, V, Vp, rows, f0, R, sv_b, sv_v, sp_r, st_r, so_b, so_v, n_tiles,
+                      n_steps, CV: gl.constexpr, TILE: gl.constexpr, BLOCK_M: gl.constexpr,
+                      BLOCK_K: gl.constexpr, BLOCK_CV: gl.constexpr, NUM_BUF: gl.constexpr,
+                      UNROLL: gl.constexpr, P_LAYOUT: gl.constexpr, V_LAYOUT: gl.constexpr,
+                      num_warps: gl.constexpr):
+        # VV: v channels-last, element b's (V, CV) rows at VV + b * sv_b, row stride sv_v; P: P' (rows, Vp), row
+        # stride sp_r; MT, LT: (rows, n_tiles) float32, row stride st_r; OUT: out channels-last, element b's rows at
+        # OUT + b * so_b, row stride so_v; LSE (g, V) float32. n_steps = Vp / BLOCK_K, a multiple of UNROLL.
+        gl.static_assert(TILE % BLOCK_K == 0)   # a step's keys share one statistics tile
+        dtype: gl.constexpr = P.dtype.element_ty
+        r0 = gl.program_id(1) * BLOCK_M
+        c0 = gl.program_id(0) * BLOCK_CV
+        b = (f0 + r0) // R                      # the block's element and its first query row
+        i = f0 + r0 - b * R
+        pd = tma.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, BLOCK_K],
+                                        layout=P_LAYOUT)
+        vd = tma.make_tensor_descriptor(VV + b.to(gl.int64) * sv_b, shape=[V, CV], strides=[sv_v, 1],
+                                        block_shape=[BLOCK_K, BLOCK_CV], layout=V_LAYOUT)
+        mma: gl.constexpr = gl.NVMMADistributedLayout(version=[3, 0], warps_per_cta=[num_warps, 1],
+                                                       instr_shape=[16, BLOCK_CV, 16])
+        a_l: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=mma, k_width=2)
+        row_l: gl.constexpr = gl.SliceLayout(1, a_l)
+        p_s = gl.allocate_shared_memory(dtype, [NUM_BUF, BLOCK_M, BLOCK_K], P_LAYOUT)
+        v_s = gl.allocate_shared_memory(dtype, [NUM_BUF, BLOCK_K, BLOCK_CV], V_LAYOUT)
+        bars = gl.allocate_shared_memory(gl.int64, [NUM_BUF, 1], mbarrier.MBarrierLayout())
+        for s in gl.static_range(NUM_BUF):
+            mbarrier.init(bars.index(s), count=1)
+        for s in gl.static_range(NUM_BUF):   # steps 0 .. NUM_BUF - 1 in flight while lse forms
+            if s < n_steps:
+                mbarrier.expect(bars.index(s), pd.block_type.nbytes + vd.block_type.nbytes)
+                _tma_load(pd, [r0, s * BLOCK_K], bars.index(s), p_s.index(s))
+                _tma_load(vd, [s * BLOCK_K, c0], bars.index(s), v_s.index(s))
+        offs_r = r0 + gl.arange(0, BLOCK_M, layout=row_l)
+        m_r = offs_r < rows
+        st = MT + offs_r.to(gl.int64) * st_r
+        lt = LT + offs_r.to(gl.int64) * st_r
+        # lse from the statistics, straight in P's row layout; rows past the chunk get 0 (their alpha is then 0)
+        big = gl.full([BLOCK_M], float("-inf"), gl.float32, layout=row_l)
+        for t in range(0, n_tiles):
+            big = gl.maximum(big, gl.load(st + t, mask=m_r, other=0.0))
+        tot = gl.zeros([BLOCK_M], gl.float32, layout=row_l)
+        for t in range(0, n_tiles):
+            tot += gl.load(lt + t, mask=m_r, other=0.0) * gl.exp2(
+                (gl.load(st + t, mask=m_r, other=0.0) - big) * 1.4426950408889634)
+        lse = big + gl.log(gl.where(m_r, tot, 1.0))
+        m_next = gl.load(st, mask=m_r, other=float("-inf"))
+        acc = gl.zeros([BLOCK_M, BLOCK_CV], gl.float32, layout=mma)
+        for jj in range(0, n_steps, UNROLL):
+            for u in gl.static_range(UNROLL):
+                j = jj + u
+                buf = j % NUM_BUF
+                alpha = gl.exp2((m_next - lse) * 1.4426950408889634)
+                m_next = gl.load(st + ((j + 1) * BLOCK_K) // TILE, mask=m_r & (j + 1 < n_steps),
+                                 other=float("-inf"))
+                mbarrier.wait(bars.index(buf), (j // NUM_BUF) & 1)
+                p = p_s.index(buf).load(a_l)
+                p = (p.to(gl.float32) * alpha[:, None]).to(dtype)
+                acc = warpgroup_mma(p, v_s.index(buf), acc, is_async=True)
+                if u > 0:   # retire step j - 1's MMA (its P registers and buffer); step j's stays in flight
+                    acc, p_last = warpgroup_mma_wait(num_outstanding=1, deps=(acc, p_last))
+                    _refill(pd, vd, p_s, v_s, bars, r0, c0, j - 1 + NUM_BUF, n_steps, BLOCK_K, NUM_BUF)
+                p_last = p
+            acc, p_last = warpgroup_mma_wait(num_outstanding=0, deps=(acc, p_last))
+            _refill(pd, vd, p_s, v_s, bars, r0, c0, jj + UNROLL - 1 + NUM_BUF, n_steps, BLOCK_K, NUM_BUF)
+        for s in gl.static_range(NUM_BUF):
+            mbarrier.invalidate(bars.index(s))
+        offs_o = i + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(1, mma))
+        offs_p = r0 + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(1, mma))
+        offs_c = c0 + gl.arange(0, BLOCK_CV, layout=gl.SliceLayout(0, mma))
+        valid = (offs_p < rows) & (offs_o < V)   # rows i >= V are the element's padding rows
+        gl.store(OUT + b.to(gl.int64) * so_b + offs_o.to(gl.int64)[:, None] * so_v + offs_c[None, :],
+                 acc.to(OUT.dtype.element_ty), mask=valid[:, None])
+        if gl.program_id(0) == 0:
+            offs_i = i + gl.arange(0, BLOCK_M, layout=row_l)
+            gl.store(LSE + b.to(gl.int64) * V + offs_i, lse, mask=m_r & (offs_i < V))
+
+
+def launch_args(vg, p, mt, lt, ob, lb, V: int, f0: int, R: int, config=CONFIG):
+    """(grid, args, kwargs) of one :func:`_pv_fwd_gluon` launch: v ``vg`` (g, Cv, V) and out ``ob`` (g, Cv, V)
+    channels-last (unit channel stride), the chunk's P' ``p`` (rows, Vp) and statistics ``mt``, ``lt``
+    (rows, n_tiles), lse ``lb`` (g, V). UNROLL drops to the largest of 4, 2, 1 dividing the step count."""
+    from . import _chunked
+    bm, bk, bcv, nb, unroll, warps = config
+    rows, Vp = p.shape
+    Cv = vg.shape[1]
+    n_steps = triton.cdiv(Vp, bk)
+    while n_steps % unroll:
+        unroll //= 2
+    el = gl.bfloat16 if p.dtype == torch.bfloat16 else gl.float16
+    grid = (Cv // bcv, triton.cdiv(rows, bm))
+    args = (vg, p, mt, lt, ob, lb, V, Vp, rows, f0, R, vg.stride(0), vg.stride(2), p.stride(0), mt.stride(0),
+            ob.stride(0), ob.stride(2), mt.shape[1], n_steps)
+    kwargs = dict(CV=Cv, TILE=_chunked.STAT_TILE, BLOCK_M=bm, BLOCK_K=bk, BLOCK_CV=bcv, NUM_BUF=nb, UNROLL=unroll,
+                  P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
+                  V_LAYOUT=gl.NVMMASharedLayout.get_default_for([bk, bcv], el), num_warps=warps)
+    return grid, args, kwargs
+
+
+def pv_gluon(vg, p, mt, lt, ob, lb, V: int, f0: int, R: int, config=CONFIG) -> None:
+    """out rows and lse of one chunk by :func:`_pv_fwd_gluon` (arguments as :func:`launch_args`); the caller has
+    checked :func:`supported`."""
+    grid, args, kwargs = launch_args(vg, p, mt, lt, ob, lb, V, f0, R, config)
+    _pv_fwd_gluon[grid](*args, **kwargs)
