@@ -34,7 +34,7 @@
 #                                    #   at C = 1,024, inference at 6,890 in TF32
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
-#   bash bench/device_run.sh probe    # ~8 min: the Gluon probe, mini's C = 1,024 attention sweep, mini's GPU tests
+#   bash bench/device_run.sh probe    # ~9 min: the Gluon probe, mini's C = 1,024 attention sweep, mini's GPU tests
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -108,7 +108,7 @@ suite_6890() { bench_6890 "$1" "bench-$2-$3" "$2" "bench-$2-$3" --dtype "$3" ${4
 # on a GPU.) The files run in the order given, the least known first (since 2026-12-21: the fused float16 forward at
 # C = 256, whose channels-last output was wrong there, and every PV config under the load that made one of them
 # race), so a step cut off by its limit has checked those.
-mini_tests() { step 200 gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
+mini_tests() { step "${1:-200}" gpu-mini python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
   tests/test_attention_scaled_half.py tests/test_model.py tests/test_pointwise_conv.py -k "gpu_fused_forward_c256 \
   or gpu_fused_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or \
   scores_bwd_forced or fused_tma or \
@@ -329,12 +329,12 @@ case "$phase" in
     suite_6890 90 model tf32 plain,lib-auto-graph
     suite_6890 70 train bf16 plain,lib-auto-graph
     attn_tma ;;
-  probe)  # mini without the model suites, for a call when little device time is left (~8 min): the Gluon probe
-    # (and the normalise-then-cuBLAS PV step on one chunk), mini's C = 1,024 sweep (errors against float64 in
-    # every row), then mini's GPU tests, so a call cut short has the timings
-    gluon_probe 150 --lib-pick
+  probe)  # mini without the model suites, for a call when little device time is left (~9 min): the Gluon probe
+    # (the library's three PV steps on one chunk), mini's C = 1,024 sweep (errors against float64 in every row),
+    # then mini's GPU tests (300 s: 200 cut them off after 21 on a fresh H200), so a call cut short has the timings
+    gluon_probe 90 --lib-pick
     attn_tma
-    mini_tests ;;
+    mini_tests 300 ;;
   tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
     # plus the pad and strip copies and masked reductions, so the model at 6,912 bounds that alternative from
     # below: in-kernel tails (what the library does) win unless 6,890 is slower than 6,912. Then where TF32
