@@ -587,7 +587,8 @@ def _force_tma_scores(monkeypatch):
     """The fused score kernels (forward and backward) forced to one TMA config each: small tiles under the
     interpreter, Hopper-sized ones on a GPU."""
     stages, m = (2, 64) if CUDA else (1, 32)
-    monkeypatch.setattr(_chunked._scores_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16, TMA=True)])
+    monkeypatch.setattr(_chunked._scores_fwd, "configs",
+                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16, KEY_TILES=1, TMA=True)])
     monkeypatch.setattr(_chunked._scores_bwd, "configs",
                         [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True)])
 
@@ -631,6 +632,35 @@ def test_fused_tma_kernels(B, C, Cv, V, chunk, cl, dtype, monkeypatch):
     want = _ref64(q, k, v, grad, 0.7)
     plain = _plain(q, k, v, grad, 0.7)
     _assert_within(got, want, plain, dtype)
+
+
+@pytest.mark.parametrize("tma", [False, True], ids=["loads", "tma"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("B,V,chunk,layout", [
+    (2, 300, None, "transposed"),       # 3 key tiles: the last program's second tile lies past Vp
+    (3, 37, None, "channels-first"),    # 1 key tile, mostly masked keys; padded copies
+    (2, 130, 64, "transposed"),         # 2 key tiles, several chunks
+])
+def test_scores_fwd_two_key_tiles(B, V, chunk, layout, dtype, tma, monkeypatch):
+    """_scores_fwd with KEY_TILES = 2 forced (each program one BLOCK_M x 256-key MMA tile whose two 128-key
+    statistics tiles are reduced apart): out and lse against float64 and against the one-tile config, buffers
+    poisoned, so a statistics column written past the row's last tile (it would land in the next row) or a tile
+    reduced over the other's keys shows."""
+    stages, m = (2, 64) if CUDA else (1, 32)
+    q, k, v, grad = _inputs(B, 16, 32, V, dtype=dtype, logit_std=3.0, seed=V)
+    args = (_channels_last(q, k, v, grad, "transposed") if layout == "transposed" else (q, k, v, grad))[:3]
+    got = {}
+    for tiles in (1, 2):
+        monkeypatch.setattr(_chunked._scores_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16,
+                                                                            KEY_TILES=tiles, TMA=tma)])
+        with _poisoned():
+            got[tiles] = _chunked.chunked_forward(*args, 0.7, chunk=chunk, fused=True)
+    want = _ref64(q, k, v, grad, 0.7)[:2]
+    tol = 1e-4 if dtype == torch.float32 else 2e-3
+    for name, a, b, c in zip(NAMES, got[2], want, got[1]):
+        assert torch.isfinite(a).all(), name
+        _close(a, b, tol)
+        _close(a, c, tol)
 
 
 #: The PV kernel's three ways to form v P^T, P_IN_A also with TMA loads (see _chunked._pv_fwd); the autotuner picks
@@ -793,7 +823,8 @@ _HALF_CONFIGS = [(name, c) for name, kernel in _FUSED_KERNELS.items() for c in k
 
 def _config_id(case):
     name, c = case
-    dims = "x".join(str(v) for key, v in c.kwargs.items() if key.startswith("BLOCK"))
+    dims = "x".join(str(v) for key, v in c.kwargs.items() if key.startswith("BLOCK")) + (
+        f"-k{c.kwargs['KEY_TILES']}" if c.kwargs.get("KEY_TILES", 1) > 1 else "")
     flags = "-".join(key for key, v in c.kwargs.items() if v is True)
     return f"{name}-{dims}-w{c.num_warps}-s{c.num_stages}" + (f"-{flags}" if flags else "")
 

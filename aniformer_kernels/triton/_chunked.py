@@ -415,7 +415,7 @@ def _with_tma(configs, wanted, tma_only=()):
 
 if _flash._INTERPRET:
     _SCORES_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False)]
-    _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16, TMA=False)]
+    _SFWD_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_C=16, KEY_TILES=1, TMA=False)]
     _PV_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a, TMA=False)
                    for k, p, a in ((64, True, True), (128, False, False))]
 else:
@@ -426,10 +426,17 @@ else:
     # the untried ones added since; each config never chosen there was dropped (sixteenth session), since every
     # one costs a compile of ~1 s per tuning key on each fresh machine (12-15 s per cold PV key before). Forward
     # scores: 128 x 64 at 8 warps (24 choices) and 128 x 32 (7); 64-row tiles never.
+    # Two key tiles per program (128 x 256 MMA tiles, twenty-third session, unmeasured): a 128 x 128 tile brings
+    # in 512 KB of q and k per 33.5 MFLOP at C = 1,024, so at the ~450 TFLOP/s measured the kernel streams ~6.8 TB/s
+    # from L2, about what Hopper's L2 delivers; 128 x 256 needs 3/4 of the bytes per FLOP (cuBLAS's nvjet tiles
+    # for these GEMMs are 128 x 256 and 256 x 128).
     _SFWD_CONFIGS = [
-        _cfg(8, 3, BLOCK_M=128, BLOCK_C=64),
-        _cfg(8, 4, BLOCK_M=128, BLOCK_C=32),
-        _cfg(4, 3, BLOCK_M=64, BLOCK_C=32),                   # float32: 72 KB
+        _cfg(8, 3, BLOCK_M=128, BLOCK_C=64, KEY_TILES=1),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_C=32, KEY_TILES=1),
+        _cfg(8, 3, BLOCK_M=128, BLOCK_C=64, KEY_TILES=2),
+        _cfg(8, 4, BLOCK_M=128, BLOCK_C=32, KEY_TILES=2),
+        _cfg(16, 3, BLOCK_M=128, BLOCK_C=64, KEY_TILES=2),
+        _cfg(4, 3, BLOCK_M=64, BLOCK_C=32, KEY_TILES=1),      # float32: 72 KB
     ]
     # PV (SCALE_P, P_IN_A as in _pv_fwd; the P_IN_A ones also with TMA, below): v P'^T scaled after the MMA with
     # 128-key steps (21 choices; 64 rows x 128 channels at 8 warps: 6), P scaled before it with a 256-channel tile
@@ -519,12 +526,14 @@ def _packed_block(f0, r0, R, BLOCK_M: tl.constexpr):
 def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_r, st_r, scale,
                 C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
                 CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr,
-                TMA: tl.constexpr):
+                KEY_TILES: tl.constexpr, TMA: tl.constexpr):
     """The forward's score tiles of one chunk, fused. A chunk is ``rows`` consecutive *packed rows* f0 ..
     f0 + rows of its batch group: packed row f is query row i = f % R of batch element b = f // R, where R is V
     rounded up to ROW_BLOCK, so a block of BLOCK_M rows (BLOCK_M divides ROW_BLOCK, f0 is a multiple of it) never
     straddles two elements, and a chunk may span several (see :func:`forward_chunks`). For the chunk's rows r and
-    key tile t (keys t*TILE + j, j < TILE; grid (cdiv(rows, BLOCK_M), cdiv(Vp, TILE))):
+    key tile t (keys t*TILE + j, j < TILE; grid (cdiv(rows, BLOCK_M), cdiv(n_tiles, KEY_TILES)): each program
+    computes KEY_TILES consecutive key tiles as one BLOCK_M x KEY_TILES*TILE MMA tile, whose q tile then serves
+    twice the keys per byte brought in, and reduces each tile's keys separately):
 
         S = scale * q[:, i]^T k[:, keys]   (tensor-core tile, float32 in registers; keys >= V masked to -inf)
         m[r, t] = max_j S                  P'[r, keys] = exp(S - m[r, t])  (input dtype; exactly 0 for keys >= V)
@@ -542,31 +551,41 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     vertices; rows of channels when CL, the channels-last layout with unit channel strides, else channel rows),
     whose zero fill replaces the masks, and stores the P' tile through one of P (clipped at rows and Vp): a bulk
     copy from shared memory that drains without the threads, where plain stores hold them in the epilogue."""
+    KEYS: tl.constexpr = KEY_TILES * TILE
     r0 = tl.program_id(0) * BLOCK_M
     b, i = _packed_block(f0, r0, R, BLOCK_M)          # the block's batch element and first query row in it
-    t = tl.program_id(1)
+    t0 = tl.program_id(1) * KEY_TILES                 # the program's first key tile
     offs_r = r0 + tl.arange(0, BLOCK_M)
     offs_i = i + tl.arange(0, BLOCK_M)
-    offs_j = t * TILE + tl.arange(0, TILE)
+    offs_j = t0 * TILE + tl.arange(0, KEYS)
     m_r, m_j = offs_r < rows, offs_j < Vp
     if TMA:
-        x = _channel_dot_tma(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b, sq_c, sq_v, i, V,
-                             K + b * sk_b, sk_c, sk_v, t * TILE, Vk, C, CL, BLOCK_M, TILE, BLOCK_C, PREC) * scale
+        x = _channel_dot_tma(tl.zeros((BLOCK_M, KEYS), tl.float32), Q + b * sq_b, sq_c, sq_v, i, V,
+                             K + b * sk_b, sk_c, sk_v, t0 * TILE, Vk, C, CL, BLOCK_M, KEYS, BLOCK_C, PREC) * scale
     else:
-        x = _flash._channel_dot(tl.zeros((BLOCK_M, TILE), tl.float32), Q + b * sq_b, sq_c, sq_v, offs_i,
+        x = _flash._channel_dot(tl.zeros((BLOCK_M, KEYS), tl.float32), Q + b * sq_b, sq_c, sq_v, offs_i,
                                 offs_i < V, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < Vk, C, BLOCK_C, PREC) * scale
     x = tl.where((offs_j < V)[None, :], x, float("-inf"))
-    m = tl.max(x, axis=1)                             # -inf for a tile without live keys: it then adds nothing
-    e = tl.exp2((x - tl.where(m == float("-inf"), 0.0, m)[:, None]) * 1.4426950408889634)
+    # Each key tile's max, broadcast back over its keys with selects on the MMA tile itself (a reshape to
+    # (BLOCK_M, KEY_TILES, TILE) would move the float32 tile through shared memory); -inf for a tile without live
+    # keys (past V, or past Vp in a last program with a tile too few): it then adds nothing.
+    tile_of = (tl.arange(0, KEYS) // TILE)[None, :]
+    mb = tl.zeros((BLOCK_M, KEYS), tl.float32)
+    for h in tl.static_range(KEY_TILES):
+        m = tl.max(tl.where(tile_of == h, x, float("-inf")), axis=1)
+        mb = tl.where(tile_of == h, tl.where(m == float("-inf"), 0.0, m)[:, None], mb)
+        # the statistics have cdiv(Vp, TILE) columns (a last program may have a tile too many)
+        tl.store(MT + offs_r.to(tl.int64) * st_r + t0 + h, m, mask=m_r & ((t0 + h) * TILE + 0 * offs_r < Vp))
+    e = tl.exp2((x - mb) * 1.4426950408889634)
     if TMA:     # one bulk copy from shared memory, issued and left to drain (rows and keys past the end clipped)
-        pd = tl.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, TILE])
-        pd.store([r0, t * TILE], e.to(P.dtype.element_ty))
+        pd = tl.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, KEYS])
+        pd.store([r0, t0 * TILE], e.to(P.dtype.element_ty))
     else:
         po = offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :]
         tl.store(P + po, e.to(P.dtype.element_ty), mask=m_r[:, None] & m_j[None, :])
-    so = offs_r.to(tl.int64) * st_r + t
-    tl.store(MT + so, m, mask=m_r)
-    tl.store(LT + so, tl.sum(e, axis=1), mask=m_r)
+    for h in tl.static_range(KEY_TILES):
+        tl.store(LT + offs_r.to(tl.int64) * st_r + t0 + h, tl.sum(tl.where(tile_of == h, e, 0.0), axis=1),
+                 mask=m_r & ((t0 + h) * TILE + 0 * offs_r < Vp))
 
 
 @triton.jit
@@ -937,9 +956,9 @@ def _baddbmm_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
         acc.baddbmm_(a.to(acc.dtype), b.to(acc.dtype))
 
 
-def _grid_2d(n0: int, n1: int, g: int, block0: str, block1: Optional[str]):
-    """Autotuned launch grid (cdiv(n0, meta[block0]), cdiv(n1, meta[block1] or STAT_TILE), g)."""
-    return lambda meta: (triton.cdiv(n0, meta[block0]), triton.cdiv(n1, meta[block1] if block1 else STAT_TILE), g)
+def _grid_2d(n0: int, n1: int, g: int, block0: str, block1: str):
+    """Autotuned launch grid (cdiv(n0, meta[block0]), cdiv(n1, meta[block1]), g)."""
+    return lambda meta: (triton.cdiv(n0, meta[block0]), triton.cdiv(n1, meta[block1]), g)
 
 
 def channels_last(x: torch.Tensor) -> bool:
@@ -1137,7 +1156,7 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
         tma = _use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
         for f0, rows in forward_chunks(gb * R, n, Cv, sms_plan):
             p, mt, lt = p_buf[:rows], m_buf[:rows], l_buf[:rows]
-            _scores_fwd[_grid_2d(rows, nt * STAT_TILE, 1, "BLOCK_M", None)](
+            _scores_fwd[_grid_2d(rows, nt, 1, "BLOCK_M", "KEY_TILES")](
                 qg, kg, p, mt, lt, V, Vp, Vk, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
                 float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, CL=cl, TMA_OK=tma)
             if pv == "gemm":     # channels-last (checked by the caller): out rows are (V, Cv) rows of memory
