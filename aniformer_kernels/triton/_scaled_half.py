@@ -34,6 +34,8 @@ x B x V x 2 bytes forward (half the inputs' size) and dO's as well backward, bey
 from __future__ import annotations
 
 import torch
+import triton
+import triton.language as tl
 
 from . import _chunked
 
@@ -62,15 +64,32 @@ def _qk_scales(q: torch.Tensor, k: torch.Tensor):
     return torch.ldexp(one, a), torch.ldexp(one, -a)
 
 
+@triton.jit
+def _scale_half(X, S, Y, C, V, sx_b, sx_c, sx_v, sy_b, sy_c, sy_v, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr):
+    """Y[b, c, i] = float16(X[b, c, i] * S) for X (B, C, V) float32 and Y (B, C, V) float16, any strides (the unit
+    one is specialised, so the tile's loads and stores are vectorised along it), S a float32 device scalar;
+    grid (cdiv(C, BLOCK_C), cdiv(V, BLOCK_V), B). The product is rounded once, from float32."""
+    offs_c = tl.program_id(0) * BLOCK_C + tl.arange(0, BLOCK_C)
+    offs_v = tl.program_id(1) * BLOCK_V + tl.arange(0, BLOCK_V)
+    b = tl.program_id(2).to(tl.int64)
+    m = (offs_c < C)[:, None] & (offs_v < V)[None, :]
+    x = tl.load(X + b * sx_b + offs_c[:, None] * sx_c + offs_v[None, :] * sx_v, mask=m)
+    tl.store(Y + b * sy_b + offs_c[:, None] * sy_c + offs_v[None, :] * sy_v, (x * tl.load(S)).to(tl.float16), mask=m)
+
+
 def _half(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """float16 x * s in one pass (float32 product, rounded once), channels-last when x is (read in place by the
-    fused kernels), else contiguous."""
+    fused kernels), else contiguous. A Triton pass: ``torch.mul(x, s, out=y)`` into float16 takes TensorIterator's
+    casting path, which is not vectorised (``elementwise_kernel<128, 4>``: 1.05 ms of the TF32 model's 13.4 ms of
+    device time per forward, B·T = 6, V = 6,890, H200, twenty-third session; ~1.6 TB/s if it is all these casts)."""
     B, C, V = x.shape
     if _chunked.channels_last(x):
         y = torch.empty((B, V, C), dtype=torch.float16, device=x.device).transpose(1, 2)
     else:
         y = torch.empty((B, C, V), dtype=torch.float16, device=x.device)
-    return torch.mul(x, s, out=y)
+    _scale_half[(triton.cdiv(C, 64), triton.cdiv(V, 64), B)](x, s, y, C, V, *x.stride(), *y.stride(), BLOCK_C=64,
+                                                           BLOCK_V=64, num_warps=4)
+    return y
 
 
 def _operands(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor):
