@@ -207,7 +207,7 @@ def test_fused_forward_chunks_across_batch_elements(cl, split):
     (2, 16, 16, 128, None, "transposed"),   # V a multiple of GEMM_K: pv_gemm's single aligned GEMM
 ])
 def test_pv_gemm_matches_float64_and_the_pv_kernel(B, C, Cv, V, chunk, layout, dtype):
-    """pv="gemm" (P' rescaled in place by _pv_normalise, then torch.mm per batch element of each chunk) against
+    """pv="gemm" (P' rescaled in place by _pv_normalise, then pv_gemm per batch element of each chunk) against
     float64 and against the default PV kernel on the same inputs; buffers poisoned, so an unwritten element of out
     or lse or a P' tile left unscaled shows."""
     q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=5)

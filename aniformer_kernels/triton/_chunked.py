@@ -428,8 +428,8 @@ else:
     # scores: 128 x 64 at 8 warps (24 choices) and 128 x 32 (7); 64-row tiles never.
     # Two key tiles per program (128 x 256 MMA tiles, twenty-third session, unmeasured): a 128 x 128 tile brings
     # in 512 KB of q and k per 33.5 MFLOP at C = 1,024, so at the ~450 TFLOP/s measured the kernel streams ~6.8 TB/s
-    # from L2, about what Hopper's L2 delivers; 128 x 256 needs 3/4 of the bytes per FLOP (cuBLAS's nvjet tiles
-    # for these GEMMs are 128 x 256 and 256 x 128).
+    # from L2, near Hopper's L2 bandwidth (not measured here); 128 x 256 needs 3/4 of the bytes per FLOP (cuBLAS's
+    # nvjet tiles for these GEMMs are 128 x 256 and 256 x 128). One program per SM instead of two (registers).
     _SFWD_CONFIGS = [
         _cfg(8, 3, BLOCK_M=128, BLOCK_C=64, KEY_TILES=1),
         _cfg(8, 4, BLOCK_M=128, BLOCK_C=32, KEY_TILES=1),
@@ -533,7 +533,7 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     straddles two elements, and a chunk may span several (see :func:`forward_chunks`). For the chunk's rows r and
     key tile t (keys t*TILE + j, j < TILE; grid (cdiv(rows, BLOCK_M), cdiv(n_tiles, KEY_TILES)): each program
     computes KEY_TILES consecutive key tiles as one BLOCK_M x KEY_TILES*TILE MMA tile, whose q tile then serves
-    twice the keys per byte brought in, and reduces each tile's keys separately):
+    KEY_TILES times the keys per byte brought in, and reduces each tile's keys separately):
 
         S = scale * q[:, i]^T k[:, keys]   (tensor-core tile, float32 in registers; keys >= V masked to -inf)
         m[r, t] = max_j S                  P'[r, keys] = exp(S - m[r, t])  (input dtype; exactly 0 for keys >= V)
@@ -1132,8 +1132,8 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     (:func:`forward_rows`, :func:`forward_chunks`) :func:`_scores_fwd` writes P' and its tile statistics and
     :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse, or with
     ``pv="gemm"`` :func:`_pv_normalise` and cuBLAS do, or with ``pv="gluon"`` :mod:`._pv_gluon`'s kernel (see
-    :func:`chunked_forward`). Channels-last inputs
-    are read in place as one group of the whole batch; otherwise each group's zero-padded channels-first copies."""
+    :func:`chunked_forward`). Channels-last inputs are read in place as one group of the whole batch; otherwise
+    each group's zero-padded channels-first copies."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
