@@ -59,10 +59,10 @@ _TMA_LOAD = re.compile(r"cp\.async\.bulk\.tensor\.\dd\.shared::\w+\.global")
 _TMA_STORE = re.compile(r"cp\.async\.bulk\.tensor\.\dd\.global\.shared::")
 
 
-def _capture(module, names):
+def _capture(module, names, calls=None):
     """Replace each kernel's ``run`` (an Autotuner's or a JITFunction's) by a recorder of (name, kernel, args,
-    kwargs); returns the list the records go to."""
-    calls = []
+    kwargs); returns the list the records go to (``calls``, or a new one)."""
+    calls = [] if calls is None else calls
     for name in names:
         kern = getattr(module, name)
 
@@ -79,6 +79,7 @@ def _launches(dtype: str, layout: str, C: int, V: int):
 
     from aniformer_kernels.triton import _chunked, _scaled_half
     calls = _capture(_chunked, ["_scores_fwd", "_pv_fwd", "_pv_reduce", "_scores_bwd", "_delta_kernel"])
+    _capture(_scaled_half, ["_scale_half"], calls)      # the TF32 path's float16 conversions
     dt = torch.bfloat16 if dtype == "bf16" else torch.float32
 
     def make(c):
