@@ -570,12 +570,13 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     # (BLOCK_M, KEY_TILES, TILE) would move the float32 tile through shared memory); -inf for a tile without live
     # keys (past V, or past Vp in a last program with a tile too few): it then adds nothing.
     tile_of = (tl.arange(0, KEYS) // TILE)[None, :]
+    so = offs_r.to(tl.int64) * st_r + t0               # the rows' statistics of the program's first tile
     mb = tl.zeros((BLOCK_M, KEYS), tl.float32)
     for h in tl.static_range(KEY_TILES):
         m = tl.max(tl.where(tile_of == h, x, float("-inf")), axis=1)
         mb = tl.where(tile_of == h, tl.where(m == float("-inf"), 0.0, m)[:, None], mb)
         # the statistics have cdiv(Vp, TILE) columns (a last program may have a tile too many)
-        tl.store(MT + offs_r.to(tl.int64) * st_r + t0 + h, m, mask=m_r & ((t0 + h) * TILE + 0 * offs_r < Vp))
+        tl.store(MT + so + h, m, mask=m_r & ((t0 + h) * TILE + 0 * offs_r < Vp))
     e = tl.exp2((x - mb) * 1.4426950408889634)
     if TMA:     # one bulk copy from shared memory, issued and left to drain (rows and keys past the end clipped)
         pd = tl.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, KEYS])
@@ -584,7 +585,7 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
         po = offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :]
         tl.store(P + po, e.to(P.dtype.element_ty), mask=m_r[:, None] & m_j[None, :])
     for h in tl.static_range(KEY_TILES):
-        tl.store(LT + offs_r.to(tl.int64) * st_r + t0 + h, tl.sum(tl.where(tile_of == h, e, 0.0), axis=1),
+        tl.store(LT + so + h, tl.sum(tl.where(tile_of == h, e, 0.0), axis=1),
                  mask=m_r & ((t0 + h) * TILE + 0 * offs_r < Vp))
 
 

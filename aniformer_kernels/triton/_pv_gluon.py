@@ -113,7 +113,8 @@ if gluon is not None:
         m_r = offs_r < rows
         st = MT + offs_r.to(gl.int64) * st_r
         lt = LT + offs_r.to(gl.int64) * st_r
-        # lse from the statistics, straight in P's row layout; rows past the chunk get 0 (their alpha is then 0)
+        # lse from the statistics, straight in P's row layout, as _chunked._row_lse forms it (a Triton helper, which
+        # a Gluon kernel cannot call); rows past the chunk get 0 (their alpha is then 0)
         big = gl.full([BLOCK_M], float("-inf"), gl.float32, layout=row_l)
         for t in range(0, n_tiles):
             big = gl.maximum(big, gl.load(st + t, mask=m_r, other=0.0))
