@@ -34,7 +34,8 @@
 #                                    #   at C = 1,024, inference at 6,890 in TF32
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
-#   bash bench/device_run.sh probe    # ~9 min: the Gluon probe, mini's C = 1,024 attention sweep, mini's GPU tests
+#   bash bench/device_run.sh probe    # ~9 min: the Gluon probe, mini's C = 1,024 and 512 attention sweeps, mini's
+#                                    #   GPU tests
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -113,11 +114,15 @@ mini_tests() { step "${1:-200}" gpu-mini python -m pytest -q -rf -p no:cacheprov
   or gpu_fused_config_under_load or gpu_extractor or gpu_channels_last_model or gpu_residual or \
   scores_bwd_forced or fused_tma or \
   gpu_large_logits or (gpu_error_within and 6890 and transposed and default) or gpu_op_tf32 or gpu_scaled_half \
-  or gpu_pv_options"; }
+  or gpu_pv_options or gpu_pv_gluon_each"; }
 # the score kernels' TMA path (loads and, since the seventeenth session, stores) against none, and TF32 as scaled
 # float16, at C = 1,024 (the `tails` phase's sweep, shorter)
 attn_tma() { step 160 attn-tma python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
   --variants chunked-cl,chunked-cl-notma,chunked-cl-gemmpv,chunked-cl-gluonpv,scaled-half-cl,plain-pad --out "$R/attention_tma.json"; }
+# the Gluon PV step at C = 512, where its 128-channel config (or its key-range split) fills the GPU, against the
+# Triton PV kernel
+attn_c512() { step 80 attn-c512 python bench/attention_chunked_gpu.py --quick --reps 5 --C 512 \
+  --variants chunked-cl,chunked-cl-gluonpv --out "$R/attention_c512.json"; }
 # gluon_probe LIMIT [ARGS...]: bench/gluon_pv_probe.py ARGS on the GPU (the `gluon` phase)
 gluon_probe() { local t=$1; shift; step "$t" gluon python bench/gluon_pv_probe.py "$@" --out "$R/gluon_pv.json"; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
@@ -330,11 +335,13 @@ case "$phase" in
     suite_6890 70 train bf16 plain,lib-auto-graph
     attn_tma ;;
   probe)  # mini without the model suites, for a call when little device time is left (~9 min): the Gluon probe
-    # (the library's three PV steps on one chunk), mini's C = 1,024 sweep (errors against float64 in every row),
-    # then mini's GPU tests (300 s: 200 cut them off after 21 on a fresh H200), so a call cut short has the timings
+    # (the library's three PV steps on one chunk), mini's C = 1,024 sweep (errors against float64 in every row) and
+    # the C = 512 one, then mini's GPU tests (230 s: 200 cut them off after 21 on a fresh H200; the rest in the
+    # next call), so a call cut short has the timings
     gluon_probe 90 --lib-pick
     attn_tma
-    mini_tests 300 ;;
+    attn_c512
+    mini_tests 230 ;;
   tails)  # issue 7: padding V once at the model's entry would run every kernel at the padded V (6,912 = 54 x 128)
     # plus the pad and strip copies and masked reductions, so the model at 6,912 bounds that alternative from
     # below: in-kernel tails (what the library does) win unless 6,890 is slower than 6,912. Then where TF32

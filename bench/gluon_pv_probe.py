@@ -27,14 +27,20 @@ sys.path.insert(0, ROOT)
 from aniformer_kernels.triton import _chunked, _pv_gluon  # noqa: E402
 
 #: (BLOCK_M, BLOCK_K, BLOCK_CV, NUM_BUF, UNROLL, num_warps) tried; 64-key steps keep the statistics tile whole.
-#: The library's default (_pv_gluon.CONFIG) is the last, the fastest on the H200 (twenty-third session).
+#: The first five are the twenty-third session's (the last of them the fastest on the H200, 409-499 TFLOP/s at
+#: C = 1,024); then the 128-channel tiles, which give a chunk twice the programs (see _pv_gluon.CONFIGS), in
+#: three buffers (98 KB: two programs per SM) and in six (192 KB, the library's).
 VARIANTS = [(128, 64, 256, 3, 1, 8), (128, 64, 256, 3, 2, 8), (128, 64, 256, 3, 4, 8), (128, 64, 256, 4, 2, 8),
-            (128, 64, 256, 4, 4, 8)]
+            (128, 64, 256, 4, 4, 8), (128, 64, 128, 3, 4, 8), (128, 64, 128, 6, 4, 8)]
+assert all(c in VARIANTS for c in _pv_gluon.CONFIGS)
+#: Key-range splits the compile check builds each of the library's configs with (the split's float32 stores).
+SPLITS = (3,)
 
 
-def compile_report(variant, V=6890, cv=1024):
-    """The sm_90 build of one variant of the library's Gluon kernel (no GPU needed): registers, spills, shared
-    memory, the most wgmmas in flight and the register hazards of its loops (tests/sass_hazards.py)."""
+def compile_report(variant, split=1, V=6890, cv=1024):
+    """The sm_90 build of one variant of the library's Gluon kernel (no GPU needed), unsplit or with ``split``
+    key ranges: registers, spills, shared memory, the most wgmmas in flight and the register hazards of its loops
+    (tests/sass_hazards.py)."""
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from ptx_attention import _compile
     from ptx_loops import disassemble, resource_usage
@@ -47,13 +53,15 @@ def compile_report(variant, V=6890, cv=1024):
     vg = torch.empty(2, V, cv, dtype=torch.bfloat16).transpose(1, 2)    # channels-last (g, Cv, V)
     p = torch.empty(rows, vp, dtype=torch.bfloat16)
     mt = torch.empty(rows, triton.cdiv(vp, _chunked.STAT_TILE))
-    _, args, kwargs = _pv_gluon.launch_args(vg, p, mt, torch.empty_like(mt), torch.empty_like(vg),
-                                            torch.empty(2, V), V, 0, R, variant)
+    lse = torch.empty(2, V)
+    part = torch.empty(split, rows, cv) if split > 1 else lse
+    _, args, kwargs = _pv_gluon.launch_args(vg, p, mt, torch.empty_like(mt), torch.empty_like(vg), lse, part, V, 0,
+                                            R, variant, split)
     fn = _pv_gluon._pv_fwd_gluon
     k = _compile(fn, dict(zip(fn.arg_names, args), **kwargs), None, source=GluonASTSource)
     regs, spill = resource_usage(k.asm["cubin"])
     sass = disassemble(k.asm["cubin"])
-    return {"variant": list(variant), "regs": regs, "spill_bytes": spill, "shared": k.metadata.shared,
+    return {"variant": list(variant), "split": split, "unroll": kwargs["UNROLL"], "regs": regs, "spill_bytes": spill, "shared": k.metadata.shared,
             "wgmma_in_flight": max_in_flight(sass), "wgmma_hazards": len(hazards(sass))}
 
 
@@ -149,21 +157,28 @@ def gpu_probe(C, V, reps):
                 "err": err(o_g), "ms": _time(gemm, reps)})
     del p_ns, v_pads, o_g
     # The Gluon kernel forms lse itself, as _pv_fwd does (the twenty-second session's probe kernel read it ready).
+    # Each variant unsplit, then the library's configs with the key range split as at V = 27,554 (the float32
+    # partials and _pv_reduce included in the time).
     lse_g = torch.empty(1, V, device="cuda")
-    for variant in VARIANTS:
+    for variant, split in [(v, 1) for v in VARIANTS] + [(c, s) for c in _pv_gluon.CONFIGS for s in SPLITS]:
         out = torch.full((1, V, C), float("nan"), device="cuda", dtype=torch.bfloat16).transpose(1, 2)
         lse_g.fill_(float("nan"))
-        launch = lambda i: _pv_gluon.pv_gluon(vvs[i], ps[i], mt, lt, out, lse_g, V, bound["f0"],   # noqa: E731
-                                              bound["R"], variant)
+        part = torch.full((split, rows, C), float("nan"), device="cuda") if split > 1 else lse_g
+
+        def launch(i, variant=variant, split=split, out=out, part=part):
+            _pv_gluon.pv_gluon(vvs[i], ps[i], mt, lt, out, lse_g, part, V, bound["f0"], bound["R"], variant, split)
+            if split > 1:
+                _chunked.pv_reduce(part, out, rows, bound["f0"], bound["R"], V, split)
         try:
             launch(0)
             torch.cuda.synchronize()
-            rec.append({"impl": "gluon", "variant": list(variant), "err": err(out[0].t()),
+            rec.append({"impl": "gluon", "variant": list(variant), "split": split, "err": err(out[0].t()),
                         "lse_max_diff": (lse_g[0] - lse[:V]).abs().max().item(),
                         "max_diff_to_library": (out[0].t().float() - lib.float()).abs().max().item(),
                         "ms": _time(launch, reps)})
         except Exception as exc:   # a variant that does not build or run on this card: reported, not fatal
-            rec.append({"impl": "gluon", "variant": list(variant), "error": f"{type(exc).__name__}: {exc}"[:500]})
+            rec.append({"impl": "gluon", "variant": list(variant), "split": split,
+                        "error": f"{type(exc).__name__}: {exc}"[:500]})
     for r in rec:
         if "gbps_rw" in r:
             r["gbps_rw"] /= r["ms"]
@@ -184,7 +199,8 @@ def main():
     ap.add_argument("--out", help="JSON file for the records")
     a = ap.parse_args()
     if a.compile_only:
-        rec = [compile_report(v) for v in VARIANTS]
+        rec = [compile_report(v) for v in VARIANTS] + [compile_report(c, s) for c in _pv_gluon.CONFIGS
+                                                       for s in SPLITS]
     else:
         if a.lib_pick:
             _chunked._pv_fwd.configs = [c for c in _chunked._pv_fwd.configs if c.kwargs.get("TMA") and (

@@ -256,7 +256,7 @@ def test_pv_gemm_splits_the_depth_without_losing_keys(V, dtype):
 @pytest.mark.parametrize("pv", ["gemm", "gluon"])
 def test_pv_options_reject_what_they_cannot_run(pv):
     """pv names the PV step; "gemm" and "gluon" need the fused path on channels-last inputs with out in q's dtype,
-    and "gluon" a Hopper GPU, half inputs and Cv a multiple of 256: each refusal says which."""
+    and "gluon" a Hopper GPU, half inputs and Cv a multiple of 128: each refusal says which."""
     q, k, v, grad = _inputs(2, 16, 16, 7)
     cq, ck, cv = _channels_last(q, k, v, grad, "transposed")[:3]
     with pytest.raises(ValueError, match="pv must be"):
@@ -722,6 +722,56 @@ def test_pv_split_fills_the_gpu_only_where_chunks_are_short():
     assert _chunked.pv_split(4096, 1024, 1, 132) == 1           # 128 blocks: 97 %, and 2 splits would be 16 MiB
 
 
+def test_gluon_plan_fills_the_gpu_with_the_fewest_splits():
+    """_pv_gluon.plan at AniFormer's chunks on 132 SMs (B·T = 6): at V = 6,890 (3,456- and 4,224-row chunks) the
+    256-channel config unsplit at C = 1,024 (108 and 132 programs) and the 128-channel one at C = 512 (the wide one
+    would make 54 and 66, and its split's partials exceed PV_SPLIT_BYTES at 4,224 rows); at V = 27,554 (1,152 rows)
+    three key-range splits of the wide config at C = 1,024 (108 programs, against 72 with the narrow one unsplit)
+    and of the narrow one at C = 512. No plan fills less of the GPU than any config unsplit, and a config's
+    BLOCK_CV always divides Cv."""
+    wide, narrow = _pv_gluon.CONFIGS
+    assert wide[2] == 256 and narrow[2] == 128
+    assert _pv_gluon.plan(3456, 1024, 132) == (wide, 1)
+    assert _pv_gluon.plan(4224, 1024, 132) == (wide, 1)
+    assert _pv_gluon.plan(3456, 512, 132) == (narrow, 1)     # the wide one split in two ties: fewer splits win
+    assert _pv_gluon.plan(4224, 512, 132) == (narrow, 1)
+    assert _pv_gluon.plan(1152, 1024, 132) == (wide, 3)
+    assert _pv_gluon.plan(1152, 512, 132) == (narrow, 3)
+    assert _pv_gluon.plan(512, 384, 132)[0] == narrow        # 384 channels: only the 128-channel tile divides
+    for rows in (128, 1152, 3456, 4224, 6912):
+        for cv in (128, 256, 512, 1024):
+            config, split = _pv_gluon.plan(rows, cv, 132)
+            assert cv % config[2] == 0
+            fill = _chunked.wave_fill(-(-rows // config[0]) * (cv // config[2]) * split, 132)
+            assert all(fill >= _chunked.wave_fill(-(-rows // c[0]) * (cv // c[2]), 132)
+                       for c in _pv_gluon.CONFIGS if cv % c[2] == 0), (rows, cv)
+
+
+@pytest.mark.skipif(_pv_gluon.gluon is None, reason="this triton has no Gluon for Hopper")
+@pytest.mark.parametrize("nt,split", [(54, 1), (55, 1), (54, 3), (55, 4), (9, 4), (1, 4), (5, 4)])
+def test_gluon_launch_covers_every_tile_once(nt, split):
+    """_pv_gluon.launch_args (no launch: shapes only): split s of the grid's third axis sums the statistics tiles
+    s * per .. min(nt, (s + 1) * per), which together are each tile exactly once (splits past the end sum none and
+    store zero partials), and UNROLL divides every split's step count (the kernel's loop has no remainder: a step
+    past its split's end would wait for a load never issued)."""
+    config = _pv_gluon.CONFIGS[0]
+    rows, vp, V, cv = 256, nt * _chunked.STAT_TILE, nt * _chunked.STAT_TILE - 5, 256
+    vg = torch.empty(1, V, cv, dtype=torch.bfloat16).transpose(1, 2)
+    p = torch.empty(rows, vp, dtype=torch.bfloat16)
+    mt = torch.empty(rows, nt)
+    lse = torch.empty(1, V)
+    grid, args, kwargs = _pv_gluon.launch_args(vg, p, mt, mt, vg, lse, lse, V, 0, _chunked._round_up(V, 128),
+                                               config, split)
+    assert grid == (cv // config[2], rows // config[0], split)
+    per = dict(zip(_pv_gluon._pv_fwd_gluon.arg_names, args))["per"]
+    covered = [t for s in range(split) for t in range(s * per, min(nt, (s + 1) * per))]
+    assert covered == list(range(nt))
+    steps = _chunked.STAT_TILE // config[1]
+    for s in range(split):
+        assert max(0, min(per, nt - s * per)) * steps % kwargs["UNROLL"] == 0
+    assert kwargs["SPLIT"] == split and kwargs["UNROLL"] in (2, 4)
+
+
 def _close(a, b, tol):
     """a (any dtype) against the float64 b: |a - b| <= tol * (|b| + max(max|b|, 1)); the floor of 1 is the scale of
     the unit-variance data (at V = 1, dq and dk are 0 up to rounding of terms of that size)."""
@@ -777,6 +827,29 @@ def test_gpu_pv_options_error_within_twice_plain(C, V, logit_std, dtype, layout,
         pytest.skip(f"pv='gluon': {_pv_gluon.supported(args[0], args[2])[1]}")
     with _poisoned():
         got = _chunked.chunked_forward(*args, 1.0, fused=True, pv=pv)
+    want = _ref64(q, k, v, grad, 1.0)
+    plain = _plain(q, k, v, grad, 1.0)
+    for name, a, b, p in zip(NAMES, got, want, plain):
+        assert torch.isfinite(a).all(), name
+        assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("V", [37, 3889])
+@pytest.mark.parametrize("split", [1, 3])
+@pytest.mark.parametrize("config", range(len(_pv_gluon.CONFIGS)), ids=lambda i: f"cv{_pv_gluon.CONFIGS[i][2]}")
+def test_gpu_pv_gluon_each_config_and_split(config, split, V, monkeypatch):
+    """Each of the Gluon PV kernel's configs, unsplit and with its key range split in three (float32 partials,
+    then _pv_reduce; at V = 37 two of the splits sum no tiles), forced on a chunked forward at C = 512, B = 3
+    (chunks span elements), logits to the hundreds, bf16: out and lse within 2x plain PyTorch's error, every element
+    of the poisoned outputs written."""
+    q, k, v, grad = _inputs(3, 512, 512, V, dtype=torch.bfloat16, device="cuda", logit_std=100.0, seed=V + split)
+    args = _channels_last(q, k, v, grad, "transposed")[:3]
+    if not _pv_gluon.supported(args[0], args[2])[0]:
+        pytest.skip(f"pv='gluon': {_pv_gluon.supported(args[0], args[2])[1]}")
+    monkeypatch.setattr(_pv_gluon, "CONFIGS", (_pv_gluon.CONFIGS[config],))
+    with _poisoned():
+        got = _chunked.chunked_forward(*args, 1.0, fused=True, pv="gluon", split=split)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):

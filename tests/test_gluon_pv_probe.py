@@ -1,6 +1,7 @@
 """The library's Gluon PV kernel (aniformer_kernels/triton/_pv_gluon.py, pv="gluon"), as bench/gluon_pv_probe.py
 builds its variants, compiled for sm_90 on the CPU (its GPU check and timing run on the
-device): every variant builds within the H100's shared memory and registers, keeps wgmmas in flight (the
+device): every variant (and each library config with its key range split) builds within the H100's shared memory and
+registers, keeps wgmmas in flight (the
 library's TMA P_IN_A configs are serialised by ptxas) and has no loop that writes a register an in-flight wgmma
 still reads (tests/sass_hazards.py)."""
 
@@ -27,9 +28,13 @@ def test_gluon_pv_probe_builds_for_sm90_without_hazards():
                        capture_output=True, text=True, env=env, timeout=900, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     recs = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
-    assert len(recs) == 5, r.stdout
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    import gluon_pv_probe as probe
+    from aniformer_kernels.triton import _pv_gluon
+    assert len(recs) == len(probe.VARIANTS) + len(_pv_gluon.CONFIGS) * len(probe.SPLITS), r.stdout
+    assert {r["split"] for r in recs} == {1, *probe.SPLITS}
     for rec in recs:
-        unroll = rec["variant"][4]
+        unroll = rec["unroll"]
         assert rec["wgmma_hazards"] == 0, rec
         assert rec["spill_bytes"] == 0 and rec["shared"] <= 227 * 1024, rec
         # one 64-key step is four m64n256k16 wgmmas; with two or more steps per iteration two steps overlap

@@ -111,22 +111,24 @@ PV_MAX_SPLIT = 4
 PV_SPLIT_BYTES = 16 * 2**20
 
 
-def pv_split(rows: int, Cv: int, g: int, sms: int) -> int:
-    """Key-range splits of the fused forward's PV kernel for a chunk of ``rows`` query rows and ``g`` batch
-    elements on ``sms`` multiprocessors. The kernel's output blocks (counted at 128 x 128, rows x channels, one
-    program per SM) are few when the workspace bound leaves few rows per chunk: at V = 27,554, C = 1,024 (1,152
-    rows) 72 blocks for an H100's 132 SMs, and `_pv_fwd` ran at ~161 TFLOP/s there against 408 at V = 6,890 (ninth
-    session's profile). Splitting each block's keys over s programs fills (blocks * s) / (waves * sms) of the
-    GPU; the smallest s <= PV_MAX_SPLIT with the best fill is taken when it beats no split by 25 % (at V = 6,890,
-    C = 512, 108 blocks fill 82 % at every s: no split), within PV_SPLIT_BYTES of partials."""
-    blocks = triton.cdiv(rows, 128) * triton.cdiv(Cv, 128) * g
-    cap = max(1, min(PV_MAX_SPLIT, PV_SPLIT_BYTES // (g * rows * Cv * 4)))
+def wave_fill(programs: int, sms: int) -> float:
+    """The share of ``sms`` multiprocessors (one program each) that ``programs`` keep busy over their waves."""
+    return programs / (triton.cdiv(programs, sms) * sms)
 
-    def fill(s):
-        n = blocks * s
-        return n / (triton.cdiv(n, sms) * sms)
-    best = max(range(1, cap + 1), key=lambda s: (fill(s), -s))
-    return best if fill(best) >= 1.25 * fill(1) else 1
+
+def pv_split(rows: int, Cv: int, g: int, sms: int, block_m: int = 128, block_cv: int = 128) -> int:
+    """Key-range splits of the fused forward's PV kernel for a chunk of ``rows`` query rows and ``g`` batch
+    elements on ``sms`` multiprocessors. The kernel's output blocks (counted at block_m x block_cv, rows x
+    channels, one program per SM; 128 x 128 for the Triton kernel, the smallest tile it ran one per SM) are few when
+    the workspace bound leaves few rows per chunk: at V = 27,554, C = 1,024 (1,152 rows) 72 blocks for an H100's
+    132 SMs, and `_pv_fwd` ran at ~161 TFLOP/s there against 408 at V = 6,890 (ninth session's profile).
+    Splitting each block's keys over s programs fills (blocks * s) / (waves * sms) of the GPU
+    (:func:`wave_fill`); the smallest s <= PV_MAX_SPLIT with the best fill is taken when it beats no split by 25 %
+    (at V = 6,890, C = 512, 108 blocks fill 82 % at every s: no split), within PV_SPLIT_BYTES of partials."""
+    blocks = triton.cdiv(rows, block_m) * triton.cdiv(Cv, block_cv) * g
+    cap = max(1, min(PV_MAX_SPLIT, PV_SPLIT_BYTES // (g * rows * Cv * 4)))
+    best = max(range(1, cap + 1), key=lambda s: (wave_fill(blocks * s, sms), -s))
+    return best if wave_fill(blocks * best, sms) >= 1.25 * wave_fill(blocks, sms) else 1
 
 
 def _stat_tiles(Vp: int) -> int:
@@ -759,6 +761,14 @@ def _pv_reduce(PART, OUT, rows, f0, R, V, so_b, so_c, so_v, CV: tl.constexpr, SP
     tl.store(dst, tot.to(OUT.dtype.element_ty), mask=m)
 
 
+def pv_reduce(part: torch.Tensor, out: torch.Tensor, rows: int, f0: int, R: int, V: int, split: int) -> None:
+    """:func:`_pv_reduce` of a chunk's ``split`` float32 partials ``part`` (at least split * rows * Cv elements)
+    into ``out`` (g, Cv, V), any strides: 32-row x 128-channel programs (4 warps)."""
+    Cv = out.shape[1]
+    _pv_reduce[(triton.cdiv(rows, 32), triton.cdiv(Cv, 128))](
+        part, out, rows, f0, R, V, *out.stride(), CV=Cv, SPLIT=split, BLOCK_R=32, BLOCK_CV=128, num_warps=4)
+
+
 @triton.jit
 def _pv_normalise(P, MT, LT, LSE, V, Vp, rows, f0, R, sp_r, st_r, n_tiles, TILE: tl.constexpr,
                   BLOCK_R: tl.constexpr, TILES: tl.constexpr):
@@ -1045,14 +1055,15 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     before the exponential, as plain PyTorch does. ``fused`` (default :func:`fused_scores`): per chunk one Triton
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
     out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
-    ``split`` forces the PV kernel's key-range splits per chunk (default :func:`pv_split`, 1 on the CPU; tests).
+    ``split`` forces the PV step's key-range splits per chunk (default :func:`pv_split`, or :func:`._pv_gluon.plan`
+    for ``pv="gluon"``; 1 on the CPU; tests).
     ``out_dtype`` (default q's): the output's dtype, written from the float32 accumulation without passing through
     q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
     ``"kernel"`` (default) :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gemm"``
     rescales P' into P in place (:func:`_pv_normalise`, a memory-bound pass) and multiplies with cuBLAS
     (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out);
     ``"gluon"`` runs :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half
-    dtypes, Cv a multiple of 256). Both need channels-last inputs and out in q's dtype; a request that cannot be
+    dtypes, Cv a multiple of 128). Both need channels-last inputs and out in q's dtype; a request that cannot be
     met raises ValueError.
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
@@ -1166,20 +1177,24 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
                     pv_gemm(p[r0:r1], vg[b].t(), ob[b].t()[i0:i0 + r1 - r0])
                 continue
             if pv == "gluon":    # channels-last, Hopper, TMA-ready (checked by the caller)
-                _pv_gluon.pv_gluon(vg, p, mt, lt, ob, lb, V, f0, R)
-                continue
-            sp = split or (pv_split(rows, Cv, 1, sms) if sms else 1)
+                config, sp = _pv_gluon.plan(rows, Cv, sms)
+                sp = split or sp
+            else:
+                sp = split or (pv_split(rows, Cv, 1, sms) if sms else 1)
             if sp > 1 and (part is None or part.numel() < sp * rows * Cv):
                 del part
                 part = torch.empty(sp * rows * Cv, dtype=torch.float32, device=q.device)
             # (PART is not read unless SPLIT > 1: lse stands in for it.)
-            _pv_fwd[_grid_2d(Cv, rows, sp, "BLOCK_CV", "BLOCK_M")](
-                vg, p, mt, lt, ob, lb, lse if sp == 1 else part, V, Vp, Vk, rows, f0, R, *vg.stride(),
-                p.stride(0), mt.stride(0), *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE,
-                SPLIT=sp, CL=cl, TMA_OK=tma)
+            dst = lse if sp == 1 else part
+            if pv == "gluon":
+                _pv_gluon.pv_gluon(vg, p, mt, lt, ob, lb, dst, V, f0, R, config, sp)
+            else:
+                _pv_fwd[_grid_2d(Cv, rows, sp, "BLOCK_CV", "BLOCK_M")](
+                    vg, p, mt, lt, ob, lb, dst, V, Vp, Vk, rows, f0, R, *vg.stride(), p.stride(0), mt.stride(0),
+                    *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, SPLIT=sp, CL=cl,
+                    TMA_OK=tma)
             if sp > 1:
-                _pv_reduce[(triton.cdiv(rows, 32), triton.cdiv(Cv, 128))](
-                    part, ob, rows, f0, R, V, *ob.stride(), CV=Cv, SPLIT=sp, BLOCK_R=32, BLOCK_CV=128, num_warps=4)
+                pv_reduce(part, ob, rows, f0, R, V, sp)
         del qg, kg, vg
 
 

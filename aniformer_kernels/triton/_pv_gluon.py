@@ -6,15 +6,17 @@ race-free two-MMA loop of :func:`._chunked._pv_fwd` is serialised by ptxas in it
 waits by hand. On one H200 chunk (V = 6,890, C = 1,024, bf16; bench/gluon_pv_probe.py, twenty-third session) this
 loop ran at 499 TFLOP/s against the Triton kernel's 334, with the same error against float64.
 
-Math (as :func:`._chunked._pv_fwd`, SPLIT = 1, channels-last): for the chunk's packed rows r (query row
+Math (as :func:`._chunked._pv_fwd`, channels-last): for the chunk's packed rows r (query row
 i = (f0 + r) % R of element b = (f0 + r) // R) and output channels c,
 
     lse[r] = M + log sum_t l[r, t] exp(m[r, t] - M),  M = max_t m[r, t]
     out[b, c, i] = sum_t exp(m[r, t] - lse[r]) * sum_{j in tile t} P'[r, j] v[b, c, j]
 
 from P' (rows, Vp) and the tile statistics m, l (rows, n_tiles) that ``_scores_fwd`` wrote. Grid
-(CV / BLOCK_CV, cdiv(rows, BLOCK_M)); BLOCK_M divides the packed row block, so a program's rows belong to one
-element. Numerics: P = P' * exp(m - lse) in float32, rounded to the input dtype (the Triton kernel's and the GEMM
+(CV / BLOCK_CV, cdiv(rows, BLOCK_M), SPLIT); BLOCK_M divides the packed row block, so a program's rows belong to
+one element. SPLIT > 1 (a chunk with too few output blocks for the GPU, :func:`plan`): program (c, r, s) sums the
+statistics tiles s * per .. (s + 1) * per only and stores its float32 block in PART (SPLIT, rows, CV), which
+``_chunked._pv_reduce`` adds up into out, as for the Triton kernel's split. Numerics: P = P' * exp(m - lse) in float32, rounded to the input dtype (the Triton kernel's and the GEMM
 path's rounding), accumulated in float32 by wgmma with P from registers and v from shared memory, one rounding to
 the output dtype; lse in float32.
 
@@ -39,9 +41,12 @@ try:
 except ImportError:        # a Triton without Gluon for Hopper: pv="gluon" is then unavailable (see supported)
     gluon = None
 
-#: (BLOCK_M, BLOCK_K, BLOCK_CV, NUM_BUF, UNROLL, num_warps): the fastest of the probe's five variants on the H200
-#: (499 TFLOP/s; 192 KB of shared memory). UNROLL is lowered to a divisor of the step count (see pv_gluon).
-CONFIG = (128, 64, 256, 4, 4, 8)
+#: (BLOCK_M, BLOCK_K, BLOCK_CV, NUM_BUF, UNROLL, num_warps), widest first; :func:`plan` picks one per chunk. The
+#: first is the fastest of the probe's five variants on the H200 (499 TFLOP/s at C = 1,024; 192 KB of shared
+#: memory); the second, with half the channels per program (the same 192 KB in six buffers), gives a chunk twice
+#: the programs: at C = 512, V = 6,890 the first makes 54-66 for 132 SMs, and its split would need more than
+#: PV_SPLIT_BYTES of partials. UNROLL is lowered to a divisor of every split's step count (see launch_args).
+CONFIGS = ((128, 64, 256, 4, 4, 8), (128, 64, 128, 6, 4, 8))
 
 
 def supported(q: torch.Tensor, v: torch.Tensor, p: Optional[torch.Tensor] = None) -> Tuple[bool, str]:
@@ -53,8 +58,9 @@ def supported(q: torch.Tensor, v: torch.Tensor, p: Optional[torch.Tensor] = None
         return False, "it needs a Hopper GPU (compute capability 9.0: wgmma)"
     if q.dtype not in (torch.bfloat16, torch.float16):
         return False, f"it needs bf16 or fp16 inputs, got {q.dtype}"
-    if v.shape[1] % CONFIG[2]:
-        return False, f"it needs the value channels Cv to be a multiple of {CONFIG[2]}, got {v.shape[1]}"
+    narrowest = min(c[2] for c in CONFIGS)
+    if v.shape[1] % narrowest:
+        return False, f"it needs the value channels Cv to be a multiple of {narrowest}, got {v.shape[1]}"
     if not _chunked._use_tma(v, *(() if p is None else (p,))):
         return False, "it needs TMA-ready operands (16-byte aligned start and row stride)"
     return True, ""
@@ -66,31 +72,40 @@ if gluon is not None:
     _tma_load = getattr(tma, "async_load", None) or tma.async_copy_global_to_shared
 
     @gluon.jit
-    def _refill(pd, vd, p_s, v_s, bars, r0, c0, s, n_steps, BLOCK_K: gl.constexpr, NUM_BUF: gl.constexpr):
-        """Step s's P' and v tiles into buffer s % NUM_BUF (whose step s - NUM_BUF's MMA has been waited for), if
-        s < n_steps."""
+    def _refill(pd, vd, p_s, v_s, bars, r0, c0, k0, s, n_steps, BLOCK_K: gl.constexpr, NUM_BUF: gl.constexpr):
+        """Step s's P' and v tiles (keys k0 + s * BLOCK_K ..) into buffer s % NUM_BUF (whose step s - NUM_BUF's
+        MMA has been waited for), if s < n_steps."""
         _barrier()   # every warp is past its register loads of that buffer
         if s < n_steps:
             nb = s % NUM_BUF
             mbarrier.expect(bars.index(nb), pd.block_type.nbytes + vd.block_type.nbytes)
-            _tma_load(pd, [r0, s * BLOCK_K], bars.index(nb), p_s.index(nb))
-            _tma_load(vd, [s * BLOCK_K, c0], bars.index(nb), v_s.index(nb))
+            _tma_load(pd, [r0, k0 + s * BLOCK_K], bars.index(nb), p_s.index(nb))
+            _tma_load(vd, [k0 + s * BLOCK_K, c0], bars.index(nb), v_s.index(nb))
 
     @gluon.jit
-    def _pv_fwd_gluon(VV, P, MT, LT, OUT, LSE, V, Vp, rows, f0, R, sv_b, sv_v, sp_r, st_r, so_b, so_v, n_tiles,
-                      n_steps, CV: gl.constexpr, TILE: gl.constexpr, BLOCK_M: gl.constexpr,
+    def _pv_fwd_gluon(VV, P, MT, LT, OUT, LSE, PART, V, Vp, rows, f0, R, sv_b, sv_v, sp_r, st_r, so_b, so_v,
+                      n_tiles, per, CV: gl.constexpr, TILE: gl.constexpr, BLOCK_M: gl.constexpr,
                       BLOCK_K: gl.constexpr, BLOCK_CV: gl.constexpr, NUM_BUF: gl.constexpr,
-                      UNROLL: gl.constexpr, P_LAYOUT: gl.constexpr, V_LAYOUT: gl.constexpr,
-                      num_warps: gl.constexpr):
+                      UNROLL: gl.constexpr, SPLIT: gl.constexpr, P_LAYOUT: gl.constexpr,
+                      V_LAYOUT: gl.constexpr, num_warps: gl.constexpr):
         # VV: v channels-last, element b's (V, CV) rows at VV + b * sv_b, row stride sv_v; P: P' (rows, Vp), row
         # stride sp_r; MT, LT: (rows, n_tiles) float32, row stride st_r; OUT: out channels-last, element b's rows at
-        # OUT + b * so_b, row stride so_v; LSE (g, V) float32. n_steps = Vp / BLOCK_K, a multiple of UNROLL.
+        # OUT + b * so_b, row stride so_v; LSE (g, V) float32; PART (SPLIT, rows, CV) float32 (read only when
+        # SPLIT > 1). per: statistics tiles per split; each split's tile count times TILE / BLOCK_K is a multiple
+        # of UNROLL (launch_args).
         gl.static_assert(TILE % BLOCK_K == 0)   # a step's keys share one statistics tile
         dtype: gl.constexpr = P.dtype.element_ty
         r0 = gl.program_id(1) * BLOCK_M
         c0 = gl.program_id(0) * BLOCK_CV
+        split = gl.program_id(2)
         b = (f0 + r0) // R                      # the block's element and its first query row
         i = f0 + r0 - b * R
+        # The split's statistics tiles t_lo .. t_lo + n_my, as whole tiles of TILE // BLOCK_K steps: where Vp is
+        # an odd number of BLOCK_K steps the last tile's second step lies past Vp, and its tiles load as zeros
+        # (outside both descriptors), adding 0.
+        t_lo = split * per
+        n_steps = gl.minimum(gl.maximum(n_tiles - t_lo, 0), per) * (TILE // BLOCK_K)
+        k0 = t_lo * TILE
         pd = tma.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, BLOCK_K],
                                         layout=P_LAYOUT)
         vd = tma.make_tensor_descriptor(VV + b.to(gl.int64) * sv_b, shape=[V, CV], strides=[sv_v, 1],
@@ -107,14 +122,15 @@ if gluon is not None:
         for s in gl.static_range(NUM_BUF):   # steps 0 .. NUM_BUF - 1 in flight while lse forms
             if s < n_steps:
                 mbarrier.expect(bars.index(s), pd.block_type.nbytes + vd.block_type.nbytes)
-                _tma_load(pd, [r0, s * BLOCK_K], bars.index(s), p_s.index(s))
-                _tma_load(vd, [s * BLOCK_K, c0], bars.index(s), v_s.index(s))
+                _tma_load(pd, [r0, k0 + s * BLOCK_K], bars.index(s), p_s.index(s))
+                _tma_load(vd, [k0 + s * BLOCK_K, c0], bars.index(s), v_s.index(s))
         offs_r = r0 + gl.arange(0, BLOCK_M, layout=row_l)
         m_r = offs_r < rows
         st = MT + offs_r.to(gl.int64) * st_r
         lt = LT + offs_r.to(gl.int64) * st_r
-        # lse from the statistics, straight in P's row layout, as _chunked._row_lse forms it (a Triton helper, which
-        # a Gluon kernel cannot call); rows past the chunk get 0 (their alpha is then 0)
+        # lse from all the statistics (every split needs the row's whole sum), straight in P's row layout, as
+        # _chunked._row_lse forms it (a Triton helper, which a Gluon kernel cannot call); rows past the chunk get 0
+        # (their alpha is then 0)
         big = gl.full([BLOCK_M], float("-inf"), gl.float32, layout=row_l)
         for t in range(0, n_tiles):
             big = gl.maximum(big, gl.load(st + t, mask=m_r, other=0.0))
@@ -123,14 +139,14 @@ if gluon is not None:
             tot += gl.load(lt + t, mask=m_r, other=0.0) * gl.exp2(
                 (gl.load(st + t, mask=m_r, other=0.0) - big) * 1.4426950408889634)
         lse = big + gl.log(gl.where(m_r, tot, 1.0))
-        m_next = gl.load(st, mask=m_r, other=float("-inf"))
+        m_next = gl.load(st + t_lo, mask=m_r & (n_steps > 0), other=float("-inf"))
         acc = gl.zeros([BLOCK_M, BLOCK_CV], gl.float32, layout=mma)
         for jj in range(0, n_steps, UNROLL):
             for u in gl.static_range(UNROLL):
                 j = jj + u
                 buf = j % NUM_BUF
                 alpha = gl.exp2((m_next - lse) * 1.4426950408889634)
-                m_next = gl.load(st + ((j + 1) * BLOCK_K) // TILE, mask=m_r & (j + 1 < n_steps),
+                m_next = gl.load(st + t_lo + ((j + 1) * BLOCK_K) // TILE, mask=m_r & (j + 1 < n_steps),
                                  other=float("-inf"))
                 mbarrier.wait(bars.index(buf), (j // NUM_BUF) & 1)
                 p = p_s.index(buf).load(a_l)
@@ -138,46 +154,77 @@ if gluon is not None:
                 acc = warpgroup_mma(p, v_s.index(buf), acc, is_async=True)
                 if u > 0:   # retire step j - 1's MMA (its P registers and buffer); step j's stays in flight
                     acc, p_last = warpgroup_mma_wait(num_outstanding=1, deps=(acc, p_last))
-                    _refill(pd, vd, p_s, v_s, bars, r0, c0, j - 1 + NUM_BUF, n_steps, BLOCK_K, NUM_BUF)
+                    _refill(pd, vd, p_s, v_s, bars, r0, c0, k0, j - 1 + NUM_BUF, n_steps, BLOCK_K, NUM_BUF)
                 p_last = p
             acc, p_last = warpgroup_mma_wait(num_outstanding=0, deps=(acc, p_last))
-            _refill(pd, vd, p_s, v_s, bars, r0, c0, jj + UNROLL - 1 + NUM_BUF, n_steps, BLOCK_K, NUM_BUF)
+            _refill(pd, vd, p_s, v_s, bars, r0, c0, k0, jj + UNROLL - 1 + NUM_BUF, n_steps, BLOCK_K, NUM_BUF)
         for s in gl.static_range(NUM_BUF):
             mbarrier.invalidate(bars.index(s))
         offs_o = i + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(1, mma))
         offs_p = r0 + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(1, mma))
         offs_c = c0 + gl.arange(0, BLOCK_CV, layout=gl.SliceLayout(0, mma))
         valid = (offs_p < rows) & (offs_o < V)   # rows i >= V are the element's padding rows
-        gl.store(OUT + b.to(gl.int64) * so_b + offs_o.to(gl.int64)[:, None] * so_v + offs_c[None, :],
-                 acc.to(OUT.dtype.element_ty), mask=valid[:, None])
-        if gl.program_id(0) == 0:
+        if SPLIT > 1:   # the float32 block into PART[split]: (rows, CV) rows of CV floats
+            gl.store(PART + (split * rows + offs_p).to(gl.int64)[:, None] * CV + offs_c[None, :], acc,
+                     mask=valid[:, None])
+        else:
+            gl.store(OUT + b.to(gl.int64) * so_b + offs_o.to(gl.int64)[:, None] * so_v + offs_c[None, :],
+                     acc.to(OUT.dtype.element_ty), mask=valid[:, None])
+        if (gl.program_id(0) == 0) & (split == 0):
             offs_i = i + gl.arange(0, BLOCK_M, layout=row_l)
             gl.store(LSE + b.to(gl.int64) * V + offs_i, lse, mask=m_r & (offs_i < V))
 
 
-def launch_args(vg, p, mt, lt, ob, lb, V: int, f0: int, R: int, config=CONFIG):
+def plan(rows: int, Cv: int, sms: int):
+    """``(config, split)`` for a chunk of ``rows`` packed rows and ``Cv`` value channels on ``sms``
+    multiprocessors: per config of :data:`CONFIGS` whose BLOCK_CV divides Cv, the key-range split
+    ``_chunked.pv_split`` takes for its output blocks (each config runs one program per SM), and of those the
+    config whose programs fill the most of the GPU's waves (``_chunked.wave_fill``); on a tie the one with fewer
+    splits (a split writes and re-reads float32 partials through memory, where a narrower tile's extra P' reads
+    mostly come from L2), then the wider one (each P' tile read for more channels). At V = 6,890, B·T = 6 (chunks
+    of 3,456 and 4,224 rows, 132 SMs): the 256-channel config, unsplit, at C = 1,024; the 128-channel one at
+    C = 512; at V = 27,554 (1,152 rows) three splits of the 256-channel config at C = 1,024 and of the 128-channel
+    one at C = 512."""
+    from . import _chunked
+    best = None
+    for config in CONFIGS:
+        bm, bcv = config[0], config[2]
+        if Cv % bcv:
+            continue
+        split = _chunked.pv_split(rows, Cv, 1, sms, bm, bcv)
+        key = (_chunked.wave_fill(triton.cdiv(rows, bm) * (Cv // bcv) * split, sms), -split)
+        if best is None or key > best[0]:
+            best = (key, config, split)
+    return best[1], best[2]
+
+
+def launch_args(vg, p, mt, lt, ob, lb, part, V: int, f0: int, R: int, config, split: int = 1):
     """(grid, args, kwargs) of one :func:`_pv_fwd_gluon` launch: v ``vg`` (g, Cv, V) and out ``ob`` (g, Cv, V)
     channels-last (unit channel stride), the chunk's P' ``p`` (rows, Vp) and statistics ``mt``, ``lt``
-    (rows, n_tiles), lse ``lb`` (g, V). UNROLL drops to the largest of 4, 2, 1 dividing the step count."""
+    (rows, n_tiles), lse ``lb`` (g, V), ``part`` (split, rows, Cv) float32 when ``split`` > 1 (else any tensor:
+    not read). UNROLL drops to the largest of its value, halved, that divides every split's step count."""
     from . import _chunked
     bm, bk, bcv, nb, unroll, warps = config
     rows, Vp = p.shape
     Cv = vg.shape[1]
-    n_steps = triton.cdiv(Vp, bk)
-    while n_steps % unroll:
+    nt = mt.shape[1]
+    per = triton.cdiv(nt, split)
+    tiles = {t for t in (min(per, nt - s * per) for s in range(split)) if t > 0}   # the splits' tile counts
+    steps_per_tile = _chunked.STAT_TILE // bk
+    while unroll > 1 and any(t * steps_per_tile % unroll for t in tiles):
         unroll //= 2
     el = gl.bfloat16 if p.dtype == torch.bfloat16 else gl.float16
-    grid = (Cv // bcv, triton.cdiv(rows, bm))
-    args = (vg, p, mt, lt, ob, lb, V, Vp, rows, f0, R, vg.stride(0), vg.stride(2), p.stride(0), mt.stride(0),
-            ob.stride(0), ob.stride(2), mt.shape[1], n_steps)
+    grid = (Cv // bcv, triton.cdiv(rows, bm), split)
+    args = (vg, p, mt, lt, ob, lb, part, V, Vp, rows, f0, R, vg.stride(0), vg.stride(2), p.stride(0),
+            mt.stride(0), ob.stride(0), ob.stride(2), nt, per)
     kwargs = dict(CV=Cv, TILE=_chunked.STAT_TILE, BLOCK_M=bm, BLOCK_K=bk, BLOCK_CV=bcv, NUM_BUF=nb, UNROLL=unroll,
-                  P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
+                  SPLIT=split, P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
                   V_LAYOUT=gl.NVMMASharedLayout.get_default_for([bk, bcv], el), num_warps=warps)
     return grid, args, kwargs
 
 
-def pv_gluon(vg, p, mt, lt, ob, lb, V: int, f0: int, R: int, config=CONFIG) -> None:
-    """out rows and lse of one chunk by :func:`_pv_fwd_gluon` (arguments as :func:`launch_args`); the caller has
-    checked :func:`supported`."""
-    grid, args, kwargs = launch_args(vg, p, mt, lt, ob, lb, V, f0, R, config)
+def pv_gluon(vg, p, mt, lt, ob, lb, part, V: int, f0: int, R: int, config, split: int = 1) -> None:
+    """One chunk's out rows (or, with ``split`` > 1, its float32 partials in ``part``, for ``_pv_reduce``) and lse
+    by :func:`_pv_fwd_gluon` (arguments as :func:`launch_args`); the caller has checked :func:`supported`."""
+    grid, args, kwargs = launch_args(vg, p, mt, lt, ob, lb, part, V, f0, R, config, split)
     _pv_fwd_gluon[grid](*args, **kwargs)
