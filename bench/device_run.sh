@@ -36,6 +36,8 @@
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
 #   bash bench/device_run.sh probe    # ~9 min: the Gluon probe, mini's C = 1,024 and 512 attention sweeps, mini's
 #                                    #   GPU tests
+#   bash bench/device_run.sh pvmodel  # ~8 min: the graphed model and training step with the PV kernel, then with
+#                                    #   ANIFORMER_KERNELS_PV=gluon (issue 7's A/B of the Gluon PV step)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -45,7 +47,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -357,6 +359,15 @@ case "$phase" in
     step 130 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,chunked-cl-notma,scaled-half,scaled-half-cl,plain,plain-pad \
       --out "$R/attention_tf32.json" ;;
+  pvmodel)  # issue 7 with the Gluon PV step: inference at 6,890 and 27,554 and the training step at 6,890, graphed,
+    # bf16, with the Triton PV kernel and then with the Gluon one (ANIFORMER_KERNELS_PV, recorded in each record's
+    # kernel_env), one after the other on the same machine
+    for pv in kernel gluon; do
+      step 150 "model-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench model --V 6890,27554 --batch 2 \
+        --dtype bf16 --only lib-auto-graph --out "$R/model-pv-$pv"
+      step 90 "train-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench train --V 6890 --batch 2 --dtype bf16 \
+        --only lib-auto-graph --out "$R/train-pv-$pv"
+    done ;;
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
     gluon_probe 240 ;;
@@ -366,6 +377,6 @@ case "$phase" in
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

@@ -49,7 +49,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: Every record has these keys (None where not applicable), in this order in the JSON.
 RECORD_FIELDS = ("suite", "op", "impl", "kind", "dtype", "B", "T", "V", "C", "pass", "status", "reason", "ms",
                  "ms_per_frame", "tflops", "gbps", "ceiling_frac", "floor_ms_per_frame", "peak_mib", "base_mib",
-                 "err", "err_ok", "reps", "sets", "first_call_s", "detail", "gpu", "torch", "triton", "commit")
+                 "err", "err_ok", "reps", "sets", "first_call_s", "detail", "gpu", "torch", "triton", "commit",
+                 "kernel_env")
 
 #: Largest error, relative to max |reference| (float64), accepted per precision: op level, and the whole model
 #: (four encoders of convs, norms and attention compound the rounding). These catch a broken kernel; they do not
@@ -86,14 +87,21 @@ def _commit() -> str:
         return "unknown"
 
 
+#: Environment variables that change which kernels the library runs; a record carries those that are set.
+KERNEL_ENV = ("ANIFORMER_KERNELS_BACKEND", "ANIFORMER_KERNELS_PV")
+
+
 def environment(device: torch.device) -> Dict[str, str]:
-    """The fields every record carries: gpu, torch, triton, commit."""
+    """The fields every record carries: gpu, torch, triton, commit, and kernel_env (``NAME=value`` for each of
+    :data:`KERNEL_ENV` that is set, None if none is)."""
     try:
         import triton
         triton_version = triton.__version__
     except ImportError:
         triton_version = "not installed"
-    return {"gpu": device_name(device), "torch": torch.__version__, "triton": triton_version, "commit": _commit()}
+    kernel_env = " ".join(f"{n}={os.environ[n].strip()}" for n in KERNEL_ENV if os.environ.get(n, "").strip())
+    return {"gpu": device_name(device), "torch": torch.__version__, "triton": triton_version, "commit": _commit(),
+            "kernel_env": kernel_env or None}
 
 
 def l2_bytes(device: torch.device) -> int:
@@ -420,7 +428,8 @@ def markdown(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings:
              targets: Iterable[dict] = ()) -> str:
     lines = [f"# Benchmark `{suite}` — {env['gpu']}",
              "",
-             f"torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`. Ceilings measured in this run: "
+             f"torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`"
+             + (f", with `{env['kernel_env']}`" if env.get("kernel_env") else "") + ". Ceilings measured in this run: "
              + ", ".join(f"{k.replace('_', ' ')} {v:,.4g}" for k, v in ceilings.items()) + ".",
              "ms per frame = ms per call / (B·T) (one output mesh per frame). % = share of the measured ceiling "
              "(GEMM of the same precision for TFLOP/s, the copy for GB/s). err = max |out − float64 reference| / "
@@ -469,8 +478,8 @@ def summary_markdown(records: Sequence[dict], env: Dict[str, str]) -> str:
     """The headline table: per model case, ms per frame of each comparator and of the fastest library impl, the
     speed-ups over plain and over torch.compile, and peak memory (plain -> ours)."""
     comparators = ("plain", "plain-sdpa", "compile")
-    lines = [f"AniFormer, {env['gpu']}, torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`; "
-             "ms per output mesh (frame), median of "
+    lines = [f"AniFormer, {env['gpu']}, torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`"
+             + (f" with `{env['kernel_env']}`" if env.get("kernel_env") else "") + "; ms per output mesh (frame), median of "
              + ("perf_counter timings (CPU: a harness check, not a speed result)." if env["gpu"] == "cpu"
                 else "CUDA-event timings."), "",
              "| case | dtype | B | T | V | " + " | ".join(comparators)

@@ -14,6 +14,7 @@ memory bound at V = 27,554 in both layouts.
 import contextlib
 import gc
 import math
+import warnings
 import weakref
 
 import pytest
@@ -268,6 +269,41 @@ def test_pv_options_reject_what_they_cannot_run(pv):
     if pv == "gluon":   # the channels-last fused request itself: on this CPU tensor, no Hopper (or no Gluon)
         with pytest.raises(ValueError, match="pv='gluon': (it needs a Hopper|triton .* has no Gluon)"):
             _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="gluon")
+
+
+def test_pv_environment_variable_picks_the_step_where_it_can_run(monkeypatch):
+    """ANIFORMER_KERNELS_PV names the PV step of forwards whose caller names none: "gemm" runs _pv_normalise and
+    pv_gemm on channels-last fused inputs (the result as the kernel's); on channels-first inputs, or "gluon" without
+    a Hopper GPU, the kernel runs and a warning says why, once; an unknown name is an error naming the variable;
+    an explicit pv= is not overridden."""
+    q, k, v, grad = _inputs(2, 16, 16, 37)
+    cq, ck, cv = _channels_last(q, k, v, grad, "transposed")[:3]
+    want = _ref64(q, k, v, grad, 1.0)[:2]
+    steps = []
+    normalise, pv_kernel = _chunked.pv_normalise, _chunked._pv_fwd.run
+    monkeypatch.setattr(_chunked, "pv_normalise", lambda *a: (steps.append("gemm"), normalise(*a))[1])
+    monkeypatch.setattr(_chunked._pv_fwd, "run", lambda *a, **kw: (steps.append("kernel"), pv_kernel(*a, **kw))[1])
+    monkeypatch.setattr(_chunked, "_PV_ENV_SKIPPED", set())
+    monkeypatch.setenv(_chunked.PV_ENV, "gemm")
+    for name, a, b in zip(NAMES[:2], _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True), want):
+        _close(a, b, 1e-4)
+    assert steps == ["gemm"]
+    _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="kernel")
+    assert steps == ["gemm", "kernel"]
+    for inputs, env in (((q, k, v), "gemm"), ((cq, ck, cv), "gluon")):
+        monkeypatch.setenv(_chunked.PV_ENV, env)
+        steps.clear()
+        with pytest.warns(UserWarning, match=f"{_chunked.PV_ENV}={env}: not for this forward"):
+            got = _chunked.chunked_forward(*inputs, 1.0, fused=True)
+        assert steps == ["kernel"]
+        for name, a, b in zip(NAMES[:2], got, want):
+            _close(a, b, 1e-4)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")      # said once per reason
+            _chunked.chunked_forward(*inputs, 1.0, fused=True)
+    monkeypatch.setenv(_chunked.PV_ENV, "cublas")
+    with pytest.raises(ValueError, match=f"{_chunked.PV_ENV}='cublas': must be one of kernel, gemm, gluon"):
+        _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True)
 
 
 def test_two_pass_softmax(monkeypatch):

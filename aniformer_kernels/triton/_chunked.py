@@ -75,6 +75,8 @@ tensors (tests, under ``TRITON_INTERPRET=1``) the GEMMs are torch matmuls in flo
 from __future__ import annotations
 
 import functools
+import os
+import warnings
 from typing import Optional
 
 import torch
@@ -1043,10 +1045,50 @@ def _bwd_tiles(Vp: int):
     return 4096 // block, block
 
 
+#: The fused forward's PV steps (see :func:`chunked_forward`).
+PV_STEPS = ("kernel", "gemm", "gluon")
+#: Environment variable naming the PV step where the caller names none: for A/B runs of whole models (the model
+#: benchmark in one process with and without it, bench/device_run.sh), which reach this module through the op.
+PV_ENV = "ANIFORMER_KERNELS_PV"
+_PV_ENV_SKIPPED: set = set()
+
+
+def _pv_unmet(pv: str, q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torch.dtype) -> Optional[str]:
+    """Why the PV step ``pv`` cannot run this forward (None: it can)."""
+    if pv != "kernel" and not (fused and cl and od == q.dtype):
+        return (f"pv={pv!r} needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
+                f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
+    if pv == "gluon":
+        ok, why = _pv_gluon.supported(q, v)
+        if not ok:
+            return f"pv='gluon': {why}"
+    return None
+
+
+def default_pv(q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torch.dtype) -> str:
+    """The PV step of a forward whose caller names none: ``"kernel"``, the Triton PV kernel (the only step timed
+    faster than the others so far: bench/NOTES.md), unless ``ANIFORMER_KERNELS_PV`` names another. The variable is
+    a request for every forward of the process, so a forward it cannot run (channels-first inputs, the TF32 path's
+    float32 output, no Hopper for "gluon") keeps the kernel and says so once per reason; a name that is not a PV
+    step is an error."""
+    want = os.environ.get(PV_ENV, "").strip()
+    if not want:
+        return "kernel"
+    if want not in PV_STEPS:
+        raise ValueError(f"{PV_ENV}={want!r}: must be one of {', '.join(PV_STEPS)}")
+    why = _pv_unmet(want, q, v, fused, cl, od)
+    if why is None:
+        return want
+    if why not in _PV_ENV_SKIPPED:
+        _PV_ENV_SKIPPED.add(why)
+        warnings.warn(f"{PV_ENV}={want}: not for this forward ({why}); it runs the PV kernel")
+    return "kernel"
+
+
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
                     chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None,
                     fused: Optional[bool] = None, split: Optional[int] = None,
-                    out_dtype: Optional[torch.dtype] = None, pv: str = "kernel"):
+                    out_dtype: Optional[torch.dtype] = None, pv: Optional[str] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
     ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``, on the fused path to packed
@@ -1064,7 +1106,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out);
     ``"gluon"`` runs :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half
     dtypes, Cv a multiple of 128). Both need channels-last inputs and out in q's dtype; a request that cannot be
-    met raises ValueError.
+    met raises ValueError. ``None``: :func:`default_pv` (the kernel, or the step ``ANIFORMER_KERNELS_PV`` names
+    where it can run).
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
     channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
@@ -1077,15 +1120,13 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
     cl = all(channels_last(t) for t in (q, k, v))
     od = out_dtype or q.dtype
-    if pv not in ("kernel", "gemm", "gluon"):
+    if pv is None:
+        pv = default_pv(q, v, fused, cl, od)
+    if pv not in PV_STEPS:
         raise ValueError(f"pv must be 'kernel', 'gemm' or 'gluon', got {pv!r}")
-    if pv != "kernel" and not (fused and cl and od == q.dtype):
-        raise ValueError(f"pv={pv!r} needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
-                         f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
-    if pv == "gluon":
-        ok, why = _pv_gluon.supported(q, v)
-        if not ok:
-            raise ValueError(f"pv='gluon': {why}")
+    why = _pv_unmet(pv, q, v, fused, cl, od)
+    if why is not None:
+        raise ValueError(why)
     if cl:
         out = _empty_channels_last(B, Cv, V, q, od)      # (B, Cv, V), strides (V*Cv, 1, Cv)
     else:
