@@ -36,8 +36,9 @@
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
 #   bash bench/device_run.sh probe    # ~9 min: the Gluon probe, mini's C = 1,024 and 512 attention sweeps, mini's
 #                                    #   GPU tests
-#   bash bench/device_run.sh pvmodel  # ~8 min: the graphed model and training step with the PV kernel, then with
-#                                    #   ANIFORMER_KERNELS_PV=gluon (issue 7's A/B of the Gluon PV step)
+#   bash bench/device_run.sh pvmodel  # ~9 min: the graphed model and training step with the PV kernel, then with
+#                                    #   ANIFORMER_KERNELS_PV=gluon (issue 7's A/B of the Gluon PV step); the
+#                                    #   SPAdaIN forward's pipelined loops against plain loads
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -361,13 +362,15 @@ case "$phase" in
       --out "$R/attention_tf32.json" ;;
   pvmodel)  # issue 7 with the Gluon PV step: inference at 6,890 and 27,554 and the training step at 6,890, graphed,
     # bf16, with the Triton PV kernel and then with the Gluon one (ANIFORMER_KERNELS_PV, recorded in each record's
-    # kernel_env), one after the other on the same machine
+    # kernel_env), one after the other on the same machine; then the channels-last SPAdaIN forward with its
+    # pipelined chunk loops against plain loads (twenty-fourth session)
     for pv in kernel gluon; do
-      step 150 "model-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench model --V 6890,27554 --batch 2 \
+      step 130 "model-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench model --V 6890,27554 --batch 2 \
         --dtype bf16 --only lib-auto-graph --out "$R/model-pv-$pv"
-      step 90 "train-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench train --V 6890 --batch 2 --dtype bf16 \
+      step 80 "train-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench train --V 6890 --batch 2 --dtype bf16 \
         --only lib-auto-graph --out "$R/train-pv-$pv"
-    done ;;
+    done
+    step 100 spadain-loops python bench/spadain_gpu.py --layouts last --fwd-loops --out "$R/spadain-loops" ;;
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
     gluon_probe 240 ;;

@@ -4,15 +4,17 @@ and the stack (spill) bytes per thread. Run as a script, outside TRITON_INTERPRE
 kernels); prints JSON on its last line.
 
     python tests/ptx_loops.py fwd|bwd BLOCK_C BLOCK_V ACC_TILES(0|1) DUAL(0|1) [PHASE [NUM_WARPS [PARAMS]]]
-        -> {"loops": [[shfl, bar], ...], "regs": int, "spill_bytes": int}
+        -> {"loops": [[shfl, bar], ...], "loads": [[ld.global, cp.async], ...], "regs": int, "spill_bytes": int}
     python tests/ptx_loops.py plan fwd|bwd B C V SETS SMS [PARAMS]
         -> {"plan": [block_c, block_v, num_warps, phases, acc], "phases": {phase: {"regs", "spill_bytes"}}}
 
 The kernels are specialised as they are at run time on a channels-last bf16 x: unit channel strides (constexpr 1),
 16-divisible pointers, row strides and C; Cc = 3, ReLU on; by default phase 0 (whole rows), 8 warps and float32
 weights and condition (PARAMS ``fp32``, as AniFormer's modules hold them; ``bf16``: in x's dtype, as a caller of
-the functional op may pass them). ``plan`` takes the tiling the launcher chooses for a (B, C, V) channels-last
-bf16 x on a GPU of SMS multiprocessors (SETS parameter sets) and compiles every phase it launches.
+the functional op may pass them); the forward's loops pipelined as the launcher asks for the phase
+(``spadain._FWD_STAGES``; ``PTX_LOOPS_PLAIN=1`` in the environment: plain loads, for a before/after). ``plan``
+takes the tiling the launcher chooses for a (B, C, V) channels-last bf16 x on a GPU of SMS multiprocessors (SETS
+parameter sets) and compiles every phase it launches.
 """
 
 import json
@@ -44,8 +46,9 @@ def run_script(script: str, *args):
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def loop_counts(ptx: str):
-    """[shfl.sync, bar.sync] between each backward branch and its target label."""
+def loop_counts(ptx: str, ops=("shfl.sync", "bar.sync")):
+    """For each loop (the lines between a backward branch and its target label), how many of its lines hold each
+    of ``ops``: [shfl.sync, bar.sync] by default."""
     lines = ptx.splitlines()
     labels = {}
     for i, line in enumerate(lines):
@@ -57,7 +60,7 @@ def loop_counts(ptx: str):
         m = re.search(r"bra(?:\.uni)?\s+(\$L__BB\d+_\d+);", line)
         if m and m.group(1) in labels and labels[m.group(1)] < i:
             body = lines[labels[m.group(1)]:i]
-            loops.append([sum("shfl.sync" in x for x in body), sum("bar.sync" in x for x in body)])
+            loops.append([sum(op in x for x in body) for op in ops])
     return loops
 
 
@@ -107,6 +110,9 @@ def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool, phase: in
                   ACC_TILES=acc)
     if kind == "bwd":
         consts["CCP"] = 4
+    else:   # the loops' pipeline depths the launcher passes for this phase (PTX_LOOPS_PLAIN=1: none)
+        stages = (1, 1) if os.environ.get("PTX_LOOPS_PLAIN") == "1" else ts._FWD_STAGES[phase]
+        consts.update(STATS_STAGES=stages[0], APPLY_STAGES=stages[1])
     consts.update({n: 1 for n in names if n.startswith("s") and n.endswith("c") and n != "scc"})
     types = dict(pointers, eps="fp32")
     sig = {n: ("constexpr" if n in consts else types.get(n, "i32")) for n in names}
@@ -120,7 +126,8 @@ def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool, phase: in
         sys.exit(API_MISMATCH)
     k = triton.compile(src, target=GPUTarget("cuda", 90, 32), options={"num_warps": num_warps})
     regs, spill = resource_usage(k.asm["cubin"])
-    return {"loops": loop_counts(k.asm["ptx"]), "regs": regs, "spill_bytes": spill}
+    return {"loops": loop_counts(k.asm["ptx"]), "loads": loop_counts(k.asm["ptx"], ("ld.global", "cp.async")),
+            "regs": regs, "spill_bytes": spill}
 
 
 def plan(kind: str, B: int, C: int, V: int, sets: int, sms: int, params: str = "fp32") -> dict:

@@ -143,6 +143,46 @@ def test_acc_tiles_leave_no_cross_thread_reduction_in_the_chunk_loops(kind, dual
     assert counts[True] and all(shfl == 0 for shfl, _ in counts[True])
 
 
+@pytest.mark.parametrize("phase", [0, 1, 2])
+@pytest.mark.parametrize("dual", [False, True])
+def test_forward_chunk_loops_prefetch(dual, phase):
+    """The forward's chunk loops on channels-last x (ACC_TILES; each phase the launcher runs) are software-pipelined
+    in the sm_90 PTX: every load of a chunk goes through cp.async (issued chunks ahead), none is a plain global
+    load, which would leave one chunk in flight per program (see ``_FWD_STAGES``). Phase 0 has two chunk loops
+    (statistics, apply), phase 1 the statistics one, phase 2 the apply one after the loop over the slices'
+    partials, whose three plain loads (n, mean, M2) per slice stay plain."""
+    loads = _ptx_loops("fwd", 16, 128, 1, int(dual), phase)["loads"]
+    if phase == 2:
+        assert loads and loads[0] == [3, 0], loads
+        loads = loads[1:]
+    assert len(loads) == (2 if phase == 0 else 1), loads
+    for ld_global, cp_async in loads:
+        assert cp_async > 0 and ld_global == 0, loads
+
+
+@pytest.mark.parametrize("C", [512, 1024])
+@pytest.mark.parametrize("sets", [1, 2])
+def test_forward_launch_plans_prefetch_more_than_they_lose(sets, C, monkeypatch):
+    """The pipelined forward at AniFormer's shapes (B·T = 6, V = 6,890, channels-last bf16 x, float32 weights, 132
+    SMs), every phase the launcher runs, against the same phase with plain loads, both compiled for sm_90: no spills,
+    and chunks in flight per SM (8-warp programs per SM times the deepest loop's chunks ahead) at least the plain
+    build's (one chunk per program). A depth whose registers cost more programs than its lookahead gives back
+    fails here. (Triton 3.6, the device's: 2 / 1 / 3 / 2 programs per SM for one set and the dual at phase 0 and
+    at phase 2, as with plain loads; 3.9 loses a program in some phases, still with more chunks ahead.)"""
+    def per_sm(regs):
+        return 65536 // (-(-regs // 8) * 8 * 32 * 8)
+    monkeypatch.setenv("PTX_LOOPS_PLAIN", "1")
+    plain = _ptx_loops("plan", "fwd", 6, C, 6890, sets, 132, "fp32")
+    monkeypatch.setenv("PTX_LOOPS_PLAIN", "0")
+    piped = _ptx_loops("plan", "fwd", 6, C, 6890, sets, 132, "fp32")
+    assert piped["plan"] == plain["plan"] and piped["plan"][2] == 8, (plain, piped)
+    for phase, usage in piped["phases"].items():
+        assert usage["spill_bytes"] == 0, (phase, piped)
+        ahead = max(s - 1 for s in tri_spadain._FWD_STAGES[int(phase)])
+        assert ahead >= 1, phase
+        assert per_sm(usage["regs"]) * ahead >= per_sm(plain["phases"][phase]["regs"]), (phase, plain, piped)
+
+
 @pytest.mark.parametrize("C", [512, 1024])
 @pytest.mark.parametrize("sets", [1, 2])
 def test_backward_launch_plans_compile_without_spilling(sets, C):

@@ -79,6 +79,16 @@ _CL_WARPS = 8
 # spills at 4,096 (sm_90 ptxas). Channels-first rows walk V in 8,192-element chunks, too large for 2 (CCP + 2)
 # live tiles, and keep the per-chunk sums.
 _ACC_TILES = True
+# Software-pipelined chunk loops of the forward: (statistics loop, apply loop) num_stages per PHASE (tl.range: each
+# load of the loop goes through cp.async into shared memory, issued num_stages - 1 chunks ahead; 1: plain loads).
+# With plain loads a program has one chunk in flight: at the model's channels-last tiles (16 x 128, 8 warps, two
+# programs per SM) 8 KB per SM, which at ~0.8 us of memory latency caps the GPU near 1.4 TB/s (Little's law), about
+# the 1.7 TB/s the forward ran at (H200, C = 1,024, 0.150 ms; sm_90 PTX of its statistics loop: one 16-byte load per
+# thread per chunk, nothing ahead). The depths are the deepest at which triton 3.6's sm_90 build of each phase keeps
+# its programs per SM and does not spill (float32 weights, as the model holds them; registers before -> after:
+# phase 0 99 -> 128, dual 174 -> 168; phase 2 76 -> 80, dual 128 -> 128; apply at 3 stages spilled at phase 0).
+# The backward's loops stay plain: at 240-255 registers a stage more would spill. Unmeasured (twenty-fourth session).
+_FWD_STAGES = {0: (4, 2), 1: (4, 1), 2: (1, 3)}
 
 
 @triton.jit
@@ -161,7 +171,8 @@ def _merge_stats(PSTAT, b, NS, C, offs_c, cmask, BLOCK_C: tl.constexpr):
 def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, PSTAT, C, V, SLICE, NS,
                 sxb, sxc, sxv, scb, scc, scv, syb, syc, syv, eps,
                 CC: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr,
-                ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr, ACC_TILES: tl.constexpr):
+                ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr, ACC_TILES: tl.constexpr,
+                STATS_STAGES: tl.constexpr, APPLY_STAGES: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
     # Program (c, b, s) owns vertices [v0, v1) (PHASE 0: all of them; see _split_v).
@@ -194,7 +205,7 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
             t_n = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
             t_mean = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
             t_m2 = tl.zeros([BLOCK_C, BLOCK_V], tl.float32)
-            for start in range(v0, v1, BLOCK_V):
+            for start in tl.range(v0, v1, BLOCK_V, num_stages=STATS_STAGES):
                 offs_v = start + ar
                 m = cmask[:, None] & (offs_v < v1)[None, :]
                 x = tl.load(x_rows + offs_v[None, :] * sxv, mask=m, other=0.0).to(tl.float32)
@@ -225,7 +236,7 @@ def _fwd_kernel(X, COND, WG, BG, WB, BB, Y, WG2, BG2, WB2, BB2, Y2, MEAN, RSTD, 
             tl.store(base + 2 * C, m2, mask=cmask)
         else:
             rstd = 1.0 / tl.sqrt(m2 / vf + eps)
-            for start in range(v0, v1, BLOCK_V):
+            for start in tl.range(v0, v1, BLOCK_V, num_stages=APPLY_STAGES):
                 offs_v = start + ar
                 vmask = offs_v < v1
                 m = cmask[:, None] & vmask[None, :]
@@ -605,7 +616,8 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
             x, cond, *params[0], ys[0], *second, mean, rstd, pstat, C, V, length, ns,
             x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
             float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile, DUAL=dual,
-            PHASE=phase, ACC_TILES=acc, num_warps=num_warps)
+            PHASE=phase, ACC_TILES=acc, STATS_STAGES=_FWD_STAGES[phase][0], APPLY_STAGES=_FWD_STAGES[phase][1],
+            num_warps=num_warps)
     return (*ys, mean, rstd)
 
 
