@@ -38,7 +38,7 @@
 #                                    #   GPU tests
 #   bash bench/device_run.sh pvmodel  # ~9 min: the graphed model and training step with the PV kernel, then with
 #                                    #   ANIFORMER_KERNELS_PV=gluon (issue 7's A/B of the Gluon PV step); the
-#                                    #   SPAdaIN forward's pipelined loops against plain loads
+#                                    #   SPAdaIN ops' pipelined chunk loops against plain loads
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -362,7 +362,7 @@ case "$phase" in
       --out "$R/attention_tf32.json" ;;
   pvmodel)  # issue 7 with the Gluon PV step: inference at 6,890 and 27,554 and the training step at 6,890, graphed,
     # bf16, with the Triton PV kernel and then with the Gluon one (ANIFORMER_KERNELS_PV, recorded in each record's
-    # kernel_env), one after the other on the same machine; then the channels-last SPAdaIN forward with its
+    # kernel_env), one after the other on the same machine; then the channels-last SPAdaIN ops with their
     # pipelined chunk loops against plain loads (twenty-fourth session)
     for pv in kernel gluon; do
       step 130 "model-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench model --V 6890,27554 --batch 2 \
@@ -370,7 +370,7 @@ case "$phase" in
       step 80 "train-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench train --V 6890 --batch 2 --dtype bf16 \
         --only lib-auto-graph --out "$R/train-pv-$pv"
     done
-    step 100 spadain-loops python bench/spadain_gpu.py --layouts last --fwd-loops --out "$R/spadain-loops" ;;
+    step 100 spadain-loops python bench/spadain_gpu.py --layouts last --loops --out "$R/spadain-loops" ;;
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
     gluon_probe 240 ;;

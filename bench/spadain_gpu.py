@@ -25,8 +25,8 @@ Steps, in this order (each result is written to DIR as soon as it exists, so a r
    ops, per backend (outputs summed, so both variants pay the same extra add), errors vs the reference.
 6. ``--variants``: at C = 512, the Triton kernels with other register-tile limits and the CUDA kernels with each
    forced rows-per-block; at C = 256 and 1024, V = 6,890, bf16, the channels-last Triton tiles, channels per
-   program, ``_ACC_TILES`` and the forward's pipelined loops (``CL_VARIANTS``), single and dual op, as CUDA-graph
-   replays (for choosing the defaults). ``--fwd-loops``: of those only the default tile, pipelined and plain.
+   program, ``_ACC_TILES`` and the pipelined chunk loops (``CL_VARIANTS``), single and dual op, as CUDA-graph
+   replays (for choosing the defaults). ``--loops``: of those only the default tile, pipelined and plain.
 7. ``--tests``: the GPU tests of tests/test_spadain_kernels.py and tests/test_setup_build.py.
 
 Writes DIR/spadain_gpu.json (DIR defaults to bench/results/<gpu name>/) and prints a table last.
@@ -253,8 +253,8 @@ def run_tests(out: Path, timeout: int) -> dict:
 
 
 #: The channels-last Triton configurations ``--variants`` times: (elements per program, warps, channels per program
-#: (None: _cl_block_c's choice), _ACC_TILES, the forward's chunk loops: "pipelined" as _FWD_STAGES or "plain"
-#: loads); the first two are the default and the default with plain forward loops (``--fwd-loops``).
+#: (None: _cl_block_c's choice), _ACC_TILES, the chunk loops: "pipelined" as _FWD_STAGES and _BWD_DX_STAGES, or
+#: "plain" loads); the first two are the default and the default with plain loops (``--loops``).
 CL_VARIANTS = ((2048, 8, None, True, "pipelined"), (2048, 8, None, True, "plain"),
                (4096, 8, None, False, "pipelined"), (2048, 8, 32, True, "pipelined"), (1024, 8, 32, True, "pipelined"),
                (2048, 4, None, True, "pipelined"), (1024, 8, None, True, "pipelined"))
@@ -267,8 +267,8 @@ def main():
     ap.add_argument("--install", action="store_true")
     ap.add_argument("--tests", action="store_true")
     ap.add_argument("--variants", action="store_true", help="also time other Triton tile limits at C = 512")
-    ap.add_argument("--fwd-loops", action="store_true",
-                    help="of --variants only the channels-last default tile with pipelined and with plain forward "
+    ap.add_argument("--loops", action="store_true",
+                    help="of --variants only the channels-last default tile with pipelined and with plain chunk "
                          "loops (C = 256, 512, 1,024)")
     ap.add_argument("--tests-timeout", type=int, default=120)
     ap.add_argument("--layouts", default="first",
@@ -369,7 +369,7 @@ def main():
                     del sets
                     save()
         tri_spadain._MAX_TILE = default
-    if args.variants or args.fwd_loops:
+    if args.variants or args.loops:
         from aniformer_kernels.triton import spadain as tri_spadain
         # Channels-last tiles (elements per program, warps), V split as _split_v decides, device time (CUDA graphs),
         # bf16, B = 6, V = 6,890: the configurations behind _CL_TILE and _CL_WARPS (the sixth session's ptxas table:
@@ -380,9 +380,9 @@ def main():
         # shuffles / 62 barriers, 32 x 128 480 / 48, 64 x 64 400 / 88; seventh session), so it is swept too, and
         # so is _ACC_TILES (no shuffles in the chunk loop; spill-free for one set at 2,048 and 1,024, not 4,096). The
         # eighth session's run chose 2,048 / 8 with ACC_TILES (the default since); its neighbours are swept now.
-        # The forward's pipelined chunk loops (_FWD_STAGES, twenty-fourth session) against plain loads ("plain").
+        # The pipelined chunk loops (_FWD_STAGES, _BWD_DX_STAGES, twenty-fourth session) against plain loads.
         cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._cl_block_c, tri_spadain._ACC_TILES,
-                      tri_spadain._FWD_STAGES)
+                      tri_spadain._FWD_STAGES, tri_spadain._BWD_DX_STAGES)
         plain_loads = {phase: (1, 1) for phase in cl_default[4]}
         cl_variants = []
         result["triton_cl_variants"] = cl_variants
@@ -390,13 +390,14 @@ def main():
         for tile, warps, block_c, acc, stages in CL_VARIANTS if args.variants else CL_VARIANTS[:2]:
             tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._ACC_TILES = tile, warps, acc
             tri_spadain._cl_block_c = cl_default[2] if block_c is None else (lambda B, C, elt, sms, n=block_c: n)
-            tri_spadain._FWD_STAGES = cl_default[4] if stages == "pipelined" else plain_loads
+            piped = stages == "pipelined"
+            tri_spadain._FWD_STAGES, tri_spadain._BWD_DX_STAGES = cl_default[4:] if piped else (plain_loads, 1)
             for C in (256, 512, 1024):
                 B, V, dtype = 6, 6890, DTYPES["bf16"]
                 x_bytes = B * C * V * dtype.itemsize
                 sets, params = make_sets(B, C, V, dtype, max(2, math.ceil(3 * L2_BYTES / x_bytes)), layout="last",
                                          weights=torch.float32)
-                row = {"cl_tile": tile, "warps": warps, "block_c": block_c, "acc_tiles": acc, "fwd_loops": stages,
+                row = {"cl_tile": tile, "warps": warps, "block_c": block_c, "acc_tiles": acc, "loops": stages,
                        "C": C, "V": V,
                        "err": max(check("triton", *sets[0], params).values())}
                 row.update(time_case_graphs("triton", sets, params))
@@ -408,7 +409,7 @@ def main():
                 del sets
                 save()
         (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._cl_block_c, tri_spadain._ACC_TILES,
-         tri_spadain._FWD_STAGES) = cl_default
+         tri_spadain._FWD_STAGES, tri_spadain._BWD_DX_STAGES) = cl_default
     if args.variants:
         # The CUDA kernels' rows (channels) per block, forced, at C = 512 (0 = the heuristic the op uses).
         ext = cuda_spadain.load_extension()
@@ -477,7 +478,7 @@ def main():
         if "dual_fwd_graph_ms" in v:
             times += f", dual fwd {v['dual_fwd_graph_ms']:.3f} bwd {v['dual_bwd_graph_ms']:.3f} ms"
         print(f"triton channels-last tile {v['cl_tile']} warps {v['warps']} block_c {v['block_c']} acc_tiles "
-              f"{v['acc_tiles']} fwd loops {v['fwd_loops']} bf16 C={v['C']} V={v['V']}: {times} (device time) "
+              f"{v['acc_tiles']} loops {v['loops']} bf16 C={v['C']} V={v['V']}: {times} (device time) "
               f"err {v['err']:.1e}")
     for v in result.get("triton_tile_variants", []):
         print(f"triton max_tile {v['max_tile']} {v['dtype']} C={v['C']} V={v['V']}: fwd {v['fwd_ms']:.3f} ms "

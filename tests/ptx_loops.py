@@ -11,8 +11,8 @@ kernels); prints JSON on its last line.
 The kernels are specialised as they are at run time on a channels-last bf16 x: unit channel strides (constexpr 1),
 16-divisible pointers, row strides and C; Cc = 3, ReLU on; by default phase 0 (whole rows), 8 warps and float32
 weights and condition (PARAMS ``fp32``, as AniFormer's modules hold them; ``bf16``: in x's dtype, as a caller of
-the functional op may pass them); the forward's loops pipelined as the launcher asks for the phase
-(``spadain._FWD_STAGES``; ``PTX_LOOPS_PLAIN=1`` in the environment: plain loads, for a before/after). ``plan``
+the functional op may pass them); the loops pipelined as the launcher asks for the phase (``spadain._FWD_STAGES``,
+``_BWD_DX_STAGES``; ``PTX_LOOPS_PLAIN=1`` in the environment: plain loads, for a before/after). ``plan``
 takes the tiling the launcher chooses for a (B, C, V) channels-last bf16 x on a GPU of SMS multiprocessors (SETS
 parameter sets) and compiles every phase it launches.
 """
@@ -108,10 +108,12 @@ def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool, phase: in
                 halves | weights | {"MEAN", "RSTD", "PSTAT", "PART", "PART2", "PSUM"}}
     consts = dict(CC=3, RELU=True, BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=False, DUAL=dual, PHASE=phase,
                   ACC_TILES=acc)
+    # the loops' pipeline depths the launcher passes for this phase (PTX_LOOPS_PLAIN=1: none)
+    plain = os.environ.get("PTX_LOOPS_PLAIN") == "1"
     if kind == "bwd":
-        consts["CCP"] = 4
-    else:   # the loops' pipeline depths the launcher passes for this phase (PTX_LOOPS_PLAIN=1: none)
-        stages = (1, 1) if os.environ.get("PTX_LOOPS_PLAIN") == "1" else ts._FWD_STAGES[phase]
+        consts.update(CCP=4, DX_STAGES=1 if plain else ts._BWD_DX_STAGES)
+    else:
+        stages = (1, 1) if plain else ts._FWD_STAGES[phase]
         consts.update(STATS_STAGES=stages[0], APPLY_STAGES=stages[1])
     consts.update({n: 1 for n in names if n.startswith("s") and n.endswith("c") and n != "scc"})
     types = dict(pointers, eps="fp32")

@@ -160,6 +160,20 @@ def test_forward_chunk_loops_prefetch(dual, phase):
         assert cp_async > 0 and ld_global == 0, loads
 
 
+@pytest.mark.parametrize("phase", [0, 2])
+@pytest.mark.parametrize("dual", [False, True])
+def test_backward_dx_loop_prefetches(dual, phase):
+    """The backward's dx pass on channels-last x (its last chunk loop: phase 0 after the statistics pass, phase 2
+    after the loop over the slices' two sums) loads through cp.async in the sm_90 PTX (``_BWD_DX_STAGES``); the
+    statistics pass (phase 0's first loop) keeps plain loads (a stage more spilled there)."""
+    out = _ptx_loops("bwd", 16, 64 if dual else 128, int(phase == 0), int(dual), phase)
+    loads = out["loads"]
+    assert len(loads) == 2, loads
+    assert loads[0][1] == 0 and loads[0][0] > 0, loads       # statistics pass, or the slices' sums: plain
+    assert loads[1][0] == 0 and loads[1][1] > 0, loads       # the dx pass: pipelined
+    assert out["spill_bytes"] <= 128, out       # the bound of test_backward_launch_plans_compile_without_spilling
+
+
 @pytest.mark.parametrize("C", [512, 1024])
 @pytest.mark.parametrize("sets", [1, 2])
 def test_forward_launch_plans_prefetch_more_than_they_lose(sets, C, monkeypatch):

@@ -87,8 +87,13 @@ _ACC_TILES = True
 # thread per chunk, nothing ahead). The depths are the deepest at which triton 3.6's sm_90 build of each phase keeps
 # its programs per SM and does not spill (float32 weights, as the model holds them; registers before -> after:
 # phase 0 99 -> 128, dual 174 -> 168; phase 2 76 -> 80, dual 128 -> 128; apply at 3 stages spilled at phase 0).
-# The backward's loops stay plain: at 240-255 registers a stage more would spill. Unmeasured (twenty-fourth session).
+# Unmeasured (twenty-fourth session).
 _FWD_STAGES = {0: (4, 2), 1: (4, 1), 2: (1, 3)}
+# The backward's dx pass (x, grad_y, the condition rows and the weights again, dx out) likewise, one chunk ahead: at
+# 2 stages triton 3.6 builds it with no more registers than plain (phase 0 255 with 8 bytes of stack -> 255 with
+# none, the dual 254 -> 254; phase 2 128 -> 118, dual 128 -> 121). Its statistics pass stays plain: with ACC_TILES it
+# holds 2 (CCP + 2) sum tiles at 240-255 registers, and a stage spilled 560-3,300 bytes.
+_BWD_DX_STAGES = 2
 
 
 @triton.jit
@@ -321,7 +326,7 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
                 SLICE, NS, sgb, sgc, sgv, sxb, sxc, sxv, scb, scc, scv, sdb, sdc, sdv, sg2b, sg2c, sg2v,
                 CC: tl.constexpr, CCP: tl.constexpr, RELU: tl.constexpr, BLOCK_C: tl.constexpr,
                 BLOCK_V: tl.constexpr, ONE_TILE: tl.constexpr, DUAL: tl.constexpr, PHASE: tl.constexpr,
-                ACC_TILES: tl.constexpr):
+                ACC_TILES: tl.constexpr, DX_STAGES: tl.constexpr):
     pid_c = tl.program_id(0)
     b = tl.program_id(1).to(tl.int64)
     # Program (c, b, s) owns vertices [v0, v1) (PHASE 0: all of them; see _split_v).
@@ -427,7 +432,7 @@ def _bwd_kernel(G, X, COND, WG, BG, WB, BB, G2, WG2, BG2, WB2, BB2, MEAN, RSTD, 
             s_dxhat += tl.load(psum, mask=cmask, other=0.0)
             s_dxhat_xhat += tl.load(psum + C, mask=cmask, other=0.0)
     if (not ONE_TILE) and PHASE != 1:
-        for start in range(v0, v1, BLOCK_V):
+        for start in tl.range(v0, v1, BLOCK_V, num_stages=DX_STAGES):
             offs_v = start + ar
             vmask = offs_v < v1
             m = cmask[:, None] & vmask[None, :]
@@ -641,7 +646,8 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
             grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], psum, C, V,
             length, ns, *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
             CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=acc and phase != 2, num_warps=num_warps)
+            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=acc and phase != 2, DX_STAGES=_BWD_DX_STAGES,
+            num_warps=num_warps)
     out = []
     for part, p in zip(parts, sets):   # part: (B NS, 2 Cc + 2, C)
         out += param_grads(part.sum(dim=0).t(), p)
