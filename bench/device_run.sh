@@ -363,14 +363,16 @@ case "$phase" in
   pvmodel)  # issue 7 with the Gluon PV step: inference at 6,890 and 27,554 and the training step at 6,890, graphed,
     # bf16, with the Triton PV kernel and then with the Gluon one (ANIFORMER_KERNELS_PV, recorded in each record's
     # kernel_env), one after the other on the same machine; then the channels-last SPAdaIN ops with their
-    # pipelined chunk loops against plain loads (twenty-fourth session)
+    # pipelined chunk loops against plain loads (twenty-fourth session), after their channels-last GPU tests
+    step 60 gpu-spadain-cl $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py \
+      -k "last and triton and bfloat16"
     for pv in kernel gluon; do
       step 130 "model-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench model --V 6890,27554 --batch 2 \
         --dtype bf16 --only lib-auto-graph --out "$R/model-pv-$pv"
       step 80 "train-pv-$pv" env ANIFORMER_KERNELS_PV=$pv python -m bench train --V 6890 --batch 2 --dtype bf16 \
         --only lib-auto-graph --out "$R/train-pv-$pv"
     done
-    step 100 spadain-loops python bench/spadain_gpu.py --layouts last --loops --out "$R/spadain-loops" ;;
+    step 90 spadain-loops python bench/spadain_gpu.py --layouts last --loops --out "$R/spadain-loops" ;;
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
     gluon_probe 240 ;;
