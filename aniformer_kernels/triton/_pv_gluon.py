@@ -86,8 +86,8 @@ if gluon is not None:
     def _pv_fwd_gluon(VV, P, MT, LT, OUT, LSE, PART, V, Vp, rows, f0, R, sv_b, sv_v, sp_r, st_r, so_b, so_v,
                       n_tiles, per, CV: gl.constexpr, TILE: gl.constexpr, BLOCK_M: gl.constexpr,
                       BLOCK_K: gl.constexpr, BLOCK_CV: gl.constexpr, NUM_BUF: gl.constexpr,
-                      UNROLL: gl.constexpr, SPLIT: gl.constexpr, P_LAYOUT: gl.constexpr,
-                      V_LAYOUT: gl.constexpr, num_warps: gl.constexpr):
+                      UNROLL: gl.constexpr, SPLIT: gl.constexpr, LSE_TILES: gl.constexpr,
+                      P_LAYOUT: gl.constexpr, V_LAYOUT: gl.constexpr, num_warps: gl.constexpr):
         # VV: v channels-last, element b's (V, CV) rows at VV + b * sv_b, row stride sv_v; P: P' (rows, Vp), row
         # stride sp_r; MT, LT: (rows, n_tiles) float32, row stride st_r; OUT: out channels-last, element b's rows at
         # OUT + b * so_b, row stride so_v; LSE (g, V) float32; PART (SPLIT, rows, CV) float32 (read only when
@@ -124,21 +124,33 @@ if gluon is not None:
                 mbarrier.expect(bars.index(s), pd.block_type.nbytes + vd.block_type.nbytes)
                 _tma_load(pd, [r0, k0 + s * BLOCK_K], bars.index(s), p_s.index(s))
                 _tma_load(vd, [k0 + s * BLOCK_K, c0], bars.index(s), v_s.index(s))
+        # lse from all the statistics (every split needs the row's whole sum), as _chunked._row_lse forms it (a
+        # Triton helper, which a Gluon kernel cannot call): LSE_TILES of each row's statistics per load, in a
+        # blocked layout along the tiles, then moved into P's row layout; rows past the chunk get 0 (their alpha
+        # is then 0)
+        stat_l: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, 4], threads_per_warp=[4, 8],
+                                                warps_per_cta=[num_warps, 1], order=[1, 0])
+        rows_s = r0 + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(1, stat_l))
+        offs_t = gl.arange(0, LSE_TILES, layout=gl.SliceLayout(0, stat_l))
+        live = rows_s < rows
+        st2 = MT + rows_s.to(gl.int64)[:, None] * st_r
+        lt2 = LT + rows_s.to(gl.int64)[:, None] * st_r
+        big = gl.full([BLOCK_M], float("-inf"), gl.float32, layout=gl.SliceLayout(1, stat_l))
+        for t0 in range(0, n_tiles, LSE_TILES):
+            mask = live[:, None] & (t0 + offs_t < n_tiles)[None, :]
+            big = gl.maximum(big, gl.max(gl.load(st2 + (t0 + offs_t)[None, :], mask=mask, other=float("-inf")),
+                                         axis=1))
+        big = gl.where(live, big, 0.0)
+        tot = gl.zeros([BLOCK_M], gl.float32, layout=gl.SliceLayout(1, stat_l))
+        for t0 in range(0, n_tiles, LSE_TILES):
+            mask = live[:, None] & (t0 + offs_t < n_tiles)[None, :]
+            m_t = gl.load(st2 + (t0 + offs_t)[None, :], mask=mask, other=float("-inf"))
+            l_t = gl.load(lt2 + (t0 + offs_t)[None, :], mask=mask, other=0.0)
+            tot += gl.sum(l_t * gl.exp2((m_t - big[:, None]) * 1.4426950408889634), axis=1)
+        lse = gl.convert_layout(big + gl.log(gl.where(live, tot, 1.0)), row_l)
         offs_r = r0 + gl.arange(0, BLOCK_M, layout=row_l)
         m_r = offs_r < rows
         st = MT + offs_r.to(gl.int64) * st_r
-        lt = LT + offs_r.to(gl.int64) * st_r
-        # lse from all the statistics (every split needs the row's whole sum), straight in P's row layout, as
-        # _chunked._row_lse forms it (a Triton helper, which a Gluon kernel cannot call); rows past the chunk get 0
-        # (their alpha is then 0)
-        big = gl.full([BLOCK_M], float("-inf"), gl.float32, layout=row_l)
-        for t in range(0, n_tiles):
-            big = gl.maximum(big, gl.load(st + t, mask=m_r, other=0.0))
-        tot = gl.zeros([BLOCK_M], gl.float32, layout=row_l)
-        for t in range(0, n_tiles):
-            tot += gl.load(lt + t, mask=m_r, other=0.0) * gl.exp2(
-                (gl.load(st + t, mask=m_r, other=0.0) - big) * 1.4426950408889634)
-        lse = big + gl.log(gl.where(m_r, tot, 1.0))
         m_next = gl.load(st + t_lo, mask=m_r & (n_steps > 0), other=float("-inf"))
         acc = gl.zeros([BLOCK_M, BLOCK_CV], gl.float32, layout=mma)
         for jj in range(0, n_steps, UNROLL):
@@ -218,7 +230,7 @@ def launch_args(vg, p, mt, lt, ob, lb, part, V: int, f0: int, R: int, config, sp
     args = (vg, p, mt, lt, ob, lb, part, V, Vp, rows, f0, R, vg.stride(0), vg.stride(2), p.stride(0),
             mt.stride(0), ob.stride(0), ob.stride(2), nt, per)
     kwargs = dict(CV=Cv, TILE=_chunked.STAT_TILE, BLOCK_M=bm, BLOCK_K=bk, BLOCK_CV=bcv, NUM_BUF=nb, UNROLL=unroll,
-                  SPLIT=split, P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
+                  SPLIT=split, LSE_TILES=_chunked.LSE_TILES.value, P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
                   V_LAYOUT=gl.NVMMASharedLayout.get_default_for([bk, bcv], el), num_warps=warps)
     return grid, args, kwargs
 
