@@ -19,6 +19,7 @@ import weakref
 
 import pytest
 import torch
+import triton
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
@@ -195,6 +196,24 @@ def test_fused_forward_chunks_across_batch_elements(cl, split):
         got = _chunked.chunked_forward(*args, 0.7, chunk=384, fused=True, split=split)
     for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 0.7)[:2]):
         assert torch.isfinite(a).all(), name
+        _close(a, b, 1e-4)
+
+
+@pytest.mark.parametrize("layout", ["channels-first", "transposed"])
+def test_row_lse_unrolled_loads_give_the_same_bits(layout, monkeypatch):
+    """_row_lse (the PV kernels' lse prologue) takes LSE_TILES statistics tiles per iteration, then the rest one by
+    one, in the old per-tile order: with LSE_TILES = 4 at V = 1,100 (9 tiles: two unrolled iterations and one
+    left over) the fused forward's out and lse equal, bit for bit, those with LSE_TILES = 16 (the remainder loop
+    alone), and float64's within the float32 bound; rows past V and past the chunk stay unwritten by lse."""
+    q, k, v, grad = _inputs(2, 16, 16, 1100, logit_std=4.0, seed=11)
+    args = (q, k, v) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)[:3]
+    got = {}
+    for tiles in (16, 4):
+        monkeypatch.setattr(_chunked, "LSE_TILES", triton.language.constexpr(tiles))
+        with _poisoned():
+            got[tiles] = _chunked.chunked_forward(*args, 1.0, fused=True, chunk=384)
+    assert all(torch.equal(a, b) for a, b in zip(got[16], got[4]))
+    for name, a, b in zip(NAMES[:2], got[4], _ref64(q, k, v, grad, 1.0)[:2]):
         _close(a, b, 1e-4)
 
 

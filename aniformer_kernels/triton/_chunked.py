@@ -593,30 +593,34 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
                  mask=m_r & ((t0 + h) * TILE + 0 * offs_r < Vp))
 
 
-#: Statistics tiles per load of :func:`_row_lse` (and of the Gluon kernel's copy of it in ``_pv_gluon``).
-LSE_TILES = tl.constexpr(32)
+#: Statistics tiles :func:`_row_lse` loads per loop iteration (and the Gluon kernel's copy of it in ``_pv_gluon``).
+LSE_TILES = tl.constexpr(16)
 
 
 @triton.jit
 def _row_lse(st, lt, live, n_tiles, BLOCK: tl.constexpr):
     """lse = M + log sum_t l[r, t] exp(m[r, t] - M), M = max_t m[r, t], per row r of the block from its n_tiles
-    statistics (st, lt point at the rows' m and l); 0 where not ``live``. The statistics come in (BLOCK,
-    LSE_TILES) tiles, LSE_TILES of each row's contiguous floats per load: every PV program forms its rows' lse
-    before its first MMA, and one tile per load made that a chain of dependent L2 round trips (~28 at V = 6,890
-    after ptxas's 4-way unroll; 54 statistics tiles per row, twice), ~4 now."""
-    offs_t = tl.arange(0, LSE_TILES)
+    statistics (st, lt point at the rows' m and l); 0 where not ``live``. Every PV program forms its rows' lse
+    before its first MMA, and with one tile per iteration that was a chain of dependent L2 round trips (~28 at
+    V = 6,890 after ptxas's 4-way unroll: 54 tiles per row, two passes): each iteration of the main loops now
+    issues LSE_TILES independent loads first (~8 round trips), the remaining n_tiles % LSE_TILES tiles one by one.
+    Unrolled 1-D loads keep the rows' layout, which the PV loop's alpha uses (a (BLOCK, LSE_TILES) tile reduced
+    along the tiles spilled the register-operand PV configs)."""
+    whole = n_tiles - n_tiles % LSE_TILES
     big = tl.full((BLOCK,), float("-inf"), tl.float32)
-    for t0 in range(0, n_tiles, LSE_TILES):
-        m = live[:, None] & (t0 + offs_t < n_tiles)[None, :]
-        big = tl.maximum(big, tl.max(tl.load(st[:, None] + (t0 + offs_t)[None, :], mask=m, other=float("-inf")),
-                                     axis=1))
-    big = tl.where(live, big, 0.0)
+    for t0 in range(0, whole, LSE_TILES):
+        for u in tl.static_range(LSE_TILES):
+            big = tl.maximum(big, tl.load(st + t0 + u, mask=live, other=0.0))
+    for t in range(whole, n_tiles):
+        big = tl.maximum(big, tl.load(st + t, mask=live, other=0.0))
     tot = tl.zeros((BLOCK,), tl.float32)
-    for t0 in range(0, n_tiles, LSE_TILES):
-        m = live[:, None] & (t0 + offs_t < n_tiles)[None, :]
-        mt = tl.load(st[:, None] + (t0 + offs_t)[None, :], mask=m, other=float("-inf"))
-        lt_ = tl.load(lt[:, None] + (t0 + offs_t)[None, :], mask=m, other=0.0)
-        tot += tl.sum(lt_ * tl.exp2((mt - big[:, None]) * 1.4426950408889634), axis=1)
+    for t0 in range(0, whole, LSE_TILES):
+        for u in tl.static_range(LSE_TILES):
+            tot += tl.load(lt + t0 + u, mask=live, other=0.0) * tl.exp2(
+                (tl.load(st + t0 + u, mask=live, other=0.0) - big) * 1.4426950408889634)
+    for t in range(whole, n_tiles):
+        tot += tl.load(lt + t, mask=live, other=0.0) * tl.exp2((tl.load(st + t, mask=live, other=0.0) - big)
+                                                               * 1.4426950408889634)
     return big + tl.log(tl.where(live, tot, 1.0))
 
 

@@ -124,33 +124,30 @@ if gluon is not None:
                 mbarrier.expect(bars.index(s), pd.block_type.nbytes + vd.block_type.nbytes)
                 _tma_load(pd, [r0, k0 + s * BLOCK_K], bars.index(s), p_s.index(s))
                 _tma_load(vd, [k0 + s * BLOCK_K, c0], bars.index(s), v_s.index(s))
-        # lse from all the statistics (every split needs the row's whole sum), as _chunked._row_lse forms it (a
-        # Triton helper, which a Gluon kernel cannot call): LSE_TILES of each row's statistics per load, in a
-        # blocked layout along the tiles, then moved into P's row layout; rows past the chunk get 0 (their alpha
-        # is then 0)
-        stat_l: gl.constexpr = gl.BlockedLayout(size_per_thread=[1, 4], threads_per_warp=[4, 8],
-                                                warps_per_cta=[num_warps, 1], order=[1, 0])
-        rows_s = r0 + gl.arange(0, BLOCK_M, layout=gl.SliceLayout(1, stat_l))
-        offs_t = gl.arange(0, LSE_TILES, layout=gl.SliceLayout(0, stat_l))
-        live = rows_s < rows
-        st2 = MT + rows_s.to(gl.int64)[:, None] * st_r
-        lt2 = LT + rows_s.to(gl.int64)[:, None] * st_r
-        big = gl.full([BLOCK_M], float("-inf"), gl.float32, layout=gl.SliceLayout(1, stat_l))
-        for t0 in range(0, n_tiles, LSE_TILES):
-            mask = live[:, None] & (t0 + offs_t < n_tiles)[None, :]
-            big = gl.maximum(big, gl.max(gl.load(st2 + (t0 + offs_t)[None, :], mask=mask, other=float("-inf")),
-                                         axis=1))
-        big = gl.where(live, big, 0.0)
-        tot = gl.zeros([BLOCK_M], gl.float32, layout=gl.SliceLayout(1, stat_l))
-        for t0 in range(0, n_tiles, LSE_TILES):
-            mask = live[:, None] & (t0 + offs_t < n_tiles)[None, :]
-            m_t = gl.load(st2 + (t0 + offs_t)[None, :], mask=mask, other=float("-inf"))
-            l_t = gl.load(lt2 + (t0 + offs_t)[None, :], mask=mask, other=0.0)
-            tot += gl.sum(l_t * gl.exp2((m_t - big[:, None]) * 1.4426950408889634), axis=1)
-        lse = gl.convert_layout(big + gl.log(gl.where(live, tot, 1.0)), row_l)
         offs_r = r0 + gl.arange(0, BLOCK_M, layout=row_l)
         m_r = offs_r < rows
         st = MT + offs_r.to(gl.int64) * st_r
+        lt = LT + offs_r.to(gl.int64) * st_r
+        # lse from all the statistics (every split needs the row's whole sum), straight in P's row layout, as
+        # _chunked._row_lse forms it (a Triton helper, which a Gluon kernel cannot call): LSE_TILES independent
+        # loads per iteration of the main loops, so that the prologue is a few L2 round trips, not one per tile;
+        # rows past the chunk get 0 (their alpha is then 0)
+        whole = n_tiles - n_tiles % LSE_TILES
+        big = gl.full([BLOCK_M], float("-inf"), gl.float32, layout=row_l)
+        for t0 in range(0, whole, LSE_TILES):
+            for u in gl.static_range(LSE_TILES):
+                big = gl.maximum(big, gl.load(st + t0 + u, mask=m_r, other=0.0))
+        for t in range(whole, n_tiles):
+            big = gl.maximum(big, gl.load(st + t, mask=m_r, other=0.0))
+        tot = gl.zeros([BLOCK_M], gl.float32, layout=row_l)
+        for t0 in range(0, whole, LSE_TILES):
+            for u in gl.static_range(LSE_TILES):
+                tot += gl.load(lt + t0 + u, mask=m_r, other=0.0) * gl.exp2(
+                    (gl.load(st + t0 + u, mask=m_r, other=0.0) - big) * 1.4426950408889634)
+        for t in range(whole, n_tiles):
+            tot += gl.load(lt + t, mask=m_r, other=0.0) * gl.exp2(
+                (gl.load(st + t, mask=m_r, other=0.0) - big) * 1.4426950408889634)
+        lse = big + gl.log(gl.where(m_r, tot, 1.0))
         m_next = gl.load(st + t_lo, mask=m_r & (n_steps > 0), other=float("-inf"))
         acc = gl.zeros([BLOCK_M, BLOCK_CV], gl.float32, layout=mma)
         for jj in range(0, n_steps, UNROLL):
