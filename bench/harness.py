@@ -424,12 +424,17 @@ def check_targets(records: Sequence[dict], targets: Iterable[dict]) -> List[dict
     return out
 
 
+def _code_state(env: Dict[str, str]) -> str:
+    """What ran, for the tables' headers: torch, triton, commit and any kernel environment variables set."""
+    return (f"torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`"
+            + (f" with `{env['kernel_env']}`" if env.get("kernel_env") else ""))
+
+
 def markdown(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
              targets: Iterable[dict] = ()) -> str:
     lines = [f"# Benchmark `{suite}` — {env['gpu']}",
              "",
-             f"torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`"
-             + (f", with `{env['kernel_env']}`" if env.get("kernel_env") else "") + ". Ceilings measured in this run: "
+             f"{_code_state(env)}. Ceilings measured in this run: "
              + ", ".join(f"{k.replace('_', ' ')} {v:,.4g}" for k, v in ceilings.items()) + ".",
              "ms per frame = ms per call / (B·T) (one output mesh per frame). % = share of the measured ceiling "
              "(GEMM of the same precision for TFLOP/s, the copy for GB/s). err = max |out − float64 reference| / "
@@ -478,8 +483,7 @@ def summary_markdown(records: Sequence[dict], env: Dict[str, str]) -> str:
     """The headline table: per model case, ms per frame of each comparator and of the fastest library impl, the
     speed-ups over plain and over torch.compile, and peak memory (plain -> ours)."""
     comparators = ("plain", "plain-sdpa", "compile")
-    lines = [f"AniFormer, {env['gpu']}, torch {env['torch']}, triton {env['triton']}, commit `{env['commit']}`"
-             + (f" with `{env['kernel_env']}`" if env.get("kernel_env") else "") + "; ms per output mesh (frame), median of "
+    lines = [f"AniFormer, {env['gpu']}, {_code_state(env)}; ms per output mesh (frame), median of "
              + ("perf_counter timings (CPU: a harness check, not a speed result)." if env["gpu"] == "cpu"
                 else "CUDA-event timings."), "",
              "| case | dtype | B | T | V | " + " | ".join(comparators)

@@ -183,8 +183,10 @@ def test_forward_launch_plans_prefetch_more_than_they_lose(sets, C, monkeypatch)
     build's (one chunk per program). A depth whose registers cost more programs than its lookahead gives back
     fails here. (Triton 3.6, the device's: 2 / 1 / 3 / 2 programs per SM for one set and the dual at phase 0 and
     at phase 2, as with plain loads; 3.9 loses a program in some phases, still with more chunks ahead.)"""
-    def per_sm(regs):
-        return 65536 // (-(-regs // 8) * 8 * 32 * 8)
+    from ptx_attention import programs_per_sm
+
+    def per_sm(regs):       # 8-warp programs, register-bound (the plan's shared memory is not compiled in)
+        return programs_per_sm(regs, 8, 0)
     monkeypatch.setenv("PTX_LOOPS_PLAIN", "1")
     plain = _ptx_loops("plan", "fwd", 6, C, 6890, sets, 132, "fp32")
     monkeypatch.setenv("PTX_LOOPS_PLAIN", "0")

@@ -616,12 +616,17 @@ def _row_lse(st, lt, live, n_tiles, BLOCK: tl.constexpr):
     tot = tl.zeros((BLOCK,), tl.float32)
     for t0 in range(0, whole, LSE_TILES):
         for u in tl.static_range(LSE_TILES):
-            tot += tl.load(lt + t0 + u, mask=live, other=0.0) * tl.exp2(
-                (tl.load(st + t0 + u, mask=live, other=0.0) - big) * 1.4426950408889634)
+            tot += _tile_sum(st, lt, t0 + u, live, big)
     for t in range(whole, n_tiles):
-        tot += tl.load(lt + t, mask=live, other=0.0) * tl.exp2((tl.load(st + t, mask=live, other=0.0) - big)
-                                                               * 1.4426950408889634)
+        tot += _tile_sum(st, lt, t, live, big)
     return big + tl.log(tl.where(live, tot, 1.0))
+
+
+@triton.jit
+def _tile_sum(st, lt, t, live, big):
+    """l[r, t] exp(m[r, t] - big[r]): tile t's share of the rows' sum in :func:`_row_lse` (0 where not live)."""
+    return tl.load(lt + t, mask=live, other=0.0) * tl.exp2((tl.load(st + t, mask=live, other=0.0) - big)
+                                                           * 1.4426950408889634)
 
 
 @triton.jit

@@ -72,15 +72,20 @@ if gluon is not None:
     _tma_load = getattr(tma, "async_load", None) or tma.async_copy_global_to_shared
 
     @gluon.jit
-    def _refill(pd, vd, p_s, v_s, bars, r0, c0, k0, s, n_steps, BLOCK_K: gl.constexpr, NUM_BUF: gl.constexpr):
-        """Step s's P' and v tiles (keys k0 + s * BLOCK_K ..) into buffer s % NUM_BUF (whose step s - NUM_BUF's
-        MMA has been waited for), if s < n_steps."""
-        _barrier()   # every warp is past its register loads of that buffer
+    def _load_step(pd, vd, p_s, v_s, bars, r0, c0, k0, s, n_steps, BLOCK_K: gl.constexpr, NUM_BUF: gl.constexpr):
+        """Step s's P' and v tiles (keys k0 + s * BLOCK_K ..) into buffer s % NUM_BUF, if s < n_steps."""
         if s < n_steps:
             nb = s % NUM_BUF
             mbarrier.expect(bars.index(nb), pd.block_type.nbytes + vd.block_type.nbytes)
             _tma_load(pd, [r0, k0 + s * BLOCK_K], bars.index(nb), p_s.index(nb))
             _tma_load(vd, [k0 + s * BLOCK_K, c0], bars.index(nb), v_s.index(nb))
+
+    @gluon.jit
+    def _refill(pd, vd, p_s, v_s, bars, r0, c0, k0, s, n_steps, BLOCK_K: gl.constexpr, NUM_BUF: gl.constexpr):
+        """:func:`_load_step` into a buffer whose step s - NUM_BUF's MMA has been waited for, once every warp is
+        past its register loads of that buffer."""
+        _barrier()
+        _load_step(pd, vd, p_s, v_s, bars, r0, c0, k0, s, n_steps, BLOCK_K, NUM_BUF)
 
     @gluon.jit
     def _pv_fwd_gluon(VV, P, MT, LT, OUT, LSE, PART, V, Vp, rows, f0, R, sv_b, sv_v, sp_r, st_r, so_b, so_v,
@@ -120,10 +125,7 @@ if gluon is not None:
         for s in gl.static_range(NUM_BUF):
             mbarrier.init(bars.index(s), count=1)
         for s in gl.static_range(NUM_BUF):   # steps 0 .. NUM_BUF - 1 in flight while lse forms
-            if s < n_steps:
-                mbarrier.expect(bars.index(s), pd.block_type.nbytes + vd.block_type.nbytes)
-                _tma_load(pd, [r0, k0 + s * BLOCK_K], bars.index(s), p_s.index(s))
-                _tma_load(vd, [k0 + s * BLOCK_K, c0], bars.index(s), v_s.index(s))
+            _load_step(pd, vd, p_s, v_s, bars, r0, c0, k0, s, n_steps, BLOCK_K, NUM_BUF)
         offs_r = r0 + gl.arange(0, BLOCK_M, layout=row_l)
         m_r = offs_r < rows
         st = MT + offs_r.to(gl.int64) * st_r
