@@ -383,7 +383,7 @@ def main():
         # The pipelined chunk loops (_FWD_STAGES, _BWD_DX_STAGES, twenty-fourth session) against plain loads.
         cl_default = (tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._cl_block_c, tri_spadain._ACC_TILES,
                       tri_spadain._FWD_STAGES, tri_spadain._BWD_DX_STAGES)
-        plain_loads = {phase: (1, 1) for phase in cl_default[4]}
+        plain_loads = ({phase: (1, 1) for phase in cl_default[4]}, {key: 1 for key in cl_default[5]})
         cl_variants = []
         result["triton_cl_variants"] = cl_variants
         # (Earlier sessions' rows are not repeated: the default, the previous one and the neighbours are.)
@@ -391,7 +391,7 @@ def main():
             tri_spadain._CL_TILE, tri_spadain._CL_WARPS, tri_spadain._ACC_TILES = tile, warps, acc
             tri_spadain._cl_block_c = cl_default[2] if block_c is None else (lambda B, C, elt, sms, n=block_c: n)
             piped = stages == "pipelined"
-            tri_spadain._FWD_STAGES, tri_spadain._BWD_DX_STAGES = cl_default[4:] if piped else (plain_loads, 1)
+            tri_spadain._FWD_STAGES, tri_spadain._BWD_DX_STAGES = cl_default[4:] if piped else plain_loads
             for C in (256, 512, 1024):
                 B, V, dtype = 6, 6890, DTYPES["bf16"]
                 x_bytes = B * C * V * dtype.itemsize

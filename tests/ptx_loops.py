@@ -111,7 +111,7 @@ def main(kind: str, block_c: int, block_v: int, acc: bool, dual: bool, phase: in
     # the loops' pipeline depths the launcher passes for this phase (PTX_LOOPS_PLAIN=1: none)
     plain = os.environ.get("PTX_LOOPS_PLAIN") == "1"
     if kind == "bwd":
-        consts.update(CCP=4, DX_STAGES=1 if plain else ts._BWD_DX_STAGES)
+        consts.update(CCP=4, DX_STAGES=1 if plain else ts._BWD_DX_STAGES[phase, bool(dual)])
     else:
         stages = (1, 1) if plain else ts._FWD_STAGES[phase]
         consts.update(STATS_STAGES=stages[0], APPLY_STAGES=stages[1])

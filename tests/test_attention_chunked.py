@@ -290,6 +290,25 @@ def test_pv_options_reject_what_they_cannot_run(pv):
             _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="gluon")
 
 
+def test_default_pv_is_gluon_where_it_can_run(monkeypatch):
+    """With no ANIFORMER_KERNELS_PV the forward runs the Gluon PV step where _pv_gluon.supported and the fused
+    channels-last path allow it (faster on an H100 in the model at both V and in training), else the PV kernel,
+    silently (no Hopper here, channels-first inputs, a float32 output); the variable still wins."""
+    q, k, v, _ = _inputs(2, 16, 16, 37)
+    cq, ck, cv = _channels_last(q, k, v, q, "transposed")[:3]
+    monkeypatch.delenv(_chunked.PV_ENV, raising=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _chunked.default_pv(cq, cv, True, True, cq.dtype) == "kernel"        # CPU tensors: not Hopper
+        monkeypatch.setattr(_pv_gluon, "supported", lambda q, v, p=None: (True, ""))
+        assert _chunked.default_pv(cq, cv, True, True, cq.dtype) == "gluon"
+        assert _chunked.default_pv(cq, cv, False, True, cq.dtype) == "kernel"       # the GEMM path
+        assert _chunked.default_pv(q, v, True, False, q.dtype) == "kernel"          # channels-first
+        assert _chunked.default_pv(cq, cv, True, True, torch.float64) == "kernel"   # another output dtype
+        monkeypatch.setenv(_chunked.PV_ENV, "kernel")
+        assert _chunked.default_pv(cq, cv, True, True, cq.dtype) == "kernel"
+
+
 def test_pv_environment_variable_picks_the_step_where_it_can_run(monkeypatch):
     """ANIFORMER_KERNELS_PV names the PV step of forwards whose caller names none: "gemm" runs _pv_normalise and
     pv_gemm on channels-last fused inputs (the result as the kernel's); on channels-first inputs, or "gluon" without

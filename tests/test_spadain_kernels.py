@@ -164,13 +164,16 @@ def test_forward_chunk_loops_prefetch(dual, phase):
 @pytest.mark.parametrize("dual", [False, True])
 def test_backward_dx_loop_prefetches(dual, phase):
     """The backward's dx pass on channels-last x (its last chunk loop: phase 0 after the statistics pass, phase 2
-    after the loop over the slices' two sums) loads through cp.async in the sm_90 PTX (``_BWD_DX_STAGES``); the
-    statistics pass (phase 0's first loop) keeps plain loads (a stage more spilled there)."""
+    after the loop over the slices' two sums) loads through cp.async in the sm_90 PTX where ``_BWD_DX_STAGES``
+    pipelines it (one set at phase 2: the H100's measurement) and with plain loads elsewhere; the statistics pass
+    (phase 0's first loop) keeps plain loads (a stage more spilled there)."""
     out = _ptx_loops("bwd", 16, 64 if dual else 128, int(phase == 0), int(dual), phase)
     loads = out["loads"]
+    piped = tri_spadain._BWD_DX_STAGES[phase, dual] > 1
+    assert piped == (phase == 2 and not dual)
     assert len(loads) == 2, loads
     assert loads[0][1] == 0 and loads[0][0] > 0, loads       # statistics pass, or the slices' sums: plain
-    assert loads[1][0] == 0 and loads[1][1] > 0, loads       # the dx pass: pipelined
+    assert (loads[1][0] == 0) == piped and (loads[1][1] > 0) == piped, loads       # the dx pass
     assert out["spill_bytes"] <= 128, out       # the bound of test_backward_launch_plans_compile_without_spilling
 
 

@@ -85,6 +85,7 @@ import triton
 import triton.language as tl
 
 from . import _flash, _pv_gluon
+from ._host import cdiv
 
 #: Bound on the per-chunk buffers (P, and S or the tile statistics; P, dS and dP, S on the GEMM path in the
 #: backward; the chunk's output or dq rows).
@@ -115,9 +116,10 @@ PV_SPLIT_BYTES = 16 * 2**20
 
 def wave_fill(programs: int, sms: int) -> float:
     """The share of ``sms`` multiprocessors (one program each) that ``programs`` keep busy over their waves."""
-    return programs / (triton.cdiv(programs, sms) * sms)
+    return programs / (cdiv(programs, sms) * sms)
 
 
+@functools.lru_cache(maxsize=4096)     # per chunk of every forward (~40 us uncached)
 def pv_split(rows: int, Cv: int, g: int, sms: int, block_m: int = 128, block_cv: int = 128) -> int:
     """Key-range splits of the fused forward's PV kernel for a chunk of ``rows`` query rows and ``g`` batch
     elements on ``sms`` multiprocessors. The kernel's output blocks (counted at block_m x block_cv, rows x
@@ -127,7 +129,7 @@ def pv_split(rows: int, Cv: int, g: int, sms: int, block_m: int = 128, block_cv:
     Splitting each block's keys over s programs fills (blocks * s) / (waves * sms) of the GPU
     (:func:`wave_fill`); the smallest s <= PV_MAX_SPLIT with the best fill is taken when it beats no split by 25 %
     (at V = 6,890, C = 512, 108 blocks fill 82 % at every s: no split), within PV_SPLIT_BYTES of partials."""
-    blocks = triton.cdiv(rows, block_m) * triton.cdiv(Cv, block_cv) * g
+    blocks = cdiv(rows, block_m) * cdiv(Cv, block_cv) * g
     cap = max(1, min(PV_MAX_SPLIT, PV_SPLIT_BYTES // (g * rows * Cv * 4)))
     best = max(range(1, cap + 1), key=lambda s: (wave_fill(blocks * s, sms), -s))
     return best if wave_fill(blocks * best, sms) >= 1.25 * wave_fill(blocks, sms) else 1
@@ -789,7 +791,7 @@ def pv_reduce(part: torch.Tensor, out: torch.Tensor, rows: int, f0: int, R: int,
     """:func:`_pv_reduce` of a chunk's ``split`` float32 partials ``part`` (at least split * rows * Cv elements)
     into ``out`` (g, Cv, V), any strides: 32-row x 128-channel programs (4 warps)."""
     Cv = out.shape[1]
-    _pv_reduce[(triton.cdiv(rows, 32), triton.cdiv(Cv, 128))](
+    _pv_reduce[(cdiv(rows, 32), cdiv(Cv, 128))](
         part, out, rows, f0, R, V, *out.stride(), CV=Cv, SPLIT=split, BLOCK_R=32, BLOCK_CV=128, num_warps=4)
 
 
@@ -827,7 +829,7 @@ def pv_normalise(p, mt, lt, lse, V: int, f0: int, R: int) -> None:
     into ``lse`` (g, V): 32-row programs of up to 8 statistics tiles each (4 warps)."""
     rows, Vp = p.shape
     nt = mt.shape[1]
-    _pv_normalise[(triton.cdiv(rows, 32), triton.cdiv(nt, 8))](
+    _pv_normalise[(cdiv(rows, 32), cdiv(nt, 8))](
         p, mt, lt, lse, V, Vp, rows, f0, R, p.stride(0), mt.stride(0), nt, TILE=STAT_TILE, BLOCK_R=32, TILES=8,
         num_warps=4)
 
@@ -958,7 +960,7 @@ def delta_rows(grad_out: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """delta (B, V) float32 = sum_c dO[:, c, :] * O[:, c, :], the backward's row term (:func:`_delta_kernel`)."""
     B, Cv, V = out.shape
     delta = torch.empty((B, V), dtype=torch.float32, device=out.device)
-    _delta_kernel[(B, triton.cdiv(V, 128))](grad_out, out, delta, Cv, V, *grad_out.stride(), *out.stride(),
+    _delta_kernel[(B, cdiv(V, 128))](grad_out, out, delta, Cv, V, *grad_out.stride(), *out.stride(),
                                             BLOCK_V=128, BLOCK_C=32, num_warps=4)
     return delta
 
@@ -993,7 +995,7 @@ def _baddbmm_(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
 
 def _grid_2d(n0: int, n1: int, g: int, block0: str, block1: str):
     """Autotuned launch grid (cdiv(n0, meta[block0]), cdiv(n1, meta[block1]), g)."""
-    return lambda meta: (triton.cdiv(n0, meta[block0]), triton.cdiv(n1, meta[block1]), g)
+    return lambda meta: (cdiv(n0, meta[block0]), cdiv(n1, meta[block1]), g)
 
 
 def channels_last(x: torch.Tensor) -> bool:
@@ -1088,14 +1090,16 @@ def _pv_unmet(pv: str, q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, 
 
 
 def default_pv(q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torch.dtype) -> str:
-    """The PV step of a forward whose caller names none: ``"kernel"``, the Triton PV kernel (the only step timed
-    faster than the others so far: bench/NOTES.md), unless ``ANIFORMER_KERNELS_PV`` names another. The variable is
-    a request for every forward of the process, so a forward it cannot run (channels-first inputs, the TF32 path's
-    float32 output, no Hopper for "gluon") keeps the kernel and says so once per reason; a name that is not a PV
-    step is an error."""
+    """The PV step of a forward whose caller names none: ``"gluon"`` where it can run (the fused path, channels-last
+    bf16/fp16 inputs with Cv a multiple of 128, Hopper, a Triton with Gluon), else ``"kernel"``, the Triton PV
+    kernel; ``ANIFORMER_KERNELS_PV`` names another for every forward of the process. On an H100 (twenty-fifth
+    session, bench/NOTES.md) the Gluon step ran the graphed model at 1.591 ms per frame against the kernel's 1.647
+    (V = 6,890), 20.56 against 24.92 (V = 27,554), the training step at 6.013 against 6.094. A forward the variable
+    cannot serve (channels-first inputs, the TF32 path's float32 output, no Hopper for "gluon") keeps the kernel and
+    says so once per reason; a name that is not a PV step is an error."""
     want = os.environ.get(PV_ENV, "").strip()
     if not want:
-        return "kernel"
+        return "gluon" if _pv_unmet("gluon", q, v, fused, cl, od) is None else "kernel"
     if want not in PV_STEPS:
         raise ValueError(f"{PV_ENV}={want!r}: must be one of {', '.join(PV_STEPS)}")
     why = _pv_unmet(want, q, v, fused, cl, od)
@@ -1128,8 +1132,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out);
     ``"gluon"`` runs :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half
     dtypes, Cv a multiple of 128). Both need channels-last inputs and out in q's dtype; a request that cannot be
-    met raises ValueError. ``None``: :func:`default_pv` (the kernel, or the step ``ANIFORMER_KERNELS_PV`` names
-    where it can run).
+    met raises ValueError. ``None``: :func:`default_pv` (Gluon where it can run, else the kernel, or the step
+    ``ANIFORMER_KERNELS_PV`` names where it can run).
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
     channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
@@ -1173,7 +1177,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
                 _bmm_into(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, s[:, :, :V])
             else:
                 s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)    # (gb, rows, Vp)
-            _softmax_fwd[(triton.cdiv(gb * rows, rows_t),)](s, p, lse[b0:], V, Vp, gb * rows, rows, valid, i0,
+            _softmax_fwd[(cdiv(gb * rows, rows_t),)](s, p, lse[b0:], V, Vp, gb * rows, rows, valid, i0,
                                                             s.stride(0), s.stride(1), p.stride(0), p.stride(1),
                                                             float(scale), ROWS=rows_t, BLOCK=block,
                                                             ONE_PASS=one_pass, num_warps=warps)
@@ -1349,7 +1353,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                 else:
                     s = _bmm(q_c.transpose(1, 2), kg, sd)                     # (gb, rows, Vp)
                     dp = _bmm(do_c.transpose(1, 2), vg, sd)                   # (gb, rows, Vp)
-                _softmax_bwd[(triton.cdiv(gb * rows, rows_t), triton.cdiv(Vp, block))](
+                _softmax_bwd[(cdiv(gb * rows, rows_t), cdiv(Vp, block))](
                     s, dp, p, ds, lse[b0:], delta[b0:], V, Vp, gb * rows, rows, valid, i0, s.stride(0), s.stride(1),
                     p.stride(0), p.stride(1), float(scale), ROWS=rows_t, BLOCK=block, num_warps=4)
                 del s, dp

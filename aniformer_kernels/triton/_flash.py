@@ -51,6 +51,8 @@ import torch
 import triton
 import triton.language as tl
 
+from ._host import cdiv
+
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
 _LOG2E = 1.4426950408889634
 
@@ -323,7 +325,7 @@ def _aligned(x: torch.Tensor) -> torch.Tensor:
     inner = (s2 == 1 and s1 % _ALIGN == 0) or (s1 == 1 and s2 % _ALIGN == 0)
     if inner and (B == 1 or s0 % _ALIGN == 0) and x.data_ptr() % 16 == 0:
         return x
-    buf = torch.empty((B, C, triton.cdiv(V, _ALIGN) * _ALIGN), dtype=x.dtype, device=x.device)[:, :, :V]
+    buf = torch.empty((B, C, cdiv(V, _ALIGN) * _ALIGN), dtype=x.dtype, device=x.device)[:, :, :V]
     buf.copy_(x)
     return buf
 
@@ -337,7 +339,7 @@ def flash_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: floa
     lse = torch.empty((B, V), dtype=torch.float32, device=q.device)
 
     def grid(meta):
-        return (triton.cdiv(Cv, meta["BLOCK_CV"]), triton.cdiv(V, meta["BLOCK_M"]), B)
+        return (cdiv(Cv, meta["BLOCK_CV"]), cdiv(V, meta["BLOCK_M"]), B)
 
     _fwd_kernel[grid](q, k, v, out, lse, *q.stride(), *k.stride(), *v.stride(), *out.stride(), *lse.stride(),
                       V, scale * _LOG2E, _v_bucket(V), C=C, CV=Cv, PREC=precision(q.dtype))
@@ -351,7 +353,7 @@ def flash_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: 
     Cv = v.shape[1]
     q, k, v, grad_out = _aligned(q), _aligned(k), _aligned(v), _aligned(grad_out)
     delta = torch.empty((B, V), dtype=torch.float32, device=q.device)
-    _bwd_delta_kernel[(triton.cdiv(V, _DELTA_CONFIG["BLOCK_V"]), B)](
+    _bwd_delta_kernel[(cdiv(V, _DELTA_CONFIG["BLOCK_V"]), B)](
         out, grad_out, delta, *out.stride(), *grad_out.stride(), V, Cv, **_DELTA_CONFIG)
     dq = torch.empty((B, C, V), dtype=q.dtype, device=q.device)
     dk = torch.empty((B, C, V), dtype=k.dtype, device=q.device)
@@ -361,13 +363,13 @@ def flash_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: 
     tail = (V, scale, scale * _LOG2E, _v_bucket(V))
 
     def grid_kv(m):
-        return (triton.cdiv(max(C, Cv), m["BLOCK_D"]), triton.cdiv(V, m["BLOCK_N"]), B)
+        return (cdiv(max(C, Cv), m["BLOCK_D"]), cdiv(V, m["BLOCK_N"]), B)
 
     _bwd_dkdv_kernel[grid_kv](q, k, v, grad_out, lse, delta, dk, dv, *common, *dk.stride(), *dv.stride(),
                               *tail, **meta)
 
     def grid_q(m):
-        return (triton.cdiv(C, m["BLOCK_D"]), triton.cdiv(V, m["BLOCK_M"]), B)
+        return (cdiv(C, m["BLOCK_D"]), cdiv(V, m["BLOCK_M"]), B)
 
     _bwd_dq_kernel[grid_q](q, k, v, grad_out, lse, delta, dq, *common, *dq.stride(), *tail, **meta)
     return dq, dk, dv

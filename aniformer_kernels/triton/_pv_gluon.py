@@ -29,10 +29,13 @@ registers in a first version, found by tests/sass_hazards.py).
 
 from __future__ import annotations
 
+import functools
 from typing import Optional, Tuple
 
 import torch
 import triton
+
+from ._host import cdiv
 
 try:
     from triton.experimental import gluon
@@ -196,17 +199,42 @@ def plan(rows: int, Cv: int, sms: int):
     of 3,456 and 4,224 rows, 132 SMs): the 256-channel config, unsplit, at C = 1,024; the 128-channel one at
     C = 512; at V = 27,554 (1,152 rows) three splits of the 256-channel config at C = 1,024 and of the 128-channel
     one at C = 512."""
+    return _plan(rows, Cv, sms, CONFIGS)
+
+
+@functools.lru_cache(maxsize=1024)     # per chunk of every forward: 52 us uncached (see _launch_meta)
+def _plan(rows: int, Cv: int, sms: int, configs):
     from . import _chunked
     best = None
-    for config in CONFIGS:
+    for config in configs:
         bm, bcv = config[0], config[2]
         if Cv % bcv:
             continue
         split = _chunked.pv_split(rows, Cv, 1, sms, bm, bcv)
-        key = (_chunked.wave_fill(triton.cdiv(rows, bm) * (Cv // bcv) * split, sms), -split)
+        key = (_chunked.wave_fill(cdiv(rows, bm) * (Cv // bcv) * split, sms), -split)
         if best is None or key > best[0]:
             best = (key, config, split)
     return best[1], best[2]
+
+
+@functools.lru_cache(maxsize=1024)
+def _launch_meta(config, Cv: int, nt: int, split: int, dtype: torch.dtype, lse_tiles: int):
+    """``(per, kwargs)`` of :func:`launch_args` that depend on no tensor: cached, because the host work per chunk
+    was what the eager forward waited on. At C = 512 (H100, twenty-fifth session) each of the forward's 10 chunks
+    spent ~85 us in :func:`plan` and here (the shared layouts, the UNROLL search) against ~0.16 ms of GPU time, and
+    the eager forward took 1.97 ms where its CUDA graph took 1.58."""
+    from . import _chunked
+    bm, bk, bcv, nb, unroll, warps = config
+    per = cdiv(nt, split)
+    tiles = {t for t in (min(per, nt - s * per) for s in range(split)) if t > 0}   # the splits' tile counts
+    steps_per_tile = _chunked.STAT_TILE // bk
+    while unroll > 1 and any(t * steps_per_tile % unroll for t in tiles):
+        unroll //= 2
+    el = gl.bfloat16 if dtype == torch.bfloat16 else gl.float16
+    kwargs = dict(CV=Cv, TILE=_chunked.STAT_TILE, BLOCK_M=bm, BLOCK_K=bk, BLOCK_CV=bcv, NUM_BUF=nb, UNROLL=unroll,
+                  SPLIT=split, LSE_TILES=lse_tiles, P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
+                  V_LAYOUT=gl.NVMMASharedLayout.get_default_for([bk, bcv], el), num_warps=warps)
+    return per, kwargs
 
 
 def launch_args(vg, p, mt, lt, ob, lb, part, V: int, f0: int, R: int, config, split: int = 1):
@@ -215,23 +243,13 @@ def launch_args(vg, p, mt, lt, ob, lb, part, V: int, f0: int, R: int, config, sp
     (rows, n_tiles), lse ``lb`` (g, V), ``part`` (split, rows, Cv) float32 when ``split`` > 1 (else any tensor:
     not read). UNROLL drops to the largest of its value, halved, that divides every split's step count."""
     from . import _chunked
-    bm, bk, bcv, nb, unroll, warps = config
     rows, Vp = p.shape
-    Cv = vg.shape[1]
-    nt = mt.shape[1]
-    per = triton.cdiv(nt, split)
-    tiles = {t for t in (min(per, nt - s * per) for s in range(split)) if t > 0}   # the splits' tile counts
-    steps_per_tile = _chunked.STAT_TILE // bk
-    while unroll > 1 and any(t * steps_per_tile % unroll for t in tiles):
-        unroll //= 2
-    el = gl.bfloat16 if p.dtype == torch.bfloat16 else gl.float16
-    grid = (Cv // bcv, triton.cdiv(rows, bm), split)
+    Cv, nt = vg.shape[1], mt.shape[1]
+    per, kwargs = _launch_meta(tuple(config), Cv, nt, split, p.dtype, _chunked.LSE_TILES.value)
+    grid = (Cv // config[2], cdiv(rows, config[0]), split)
     args = (vg, p, mt, lt, ob, lb, part, V, Vp, rows, f0, R, vg.stride(0), vg.stride(2), p.stride(0),
             mt.stride(0), ob.stride(0), ob.stride(2), nt, per)
-    kwargs = dict(CV=Cv, TILE=_chunked.STAT_TILE, BLOCK_M=bm, BLOCK_K=bk, BLOCK_CV=bcv, NUM_BUF=nb, UNROLL=unroll,
-                  SPLIT=split, LSE_TILES=_chunked.LSE_TILES.value, P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
-                  V_LAYOUT=gl.NVMMASharedLayout.get_default_for([bk, bcv], el), num_warps=warps)
-    return grid, args, kwargs
+    return grid, args, dict(kwargs)
 
 
 def pv_gluon(vg, p, mt, lt, ob, lb, part, V: int, f0: int, R: int, config, split: int = 1) -> None:

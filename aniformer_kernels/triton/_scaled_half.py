@@ -38,6 +38,7 @@ import triton
 import triton.language as tl
 
 from . import _chunked
+from ._host import cdiv
 
 #: Largest column norm of the scaled v and dO: in [2^(TOP-1), 2^TOP).
 TOP = 7
@@ -87,7 +88,7 @@ def _half(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         y = torch.empty((B, V, C), dtype=torch.float16, device=x.device).transpose(1, 2)
     else:
         y = torch.empty((B, C, V), dtype=torch.float16, device=x.device)
-    _scale_half[(triton.cdiv(C, 64), triton.cdiv(V, 64), B)](x, s, y, C, V, *x.stride(), *y.stride(), BLOCK_C=64,
+    _scale_half[(cdiv(C, 64), cdiv(V, 64), B)](x, s, y, C, V, *x.stride(), *y.stride(), BLOCK_C=64,
                                                            BLOCK_V=64, num_warps=4)
     return y
 

@@ -54,6 +54,7 @@ import triton
 import triton.language as tl
 
 from .. import _dispatch
+from ._host import cdiv
 from .._ops import define_spadain_op, like_fake, param_grads
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
@@ -89,11 +90,15 @@ _ACC_TILES = True
 # phase 0 99 -> 128, dual 174 -> 168; phase 2 76 -> 80, dual 128 -> 128; apply at 3 stages spilled at phase 0).
 # Unmeasured (twenty-fourth session).
 _FWD_STAGES = {0: (4, 2), 1: (4, 1), 2: (1, 3)}
-# The backward's dx pass (x, grad_y, the condition rows and the weights again, dx out) likewise, one chunk ahead: at
-# 2 stages triton 3.6 builds it with no more registers than plain (phase 0 255 with 8 bytes of stack -> 255 with
-# none, the dual 254 -> 254; phase 2 128 -> 118, dual 128 -> 121). Its statistics pass stays plain: with ACC_TILES it
-# holds 2 (CCP + 2) sum tiles at 240-255 registers, and a stage spilled 560-3,300 bytes.
-_BWD_DX_STAGES = 2
+# The backward's dx pass (x, grad_y, the condition rows and the weights again, dx out) likewise, one chunk ahead
+# (DX_STAGES 2), per (PHASE, DUAL) where that was measured faster. At 2 stages triton 3.6 builds it with no more
+# registers than plain (phase 0 255 with 8 bytes of stack -> 255 with none, the dual 254 -> 254; phase 2
+# 128 -> 118, dual 128 -> 121), but on an H100 (twenty-fifth session, B = 6, V = 6,890, bf16, ms pipelined / plain)
+# only one set with V split gained: 0.149 / 0.155 at C = 256, 0.214 / 0.229 at 512 (PHASE 2); whole rows lost
+# (C = 1,024, PHASE 0: 0.429 / 0.397) and the dual lost at every C (0.268 / 0.230, 0.395 / 0.329, 0.803 / 0.647).
+# PHASE 1 has no dx pass. The statistics pass stays plain: with ACC_TILES it holds 2 (CCP + 2) sum tiles at
+# 240-255 registers, and a stage spilled 560-3,300 bytes.
+_BWD_DX_STAGES = {(phase, dual): 2 if phase == 2 and not dual else 1 for phase in (0, 1, 2) for dual in (False, True)}
 
 
 @triton.jit
@@ -516,7 +521,7 @@ def _cl_block_c(B: int, C: int, elt: int, sms: int) -> int:
     132 SMs), else halved down to one 32-byte sector per vertex (16 half / 8 float32 channels)."""
     sector = max(1, 32 // elt)
     block_c = max(32, sector)
-    while block_c > sector and B * triton.cdiv(C, block_c) < 2 * sms:
+    while block_c > sector and B * cdiv(C, block_c) < 2 * sms:
         block_c //= 2
     return block_c
 
@@ -552,15 +557,15 @@ def _split_v(x, block_c: int, block_v: int, one_tile: bool) -> int:
     B, C, V = x.shape
     if one_tile or not _channel_dense(x):
         return 1
-    programs = B * triton.cdiv(C, block_c)
-    want = triton.cdiv(2 * _sms(x), programs)
-    return max(1, min(want, triton.cdiv(V, block_v)))
+    programs = B * cdiv(C, block_c)
+    want = cdiv(2 * _sms(x), programs)
+    return max(1, min(want, cdiv(V, block_v)))
 
 
 def _slices(V: int, block_v: int, n: int):
     """(slice length, slice count) for about n slices of whole BLOCK_V chunks."""
-    length = triton.cdiv(triton.cdiv(V, n), block_v) * block_v
-    return length, triton.cdiv(V, length)
+    length = cdiv(cdiv(V, n), block_v) * block_v
+    return length, cdiv(V, length)
 
 
 def _launch_plan(x, tile_sets: int = 1):
@@ -617,7 +622,7 @@ def _fwd_sets(x, cond, sets, eps: float, relu: bool):
     second = (*params[-1], ys[-1])   # unused by the kernel unless DUAL
     pstat = torch.empty((B, ns, 3, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
     for phase in phases:
-        _fwd_kernel[(triton.cdiv(C, block_c), B, ns)](
+        _fwd_kernel[(cdiv(C, block_c), B, ns)](
             x, cond, *params[0], ys[0], *second, mean, rstd, pstat, C, V, length, ns,
             x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2), *ys[0].stride(),
             float(eps), CC=Cc, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile, DUAL=dual,
@@ -641,12 +646,13 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     psum = torch.empty((B, ns, 2, C), dtype=torch.float32, device=x.device) if ns > 1 else mean
     x_cond_strides = (x.stride(0), x.stride(1), x.stride(2), cond.stride(0), cond.stride(1), cond.stride(2))
     g2 = grads[-1]   # unused by the kernel unless DUAL
+    dual = len(sets) == 2
     for phase in phases:
-        _bwd_kernel[(triton.cdiv(C, block_c), B, ns)](
+        _bwd_kernel[(cdiv(C, block_c), B, ns)](
             grads[0], x, cond, *params[0], g2, *params[-1], mean, rstd, dx, parts[0], parts[-1], psum, C, V,
             length, ns, *grads[0].stride(), *x_cond_strides, *dx.stride(), *g2.stride(),
             CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=block_c, BLOCK_V=block_v, ONE_TILE=one_tile,
-            DUAL=len(sets) == 2, PHASE=phase, ACC_TILES=acc and phase != 2, DX_STAGES=_BWD_DX_STAGES,
+            DUAL=dual, PHASE=phase, ACC_TILES=acc and phase != 2, DX_STAGES=_BWD_DX_STAGES[phase, dual],
             num_warps=num_warps)
     out = []
     for part, p in zip(parts, sets):   # part: (B NS, 2 Cc + 2, C)
@@ -657,7 +663,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
         block_vc = 64 if _INTERPRET else 128
         for g, p in zip(grads, params):
             part_cond = torch.empty((B, Cc, V), dtype=torch.float32, device=x.device)
-            _dcond_kernel[(triton.cdiv(V, block_vc), B)](
+            _dcond_kernel[(cdiv(V, block_vc), B)](
                 g, x, cond, *p, mean, rstd, part_cond, C, V, *g.stride(), *x_cond_strides,
                 CC=Cc, CCP=ccp, RELU=bool(relu), BLOCK_C=32, BLOCK_V=block_vc, num_warps=4)
             dcond += part_cond
