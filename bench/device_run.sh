@@ -21,8 +21,9 @@
 #   bash bench/device_run.sh fixes   # the CPU-made changes since the ninth session's run on a GPU: their GPU tests,
 #                                    #   the model and training step at 6,890 and 27,554, the attention variants and
 #                                    #   the profile at 6,890 (~10 min)
-#   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite>` for each of $SUITES (default: all four),
-#                                    #   $LIMIT s each (default 140); a suite cut off still writes what it timed
+#   bash bench/device_run.sh suites  # issue 5: `python -m bench <suite> $SUITE_ARGS` for each of $SUITES (default:
+#                                    #   all four), $LIMIT s each (default 140); a suite cut off still writes what
+#                                    #   it timed
 #   bash bench/device_run.sh headline # issues 5/7: model (bf16 with torch.compile, TF32), train, profile at 6,890
 #   bash bench/device_run.sh combo    # one call: attention and model GPU tests (~5 min), then the model at 6,890
 #   bash bench/device_run.sh mini     # ~9 min: the CPU-made changes' GPU tests, inference at 6,890 in bf16 and
@@ -39,6 +40,8 @@
 #   bash bench/device_run.sh pvmodel  # ~9 min: the graphed model and training step with the PV kernel, then with
 #                                    #   ANIFORMER_KERNELS_PV=gluon (issue 7's A/B of the Gluon PV step); the
 #                                    #   SPAdaIN ops' pipelined chunk loops against plain loads
+#   bash bench/device_run.sh defaults # ~4 min: the twenty-fifth session's defaults: the model eager and graphed, the
+#                                    #   training step, the C = 512 sweep, the SPAdaIN chunk loops
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -48,7 +51,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -243,7 +246,7 @@ case "$phase" in
     profile_6890 60 lib-auto ;;
   suites)
     for s in ${SUITES:-attention spadain model train}; do
-      step "${LIMIT:-140}" "bench-$s" python -m bench "$s" --out "$R/bench"; done ;;
+      step "${LIMIT:-140}" "bench-$s" python -m bench "$s" ${SUITE_ARGS:-} --out "$R/bench"; done ;;
   build) ;;
   sweep)   # then the chunked attention's error tests at 6,890 (default path), as far as the limit goes
     attn_sweep 100
@@ -373,6 +376,16 @@ case "$phase" in
         --only lib-auto-graph --out "$R/train-pv-$pv"
     done
     step 90 spadain-loops python bench/spadain_gpu.py --layouts last --loops --out "$R/spadain-loops" ;;
+  defaults)  # the twenty-fifth session's defaults: the Gluon PV step where it runs, the SPAdaIN backward's dx loop
+    # pipelined for one set at PHASE 2 only, the launchers' host-side cdiv and cached plans. The model eager and
+    # graphed at 6,890 (eager was host-bound: 3.73 against 1.66 ms per frame at B = 1 on an H200), the training step,
+    # the C = 512 sweep (Gluon's eager forward took 1.97 ms against 1.58 graphed), the SPAdaIN loops
+    step 100 defaults-model python -m bench model --V 6890 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
+      --out "$R/defaults-model"
+    step 60 defaults-train python -m bench train --V 6890 --batch 2 --dtype bf16 --only lib-auto-graph \
+      --out "$R/defaults-train"
+    attn_c512
+    step 60 spadain-loops python bench/spadain_gpu.py --layouts last --loops --out "$R/spadain-loops" ;;
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
     gluon_probe 240 ;;
@@ -382,6 +395,6 @@ case "$phase" in
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
