@@ -16,7 +16,7 @@ import gc
 import os
 import sys
 import time
-from typing import List, Optional, Sequence
+from typing import Callable, List, Optional, Sequence
 
 import torch
 
@@ -74,9 +74,11 @@ def _log(rec) -> None:
 
 
 def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: harness.TimingConfig,
-              env, ceilings, records: List[dict], offered: Optional[set] = None) -> None:
+              env, ceilings, records: List[dict], offered: Optional[set] = None,
+              checkpoint: Optional[Callable[[], None]] = None) -> None:
     """Append one record per (case, selected impl) to ``records`` as each finishes, so that a run cut short
-    (Ctrl-C, or ``timeout -s INT``) still has everything timed before it to write out. ``offered`` collects the
+    (Ctrl-C, or ``timeout -s INT``) still has everything timed before it to write out, and call ``checkpoint``
+    after each (the CLI writes the suite's JSON there, for a run killed outright). ``offered`` collects the
     name of every impl a case offered, selected or not (for the check of ``--only`` in :func:`main`)."""
     case_list = cases_mod.build_cases(suite, device, dtypes=args.dtype, Vs=args.V, batches=args.batch,
                                       frames=args.frames, Cs=args.C)
@@ -102,6 +104,8 @@ def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: h
                                    nbytes=work.get("nbytes"), ceiling=ceiling, graph_capture=impl.graph_capture)
             _log(rec)
             records.append(rec)
+            if checkpoint is not None:
+                checkpoint()
         del wl
         harness.release_memory()
 
@@ -135,7 +139,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         ts = time.perf_counter()
         records: List[dict] = []
         try:
-            run_suite(suite, args, device, cfg, env, ceilings, records, offered)
+            run_suite(suite, args, device, cfg, env, ceilings, records, offered,
+                      lambda: harness.write_json(suite, records, env, ceilings, out_dir, cases_mod.TARGETS))
         except KeyboardInterrupt:   # write what was timed, say so, and stop (exit status 130 as for a plain ^C)
             interrupted = True
             print(f"# {suite}: interrupted after {len(records)} records; writing those", flush=True)

@@ -554,19 +554,31 @@ def plot(records: Sequence[dict], path: str, title: str) -> None:
     plt.close(fig)
 
 
+def write_json(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
+               out_dir: str, targets: Iterable[dict] = ()) -> str:
+    """Write ``<suite>.json`` (env, ceilings, records, speed-ups, targets) and return its path. The CLI also calls
+    this after every record, so a run killed outright keeps what it timed (the twenty-fifth session's model suite,
+    stopped by SIGINT during a Triton autotuning and killed 10 s later, had left its 22 records in its log only)."""
+    os.makedirs(out_dir, exist_ok=True)
+    targets = list(targets)
+    path = os.path.join(out_dir, f"{suite}.json")
+    doc = {"suite": suite, "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "env": env,
+           "ceilings": ceilings, "records": list(records), "speedups": speedups(records),
+           "targets": check_targets(records, targets)}
+    with open(path + ".tmp", "w") as f:      # a kill while writing leaves the previous file whole
+        json.dump(doc, f, indent=1, default=str)
+    os.replace(path + ".tmp", path)
+    return path
+
+
 def write_outputs(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
                   out_dir: str, targets: Iterable[dict] = ()) -> List[str]:
     """Write ``<suite>.json`` (env, ceilings, records, speed-ups, targets), ``<suite>.md`` and ``<suite>.png`` (no
     plot without records: a run stopped before its first record still writes the other two). Returns the paths
     written."""
-    os.makedirs(out_dir, exist_ok=True)
     targets = list(targets)
-    paths = [os.path.join(out_dir, f"{suite}.{ext}") for ext in ("json", "md", "png")]
-    doc = {"suite": suite, "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "env": env,
-           "ceilings": ceilings, "records": list(records), "speedups": speedups(records),
-           "targets": check_targets(records, targets)}
-    with open(paths[0], "w") as f:
-        json.dump(doc, f, indent=1, default=str)
+    paths = [write_json(suite, records, env, ceilings, out_dir, targets)] + [
+        os.path.join(out_dir, f"{suite}.{ext}") for ext in ("md", "png")]
     with open(paths[1], "w") as f:
         f.write(markdown(suite, records, env, ceilings, targets))
     if not records:

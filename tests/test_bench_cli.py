@@ -219,6 +219,38 @@ def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch)
     assert (tmp_path / "attention.png").exists()
 
 
+def test_a_run_killed_outright_keeps_what_it_timed(tmp_path, monkeypatch):
+    """A kill no handler sees (SIGKILL after ``timeout``'s grace, stood in for here by an exception the CLI does not
+    catch) during the third record: the suite's JSON already holds the first two, written after each record."""
+    import gc
+
+    from bench import __main__ as cli
+
+    class Killed(BaseException):
+        pass
+    real, calls = harness.run_record, []
+
+    def run_record(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise Killed
+        return real(*args, **kwargs)
+    monkeypatch.setattr(harness, "run_record", run_record)
+    monkeypatch.setattr(harness, "measure_ceilings", lambda cfg: {"gemm_bf16_tflops": 1.0, "gemm_tf32_tflops": 1.0,
+                                                                  "gemm_fp32_tflops": 1.0, "copy_gbps": 1.0})
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(Killed):
+            cli.main(["attention", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--skip",
+                      "compile", "--out", str(tmp_path)])
+    finally:
+        torch.set_num_threads(threads)
+        gc.unfreeze()
+    recs = json.loads((tmp_path / "attention.json").read_text())["records"]
+    assert len(recs) == 2 and all(r["status"] == "ok" and r["ms"] > 0 for r in recs)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
 def test_an_only_name_that_matches_nothing_is_an_error(tmp_path, monkeypatch, capsys):
     """--only with a name no suite offers (a typo) exits 2 naming it and the offered names, after writing the
     records of the names that did match; a pattern that matches is no error."""
