@@ -85,7 +85,7 @@ import triton
 import triton.language as tl
 
 from . import _flash, _pv_gluon
-from ._host import cdiv
+from ._host import cdiv, next_power_of_2
 
 #: Bound on the per-chunk buffers (P, and S or the tile statistics; P, dS and dP, S on the GEMM path in the
 #: backward; the chunk's output or dq rows).
@@ -1057,7 +1057,7 @@ def _bmm_keys_into(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor, accumula
 def _fwd_tiles(Vp: int):
     """(ROWS, BLOCK, ONE_PASS, num_warps) of the forward row kernel: one pass while a row fits 32768 float32
     registers of one program; short rows are packed ROWS to a program so that each handles >= 4096 elements."""
-    block = triton.next_power_of_2(Vp)
+    block = next_power_of_2(Vp)
     if block <= ONE_PASS_MAX:
         return max(1, 4096 // block), block, True, max(4, min(16, block // 2048))
     return max(1, 4096 // TWO_PASS_BLOCK), TWO_PASS_BLOCK, False, 8
@@ -1065,7 +1065,7 @@ def _fwd_tiles(Vp: int):
 
 def _bwd_tiles(Vp: int):
     """(ROWS, BLOCK) of the backward elementwise kernel: 4096-element tiles, at most 1024 columns wide."""
-    block = min(1024, triton.next_power_of_2(Vp))
+    block = min(1024, next_power_of_2(Vp))
     return 4096 // block, block
 
 
@@ -1227,7 +1227,7 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     p_buf = torch.empty((longest, Vp), dtype=q.dtype, device=q.device)   # P' of one chunk's packed rows, reused
     m_buf = torch.empty((longest, nt), dtype=torch.float32, device=q.device)
     l_buf = torch.empty_like(m_buf)
-    bucket, prec = min(triton.next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
+    bucket, prec = min(next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
     part = None   # the PV split partials (float32), allocated when a chunk splits
     for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
         gb = b1 - b0
@@ -1342,7 +1342,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                 _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
                     qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, V, rows, valid, i0,
                     *qg.stride(), *kg.stride(), *dog.stride(), *vg.stride(), p.stride(0), p.stride(1), float(scale),
-                    C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype),
+                    C=C, CV=Cv, VP_BUCKET=min(next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype),
                     CL=cl, TMA_OK=tma)
             else:
                 if cl:    # (gb, rows, Vp) buffers, columns V..Vp never written or read
@@ -1434,7 +1434,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             _scores_bwd[_grid_2d(V, n_p, 1, "BLOCK_M", "BLOCK_N")](
                 qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, nk, V, V, 0,
                 *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
-                C=C, CV=Cv, VP_BUCKET=min(triton.next_power_of_2(n_p), 8192), PREC=prec, CL=True, TMA_OK=tma)
+                C=C, CV=Cv, VP_BUCKET=min(next_power_of_2(n_p), 8192), PREC=prec, CL=True, TMA_OK=tma)
             pm, dsm = p[:, :, :m].transpose(1, 2), ds[:, :, :m].transpose(1, 2)     # (1, m, V)
             _bmm_into(pm, dog.transpose(1, 2), _rows(dv, b, b + 1, j0, m))          # dv^T = P^T dO^T
             _bmm_into(dsm, qg.transpose(1, 2), _rows(dk, b, b + 1, j0, m))          # dk^T = dS^T q^T

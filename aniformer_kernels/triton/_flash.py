@@ -51,7 +51,7 @@ import torch
 import triton
 import triton.language as tl
 
-from ._host import cdiv
+from ._host import cdiv, next_power_of_2
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
 _LOG2E = 1.4426950408889634
@@ -66,7 +66,7 @@ def precision(dtype: torch.dtype) -> str:
 
 def _v_bucket(V: int) -> int:
     # Beyond a few thousand vertices every config is in its steady state: one tuning serves all long sequences.
-    return min(triton.next_power_of_2(V), 8192)
+    return min(next_power_of_2(V), 8192)
 
 
 def _cfg(num_warps, num_stages, **blocks):
@@ -121,7 +121,7 @@ def _prune(configs, named_args, **kwargs):
         if C % kw["BLOCK_C"]:
             continue
         width, span = (kw["BLOCK_CV"], CV) if "BLOCK_CV" in kw else (kw["BLOCK_D"], ch)
-        if width > max(16, triton.next_power_of_2(span)):
+        if width > max(16, next_power_of_2(span)):
             continue
         keep.append(cfg)
     return keep or configs[-1:]

@@ -54,7 +54,7 @@ import triton
 import triton.language as tl
 
 from .. import _dispatch
-from ._host import cdiv
+from ._host import cdiv, next_power_of_2
 from .._ops import define_spadain_op, like_fake, param_grads
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
@@ -496,20 +496,20 @@ def _row_tiling(C: int, V: int, cl_block_c: Optional[int] = None):
     channels (:func:`_cl_block_c`: whole 32-byte sectors per vertex) and walks V in steps of ``_CL_TILE //
     BLOCK_C`` vertices; one channel per program, as the channels-first rule would give at V = 6,890, would use 2 of
     every 32 bytes it reads."""
-    vp = triton.next_power_of_2(V)
+    vp = next_power_of_2(V)
     if cl_block_c is not None:
         tile = min(_MAX_TILE, _CL_TILE)
-        block_c = max(1, min(triton.next_power_of_2(C), cl_block_c, tile))
+        block_c = max(1, min(next_power_of_2(C), cl_block_c, tile))
         block_v = max(1, min(vp, tile // block_c))
         one_tile = vp <= block_v
         return block_c, block_v, one_tile, max(1, min(_CL_WARPS, block_c * block_v // 256))
     if vp <= _MAX_TILE:
         block_v = vp
-        block_c = max(1, min(triton.next_power_of_2(C), _MAX_TILE // vp, 16))
+        block_c = max(1, min(next_power_of_2(C), _MAX_TILE // vp, 16))
         one_tile = True
     else:
         block_v = min(_MAX_TILE, 2048)
-        block_c = max(1, min(triton.next_power_of_2(C), _MAX_TILE // block_v))
+        block_c = max(1, min(next_power_of_2(C), _MAX_TILE // block_v))
         one_tile = False
     num_warps = max(1, min(16, block_c * block_v // 512))
     return block_c, block_v, one_tile, num_warps
@@ -635,7 +635,7 @@ def _bwd_sets(grads, x, cond, sets, mean, rstd, relu: bool, need_cond_grad: bool
     """Launch the backward for one or two parameter sets: ``(dx, dcond, *per-set parameter gradients)``."""
     B, C, V = x.shape
     Cc = cond.shape[1]
-    ccp = triton.next_power_of_2(Cc)
+    ccp = next_power_of_2(Cc)
     params = [_launch_params(*p) for p in sets]
     mean, rstd = mean.contiguous(), rstd.contiguous()
     dx = _empty_like_fake(x)
