@@ -181,12 +181,9 @@ def test_failures_are_recorded_not_raised(exc, status):
     assert rec["status"] == status and rec["reason"] and rec["ms"] is None
 
 
-@pytest.mark.parametrize("stop_at", [3, 1])
-def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch):
-    """Ctrl-C (or ``timeout -s INT``, as bench/device_run.sh stops a step) during the third record: the suite's files
-    hold the two records timed before it, the later suites do not run, and the exit status is 130. During the
-    first: JSON and markdown without records, no plot (the tenth session's V = 27,554 step, stopped while it
-    autotuned, crashed plotting nothing)."""
+def _cli(monkeypatch, argv, stop_at=None, exc=KeyboardInterrupt):
+    """``bench.__main__.main(argv)`` with unit ceilings (no measuring), raising ``exc`` in place of the
+    ``stop_at``-th record when given; restores what main() sets for a whole CLI process."""
     import gc
 
     from bench import __main__ as cli
@@ -195,18 +192,27 @@ def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch)
     def run_record(*args, **kwargs):
         calls.append(1)
         if len(calls) == stop_at:
-            raise KeyboardInterrupt
+            raise exc
         return real(*args, **kwargs)
     monkeypatch.setattr(harness, "run_record", run_record)
     monkeypatch.setattr(harness, "measure_ceilings", lambda cfg: {"gemm_bf16_tflops": 1.0, "gemm_tf32_tflops": 1.0,
                                                                   "gemm_fp32_tflops": 1.0, "copy_gbps": 1.0})
     threads = torch.get_num_threads()
     try:
-        rc = cli.main(["all", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--skip", "compile",
-                       "--out", str(tmp_path)])
-    finally:   # main() sets these for a whole CLI process
+        return cli.main(argv)
+    finally:
         torch.set_num_threads(threads)
         gc.unfreeze()
+
+
+@pytest.mark.parametrize("stop_at", [3, 1])
+def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch):
+    """Ctrl-C (or ``timeout -s INT``, as bench/device_run.sh stops a step) during the third record: the suite's files
+    hold the two records timed before it, the later suites do not run, and the exit status is 130. During the
+    first: JSON and markdown without records, no plot (the tenth session's V = 27,554 step, stopped while it
+    autotuned, crashed plotting nothing)."""
+    rc = _cli(monkeypatch, ["all", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--skip",
+                            "compile", "--out", str(tmp_path)], stop_at)
     assert rc == 130
     doc = json.loads((tmp_path / "attention.json").read_text())
     recs = doc["records"]
@@ -222,30 +228,11 @@ def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch)
 def test_a_run_killed_outright_keeps_what_it_timed(tmp_path, monkeypatch):
     """A kill no handler sees (SIGKILL after ``timeout``'s grace, stood in for here by an exception the CLI does not
     catch) during the third record: the suite's JSON already holds the first two, written after each record."""
-    import gc
-
-    from bench import __main__ as cli
-
     class Killed(BaseException):
         pass
-    real, calls = harness.run_record, []
-
-    def run_record(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 3:
-            raise Killed
-        return real(*args, **kwargs)
-    monkeypatch.setattr(harness, "run_record", run_record)
-    monkeypatch.setattr(harness, "measure_ceilings", lambda cfg: {"gemm_bf16_tflops": 1.0, "gemm_tf32_tflops": 1.0,
-                                                                  "gemm_fp32_tflops": 1.0, "copy_gbps": 1.0})
-    threads = torch.get_num_threads()
-    try:
-        with pytest.raises(Killed):
-            cli.main(["attention", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--skip",
-                      "compile", "--out", str(tmp_path)])
-    finally:
-        torch.set_num_threads(threads)
-        gc.unfreeze()
+    with pytest.raises(Killed):
+        _cli(monkeypatch, ["attention", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--skip",
+                           "compile", "--out", str(tmp_path)], 3, Killed)
     recs = json.loads((tmp_path / "attention.json").read_text())["records"]
     assert len(recs) == 2 and all(r["status"] == "ok" and r["ms"] > 0 for r in recs)
     assert not list(tmp_path.glob("*.tmp"))
@@ -254,23 +241,13 @@ def test_a_run_killed_outright_keeps_what_it_timed(tmp_path, monkeypatch):
 def test_an_only_name_that_matches_nothing_is_an_error(tmp_path, monkeypatch, capsys):
     """--only with a name no suite offers (a typo) exits 2 naming it and the offered names, after writing the
     records of the names that did match; a pattern that matches is no error."""
-    import gc
-
-    from bench import __main__ as cli
-    monkeypatch.setattr(harness, "measure_ceilings", lambda cfg: {"gemm_bf16_tflops": 1.0, "gemm_tf32_tflops": 1.0,
-                                                                  "gemm_fp32_tflops": 1.0, "copy_gbps": 1.0})
-    threads = torch.get_num_threads()
-    try:
-        args = ["spadain", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--out", str(tmp_path)]
-        assert cli.main(args + ["--only", "plain,lib-aoto"]) == 2
-        err = capsys.readouterr().err
-        assert "--only lib-aoto" in err and "lib-auto" in err and "plain," not in err.split("(")[0]
-        recs = json.loads((tmp_path / "spadain.json").read_text())["records"]
-        assert recs and {r["impl"] for r in recs} == {"plain"}
-        assert cli.main(args + ["--only", "plain,lib-*"]) == 0
-    finally:   # main() sets these for a whole CLI process
-        torch.set_num_threads(threads)
-        gc.unfreeze()
+    args = ["spadain", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--out", str(tmp_path)]
+    assert _cli(monkeypatch, args + ["--only", "plain,lib-aoto"]) == 2
+    err = capsys.readouterr().err
+    assert "--only lib-aoto" in err and "lib-auto" in err and "plain," not in err.split("(")[0]
+    recs = json.loads((tmp_path / "spadain.json").read_text())["records"]
+    assert recs and {r["impl"] for r in recs} == {"plain"}
+    assert _cli(monkeypatch, args + ["--only", "plain,lib-*"]) == 0
 
 
 def test_a_wrong_result_is_flagged():
