@@ -1178,9 +1178,9 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
             else:
                 s = _bmm(qg[:, :, i0:i0 + rows].transpose(1, 2), kg, sd)    # (gb, rows, Vp)
             _softmax_fwd[(cdiv(gb * rows, rows_t),)](s, p, lse[b0:], V, Vp, gb * rows, rows, valid, i0,
-                                                            s.stride(0), s.stride(1), p.stride(0), p.stride(1),
-                                                            float(scale), ROWS=rows_t, BLOCK=block,
-                                                            ONE_PASS=one_pass, num_warps=warps)
+                                                     s.stride(0), s.stride(1), p.stride(0), p.stride(1),
+                                                     float(scale), ROWS=rows_t, BLOCK=block,
+                                                     ONE_PASS=one_pass, num_warps=warps)
             del s
             if cl:    # out^T rows (gb, valid, Cv) = P[:, :, :V] v^T, straight into out's (B, V, Cv) memory
                 _bmm_keys_into(p[:, :, :V], vg.transpose(1, 2), _rows(out, b0, b1, i0, valid))

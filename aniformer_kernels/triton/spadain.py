@@ -88,7 +88,9 @@ _ACC_TILES = True
 # thread per chunk, nothing ahead). The depths are the deepest at which triton 3.6's sm_90 build of each phase keeps
 # its programs per SM and does not spill (float32 weights, as the model holds them; registers before -> after:
 # phase 0 99 -> 128, dual 174 -> 168; phase 2 76 -> 80, dual 128 -> 128; apply at 3 stages spilled at phase 0).
-# Unmeasured (twenty-fourth session).
+# On an H100 (twenty-fifth session, B = 6, V = 6,890, bf16, ms plain -> pipelined): one set 0.059 -> 0.057,
+# 0.093 -> 0.084, 0.233 -> 0.199 at C = 256 / 512 / 1,024; the dual within 4 % (0.113 -> 0.117, 0.193 -> 0.182,
+# 0.408 -> 0.418), less than the latency bound above predicted (~0.08-0.10 at C = 1,024 on the H200).
 _FWD_STAGES = {0: (4, 2), 1: (4, 1), 2: (1, 3)}
 # The backward's dx pass (x, grad_y, the condition rows and the weights again, dx out) likewise, one chunk ahead
 # (DX_STAGES 2), per (PHASE, DUAL) where that was measured faster. At 2 stages triton 3.6 builds it with no more
@@ -98,7 +100,8 @@ _FWD_STAGES = {0: (4, 2), 1: (4, 1), 2: (1, 3)}
 # (C = 1,024, PHASE 0: 0.429 / 0.397) and the dual lost at every C (0.268 / 0.230, 0.395 / 0.329, 0.803 / 0.647).
 # PHASE 1 has no dx pass. The statistics pass stays plain: with ACC_TILES it holds 2 (CCP + 2) sum tiles at
 # 240-255 registers, and a stage spilled 560-3,300 bytes.
-_BWD_DX_STAGES = {(phase, dual): 2 if phase == 2 and not dual else 1 for phase in (0, 1, 2) for dual in (False, True)}
+_BWD_DX_STAGES = {(phase, dual): 2 if phase == 2 and not dual else 1
+                  for phase in (0, 1, 2) for dual in (False, True)}
 
 
 @triton.jit
