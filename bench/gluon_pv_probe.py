@@ -33,7 +33,11 @@ from aniformer_kernels.triton import _chunked, _pv_gluon  # noqa: E402
 VARIANTS = [(128, 64, 256, 3, 1, 8), (128, 64, 256, 3, 2, 8), (128, 64, 256, 3, 4, 8), (128, 64, 256, 4, 2, 8),
             (128, 64, 256, 4, 4, 8), (128, 64, 128, 3, 4, 8), (128, 64, 128, 6, 4, 8)]
 assert all(c in VARIANTS for c in _pv_gluon.CONFIGS)
-#: Key-range splits the compile check builds each of the library's configs with (the split's float32 stores).
+#: Key-range splits each of the library's configs also runs with (``--splits``; the split's float32 stores and
+#: _pv_reduce). At C = 512 (``--C 512``: 54 row tiles, so 108 programs for the 256-channel config unsplit) the split
+#: in two of that config is the alternative to the 128-channel config unsplit that ``_pv_gluon.plan`` takes for
+#: the model's chunks. On one H100 chunk at C = 1,024 the split in three cost 20 % and the 128-channel config 33 %
+#: against the 256-channel config unsplit, the opposite of the tie-break ``plan`` assumed (twenty-fifth session).
 SPLITS = (3,)
 
 
@@ -91,7 +95,7 @@ def _time(fn, reps):
     return statistics.median(s.elapsed_time(e) for s, e in ev)
 
 
-def gpu_probe(C, V, reps):
+def gpu_probe(C, V, reps, splits=SPLITS):
     """One element's forward chunk (B = 1: rows = V rounded up to the row block, one chunk): the library's
     _scores_fwd and _pv_fwd run by chunked_forward (recorded), then the library PV kernel, the normalise-then-GEMM
     alternative and each Gluon variant on the same P', statistics and v, against float64 and each other. v and out
@@ -160,7 +164,7 @@ def gpu_probe(C, V, reps):
     # Each variant unsplit, then the library's configs with the key range split as at V = 27,554 (the float32
     # partials and _pv_reduce included in the time).
     lse_g = torch.empty(1, V, device="cuda")
-    for variant, split in [(v, 1) for v in VARIANTS] + [(c, s) for c in _pv_gluon.CONFIGS for s in SPLITS]:
+    for variant, split in [(v, 1) for v in VARIANTS] + [(c, s) for c in _pv_gluon.CONFIGS for s in splits]:
         out = torch.full((1, V, C), float("nan"), device="cuda", dtype=torch.bfloat16).transpose(1, 2)
         lse_g.fill_(float("nan"))
         part = torch.full((split, rows, C), float("nan"), device="cuda") if split > 1 else lse_g
@@ -193,20 +197,23 @@ def main():
     ap.add_argument("--C", type=int, default=1024)
     ap.add_argument("--V", type=int, default=6890)
     ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--splits", default=",".join(map(str, SPLITS)),
+                    help="comma list of key-range splits each library config also runs with (default %(default)s)")
     ap.add_argument("--lib-pick", action="store_true",
                     help="tune the library's _pv_fwd over its 128 x 256 x 64 TMA P_IN_A configs only (the H200's "
                          "pick at C = 1,024, twenty-first session): no minutes of tuning on a short call")
     ap.add_argument("--out", help="JSON file for the records")
     a = ap.parse_args()
+    splits = tuple(int(s) for s in a.splits.split(",") if s)
     if a.compile_only:
-        rec = [compile_report(v) for v in VARIANTS] + [compile_report(c, s) for c in _pv_gluon.CONFIGS
-                                                       for s in SPLITS]
+        rec = [compile_report(v, cv=a.C) for v in VARIANTS] + [
+            compile_report(c, s, cv=a.C) for c in _pv_gluon.CONFIGS for s in splits]
     else:
         if a.lib_pick:
             _chunked._pv_fwd.configs = [c for c in _chunked._pv_fwd.configs if c.kwargs.get("TMA") and (
                 c.kwargs["BLOCK_M"], c.kwargs["BLOCK_CV"], c.kwargs["BLOCK_K"]) == (128, 256, 64)]
             assert _chunked._pv_fwd.configs, "no 128 x 256 x 64 TMA config"
-        rec = gpu_probe(a.C, a.V, a.reps)
+        rec = gpu_probe(a.C, a.V, a.reps, splits)
     for r in rec:
         print(json.dumps(r))
     if a.out:
