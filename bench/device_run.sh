@@ -42,6 +42,8 @@
 #                                    #   SPAdaIN ops' pipelined chunk loops against plain loads
 #   bash bench/device_run.sh defaults # ~4 min: the twenty-fifth session's defaults: the model eager and graphed, the
 #                                    #   training step, the C = 512 sweep, the SPAdaIN chunk loops
+#   bash bench/device_run.sh hostprof # ~3 min: the model's profile at 6,890 (inference and training step), with the
+#                                    #   host's Python profile of the eager calls (issue 7: eager is host-bound)
 #   bash bench/device_run.sh build   # build and install only (a later call on the same machine reuses it)
 #   bash bench/device_run.sh stash   # only keep a carried warp-wheel part (see bench/warp_wheel.sh)
 # Any phase first keeps a carried .whl/pN part of the warp wheel (bench/warp_wheel.sh stash), so the parts can ride
@@ -51,7 +53,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|hostprof|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -386,6 +388,10 @@ case "$phase" in
       --out "$R/defaults-train"
     attn_c512
     step 60 spadain-loops python bench/spadain_gpu.py --layouts last --loops --out "$R/spadain-loops" ;;
+  hostprof)  # issue 7: where the eager model's host time goes (2.77 ms per frame eager against 1.57 graphed on an
+    # H100, twenty-fifth session): the device-time breakdown and cProfile of the same calls, bf16, at 6,890
+    step 200 profile-host python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto --host \
+      --out "$R/profile-host" ;;
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
     gluon_probe 240 ;;
@@ -395,6 +401,6 @@ case "$phase" in
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40

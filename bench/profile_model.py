@@ -14,6 +14,10 @@ attention, as the tests check on the CPU). "wall" is the elapsed time of the pro
 number; "busy" the summed device time of their kernels: wall - busy is time the GPU sat idle (launch gaps,
 host work). On CUDA the top kernels are also listed with the op that launched them and its input shapes. Writes
 ``profile.json`` and ``profile.md`` to ``--out``.
+
+``--host`` adds where the host's time goes: cProfile over the same number of calls, without the torch profiler,
+and the Python functions with the most time of their own per call. The eager model on an H100 ran at 2.77 ms per
+frame against 1.57 from CUDA graphs (twenty-fifth session), about 6 ms of host time per call of six frames.
 """
 
 from __future__ import annotations
@@ -147,8 +151,35 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
                               "launches": launch_calls[(c, k, op, sh)]} for (c, k, op, sh), us in launches]}
 
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def host_profile(fn, inputs, steps: int, device: torch.device, top: int = 30) -> Dict[str, object]:
+    """cProfile over ``steps`` calls of ``fn``: the host's seconds per call (``host_us``; more than the calls take
+    unprofiled, since cProfile adds its own overhead to every Python call) and the ``top`` functions by time of
+    their own, with calls and cumulative time per model call. A host sync inside a call shows up as a builtin
+    waiting (e.g. ``item``)."""
+    import cProfile
+    import pstats
+    harness.synchronize(device)
+    prof = cProfile.Profile()
+    prof.enable()
+    for i in range(steps):
+        fn(*inputs[i % 2])
+    harness.synchronize(device)
+    prof.disable()
+    rows, total = [], 0.0
+    for (path, line, name), (_, calls, own, cum, _) in pstats.Stats(prof).stats.items():
+        total += own
+        where = os.path.relpath(path, ROOT) if path.startswith(ROOT) else os.path.basename(path)
+        rows.append({"function": f"{where}:{line}({name})", "calls": calls / steps, "own_us": own / steps * 1e6,
+                     "cum_us": cum / steps * 1e6})
+    rows.sort(key=lambda r: -r["own_us"])
+    return {"host_us": total / steps * 1e6, "top": rows[:top]}
+
+
 def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch.device, steps: int,
-                 warmup: int) -> Dict[str, object]:
+                 warmup: int, host: bool = False) -> Dict[str, object]:
     wl = cases_mod.ModelWorkload(case, device)
     impl = next((i for i in wl.impls(cases_mod.headline([case])) if i.name == impl_name), None)
     if impl is None:
@@ -173,9 +204,10 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
                     fn(*inputs[i % 2])
                 harness.synchronize(device)
                 wall = (time.perf_counter() - t0) / steps * 1e6
+        host_rec = host_profile(fn, inputs, steps, device) if host else None
     res = breakdown(prof.events(), device.type)
     per_call = {c: us / steps for c, us in res["us"].items()}
-    return {"suite": suite, "impl": impl_name, "V": case.V, "B": case.B, "T": case.T, "C": case.C,
+    return {"host": host_rec, "suite": suite, "impl": impl_name, "V": case.V, "B": case.B, "T": case.T, "C": case.C,
             "dtype": case.dtype, "frames": case.frames, "steps": steps, "wall_us": wall,
             "busy_us": sum(per_call.values()), "us": per_call, "copies_us": res["copies_us"] / steps,
             "marker_kernels_left_out": res["marker_kernels"],
@@ -220,6 +252,13 @@ def to_markdown(records: Sequence[Dict[str, object]]) -> str:
             lines += [f"- {t['category']}: {t['us']:.0f} ({t.get('launches', 0):g}) `{t['kernel']}` from `{t['op']}` "
                       f"{t['input_shapes']}" for t in r["top_launches"][:8]]
             lines.append("")
+        if r.get("host"):
+            h = r["host"]
+            lines.append(f"Host time (cProfile), {r['suite']} {r['impl']}: {h['host_us'] / 1e3:.2f} ms per call "
+                         "(profiled); top functions by own time (µs per call, calls per call in brackets):")
+            lines += [f"- {t['own_us']:.0f} ({t['calls']:g}) `{t['function']}`, cumulative {t['cum_us']:.0f}"
+                      for t in h["top"][:15]]
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -234,6 +273,7 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Dict[str, object]]:
     ap.add_argument("--suite", default="model,train", help="model (inference), train, or both")
     ap.add_argument("--impl", default="lib-auto,plain")
     ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--host", action="store_true", help="also cProfile the calls: where the host time goes")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     device = torch.device(a.device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -243,7 +283,8 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Dict[str, object]]:
     for suite in a.suite.split(","):
         case = cases_mod.Case(suite, "infer" if suite == "model" else "train", a.dtype, a.batch, a.frames, a.V, C)
         for impl in a.impl.split(","):
-            rec = profile_impl(suite, impl, case, device, steps, warmup=3 if device.type == "cuda" else 1)
+            rec = profile_impl(suite, impl, case, device, steps, warmup=3 if device.type == "cuda" else 1,
+                               host=a.host)
             records.append(rec)
             harness.release_memory()
     md = to_markdown(records)

@@ -374,10 +374,12 @@ def test_profile_breakdown_leaves_out_cupti_marker_kernels():
 
 def test_profile_breakdown_on_cpu(tmp_path):
     """bench/profile_model.py attributes time to categories: the plain model's bmm/softmax is attention, its
-    instance norms are norms, its 1x1 convs (including q/k/v projections) convs, Adam the optimizer."""
+    instance norms are norms, its 1x1 convs (including q/k/v projections) convs, Adam the optimizer. With --host,
+    each record also has the host's Python profile: the functions by own time, the model's forward among them."""
     env = dict(os.environ, TRITON_INTERPRET="0")
     proc = subprocess.run([sys.executable, "bench/profile_model.py", "--device", "cpu", "--V", "37", "--C", "16",
-                           "--batch", "1", "--frames", "2", "--impl", "plain,lib-reference", "--out", str(tmp_path)],
+                           "--batch", "1", "--frames", "2", "--impl", "plain,lib-reference", "--host",
+                           "--out", str(tmp_path)],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     recs = json.loads((tmp_path / "profile.json").read_text())["records"]
@@ -394,7 +396,12 @@ def test_profile_breakdown_on_cpu(tmp_path):
                 assert t["category"] in ("attention", "norm"), t   # norm: our reference SPAdaIN's einsum
             if r["impl"] == "plain" and t["name"] == "aten::bmm":
                 assert t["category"] == "attention", t
-    assert "| model | plain | 37 |" in (tmp_path / "profile.md").read_text()
+        host = r["host"]
+        own = [t["own_us"] for t in host["top"]]
+        assert own == sorted(own, reverse=True) and 0 < sum(own) <= host["host_us"] * (1 + 1e-9), host
+        assert max(t["cum_us"] for t in host["top"]) <= host["host_us"] * (1 + 1e-9)
+    text = (tmp_path / "profile.md").read_text()
+    assert "| model | plain | 37 |" in text and "Host time (cProfile), train lib-reference" in text
 
 
 def test_seed_spread_summary_math():
