@@ -151,9 +151,6 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
                               "launches": launch_calls[(c, k, op, sh)]} for (c, k, op, sh), us in launches]}
 
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
 def host_profile(fn, inputs, steps: int, device: torch.device, top: int = 30) -> Dict[str, object]:
     """cProfile over ``steps`` calls of ``fn``: the host's seconds per call (``host_us``; more than the calls take
     unprofiled, since cProfile adds its own overhead to every Python call) and the ``top`` functions by time of
@@ -171,7 +168,7 @@ def host_profile(fn, inputs, steps: int, device: torch.device, top: int = 30) ->
     rows, total = [], 0.0
     for (path, line, name), (_, calls, own, cum, _) in pstats.Stats(prof).stats.items():
         total += own
-        where = os.path.relpath(path, ROOT) if path.startswith(ROOT) else os.path.basename(path)
+        where = os.path.relpath(path, harness.ROOT) if path.startswith(harness.ROOT) else os.path.basename(path)
         rows.append({"function": f"{where}:{line}({name})", "calls": calls / steps, "own_us": own / steps * 1e6,
                      "cum_us": cum / steps * 1e6})
     rows.sort(key=lambda r: -r["own_us"])
