@@ -84,6 +84,13 @@ if gluon is not None:
             _tma_load(vd, [k0 + s * BLOCK_K, c0], bars.index(nb), v_s.index(nb))
 
     @gluon.jit
+    def _tile_sum(st, lt, t, live, big):
+        """l[r, t] exp(m[r, t] - big[r]), tile t's share of the rows' lse sum (0 where not live): the Gluon twin
+        of ``_chunked._tile_sum``, which a Gluon kernel cannot call."""
+        return gl.load(lt + t, mask=live, other=0.0) * gl.exp2((gl.load(st + t, mask=live, other=0.0) - big)
+                                                               * 1.4426950408889634)
+
+    @gluon.jit
     def _refill(pd, vd, p_s, v_s, bars, r0, c0, k0, s, n_steps, BLOCK_K: gl.constexpr, NUM_BUF: gl.constexpr):
         """:func:`_load_step` into a buffer whose step s - NUM_BUF's MMA has been waited for, once every warp is
         past its register loads of that buffer."""
@@ -147,11 +154,9 @@ if gluon is not None:
         tot = gl.zeros([BLOCK_M], gl.float32, layout=row_l)
         for t0 in range(0, whole, LSE_TILES):
             for u in gl.static_range(LSE_TILES):
-                tot += gl.load(lt + t0 + u, mask=m_r, other=0.0) * gl.exp2(
-                    (gl.load(st + t0 + u, mask=m_r, other=0.0) - big) * 1.4426950408889634)
+                tot += _tile_sum(st, lt, t0 + u, m_r, big)
         for t in range(whole, n_tiles):
-            tot += gl.load(lt + t, mask=m_r, other=0.0) * gl.exp2(
-                (gl.load(st + t, mask=m_r, other=0.0) - big) * 1.4426950408889634)
+            tot += _tile_sum(st, lt, t, m_r, big)
         lse = big + gl.log(gl.where(m_r, tot, 1.0))
         m_next = gl.load(st + t_lo, mask=m_r & (n_steps > 0), other=float("-inf"))
         acc = gl.zeros([BLOCK_M, BLOCK_CV], gl.float32, layout=mma)
