@@ -112,7 +112,8 @@ def gpu_probe(C, V, reps, splits=SPLITS):
         return run(*args, **kwargs)
     _chunked._pv_fwd.run = record
     try:
-        out_lib, _ = _chunked.chunked_forward(q, k, v, 1.0, fused=True, split=1,
+        # pv="kernel": the recorded chunk is the Triton PV kernel's (the default step is Gluon's where it runs)
+        out_lib, _ = _chunked.chunked_forward(q, k, v, 1.0, fused=True, split=1, pv="kernel",
                                               chunk=triton.cdiv(V, _chunked.ROW_BLOCK.value) * _chunked.ROW_BLOCK.value)
     finally:
         _chunked._pv_fwd.run = run

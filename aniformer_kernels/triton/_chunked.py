@@ -1127,7 +1127,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     for ``pv="gluon"``; 1 on the CPU; tests).
     ``out_dtype`` (default q's): the output's dtype, written from the float32 accumulation without passing through
     q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
-    ``"kernel"`` (default) :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gemm"``
+    ``"kernel"``: :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gemm"``
     rescales P' into P in place (:func:`_pv_normalise`, a memory-bound pass) and multiplies with cuBLAS
     (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out);
     ``"gluon"`` runs :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half
