@@ -33,7 +33,8 @@
 #                                    #   TF32 attention variants (~8 min in all)
 #   bash bench/device_run.sh tf32     # ~5 min: TF32 as scaled float16 only: its GPU tests, the attention variants
 #                                    #   at C = 1,024, inference at 6,890 in TF32
-#   bash bench/device_run.sh gputests # every `-m gpu` test of tests/, in five processes at once ($SHARDS)
+#   bash bench/device_run.sh gputests # every `-m gpu` test of tests/ (or of $TESTS), in five processes at once
+#                                    #   ($SHARDS)
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
 #   bash bench/device_run.sh probe    # ~9 min: the Gluon probe, mini's C = 1,024 and 512 attention sweeps, mini's
 #                                    #   GPU tests
@@ -323,8 +324,10 @@ case "$phase" in
     suite_6890 60 model tf32 plain,lib-auto,lib-auto-graph
     suite_6890 120 train bf16 plain,compile,lib-auto,lib-auto-graph
     profile_6890 50 lib-auto ;;
-  gputests)  # every GPU test (`-m gpu`, all files) in one call (see gpu_shards)
-    gpu_shards "${LIMIT:-560}" tests ;;
+  gputests)  # every GPU test (`-m gpu`, all files) in one call (see gpu_shards); TESTS="FILE ..." narrows it
+    # to those files when a call is short
+    # shellcheck disable=SC2086  # TESTS is a list of paths
+    gpu_shards "${LIMIT:-560}" ${TESTS:-tests} ;;
   combo)  # when one call is all there is: the GPU tests of the attention op and the model (sharded, see
     # gpu_shards), then the headline's model rows at 6,890 (bf16 and TF32) and the graphed training step
     gpu_shards "${LIMIT:-280}" tests/test_attention_chunked.py tests/test_attention_triton.py tests/test_model.py \
