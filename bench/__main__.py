@@ -63,7 +63,7 @@ def _selected(name: str, only: Optional[Sequence[str]], skip: Sequence[str]) -> 
 
 def _log(rec) -> None:
     what = f"{rec['op']:<16} {rec['pass']:<5} {rec['dtype']:<4} B={rec['B']} T={rec['T']} V={rec['V']:<6}" \
-           + (f" C={rec['C']:<5}" if rec["C"] else "") + f" {rec['impl']:<15}"
+           + (f" C={rec['C']:<5}" if rec["C"] else "") + f" {rec['impl']:<17}"
     if rec["status"] == "ok":
         rate = f"{rec['tflops']:.1f} TFLOP/s" if rec["tflops"] is not None else f"{rec['gbps']:.0f} GB/s"
         mem = f" peak {rec['peak_mib']:.0f} MiB" if rec["peak_mib"] is not None else ""
@@ -100,8 +100,9 @@ def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: h
                                      detail=impl.detail, **{"pass": case.pass_})
             check = wl.checker(impl.family)
             with harness.Precision(case.dtype).flags():
-                harness.run_record(rec, impl.build, wl.make_inputs, cfg, check=check, flops=work.get("flops"),
-                                   nbytes=work.get("nbytes"), ceiling=ceiling, graph_capture=impl.graph_capture)
+                harness.run_record(rec, impl.build, impl.inputs or wl.make_inputs, cfg, check=check,
+                                   flops=work.get("flops"), nbytes=work.get("nbytes"), ceiling=ceiling,
+                                   graph_capture=impl.graph_capture)
             _log(rec)
             records.append(rec)
             if checkpoint is not None:

@@ -17,7 +17,9 @@ Implementations (``kind`` comparator | library)
                 forward and backward of a training step; op suites: the op's calls replayed, one graph per input
                 set, i.e. device time without the host path), ``lib-auto-cfirst`` (GPU: channels-first activations,
                 ``AniFormer(channels_last=False)``; the default is channels-last) and ``lib-auto-ckpt`` (training with per-encoder
-                checkpointing). A backend that cannot run here is recorded as skipped with the reason
+                checkpointing); op suites also ``lib-auto-cl`` and ``lib-auto-cl-graph``: the auto op, eager and
+                replayed, on the model's channels-last inputs (the other impls get channels-first (B, C, V)
+                tensors, which take other paths inside the op). A backend that cannot run here is recorded as skipped with the reason
                 ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
@@ -38,6 +40,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import itertools
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -186,6 +189,7 @@ class Impl:
     family: str = "plain"         # which reference its output is checked against (model suites)
     detail: Optional[str] = None
     graph_capture: bool = False   # replays CUDA graphs: peak memory read over the capture (bench.harness)
+    inputs: Optional[Callable[[int], tuple]] = None   # its own input set i (default: the workload's make_inputs)
 
 
 def _op_runner(f: Callable, precision: Precision, device_type: str, train: bool) -> Callable:
@@ -251,6 +255,11 @@ def _compiled(f):
 
 # ------------------------------------------------------------------------------------------------- op workloads
 
+def _channels_last(x: torch.Tensor) -> torch.Tensor:
+    """``x`` (B, C, V) with the same values in channels-last memory: a (B, C, V) view of a contiguous (B, V, C)."""
+    return x.transpose(1, 2).contiguous().transpose(1, 2)
+
+
 class OpWorkload:
     """Inputs, work, reference and implementations of one op-level case."""
 
@@ -261,21 +270,28 @@ class OpWorkload:
         self._ref = None
         self._ref_done = False
 
-    # Subclasses define tensors(randn), grad_flags(), output_shape(), plain, lib_fn(backend), extra_comparators()
-    # and work().
-    def make_inputs(self, i: int) -> tuple:
+    # Subclasses define tensors(randn), grad_flags(), output_shape(), plain, lib_fn(backend), extra_comparators(),
+    # work() and channels_last_tensors (the tensors the model holds channels-last, by position in tensors()).
+    channels_last_tensors: Tuple[int, ...] = ()
+
+    def make_inputs(self, i: int, channels_last: bool = False) -> tuple:
         """Input set ``i``: random (seeded by i) on the device, in the precision's dtype; for ``train`` the leaves
-        that have gradients require grad and a random output gradient comes last."""
+        that have gradients require grad and a random output gradient comes last. ``channels_last``: the same
+        values, with the tensors of ``channels_last_tensors`` and the output gradient in the model's channels-last
+        memory ((B, C, V) views of (B, V, C) memory, as the model's activations are)."""
         g = torch.Generator(device=self.device).manual_seed(1000 + i)
         dtype = self.precision.dtype
 
         def randn(*shape):
             return torch.randn(*shape, generator=g, device=self.device).to(dtype)
         xs = self.tensors(randn)
+        if channels_last:
+            xs = [_channels_last(x) if j in self.channels_last_tensors else x for j, x in enumerate(xs)]
         for x, need in zip(xs, self.grad_flags()):
             x.requires_grad_(self.train and need)
         if self.train:
-            xs.append(randn(*self.output_shape()))
+            grad = randn(*self.output_shape())
+            xs.append(_channels_last(grad) if channels_last else grad)
         return tuple(xs)
 
     def reference(self):
@@ -303,8 +319,10 @@ class OpWorkload:
         out = out if isinstance(out, tuple) else (out,)
         return relative_error(tuple(o.detach() for o in out), ref)
 
-    def _lib_impl(self, backend: str) -> Impl:
-        sample = [t for t in self.make_inputs(0)[: self.n_op_tensors]]
+    def _lib_impl(self, backend: str, channels_last: bool = False) -> Impl:
+        """``lib-<backend>``; ``channels_last``: ``lib-<backend>-cl``, the same op on the model's layout."""
+        make = functools.partial(self.make_inputs, channels_last=True) if channels_last else None
+        sample = [t for t in (make or self.make_inputs)(0)[: self.n_op_tensors]]
         why = backend_reason(self.case.op, backend, *sample)
         detail = auto_choice(self.case.op, *sample) if backend == "auto" else None
         del sample
@@ -313,7 +331,8 @@ class OpWorkload:
             if why is not None:
                 raise Skip(why)
             return _op_runner(self.lib_fn(backend), self.precision, self.device.type, self.train)
-        return Impl(f"lib-{backend}", "library", build, detail=detail)
+        return Impl(f"lib-{backend}" + ("-cl" if channels_last else ""), "library", build, detail=detail,
+                    inputs=make)
 
     def _comparator(self, name: str, f: Callable) -> Impl:
         return Impl(name, "comparator", lambda: _op_runner(f, self.precision, self.device.type, self.train))
@@ -326,15 +345,22 @@ class OpWorkload:
             out.append(Impl("compile", "comparator", self._compile_build()))
         out += [self._lib_impl(b) for b in LIB_BACKENDS]
         out.append(self._graph_impl())
+        # The model's layout: its activations are channels-last on CUDA, and some of the library's paths run only
+        # there (the attention's in-place reads and its Gluon PV step, SPAdaIN's channels-last tiles); channels-first
+        # attention inputs are copied into zero-padded channels-first buffers and take the Triton PV kernel.
+        out += [self._lib_impl("auto", channels_last=True), self._graph_impl(channels_last=True)]
         return out
 
-    def _graph_impl(self) -> Impl:
-        """``lib-auto-graph``: the auto op replayed from CUDA graphs (:class:`GraphedOp`): device time only."""
+    def _graph_impl(self, channels_last: bool = False) -> Impl:
+        """``lib-auto-graph`` (``lib-auto-cl-graph`` on channels-last inputs): the auto op replayed from CUDA
+        graphs (:class:`GraphedOp`): device time only."""
         def build():
             if self.device.type != "cuda":
                 raise Skip("CUDA graphs need a CUDA device")
             return GraphedOp(_op_runner(self.lib_fn("auto"), self.precision, self.device.type, self.train))
-        return Impl("lib-auto-graph", "library", build, graph_capture=True)
+        make = functools.partial(self.make_inputs, channels_last=True) if channels_last else None
+        return Impl("lib-auto-cl-graph" if channels_last else "lib-auto-graph", "library", build,
+                    graph_capture=True, inputs=make)
 
     def _compile_build(self):
         build = _compiled(self.plain)
@@ -345,6 +371,7 @@ class AttentionWorkload(OpWorkload):
     """q, k ~ N(0, C^-1/2) so that the unscaled logits q.k have unit variance; v ~ N(0, 1)."""
 
     n_op_tensors = 3
+    channels_last_tensors = (0, 1, 2)     # the model's q, v (one GEMM's outputs) and keys (its activations)
 
     def tensors(self, randn):
         Bt, C, V = self.case.frames, self.case.C, self.case.V
@@ -391,6 +418,7 @@ class SpadainWorkload(OpWorkload):
     gamma bias ~ 1 + 0.1 N, beta bias ~ 0.1 N. All tensors in the precision's dtype; relu=True (as in the res block)."""
 
     n_op_tensors = 2
+    channels_last_tensors = (0,)          # x; the condition (the target's xyz) stays channels-first, as in the model
 
     def tensors(self, randn):
         Bt, C, V = self.case.frames, self.case.C, self.case.V

@@ -605,7 +605,7 @@ def pytest_benchmark_case(benchmark, workload, impl, *, rounds: int, warmup_roun
         fn = impl.build()
     except Skip as exc:
         pytest.skip(str(exc))
-    inputs = [workload.make_inputs(i) for i in range(sets)]
+    inputs = [(impl.inputs or workload.make_inputs)(i) for i in range(sets)]
     err = workload.checker(impl.family)(fn(*inputs[0]))
     cycle = itertools.cycle(inputs)
     benchmark.extra_info.update(impl=impl.name, kind=impl.kind, err=err)

@@ -111,8 +111,8 @@ def test_records_cover_the_cases_and_are_consistent(results):
 
 def test_the_harness_own_impls_run_and_match_float64(results):
     _, docs, _ = results
-    must_run = {"attention": ("plain", "sdpa-math", "lib-reference", "lib-auto"),
-                "spadain": ("plain", "lib-reference", "lib-auto"),
+    must_run = {"attention": ("plain", "sdpa-math", "lib-reference", "lib-auto", "lib-auto-cl"),
+                "spadain": ("plain", "lib-reference", "lib-auto", "lib-auto-cl"),
                 "model": ("plain", "plain-sdpa", "lib-patch", "lib-reference", "lib-auto"),
                 "train": ("plain", "plain-sdpa", "lib-patch", "lib-reference", "lib-auto", "lib-auto-ckpt")}
     for suite, names in must_run.items():
@@ -136,11 +136,35 @@ def test_unavailable_backends_and_refused_sdpa_are_skipped_with_reasons(results)
         assert all("TRITON_INTERPRET" in r["reason"] for r in by_impl["lib-triton"])
         assert all("reference" in r["detail"] for r in by_impl["lib-auto"])    # auto -> reference here
         if suite in ("attention", "spadain"):   # the op suites list the CUDA-graph replay everywhere (skipped here)
-            graphed = by_impl.get("lib-auto-graph", [])
+            graphed = by_impl.get("lib-auto-graph", []) + by_impl.get("lib-auto-cl-graph", [])
             assert graphed and all(r["status"] == "skipped" and "CUDA" in r["reason"] for r in graphed), suite
+            assert len(by_impl["lib-auto-cl-graph"]) == len(by_impl["lib-auto-graph"]), suite
     # On the CPU SDPA's cuDNN backend refuses every case (its flash backend runs contiguous float32 there).
     cudnn = [r for r in docs["attention"]["records"] if r["impl"] == "sdpa-cudnn"]
     assert cudnn and all(r["status"] == "skipped" and "SDPA cudnn" in r["reason"] for r in cudnn)
+
+
+@pytest.mark.parametrize("suite", ["attention", "spadain"])
+def test_channels_last_impls_get_the_same_values_in_the_models_layout(suite):
+    """``lib-auto-cl`` and ``lib-auto-cl-graph`` time the op on the model's layout: their input sets hold the
+    values of the other impls' sets, the activations (and the output gradient) as (B, C, V) views of (B, V, C)
+    memory, and the leaves still require grad; every other impl gets channels-first tensors."""
+    case = cases.Case(suite, "train", "fp32", 1, 2, 37, 16)
+    wl = cases.WORKLOADS[suite](case, torch.device("cpu"))
+    impls = {i.name: i for i in wl.impls(cases.headline([case]))}
+    assert impls["lib-auto-cl"].inputs is not None and impls["lib-auto-cl-graph"].inputs is not None
+    assert all(i.inputs is None for name, i in impls.items() if "-cl" not in name)
+    first, last = wl.make_inputs(1), impls["lib-auto-cl"].inputs(1)
+    cl = set(wl.channels_last_tensors) | {len(first) - 1}          # and the output gradient
+    assert len(first) == len(last)
+    for j, (a, b) in enumerate(zip(first, last)):
+        assert torch.equal(a, b) and b.requires_grad == a.requires_grad, j
+        assert b.is_leaf, j
+        if j in cl:
+            assert b.stride(1) == 1 and b.stride(2) == b.shape[1] and a.stride(2) == 1, j
+        else:
+            assert b.stride() == a.stride(), j
+    assert torch.equal(wl.make_inputs(1)[0], first[0])                 # seeded: the same set each time
 
 
 def test_speedups_are_comparator_over_library(results):
