@@ -245,7 +245,8 @@ def measure(fn: Callable, make_inputs: Callable[[int], tuple], cfg: TimingConfig
 
 def relative_error(outputs, references) -> float:
     """``max_i max|out_i - ref_i| / max|ref_i|`` over paired tensors; ``ref_i`` may live on another device (it is
-    moved one tensor at a time, so the check never holds more than one reference on the GPU)."""
+    moved one tensor at a time, so the check never holds more than one reference on the GPU). A NaN or an infinity
+    in either makes the error infinite: no tolerance passes it (a NaN would otherwise drop out of ``max``)."""
     outputs = outputs if isinstance(outputs, (tuple, list)) else (outputs,)
     references = references if isinstance(references, (tuple, list)) else (references,)
     if len(outputs) != len(references):
@@ -257,7 +258,10 @@ def relative_error(outputs, references) -> float:
             raise ValueError(f"output shape {tuple(o.shape)} != reference shape {tuple(r.shape)}")
         scale = r.abs().max().item()
         diff = (o.double() - r).abs().max().item()
-        worst = max(worst, diff / scale if scale > 0 else diff)
+        err = diff / scale if scale > 0 else diff
+        if not math.isfinite(err) or not math.isfinite(scale):
+            return math.inf
+        worst = max(worst, err)
         del r
     return worst
 

@@ -288,6 +288,23 @@ def test_a_wrong_result_is_flagged():
                                                                                         "commit")}, {})
 
 
+@pytest.mark.parametrize("where", ["output", "reference"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_a_nan_or_inf_is_never_within_tolerance(where, value):
+    """A NaN anywhere in an output (first element or last) must not vanish from the error (Python's ``max``
+    drops a NaN that comes second): the error is infinite and the record says WRONG."""
+    for pos in (0, 2):
+        bad = torch.ones(3)
+        bad[pos] = value
+        out, ref = (bad, torch.ones(3, dtype=torch.float64)) if where == "output" else (torch.ones(3), bad.double())
+        assert harness.relative_error((torch.ones(2), out), (torch.ones(2), ref)) == math.inf
+    cfg = harness.TimingConfig.for_device(torch.device("cpu"), 1)
+    nan_out = torch.tensor([1.0, 1.0, float("nan")])
+    rec = harness.run_record(_record(), lambda: (lambda x: nan_out), _inputs, cfg,
+                             check=lambda out: harness.relative_error(out, torch.ones(3)), flops=1e3)
+    assert rec["status"] == "ok" and rec["err"] == math.inf and rec["err_ok"] is False
+
+
 @pytest.mark.gpu
 def test_gpu_graph_replay_peak_counts_the_capture():
     """A replay allocates nothing, so only the capture shows a graph's intermediates: a 64 MiB temporary must be in
