@@ -36,6 +36,9 @@
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/ (or of $TESTS), in five processes at once
 #                                    #   ($SHARDS)
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
+#   bash bench/device_run.sh pvplan   # ~3 min: the Gluon PV step's pick per chunk against every other pick in the
+#                                    #   graphed forward at C = 512 (the tie-break question) and 1,024, then the C =
+#                                    #   512 probe on one chunk
 #   bash bench/device_run.sh probe    # ~9 min: the Gluon probe, mini's C = 1,024 and 512 attention sweeps, mini's
 #                                    #   GPU tests
 #   bash bench/device_run.sh pvmodel  # ~9 min: the graphed model and training step with the PV kernel, then with
@@ -54,7 +57,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|hostprof|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -398,12 +401,18 @@ case "$phase" in
   gluon)  # issue 6: the Gluon PV kernel of bench/gluon_pv_probe.py against the library's _pv_fwd on one chunk
     # (C = 1,024, V = 6,890, bf16): errors against float64, ms and TFLOP/s per variant, cuBLAS on the pre-scaled P
     gluon_probe 240 ;;
+  pvplan)  # issue 6's C = 512 PV question (bench/NOTES.md, twenty-sixth and twenty-seventh sessions): _pv_gluon.plan's
+    # pick against each forced (config, split) in the graphed forward of B·T = 6 at the model's chunks, then the
+    # 256-channel config split in two against the 128-channel one unsplit on one element's chunk
+    step "${LIMIT:-150}" pv-plan python bench/pv_plan_ab.py --C 512,1024 --V 6890 --splits 1,2 \
+      --out "$R/pv_plan_ab.json"
+    gluon_probe 100 --C 512 --splits 2,3 --lib-pick ;;
   tf32)  # when less than a mini call is left: the never-run TF32-as-float16 path first (correctness), then its
     # speed against the GEMM path it replaced and plain PyTorch, then the model in TF32
     step 150 gpu-tf32 $PYTEST_GPU tests/test_attention_scaled_half.py
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
