@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import math
 import os
 import sys
 
@@ -39,7 +40,8 @@ def _errors(model, model64, batches, policy: Precision, device) -> dict:
             ref = model64(driving.double(), target.double())
             with policy.apply(device.type):
                 out = model(driving, target).double()
-        worst = max(worst, (out - ref).abs().max().item())
+        err = (out - ref).abs().max().item()
+        worst = max(worst, err) if math.isfinite(err) else math.inf    # max() would drop a NaN that comes second
         ref_max = max(ref_max, ref.abs().max().item())
         sq += (out - ref).pow(2).sum().item()
         n += out.numel()

@@ -382,6 +382,24 @@ def test_precision_report_at_tiny_size(tmp_path):
     assert "| bf16 |" in (tmp_path / "precision_random.md").read_text()
 
 
+def test_precision_report_never_drops_a_nan_batch():
+    """A policy whose second batch comes out NaN has an infinite max error, not the first batch's."""
+    import importlib
+    report = importlib.import_module("bench.precision_report")
+    from aniformer.inference import Precision
+    batches = [(torch.ones(1, 2, 3, 4), torch.ones(1, 3, 4)), (torch.zeros(1, 2, 3, 4), torch.ones(1, 3, 4))]
+
+    def model64(driving, target):
+        return target.double() + 1.0
+
+    def model(driving, target):     # right on the first batch, NaN on the second
+        return (target + 1.0) * (float("nan") if driving.sum() == 0 else 1.0)
+    errs, _ = report._errors(model, model64, batches, Precision("fp32"), torch.device("cpu"))
+    assert errs["rel_max_err"] == math.inf
+    errs, _ = report._errors(model, model64, batches[:1], Precision("fp32"), torch.device("cpu"))
+    assert errs["rel_max_err"] == 0.0
+
+
 def test_profile_counts_layout_copies():
     """The cross-cutting layout-copy total matches copy kernels and ops, not GEMMs or norms."""
     import importlib
