@@ -19,8 +19,8 @@ Implementations (``kind`` comparator | library)
                 ``AniFormer(channels_last=False)``; the default is channels-last) and ``lib-auto-ckpt`` (training with per-encoder
                 checkpointing); op suites also ``lib-auto-cl`` and ``lib-auto-cl-graph``: the auto op, eager and
                 replayed, on the model's channels-last inputs (the other impls get channels-first (B, C, V)
-                tensors, which take other paths inside the op). A backend that cannot run here is recorded as skipped with the reason
-                ``aniformer_kernels.explain_backend`` gives.
+                tensors, which take other paths inside the op). A backend that cannot run here is recorded as
+                skipped with the reason ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
 Budget (the default GPU lists: a whole ``all`` run is estimated at ~8 minutes on an H100, not yet timed whole)

@@ -7,7 +7,7 @@ Regression tracking on a GPU::
 
 The timer waits for the GPU (``synchronized_clock``); inputs rotate over two sets. On a GPU the case is the headline
 (B = 2, T = 3, V = 6,890, C = 1024, bf16, 10 rounds); without one, a tiny fp32 case as a smoke test (plain and the
-reference backend only, 2 rounds). Each test also checks the output against the float64 reference.
+reference backend, and auto on channels-last inputs, 2 rounds). Each test also checks the output against the float64 reference.
 """
 
 import pytest
@@ -18,8 +18,9 @@ from bench.conftest import DEVICE, GPU, ROUNDS, WARMUP
 pytestmark = pytest.mark.benchmark(timer=harness.synchronized_clock, group="attention")
 
 SHAPE = dict(dtype="bf16", B=2, T=3, V=6890, C=1024) if GPU else dict(dtype="fp32", B=1, T=2, V=16, C=16)
-IMPLS = (["plain", "sdpa-efficient", "compile"] + [f"lib-{b}" for b in cases.LIB_BACKENDS] if GPU
-         else ["plain", "lib-reference"])
+IMPLS = (["plain", "sdpa-efficient", "compile"] + [f"lib-{b}" for b in cases.LIB_BACKENDS] + ["lib-auto-cl"]
+         if GPU
+         else ["plain", "lib-reference", "lib-auto-cl"])
 
 
 @pytest.mark.parametrize("pass_", ["fwd", "train"])

@@ -2,7 +2,8 @@
 
 Regression tracking on a GPU: ``python -m pytest bench/test_bench_spadain.py --benchmark-autosave``, later
 ``--benchmark-compare --benchmark-compare-fail=median:10%``. GPU case: B = 2, T = 3, V = 6,890, C = 1024, bf16,
-10 rounds; without a GPU a tiny fp32 smoke case (plain and reference, 2 rounds). Outputs are checked against float64.
+10 rounds; without a GPU a tiny fp32 smoke case (plain, reference, and auto on channels-last inputs, 2 rounds).
+Outputs are checked against float64.
 """
 
 import pytest
@@ -13,7 +14,8 @@ from bench.conftest import DEVICE, GPU, ROUNDS, WARMUP
 pytestmark = pytest.mark.benchmark(timer=harness.synchronized_clock, group="spadain")
 
 SHAPE = dict(dtype="bf16", B=2, T=3, V=6890, C=1024) if GPU else dict(dtype="fp32", B=1, T=2, V=16, C=16)
-IMPLS = (["plain", "compile"] + [f"lib-{b}" for b in cases.LIB_BACKENDS] if GPU else ["plain", "lib-reference"])
+IMPLS = (["plain", "compile"] + [f"lib-{b}" for b in cases.LIB_BACKENDS] + ["lib-auto-cl"] if GPU
+         else ["plain", "lib-reference", "lib-auto-cl"])
 
 
 @pytest.mark.parametrize("pass_", ["fwd", "train"])
