@@ -73,3 +73,28 @@ def check_spadain_args(x, cond, weight_gamma, bias_gamma, weight_beta, bias_beta
             raise ValueError(f"{n} must have shape (C,) = ({C},), got {tuple(b.shape)}")
     check_same(("x", "cond", "weight_gamma", "bias_gamma", "weight_beta", "bias_beta"),
                (x, cond, weight_gamma, bias_gamma, weight_beta, bias_beta), dtype=False)
+
+
+def check_pointwise_args(x, weight, bias, residual) -> None:
+    """:func:`~aniformer_kernels.pointwise_conv`'s arguments: x (B, Cin, V), weight (Cout, Cin) or (Cout, Cin, 1),
+    bias (Cout,) or None, residual (B, Cout, V) or None, all on x's device (dtypes may differ: autocast casts)."""
+    check_tensor("x", x, 3, "(B, Cin, V)")
+    if not isinstance(weight, torch.Tensor):
+        raise TypeError(f"weight must be a torch.Tensor of shape (Cout, Cin), got {type(weight).__name__}")
+    if weight.dim() not in (2, 3) or (weight.dim() == 3 and weight.shape[2] != 1):
+        raise ValueError(f"weight must have shape (Cout, Cin) or (Cout, Cin, 1), got shape {tuple(weight.shape)}")
+    check_tensor("weight", weight, weight.dim(), "(Cout, Cin)")
+    check_dim("weight", weight, 1, x.shape[1], "input channel count Cin", "(Cout, Cin) with Cin of x")
+    cout = weight.shape[0]
+    named = [("x", x), ("weight", weight)]
+    if bias is not None:
+        check_tensor("bias", bias, 1, "(Cout,)")
+        check_dim("bias", bias, 0, cout, "length", "(Cout,) with Cout of weight")
+        named.append(("bias", bias))
+    if residual is not None:
+        check_tensor("residual", residual, 3, "(B, Cout, V)")
+        if tuple(residual.shape) != (x.shape[0], cout, x.shape[2]):
+            raise ValueError(f"residual must be (B, Cout, V) = {(x.shape[0], cout, x.shape[2])}, "
+                             f"got {tuple(residual.shape)}")
+        named.append(("residual", residual))
+    check_same(*zip(*named), dtype=False)

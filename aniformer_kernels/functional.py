@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from . import _dispatch, _ops
-from ._checks import check_attention_args, check_spadain_args
+from ._checks import check_attention_args, check_pointwise_args, check_spadain_args
 
 
 def vertex_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, scale: float = 1.0,
@@ -61,11 +61,13 @@ def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.T
     ``residual``: on the GEMM path with x and residual both channels-last the add is the GEMM's own epilogue
     (``addmm``: ``C = residual + x^T W^T``, one rounding to the dtype, no separate pass over the output); with a bias
     as well the bias is one more pass (a caller that owns both folds the bias into whatever produced the residual,
-    as :class:`~aniformer_kernels.SPAdaINResBlock` does). Elsewhere it is an add after the conv."""
+    as :class:`~aniformer_kernels.SPAdaINResBlock` does). Elsewhere it is an add after the conv.
+
+    A wrong shape, a non-floating tensor or a tensor on another device than x raises an error that names the
+    argument (dtypes may differ, as under autocast)."""
+    check_pointwise_args(x, weight, bias, residual)
     w = weight[..., 0] if weight.dim() == 3 else weight
     B, _, V = x.shape
-    if residual is not None and tuple(residual.shape) != (B, w.shape[0], V):
-        raise ValueError(f"residual must be (B, Cout, V) = {(B, w.shape[0], V)}, got {tuple(residual.shape)}")
     if _pointwise_as_gemm(x, w):
         cl = is_channels_last(x)
         if residual is not None and cl and is_channels_last(residual):
@@ -91,6 +93,7 @@ def pointwise_conv_split(x: torch.Tensor, weight: torch.Tensor, bias: Optional[t
     written (in half precision dx is rounded to the dtype once per block, where the one GEMM rounds once: at the
     model's two blocks one extra rounding, ~2^-9 relative in bf16). A block gradient autograd leaves undefined (an
     unused output) is skipped."""
+    check_pointwise_args(x, weight, bias, None)
     w = weight[..., 0] if weight.dim() == 3 else weight
     if sum(sizes) != w.shape[0]:
         raise ValueError(f"sizes must add up to the weight's {w.shape[0]} output channels, got {list(sizes)}")

@@ -89,6 +89,41 @@ def test_residual_equals_conv_plus_residual_and_its_gradients(gemm, layouts, bia
     assert torch.autograd.gradcheck(lambda x, w, r: ak.pointwise_conv(x, w, b, residual=r), (x, w, r))
 
 
+@pytest.mark.parametrize("bad, kwargs, err, match", [
+    ("x", dict(x=torch.randn(6, 5)), ValueError, r"x must have shape \(B, Cin, V\)"),
+    ("x", dict(x=torch.ones(2, 6, 5, dtype=torch.int32)), TypeError, "x must be a floating tensor"),
+    ("x", dict(x=[[1.0]]), TypeError, "x must be a torch.Tensor"),
+    ("weight", dict(weight=torch.randn(4, 7)), ValueError, "weight: input channel count Cin is 7 but must be 6"),
+    ("weight", dict(weight=torch.randn(4, 6, 3)), ValueError, r"weight must have shape \(Cout, Cin\) or"),
+    ("weight", dict(weight=torch.randn(4)), ValueError, r"weight must have shape \(Cout, Cin\) or"),
+    ("bias", dict(bias=torch.randn(5)), ValueError, "bias: length is 5 but must be 4"),
+    ("bias", dict(bias=torch.randn(4, 1)), ValueError, r"bias must have shape \(Cout,\)"),
+    ("residual", dict(residual=torch.randn(2, 4)), ValueError, r"residual must have shape \(B, Cout, V\)"),
+    ("weight", dict(weight=torch.randn(4, 6, device="meta")), ValueError, "weight is on meta but x is on cpu"),
+    ("bias", dict(bias=torch.randn(4, device="meta")), ValueError, "bias is on meta but x is on cpu"),
+])
+def test_bad_arguments_are_errors_naming_them(bad, kwargs, err, match):
+    """pointwise_conv and pointwise_conv_split check their arguments before any compute: each error names the
+    argument and what was expected (a weight with the wrong Cin would otherwise reach the GEMM's own message)."""
+    args = dict(x=torch.randn(2, 6, 5), weight=torch.randn(4, 6), bias=torch.randn(4), residual=None)
+    args.update(kwargs)
+    with pytest.raises(err, match=match):
+        ak.pointwise_conv(args["x"], args["weight"], args["bias"], residual=args["residual"])
+    if bad != "residual":
+        with pytest.raises(err, match=match):
+            ak.pointwise_conv_split(args["x"], args["weight"], args["bias"], (2, 2))
+
+
+def test_mixed_dtypes_stay_allowed_for_autocast():
+    """The checks leave dtypes to the op (autocast casts a float32 weight for bf16 activations)."""
+    x = torch.randn(2, 6, 5, dtype=torch.bfloat16)
+    w, b = torch.randn(4, 6), torch.randn(4)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = ak.pointwise_conv(x, w, b)
+    ref = torch.einsum("oc,bcv->bov", w.double(), x.double()) + b.double()[:, None]
+    torch.testing.assert_close(out.double(), ref, rtol=2e-2, atol=5e-2)
+
+
 def test_residual_of_the_wrong_shape_is_an_error_naming_it():
     x, w = torch.randn(2, 6, 5), torch.randn(4, 6)
     for bad in (torch.randn(2, 6, 5), torch.randn(2, 4, 4), torch.randn(4, 5)):
