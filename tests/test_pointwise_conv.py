@@ -140,6 +140,10 @@ def test_residual_block_adds_inside_conv2_with_the_same_result(monkeypatch):
     x = ak.to_channels_last(torch.randn(2, 8, 13, dtype=torch.float64))
     cond = torch.randn(2, 3, 13, dtype=torch.float64)
     calls = []
+    # Dynamo keys its table of torch functions by the objects found when it is first imported: imported under the
+    # spy below (by the ops' first call), it would hold the spy, and a later torch.compile in this process would
+    # refuse the real torch.addmm.
+    import torch._dynamo as _dynamo  # noqa: F401
     monkeypatch.setattr(torch, "addmm", lambda *a, **k: calls.append(1) or torch.ops.aten.addmm(*a, **k))
     out = block(x, cond)
     assert calls, "conv2's GEMM took the residual"
