@@ -66,7 +66,12 @@ def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.T
     A wrong shape, a non-floating tensor or a tensor on another device than x raises an error that names the
     argument (dtypes may differ, as under autocast)."""
     check_pointwise_args(x, weight, bias, residual)
-    w = weight[..., 0] if weight.dim() == 3 else weight
+    return _pointwise_conv(x, weight[..., 0] if weight.dim() == 3 else weight, bias, residual)
+
+
+def _pointwise_conv(x: torch.Tensor, w: torch.Tensor, bias: Optional[torch.Tensor],
+                    residual: Optional[torch.Tensor]) -> torch.Tensor:
+    """:func:`pointwise_conv` on checked arguments, ``w`` (Cout, Cin)."""
     B, _, V = x.shape
     if _pointwise_as_gemm(x, w):
         cl = is_channels_last(x)
@@ -113,7 +118,7 @@ class _SplitProjection(torch.autograd.Function):
     def forward(ctx, x, w, bias, sizes):
         ctx.save_for_backward(x, w)
         ctx.sizes, ctx.has_bias = sizes, bias is not None
-        return pointwise_conv(x, w, bias).split(sizes, dim=1)
+        return _pointwise_conv(x, w, bias, None).split(sizes, dim=1)    # checked by pointwise_conv_split
 
     @staticmethod
     def backward(ctx, *grads):

@@ -319,9 +319,13 @@ class OpWorkload:
         out = out if isinstance(out, tuple) else (out,)
         return relative_error(tuple(o.detach() for o in out), ref)
 
+    def _inputs(self, channels_last: bool) -> Optional[Callable[[int], tuple]]:
+        """An impl's own input sets: the channels-last ones, or None (the workload's :meth:`make_inputs`)."""
+        return functools.partial(self.make_inputs, channels_last=True) if channels_last else None
+
     def _lib_impl(self, backend: str, channels_last: bool = False) -> Impl:
         """``lib-<backend>``; ``channels_last``: ``lib-<backend>-cl``, the same op on the model's layout."""
-        make = functools.partial(self.make_inputs, channels_last=True) if channels_last else None
+        make = self._inputs(channels_last)
         sample = [t for t in (make or self.make_inputs)(0)[: self.n_op_tensors]]
         why = backend_reason(self.case.op, backend, *sample)
         detail = auto_choice(self.case.op, *sample) if backend == "auto" else None
@@ -358,9 +362,8 @@ class OpWorkload:
             if self.device.type != "cuda":
                 raise Skip("CUDA graphs need a CUDA device")
             return GraphedOp(_op_runner(self.lib_fn("auto"), self.precision, self.device.type, self.train))
-        make = functools.partial(self.make_inputs, channels_last=True) if channels_last else None
         return Impl("lib-auto-cl-graph" if channels_last else "lib-auto-graph", "library", build,
-                    graph_capture=True, inputs=make)
+                    graph_capture=True, inputs=self._inputs(channels_last))
 
     def _compile_build(self):
         build = _compiled(self.plain)
