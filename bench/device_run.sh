@@ -35,6 +35,7 @@
 #                                    #   at C = 1,024, inference at 6,890 in TF32
 #   bash bench/device_run.sh gputests # every `-m gpu` test of tests/ (or of $TESTS), in five processes at once
 #                                    #   ($SHARDS)
+#   bash bench/device_run.sh testspread # gputests while spread trains seed 0 on both paths (1,024-pair evals)
 #   bash bench/device_run.sh gluon    # the Gluon PV probe against the library's PV kernel on one chunk (~2 min)
 #   bash bench/device_run.sh pvplan   # ~3 min: the Gluon PV step's pick per chunk against every other pick in the
 #                                    #   graphed forward at C = 512 (the tie-break question) and 1,024, then the C =
@@ -57,7 +58,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -137,6 +138,13 @@ attn_c512() { step 80 attn-c512 python bench/attention_chunked_gpu.py --quick --
   --variants chunked-cl,chunked-cl-gluonpv --out "$R/attention_c512.json"; }
 # gluon_probe LIMIT [ARGS...]: bench/gluon_pv_probe.py ARGS on the GPU (the `gluon` phase)
 gluon_probe() { local t=$1; shift; step "$t" gluon python bench/gluon_pv_probe.py "$@" --out "$R/gluon_pv.json"; }
+# spread_step LIMIT SEEDS PARALLEL PAIRS: bench/seed_spread.py on $SPREAD_PATHS (default fp32 bf16) with `train`'s
+# schedule ($STEPS, default 3,000, at $VERTICES, default 2,048), results under $R/spread (the `spread` phase)
+spread_step() { local S=${STEPS:-3000} NV=${VERTICES:-2048}
+  # shellcheck disable=SC2086  # SEEDS, SPREAD_PATHS and PAIRS are lists
+  step "$1" spread python bench/seed_spread.py --seeds $2 --paths ${SPREAD_PATHS:-fp32 bf16} --parallel "$3" \
+    --pairs $4 --out "$R/spread" -- --steps "$S" --vertices "$NV" --lr 2e-4 --lr-schedule cosine \
+    --target-pose rest --workers 2 --log-every 50 --save-every 500; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
 # (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
 # phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
@@ -315,11 +323,15 @@ case "$phase" in
     # fp32 runs at once trained in 451 s on an H200, and the call's limit then cut the 1,024-pair evaluations;
     # PAIRS=64 skips them) and compare the calls' folders here with
     # `python bench/seed_spread.py --collect DIR DIR --pairs 64 --out DIR`.
-    S=${STEPS:-3000}; NV=${VERTICES:-2048}
-    step "${LIMIT:-570}" spread python bench/seed_spread.py --seeds ${SEEDS:-0 1 2} --paths ${SPREAD_PATHS:-fp32 bf16} \
-      --parallel ${PARALLEL:-6} \
-      --pairs ${PAIRS:-64 1024} --out "$R/spread" -- --steps $S --vertices $NV --lr 2e-4 --lr-schedule cosine --target-pose rest \
-      --workers 2 --log-every 50 --save-every 500 ;;
+    spread_step "${LIMIT:-570}" "${SEEDS:-0 1 2}" "${PARALLEL:-6}" "${PAIRS:-64 1024}" ;;
+  testspread)  # one call for issues 6 and 4 where starts are scarce: every `-m gpu` test (as gputests, $LIMIT,
+    # default 470 s) while `spread` trains seed 0 ($SEEDS) on both paths at once and evaluates on 1,024 pairs
+    # ($PAIRS) on the same GPU ($SPREAD_LIMIT, default 550 s). The trainings at 2,048 vertices are host-bound
+    # (see spread), so they share the card with the tests; both slow each other down, which changes times only.
+    spread_step "${SPREAD_LIMIT:-550}" "${SEEDS:-0}" 2 "${PAIRS:-1024}" &   # before gpu_shards sets its cache
+    # shellcheck disable=SC2086  # TESTS is a list of paths
+    gpu_shards "${LIMIT:-470}" ${TESTS:-tests}
+    wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" . ;;
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
     # torch.compile included; then TF32, never run before), the training step against plain and torch.compile,
     # the profile breakdown (V = 27,554: the `long` and `fixes` phases)
@@ -413,6 +425,6 @@ case "$phase" in
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
