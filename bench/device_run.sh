@@ -328,6 +328,8 @@ case "$phase" in
     # default 470 s) while `spread` trains seed 0 ($SEEDS) on both paths at once and evaluates on 1,024 pairs
     # ($PAIRS) on the same GPU ($SPREAD_LIMIT, default 550 s). The trainings at 2,048 vertices are host-bound
     # (see spread), so they share the card with the tests; both slow each other down, which changes times only.
+    # At most 5 shards ($SHARDS, gpu_shards' default): with backends.log, spread.log and results.tgz that is the
+    # 8 files a call brings back.
     spread_step "${SPREAD_LIMIT:-550}" "${SEEDS:-0}" 2 "${PAIRS:-1024}" &   # before gpu_shards sets its cache
     # shellcheck disable=SC2086  # TESTS is a list of paths
     gpu_shards "${LIMIT:-470}" ${TESTS:-tests}
