@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 
@@ -137,8 +136,7 @@ def smoke() -> int:
     the interpreter's bfloat16 dot is unusable)."""
     worst = 0.0
     for V, rows, C in ((37, 20, 48), (70, 33, 16)):
-        err = _error(acc_gemm_triton, V, rows, C, "cpu", torch.float16)
-        worst = max(worst, err) if math.isfinite(err) else math.inf   # max() would drop a NaN that comes second
+        worst = harness.worst_error(worst, _error(acc_gemm_triton, V, rows, C, "cpu", torch.float16))
     print(f"triton acc_gemm, interpreter, worst relative error vs float64: {worst:.2e}")
     return 0 if worst < 1e-5 else 1
 

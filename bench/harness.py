@@ -243,6 +243,12 @@ def measure(fn: Callable, make_inputs: Callable[[int], tuple], cfg: TimingConfig
                   base / mib if cuda else None, first), err
 
 
+def worst_error(worst: float, err: float) -> float:
+    """The running maximum of errors, infinite once any error is NaN or infinite (``max`` would drop a NaN that
+    comes after a finite value, so a NaN output would pass its tolerance)."""
+    return max(worst, err) if math.isfinite(err) else math.inf
+
+
 def relative_error(outputs, references) -> float:
     """``max_i max|out_i - ref_i| / max|ref_i|`` over paired tensors; ``ref_i`` may live on another device (it is
     moved one tensor at a time, so the check never holds more than one reference on the GPU). A NaN or an infinity
@@ -261,7 +267,7 @@ def relative_error(outputs, references) -> float:
         err = diff / scale if scale > 0 else diff
         if not math.isfinite(err) or not math.isfinite(scale):
             return math.inf
-        worst = max(worst, err)
+        worst = worst_error(worst, err)
         del r
     return worst
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import math
 import os
 import sys
 
@@ -29,7 +28,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from aniformer.inference import PRECISIONS, Precision  # noqa: E402
-from bench.harness import device_name, environment  # noqa: E402
+from bench.harness import device_name, environment, worst_error  # noqa: E402
 
 
 def _errors(model, model64, batches, policy: Precision, device) -> dict:
@@ -40,8 +39,7 @@ def _errors(model, model64, batches, policy: Precision, device) -> dict:
             ref = model64(driving.double(), target.double())
             with policy.apply(device.type):
                 out = model(driving, target).double()
-        err = (out - ref).abs().max().item()
-        worst = max(worst, err) if math.isfinite(err) else math.inf    # max() would drop a NaN that comes second
+        worst = worst_error(worst, (out - ref).abs().max().item())
         ref_max = max(ref_max, ref.abs().max().item())
         sq += (out - ref).pow(2).sum().item()
         n += out.numel()

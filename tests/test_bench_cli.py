@@ -305,6 +305,18 @@ def test_a_nan_or_inf_is_never_within_tolerance(where, value):
     assert rec["status"] == "ok" and rec["err"] == math.inf and rec["err_ok"] is False
 
 
+def test_worst_error_stays_infinite_after_a_nan_or_inf():
+    """The running maximum the scripts keep (precision_report, acc_gemm's smoke): a NaN or an infinity, first or
+    after finite errors, makes it infinite for good."""
+    for bad in (float("nan"), float("inf")):
+        worst = 0.0
+        for err in (0.1, bad, 0.2):
+            worst = harness.worst_error(worst, err)
+        assert worst == math.inf
+        assert harness.worst_error(harness.worst_error(0.0, bad), 0.3) == math.inf
+    assert harness.worst_error(harness.worst_error(0.0, 0.1), 0.05) == 0.1
+
+
 @pytest.mark.gpu
 def test_gpu_graph_replay_peak_counts_the_capture():
     """A replay allocates nothing, so only the capture shows a graph's intermediates: a 64 MiB temporary must be in
