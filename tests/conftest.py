@@ -14,10 +14,29 @@ if not _cuda:
 import pytest  # noqa: E402
 
 
+def _needs_extension(item) -> bool:
+    """A test of the CUDA extension: marked ``cuda_ext``, or parametrised with ``backend="cuda"``."""
+    callspec = getattr(item, "callspec", None)
+    return "cuda_ext" in item.keywords or (callspec is not None and callspec.params.get("backend") == "cuda")
+
+
+def _extension_ruled_out() -> bool:
+    """True only where the user ruled the CUDA extension out: ANIFORMER_KERNELS_SKIP_JIT_BUILD=1 and no built
+    aniformer_kernels._C. A JIT build that fails is not ruled out: its tests run and fail with the reason."""
+    import importlib.util
+    return os.environ.get("ANIFORMER_KERNELS_SKIP_JIT_BUILD") == "1" and \
+        importlib.util.find_spec("aniformer_kernels._C") is None
+
+
 def pytest_collection_modifyitems(config, items):
-    if _cuda:
+    if not _cuda:
+        skip = pytest.mark.skip(reason="needs a CUDA device")
+        for item in items:
+            if "gpu" in item.keywords:
+                item.add_marker(skip)
         return
-    skip = pytest.mark.skip(reason="needs a CUDA device")
-    for item in items:
-        if "gpu" in item.keywords:
-            item.add_marker(skip)
+    if _extension_ruled_out():
+        skip = pytest.mark.skip(reason="ANIFORMER_KERNELS_SKIP_JIT_BUILD=1 and aniformer_kernels._C is not built")
+        for item in items:
+            if _needs_extension(item):
+                item.add_marker(skip)

@@ -286,8 +286,24 @@ def test_cudnn_refusal_falls_back_to_our_kernels_once(monkeypatch):
 
 
 @pytest.mark.gpu
+def test_gpu_one_vertex_skips_cudnn():
+    """V = 1 at C = 256 in half precision runs the flash forward: cuDNN's frontend refuses s_q = s_kv = 1 (H200,
+    torch 2.11), and a refusal would warn. The op by the 2x rule, with no warning."""
+    q, k, v, do = _inputs(2, 256, 256, 1, torch.bfloat16)
+    assert tri_attn.forward_algorithm(256, 256, 1, torch.bfloat16, q.device) == "flash"
+    assert tri_attn.forward_algorithm(256, 256, 2, torch.bfloat16, q.device) == "cudnn"
+    import warnings
+    leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = ak.vertex_attention(*leaves, backend="triton")
+        grads = torch.autograd.grad(out, leaves, do)
+    _check_against_plain((out,) + grads, q, k, v, do, 1.0)
+
+
+@pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
-@pytest.mark.parametrize("V", [1, 37, 6890])
+@pytest.mark.parametrize("V", [37, 6890])
 def test_gpu_cudnn_forward_and_its_lse(V, dtype):
     """C <= 256 in half precision goes to cuDNN, forward and backward: the forward's log-sum-exp (natural log, which
     every backward consumes) against float64; cuDNN's backward on our flash forward's lse (the contract) against
@@ -296,7 +312,9 @@ def test_gpu_cudnn_forward_and_its_lse(V, dtype):
     assert tri_attn.forward_algorithm(256, 256, V, dtype, q.device) == "cudnn"
     out, lse = tri_attn._cudnn_forward(q, k, v, 1.0)
     want = _reference64(q, k, v, do, 1.0)
-    assert out.shape == q.shape and out.is_contiguous() and lse.shape == (2, V) and lse.dtype == torch.float32
+    # out is the (B, C, V) view of cuDNN's (B, 1, V, C) result: channels-last (see _from_heads)
+    assert out.shape == q.shape and out.transpose(1, 2).is_contiguous()
+    assert lse.shape == (2, V) and lse.dtype == torch.float32
     assert _max_err(lse, want[1]) <= 1e-2 * max(1.0, want[1].abs().max().item())
     f_out, f_lse = _flash.flash_forward(q, k, v, 1.0)
     _check_against_plain((f_out,) + tri_attn._cudnn_backward(do, q, k, v, f_out, f_lse, 1.0), q, k, v, do, 1.0)

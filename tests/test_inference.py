@@ -92,7 +92,11 @@ def test_graphed_training_step_matches_eager():
     # Eager under the same policy: torch's default runs cuDNN convolutions in TF32 (cudnn.allow_tf32), the fp32
     # policy does not (on the H200 that difference alone moved the loss by 2.4e-5 relative).
     eager_fp32 = PolicyForward(eager, "fp32")
-    opts = [torch.optim.Adam(m.parameters(), lr=1e-3) for m in (eager, graphed_src)]
+    # SGD, not Adam: Adam's first step is lr * g / (|g| + eps), about lr * sign(g), so an element whose gradient
+    # is at float-noise level (temporal_embed starts at zero) steps by +-lr in directions that differ between two
+    # runs (H200, ae0ef93: Adam failed this comparison on temporal_embed). SGD keeps parameter differences at lr
+    # times the gradient differences, which are compared first against the largest gradient of the model.
+    opts = [torch.optim.SGD(m.parameters(), lr=1e-2, momentum=0.9) for m in (eager, graphed_src)]
     for step in range(3):
         d, t = _inputs(V=6890, N=2, T=3, device="cuda", seed=10 + step)
         losses = []
@@ -100,11 +104,17 @@ def test_graphed_training_step_matches_eager():
             opt.zero_grad(set_to_none=False)
             loss = m(d, t).square().mean()
             loss.backward()
-            opt.step()
             losses.append(loss.item())
         assert abs(losses[0] - losses[1]) <= 1e-5 * abs(losses[0]), (step, losses)
+        scale = max(p.grad.abs().max().item() for p in eager.parameters())
         for (name, a), b in zip(eager.named_parameters(), graphed_src.parameters()):
-            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=name)
+            torch.testing.assert_close(b.grad, a.grad, rtol=1e-4, atol=1e-5 * scale,
+                                       msg=lambda m, name=name, step=step: f"step {step}, grad of {name}: {m}")
+        for opt in opts:
+            opt.step()
+        for (name, a), b in zip(eager.named_parameters(), graphed_src.parameters()):
+            torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5,
+                                       msg=lambda m, name=name, step=step: f"step {step}, {name}: {m}")
 
 
 @pytest.mark.gpu

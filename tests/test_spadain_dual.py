@@ -148,6 +148,7 @@ def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype, backend, layout):
 
 
 @pytest.mark.gpu
+@pytest.mark.cuda_ext
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=str)
 @pytest.mark.parametrize("relu", [True, False])
 @pytest.mark.parametrize("Cc,C,V", [(3, 8, 1), (3, 24, 7), (3, 64, 6890), (5, 40, 999)])
@@ -186,6 +187,7 @@ def test_gpu_cuda_dual_matches_two_cuda_single_ops(Cc, C, V, relu, dtype):
 
 
 @pytest.mark.gpu
+@pytest.mark.cuda_ext
 @pytest.mark.parametrize("Cc", [3, 5])
 def test_gpu_cuda_dual_rows_per_block_do_not_change_the_result(Cc):
     """Every instantiation the benchmark's rows override reaches (forward 1, 2, 4 rows, backward 1, 2; two rows of
@@ -208,6 +210,7 @@ def test_gpu_cuda_dual_rows_per_block_do_not_change_the_result(Cc):
 
 
 @pytest.mark.gpu
+@pytest.mark.cuda_ext
 def test_gpu_cuda_dual_opcheck():
     x, cond, p1, p2 = inputs(2, 4, 5, dtype=torch.float32, device="cuda", seed=6)
     torch.library.opcheck(cuda_spadain.spadain_dual_cuda, (x, cond, *p1, *p2, 1e-5, True))
@@ -216,6 +219,7 @@ def test_gpu_cuda_dual_opcheck():
 
 
 @pytest.mark.gpu
+@pytest.mark.cuda_ext
 def test_gpu_cuda_dual_bad_inputs_name_the_argument():
     ext = cuda_spadain.load_extension()
     x, cond, p1, p2 = inputs(2, 8, 50, dtype=torch.float32, device="cuda")

@@ -371,6 +371,7 @@ def test_gpu_other_cond_channels_and_strides(backend):
 
 
 @pytest.mark.gpu
+@pytest.mark.cuda_ext
 def test_gpu_bad_inputs_give_clear_errors():
     inputs, _ = make_inputs(2, 8, 50, device="cuda")
     with pytest.raises(BackendUnavailableError, match="float64"):

@@ -25,7 +25,7 @@ measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md,
     | 1024 | 27,554 | 40        | 319         |           |             |
     TF32 forward, C = 1024, V = 6,890: flash 16, chunked 154.
 
-    At C <= 256 (C == Cv, half dtypes, sm_80+) forward and backward are cuDNN's fused attention through torch:
+    At C <= 256 (C == Cv, half dtypes, sm_80+, V > 1) forward and backward are cuDNN's fused attention through torch:
     measured there at 504-600 TFLOP/s forward and 332 backward (C = 256, V = 6,890, B = 6, bf16; cuDNN SDPA in
     ``python -m bench attention``), against 126 and 56 for our flash forward and chunked backward. Elsewhere at
     C <= 256 (no cuDNN, Cv != C) the flash forward runs: it wins at C <= 256, where one value split is at most two
@@ -87,7 +87,9 @@ def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype, device: torch
         return "scaled-half" if device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32 else "chunked"
     if max(C, Cv) > 256:
         return "chunked"
-    return "cudnn" if C == Cv and _cudnn_usable(device) else "flash"
+    # V = 1: cuDNN's frontend refuses it ("s_q = s_kv = 1 is not supported", H200, torch 2.11), so the flash
+    # forward runs instead of a refusal and its warning
+    return "cudnn" if C == Cv and V > 1 and _cudnn_usable(device) else "flash"
 
 
 def _heads(x: torch.Tensor) -> torch.Tensor:
