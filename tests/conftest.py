@@ -24,8 +24,9 @@ def _extension_ruled_out() -> bool:
     """True only where the user ruled the CUDA extension out: ANIFORMER_KERNELS_SKIP_JIT_BUILD=1 and no built
     aniformer_kernels._C. A JIT build that fails is not ruled out: its tests run and fail with the reason."""
     import importlib.util
-    return os.environ.get("ANIFORMER_KERNELS_SKIP_JIT_BUILD") == "1" and \
-        importlib.util.find_spec("aniformer_kernels._C") is None
+
+    from aniformer_kernels.cuda.spadain import SKIP_JIT_ENV
+    return os.environ.get(SKIP_JIT_ENV) == "1" and importlib.util.find_spec("aniformer_kernels._C") is None
 
 
 def pytest_collection_modifyitems(config, items):

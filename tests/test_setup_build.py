@@ -121,6 +121,32 @@ def test_skip_jit_build_switch(monkeypatch):
     assert ext is None and "is not built" in reason and "ANIFORMER_KERNELS_SKIP_JIT_BUILD=1" in reason
 
 
+def test_extension_tests_skip_only_where_the_switch_rules_the_extension_out(monkeypatch):
+    """The GPU run's rule (tests/conftest.py): a test of the CUDA extension (marker ``cuda_ext`` or a
+    ``backend="cuda"`` parameter) is skipped only with ANIFORMER_KERNELS_SKIP_JIT_BUILD=1 and no built _C; without
+    the switch it runs (and a failed JIT build fails it)."""
+    from types import SimpleNamespace
+
+    import conftest
+
+    from aniformer_kernels.cuda import spadain as cs
+    _skip_if_built()
+    monkeypatch.setenv(cs.SKIP_JIT_ENV, "1")
+    assert conftest._extension_ruled_out()
+    for value in ("0", ""):
+        monkeypatch.setenv(cs.SKIP_JIT_ENV, value)
+        assert not conftest._extension_ruled_out()
+    monkeypatch.delenv(cs.SKIP_JIT_ENV)
+    assert not conftest._extension_ruled_out()
+
+    def item(keywords=(), **params):
+        return SimpleNamespace(keywords=set(keywords), callspec=SimpleNamespace(params=params) if params else None)
+    assert conftest._needs_extension(item(["gpu", "cuda_ext"]))
+    assert conftest._needs_extension(item(["gpu"], backend="cuda", dtype="bf16"))
+    assert not conftest._needs_extension(item(["gpu"], backend="triton"))
+    assert not conftest._needs_extension(item(["gpu"]))
+
+
 def test_jit_build_says_so_first(tmp_path, monkeypatch):
     """Without a built extension, on a (simulated) CUDA machine with nvcc: a warning names the build folder and the
     switch before the JIT build starts, and the built module is returned; a second load from the cached build is
