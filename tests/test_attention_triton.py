@@ -285,13 +285,8 @@ def test_cudnn_refusal_falls_back_to_our_kernels_once(monkeypatch):
     assert len(calls) == 2
 
 
-@pytest.mark.gpu
-def test_gpu_one_vertex_skips_cudnn():
-    """V = 1 at C = 256 in half precision runs the flash forward: cuDNN's frontend refuses s_q = s_kv = 1 (H200,
-    torch 2.11), and a refusal would warn. The op by the 2x rule, with no warning."""
-    q, k, v, do = _inputs(2, 256, 256, 1, torch.bfloat16)
-    assert tri_attn.forward_algorithm(256, 256, 1, torch.bfloat16, q.device) == "flash"
-    assert tri_attn.forward_algorithm(256, 256, 2, torch.bfloat16, q.device) == "cudnn"
+def _check_op_quietly(q, k, v, do):
+    """The triton op's output and gradients by the 2x rule, with any warning (a cuDNN refusal) an error."""
     import warnings
     leaves = [t.clone().requires_grad_() for t in (q, k, v)]
     with warnings.catch_warnings():
@@ -299,6 +294,16 @@ def test_gpu_one_vertex_skips_cudnn():
         out = ak.vertex_attention(*leaves, backend="triton")
         grads = torch.autograd.grad(out, leaves, do)
     _check_against_plain((out,) + grads, q, k, v, do, 1.0)
+
+
+@pytest.mark.gpu
+def test_gpu_one_vertex_skips_cudnn():
+    """V = 1 at C = 256 in half precision runs the flash forward: cuDNN's frontend refuses s_q = s_kv = 1 (H200,
+    torch 2.11), and a refusal would warn. The op by the 2x rule, with no warning."""
+    q, k, v, do = _inputs(2, 256, 256, 1, torch.bfloat16)
+    assert tri_attn.forward_algorithm(256, 256, 1, torch.bfloat16, q.device) == "flash"
+    assert tri_attn.forward_algorithm(256, 256, 2, torch.bfloat16, q.device) == "cudnn"
+    _check_op_quietly(q, k, v, do)
 
 
 @pytest.mark.gpu
@@ -318,13 +323,7 @@ def test_gpu_cudnn_forward_and_its_lse(V, dtype):
     assert _max_err(lse, want[1]) <= 1e-2 * max(1.0, want[1].abs().max().item())
     f_out, f_lse = _flash.flash_forward(q, k, v, 1.0)
     _check_against_plain((f_out,) + tri_attn._cudnn_backward(do, q, k, v, f_out, f_lse, 1.0), q, k, v, do, 1.0)
-    import warnings
-    leaves = [t.clone().requires_grad_() for t in (q, k, v)]
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        out = ak.vertex_attention(*leaves, backend="triton")
-        grads = torch.autograd.grad(out, leaves, do)
-    _check_against_plain((out,) + grads, q, k, v, do, 1.0)
+    _check_op_quietly(q, k, v, do)
 
 
 @pytest.mark.gpu
