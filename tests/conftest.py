@@ -22,7 +22,8 @@ def _needs_extension(item) -> bool:
 
 def _extension_ruled_out() -> bool:
     """True only where the user ruled the CUDA extension out: ANIFORMER_KERNELS_SKIP_JIT_BUILD=1 and no built
-    aniformer_kernels._C. A JIT build that fails is not ruled out: its tests run and fail with the reason."""
+    aniformer_kernels._C. A JIT build that fails is not ruled out, nor a _C that exists but fails to import (which
+    is why this asks find_spec, not the loader): their tests run and fail with the reason."""
     import importlib.util
 
     from aniformer_kernels.cuda.spadain import SKIP_JIT_ENV
