@@ -23,7 +23,12 @@ Training with CUDA graphs (``graphed_for_training``): the same launch gaps cost 
 idle GPU in an 11.8 ms attention backward was measured on the H100, ``bench/NOTES.md``). ``graphed_for_training``
 wraps ``torch.cuda.make_graphed_callables`` around the model under a precision policy: forward and backward are
 captured once for one input shape and replayed; the loss and the optimizer step stay outside (Adam updates the
-parameters in place, which the replays see).
+parameters in place, which the replays see). ``make_graphed_callables`` hands each parameter's gradient back as a
+view of the graph's static buffer, and autograd keeps such a tensor as ``.grad`` when none is there yet, so the next
+replay would overwrite it: ``zero_grad(set_to_none=False)`` then doubled every gradient of the second step (H200,
+2553ec0), and two backwards before a step gave twice the second one (pytorch/pytorch#181723).
+``graphed_for_training`` therefore hooks each parameter to copy its gradient when ``.grad`` is None (one copy of
+the parameters per step under ``set_to_none=True``; none where ``.grad`` exists, which is added to in place).
 """
 
 from __future__ import annotations
@@ -158,5 +163,19 @@ def graphed_for_training(model: torch.nn.Module, driving: torch.Tensor, target: 
     if not (driving.is_cuda and target.is_cuda):
         raise ValueError(f"graphed_for_training takes CUDA tensors, got driving on {driving.device} and target on "
                          f"{target.device}")
-    return torch.cuda.make_graphed_callables(PolicyForward(model, precision),
-                                             (driving.detach(), target.detach()), num_warmup_iters=int(warmup))
+    graphed = torch.cuda.make_graphed_callables(PolicyForward(model, precision),
+                                                (driving.detach(), target.detach()), num_warmup_iters=int(warmup))
+    own_grads(model)   # after the capture: a hook registered before it would be captured (and run) in the graph
+    return graphed
+
+
+def own_grads(model: torch.nn.Module) -> None:
+    """Hook every parameter of ``model`` so that a gradient arriving while ``.grad`` is None is stored as a copy,
+    never as the incoming tensor itself. A CUDA-graphed backward returns views of its static buffers, which the
+    next replay overwrites (module docstring); with ``.grad`` present autograd adds in place and no copy is made."""
+    for p in model.parameters():
+        # the flag lives on the tensor: a model graphed twice is hooked once (a set of tensors would compare them
+        # elementwise)
+        if p.requires_grad and not getattr(p, "_aniformer_owns_grad", False):
+            p.register_hook(lambda g, p=p: g.clone() if p.grad is None else None)
+            p._aniformer_owns_grad = True

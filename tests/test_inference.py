@@ -7,7 +7,7 @@ import torch
 
 import public_structure as pub
 from aniformer import from_public_checkpoint
-from aniformer.inference import GraphedModel, PolicyForward, Precision, graphed_for_training
+from aniformer.inference import GraphedModel, PolicyForward, Precision, graphed_for_training, own_grads
 from aniformer.model import AniFormer
 
 
@@ -80,10 +80,58 @@ def test_graphed_training_takes_cuda_tensors_only():
         graphed_for_training(_model(), *_inputs())
 
 
+class _StaticGradScale(torch.autograd.Function):
+    """``x * w`` whose backward writes ``w``'s gradient into one persistent buffer and returns a view of it, as a
+    backward replayed by ``torch.cuda.make_graphed_callables`` does."""
+
+    @staticmethod
+    def forward(ctx, x, w, buf):
+        ctx.save_for_backward(x)
+        ctx.buf = buf
+        return x * w
+
+    @staticmethod
+    def backward(ctx, g):
+        (x,) = ctx.saved_tensors
+        ctx.buf.copy_((g * x).sum(0))
+        return None, ctx.buf.detach(), None
+
+
+@pytest.mark.parametrize("hooked", [False, True])
+def test_own_grads_keeps_grads_apart_from_a_static_buffer(hooked):
+    """Without own_grads, autograd keeps the returned view as .grad: zeroing it and replaying then doubles the
+    gradient, and two backwards accumulate the second twice (pytorch/pytorch#181723). With it, the sums are
+    right whether .grad is zeroed, set to None, or accumulated."""
+    mod = torch.nn.Module()
+    mod.w = torch.nn.Parameter(torch.randn(5))
+    buf = torch.zeros(5)
+    if hooked:
+        own_grads(mod)
+        own_grads(mod)   # a second call adds no second hook
+    x1, x2 = torch.randn(2, 3, 5).unbind(0)
+    grads = {}
+    _StaticGradScale.apply(x1, mod.w, buf).sum().backward()   # .grad was None
+    mod.w.grad.zero_()
+    _StaticGradScale.apply(x1, mod.w, buf).sum().backward()
+    grads["zeroed"] = mod.w.grad.clone()
+    mod.w.grad = None
+    _StaticGradScale.apply(x1, mod.w, buf).sum().backward()
+    _StaticGradScale.apply(x2, mod.w, buf).sum().backward()
+    grads["accumulated"] = mod.w.grad.clone()
+    want = {"zeroed": x1.sum(0), "accumulated": x1.sum(0) + x2.sum(0)}
+    for k, g in grads.items():
+        if hooked:
+            torch.testing.assert_close(g, want[k], msg=lambda m, k=k: f"{k}: {m}")
+        else:   # the failure the hook exists for, so that this test notices if torch stops aliasing
+            assert not torch.allclose(g, want[k]), k
+
+
 @pytest.mark.gpu
-def test_graphed_training_step_matches_eager():
+@pytest.mark.parametrize("set_to_none", [False, True])
+def test_graphed_training_step_matches_eager(set_to_none):
     """Forward and backward replayed from CUDA graphs give eager's loss and gradients, step after step (the
-    parameters change in place between replays)."""
+    parameters change in place between replays), with gradients zeroed in place or set to None between steps
+    (H200, 2553ec0: zeroed in place, the second step's graphed gradients were eager's doubled)."""
     torch.manual_seed(3)
     eager = _model(backend=None, C=64).cuda().train()
     graphed_src = copy.deepcopy(eager)
@@ -101,7 +149,7 @@ def test_graphed_training_step_matches_eager():
         d, t = _inputs(V=6890, N=2, T=3, device="cuda", seed=10 + step)
         losses = []
         for m, opt in zip((eager_fp32, graphed), opts):
-            opt.zero_grad(set_to_none=False)
+            opt.zero_grad(set_to_none=set_to_none)
             loss = m(d, t).square().mean()
             loss.backward()
             losses.append(loss.item())
