@@ -145,18 +145,19 @@ spread_step() { local S=${STEPS:-3000} NV=${VERTICES:-2048}
   step "$1" spread python bench/seed_spread.py --seeds $2 --paths ${SPREAD_PATHS:-fp32 bf16} --parallel "$3" \
     --pairs $4 --out "$R/spread" -- --steps "$S" --vertices "$NV" --lr 2e-4 --lr-schedule cosine \
     --target-pose rest --workers 2 --log-every 50 --save-every 500; }
-# gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS, node ids dealt round-robin to $SHARDS processes
+# gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS (those `-k "$K"` selects, if set), node ids dealt round-robin to $SHARDS processes
 # (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
 # phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
 # choices live in a cache of their own (seeded from the carried pack, never saved into the results).
 gpu_shards() { local t=$1; shift; local n=${SHARDS:-5} i
   export TRITON_CACHE_DIR=/tmp/triton-tests NO_TUNING_SAVE=1
   bash bench/tuning_cache.sh restore "$GPU"
-  python -m pytest -q --collect-only -m gpu -p no:cacheprovider "$@" | grep '::' > "$R/gpu-ids.txt"
+  python -m pytest -q --collect-only -m gpu -p no:cacheprovider ${K:+-k "$K"} "$@" | grep '::' > "$R/gpu-ids.txt"
   echo "== $(wc -l < "$R/gpu-ids.txt") GPU tests in $n shards"
   for i in $(seq 0 $((n - 1))); do
     awk -v n="$n" -v i="$i" 'NR % n == i' "$R/gpu-ids.txt" > "$R/gpu-shard$i.txt"
     mapfile -t ids < "$R/gpu-shard$i.txt"   # node ids hold [ ]: an array, never glob-expanded
+    [ ${#ids[@]} -gt 0 ] || continue        # fewer tests than shards: pytest without ids would run every test
     step "$t" "gpu-shard$i" $PYTEST_GPU --durations=15 "${ids[@]}" &
   done
   wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" .; }
@@ -342,7 +343,7 @@ case "$phase" in
     suite_6890 120 train bf16 plain,compile,lib-auto,lib-auto-graph
     profile_6890 50 lib-auto ;;
   gputests)  # every GPU test (`-m gpu`, all files) in one call (see gpu_shards); TESTS="FILE ..." narrows it
-    # to those files when a call is short
+    # to those files when a call is short, K="EXPRESSION" to the tests pytest's -k selects
     # shellcheck disable=SC2086  # TESTS is a list of paths
     gpu_shards "${LIMIT:-560}" ${TESTS:-tests} ;;
   combo)  # when one call is all there is: the GPU tests of the attention op and the model (sharded, see

@@ -3,10 +3,10 @@ the attention forward as the model runs it: B·T = 6 channels-last bf16 inputs (
 replayed from CUDA graphs, one pick forced for every chunk of the forward (a probe for issue 6, bench/NOTES.md,
 twenty-sixth and twenty-seventh sessions).
 
-The question it answers: at C = 512, V = 6,890 the model's 4,224-row chunks give the 256-channel config 66
-programs on 132 SMs; ``plan`` takes the 128-channel config unsplit (132 programs) over the 256-channel one split
-in two (132 programs too, 17.3 MB of float32 partials) by a tie-break, fewer splits first, that no measurement has
-tested. ``bench/gluon_pv_probe.py --splits`` times the same two on one element's chunk (216 programs); this
+The question it answered: at C = 512, V = 6,890 the model's 4,224-row chunks give the 256-channel config 66
+programs on 132 SMs; ``plan`` took the 128-channel config unsplit (132 programs) over the 256-channel one split
+in two (132 programs too, 17.3 MB of float32 partials) by a tie-break, fewer splits first. On an H200 (1e0126e)
+the split wide tile was 7 % faster, and ``plan`` now takes it (wider tile first on a tie). ``bench/gluon_pv_probe.py --splits`` times the same two on one element's chunk (216 programs); this
 times them in the whole forward, at the model's chunks, with each pick's error against float64.
 
     python bench/pv_plan_ab.py                                   # C = 512 and 1,024 at V = 6,890

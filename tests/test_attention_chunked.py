@@ -793,22 +793,23 @@ def test_pv_split_fills_the_gpu_only_where_chunks_are_short():
     for rows, cv in ((1152, 1024), (64, 4096), (4096, 1024), (8192, 64)):
         s = _chunked.pv_split(rows, cv, 1, 132)
         assert s == 1 or s * rows * cv * 4 <= _chunked.PV_SPLIT_BYTES, (rows, cv, s)
-    assert _chunked.pv_split(4096, 1024, 1, 132) == 1           # 128 blocks: 97 %, and 2 splits would be 16 MiB
+    assert _chunked.pv_split(4096, 1024, 1, 132) == 1           # 128 blocks: 97 %, as much as 2 splits fill
 
 
-def test_gluon_plan_fills_the_gpu_with_the_fewest_splits():
+def test_gluon_plan_fills_the_gpu_with_the_widest_tile():
     """_pv_gluon.plan at AniFormer's chunks on 132 SMs (B·T = 6): at V = 6,890 (3,456- and 4,224-row chunks) the
-    256-channel config unsplit at C = 1,024 (108 and 132 programs) and the 128-channel one at C = 512 (the wide one
-    would make 54 and 66, and its split's partials exceed PV_SPLIT_BYTES at 4,224 rows); at V = 27,554 (1,152 rows)
-    three key-range splits of the wide config at C = 1,024 (108 programs, against 72 with the narrow one unsplit)
-    and of the narrow one at C = 512. No plan fills less of the GPU than any config unsplit, and a config's
-    BLOCK_CV always divides Cv."""
+    256-channel config unsplit at C = 1,024 (108 and 132 programs) and split in two at C = 512 (108 and 132, as
+    many as the 128-channel one unsplit: on that tie the wider tile, which measured faster; its 4,224-row split
+    holds 17.3 MB of partials, within PV_SPLIT_BYTES); at V = 27,554 (1,152 rows) three key-range splits of the
+    wide config at C = 1,024 (108 programs, against 72 with the narrow one unsplit) and of the narrow one at
+    C = 512 (108 against 72 for the wide one split in four). No plan fills less of the GPU than any config
+    unsplit, and a config's BLOCK_CV always divides Cv."""
     wide, narrow = _pv_gluon.CONFIGS
     assert wide[2] == 256 and narrow[2] == 128
     assert _pv_gluon.plan(3456, 1024, 132) == (wide, 1)
     assert _pv_gluon.plan(4224, 1024, 132) == (wide, 1)
-    assert _pv_gluon.plan(3456, 512, 132) == (narrow, 1)     # the wide one split in two ties: fewer splits win
-    assert _pv_gluon.plan(4224, 512, 132) == (narrow, 1)
+    assert _pv_gluon.plan(3456, 512, 132) == (wide, 2)       # ties with the narrow one unsplit: the wider wins
+    assert _pv_gluon.plan(4224, 512, 132) == (wide, 2)
     assert _pv_gluon.plan(1152, 1024, 132) == (wide, 3)
     assert _pv_gluon.plan(1152, 512, 132) == (narrow, 3)
     assert _pv_gluon.plan(512, 384, 132)[0] == narrow        # 384 channels: only the 128-channel tile divides

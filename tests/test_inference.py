@@ -146,6 +146,12 @@ def test_graphed_training_step_matches_eager(set_to_none):
     # times the gradient differences, which are compared first against the largest gradient of the model.
     opts = [torch.optim.SGD(m.parameters(), lr=1e-2, momentum=0.9) for m in (eager, graphed_src)]
     for step in range(3):
+        # Both models step from eager's parameters, copied in place (which the replays must see): float32 noise
+        # between the two models' parameters would otherwise grow step by step (H200, 1e0126e: at step 2 a
+        # graphed gradient of extractor.conv1.weight was 2.8e-5 off eager's, 8e-5 of the largest gradient).
+        with torch.no_grad():
+            for a, b in zip(eager.parameters(), graphed_src.parameters()):
+                b.copy_(a)
         d, t = _inputs(V=6890, N=2, T=3, device="cuda", seed=10 + step)
         losses = []
         for m, opt in zip((eager_fp32, graphed), opts):

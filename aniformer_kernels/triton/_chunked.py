@@ -57,9 +57,9 @@ tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chun
 ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
 padded copies (channels-first only, when V % 64 != 0) and, in the backward with several chunks, the float32 dk/dv
 accumulators; and in the fused forward, when a chunk has too few output blocks to fill the GPU (:func:`pv_split`,
-V = 27,554), at most ``PV_SPLIT_BYTES`` = 16 MiB of float32 partial outputs of the PV kernel's key-range splits.
-At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 240 MiB (forward) and 493 MiB (backward) beyond
-inputs and outputs channels-first, 79 MiB and 278 MiB channels-last. Nothing of size V x V ever exists.
+V = 27,554), at most ``PV_SPLIT_BYTES`` = 32 MiB of float32 partial outputs of the PV kernel's key-range splits.
+At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 242 MiB (forward) and 493 MiB (backward) beyond
+inputs and outputs channels-first, 81 MiB and 278 MiB channels-last. Nothing of size V x V ever exists.
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
@@ -109,9 +109,11 @@ PV_WAVE_ELEMENTS = 128 * 128
 
 
 #: The PV kernel's key range is split over at most this many programs per output block (:func:`pv_split`), and
-#: their float32 partial blocks take at most PV_SPLIT_BYTES (beyond WORKSPACE_BYTES).
+#: their float32 partial blocks take at most PV_SPLIT_BYTES (beyond WORKSPACE_BYTES): 32 MiB lets the Gluon PV step
+#: split its 256-channel tile in two at C = 512, V = 6,890 (4,224-row chunks: 17.3 MB), the pick that measured 7 %
+#: faster there than the 128-channel tile unsplit (H200, 1e0126e; bench/NOTES.md, thirtieth session).
 PV_MAX_SPLIT = 4
-PV_SPLIT_BYTES = 16 * 2**20
+PV_SPLIT_BYTES = 32 * 2**20
 
 
 def wave_fill(programs: int, sms: int) -> float:

@@ -47,8 +47,8 @@ except ImportError:        # a Triton without Gluon for Hopper: pv="gluon" is th
 #: (BLOCK_M, BLOCK_K, BLOCK_CV, NUM_BUF, UNROLL, num_warps), widest first; :func:`plan` picks one per chunk. The
 #: first is the fastest of the probe's five variants on the H200 (499 TFLOP/s at C = 1,024; 192 KB of shared
 #: memory); the second, with half the channels per program (the same 192 KB in six buffers), gives a chunk twice
-#: the programs: at C = 512, V = 6,890 the first makes 54-66 for 132 SMs, and its split would need more than
-#: PV_SPLIT_BYTES of partials. UNROLL is lowered to a divisor of every split's step count (see launch_args).
+#: the programs: at C = 512, V = 6,890 the first makes 54-66 for 132 SMs unsplit (:func:`plan` splits it in two
+#: there). UNROLL is lowered to a divisor of every split's step count (see launch_args).
 CONFIGS = ((128, 64, 256, 4, 4, 8), (128, 64, 128, 6, 4, 8))
 
 
@@ -198,12 +198,13 @@ def plan(rows: int, Cv: int, sms: int):
     """``(config, split)`` for a chunk of ``rows`` packed rows and ``Cv`` value channels on ``sms``
     multiprocessors: per config of :data:`CONFIGS` whose BLOCK_CV divides Cv, the key-range split
     ``_chunked.pv_split`` takes for its output blocks (each config runs one program per SM), and of those the
-    config whose programs fill the most of the GPU's waves (``_chunked.wave_fill``); on a tie the one with fewer
-    splits (a split writes and re-reads float32 partials through memory, where a narrower tile's extra P' reads
-    mostly come from L2), then the wider one (each P' tile read for more channels). At V = 6,890, B·T = 6 (chunks
-    of 3,456 and 4,224 rows, 132 SMs): the 256-channel config, unsplit, at C = 1,024; the 128-channel one at
-    C = 512; at V = 27,554 (1,152 rows) three splits of the 256-channel config at C = 1,024 and of the 128-channel
-    one at C = 512."""
+    config whose programs fill the most of the GPU's waves (``_chunked.wave_fill``); on a tie the wider one
+    (each P' tile read for more channels), then the one with fewer splits. Measured in the graphed forward of
+    B·T = 6 at V = 6,890 (chunks of 3,456 and 4,224 rows, H200, ``bench/pv_plan_ab.py``, 1e0126e): at C = 512 the
+    256-channel config split in two took 1.508 ms against 1.621 for the 128-channel one unsplit (both fill the
+    same waves), which the earlier tie-break (fewer splits first) took; at C = 1,024 the 256-channel one unsplit
+    2.434 ms against 2.871. Picks: those two at V = 6,890; at V = 27,554 (1,152 rows) three splits of the
+    256-channel config at C = 1,024 and of the 128-channel one at C = 512 (the wide one fills less there)."""
     return _plan(rows, Cv, sms, CONFIGS)
 
 
@@ -216,7 +217,7 @@ def _plan(rows: int, Cv: int, sms: int, configs):
         if Cv % bcv:
             continue
         split = _chunked.pv_split(rows, Cv, 1, sms, bm, bcv)
-        key = (_chunked.wave_fill(cdiv(rows, bm) * (Cv // bcv) * split, sms), -split)
+        key = (_chunked.wave_fill(cdiv(rows, bm) * (Cv // bcv) * split, sms), bcv, -split)
         if best is None or key > best[0]:
             best = (key, config, split)
     return best[1], best[2]
