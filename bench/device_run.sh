@@ -145,10 +145,11 @@ spread_step() { local S=${STEPS:-3000} NV=${VERTICES:-2048}
   step "$1" spread python bench/seed_spread.py --seeds $2 --paths ${SPREAD_PATHS:-fp32 bf16} --parallel "$3" \
     --pairs $4 --out "$R/spread" -- --steps "$S" --vertices "$NV" --lr 2e-4 --lr-schedule cosine \
     --target-pose rest --workers 2 --log-every 50 --save-every 500; }
-# gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS (those `-k "$K"` selects, if set), node ids dealt round-robin to $SHARDS processes
-# (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No earlier call completed the set (each
-# phase ran a selection and ran out of time in autotuning). The tests tune under each other's load, so their
-# choices live in a cache of their own (seeded from the carried pack, never saved into the results).
+# gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS (those `-k "$K"` selects, if set), node ids dealt
+# round-robin to $SHARDS processes (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No
+# earlier call completed the set (each phase ran a selection and ran out of time in autotuning). The tests tune
+# under each other's load, so their choices live in a cache of their own (seeded from the carried pack, never
+# saved into the results).
 gpu_shards() { local t=$1; shift; local n=${SHARDS:-5} i
   export TRITON_CACHE_DIR=/tmp/triton-tests NO_TUNING_SAVE=1
   bash bench/tuning_cache.sh restore "$GPU"
