@@ -595,3 +595,24 @@ def test_autotune_choices_counts_each_logged_choice(tmp_path):
                    ("_pv_fwd", "float16", "BLOCK_M: 64, num_warps: 8, num_stages: 3"): 1}
     committed = autotune_choices.choices([ROOT / "bench" / "results"])
     assert sum(n for (fn, _, _), n in committed.items() if fn == "_pv_fwd") >= 80
+
+
+def test_dirty_commit_names_the_files_tree(tmp_path, monkeypatch):
+    """A record's commit of a dirty checkout carries the hash of its files' tree: the tree the same files get
+    once committed, so a results file maps to its commit even where HEAD lagged behind the files."""
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                              check=True, capture_output=True, text=True).stdout.strip()
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("commit", "-qm", "one")
+    monkeypatch.setattr(harness, "ROOT", str(tmp_path))
+    clean = harness._commit()
+    assert clean == git("rev-parse", "--short=12", "HEAD")
+    (tmp_path / "a.py").write_text("x = 2\n")
+    (tmp_path / "b.py").write_text("y = 3\n")     # untracked, not ignored: sent to the device too
+    dirty = harness._commit()
+    git("add", "-A")
+    git("commit", "-qm", "two")
+    assert dirty == f"{clean}-dirty (tree {git('log', '-1', '--format=%T')[:12]})", dirty
