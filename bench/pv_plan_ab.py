@@ -6,8 +6,9 @@ twenty-sixth and twenty-seventh sessions).
 The question it answered: at C = 512, V = 6,890 the model's 4,224-row chunks give the 256-channel config 66
 programs on 132 SMs; ``plan`` took the 128-channel config unsplit (132 programs) over the 256-channel one split
 in two (132 programs too, 17.3 MB of float32 partials) by a tie-break, fewer splits first. On an H200 (1e0126e)
-the split wide tile was 7 % faster, and ``plan`` now takes it (wider tile first on a tie). ``bench/gluon_pv_probe.py --splits`` times the same two on one element's chunk (216 programs); this
-times them in the whole forward, at the model's chunks, with each pick's error against float64.
+the split wide tile was 7 % faster, and ``plan`` now takes it (wider tile first on a tie).
+``bench/gluon_pv_probe.py --splits`` times the same two on one element's chunk (216 programs); this times them
+in the whole forward, at the model's chunks, with each pick's error against float64.
 
     python bench/pv_plan_ab.py                                   # C = 512 and 1,024 at V = 6,890
     python bench/pv_plan_ab.py --C 512 --V 6890,27554 --splits 1,2,3 --out ab.json

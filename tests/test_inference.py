@@ -122,7 +122,7 @@ def test_own_grads_keeps_grads_apart_from_a_static_buffer(hooked):
     for k, g in grads.items():
         if hooked:
             torch.testing.assert_close(g, want[k], msg=lambda m, k=k: f"{k}: {m}")
-        else:   # the failure the hook exists for, so that this test notices if torch stops aliasing
+        else:   # the Function reproduces the hazard (else the hooked case would prove nothing)
             assert not torch.allclose(g, want[k]), k
 
 
