@@ -141,9 +141,10 @@ def test_graphed_training_step_matches_eager(set_to_none):
     # policy does not (on the H200 that difference alone moved the loss by 2.4e-5 relative).
     eager_fp32 = PolicyForward(eager, "fp32")
     # SGD, not Adam: Adam's first step is lr * g / (|g| + eps), about lr * sign(g), so an element whose gradient
-    # is at float-noise level (temporal_embed starts at zero) steps by +-lr in directions that differ between two
-    # runs (H200, ae0ef93: Adam failed this comparison on temporal_embed). SGD keeps parameter differences at lr
-    # times the gradient differences, which are compared first against the largest gradient of the model.
+    # is at float-noise level (temporal_embed starts at zero) would step by +-lr in directions that can differ
+    # between the two runs. SGD keeps parameter differences at lr times the gradient differences, which are
+    # compared first against the largest gradient of the model. (The Adam version's failure on temporal_embed at
+    # ae0ef93 was the doubled graphed gradients that own_grads fixes, found at 2553ec0, not this noise.)
     opts = [torch.optim.SGD(m.parameters(), lr=1e-2, momentum=0.9) for m in (eager, graphed_src)]
     for step in range(3):
         # Both models step from eager's parameters, copied in place (which the replays must see): float32 noise
