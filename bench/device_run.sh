@@ -18,6 +18,8 @@
 #   bash bench/device_run.sh layout  # channels-last vs channels-first activations: model/train at 6,890, GPU tests,
 #                                    #   the profile, SPAdaIN in both layouts (~7 min)
 #   bash bench/device_run.sh long    # V = 27,554: model inference, its profile, the training step (~7 min)
+#   bash bench/device_run.sh cases   # issue 7's other cases, graphed: V = 3,889 (B = 1, 2), 6,890 (B = 1) and
+#                                    #   27,554 (B = 1, 2), inference and training step (~7 min)
 #   bash bench/device_run.sh fixes   # the CPU-made changes since the ninth session's run on a GPU: their GPU tests,
 #                                    #   the model and training step at 6,890 and 27,554, the attention variants and
 #                                    #   the profile at 6,890 (~10 min)
@@ -58,7 +60,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|cases|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -242,6 +244,18 @@ case "$phase" in
       --out "$R/model-27554"
     step 120 profile-27554 python bench/profile_model.py --V 27554 --batch 2 --dtype bf16 --impl lib-auto \
       --out "$R/profile-27554"
+    step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
+      --out "$R/train-27554" ;;
+  cases)  # issue 7's cases beside `headline`'s V = 6,890, B = 2 (bf16, T = 3), against plain PyTorch where it fits
+    # (at V = 27,554 its V x V energies alone take 9 GB a layer, and its training step ran out of memory at 80 GB):
+    # one folder per case under $R, as the H200's 2026-12-24-cases-56b6290 run
+    for c in 3889:1 3889:2 6890:1; do
+      step 60 "model-${c/:/-B}" python -m bench model --V "${c%:*}" --batch "${c#*:}" --dtype bf16 \
+        --only plain,lib-auto-graph --out "$R/model-${c/:/-B}"
+      step 60 "train-${c/:/-B}" python -m bench train --V "${c%:*}" --batch "${c#*:}" --dtype bf16 \
+        --only plain,lib-auto-graph --out "$R/train-${c/:/-B}"; done
+    step 90 model-27554 python -m bench model --V 27554 --batch 1,2 --dtype bf16 --only lib-auto-graph \
+      --out "$R/model-27554"
     step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
       --out "$R/train-27554" ;;
   fixes)  # the dual SPAdaIN backward's half chunks (training norms), the PV key-range split (27,554 forward), the
@@ -429,6 +443,6 @@ case "$phase" in
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|cases|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
