@@ -459,10 +459,10 @@ def _code_state(env: Dict[str, str]) -> str:
 
 
 def markdown(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
-             targets: Iterable[dict] = ()) -> str:
+             targets: Iterable[dict] = (), ceilings_label: str = "Ceilings measured in this run") -> str:
     lines = [f"# Benchmark `{suite}` — {env['gpu']}",
              "",
-             f"{_code_state(env)}. Ceilings measured in this run: "
+             f"{_code_state(env)}. {ceilings_label}: "
              + ", ".join(f"{k.replace('_', ' ')} {v:,.4g}" for k, v in ceilings.items()) + ".",
              "ms per frame = ms per call / (B·T) (one output mesh per frame). % = share of the measured ceiling "
              "(GEMM of the same precision for TFLOP/s, the copy for GB/s). err = max |out − float64 reference| / "
@@ -600,15 +600,16 @@ def write_json(suite: str, records: Sequence[dict], env: Dict[str, str], ceiling
 
 
 def write_outputs(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
-                  out_dir: str, targets: Iterable[dict] = ()) -> List[str]:
+                  out_dir: str, targets: Iterable[dict] = (),
+                  ceilings_label: str = "Ceilings measured in this run") -> List[str]:
     """Write ``<suite>.json`` (env, ceilings, records, speed-ups, targets), ``<suite>.md`` and ``<suite>.png`` (no
     plot without records: a run stopped before its first record still writes the other two). Returns the paths
-    written."""
+    written. ``ceilings_label`` heads the ceilings in the markdown (bench/merge.py's are a median over runs)."""
     targets = list(targets)
     paths = [write_json(suite, records, env, ceilings, out_dir, targets)] + [
         os.path.join(out_dir, f"{suite}.{ext}") for ext in ("md", "png")]
     with open(paths[1], "w") as f:
-        f.write(markdown(suite, records, env, ceilings, targets))
+        f.write(markdown(suite, records, env, ceilings, targets, ceilings_label))
     if not records:
         return paths[:2]
     plot(records, paths[2], f"{suite} — {env['gpu']}, torch {env['torch']}, triton {env['triton']}")

@@ -616,3 +616,62 @@ def test_dirty_commit_names_the_files_tree(tmp_path, monkeypatch):
     git("add", "-A")
     git("commit", "-qm", "two")
     assert dirty == f"{clean}-dirty (tree {git('log', '-1', '--format=%T')[:12]})", dirty
+
+
+def _split_by_v(doc, tmp_path):
+    """``doc`` (a suite's JSON) cut into one file per V, as separate `python -m bench` invocations write them."""
+    paths = []
+    for v in sorted({r["V"] for r in doc["records"]}):
+        part = dict(doc, records=[r for r in doc["records"] if r["V"] == v])
+        d = tmp_path / f"{doc['suite']}-V{v}"
+        d.mkdir()
+        (d / f"{doc['suite']}.json").write_text(json.dumps(part))
+        paths.append(d)
+    return paths
+
+
+def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
+    """bench/merge.py on the model and train suites cut into one run per V gives back every record (in case
+    order), a summary row per model case, and a plot; the files are found under the folders given."""
+    import matplotlib.image
+
+    from bench import merge
+
+    _, docs, _ = results
+    runs = [p for s in ("model", "train") for p in _split_by_v(docs[s], tmp_path)]
+    out = tmp_path / "merged"
+    proc = subprocess.run([sys.executable, "-m", "bench.merge", str(out), *map(str, runs)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for s in ("model", "train"):
+        merged = json.loads((out / f"{s}.json").read_text())
+        key = [(r["pass"], r["B"], r["V"], r["impl"]) for r in merged["records"]]
+        assert sorted(key) == sorted((r["pass"], r["B"], r["V"], r["impl"]) for r in docs[s]["records"])
+        assert [k[:3] for k in key] == sorted(k[:3] for k in key)      # case order, V ascending
+        assert merged["ceilings"].keys() == docs[s]["ceilings"].keys()
+        assert "median over the 2 merged runs" in (out / f"{s}.md").read_text()
+        img = matplotlib.image.imread(str(out / f"{s}.png"))
+        assert img.ndim == 3 and img.shape[0] > 100
+    summary = (out / "summary.md").read_text()
+    cases_run = {(r["pass"], r["B"], r["V"]) for s in ("model", "train") for r in docs[s]["records"]
+                 if r["op"] == "aniformer"}
+    assert len([line for line in summary.splitlines() if line.startswith(("| inference", "| training"))]) \
+        == len(cases_run)
+    assert merge.merge(merge.find_results([str(runs[0])]))["model"]["ceilings"] == docs["model"]["ceilings"]
+
+
+def test_merge_refuses_mixed_code_states_and_twice_timed_cases(results, tmp_path):
+    from bench import merge
+
+    _, docs, _ = results
+    a, b = _split_by_v(docs["model"], tmp_path)
+    other = json.loads((b / "model.json").read_text())
+    other["env"]["commit"] = "0123456789ab"
+    (b / "model.json").write_text(json.dumps(other))
+    with pytest.raises(ValueError, match=r"commit '0123456789ab' differs"):
+        merge.merge(merge.find_results([str(a), str(b)]))
+    with pytest.raises(ValueError, match="was also timed in"):
+        merge.merge([str(a / "model.json"), str(a / "model.json")])
+    proc = subprocess.run([sys.executable, "-m", "bench.merge", str(tmp_path / "o"), str(tmp_path / "none")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "no such file or folder" in proc.stderr
