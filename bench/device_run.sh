@@ -8,6 +8,7 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
+#   bash bench/device_run.sh demo    # issue 4: `aniformer demo` at its GPU schedule (needs warp; ~5 min estimated)
 #   bash bench/device_run.sh packed  # the fused forward's packed rows: model, sweep vs per-element chunks, tests
 #   bash bench/device_run.sh spread  # issue 4: the same schedule for seeds 0-2 on both paths, six runs at once
 #   bash bench/device_run.sh attn    # every attention GPU test (four processes at once), then the variants at 6,890
@@ -60,7 +61,7 @@
 # `bash bench/tuning_cache.sh keep DIR` on the folder results.tgz was unpacked into moves the autotuner's choices
 # to bench/tuning/ (committed, so it travels with the tree): the next call's tuning of the same code is skipped.
 set -u
-phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|cases|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash}
+phase=${1:?usage: bash bench/device_run.sh tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|cases|fixes|suites|build|train|demo|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16
 # Autotune results go to Triton's disk cache, so each later process of a call (tests, suites, profile) reuses the
 # first one's tuning instead of repeating it (on a fresh H200 the model suite spent its whole 45 s limit tuning);
@@ -94,7 +95,7 @@ else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
-[ "$phase" != train ] && [ "$phase" != spread ] && [ "$phase" != mini ] && [ "$phase" != tf32 ] && step 40 backends python - <<'PY'
+[ "$phase" != train ] && [ "$phase" != demo ] && [ "$phase" != spread ] && [ "$phase" != mini ] && [ "$phase" != tf32 ] && step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
 print(ak.explain_backend("spadain", x, c.bfloat16()))
@@ -147,6 +148,11 @@ spread_step() { local S=${STEPS:-3000} NV=${VERTICES:-2048}
   step "$1" spread python bench/seed_spread.py --seeds $2 --paths ${SPREAD_PATHS:-fp32 bf16} --parallel "$3" \
     --pairs $4 --out "$R/spread" -- --steps "$S" --vertices "$NV" --lr 2e-4 --lr-schedule cosine \
     --target-pose rest --workers 2 --log-every 50 --save-every 500; }
+# use_warp: make warp importable, installing the wheel from the three parts earlier calls kept in ~/wparts (see
+# bench/warp_wheel.sh); false when it is not there and there are not three parts (a failed install exits)
+use_warp() { python -c "import warp" 2>/dev/null && return 0
+  [ "$(ls ~/wparts/warp.part.* 2>/dev/null | wc -l)" -ge 3 ] || return 1
+  source bench/warp_wheel.sh install || exit 1; }
 # gpu_shards LIMIT PATHS...: the `-m gpu` tests under PATHS (those `-k "$K"` selects, if set), node ids dealt
 # round-robin to $SHARDS processes (default 5) so each gets its share of the slow V = 6,890 / 27,554 cases. No
 # earlier call completed the set (each phase ran a selection and ran out of time in autotuning). The tests tune
@@ -288,10 +294,7 @@ case "$phase" in
     # The full architecture on a VERTICES-vertex template (default 2048: the fp32 reference runs ~52 TFLOP/s on the
     # H100, so at 6,890 vertices 3,000 steps alone would take ~20 minutes); STEPS (default 3000) per run.
     # Checkpoints every 500 steps, so a run cut off by its time limit still evaluates.
-    if ! python -c "import warp" 2>/dev/null; then
-      if [ "$(ls ~/wparts/warp.part.* 2>/dev/null | wc -l)" -ge 3 ]; then source bench/warp_wheel.sh install || exit 1
-      else echo "== no warp: the synthetic data's skinning runs its numpy reference"; fi
-    fi
+    use_warp || echo "== no warp: the synthetic data's skinning runs its numpy reference"
     # SEED (default 0) seeds the model and the sampling (the data's own seed stays): SEED=1 measures the run-to-run
     # spread of both paths' PMDs against the seed-0 pair.
     S=${STEPS:-3000}; NV=${VERTICES:-2048}; SEED=${SEED:-0}
@@ -350,6 +353,13 @@ case "$phase" in
     # shellcheck disable=SC2086  # TESTS is a list of paths
     gpu_shards "${LIMIT:-470}" ${TESTS:-tests}
     wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" . ;;
+  demo)  # issue 4 on a GPU: the README's `aniformer demo` at its GPU schedule (6,890 vertices, the full model, 3,000
+    # bf16 steps with the fused kernels, 256 eval pairs per split), never run before; its summary, PMD report and
+    # contact sheet under $R/demo. The renderer is warp's: carry .whl/p1, .whl/p2, .whl/p3 in this call and the two
+    # before it (as for `train`). $STEPS overrides the schedule's step count. The step's limit ($LIMIT, 560 s)
+    # leaves no room for the build in a 600 s call: SKIP_BUILD=1, or a machine an earlier call built on.
+    use_warp || { echo "== no warp: the demo renders with warp; carry its three parts (bench/warp_wheel.sh)"; exit 1; }
+    step "${LIMIT:-560}" demo aniformer demo --out "$R/demo" --json ${STEPS:+--steps "$STEPS"} ;;
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
     # torch.compile included; then TF32, never run before), the training step against plain and torch.compile,
     # the profile breakdown (V = 27,554: the `long` and `fixes` phases)
@@ -443,6 +453,6 @@ case "$phase" in
     step 90 attn-tf32 python bench/attention_chunked_gpu.py --quick --reps 5 --C 1024 \
       --variants chunked-cl,scaled-half,scaled-half-cl,plain --out "$R/attention_tf32.json"
     suite_6890 60 model tf32 plain,lib-auto-graph ;;
-  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|cases|fixes|suites|build|train|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
+  *) echo "unknown phase $phase (tests|bench|core|verify|attn|attn2|ncu|sweep|layout|long|cases|fixes|suites|build|train|demo|packed|spread|gputests|testspread|headline|combo|mini|tails|tf32|gluon|pvplan|probe|pvmodel|defaults|hostprof|stash)"; exit 2 ;;
 esac
 cat "$R"/summary*.md 2>/dev/null | head -40
