@@ -125,7 +125,8 @@ def collect(dirs: List[str], seeds: List[int], paths: List[str], pairs: List[int
 
 def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) -> dict:
     """Per split: each path's mean and sample std over seeds, and each other path's same-seed relative gaps to
-    fp32 (``same_seed_gap[path]``, one per seed)."""
+    fp32 (``same_seed_gap[path]``, one per seed) and the relative gap of its mean over seeds to fp32's
+    (``mean_gap[path]``: a single pair's gap carries that pair's chaotic divergence, the means over seeds less)."""
     splits = [k for k in next(iter(next(iter(runs.values())).values()))
               if ":" not in k and k not in ("train_seconds", "source")]
     out = {}
@@ -139,22 +140,28 @@ def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) ->
             ref = runs["fp32"]
             row["same_seed_gap"] = {path: [abs(by_seed[str(s)][split] - ref[str(s)][split]) / ref[str(s)][split]
                                            for s in seeds] for path, by_seed in runs.items() if path != "fp32"}
+            row["mean_gap"] = {path: abs(row[path]["mean"] - row["fp32"]["mean"]) / row["fp32"]["mean"]
+                               for path in runs if path != "fp32"}
         out[split] = row
     return out
 
 
 def markdown(summary: dict, seeds: List[int], paths: List[str]) -> str:
     others = [p for p in paths if p != "fp32"] if "fp32" in paths else []
+    means = others if len(seeds) > 1 else []     # with one seed the gap of the means is the same-seed gap
     lines = [f"PMD x 1e-4 per split; seeds {', '.join(map(str, seeds))}; mean ± sample std over seeds "
-             "(std / mean in brackets), and the same-seed gaps |path - fp32| / fp32.", "",
-             "| split | " + " | ".join(paths + [f"same-seed gaps, {p}" for p in others]) + " |",
-             "| --- |" + " --: |" * (len(paths) + len(others))]
+             "(std / mean in brackets), the same-seed gaps |path - fp32| / fp32"
+             + (" and the gap of the means over seeds, |mean path - mean fp32| / mean fp32." if means else "."), "",
+             "| split | " + " | ".join(paths + [f"same-seed gaps, {p}" for p in others]
+                                       + [f"gap of the means, {p}" for p in means]) + " |",
+             "| --- |" + " --: |" * (len(paths) + len(others) + len(means))]
     for split, row in summary.items():
         cells = []
         for p in paths:
             m, s = row[p]["mean"], row[p]["std"]
             cells.append(f"{m:.2f}" + (f" ± {s:.2f} ({100 * s / m:.0f} %)" if s is not None else ""))
         cells += [", ".join(f"{100 * g:.1f} %" for g in row["same_seed_gap"][p]) for p in others]
+        cells += [f"{100 * row['mean_gap'][p]:.1f} %" for p in means]
         lines.append(f"| {split} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -490,7 +490,10 @@ def test_seed_spread_summary_math():
     assert s["a"]["same_seed_gap"] == {"bf16": pytest.approx([0.1, 0.0]), "fp64": pytest.approx([0.2, 0.5])}
     md = seed_spread.markdown(s, [0, 1], ["fp32", "bf16", "fp64"])
     assert "| split | fp32 | bf16 | fp64 | same-seed gaps, bf16 | same-seed gaps, fp64 |" in md
-    assert "| 10.0 %, 0.0 % | 20.0 %, 50.0 % |" in md
+    assert "| 10.0 %, 0.0 % | 20.0 %, 50.0 % | 4.2 % | 20.8 % |" in md        # means 12.5, 9.5 vs 12
+    assert s["a"]["mean_gap"] == {"bf16": pytest.approx(0.5 / 12), "fp64": pytest.approx(2.5 / 12)}
+    one = seed_spread.markdown(seed_spread.summarise(runs, [0]), [0], ["fp32", "bf16"])
+    assert "gap of the means" not in one and one.rstrip().endswith("| 10.0 % |")
 
 
 def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
