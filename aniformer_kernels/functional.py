@@ -39,6 +39,11 @@ def vertex_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, scale
 
 #: Smallest channel count (of input and output) at which a CUDA 1x1 conv runs as a channels-last GEMM.
 POINTWISE_GEMM_MIN_CHANNELS = 512
+#: Largest input channel count (a point's coordinates) at which a CUDA 1x1 conv runs as a GEMM at any width and
+#: layout. The reason is its weight gradient: cuDNN took 515 µs for the extractor's first conv's (3 -> 64) in a
+#: training step (``wgrad2d_shmem_tiling``, H100, bf16, B = 6, V = 6,890, 19d5403's profile), its largest conv
+#: launch, for 16 MFLOP. The GEMM's is one mm over the B*V rows.
+POINTWISE_GEMM_MAX_COORD_CHANNELS = 4
 
 
 def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor] = None, *,
@@ -51,8 +56,9 @@ def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.T
     keeps its activations) on CUDA in half precision (or TF32, see :func:`_pointwise_as_gemm`) is one ``F.linear``
     over all B*V vertices read in place, and the result is channels-last too (a ``(B, V, Cout)`` tensor seen as
     ``(B, Cout, V)``): no copy at any channel count. A channels-first x gives a contiguous result: from
-    ``POINTWISE_GEMM_MIN_CHANNELS`` channels (input and output) the same GEMM on a channels-last copy of x with the
-    result copied back, elsewhere ``F.conv1d``. Measured on the H100 (bf16, B = 6, V = 6,890, C = Cin = Cout =
+    ``POINTWISE_GEMM_MIN_CHANNELS`` channels (input and output), and at most ``POINTWISE_GEMM_MAX_COORD_CHANNELS``
+    input channels (coordinates), the same GEMM on a channels-last copy of x with the result copied back,
+    elsewhere ``F.conv1d``. Measured on the H100 (bf16, B = 6, V = 6,890, C = Cin = Cout =
     1024, bench/conv_layout_gpu.py): cuDNN's conv1d ran at 189 TFLOP/s, the GEMM on channels-last data at 703
     (512: 121 vs 510; 256: 75 vs 143), because a row length of 6,890 elements takes cuBLAS and cuDNN off their
     aligned paths; the two copies (2 x B*V*(Cin + Cout) elements read and written) are cheaper than that difference
@@ -162,11 +168,12 @@ def to_channels_last(x: torch.Tensor) -> torch.Tensor:
 
 
 def _pointwise_as_gemm(x: torch.Tensor, w: torch.Tensor) -> bool:
-    """CUDA, a half compute dtype (autocast's, if on) or float32 with TF32 matmuls allowed, and either a
-    channels-last x or both channel counts >= POINTWISE_GEMM_MIN_CHANNELS. float32 without the TF32 flag stays on
-    conv1d: cuDNN convs run TF32 by torch's default (``torch.backends.cudnn.allow_tf32``) while a float32 GEMM would
-    run at the true-float32 rate."""
-    if not x.is_cuda or (min(w.shape) < POINTWISE_GEMM_MIN_CHANNELS and not is_channels_last(x)):
+    """CUDA, a half compute dtype (autocast's, if on) or float32 with TF32 matmuls allowed, and a channels-last x,
+    or both channel counts >= POINTWISE_GEMM_MIN_CHANNELS, or at most POINTWISE_GEMM_MAX_COORD_CHANNELS input
+    channels. float32 without the TF32 flag stays on conv1d: cuDNN convs run TF32 by torch's default
+    (``torch.backends.cudnn.allow_tf32``) while a float32 GEMM would run at the true-float32 rate."""
+    wide = min(w.shape) >= POINTWISE_GEMM_MIN_CHANNELS or w.shape[1] <= POINTWISE_GEMM_MAX_COORD_CHANNELS
+    if not x.is_cuda or not (wide or is_channels_last(x)):
         return False
     dtype = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else x.dtype
     return dtype in (torch.float16, torch.bfloat16) or (dtype == torch.float32

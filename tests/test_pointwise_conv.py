@@ -234,6 +234,26 @@ def test_rule_on_cpu():
     assert not functional._pointwise_as_gemm(torch.empty(1, 512, 3), torch.empty(512, 512))   # CPU: conv1d
     x = ak.to_channels_last(torch.empty(1, 512, 3))
     assert not functional._pointwise_as_gemm(x, torch.empty(512, 512))
+    assert not functional._pointwise_as_gemm(torch.empty(1, 3, 7), torch.empty(64, 3))
+
+
+def test_coordinate_input_through_the_gemm_path_matches_conv1d_and_its_weight_gradient(monkeypatch):
+    """The extractor's first conv (3 -> 64, channels-first xyz) on the GEMM path, as it runs on CUDA: values and
+    the weight and bias gradients (the reason for the rule, see POINTWISE_GEMM_MAX_COORD_CHANNELS) against conv1d
+    in float64."""
+    monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: True)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(6, 3, 37, generator=g, dtype=torch.float64)
+    w = torch.randn(64, 3, 1, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(64, generator=g, dtype=torch.float64, requires_grad=True)
+    gy = torch.randn(6, 64, 37, generator=g, dtype=torch.float64)
+    out = ak.pointwise_conv(x, w, b)
+    assert out.is_contiguous()
+    got = torch.autograd.grad(out, (w, b), gy)
+    ref = F.conv1d(x, w, b)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    for a, e in zip(got, torch.autograd.grad(ref, (w, b), gy)):
+        torch.testing.assert_close(a, e, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.gpu
@@ -258,6 +278,8 @@ def test_gpu_error_at_most_twice_conv1d(C, V, dtype):
     x = torch.randn(6, C, V, generator=g).cuda().to(dtype)
     w, b = (torch.randn(C, C, 1, generator=g) / C ** 0.5).cuda().to(dtype), torch.randn(C, generator=g).cuda().to(dtype)
     assert functional._pointwise_as_gemm(x, w[..., 0]) == (C >= 512 and dtype != torch.float32)
+    xyz = torch.randn(6, 3, V, generator=g).cuda().to(dtype)       # coordinates: a GEMM at any width
+    assert functional._pointwise_as_gemm(xyz, w[:, :3, 0]) == (dtype != torch.float32)
     want = F.conv1d(x.double(), w.double(), b.double())
     got, plain = ak.pointwise_conv(x, w, b), F.conv1d(x, w, b)
     if dtype == torch.float32:
@@ -287,3 +309,26 @@ def test_gpu_residual_in_the_gemm_epilogue(C, V, dtype):
     assert got.dtype == dtype and ak.is_channels_last(got)
     e, ep = ((t.double() - want).abs().max().item() for t in (got, plain))
     assert e <= 2 * ep + 1e-6, (e, ep)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
+@pytest.mark.parametrize("V", [37, 6890])
+def test_gpu_coordinate_conv_and_its_weight_gradient_within_twice_conv1d(V, dtype):
+    """The extractor's first conv (3 -> 64 on channels-first xyz) takes the GEMM path on CUDA; its output and its
+    weight and bias gradients against float64, at most twice the error of cuDNN's conv1d in the same dtype."""
+    g = torch.Generator().manual_seed(V)
+    x = torch.randn(6, 3, V, generator=g).cuda().to(dtype)
+    w0, b0 = torch.randn(64, 3, 1, generator=g).cuda(), torch.randn(64, generator=g).cuda()
+    gy = torch.randn(6, 64, V, generator=g).cuda().to(dtype)
+    assert functional._pointwise_as_gemm(x, w0[..., 0])
+
+    def run(conv, dt):
+        w, b = (t.to(dt).requires_grad_() for t in (w0, b0))
+        out = conv(x.to(dt), w, b)
+        return (out, *torch.autograd.grad(out, (w, b), gy.to(dt)))
+    want = run(F.conv1d, torch.float64)
+    for got, plain, ref in zip(run(ak.pointwise_conv, dtype), run(F.conv1d, dtype), want):
+        assert got.dtype == dtype and got.is_contiguous()
+        e, ep = ((t.double() - ref).abs().max().item() for t in (got, plain))
+        assert e <= 2 * ep + 1e-6 * ref.abs().max().item(), (e, ep)
