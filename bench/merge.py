@@ -79,8 +79,13 @@ def merge(files: Sequence[str]) -> Dict[str, dict]:
         del s["seen"]
         # case by case, B then V ascending (the plot's sweeps and the tables read in order); impls keep their
         # run's order within a case (a stable sort)
-        s["records"].sort(key=lambda r: tuple(r[k] for k in _CASE[:-1] if k != "V") + (r["V"],))
+        s["records"].sort(key=_case_order)
     return suites
+
+
+def _case_order(r: dict) -> tuple:
+    """(op, pass, dtype, B, T, C, V): a record's case, V last; a missing C (an op without channels) first."""
+    return tuple(-1 if r[k] is None else r[k] for k in ("op", "pass", "dtype", "B", "T", "C", "V"))
 
 
 def write(suites: Dict[str, dict], out_dir: str) -> List[str]:

@@ -641,16 +641,20 @@ def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
     from bench import merge
 
     _, docs, _ = results
-    runs = [p for s in ("model", "train") for p in _split_by_v(docs[s], tmp_path)]
+    runs = [p for s in cases.SUITES for p in _split_by_v(docs[s], tmp_path)]
     out = tmp_path / "merged"
     proc = subprocess.run([sys.executable, "-m", "bench.merge", str(out), *map(str, runs)], cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    for s in ("model", "train"):
+    for s in cases.SUITES:
         merged = json.loads((out / f"{s}.json").read_text())
-        key = [(r["pass"], r["B"], r["V"], r["impl"]) for r in merged["records"]]
-        assert sorted(key) == sorted((r["pass"], r["B"], r["V"], r["impl"]) for r in docs[s]["records"])
-        assert [k[:3] for k in key] == sorted(k[:3] for k in key)      # case order, V ascending
+        case = [tuple(-1 if r[k] is None else r[k] for k in ("op", "pass", "dtype", "B", "T", "C", "V"))
+                for r in merged["records"]]
+        assert sorted(case) == sorted(tuple(-1 if r[k] is None else r[k] for k in ("op", "pass", "dtype", "B", "T",
+                                                                                     "C", "V"))
+                                      for r in docs[s]["records"])
+        assert case == sorted(case)                                    # case order, V ascending
+        assert sorted(r["impl"] for r in merged["records"]) == sorted(r["impl"] for r in docs[s]["records"])
         assert merged["ceilings"].keys() == docs[s]["ceilings"].keys()
         assert "median over the 2 merged runs" in (out / f"{s}.md").read_text()
         img = matplotlib.image.imread(str(out / f"{s}.png"))
@@ -660,7 +664,8 @@ def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
                  if r["op"] == "aniformer"}
     assert len([line for line in summary.splitlines() if line.startswith(("| inference", "| training"))]) \
         == len(cases_run)
-    assert merge.merge(merge.find_results([str(runs[0])]))["model"]["ceilings"] == docs["model"]["ceilings"]
+    one = next(p for p in runs if p.name.startswith("model-"))
+    assert merge.merge(merge.find_results([str(one)]))["model"]["ceilings"] == docs["model"]["ceilings"]
 
 
 def test_merge_refuses_mixed_code_states_and_twice_timed_cases(results, tmp_path):
