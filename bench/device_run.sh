@@ -80,7 +80,8 @@ step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
   timeout -s INT -k 10 "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?   # INT: pytest still prints its summary
   echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"
   [ -n "${NO_TUNING_SAVE:-}" ] || bash bench/tuning_cache.sh save "$GPU" "$R/_autotune"
-  tar czf "$OUT/results.tgz" --exclude='*.pt' -C "$R" . 2>/dev/null; }   # checkpoints stay (16 MiB a file)
+  # checkpoints and meshes stay (16 MiB a file comes back; the demo's 61 OBJs at 6,890 vertices are ~30 MB)
+  tar czf "$OUT/results.tgz" --exclude='*.pt' --exclude='*.obj' -C "$R" . 2>/dev/null; }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
 git rev-parse --short HEAD 2>/dev/null || true
