@@ -117,6 +117,10 @@ model_6890() { local t=$1; shift; [ $# -gt 0 ] || set -- --skip '*compile'
   bench_6890 "$t" model model . --dtype bf16 "$@"; }
 # train_6890 LIMIT [impls, default plain,lib-auto,lib-auto-graph]
 train_6890() { bench_6890 "$1" train train train --dtype bf16 --only "${2:-plain,lib-auto,lib-auto-graph}"; }
+# at_27554 LIMIT SUITE BATCH IMPLS: `python -m bench SUITE` (model or train) at V = 27,554, bf16, for IMPLS, logged
+# as SUITE-27554, results under $R/SUITE-27554
+at_27554() { step "$1" "$2-27554" python -m bench "$2" --V 27554 --batch "$3" --dtype bf16 --only "$4" \
+  --out "$R/$2-27554"; }
 # profile_6890 LIMIT IMPLS
 profile_6890() { step "$1" profile python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl "$2" \
   --out "$R/profile"; }
@@ -186,8 +190,7 @@ case "$phase" in
     model_6890 100 --skip compile
     step 80 train python -m bench train --V 6890 --batch 2 --dtype bf16 --skip compile --out "$R/train-6890"
     # plain: out of memory expected; plain-sdpa's backward takes seconds per step here (40 TFLOP/s): left out
-    step 60 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-ckpt,lib-auto-graph \
-      --out "$R/train-27554" ;;
+    at_27554 60 train 2 plain,lib-auto,lib-auto-ckpt,lib-auto-graph ;;
   core)   # when one call may be all there is, in order of what is least known: the attention and SPAdaIN GPU
     # tests, the chunked attention variants (fused score backward vs GEMM scores), then the headline timings.
     step 100 gpu-attention $PYTEST_GPU tests/test_attention_triton.py tests/test_attention_chunked.py \
@@ -247,12 +250,10 @@ case "$phase" in
     step 40 gpu-train-graph $PYTEST_GPU tests/test_cli.py tests/test_bench_cli.py -k "cuda_graph or graph_replay"
     step 220 spadain-layouts python bench/spadain_gpu.py --layouts first,last --variants --out "$R" ;;
   long)  # issue 7 at V = 27,554: inference with and without graphs, the profile, the training step (lib-auto, ckpt)
-    step 150 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only plain,lib-auto,lib-auto-graph \
-      --out "$R/model-27554"
+    at_27554 150 model 2 plain,lib-auto,lib-auto-graph
     step 120 profile-27554 python bench/profile_model.py --V 27554 --batch 2 --dtype bf16 --impl lib-auto \
       --out "$R/profile-27554"
-    step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
-      --out "$R/train-27554" ;;
+    at_27554 120 train 2 lib-auto,lib-auto-ckpt ;;
   cases)  # issue 7's cases beside `headline`'s V = 6,890, B = 2 (bf16, T = 3), against plain PyTorch where it fits
     # (at V = 27,554 its V x V energies alone take 9 GB a layer, and its training step ran out of memory at 80 GB):
     # one folder per case under $R, as the H200's 2026-12-24-cases-56b6290 run
@@ -261,10 +262,8 @@ case "$phase" in
         --only plain,lib-auto-graph --out "$R/model-${c/:/-B}"
       step 60 "train-${c/:/-B}" python -m bench train --V "${c%:*}" --batch "${c#*:}" --dtype bf16 \
         --only plain,lib-auto-graph --out "$R/train-${c/:/-B}"; done
-    step 90 model-27554 python -m bench model --V 27554 --batch 1,2 --dtype bf16 --only lib-auto-graph \
-      --out "$R/model-27554"
-    step 120 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-ckpt \
-      --out "$R/train-27554" ;;
+    at_27554 90 model 1,2 lib-auto-graph
+    at_27554 120 train 2 lib-auto,lib-auto-ckpt ;;
   fixes)  # the dual SPAdaIN backward's half chunks (training norms), the PV key-range split (27,554 forward), the
     # key-chunked attention backward (6,890 and 27,554), the forward's TMA configs: the model and training step
     # first (limits for a cold machine: the first process tunes each kernel, ~17 s per PV key), then the GPU tests
@@ -272,14 +271,12 @@ case "$phase" in
     # one), the attention variants at 6,890 (chunked-cl against chunked-cl-notma), the rest as far as time goes
     model_6890 120 --only plain,lib-auto,lib-auto-graph
     train_6890 120
-    step 90 model-27554 python -m bench model --V 27554 --batch 2 --dtype bf16 --only lib-auto,lib-auto-graph \
-      --out "$R/model-27554"
+    at_27554 90 model 2 lib-auto,lib-auto-graph
     step 130 gpu-fixes python -m pytest -q -rf -p no:cacheprovider tests/test_attention_chunked.py \
       tests/test_spadain_dual.py \
       -k "pv_variants or fused_tma or memory_bound or key_chunked or (gpu_error_within and 6890 and transposed) or (dual_error and triton)"
     attn_sweep 100
-    step 70 train-27554 python -m bench train --V 27554 --batch 2 --dtype bf16 --only lib-auto \
-      --out "$R/train-27554"
+    at_27554 70 train 2 lib-auto
     profile_6890 60 lib-auto ;;
   suites)
     for s in ${SUITES:-attention spadain model train}; do
