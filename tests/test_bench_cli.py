@@ -648,11 +648,8 @@ def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
     assert proc.returncode == 0, proc.stderr
     for s in cases.SUITES:
         merged = json.loads((out / f"{s}.json").read_text())
-        case = [tuple(-1 if r[k] is None else r[k] for k in ("op", "pass", "dtype", "B", "T", "C", "V"))
-                for r in merged["records"]]
-        assert sorted(case) == sorted(tuple(-1 if r[k] is None else r[k] for k in ("op", "pass", "dtype", "B", "T",
-                                                                                     "C", "V"))
-                                      for r in docs[s]["records"])
+        case = [merge._case_order(r) for r in merged["records"]]
+        assert sorted(case) == sorted(map(merge._case_order, docs[s]["records"]))
         assert case == sorted(case)                                    # case order, V ascending
         assert sorted(r["impl"] for r in merged["records"]) == sorted(r["impl"] for r in docs[s]["records"])
         assert merged["ceilings"].keys() == docs[s]["ceilings"].keys()
