@@ -357,7 +357,11 @@ case "$phase" in
     # before it (as for `train`). $STEPS overrides the schedule's step count. The step's limit ($LIMIT, 560 s)
     # leaves no room for the build in a 600 s call: SKIP_BUILD=1, or a machine an earlier call built on.
     use_warp || { echo "== no warp: the demo renders with warp; carry its three parts (bench/warp_wheel.sh)"; exit 1; }
-    step "${LIMIT:-560}" demo aniformer demo --out "$R/demo" --json ${STEPS:+--steps "$STEPS"} ;;
+    # The device's Python has no trimesh (the demo writes its meshes with it; SKIP_BUILD skips the pip install
+    # that would bring it): carry its pure-Python wheel as .whl/tm/ (`pip download --no-deps -d .whl/tm trimesh`).
+    python -c "import trimesh" 2>/dev/null || python -m pip install -q --no-index --no-deps .whl/tm/trimesh-*.whl \
+      || { echo "== no trimesh: carry its wheel in .whl/tm/"; exit 1; }
+    step "${LIMIT:-560}" demo python -m aniformer demo --out "$R/demo" --json ${STEPS:+--steps "$STEPS"} ;;
   headline)  # issues 5 and 7 from one code state: the model suite at 6,890 (B = 2, bf16, every comparator
     # torch.compile included; then TF32, never run before), the training step against plain and torch.compile,
     # the profile breakdown (V = 27,554: the `long` and `fixes` phases)
