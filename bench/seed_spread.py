@@ -7,7 +7,12 @@ with ``python -m aniformer eval``; a path is a name and the extra training flags
 * ``bf16`` -- ``--bf16`` with ``--backend auto`` (on a GPU the fused kernels; on a CPU the reference ops under
   bfloat16 autocast, which measures bf16 rounding but not our kernels);
 * ``fp64`` -- ``--fp64`` (the reference ops, everything in float64; ask for it with ``--paths``): how far float32
-  itself ends from nearly exact arithmetic, the yardstick for any same-seed gap.
+  itself ends from nearly exact arithmetic, the yardstick for any same-seed gap;
+* ``bf16-ref`` -- ``--bf16`` with ``--backend reference`` (ask for it with ``--paths``): bfloat16 autocast with the
+  reference ops, so the convs run in bfloat16 and attention and SPAdaIN read and write bfloat16 but compute in
+  float32. It is bf16 training without our kernels, the training-level form of the tests' rule (a kernel's error
+  at most twice plain PyTorch's in the same dtype): ``bf16``'s same-seed gap measured against this path's tells
+  the kernels' share from bfloat16's own. On a CPU it runs what ``bf16`` runs.
 
 The report gives, per split, each run's PMD, each path's mean and sample standard deviation over the seeds, and
 for every seed and every path but fp32 the relative gap |path - fp32| / fp32 of that same-seed pair. A same-seed
@@ -43,7 +48,7 @@ import time
 from typing import Dict, List
 
 PATHS = {"fp32": ["--backend", "reference"], "bf16": ["--bf16", "--backend", "auto"],
-         "fp64": ["--fp64", "--backend", "reference"]}
+         "fp64": ["--fp64", "--backend", "reference"], "bf16-ref": ["--bf16", "--backend", "reference"]}
 
 
 def _run(cmd: List[str], log: str) -> None:
