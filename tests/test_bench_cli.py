@@ -496,7 +496,7 @@ def test_seed_spread_summary_math():
     assert "gap of the means" not in one and one.rstrip().endswith("| 10.0 % |")
 
 
-def test_seed_spread_runs_both_paths_at_tiny_size(tmp_path):
+def test_seed_spread_runs_three_paths_at_tiny_size(tmp_path):
     """One seed, three paths at once (--parallel 3), the CLI end to end (on the CPU the bf16 path is bfloat16
     autocast), every checkpoint evaluated on two pair counts: rows per (split, count), one report per count;
     each path trained with its own flags."""
