@@ -8,7 +8,7 @@
 #   bash bench/device_run.sh verify  # build, every SPAdaIN GPU test, the changes' GPU tests, model/train headlines,
 #                                    #   the profile breakdown (~6 min)
 #   bash bench/device_run.sh train   # issue 4: fused bf16 vs reference fp32 training, same seed (needs warp)
-#   bash bench/device_run.sh demo    # issue 4: `aniformer demo` at its GPU schedule (needs warp; ~5 min estimated)
+#   bash bench/device_run.sh demo    # issue 4: `aniformer demo` at its GPU schedule (needs warp and trimesh; ~8 min)
 #   bash bench/device_run.sh packed  # the fused forward's packed rows: model, sweep vs per-element chunks, tests
 #   bash bench/device_run.sh spread  # issue 4: the same schedule for seeds 0-2 on both paths, six runs at once
 #   bash bench/device_run.sh attn    # every attention GPU test (four processes at once), then the variants at 6,890
@@ -352,9 +352,9 @@ case "$phase" in
     gpu_shards "${LIMIT:-470}" ${TESTS:-tests}
     wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" . ;;
   demo)  # issue 4 on a GPU: the README's `aniformer demo` at its GPU schedule (6,890 vertices, the full model, 3,000
-    # bf16 steps with the fused kernels, 256 eval pairs per split), never run before; its summary, PMD report and
-    # contact sheet under $R/demo. The renderer is warp's: carry .whl/p1, .whl/p2, .whl/p3 in this call and the two
-    # before it (as for `train`). $STEPS overrides the schedule's step count. The step's limit ($LIMIT, 560 s)
+    # bf16 steps with the fused kernels, 256 eval pairs per split); its summary, PMD report and contact sheet under
+    # $R/demo. On an H200 (2026-12-24) the 3,000 steps trained in 376 s and the PMD took 61 s. The renderer is
+    # warp's: carry .whl/p1, .whl/p2, .whl/p3 in this call and the two before it (as for `train`). $STEPS overrides the schedule's step count. The step's limit ($LIMIT, 560 s)
     # leaves no room for the build in a 600 s call: SKIP_BUILD=1, or a machine an earlier call built on.
     use_warp || { echo "== no warp: the demo renders with warp; carry its three parts (bench/warp_wheel.sh)"; exit 1; }
     # The device's Python has no trimesh (the demo writes its meshes with it; SKIP_BUILD skips the pip install
