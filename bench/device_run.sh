@@ -335,7 +335,8 @@ case "$phase" in
     # the H100 busy for a fraction of each ~40 ms step, so six share it), each checkpoint evaluated in fp32 on 64
     # (the earlier GPU runs' count) and 1,024 pairs per split; bench/seed_spread.py writes the per-seed table after
     # every finished run. SPREAD_PATHS="fp32 fp64 bf16" adds the float64 runs (the rounding floor of a same-seed
-    # gap); "bf16-ref" is bf16 autocast with the reference ops (bf16 training without our kernels). On the H100 (2026-12-21) six at once did not fit one call at 3,000 steps: the bf16 runs took 305 s, the
+    # gap); "bf16-ref" is bf16 autocast with the reference ops (bf16 training without our kernels). On the H100
+    # (2026-12-21) six at once did not fit one call at 3,000 steps: the bf16 runs took 305 s, the
     # fp32 ones had reached step 2,000 at the 530 s limit; give each path its own call (SPREAD_PATHS=fp32: three
     # fp32 runs at once trained in 451 s on an H200, and the call's limit then cut the 1,024-pair evaluations;
     # PAIRS=64 skips them) and compare the calls' folders here with
@@ -354,8 +355,9 @@ case "$phase" in
   demo)  # issue 4 on a GPU: the README's `aniformer demo` at its GPU schedule (6,890 vertices, the full model, 3,000
     # bf16 steps with the fused kernels, 256 eval pairs per split); its summary, PMD report and contact sheet under
     # $R/demo. On an H200 (2026-12-24) the 3,000 steps trained in 376 s and the PMD took 61 s. The renderer is
-    # warp's: carry .whl/p1, .whl/p2, .whl/p3 in this call and the two before it (as for `train`). $STEPS overrides the schedule's step count. The step's limit ($LIMIT, 560 s)
-    # leaves no room for the build in a 600 s call: SKIP_BUILD=1, or a machine an earlier call built on.
+    # warp's: carry .whl/p1, .whl/p2, .whl/p3 in this call and the two before it (as for `train`). $STEPS
+    # overrides the schedule's step count. The step's limit ($LIMIT, 560 s) leaves no room for the build in a
+    # 600 s call: SKIP_BUILD=1, or a machine an earlier call built on.
     use_warp || { echo "== no warp: the demo renders with warp; carry its three parts (bench/warp_wheel.sh)"; exit 1; }
     # The device's Python has no trimesh (the demo writes its meshes with it; SKIP_BUILD skips the pip install
     # that would bring it): carry its pure-Python wheel as .whl/tm/ (`pip download --no-deps -d .whl/tm trimesh`).
