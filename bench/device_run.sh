@@ -80,8 +80,10 @@ step() { local t=$1 name=$2; shift 2; local t0=$SECONDS
   timeout -s INT -k 10 "$t" "$@" > "$OUT/$name.log" 2>&1; local rc=$?   # INT: pytest still prints its summary
   echo "== $name rc=$rc $((SECONDS - t0))s"; tail -n 4 "$OUT/$name.log"
   [ -n "${NO_TUNING_SAVE:-}" ] || bash bench/tuning_cache.sh save "$GPU" "$R/_autotune"
-  # checkpoints and meshes stay (16 MiB a file comes back; the demo's 61 OBJs at 6,890 vertices are ~30 MB)
-  tar czf "$OUT/results.tgz" --exclude='*.pt' --exclude='*.obj' -C "$R" . 2>/dev/null; }
+  pack; }
+# pack: $R into $OUT/results.tgz; checkpoints and meshes stay (16 MiB a file comes back; the demo's 61 OBJs at
+# 6,890 vertices are ~30 MB, and $R keeps them for every later call on the same machine)
+pack() { tar czf "$OUT/results.tgz" --exclude='*.pt' --exclude='*.obj' -C "$R" . 2>/dev/null; }
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
 python -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__)"
 git rev-parse --short HEAD 2>/dev/null || true
@@ -174,7 +176,7 @@ gpu_shards() { local t=$1; shift; local n=${SHARDS:-5} i
     [ ${#ids[@]} -gt 0 ] || continue        # fewer tests than shards: pytest without ids would run every test
     step "$t" "gpu-shard$i" $PYTEST_GPU --durations=15 "${ids[@]}" &
   done
-  wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" .; }
+  wait; pack; }
 case "$phase" in
   tests)   # the SPAdaIN tests (both layouts, both backends: issue 3), then the model's. On a cold H200 (seventh
     # session) the SPAdaIN selection needed 147 s for 115 of its 117 tests (compiling), 43 s warm; the attention
@@ -351,7 +353,7 @@ case "$phase" in
     spread_step "${SPREAD_LIMIT:-550}" "${SEEDS:-0}" 2 "${PAIRS:-1024}" &   # before gpu_shards sets its cache
     # shellcheck disable=SC2086  # TESTS is a list of paths
     gpu_shards "${LIMIT:-470}" ${TESTS:-tests}
-    wait; tar czf "$OUT/results.tgz" --exclude="*.pt" -C "$R" . ;;
+    wait; pack ;;
   demo)  # issue 4 on a GPU: the README's `aniformer demo` at its GPU schedule (6,890 vertices, the full model, 3,000
     # bf16 steps with the fused kernels, 256 eval pairs per split); its summary, PMD report and contact sheet under
     # $R/demo. On an H200 (2026-12-24) the 3,000 steps trained in 376 s and the PMD took 61 s. The renderer is
