@@ -259,11 +259,9 @@ case "$phase" in
   cases)  # issue 7's cases beside `headline`'s V = 6,890, B = 2 (bf16, T = 3), against plain PyTorch where it fits
     # (at V = 27,554 its V x V energies alone take 9 GB a layer, and its training step ran out of memory at 80 GB):
     # one folder per case under $R, as the H200's 2026-12-24-cases-56b6290 run
-    for c in 3889:1 3889:2 6890:1; do
-      step 60 "model-${c/:/-B}" python -m bench model --V "${c%:*}" --batch "${c#*:}" --dtype bf16 \
-        --only plain,lib-auto-graph --out "$R/model-${c/:/-B}"
-      step 60 "train-${c/:/-B}" python -m bench train --V "${c%:*}" --batch "${c#*:}" --dtype bf16 \
-        --only plain,lib-auto-graph --out "$R/train-${c/:/-B}"; done
+    for c in 3889:1 3889:2 6890:1; do for s in model train; do
+      step 60 "$s-${c/:/-B}" python -m bench "$s" --V "${c%:*}" --batch "${c#*:}" --dtype bf16 \
+        --only plain,lib-auto-graph --out "$R/$s-${c/:/-B}"; done; done
     at_27554 90 model 1,2 lib-auto-graph
     at_27554 120 train 2 lib-auto,lib-auto-ckpt ;;
   fixes)  # the dual SPAdaIN backward's half chunks (training norms), the PV key-range split (27,554 forward), the
