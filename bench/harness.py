@@ -458,8 +458,12 @@ def _code_state(env: Dict[str, str]) -> str:
             + (f" with `{env['kernel_env']}`" if env.get("kernel_env") else ""))
 
 
+#: How markdown() heads the ceilings of one run (bench/merge.py passes its own: a median over runs).
+CEILINGS_LABEL = "Ceilings measured in this run"
+
+
 def markdown(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
-             targets: Iterable[dict] = (), ceilings_label: str = "Ceilings measured in this run") -> str:
+             targets: Iterable[dict] = (), ceilings_label: str = CEILINGS_LABEL) -> str:
     lines = [f"# Benchmark `{suite}` — {env['gpu']}",
              "",
              f"{_code_state(env)}. {ceilings_label}: "
@@ -600,8 +604,7 @@ def write_json(suite: str, records: Sequence[dict], env: Dict[str, str], ceiling
 
 
 def write_outputs(suite: str, records: Sequence[dict], env: Dict[str, str], ceilings: Dict[str, float],
-                  out_dir: str, targets: Iterable[dict] = (),
-                  ceilings_label: str = "Ceilings measured in this run") -> List[str]:
+                  out_dir: str, targets: Iterable[dict] = (), ceilings_label: str = CEILINGS_LABEL) -> List[str]:
     """Write ``<suite>.json`` (env, ceilings, records, speed-ups, targets), ``<suite>.md`` and ``<suite>.png`` (no
     plot without records: a run stopped before its first record still writes the other two). Returns the paths
     written. ``ceilings_label`` heads the ceilings in the markdown (bench/merge.py's are a median over runs)."""
