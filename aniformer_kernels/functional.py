@@ -172,8 +172,8 @@ def _pointwise_as_gemm(x: torch.Tensor, w: torch.Tensor) -> bool:
     or both channel counts >= POINTWISE_GEMM_MIN_CHANNELS, or at most POINTWISE_GEMM_MAX_COORD_CHANNELS input
     channels. float32 without the TF32 flag stays on conv1d: cuDNN convs run TF32 by torch's default
     (``torch.backends.cudnn.allow_tf32``) while a float32 GEMM would run at the true-float32 rate."""
-    wide = min(w.shape) >= POINTWISE_GEMM_MIN_CHANNELS or w.shape[1] <= POINTWISE_GEMM_MAX_COORD_CHANNELS
-    if not x.is_cuda or not (wide or is_channels_last(x)):
+    any_layout = min(w.shape) >= POINTWISE_GEMM_MIN_CHANNELS or w.shape[1] <= POINTWISE_GEMM_MAX_COORD_CHANNELS
+    if not x.is_cuda or not (any_layout or is_channels_last(x)):
         return False
     dtype = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else x.dtype
     return dtype in (torch.float16, torch.bfloat16) or (dtype == torch.float32
