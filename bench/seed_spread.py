@@ -13,6 +13,12 @@ with ``python -m aniformer eval``; a path is a name and the extra training flags
   float32. It is bf16 training without our kernels, the training-level form of the tests' rule (a kernel's error
   at most twice plain PyTorch's in the same dtype): ``bf16``'s same-seed gap measured against this path's tells
   the kernels' share from bfloat16's own. On a CPU it runs what ``bf16`` runs.
+* ``fp32-again`` -- ``fp32`` once more, same code, flags and seed (ask for it with ``--paths``): the gap between
+  two runs that differ in nothing but the order the machine happens to sum in. On a CPU it is 0 (the trainings
+  are bitwise repeatable); on a GPU some backward passes sum with float atomics in whatever order the threads
+  arrive (the edge loss's ``index_select``, whose CUDA backward PyTorch lists as nondeterministic; cuDNN's
+  weight-gradient algorithms may be others), and training amplifies that round-off like any other. Its same-seed
+  gap is the floor below which no other path's gap can be asked to stay.
 
 The report gives, per split, each run's PMD, each path's mean and sample standard deviation over the seeds, and
 for every seed and every path but fp32 the relative gap |path - fp32| / fp32 of that same-seed pair. A same-seed
@@ -49,6 +55,7 @@ from typing import Dict, List
 
 PATHS = {"fp32": ["--backend", "reference"], "bf16": ["--bf16", "--backend", "auto"],
          "fp64": ["--fp64", "--backend", "reference"], "bf16-ref": ["--bf16", "--backend", "reference"]}
+PATHS["fp32-again"] = PATHS["fp32"]
 
 
 def _run(cmd: List[str], log: str) -> None:

@@ -496,24 +496,26 @@ def test_seed_spread_summary_math():
     assert "gap of the means" not in one and one.rstrip().endswith("| 10.0 % |")
 
 
-def test_seed_spread_runs_three_paths_at_tiny_size(tmp_path):
-    """One seed, three paths at once (--parallel 3), the CLI end to end (on the CPU the bf16 path is bfloat16
+def test_seed_spread_runs_four_paths_at_tiny_size(tmp_path):
+    """One seed, four paths at once (--parallel 4), the CLI end to end (on the CPU the bf16 path is bfloat16
     autocast), every checkpoint evaluated on two pair counts: rows per (split, count), one report per count;
-    each path trained with its own flags."""
+    each path trained with its own flags; fp32 trained twice ends bit for bit where it ended (CPU trainings are
+    repeatable, so on the CPU fp32-again's gap is 0: a nonzero one on a GPU is the device's own run-to-run floor)."""
     tiny = ["--steps", "2", "--vertices", "200", "--sequence-frames", "8", "--feat-channels", "8",
             "--encoder-channels", "8", "8", "8", "8", "--batch-size", "2", "--pairs-per-epoch", "6",
             "--target-pose", "rest", "--save-every", "10000"]
     root = pathlib.Path(__file__).resolve().parents[1]
-    paths = ["fp32", "bf16", "bf16-ref"]
+    paths = ["fp32", "bf16", "bf16-ref", "fp32-again"]
     r = subprocess.run([sys.executable, "bench/seed_spread.py", "--seeds", "0", "--pairs", "2", "3", "--parallel",
-                        "3", "--paths", *paths, "--out", str(tmp_path), "--", *tiny], cwd=root, capture_output=True,
+                        "4", "--paths", *paths, "--out", str(tmp_path), "--", *tiny], cwd=root, capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     report = json.loads((tmp_path / "seed_spread.json").read_text())
     assert set(report["runs"]) == set(paths) and report["complete"] and report["failed"] == []
     trained = {p: json.loads((tmp_path / f"seed0-{p}" / "eval-2.json").read_text())["config"] for p in paths}
     assert {p: (c["bf16"], c["fp64"], c["backend"]) for p, c in trained.items()} == {
-        "fp32": (False, False, "reference"), "bf16": (True, False, "auto"), "bf16-ref": (True, False, "reference")}
+        "fp32": (False, False, "reference"), "bf16": (True, False, "auto"), "bf16-ref": (True, False, "reference"),
+        "fp32-again": (False, False, "reference")}
     splits = {k.rsplit(" @", 1)[0] for k in report["summary"]}
     assert set(report["summary"]) == {f"{sp} @{n}" for sp in splits for n in (2, 3)} and len(splits) == 4
     for path in paths:
@@ -522,8 +524,10 @@ def test_seed_spread_runs_three_paths_at_tiny_size(tmp_path):
             assert all(s["pairs"] == n for s in ev["splits"].values())
             assert report["runs"][path]["0"][f"seen_motions @{n}"] == ev["splits"]["seen_motions"]["pmd_x1e-4"]
     for split, row in report["summary"].items():
-        assert row["fp32"]["std"] is None and [len(row["same_seed_gap"][p]) for p in paths[1:]] == [1, 1]
+        assert row["fp32"]["std"] is None and [len(row["same_seed_gap"][p]) for p in paths[1:]] == [1, 1, 1]
         assert all(math.isfinite(v) and v > 0 for p in paths for v in row[p]["values"])
+        assert row["same_seed_gap"]["fp32-again"] == [0.0], split
+    assert any(row["same_seed_gap"]["bf16"] != [0.0] for row in report["summary"].values())
     assert (tmp_path / "seed_spread.md").read_text().startswith("PMD x 1e-4 per split")
 
 
