@@ -335,7 +335,8 @@ case "$phase" in
     # the H100 busy for a fraction of each ~40 ms step, so six share it), each checkpoint evaluated in fp32 on 64
     # (the earlier GPU runs' count) and 1,024 pairs per split; bench/seed_spread.py writes the per-seed table after
     # every finished run. SPREAD_PATHS="fp32 fp64 bf16" adds the float64 runs (the rounding floor of a same-seed
-    # gap); "bf16-ref" is bf16 autocast with the reference ops (bf16 training without our kernels). On the H100
+    # gap); "bf16-ref" is bf16 autocast with the reference ops (bf16 training without our kernels); "fp32-again"
+    # repeats fp32 (the card's own run-to-run floor: atomics in backward passes reorder sums). On the H100
     # (2026-12-21) six at once did not fit one call at 3,000 steps: the bf16 runs took 305 s, the
     # fp32 ones had reached step 2,000 at the 530 s limit; give each path its own call (SPREAD_PATHS=fp32: three
     # fp32 runs at once trained in 451 s on an H200, and the call's limit then cut the 1,024-pair evaluations;
