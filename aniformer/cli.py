@@ -53,6 +53,8 @@ def _train_parser(sub) -> None:
     p.add_argument("--steps", type=int, default=None, help="stop after this many optimizer steps in total")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model's forward")
     p.add_argument("--fp64", action="store_true", help="the whole run in float64 (the precision oracle; slow)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="deterministic algorithms only, so a GPU run of one seed repeats itself bit for bit")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default=d.device, help="auto, cpu, cuda, cuda:1, ...")
     p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes")
@@ -69,7 +71,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         feat_channels=a.feat_channels, encoder_channels=tuple(a.encoder_channels), pool=a.pool,
         checkpoint_encoders=a.checkpoint_encoders, cuda_graph=a.cuda_graph,
         backend=a.backend, lr=a.lr, lr_schedule=a.lr_schedule, batch_size=a.batch_size, epochs=a.epochs,
-        steps=a.steps, bf16=a.bf16, fp64=a.fp64,
+        steps=a.steps, bf16=a.bf16, fp64=a.fp64, deterministic=a.deterministic,
         seed=a.seed, device=a.device, workers=a.workers, out=a.out, log_every=a.log_every,
         save_every=a.save_every, progress=not a.no_progress)
 

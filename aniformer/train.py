@@ -9,6 +9,11 @@ shuffled; ``pool="max"`` is order-free and trains on independently shuffled vert
 everything (model, data, losses, Adam) in float64: the oracle against which float32 and bf16 training are judged
 (how far a path's final PMD moves from float64's is what rounding alone does to a run). ``backend``
 ``auto`` lets aniformer_kernels take the fused kernels wherever they can run, ``reference`` forces plain PyTorch.
+``deterministic`` makes a GPU run repeat itself bit for bit (:func:`deterministic_algorithms`). Without it, two
+float32 runs of one seed on H100s logged different losses by step 50 and ended 0.4-2.0 % apart in PMD
+(bench/results/NVIDIA_H100_80GB_HBM3/2026-12-24-seed0-floor/). The library's own kernels use no atomics; torch's
+CUDA backward of ``index_select`` (the edge loss) does, and PyTorch lists it as nondeterministic, as are some
+cuDNN algorithms. CPU runs repeat without it.
 
 What a run writes under ``out``:
 
@@ -28,6 +33,7 @@ pairs; only rank 0 logs, draws and checkpoints. ``batch_size`` is per process.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -75,6 +81,7 @@ class TrainConfig:
     steps: Optional[int] = None                # stop after this many optimizer steps in total (None: run all epochs)
     bf16: bool = False
     fp64: bool = False                         # the whole run in float64 (slow; see the module docstring)
+    deterministic: bool = False                # bitwise repeatable GPU runs (see deterministic_algorithms)
     seed: int = 0
     # run
     device: str = "auto"
@@ -278,7 +285,8 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
             torch.cuda.set_device(device)
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     try:
-        summary = _train(cfg, resume, rank, world, device)
+        with deterministic_algorithms(cfg.deterministic):
+            summary = _train(cfg, resume, rank, world, device)
         if world > 1:
             # Leave together: rank 0 still writes the checkpoint and the curve when the others are done, and a gloo
             # rank that tears its group down while a peer is busy was seen to abort ("terminate called without an
@@ -291,7 +299,30 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
 
 
 _RUNTIME_FIELDS = ("epochs", "steps", "device", "backend", "cuda_graph", "out", "log_every", "save_every", "progress",
-                   "workers")
+                   "workers", "deterministic")
+
+
+@contextlib.contextmanager
+def deterministic_algorithms(enabled: bool) -> Iterator[None]:
+    """While active (``enabled``), torch runs only deterministic algorithms (``torch.use_deterministic_algorithms``:
+    an op that has none raises, naming itself) and cuDNN does not benchmark algorithms against each other (its
+    choice could change with the load on the card); ``CUBLAS_WORKSPACE_CONFIG`` is set to ``:4096:8`` if unset, which
+    cuBLAS needs for repeatable results and which must be in place before the process's first cuBLAS call (the
+    ``aniformer`` command's is inside this block). The previous settings come back on exit; the environment
+    variable stays, as cuBLAS has read it."""
+    if not enabled:
+        yield
+        return
+    before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+              torch.backends.cudnn.benchmark)
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True)
+    torch.backends.cudnn.benchmark = False
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+        torch.backends.cudnn.benchmark = before[2]
 
 
 def _check_cuda_graph(cfg: TrainConfig, device: torch.device, world: int) -> None:

@@ -228,6 +228,49 @@ def test_fp64_training_runs_in_float64_and_loads_for_eval(tmp_path):
         cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--fp64", "--bf16", *args])
 
 
+def test_deterministic_training_is_recorded_and_restores_torch_settings(tmp_path):
+    """--deterministic trains with torch's deterministic algorithms on (every op of the CPU training path has one,
+    or this raises) and records itself in the checkpoint's config; afterwards torch's settings are what they were.
+    Two such runs of one seed end with the same weights, bit for bit."""
+    from aniformer.train import deterministic_algorithms
+    before = torch.are_deterministic_algorithms_enabled(), torch.backends.cudnn.benchmark
+    weights = []
+    for name in ("a", "b"):
+        assert cli.main(["train", "--out", str(tmp_path / name), "--steps", "2", "--deterministic", *TINY]) == 0
+        ckpt = load_checkpoint(str(tmp_path / name / "checkpoint.pt"))
+        assert ckpt["config"]["deterministic"] is True
+        weights.append(ckpt["model"])
+        assert (torch.are_deterministic_algorithms_enabled(), torch.backends.cudnn.benchmark) == before
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    torch.backends.cudnn.benchmark = True
+    try:
+        with deterministic_algorithms(True):
+            assert torch.are_deterministic_algorithms_enabled() and not torch.backends.cudnn.benchmark
+            assert os.environ["CUBLAS_WORKSPACE_CONFIG"]
+        assert torch.backends.cudnn.benchmark and not torch.are_deterministic_algorithms_enabled()
+        with deterministic_algorithms(False):
+            assert not torch.are_deterministic_algorithms_enabled() and torch.backends.cudnn.benchmark
+    finally:
+        torch.backends.cudnn.benchmark = before[1]
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("path", ["fp32-reference", "bf16-fused"])
+def test_gpu_deterministic_training_repeats_bit_for_bit(tmp_path, monkeypatch, path):
+    """On CUDA two --deterministic runs of one seed end with identical weights: the reference ops in float32, and
+    bf16 with the fused kernels (``auto``). Without the flag two float32 runs on an H100 part by step 50."""
+    args = [a if a != "cpu" else "cuda" for a in TINY]
+    if path == "bf16-fused":
+        monkeypatch.delenv("ANIFORMER_KERNELS_BACKEND")
+        args += ["--bf16", "--backend", "auto"]
+    weights = []
+    for name in ("a", "b"):
+        assert cli.main(["train", "--out", str(tmp_path / name), "--steps", "5", "--deterministic", *args]) == 0
+        weights.append(load_checkpoint(str(tmp_path / name / "checkpoint.pt"))["model"])
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0]), path
+
+
 def test_cuda_graph_training_refuses_what_it_cannot_do(tmp_path):
     """--cuda-graph needs CUDA and one process, and is not combined with encoder checkpointing: each is a clear
     error before any data is made."""
