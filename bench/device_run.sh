@@ -149,12 +149,13 @@ attn_c512() { step 80 attn-c512 python bench/attention_chunked_gpu.py --quick --
 # gluon_probe LIMIT [ARGS...]: bench/gluon_pv_probe.py ARGS on the GPU (the `gluon` phase)
 gluon_probe() { local t=$1; shift; step "$t" gluon python bench/gluon_pv_probe.py "$@" --out "$R/gluon_pv.json"; }
 # spread_step LIMIT SEEDS PARALLEL PAIRS: bench/seed_spread.py on $SPREAD_PATHS (default fp32 bf16) with `train`'s
-# schedule ($STEPS, default 3,000, at $VERTICES, default 2,048), results under $R/spread (the `spread` phase)
+# schedule ($STEPS, default 3,000, at $VERTICES, default 2,048) and any further train flags of every path in
+# $SPREAD_TRAIN (e.g. --deterministic), results under $R/spread (the `spread` phase)
 spread_step() { local S=${STEPS:-3000} NV=${VERTICES:-2048}
-  # shellcheck disable=SC2086  # SEEDS, SPREAD_PATHS and PAIRS are lists
+  # shellcheck disable=SC2086  # SEEDS, SPREAD_PATHS, PAIRS and SPREAD_TRAIN are lists
   step "$1" spread python bench/seed_spread.py --seeds $2 --paths ${SPREAD_PATHS:-fp32 bf16} --parallel "$3" \
     --pairs $4 --out "$R/spread" -- --steps "$S" --vertices "$NV" --lr 2e-4 --lr-schedule cosine \
-    --target-pose rest --workers 2 --log-every 50 --save-every 500; }
+    --target-pose rest --workers 2 --log-every 50 --save-every 500 ${SPREAD_TRAIN:-}; }
 # use_warp: make warp importable, installing the wheel from the three parts earlier calls kept in ~/wparts (see
 # bench/warp_wheel.sh); false when it is not there and there are not three parts (a failed install exits)
 use_warp() { python -c "import warp" 2>/dev/null && return 0
