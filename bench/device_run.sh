@@ -98,13 +98,17 @@ else
   step 120 install env ANIFORMER_KERNELS_FORCE_CUDA=1 python -m pip install --no-build-isolation --no-deps -e .
 fi
 # If the build failed, importing the package would start a JIT build: keep that bounded too.
-[ "$phase" != train ] && [ "$phase" != demo ] && [ "$phase" != spread ] && [ "$phase" != mini ] && [ "$phase" != tf32 ] && step 40 backends python - <<'PY'
+# backends_probe: which backend each op takes at the model's sizes, logged as `backends` (every phase but those
+# that only train)
+backends_probe() { step 40 backends python - <<'PY'
 import torch, aniformer_kernels as ak
 x = torch.randn(6, 256, 6890, device="cuda", dtype=torch.bfloat16); c = torch.randn(6, 3, 6890, device="cuda")
 print(ak.explain_backend("spadain", x, c.bfloat16()))
 q = torch.randn(6, 1024, 6890, device="cuda", dtype=torch.bfloat16)
 print(ak.explain_backend("vertex_attention", q, q, q))
 PY
+}
+[[ " train demo spread mini tf32 " == *" $phase "* ]] || backends_probe
 PYTEST_GPU="python -m pytest -q -rf -m gpu -p no:cacheprovider"
 # Steps several phases share (first argument: the time limit in seconds; then what to run, where that varies).
 spadain_tests() { step "$1" gpu-spadain $PYTEST_GPU tests/test_spadain_kernels.py tests/test_spadain_dual.py; }
