@@ -228,21 +228,40 @@ def test_fp64_training_runs_in_float64_and_loads_for_eval(tmp_path):
         cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--fp64", "--bf16", *args])
 
 
-def test_deterministic_training_is_recorded_and_restores_torch_settings(tmp_path):
+@pytest.fixture
+def deterministic_twice(tmp_path):
+    """``run(steps, args)``: two ``--deterministic`` trainings of ``steps`` steps with ``args``, their checkpoints.
+    The flag sets CUBLAS_WORKSPACE_CONFIG for the process (cuBLAS reads it once, so it stays); the other tests get
+    theirs back."""
+    old = os.environ.get("CUBLAS_WORKSPACE_CONFIG")
+
+    def run(steps, args):
+        for name in ("a", "b"):
+            assert cli.main(["train", "--out", str(tmp_path / name), "--steps", str(steps), "--deterministic",
+                             *args]) == 0
+        return [load_checkpoint(str(tmp_path / name / "checkpoint.pt")) for name in ("a", "b")]
+
+    yield run
+    if old is None:
+        os.environ.pop("CUBLAS_WORKSPACE_CONFIG", None)
+    else:
+        os.environ["CUBLAS_WORKSPACE_CONFIG"] = old
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_deterministic_training_is_recorded_and_restores_torch_settings(deterministic_twice):
     """--deterministic trains with torch's deterministic algorithms on (every op of the CPU training path has one,
     or this raises) and records itself in the checkpoint's config; afterwards torch's settings are what they were.
     Two such runs of one seed end with the same weights, bit for bit."""
     from aniformer.train import deterministic_algorithms
     before = torch.are_deterministic_algorithms_enabled(), torch.backends.cudnn.benchmark
-    weights = []
-    for name in ("a", "b"):
-        assert cli.main(["train", "--out", str(tmp_path / name), "--steps", "2", "--deterministic", *TINY]) == 0
-        ckpt = load_checkpoint(str(tmp_path / name / "checkpoint.pt"))
-        assert ckpt["config"]["deterministic"] is True
-        weights.append(ckpt["model"])
-        assert (torch.are_deterministic_algorithms_enabled(), torch.backends.cudnn.benchmark) == before
-    assert weights[0].keys() == weights[1].keys()
-    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    ckpts = deterministic_twice(2, TINY)
+    assert [c["config"]["deterministic"] for c in ckpts] == [True, True]
+    assert (torch.are_deterministic_algorithms_enabled(), torch.backends.cudnn.benchmark) == before
+    assert _same_weights(ckpts[0]["model"], ckpts[1]["model"])
     torch.backends.cudnn.benchmark = True
     try:
         with deterministic_algorithms(True):
@@ -257,18 +276,15 @@ def test_deterministic_training_is_recorded_and_restores_torch_settings(tmp_path
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("path", ["fp32-reference", "bf16-fused"])
-def test_gpu_deterministic_training_repeats_bit_for_bit(tmp_path, monkeypatch, path):
+def test_gpu_deterministic_training_repeats_bit_for_bit(deterministic_twice, monkeypatch, path):
     """On CUDA two --deterministic runs of one seed end with identical weights: the reference ops in float32, and
     bf16 with the fused kernels (``auto``). Without the flag two float32 runs on an H100 part by step 50."""
     args = [a if a != "cpu" else "cuda" for a in TINY]
     if path == "bf16-fused":
         monkeypatch.delenv("ANIFORMER_KERNELS_BACKEND")
         args += ["--bf16", "--backend", "auto"]
-    weights = []
-    for name in ("a", "b"):
-        assert cli.main(["train", "--out", str(tmp_path / name), "--steps", "5", "--deterministic", *args]) == 0
-        weights.append(load_checkpoint(str(tmp_path / name / "checkpoint.pt"))["model"])
-    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0]), path
+    ckpts = deterministic_twice(5, args)
+    assert _same_weights(ckpts[0]["model"], ckpts[1]["model"]), path
 
 
 def test_cuda_graph_training_refuses_what_it_cannot_do(tmp_path):
