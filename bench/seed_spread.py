@@ -138,7 +138,11 @@ def collect(dirs: List[str], seeds: List[int], paths: List[str], pairs: List[int
 def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) -> dict:
     """Per split: each path's mean and sample std over seeds, and each other path's same-seed relative gaps to
     fp32 (``same_seed_gap[path]``, one per seed) and the relative gap of its mean over seeds to fp32's
-    (``mean_gap[path]``: a single pair's gap carries that pair's chaotic divergence, the means over seeds less)."""
+    (``mean_gap[path]``: a single pair's gap carries that pair's chaotic divergence, the means over seeds less).
+    With two seeds or more, ``other_seed_gap[path]`` (fp32 included) is the mean over ordered pairs of different
+    seeds s != r of |path(s) - fp32(r)| / fp32(r): what a "same-seed" gap would be if the seed were forgotten. A
+    path whose same-seed gaps are no smaller than it has kept nothing of the seed's shared start and data order
+    by the end of training, and its same-seed gap is a draw from the spread between seeds."""
     splits = [k for k in next(iter(next(iter(runs.values())).values()))
               if ":" not in k and k not in ("train_seconds", "source")]
     out = {}
@@ -154,6 +158,10 @@ def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) ->
                                            for s in seeds] for path, by_seed in runs.items() if path != "fp32"}
             row["mean_gap"] = {path: abs(row[path]["mean"] - row["fp32"]["mean"]) / row["fp32"]["mean"]
                                for path in runs if path != "fp32"}
+            if len(seeds) > 1:
+                row["other_seed_gap"] = {path: statistics.fmean(
+                    abs(by_seed[str(s)][split] - ref[str(r)][split]) / ref[str(r)][split]
+                    for s in seeds for r in seeds if r != s) for path, by_seed in runs.items()}
         out[split] = row
     return out
 
@@ -161,12 +169,16 @@ def summarise(runs: Dict[str, Dict[str, Dict[str, float]]], seeds: List[int]) ->
 def markdown(summary: dict, seeds: List[int], paths: List[str]) -> str:
     others = [p for p in paths if p != "fp32"] if "fp32" in paths else []
     means = others if len(seeds) > 1 else []     # with one seed the gap of the means is the same-seed gap
+    crossed = paths if len(seeds) > 1 and "fp32" in paths else []
     lines = [f"PMD x 1e-4 per split; seeds {', '.join(map(str, seeds))}; mean ± sample std over seeds "
              "(std / mean in brackets), the same-seed gaps |path - fp32| / fp32"
-             + (" and the gap of the means over seeds, |mean path - mean fp32| / mean fp32." if means else "."), "",
+             + (", the gap of the means over seeds, |mean path - mean fp32| / mean fp32, and the mean gap to fp32 "
+                "of another seed, |path(s) - fp32(r)| / fp32(r) over s != r (fp32's is its own spread as a gap)."
+                if means else "."), "",
              "| split | " + " | ".join(paths + [f"same-seed gaps, {p}" for p in others]
-                                       + [f"gap of the means, {p}" for p in means]) + " |",
-             "| --- |" + " --: |" * (len(paths) + len(others) + len(means))]
+                                       + [f"gap of the means, {p}" for p in means]
+                                       + [f"gap to another seed, {p}" for p in crossed]) + " |",
+             "| --- |" + " --: |" * (len(paths) + len(others) + len(means) + len(crossed))]
     for split, row in summary.items():
         cells = []
         for p in paths:
@@ -174,6 +186,7 @@ def markdown(summary: dict, seeds: List[int], paths: List[str]) -> str:
             cells.append(f"{m:.2f}" + (f" ± {s:.2f} ({100 * s / m:.0f} %)" if s is not None else ""))
         cells += [", ".join(f"{100 * g:.1f} %" for g in row["same_seed_gap"][p]) for p in others]
         cells += [f"{100 * row['mean_gap'][p]:.1f} %" for p in means]
+        cells += [f"{100 * row['other_seed_gap'][p]:.1f} %" for p in crossed]
         lines.append(f"| {split} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -483,17 +483,21 @@ def test_seed_spread_summary_math():
     assert list(s) == ["a"]
     assert s["a"]["fp32"]["mean"] == pytest.approx(12.0) and s["a"]["fp32"]["std"] == pytest.approx(8 ** 0.5)
     assert s["a"]["same_seed_gap"] == {"bf16": pytest.approx([0.1, 0.0])}
+    # fp32 seed 0 against fp32 seed 1 and back: 4 / 14 and 4 / 10; bf16's: 3 / 14 and 4 / 10
+    assert s["a"]["other_seed_gap"] == {"fp32": pytest.approx((4 / 14 + 0.4) / 2),
+                                        "bf16": pytest.approx((3 / 14 + 0.4) / 2)}
     md = seed_spread.markdown(s, [0, 1], ["fp32", "bf16"])
-    assert "| a | 12.00 ± 2.83 (24 %) | 12.50 ± 2.12 (17 %) | 10.0 %, 0.0 % |" in md
+    assert "| a | 12.00 ± 2.83 (24 %) | 12.50 ± 2.12 (17 %) | 10.0 %, 0.0 % | 4.2 % | 34.3 % | 30.7 % |" in md
     runs["fp64"] = {"0": {"a": 12.0, "baseline:a": 50.0}, "1": {"a": 7.0, "baseline:a": 50.0}}
     s = seed_spread.summarise(runs, [0, 1])
     assert s["a"]["same_seed_gap"] == {"bf16": pytest.approx([0.1, 0.0]), "fp64": pytest.approx([0.2, 0.5])}
     md = seed_spread.markdown(s, [0, 1], ["fp32", "bf16", "fp64"])
     assert "| split | fp32 | bf16 | fp64 | same-seed gaps, bf16 | same-seed gaps, fp64 |" in md
+    assert "| gap to another seed, fp32 | gap to another seed, bf16 | gap to another seed, fp64 |" in md
     assert "| 10.0 %, 0.0 % | 20.0 %, 50.0 % | 4.2 % | 20.8 % |" in md        # means 12.5, 9.5 vs 12
     assert s["a"]["mean_gap"] == {"bf16": pytest.approx(0.5 / 12), "fp64": pytest.approx(2.5 / 12)}
     one = seed_spread.markdown(seed_spread.summarise(runs, [0]), [0], ["fp32", "bf16"])
-    assert "gap of the means" not in one and one.rstrip().endswith("| 10.0 % |")
+    assert "gap of the means" not in one and "another seed" not in one and one.rstrip().endswith("| 10.0 % |")
 
 
 def test_seed_spread_runs_four_paths_at_tiny_size(tmp_path):
