@@ -21,10 +21,11 @@ with ``python -m aniformer eval``; a path is a name and the extra training flags
   gap is the floor below which no other path's gap can be asked to stay.
 
 The report gives, per split, each run's PMD, each path's mean and sample standard deviation over the seeds, and
-for every seed and every path but fp32 the relative gap |path - fp32| / fp32 of that same-seed pair. A same-seed
-gap is only evidence about the fast path where it is clearly larger than the spread between seeds of one path and
-than the fp64-fp32 gap (rounding alone). Everything after ``--`` goes to
-``aniformer train`` unchanged (the schedule).
+for every seed and every path but fp32 the relative gap |path - fp32| / fp32 of that same-seed pair; with two
+seeds or more also the gap of the means and each path's gap to another seed's fp32 (see ``summarise``). A
+same-seed gap is only evidence about the fast path where it is clearly larger than the spread between seeds of one
+path and than the fp64-fp32 gap (rounding alone). Everything after ``--`` goes to ``aniformer train`` unchanged
+(the schedule); on a GPU add ``--deterministic`` there, or fp32-again's gap is not 0.
 
     python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32 1024] [--parallel 6] -- --steps 500 ...
 
