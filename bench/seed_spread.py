@@ -173,9 +173,9 @@ def markdown(summary: dict, seeds: List[int], paths: List[str]) -> str:
     crossed = paths if len(seeds) > 1 and "fp32" in paths else []
     lines = [f"PMD x 1e-4 per split; seeds {', '.join(map(str, seeds))}; mean ± sample std over seeds "
              "(std / mean in brackets), the same-seed gaps |path - fp32| / fp32"
-             + (", the gap of the means over seeds, |mean path - mean fp32| / mean fp32, and the mean gap to fp32 "
-                "of another seed, |path(s) - fp32(r)| / fp32(r) over s != r (fp32's is its own spread as a gap)."
-                if means else "."), "",
+             + (", the gap of the means over seeds, |mean path - mean fp32| / mean fp32" if means else "")
+             + (", the mean gap to fp32 of another seed, |path(s) - fp32(r)| / fp32(r) over s != r (fp32's is its "
+                "own spread as a gap)" if crossed else "") + ".", "",
              "| split | " + " | ".join(paths + [f"same-seed gaps, {p}" for p in others]
                                        + [f"gap of the means, {p}" for p in means]
                                        + [f"gap to another seed, {p}" for p in crossed]) + " |",

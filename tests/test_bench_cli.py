@@ -498,6 +498,8 @@ def test_seed_spread_summary_math():
     assert s["a"]["mean_gap"] == {"bf16": pytest.approx(0.5 / 12), "fp64": pytest.approx(2.5 / 12)}
     one = seed_spread.markdown(seed_spread.summarise(runs, [0]), [0], ["fp32", "bf16"])
     assert "gap of the means" not in one and "another seed" not in one and one.rstrip().endswith("| 10.0 % |")
+    alone = seed_spread.markdown(seed_spread.summarise({"fp32": runs["fp32"]}, [0, 1]), [0, 1], ["fp32"])
+    assert "of another seed" in alone and alone.rstrip().endswith("| 12.00 ± 2.83 (24 %) | 34.3 % |")
 
 
 def test_seed_spread_runs_four_paths_at_tiny_size(tmp_path):
