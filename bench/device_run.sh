@@ -346,7 +346,9 @@ case "$phase" in
     # fp32 ones had reached step 2,000 at the 530 s limit; give each path its own call (SPREAD_PATHS=fp32: three
     # fp32 runs at once trained in 451 s on an H200, and the call's limit then cut the 1,024-pair evaluations;
     # PAIRS=64 skips them) and compare the calls' folders here with
-    # `python bench/seed_spread.py --collect DIR DIR --pairs 64 --out DIR`.
+    # `python bench/seed_spread.py --collect DIR DIR --pairs 64 --out DIR`. SPREAD_TRAIN=--deterministic makes a
+    # same-seed pair one trajectory until the precisions differ (2026-12-24, H200: fp32 and bf16 at once trained in
+    # 229 and 218 s, the call took 306 s with PAIRS=1024).
     spread_step "${LIMIT:-570}" "${SEEDS:-0 1 2}" "${PARALLEL:-6}" "${PAIRS:-64 1024}" ;;
   testspread)  # one call for issues 6 and 4 where starts are scarce: every `-m gpu` test (as gputests, $LIMIT,
     # default 470 s) while `spread` trains seed 0 ($SEEDS) on both paths at once and evaluates on 1,024 pairs
