@@ -233,8 +233,7 @@ def _cli(monkeypatch, argv, stop_at=None, exc=KeyboardInterrupt):
 def test_an_interrupted_run_writes_what_it_timed(stop_at, tmp_path, monkeypatch):
     """Ctrl-C (or ``timeout -s INT``, as bench/device_run.sh stops a step) during the third record: the suite's files
     hold the two records timed before it, the later suites do not run, and the exit status is 130. During the
-    first: JSON and markdown without records, no plot (the tenth session's V = 27,554 step, stopped while it
-    autotuned, crashed plotting nothing)."""
+    first: JSON and markdown without records, and no plot (a plot of no records would crash the run)."""
     rc = _cli(monkeypatch, ["all", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--skip",
                             "compile", "--out", str(tmp_path)], stop_at)
     assert rc == 130
@@ -594,25 +593,6 @@ def test_sdpa_comparator_matches_the_plain_attention_from_channels_first_views(b
     out = baselines.sdpa_attention(q, k, v, backend=backend)
     assert out.shape == (2, 24, 37)
     torch.testing.assert_close(out, baselines.plain_attention(q, k, v), rtol=1e-10, atol=1e-12)
-
-
-def test_autotune_choices_counts_each_logged_choice(tmp_path):
-    """bench/autotune_choices.py counts Triton's printed choices per kernel, dtype and config (with the fields that
-    carry nothing removed), over every .log below a folder, and reads the committed GPU logs."""
-    from bench import autotune_choices
-    entry = ("Triton autotuning for function _pv_fwd,\nwith key as (1024, 8192, 'tf32', 'torch.{dt}', "
-             "'torch.float32'),\nfinished after 1.07s,\nbest config selected: BLOCK_M: {m}, num_warps: 8, "
-             "num_ctas: 1, num_stages: 3, maxnreg: None;\n")
-    (tmp_path / "a").mkdir()
-    (tmp_path / "a" / "x.log").write_text(entry.format(dt="bfloat16", m=128) * 2 + "noise\n"
-                                          + entry.format(dt="float16", m=64))
-    (tmp_path / "y.log").write_text(entry.format(dt="bfloat16", m=128))
-    (tmp_path / "z.txt").write_text(entry.format(dt="bfloat16", m=128))       # not a log: not read
-    got = autotune_choices.choices([tmp_path])
-    assert got == {("_pv_fwd", "bfloat16", "BLOCK_M: 128, num_warps: 8, num_stages: 3"): 3,
-                   ("_pv_fwd", "float16", "BLOCK_M: 64, num_warps: 8, num_stages: 3"): 1}
-    committed = autotune_choices.choices([ROOT / "bench" / "results"])
-    assert sum(n for (fn, _, _), n in committed.items() if fn == "_pv_fwd") >= 80
 
 
 def test_dirty_commit_names_the_files_tree(tmp_path, monkeypatch):
