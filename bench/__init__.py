@@ -1,5 +1,5 @@
 """The benchmark suite: ``python -m bench {attention,spadain,model,train,all}`` (see ``bench/__main__.py``),
-pytest-benchmark files ``bench/test_bench_*.py``, and results under ``bench/results/<gpu>/``.
+the pytest-benchmark file ``tests/test_bench_suites.py``; results go to ``./bench-results/<gpu>/`` (or ``--out``).
 
 Without a CUDA device the Triton backends can only run under Triton's interpreter, whose switch must be set
 before ``aniformer_kernels`` (and with it every kernel module) is first imported; as in ``tests/conftest.py``,

@@ -72,7 +72,7 @@ GPU_MODEL_C = 1024
 CPU_MODEL_C = 32
 CPU_DTYPES = ("fp32", "bf16")
 
-#: Targets of issues 5 and 7 (H100, B = 2, T = 3), checked against the best library record of each case.
+#: The project's performance targets (H100, B = 2, T = 3), checked against the best library record of each case.
 TARGETS = (
     {"what": "inference V=6890 bf16", "match": {"suite": "model", "dtype": "bf16", "B": 2, "T": 3, "V": 6890},
      "metric": "ms_per_frame", "bound": 1.0},
@@ -642,10 +642,10 @@ class ModelWorkload:
         if self.device.type == "cuda":
             out.append(self._lib_impl("auto", "lib-auto-graph", graph=True))
             # Channels-first activations (each op pays its own layout copies), against the default channels-last
-            # ones: the two layouts issue 7 asks to measure against each other.
+            # ones: what the layout choice is worth, in the same run.
             out.append(self._lib_impl("auto", "lib-auto-cfirst", channels_last=False))
         if self.train:
-            # Activation checkpointing per encoder: the memory-bound configuration of issue 7's V = 27,554 target.
+            # Activation checkpointing per encoder: the configuration that meets the V = 27,554 memory target.
             out.append(self._lib_impl("auto", "lib-auto-ckpt", checkpoint_encoders=True))
         return out
 
@@ -661,7 +661,7 @@ WORKLOADS = {"attention": AttentionWorkload, "spadain": SpadainWorkload, "model"
 
 def benchmark_impl(benchmark, workload_cls, case: Case, device: torch.device, impl_name: str, *, rounds: int,
                    warmup_rounds: int):
-    """Run one implementation of one case under pytest-benchmark (the ``bench/test_bench_*.py`` files).
+    """Run one implementation of one case under pytest-benchmark (``tests/test_bench_suites.py``).
 
     Returns the error against the float64 reference (None where the workload has no reference, e.g. a train step).
     """
