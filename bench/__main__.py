@@ -48,7 +48,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                    help="impl names or shell patterns to run (e.g. 'plain,lib-*'); default: all")
     p.add_argument("--skip", type=_names, default=[], help="impl names or patterns not to run (e.g. compile)")
     p.add_argument("--reps", type=int, default=None, help="minimum timed calls (default 10 on a GPU, 3 on a CPU)")
-    p.add_argument("--out", default=None, help="output folder (default bench/results/<gpu-name>/)")
+    p.add_argument("--out", default=None, help="output folder (default ./bench-results/<gpu-name>/ in the current "
+                   "directory)")
     args = p.parse_args(argv)
     for d in args.dtype or ():
         harness.Precision(d)  # validates
@@ -121,7 +122,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         torch.set_num_threads(1)  # CPU mode checks the harness, not speed (see harness.cpu_threads)
     cfg = harness.TimingConfig.for_device(device, args.reps)
     env = harness.environment(device)
-    out_dir = args.out or os.path.join(harness.ROOT, "bench", "results", harness.slug(env["gpu"]))
+    out_dir = args.out or os.path.join("bench-results", harness.slug(env["gpu"]))
     print(f"# {env['gpu']}, torch {env['torch']}, triton {env['triton']}, commit {env['commit']} -> {out_dir}",
           flush=True)
     t0 = time.perf_counter()

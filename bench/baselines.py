@@ -57,8 +57,8 @@ def sdpa_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, backend
     ``backend`` pins one SDPA backend (one of :data:`SDPA_BACKENDS`); ``None`` lets PyTorch choose. The
     ``(B, C, V) -> (B, 1, V, C)`` transposes are copied to contiguous memory here, as a channels-first user must:
     the fused backends take only a unit-stride head dimension, and a pinned one refuses a transposed view instead
-    of copying it (the ninth session's suite on the H100 recorded "No available kernel" for the mem-efficient
-    backend at every shape that way, where it runs at C = 1,024 from contiguous inputs). A backend that refuses
+    of copying it (on an H100 the mem-efficient backend reports "No available kernel" for a transposed view at
+    every shape, and runs at C = 1,024 from contiguous inputs). A backend that refuses
     the shape or dtype raises ``RuntimeError`` (PyTorch's "No available kernel").
     """
     ctx = contextlib.nullcontext()

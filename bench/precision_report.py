@@ -1,4 +1,4 @@
-"""End-to-end error of each precision policy (issue 7): AniFormer's output under ``fp32``, ``tf32`` and ``bf16``
+"""End-to-end error of each precision policy: AniFormer's output under ``fp32``, ``tf32`` and ``bf16``
 (:class:`aniformer.inference.Precision`) against the same weights in float64, on random weights and on a trained
 checkpoint.
 

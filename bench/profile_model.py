@@ -16,8 +16,8 @@ host work). On CUDA the top kernels are also listed with the op that launched th
 ``profile.json`` and ``profile.md`` to ``--out``.
 
 ``--host`` adds where the host's time goes: cProfile over the same number of calls, without the torch profiler,
-and the Python functions with the most time of their own per call. The eager model on an H100 ran at 2.77 ms per
-frame against 1.57 from CUDA graphs (twenty-fifth session), about 6 ms of host time per call of six frames.
+and the Python functions with the most time of their own per call: the eager model is host-bound (on an H100 it
+ran at 2.77 ms per frame against 1.57 from CUDA graphs, about 6 ms of host time per call of six frames).
 """
 
 from __future__ import annotations
@@ -50,12 +50,12 @@ RULES = (
     ("optimizer", re.compile(r"Optimizer|adam|_foreach", re.IGNORECASE)),
 )
 #: Layout copies (a cross-cutting total, counted inside the categories too): CUDA kernels and CPU ops that move data
-#: from one layout to another (``.contiguous()``, ``F.pad``, ``torch.cat``, strided ``copy_``). The fourth session
-#: found a third of the model's device time in them; the channels-last layout exists to remove them.
+#: from one layout to another (``.contiguous()``, ``F.pad``, ``torch.cat``, strided ``copy_``). In a channels-first
+#: model they took a third of the device time; the channels-last layout exists to remove them.
 COPY = re.compile(r"direct_copy|copy_kernel|CatArrayBatchedCopy|constant_pad|aten::copy_|aten::contiguous|"
                   r"aten::clone|aten::cat\b")
 #: CUPTI's own activity records (a stalled launch queue, a buffer hand-over), which the profiler lists as CPU events
-#: owning kernels. Their kernel durations are not device time: at V = 27,554 (H100, ninth session) the kernels
+#: owning kernels. Their kernel durations are not device time: at V = 27,554 (H100) the kernels
 #: under "Command Buffer Full" summed to 26 s per step of a 176 ms step. They are left out and counted.
 CUPTI_MARKERS = ("Command Buffer Full", "Activity Buffer Request")
 #: Module class names whose forward gets a label range (used for ops that no rule claims).

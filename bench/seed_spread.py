@@ -1,4 +1,5 @@
-"""Run-to-run spread of PMD against the precision gap (issue 4's "within 3 %" criterion).
+"""Run-to-run spread of PMD against the precision gap: is a faster, lower-precision training path "within 3 %" of
+the float32 reference on every eval split, and is that gap larger than what rounding and the seed alone do?
 
 Trains the same schedule once per (seed, path) with ``python -m aniformer train`` and evaluates each checkpoint
 with ``python -m aniformer eval``; a path is a name and the extra training flags, by default
@@ -29,8 +30,8 @@ path and than the fp64-fp32 gap (rounding alone). Everything after ``--`` goes t
 
     python bench/seed_spread.py --seeds 0 1 2 --out DIR [--pairs 32 1024] [--parallel 6] -- --steps 500 ...
 
-``--pairs`` (default 256, the eval CLI's default) can list several counts. On the CPU (fourteenth session,
-float32 against float64, seeds 0-2, `bench/results/cpu/seed-spread-pairs-dcd1593/`) a split's PMD moved by up to
+``--pairs`` (default 256, the eval CLI's default) can list several counts. On the CPU (float32 against float64,
+seeds 0-2, the demo's CPU schedule) a split's PMD moved by up to
 44 % between 32 and 1,024 pairs, while the same-seed gaps moved less (0.1-4.6 % per split, mean 2.1 %, on 32 pairs;
 0.3-4.7 %, mean 1.6 %, on 1,024): every model is scored on the same pairs, so much of the draw cancels in a gap.
 

@@ -8,12 +8,12 @@
 #   device: bash bench/tuning_cache.sh restore GPU      # bench/tuning/GPU.tgz (committed) into the cache
 #   device: bash bench/tuning_cache.sh save GPU DIR     # every *.autotune.json of the cache into DIR/GPU.tgz
 #   here:   bash bench/tuning_cache.sh keep RESULTS     # RESULTS/_autotune/*.tgz (from a call's results.tgz) to
-#                                                       #   bench/tuning/: commit it, and every later call (this
-#                                                       #   session's or a later one's) starts with those choices
+#                                                       #   bench/tuning/: commit it, and every later call starts
+#                                                       #   with those choices
 # GPU is the card's name as a file name (device_run.sh: nvidia-smi's, non-alphanumerics as _), so choices made on
 # one card model come back on that model only (an H200 call does not run on an H100's picks). FRESH_TUNING=1: restore
 # does nothing (a call that must tune afresh, e.g. to compare configs). The packs are a few KB (JSON only) and live
-# in git because each session starts from a fresh checkout: an ignored folder was lost with every session.
+# in git, so that they travel with every checkout (an ignored folder would not reach a fresh one).
 set -u
 CACHE=${TRITON_CACHE_DIR:-$HOME/.triton/cache}
 case "${1:-}" in
