@@ -261,6 +261,16 @@ def test_a_run_killed_outright_keeps_what_it_timed(tmp_path, monkeypatch):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_without_out_the_results_go_to_the_working_directory(tmp_path, monkeypatch):
+    """The default output folder is ./bench-results/<device>/ in the current directory: a run never writes into
+    the installed package or its source tree unless --out says so."""
+    monkeypatch.chdir(tmp_path)
+    rc = _cli(monkeypatch, ["spadain", "--device", "cpu", "--V", "16", "--dtype", "fp32", "--reps", "1", "--only",
+                            "plain"])
+    assert rc == 0
+    assert json.loads((tmp_path / "bench-results" / "cpu" / "spadain.json").read_text())["records"]
+
+
 def test_an_only_name_that_matches_nothing_is_an_error(tmp_path, monkeypatch, capsys):
     """--only with a name no suite offers (a typo) exits 2 naming it and the offered names, after writing the
     records of the names that did match; a pattern that matches is no error."""
