@@ -33,12 +33,11 @@ from .train import TrainConfig, resolve_device
 
 #: name -> (TrainConfig overrides, eval pairs per split)
 #: 256 eval pairs on the CPU as on the GPU (~20 s there): on 32 the unseen-motion PMDs of this schedule's checkpoints
-#: were 27-77 % above their 1,024-pair values (bench/results/cpu/seed-spread-pairs-dcd1593/).
-#: The lr decays to 0 (cosine): on the CPU schedule it lowered the unseen-motion PMD from 116.0 to 84.1 (x1e-4,
-#: baseline 399.7; seen motions 19.8 -> 15.7, the identity splits within 10 %), and in the GPU runs at 2,048
-#: vertices (bench/results: constant lr on an H200, then cosine on an H100) every split's PMD (unseen motions
-#: 61.9 -> 54.0, fused bf16). The GPU schedule trains in bf16 with the fused kernels: in the cosine runs its fit
-#: matched the float32 reference ops' within 2 %.
+#: lie 27-77 % above their 1,024-pair values.
+#: The lr decays to 0 (cosine): on the CPU schedule it lowers the unseen-motion PMD from 116.0 to 84.1 (x1e-4,
+#: baseline 399.7; seen motions 19.8 -> 15.7, the identity splits within 10 %), and at 2,048 vertices on a GPU
+#: every split's PMD (unseen motions 61.9 -> 54.0, fused bf16). The GPU schedule trains in bf16 with the fused
+#: kernels: with the cosine schedule its fit matches the float32 reference ops' within 2 %.
 SCHEDULES = {
     "gpu": (dict(vertices=6890, feat_channels=1024, encoder_channels=(1024, 512, 512, 256), batch_size=2,
                  lr=2e-4, lr_schedule="cosine", bf16=True, steps=3000, pairs_per_epoch=8000, save_every=1000,

@@ -10,8 +10,8 @@ Precision policy (``Precision(name)``; the same three names everywhere: the Pyth
 * ``bf16``: float32 weights under ``torch.autocast(dtype=bfloat16)``: the 1x1 convs run in bf16 and hand bf16
   activations to the attention and SPAdaIN ops, which keep their statistics in float32.
 
-Measured end-to-end output error against the float64 reference is in ``bench/NOTES.md`` (the ``err`` column of
-``python -m bench model``); ``tests/test_inference.py`` bounds it on random weights on the CPU.
+The end-to-end output error of each policy against the float64 reference is the ``err`` column of
+``python -m bench model``; ``tests/test_inference.py`` bounds it on random weights on the CPU.
 
 CUDA graphs (``GraphedModel``): eager AniFormer launches a few hundred kernels per call, which at V = 6,890 costs
 a visible share of a ~1 ms forward. ``GraphedModel`` captures one forward per input shape (after a warm-up on a side
@@ -20,13 +20,13 @@ copied into the graph's static buffers, so callers pass ordinary tensors. The mo
 (in-place updates are seen by the replay; new Parameter objects are not).
 
 Training with CUDA graphs (``graphed_for_training``): the same launch gaps cost the backward too (about 1.8 ms of
-idle GPU in an 11.8 ms attention backward was measured on the H100, ``bench/NOTES.md``). ``graphed_for_training``
-wraps ``torch.cuda.make_graphed_callables`` around the model under a precision policy: forward and backward are
-captured once for one input shape and replayed; the loss and the optimizer step stay outside (Adam updates the
-parameters in place, which the replays see). ``make_graphed_callables`` hands each parameter's gradient back as a
-view of the graph's static buffer, and autograd keeps such a tensor as ``.grad`` when none is there yet, so the next
-replay would overwrite it: ``zero_grad(set_to_none=False)`` then doubled every gradient of the second step (H200,
-2553ec0), and two backwards before a step gave twice the second one (pytorch/pytorch#181723).
+idle GPU in an 11.8 ms attention backward on an H100). ``graphed_for_training`` wraps
+``torch.cuda.make_graphed_callables`` around the model under a precision policy: forward and backward are captured
+once for one input shape and replayed; the loss and the optimizer step stay outside (Adam updates the parameters in
+place, which the replays see). ``make_graphed_callables`` hands each parameter's gradient back as a view of the
+graph's static buffer, and autograd keeps such a tensor as ``.grad`` when none is there yet, so the next replay
+would overwrite it: ``zero_grad(set_to_none=False)`` then doubles every gradient of the second step, and two
+backwards before a step give twice the second one.
 ``graphed_for_training`` therefore hooks each parameter to copy its gradient when ``.grad`` is None (one copy of
 the parameters per step under ``set_to_none=True``; none where ``.grad`` exists, which is added to in place).
 """

@@ -3,8 +3,7 @@
 Shapes are channels-first, as the 1x1 Conv1d's use: driving ``(N, T, 3, Vd)``, target ``(N, 3, Vt)``, output
 ``(N, T, 3, Vt)``. Every frame shares the weights, so the ``N * T`` frames run as one batch of ``B = N * T``.
 
-Architecture (the supplement's Tables 1-4 as issue 2 states them, the public code where they are silent; the widths
-are the defaults)::
+Architecture (the supplement's Tables 1-4, the public code where they are silent; the widths are the defaults)::
 
     extractor   3 -> 64 -> 128 -> C (C = 1024): per layer 1x1 conv, norm over V, ReLU        (B, C, Vd)
     temporal    + E[t], one learnable (C,) vector per frame index t < max_frames

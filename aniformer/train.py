@@ -10,10 +10,9 @@ everything (model, data, losses, Adam) in float64: the oracle against which floa
 (how far a path's final PMD moves from float64's is what rounding alone does to a run). ``backend``
 ``auto`` lets aniformer_kernels take the fused kernels wherever they can run, ``reference`` forces plain PyTorch.
 ``deterministic`` makes a GPU run repeat itself bit for bit (:func:`deterministic_algorithms`). Without it, two
-float32 runs of one seed on H100s logged different losses by step 50 and ended 0.4-2.0 % apart in PMD
-(bench/results/NVIDIA_H100_80GB_HBM3/2026-12-24-seed0-floor/). The library's own kernels use no atomics; torch's
-CUDA backward of ``index_select`` (the edge loss) does, and PyTorch lists it as nondeterministic, as are some
-cuDNN algorithms. CPU runs repeat without it.
+float32 runs of one seed on H100s log different losses by step 50 and end 0.4-2.0 % apart in PMD. The library's own
+kernels use no atomics; torch's CUDA backward of ``index_select`` (the edge loss) does, and PyTorch lists it as
+nondeterministic, as are some cuDNN algorithms. CPU runs repeat without it.
 
 What a run writes under ``out``:
 
@@ -289,8 +288,8 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
             summary = _train(cfg, resume, rank, world, device)
         if world > 1:
             # Leave together: rank 0 still writes the checkpoint and the curve when the others are done, and a gloo
-            # rank that tears its group down while a peer is busy was seen to abort ("terminate called without an
-            # active exception") in a loaded two-process CPU run.
+            # rank that tears its group down while a peer is busy can abort ("terminate called without an active
+            # exception") on a loaded CPU.
             dist.barrier()
         return summary
     finally:
@@ -340,6 +339,127 @@ def _check_cuda_graph(cfg: TrainConfig, device: torch.device, world: int) -> Non
         raise ValueError("cuda_graph and checkpoint_encoders together are not supported (never tested together)")
 
 
+def batch_on(batch: Dict[str, torch.Tensor], device: torch.device, dtype: torch.dtype
+             ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(driving, target, gt, faces) of a :class:`aniformer.data.PairDataset` batch on ``device``, the coordinates in
+    ``dtype`` (faces stay int64)."""
+    return (batch["driving"].to(device, dtype, non_blocking=True), batch["target"].to(device, dtype, non_blocking=True),
+            batch["gt"].to(device, dtype, non_blocking=True), batch["faces"].to(device, non_blocking=True))
+
+
+def train_step(forward, optimizer: torch.optim.Optimizer, driving: torch.Tensor, target: torch.Tensor,
+               gt: torch.Tensor, faces: torch.Tensor, *, lr: float, origin=None, bf16: bool = False
+               ) -> Dict[str, torch.Tensor]:
+    """One optimizer step: forward, loss, backward, the parameters updated at learning rate ``lr``.
+
+    ``forward(driving, target)`` returns the prediction with autograd history and its backward fills the ``.grad`` of
+    the parameters ``optimizer`` holds: the model itself, its ``DistributedDataParallel`` wrapper, or the module of
+    :func:`aniformer.inference.graphed_for_training` (which replays the captured forward and backward). The forward
+    runs in the frame centred on ``origin`` (:func:`predict`), under a bf16 autocast when ``bf16``; the losses
+    (:func:`aniformer.losses.aniformer_loss`) are computed outside the autocast. Gradients are reset to None before
+    the backward, so nothing accumulates across steps. Returns the detached loss terms
+    ``{"loss", "rec", "edge", "motion"}`` (0-d tensors on the device: reading them is left to the caller, so a step
+    does not wait for the GPU)."""
+    with torch.autocast(device_type=driving.device.type, dtype=torch.bfloat16, enabled=bf16):
+        pred = predict(forward, driving, target, origin)
+    losses = aniformer_loss(pred, gt, faces)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    optimizer.step()
+    return {k: v.detach() for k, v in losses.items()}
+
+
+LOSS_TERMS = ("loss", "rec", "edge", "motion")
+
+
+class _LossWindow:
+    """Sums of the loss terms since the last log row; at a log step their means over the window (averaged over
+    the processes too), checked finite."""
+
+    def __init__(self):
+        self.sums: Dict[str, torch.Tensor] = {}
+
+    def add(self, losses: Dict[str, torch.Tensor]) -> None:
+        for k in LOSS_TERMS:
+            self.sums[k] = self.sums.get(k, 0.0) + losses[k]
+
+    def means(self, n: int, step: int, world: int) -> Dict[str, float]:
+        means = torch.stack([self.sums[k] for k in LOSS_TERMS]) / n
+        if world > 1:
+            import torch.distributed as dist
+            dist.all_reduce(means)
+            means /= world
+        self.sums = {}
+        last = dict(zip(LOSS_TERMS, means.tolist()))
+        if not all(math.isfinite(v) for v in last.values()):
+            raise FloatingPointError(f"non-finite loss at step {step}: {last}")
+        return last
+
+
+@dataclass
+class _Position:
+    """Where a run stands: optimizer steps taken, the epoch and the batches of it already trained on, and the wall
+    time of earlier segments of a resumed run."""
+    step: int = 0
+    epoch: int = 0
+    done_in_epoch: int = 0
+    elapsed: float = 0.0
+
+
+def _resume_state(cfg: TrainConfig, resume: Optional[str]) -> Optional[dict]:
+    """The checkpoint to continue from, with ``cfg`` set to its run's identity. The data, the model and the recipe
+    come from the checkpoint; only how far to go (epochs, steps) and how to run it (device, kernel backend, output,
+    logging, workers) may change on resume."""
+    if resume is None:
+        return None
+    state = load_checkpoint(resume)
+    stored = TrainConfig.from_dict(state["config"])
+    for f in fields(TrainConfig):
+        if f.name not in _RUNTIME_FIELDS:
+            setattr(cfg, f.name, getattr(stored, f.name))
+    return state
+
+
+def _epoch_loader(dataset, sampler, cfg: TrainConfig, at: _Position, device: torch.device) -> DataLoader:
+    """The batches of epoch ``at.epoch`` not yet trained on (the order is a function of the seed and the epoch)."""
+    dataset.set_epoch(at.epoch)
+    sampler.set_epoch(at.epoch)
+    return DataLoader(dataset, batch_size=cfg.batch_size, drop_last=True, num_workers=cfg.workers,
+                      sampler=_SkipSampler(sampler, at.done_in_epoch * cfg.batch_size),
+                      pin_memory=device.type == "cuda")
+
+
+class _RunLog:
+    """``log.csv``, written by the main process only (elsewhere every call does nothing). A fresh run starts a fresh
+    log; a resumed one keeps the rows up to its checkpoint's step (a crashed run may have logged past its last
+    save) and appends."""
+
+    def __init__(self, path: str, resume_step: Optional[int], enabled: bool):
+        self.file = self.writer = None
+        if not enabled:
+            return
+        if resume_step is not None:
+            _truncate_log(path, resume_step)
+        self.file = open(path, "a" if resume_step is not None else "w", newline="")
+        self.writer = csv.writer(self.file)
+        if self.file.tell() == 0:
+            self.writer.writerow(LOG_COLUMNS)
+
+    def row(self, at: _Position, last: Dict[str, float], lr: float, elapsed: float) -> None:
+        if self.writer is not None:
+            self.writer.writerow([at.step, at.epoch] + [last[k] for k in LOSS_TERMS] + [lr, elapsed])
+
+    def flush(self) -> None:
+        if self.file is not None:
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+
+
 def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, device: torch.device) -> dict:
     lr_at(cfg, 0, 1)   # an unknown schedule fails here, before any data is made
     _check_cuda_graph(cfg, device, world)
@@ -352,16 +472,7 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
     csv_path = os.path.join(cfg.out, LOG_NAME)
     png_path = os.path.join(cfg.out, CURVE_NAME)
 
-    state = None
-    if resume is not None:
-        state = load_checkpoint(resume)
-        stored = TrainConfig.from_dict(state["config"])
-        # The run's identity (data, model, recipe) comes from the checkpoint; only how far to go (epochs, steps)
-        # and how to run it (device, kernel backend, output, logging, workers) may change on resume.
-        for f in fields(TrainConfig):
-            if f.name not in _RUNTIME_FIELDS:
-                setattr(cfg, f.name, getattr(stored, f.name))
-
+    state = _resume_state(cfg, resume)
     torch.manual_seed(cfg.seed)
     bodies = make_bodies(cfg)
     if cfg.origin is None:
@@ -369,15 +480,13 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
     dataset = training_set(cfg, bodies)
     model = build_model(cfg).to(device=device, dtype=dtype)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    step, epoch, done_in_epoch, elapsed0 = 0, 0, 0, 0.0
+    at = _Position()
     if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
-        step, epoch, done_in_epoch = int(state["step"]), int(state["epoch"]), int(state["batch_in_epoch"])
-        elapsed0 = float(state.get("elapsed", 0.0))
+        at = _Position(int(state["step"]), int(state["epoch"]), int(state["batch_in_epoch"]),
+                       float(state.get("elapsed", 0.0)))
         torch.set_rng_state(state["torch_rng"])
-        if main:
-            _truncate_log(csv_path, step)
     net = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
@@ -391,94 +500,60 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
                          f"on each of {world} processes")
     total = cfg.epochs * per_epoch if cfg.steps is None else min(cfg.steps, cfg.epochs * per_epoch)
 
-    # A fresh run starts a fresh log; a resumed one appends to the rows kept by _truncate_log.
-    log_file = open(csv_path, "a" if state is not None else "w", newline="") if main else None
-    writer = csv.writer(log_file) if main else None
-    if main and log_file.tell() == 0:
-        writer.writerow(LOG_COLUMNS)
+    log = _RunLog(csv_path, None if state is None else at.step, main)
     bar = None
     if main and cfg.progress:
         from tqdm import tqdm
-        bar = tqdm(total=total, initial=step, desc="train", unit="step", dynamic_ncols=True)
+        bar = tqdm(total=total, initial=at.step, desc="train", unit="step", dynamic_ncols=True)
+    t0 = time.time()
 
     def checkpoint():
         if not main:
             return
         save_checkpoint(ckpt_path, {
-            "format": 1, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
-            "epoch": epoch, "batch_in_epoch": done_in_epoch, "elapsed": elapsed0 + time.time() - t0,
+            "format": 1, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": at.step,
+            "epoch": at.epoch, "batch_in_epoch": at.done_in_epoch, "elapsed": at.elapsed + time.time() - t0,
             "torch_rng": torch.get_rng_state(), "config": cfg.to_dict()})
-        log_file.flush()
+        log.flush()
         plot_curve(csv_path, png_path)
 
-    autocast = dict(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
-    graphed = None   # cuda_graph: the graphed model, captured at the first batch
-    window: Dict[str, float] = {}
-    last: Dict[str, float] = {}
-    t0 = time.time()
+    forward = net      # cuda_graph: replaced by the graphed model, captured at the first batch
+    window, last = _LossWindow(), {}
     model.train()
     try:
-        while epoch < cfg.epochs and step < total:
-            if done_in_epoch >= per_epoch:
-                epoch, done_in_epoch = epoch + 1, 0
+        while at.epoch < cfg.epochs and at.step < total:
+            if at.done_in_epoch >= per_epoch:
+                at.epoch, at.done_in_epoch = at.epoch + 1, 0
                 continue
-            dataset.set_epoch(epoch)
-            sampler.set_epoch(epoch)
-            loader = DataLoader(dataset, batch_size=cfg.batch_size, drop_last=True, num_workers=cfg.workers,
-                                sampler=_SkipSampler(sampler, done_in_epoch * cfg.batch_size),
-                                pin_memory=device.type == "cuda")
-            for batch in loader:
-                driving = batch["driving"].to(device, dtype, non_blocking=True)
-                target = batch["target"].to(device, dtype, non_blocking=True)
-                gt = batch["gt"].to(device, dtype, non_blocking=True)
-                faces = batch["faces"].to(device, non_blocking=True)
-                if cfg.cuda_graph and graphed is None:
+            for batch in _epoch_loader(dataset, sampler, cfg, at, device):
+                driving, target, gt, faces = batch_on(batch, device, dtype)
+                if cfg.cuda_graph and forward is net:
                     from .inference import graphed_for_training
-                    # The precision policies of aniformer.inference: "bf16" is the eager path's autocast (plus
-                    # TF32 for what stays float32); "fp32" turns TF32 off in cuDNN convs too, which torch's default
-                    # (the eager path) leaves on.
-                    graphed = graphed_for_training(model, driving, target, "bf16" if cfg.bf16 else "fp32")
-                with torch.autocast(**autocast):
-                    pred = predict(net if graphed is None else graphed, driving, target, cfg.origin)
-                losses = aniformer_loss(pred, gt, faces)
-                optimizer.zero_grad(set_to_none=True)
-                losses["loss"].backward()
-                for group in optimizer.param_groups:
-                    group["lr"] = lr_at(cfg, step, total)
-                optimizer.step()
-                step += 1
-                done_in_epoch += 1
-                for k in ("loss", "rec", "edge", "motion"):
-                    window[k] = window.get(k, 0.0) + losses[k].detach()
-                if step % cfg.log_every == 0 or step == total:
-                    n = (step - 1) % cfg.log_every + 1
-                    means = torch.stack([window[k] for k in ("loss", "rec", "edge", "motion")]) / n
-                    if world > 1:
-                        import torch.distributed as dist
-                        dist.all_reduce(means)
-                        means /= world
-                    last = dict(zip(("loss", "rec", "edge", "motion"), means.tolist()))
-                    window = {}
-                    if not all(math.isfinite(v) for v in last.values()):
-                        raise FloatingPointError(f"non-finite loss at step {step}: {last}")
-                    if main:
-                        writer.writerow([step, epoch] + [last[k] for k in ("loss", "rec", "edge", "motion")]
-                                        + [optimizer.param_groups[0]["lr"], elapsed0 + time.time() - t0])
-                        if bar is not None:
-                            bar.set_postfix(loss=f"{last['loss']:.3g}", epoch=epoch)
+                    # The precision policies of aniformer.inference: "bf16" is the eager path's autocast (plus TF32
+                    # for what stays float32); "fp32" turns TF32 off in cuDNN convs too, which torch's default (the
+                    # eager path) leaves on.
+                    forward = graphed_for_training(model, driving, target, "bf16" if cfg.bf16 else "fp32")
+                window.add(train_step(forward, optimizer, driving, target, gt, faces,
+                                      lr=lr_at(cfg, at.step, total), origin=cfg.origin, bf16=cfg.bf16))
+                at.step += 1
+                at.done_in_epoch += 1
+                if at.step % cfg.log_every == 0 or at.step == total:
+                    last = window.means((at.step - 1) % cfg.log_every + 1, at.step, world)
+                    log.row(at, last, optimizer.param_groups[0]["lr"], at.elapsed + time.time() - t0)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{last['loss']:.3g}", epoch=at.epoch)
                 if bar is not None:
                     bar.update(1)
-                if step >= total:
+                if at.step >= total:
                     break
-                if step % cfg.save_every == 0 and done_in_epoch < per_epoch:
+                if at.step % cfg.save_every == 0 and at.done_in_epoch < per_epoch:
                     checkpoint()
-            if done_in_epoch >= per_epoch:
-                epoch, done_in_epoch = epoch + 1, 0
+            if at.done_in_epoch >= per_epoch:
+                at.epoch, at.done_in_epoch = at.epoch + 1, 0
             checkpoint()
     finally:
         if bar is not None:
             bar.close()
-        if log_file is not None:
-            log_file.close()
-    return {"step": step, "epoch": epoch, "checkpoint": ckpt_path, "log": csv_path, "curve": png_path,
+        log.close()
+    return {"step": at.step, "epoch": at.epoch, "checkpoint": ckpt_path, "log": csv_path, "curve": png_path,
             "last": last, "seconds": time.time() - t0, "device": str(device), "world_size": world}

@@ -157,7 +157,7 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path):
 def test_demo_gpu_schedule_is_the_paper_model_with_the_fused_kernels(tmp_path):
     """The GPU demo schedule builds: the full 6,890-vertex template and the paper's widths, bf16 with backend auto,
     3,000 steps; its model runs forward and backward (here on the CPU, at a few vertices; on an H200 the schedule
-    trained in 376 s, bench/results/NVIDIA_H200/2026-12-24-demo-b1436e6/)."""
+    trains in about 6 minutes)."""
     from aniformer.demo import demo_config
     from aniformer.train import build_model
     cfg, pairs, name = demo_config(str(tmp_path), torch.device("cuda"))

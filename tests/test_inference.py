@@ -100,7 +100,7 @@ class _StaticGradScale(torch.autograd.Function):
 @pytest.mark.parametrize("hooked", [False, True])
 def test_own_grads_keeps_grads_apart_from_a_static_buffer(hooked):
     """Without own_grads, autograd keeps the returned view as .grad: zeroing it and replaying then doubles the
-    gradient, and two backwards accumulate the second twice (pytorch/pytorch#181723). With it, the sums are
+    gradient, and two backwards accumulate the second twice. With it, the sums are
     right whether .grad is zeroed, set to None, or accumulated."""
     mod = torch.nn.Module()
     mod.w = torch.nn.Parameter(torch.randn(5))
@@ -131,7 +131,7 @@ def test_own_grads_keeps_grads_apart_from_a_static_buffer(hooked):
 def test_graphed_training_step_matches_eager(set_to_none):
     """Forward and backward replayed from CUDA graphs give eager's loss and gradients, step after step (the
     parameters change in place between replays), with gradients zeroed in place or set to None between steps
-    (H200, 2553ec0: zeroed in place, the second step's graphed gradients were eager's doubled)."""
+    (zeroed in place without own_grads, the second step's graphed gradients would be eager's doubled)."""
     torch.manual_seed(3)
     eager = _model(backend=None, C=64).cuda().train()
     graphed_src = copy.deepcopy(eager)
@@ -143,13 +143,12 @@ def test_graphed_training_step_matches_eager(set_to_none):
     # SGD, not Adam: Adam's first step is lr * g / (|g| + eps), about lr * sign(g), so an element whose gradient
     # is at float-noise level (temporal_embed starts at zero) would step by +-lr in directions that can differ
     # between the two runs. SGD keeps parameter differences at lr times the gradient differences, which are
-    # compared first against the largest gradient of the model. (The Adam version's failure on temporal_embed at
-    # ae0ef93 was the doubled graphed gradients that own_grads fixes, found at 2553ec0, not this noise.)
+    # compared first against the largest gradient of the model.
     opts = [torch.optim.SGD(m.parameters(), lr=1e-2, momentum=0.9) for m in (eager, graphed_src)]
     for step in range(3):
         # Both models step from eager's parameters, copied in place (which the replays must see): float32 noise
-        # between the two models' parameters would otherwise grow step by step (H200, 1e0126e: at step 2 a
-        # graphed gradient of extractor.conv1.weight was 2.8e-5 off eager's, 8e-5 of the largest gradient).
+        # between the two models' parameters would otherwise grow step by step (by step 2 a graphed gradient of
+        # extractor.conv1.weight drifts 2.8e-5 off eager's, 8e-5 of the largest gradient).
         with torch.no_grad():
             for a, b in zip(eager.parameters(), graphed_src.parameters()):
                 b.copy_(a)
