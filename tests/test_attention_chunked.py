@@ -223,80 +223,46 @@ def test_row_lse_unrolled_loads_give_the_same_bits(layout, monkeypatch):
     (2, 32, 16, 37, None, "nan-margins"),   # NaN past the keys, rows and channels: the GEMM reads V keys only
     (2, 16, 32, 1, None, "split"),          # a single key; q and v channel blocks of one buffer
     (2, 64, 32, 7, 128, "transposed"),      # a chunk per element
-    (1, 16, 16, 1100, None, "transposed"),  # 9 statistics tiles: two of _pv_normalise's tile groups
-    (2, 16, 16, 128, None, "transposed"),   # V a multiple of GEMM_K: pv_gemm's single aligned GEMM
+    (1, 16, 16, 1100, None, "transposed"),  # 9 statistics tiles
+    (2, 16, 16, 128, None, "transposed"),   # V a multiple of the row block
 ])
-def test_pv_gemm_matches_float64_and_the_pv_kernel(B, C, Cv, V, chunk, layout, dtype):
-    """pv="gemm" (P' rescaled in place by _pv_normalise, then pv_gemm per batch element of each chunk) against
-    float64 and against the default PV kernel on the same inputs; buffers poisoned, so an unwritten element of out
-    or lse or a P' tile left unscaled shows."""
+def test_fused_channels_last_forward_matches_float64(B, C, Cv, V, chunk, layout, dtype):
+    """The fused forward on channels-last operands read in place against float64; buffers poisoned, so an unwritten
+    element of out or lse or a P' tile left unscaled shows."""
     q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=5)
     args = _channels_last(q, k, v, grad, layout)[:3]
     with _poisoned():
-        got = _chunked.chunked_forward(*args, 0.7, chunk=chunk, fused=True, pv="gemm")
-        kern = _chunked.chunked_forward(*args, 0.7, chunk=chunk, fused=True)
+        got = _chunked.chunked_forward(*args, 0.7, chunk=chunk, fused=True)
     want = _ref64(q, k, v, grad, 0.7)[:2]
     assert _chunked.channels_last(got[0])
     tol = 1e-4 if dtype == torch.float32 else 2e-3
-    for name, a, b, c in zip(NAMES, got, want, kern):
-        assert a.dtype == c.dtype and a.shape == b.shape, name
+    for name, a, b in zip(NAMES, got, want):
+        assert a.dtype == (torch.float32 if name == "lse" else dtype) and a.shape == b.shape, name
         assert torch.isfinite(a).all(), name
         _close(a, b, tol)
-        _close(a, c, tol)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
-@pytest.mark.parametrize("V", [1, 63, 64, 65, 130, 191])
-def test_pv_gemm_splits_the_depth_without_losing_keys(V, dtype):
-    """pv_gemm's tail-then-aligned split (depths that are not multiples of GEMM_K) against a float64 product, on
-    P with nonzero columns past V (they must not be read) into a NaN-poisoned, strided view of a larger output:
-    every row written, no key lost or counted twice, and, relative to |p| |v| (the tail's partial sum may exceed the
-    result), within twice the error of one plain torch.mm in the dtype or one ulp (the tail's rounding adds one)."""
-    g = torch.Generator().manual_seed(V)
-    n, Cv, Vp = 9, 24, V + 13
-    p = torch.rand(n, Vp, generator=g).to(dtype)
-    vt_full = torch.randn(Cv, V + 3, generator=g).to(dtype)        # value rows read through a strided view
-    vt = vt_full[:, :V].t()
-    big = torch.full((n + 4, Cv), float("nan"), dtype=dtype)
-    o = big[2:2 + n]
-    _chunked.pv_gemm(p, vt, o)
-    want = p[:, :V].double() @ vt.double()
-    assert torch.isfinite(big[2:2 + n]).all() and torch.isnan(big[:2]).all() and torch.isnan(big[2 + n:]).all()
-    scale = p[:, :V].double().abs() @ vt.double().abs()   # a GEMM's error scales with |p| |v|, not |p v|
-    rel = lambda x: ((x.double() - want).abs() / scale).max().item()   # noqa: E731
-    ulp = torch.finfo(dtype).eps
-    bound = max(2 * rel(torch.mm(p[:, :V], vt)), ulp)
-    assert rel(o) <= bound, (rel(o), bound)
-    # a split that dropped the tail misses by about a tail key's share, far above the bound
-    if V % _chunked.GEMM_K and V > _chunked.GEMM_K:
-        k1 = V - V % _chunked.GEMM_K
-        assert rel(p[:, :k1] @ vt[:k1]) > 4 * bound
-
-
-@pytest.mark.parametrize("pv", ["gemm", "gluon"])
-def test_pv_options_reject_what_they_cannot_run(pv):
-    """pv names the PV step; "gemm" and "gluon" need the fused path on channels-last inputs with out in q's dtype,
-    and "gluon" a Hopper GPU, half inputs and Cv a multiple of 128: each refusal says which."""
+def test_pv_gluon_rejects_what_it_cannot_run():
+    """pv names the PV step; "gluon" needs the fused path on channels-last inputs with out in q's dtype, a Hopper
+    GPU, half inputs and Cv a multiple of 128: each refusal says which."""
     q, k, v, grad = _inputs(2, 16, 16, 7)
     cq, ck, cv = _channels_last(q, k, v, grad, "transposed")[:3]
     with pytest.raises(ValueError, match="pv must be"):
         _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="cublas")
     for kw, args in ((dict(fused=True), (q, k, v)), (dict(fused=False), (cq, ck, cv)),
                      (dict(fused=True, out_dtype=torch.float64), (cq, ck, cv))):
-        with pytest.raises(ValueError, match=f"pv='{pv}' needs"):
-            _chunked.chunked_forward(*args, 1.0, pv=pv, **kw)
-    if pv == "gluon":   # the channels-last fused request itself: on this CPU tensor, no Hopper (or no Gluon)
-        with pytest.raises(ValueError, match="pv='gluon': (it needs a Hopper|triton .* has no Gluon)"):
-            _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="gluon")
+        with pytest.raises(ValueError, match="pv='gluon' needs"):
+            _chunked.chunked_forward(*args, 1.0, pv="gluon", **kw)
+    # the channels-last fused request itself: on this CPU tensor, no Hopper (or no Gluon)
+    with pytest.raises(ValueError, match="pv='gluon': (it needs a Hopper|triton .* has no Gluon)"):
+        _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="gluon")
 
 
 def test_default_pv_is_gluon_where_it_can_run(monkeypatch):
-    """With no ANIFORMER_KERNELS_PV the forward runs the Gluon PV step where _pv_gluon.supported and the fused
-    channels-last path allow it (faster on an H100 in the model at both V and in training), else the PV kernel,
-    silently (no Hopper here, channels-first inputs, a float32 output); the variable still wins."""
+    """The forward runs the Gluon PV step where _pv_gluon.supported and the fused channels-last path allow it,
+    else the PV kernel, silently (no Hopper here, channels-first inputs, a float32 output)."""
     q, k, v, _ = _inputs(2, 16, 16, 37)
     cq, ck, cv = _channels_last(q, k, v, q, "transposed")[:3]
-    monkeypatch.delenv(_chunked.PV_ENV, raising=False)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert _chunked.default_pv(cq, cv, True, True, cq.dtype) == "kernel"        # CPU tensors: not Hopper
@@ -305,43 +271,6 @@ def test_default_pv_is_gluon_where_it_can_run(monkeypatch):
         assert _chunked.default_pv(cq, cv, False, True, cq.dtype) == "kernel"       # the GEMM path
         assert _chunked.default_pv(q, v, True, False, q.dtype) == "kernel"          # channels-first
         assert _chunked.default_pv(cq, cv, True, True, torch.float64) == "kernel"   # another output dtype
-        monkeypatch.setenv(_chunked.PV_ENV, "kernel")
-        assert _chunked.default_pv(cq, cv, True, True, cq.dtype) == "kernel"
-
-
-def test_pv_environment_variable_picks_the_step_where_it_can_run(monkeypatch):
-    """ANIFORMER_KERNELS_PV names the PV step of forwards whose caller names none: "gemm" runs _pv_normalise and
-    pv_gemm on channels-last fused inputs (the result as the kernel's); on channels-first inputs, or "gluon" without
-    a Hopper GPU, the kernel runs and a warning says why, once; an unknown name is an error naming the variable;
-    an explicit pv= is not overridden."""
-    q, k, v, grad = _inputs(2, 16, 16, 37)
-    cq, ck, cv = _channels_last(q, k, v, grad, "transposed")[:3]
-    want = _ref64(q, k, v, grad, 1.0)[:2]
-    steps = []
-    normalise, pv_kernel = _chunked.pv_normalise, _chunked._pv_fwd.run
-    monkeypatch.setattr(_chunked, "pv_normalise", lambda *a: (steps.append("gemm"), normalise(*a))[1])
-    monkeypatch.setattr(_chunked._pv_fwd, "run", lambda *a, **kw: (steps.append("kernel"), pv_kernel(*a, **kw))[1])
-    monkeypatch.setattr(_chunked, "_PV_ENV_SKIPPED", set())
-    monkeypatch.setenv(_chunked.PV_ENV, "gemm")
-    for name, a, b in zip(NAMES[:2], _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True), want):
-        _close(a, b, 1e-4)
-    assert steps == ["gemm"]
-    _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="kernel")
-    assert steps == ["gemm", "kernel"]
-    for inputs, env in (((q, k, v), "gemm"), ((cq, ck, cv), "gluon")):
-        monkeypatch.setenv(_chunked.PV_ENV, env)
-        steps.clear()
-        with pytest.warns(UserWarning, match=f"{_chunked.PV_ENV}={env}: not for this forward"):
-            got = _chunked.chunked_forward(*inputs, 1.0, fused=True)
-        assert steps == ["kernel"]
-        for name, a, b in zip(NAMES[:2], got, want):
-            _close(a, b, 1e-4)
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")      # said once per reason
-            _chunked.chunked_forward(*inputs, 1.0, fused=True)
-    monkeypatch.setenv(_chunked.PV_ENV, "cublas")
-    with pytest.raises(ValueError, match=f"{_chunked.PV_ENV}='cublas': must be one of kernel, gemm, gluon"):
-        _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True)
 
 
 def test_two_pass_softmax(monkeypatch):
@@ -379,8 +308,7 @@ def test_strided_inputs():
 
 
 @pytest.mark.parametrize("layout", ["channels-first", "split"])
-@pytest.mark.parametrize("score_dtype", [torch.float32, torch.bfloat16])
-def test_bfloat16_within_twice_plain_error(score_dtype, layout, monkeypatch):
+def test_bfloat16_within_twice_plain_error(layout, monkeypatch):
     """bf16 inputs: error vs float64 at most 2x that of the reference computed from the same bf16 inputs (GEMM path;
     channels-last: float32 scores written into the aligned buffers from bf16 operands in place)."""
     q, k, v, grad = _inputs(2, 32, 32, 130, dtype=torch.bfloat16, logit_std=4.0)
@@ -388,7 +316,7 @@ def test_bfloat16_within_twice_plain_error(score_dtype, layout, monkeypatch):
     if layout != "channels-first":
         args = _channels_last(q, k, v, grad, layout)
         _no_padding(monkeypatch)
-    got = _run(*args, 1.0, chunk=64, score_dtype=score_dtype)
+    got = _run(*args, 1.0, chunk=64)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):
@@ -403,7 +331,7 @@ def test_plan_respects_workspace():
                 g, n = _chunked.plan(B, C, Cv, V, dtype, backward)
                 Vp = -(-V // _chunked.PAD) * _chunked.PAD
                 assert n % _chunked.PAD == 0 and 1 <= g <= B and n <= Vp
-                per_row = _chunked._per_row_bytes(Vp, C, Cv, dtype, backward, torch.float32)
+                per_row = _chunked._per_row_bytes(Vp, C, Cv, dtype, backward)
                 assert g * n * per_row <= max(_chunked.WORKSPACE_BYTES, _chunked.PAD * per_row)
                 assert g == 1 or n == Vp
 
@@ -459,9 +387,8 @@ def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused, cl):
     if cl:
         q, k, v, grad = _channels_last(q, k, v, grad, "transposed")
     ws = dict(chunk=chunk, fused=fused, channels_last=cl)
-    # The PV split's float32 partials count too; so would any buffer of the GEMM PV step (channels-last).
-    for split, pv in ([(None, "kernel"), (2, "kernel"), (4, "kernel")] + [(None, "gemm")] * cl if fused
-                      else [(None, "kernel")]):
+    # The PV split's float32 partials count too.
+    for split, pv in ([(None, "kernel"), (2, "kernel"), (4, "kernel")] if fused else [(None, "kernel")]):
         with _LiveBytes((q, k, v)) as m:
             out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused, split=split, pv=pv)
         outputs = out.numel() * out.element_size() + lse.numel() * 4
@@ -625,12 +552,6 @@ def test_channels_last_rule():
     assert not _chunked.channels_last(buf.transpose(1, 2)[:, 2:18])  # 8-byte offset: not 16-byte aligned
     assert not _chunked.channels_last(torch.randn(2, 7, 20).transpose(1, 2)[:, :16])   # row stride 20 % 8 != 0
     assert not _chunked.channels_last(torch.randn(200).as_strided((2, 16, 7), (56, 1, 8)))  # overlapping rows
-
-
-def test_rejects_bad_score_dtype():
-    q, k, v, _ = _inputs(1, 16, 16, 7)
-    with pytest.raises(ValueError, match="score_dtype"):
-        _chunked.chunked_forward(q, k, v, 1.0, score_dtype=torch.float16)
 
 
 # ----------------------------------------------------------------------------------------------------------- helpers
@@ -891,17 +812,16 @@ def test_gpu_error_within_twice_plain(C, V, dtype, fused, layout):
 @pytest.mark.parametrize("V,logit_std", [(37, 4.0), (6890, 4.0), (3889, 200.0)])
 @pytest.mark.parametrize("C", [256, 1024])
 @pytest.mark.parametrize("layout", ["transposed", "split"])
-@pytest.mark.parametrize("pv", ["gemm", "gluon"])
-def test_gpu_pv_options_error_within_twice_plain(C, V, logit_std, dtype, layout, pv):
-    """The forward with pv="gemm" (P' normalised in place, cuBLAS per batch element) and pv="gluon" (the Gluon PV
-    kernel; Hopper only), B = 3 so chunks span elements: out and lse within 2x plain PyTorch's error, finite with
-    logits in the hundreds, every element of the poisoned outputs written."""
+def test_gpu_pv_gluon_error_within_twice_plain(C, V, logit_std, dtype, layout):
+    """The forward with pv="gluon" (the Gluon PV kernel; Hopper only), B = 3 so chunks span elements: out and lse
+    within 2x plain PyTorch's error, finite with logits in the hundreds, every element of the poisoned outputs
+    written."""
     q, k, v, grad = _inputs(3, C, C, V, dtype=dtype, device="cuda", logit_std=logit_std, seed=C + V)
     args = _channels_last(q, k, v, grad, layout)[:3]
-    if pv == "gluon" and not _pv_gluon.supported(args[0], args[2])[0]:
+    if not _pv_gluon.supported(args[0], args[2])[0]:
         pytest.skip(f"pv='gluon': {_pv_gluon.supported(args[0], args[2])[1]}")
     with _poisoned():
-        got = _chunked.chunked_forward(*args, 1.0, fused=True, pv=pv)
+        got = _chunked.chunked_forward(*args, 1.0, fused=True, pv="gluon")
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
     for name, a, b, p in zip(NAMES, got, want, plain):

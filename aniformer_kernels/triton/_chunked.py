@@ -64,9 +64,7 @@ inputs and outputs channels-first, 81 MiB and 278 MiB channels-last. Nothing of 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
 ~2^-9 relative in bfloat16); the backward's score kernel forms dS from the float32 P. On the GEMM path with
-float16/bfloat16 inputs the GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP (``score_dtype`` may
-choose the input dtype instead: faster, but logits in the hundreds are then rounded by ~1 before the exponential,
-as in plain PyTorch), and P and dS are rounded to the input dtype before the GEMMs that consume them, as in
+float16/bfloat16 inputs the GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP, and P and dS are rounded to the input dtype before the GEMMs that consume them, as in
 FlashAttention. The softmax subtracts the row max (forward) or lse (backward) in natural units before converting
 to base 2, so the exponent's rounding is that of the difference, not of the logit. float32 inputs: the GEMMs
 follow ``torch.backends.cuda.matmul.allow_tf32`` (torch's default False: true fp32; set it True for TF32). On CPU
@@ -75,8 +73,6 @@ tensors (tests, under ``TRITON_INTERPRET=1``) the GEMMs are torch matmuls in flo
 from __future__ import annotations
 
 import functools
-import os
-import warnings
 from typing import Optional
 
 import torch
@@ -153,21 +149,20 @@ def _elt(dtype: torch.dtype) -> int:
     return torch.empty((), dtype=dtype).element_size()
 
 
-def _per_row_bytes(Vp: int, C: int, Cv: int, dtype: torch.dtype, backward: bool, score_dtype: torch.dtype,
-                   fused: bool = False) -> int:
-    """Chunk-buffer bytes per query row (one batch element)."""
-    e, s = _elt(dtype), _elt(score_dtype)
+def _per_row_bytes(Vp: int, C: int, Cv: int, dtype: torch.dtype, backward: bool, fused: bool = False) -> int:
+    """Chunk-buffer bytes per query row (one batch element); S and dP are float32 (float64 for float64 inputs)."""
+    e, s = _elt(dtype), _elt(_acc_dtype(dtype))
     if backward and fused:
         return Vp * 2 * e + C * e                     # P, dS (input dtype) + dq rows: S, dP stay in registers
     if fused:
         return Vp * e + 2 * 4 * _stat_tiles(Vp)       # P' (input dtype) + per-tile max / sum: no S, no output rows
     if backward:
-        return Vp * (2 * s + 2 * e) + C * e           # S, dP (score dtype) + P, dS (input dtype) + dq rows
-    return Vp * (s + e) + Cv * e                      # S (score dtype) + P (input dtype) + output rows
+        return Vp * (2 * s + 2 * e) + C * e           # S, dP (float32) + P, dS (input dtype) + dq rows
+    return Vp * (s + e) + Cv * e                      # S (float32) + P (input dtype) + output rows
 
 
 def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
-         score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None, fused: bool = False):
+         chunk: Optional[int] = None, fused: bool = False):
     """``(g, n)``: batch elements per group and query rows per chunk.
 
     ``n`` is a multiple of ``PAD`` such that the chunk buffers of ``g`` batch elements fit ``WORKSPACE_BYTES``; the
@@ -184,10 +179,9 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
     PyTorch; this rule is not yet verified on the GPU.) Half inputs round P to 2^-9 anyway and keep the larger
     forward chunks."""
     Vp = _round_up(V, PAD)
-    sd = _score_dtype(dtype, score_dtype)
     if chunk is not None:
         return 1, max(PAD, min(Vp, _round_up(chunk, PAD)))
-    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward or _acc_dtype(dtype) == dtype, sd, fused)
+    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward or _acc_dtype(dtype) == dtype, fused)
     n_max = max(PAD, WORKSPACE_BYTES // per_row // PAD * PAD)
     if n_max >= Vp:
         return max(1, min(B, WORKSPACE_BYTES // (per_row * Vp))), Vp
@@ -196,8 +190,7 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
 
 
 def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = False,
-                    score_dtype: Optional[torch.dtype] = None, chunk: Optional[int] = None,
-                    fused: bool = False, channels_last: bool = False) -> int:
+                    chunk: Optional[int] = None, fused: bool = False, channels_last: bool = False) -> int:
     """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
     along V (``channels_last=False``) or all :func:`channels_last` (``channels_last=True``): the chunk buffers (at
     most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the zero-padded copies (channels-first
@@ -208,12 +201,12 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
     score buffers; see :func:`fused_scores`)."""
     Vp = _round_up(V, PAD)
     e = _elt(dtype)
-    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward, _score_dtype(dtype, score_dtype), fused)
+    per_row = _per_row_bytes(Vp, C, Cv, dtype, backward, fused)
     if fused and not backward:   # n packed rows of all g elements per chunk, and the PV split's float32 partials
         g, n = forward_rows(B, C, Cv, V, dtype, chunk, channels_last)
         total = n * per_row + min(PV_SPLIT_BYTES, PV_MAX_SPLIT * n * Cv * 4)
     else:
-        g, n = plan(B, C, Cv, V, dtype, backward, score_dtype, chunk, fused)
+        g, n = plan(B, C, Cv, V, dtype, backward, chunk, fused)
         total = g * n * per_row
     if Vp != V and not channels_last:
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
@@ -237,7 +230,7 @@ def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Opt
     if chunk is not None:
         n = _round_up(max(chunk, 1), rb)
     else:
-        per_row = _per_row_bytes(_round_up(V, PAD), C, Cv, dtype, False, dtype, fused=True)
+        per_row = _per_row_bytes(_round_up(V, PAD), C, Cv, dtype, False, fused=True)
         n = max(rb, WORKSPACE_BYTES // per_row // rb * rb)
     g = B if channels_last else max(1, min(B, n // R))
     return g, min(n, g * R)
@@ -797,76 +790,6 @@ def pv_reduce(part: torch.Tensor, out: torch.Tensor, rows: int, f0: int, R: int,
         part, out, rows, f0, R, V, *out.stride(), CV=Cv, SPLIT=split, BLOCK_R=32, BLOCK_CV=128, num_warps=4)
 
 
-@triton.jit
-def _pv_normalise(P, MT, LT, LSE, V, Vp, rows, f0, R, sp_r, st_r, n_tiles, TILE: tl.constexpr,
-                  BLOCK_R: tl.constexpr, TILES: tl.constexpr):
-    """P = P' * exp(m[r, t] - lse[r]) in place (scaled in float32, rounded to P's dtype) for the chunk's packed rows
-    r and key tiles t, lse from the tile statistics (:func:`_row_lse`, as :func:`_pv_fwd` forms it); grid
-    (cdiv(rows, BLOCK_R), cdiv(n_tiles, TILES)): each program rescales TILES statistics tiles of BLOCK_R rows (each
-    forms its rows' lse from the ~n_tiles statistics, a few % of the bytes it moves, from L2), those of the first
-    tile group write lse (g, V) for the valid rows (query row i = (f0 + r) % R < V of element b = (f0 + r) // R). P
-    (rows, Vp) row stride sp_r; MT, LT (rows, n_tiles) float32, row stride st_r. A memory-bound pass (P read and
-    written once), after which out = P v^T is a plain GEMM (``pv="gemm"`` in :func:`chunked_forward`): the same
-    roundings as _pv_fwd's P_IN_A / SCALE_P configs."""
-    offs_r = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
-    m_i = offs_r < rows
-    st = MT + offs_r.to(tl.int64) * st_r
-    lse = _row_lse(st, LT + offs_r.to(tl.int64) * st_r, m_i, n_tiles, BLOCK_R)
-    offs_j = tl.arange(0, TILE)
-    t0 = tl.program_id(1) * TILES
-    for t in range(t0, tl.minimum(t0 + TILES, n_tiles)):
-        alpha = _tile_alpha(st, t, m_i, lse)
-        ptr = P + offs_r[:, None].to(tl.int64) * sp_r + t * TILE + offs_j[None, :]
-        m = m_i[:, None] & (t * TILE + offs_j < Vp)[None, :]
-        tl.store(ptr, (tl.load(ptr, mask=m, other=0.0).to(tl.float32) * alpha[:, None]).to(P.dtype.element_ty),
-                 mask=m)
-    if tl.program_id(1) == 0:
-        b = ((f0 + offs_r) // R).to(tl.int64)
-        i = (f0 + offs_r) % R
-        tl.store(LSE + b * V + i, lse, mask=m_i & (i < V))
-
-
-def pv_normalise(p, mt, lt, lse, V: int, f0: int, R: int) -> None:
-    """:func:`_pv_normalise` on a chunk's P' ``p`` (rows, Vp) and statistics ``mt``, ``lt`` (rows, n_tiles), lse
-    into ``lse`` (g, V): 32-row programs of up to 8 statistics tiles each (4 warps)."""
-    rows, Vp = p.shape
-    nt = mt.shape[1]
-    _pv_normalise[(cdiv(rows, 32), cdiv(nt, 8))](
-        p, mt, lt, lse, V, Vp, rows, f0, R, p.stride(0), mt.stride(0), nt, TILE=STAT_TILE, BLOCK_R=32, TILES=8,
-        num_warps=4)
-
-
-GEMM_K = 64   # the depth alignment of pv_gemm's main GEMM (whole K tiles of cuBLAS's half kernels)
-
-
-def pv_gemm(p: torch.Tensor, vt: torch.Tensor, o: torch.Tensor) -> None:
-    """``o (n, Cv) = p[:, :V] @ vt``, vt (V, Cv) (one batch element's value rows), with cuBLAS at an aligned depth.
-
-    cuBLAS's half GEMMs leave their fast path at a depth that is not a multiple of 8: on one H200 chunk (bf16,
-    C = 1,024, 6,912 rows) P @ v ran at 254 TFLOP/s at depth V = 6,890 and at 747 at the padded 6,912, with a
-    larger error at 6,890 (0.0061 against 0.0036 relative to float64 in the Gluon probe). v has no zero rows past
-    V to pad the depth with (channels-last rows are read in place), so the keys split: the tail keys
-    K1 = V - V % GEMM_K .. V first, written into o, then the aligned keys 0 .. K1 accumulated onto it
-    (``addmm_``, beta = 1: cuBLAS adds the rounded tail in float32 before its one rounding of the sum, so the
-    tail's own rounding is the only extra one, and it is that of a partial sum over fewer than GEMM_K keys)."""
-    V = vt.shape[0]
-    k1 = V - V % GEMM_K
-    if k1 in (0, V):       # aligned already, or fewer keys than GEMM_K: one GEMM
-        torch.mm(p[:, :V], vt, out=o)
-        return
-    torch.mm(p[:, k1:V], vt[k1:], out=o)
-    o.addmm_(p[:, :k1], vt[:k1])
-
-
-def _chunk_elements(f0: int, rows: int, R: int, V: int):
-    """The batch elements of a chunk of packed rows f0 .. f0 + rows (see :func:`_scores_fwd`) as
-    ``(b, r0, r1, i0)``: element b's valid query rows i0 .. i0 + r1 - r0 are the chunk's rows r0 .. r1."""
-    for b in range(f0 // R, -(-(f0 + rows) // R)):
-        lo, hi = max(f0, b * R), min(f0 + rows, b * R + V)
-        if hi > lo:
-            yield b, lo - f0, hi - f0, lo - b * R
-
-
 @triton.autotune(configs=_SCORES_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **_BY_DTYPE)
 @triton.jit
 def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid, i0,
@@ -967,15 +890,6 @@ def delta_rows(grad_out: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     return delta
 
 
-def _score_dtype(dtype: torch.dtype, score_dtype: Optional[torch.dtype]) -> torch.dtype:
-    acc = _acc_dtype(dtype)
-    if score_dtype is None:
-        return acc
-    if score_dtype not in (dtype, acc):
-        raise ValueError(f"score_dtype must be {dtype} or {acc}, got {score_dtype}")
-    return score_dtype
-
-
 def _bmm(a: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
     """a @ b with ``out_dtype`` output; half inputs stay on the tensor cores (float32 accumulation) on CUDA."""
     if a.dtype == out_dtype:
@@ -1072,19 +986,15 @@ def _bwd_tiles(Vp: int):
 
 
 #: The fused forward's PV steps (see :func:`chunked_forward`).
-PV_STEPS = ("kernel", "gemm", "gluon")
-#: Environment variable naming the PV step where the caller names none: for A/B runs of whole models (the model
-#: benchmark in one process with and without it, bench/device_run.sh), which reach this module through the op.
-PV_ENV = "ANIFORMER_KERNELS_PV"
-_PV_ENV_SKIPPED: set = set()
+PV_STEPS = ("kernel", "gluon")
 
 
 def _pv_unmet(pv: str, q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torch.dtype) -> Optional[str]:
     """Why the PV step ``pv`` cannot run this forward (None: it can)."""
-    if pv != "kernel" and not (fused and cl and od == q.dtype):
-        return (f"pv={pv!r} needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
-                f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
     if pv == "gluon":
+        if not (fused and cl and od == q.dtype):
+            return (f"pv='gluon' needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
+                    f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
         ok, why = _pv_gluon.supported(q, v)
         if not ok:
             return f"pv='gluon': {why}"
@@ -1094,48 +1004,28 @@ def _pv_unmet(pv: str, q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, 
 def default_pv(q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torch.dtype) -> str:
     """The PV step of a forward whose caller names none: ``"gluon"`` where it can run (the fused path, channels-last
     bf16/fp16 inputs with Cv a multiple of 128, Hopper, a Triton with Gluon), else ``"kernel"``, the Triton PV
-    kernel; ``ANIFORMER_KERNELS_PV`` names another for every forward of the process. On an H100 (twenty-fifth
-    session, bench/NOTES.md) the Gluon step ran the graphed model at 1.591 ms per frame against the kernel's 1.647
-    (V = 6,890), 20.56 against 24.92 (V = 27,554), the training step at 6.013 against 6.094. A forward the variable
-    cannot serve (channels-first inputs, the TF32 path's float32 output, no Hopper for "gluon") keeps the kernel and
-    says so once per reason; a name that is not a PV step is an error."""
-    want = os.environ.get(PV_ENV, "").strip()
-    if not want:
-        return "gluon" if _pv_unmet("gluon", q, v, fused, cl, od) is None else "kernel"
-    if want not in PV_STEPS:
-        raise ValueError(f"{PV_ENV}={want!r}: must be one of {', '.join(PV_STEPS)}")
-    why = _pv_unmet(want, q, v, fused, cl, od)
-    if why is None:
-        return want
-    if why not in _PV_ENV_SKIPPED:
-        _PV_ENV_SKIPPED.add(why)
-        warnings.warn(f"{PV_ENV}={want}: not for this forward ({why}); it runs the PV kernel")
-    return "kernel"
+    kernel (the fallback for every other forward: channels-first inputs, the TF32 path's float32 output, no
+    Hopper)."""
+    return "gluon" if _pv_unmet("gluon", q, v, fused, cl, od) is None else "kernel"
 
 
 def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, *,
-                    chunk: Optional[int] = None, score_dtype: Optional[torch.dtype] = None,
-                    fused: Optional[bool] = None, split: Optional[int] = None,
+                    chunk: Optional[int] = None, fused: Optional[bool] = None, split: Optional[int] = None,
                     out_dtype: Optional[torch.dtype] = None, pv: Optional[str] = None):
     """Forward: ``(q (B,C,V), k (B,C,V), v (B,Cv,V), scale) -> (out (B,Cv,V) in q.dtype, lse (B,V) float32)``.
 
     ``chunk`` forces the query rows per chunk (rounded up to a multiple of ``PAD``, on the fused path to packed
-    rows in multiples of ``ROW_BLOCK``, see :func:`forward_rows`; tests use it to run several chunks). ``score_dtype`` is the dtype of the score block of the GEMM path: float32 (default; float64 for
-    float64 inputs) or the input dtype, which halves the score traffic but rounds the logits to the input precision
-    before the exponential, as plain PyTorch does. ``fused`` (default :func:`fused_scores`): per chunk one Triton
+    rows in multiples of ``ROW_BLOCK``, see :func:`forward_rows`; tests use it to run several chunks). ``fused`` (default :func:`fused_scores`): per chunk one Triton
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
     out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
     ``split`` forces the PV step's key-range splits per chunk (default :func:`pv_split`, or :func:`._pv_gluon.plan`
     for ``pv="gluon"``; 1 on the CPU; tests).
     ``out_dtype`` (default q's): the output's dtype, written from the float32 accumulation without passing through
     q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
-    ``"kernel"``: :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gemm"``
-    rescales P' into P in place (:func:`_pv_normalise`, a memory-bound pass) and multiplies with cuBLAS
-    (:func:`pv_gemm` per batch element of the chunk, keys V read in place, rows written straight into out);
-    ``"gluon"`` runs :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half
-    dtypes, Cv a multiple of 128). Both need channels-last inputs and out in q's dtype; a request that cannot be
-    met raises ValueError. ``None``: :func:`default_pv` (Gluon where it can run, else the kernel, or the step
-    ``ANIFORMER_KERNELS_PV`` names where it can run).
+    ``"kernel"``: :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gluon"`` runs
+    :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half dtypes, Cv a
+    multiple of 128, channels-last inputs and out in q's dtype; a request that cannot be met raises ValueError).
+    ``None``: :func:`default_pv` (Gluon where it can run, else the kernel).
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
     channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
@@ -1144,14 +1034,14 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
-    sd = _score_dtype(q.dtype, score_dtype)
+    sd = _acc_dtype(q.dtype)
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
     cl = all(channels_last(t) for t in (q, k, v))
     od = out_dtype or q.dtype
     if pv is None:
         pv = default_pv(q, v, fused, cl, od)
     if pv not in PV_STEPS:
-        raise ValueError(f"pv must be 'kernel', 'gemm' or 'gluon', got {pv!r}")
+        raise ValueError(f"pv must be 'kernel' or 'gluon', got {pv!r}")
     why = _pv_unmet(pv, q, v, fused, cl, od)
     if why is not None:
         raise ValueError(why)
@@ -1163,7 +1053,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     if fused:
         _fused_forward(q, k, v, out, lse, scale, cl, chunk, split, pv)
         return out, lse
-    g, n = plan(B, C, Cv, V, q.dtype, False, sd, chunk)
+    g, n = plan(B, C, Cv, V, q.dtype, False, chunk)
     rows_t, block, one_pass, warps = _fwd_tiles(Vp)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P of one chunk, reused
     # Buffers are freed (del) as soon as they are dead: the caching allocator's peak is what workspace_bytes bounds.
@@ -1212,7 +1102,7 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     """The fused forward into ``out`` (B, Cv, V) and ``lse`` (B, V): per chunk of packed rows
     (:func:`forward_rows`, :func:`forward_chunks`) :func:`_scores_fwd` writes P' and its tile statistics and
     :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse, or with
-    ``pv="gemm"`` :func:`_pv_normalise` and cuBLAS do, or with ``pv="gluon"`` :mod:`._pv_gluon`'s kernel (see
+    ``pv="gluon"`` :mod:`._pv_gluon`'s kernel (see
     :func:`chunked_forward`). Channels-last inputs are read in place as one group of the whole batch; otherwise
     each group's zero-padded channels-first copies."""
     B, C, V = q.shape
@@ -1240,11 +1130,6 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
             _scores_fwd[_grid_2d(rows, nt, 1, "BLOCK_M", "KEY_TILES")](
                 qg, kg, p, mt, lt, V, Vp, Vk, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
                 float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, CL=cl, TMA_OK=tma)
-            if pv == "gemm":     # channels-last (checked by the caller): out rows are (V, Cv) rows of memory
-                pv_normalise(p, mt, lt, lb, V, f0, R)
-                for b, r0, r1, i0 in _chunk_elements(f0, rows, R, V):
-                    pv_gemm(p[r0:r1], vg[b].t(), ob[b].t()[i0:i0 + r1 - r0])
-                continue
             if pv == "gluon":    # channels-last, Hopper, TMA-ready (checked by the caller)
                 config, sp = _pv_gluon.plan(rows, Cv, sms)
                 sp = split or sp
@@ -1278,12 +1163,12 @@ def _rows(x: torch.Tensor, b0: int, b1: int, i0: int, rows: int) -> torch.Tensor
 
 def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                      out: torch.Tensor, lse: torch.Tensor, scale: float, *, chunk: Optional[int] = None,
-                     score_dtype: Optional[torch.dtype] = None, fused: Optional[bool] = None,
-                     grad_dtype: Optional[torch.dtype] = None, delta: Optional[torch.Tensor] = None):
+                     fused: Optional[bool] = None, grad_dtype: Optional[torch.dtype] = None,
+                     delta: Optional[torch.Tensor] = None):
     """Backward: ``(grad_out, q, k, v, out, lse, scale) -> (dq, dk, dv)`` in the inputs' dtypes (``grad_dtype``:
     in that dtype instead, written from the float32 accumulation, as ``out_dtype`` in :func:`chunked_forward`).
 
-    ``chunk`` and ``score_dtype`` (here: the dtype of S and dP; GEMM path only) as in :func:`chunked_forward`.
+    ``chunk`` as in :func:`chunked_forward`.
     ``fused`` (default :func:`fused_scores`): S, dP, P and dS of a chunk in one Triton kernel instead of two GEMMs
     and an elementwise kernel. With a single chunk per batch element dk and dv are one GEMM each; with several they
     accumulate in float32 inside the GEMMs.
@@ -1297,9 +1182,9 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = _round_up(V, PAD)
-    sd = _score_dtype(q.dtype, score_dtype)
+    sd = _acc_dtype(q.dtype)
     fused = fused_scores(q.dtype, q.device) if fused is None else fused
-    g, n = plan(B, C, Cv, V, q.dtype, True, sd, chunk, fused)
+    g, n = plan(B, C, Cv, V, q.dtype, True, chunk, fused)
     acc = _acc_dtype(q.dtype)
     dev = q.device
     # With q, k, v channels-last (the forward ran in place) a gradient in another layout is copied channels-last per
