@@ -25,7 +25,10 @@ from torch.utils._pytree import tree_leaves
 
 import aniformer_kernels  # noqa: F401  (registers the reference op)
 from aniformer_kernels.reference import attention as ref
-from aniformer_kernels.triton import _chunked, _pv_gluon
+from aniformer_kernels.triton import _chunked, _pv_gluon, heuristics
+from aniformer_kernels.triton.heuristics import GLUON_PV_CONFIGS, tile_config
+from aniformer_kernels.triton import _chunked_bwd_kernels as bwd_kernels
+from aniformer_kernels.triton import _chunked_fwd_kernels as fwd_kernels
 from torch_flags import matmul_tf32
 
 CUDA = torch.cuda.is_available()
@@ -119,17 +122,17 @@ def test_fused_score_kernels(B, C, Cv, V, chunk, dtype):
 
 
 def test_fused_scores_rule():
-    assert _chunked.fused_scores(torch.bfloat16, torch.device("cuda"))
-    assert _chunked.fused_scores(torch.float16, torch.device("cuda"))
+    assert heuristics.fused_scores(torch.bfloat16, torch.device("cuda"))
+    assert heuristics.fused_scores(torch.float16, torch.device("cuda"))
     for tf32 in (False, True):    # TF32 measured slower fused (41 vs 154 TFLOP/s): the GEMM path either way
         with matmul_tf32(tf32):
-            assert not _chunked.fused_scores(torch.float32, torch.device("cuda"))
-    assert not _chunked.fused_scores(torch.bfloat16, torch.device("cpu"))
+            assert not heuristics.fused_scores(torch.float32, torch.device("cuda"))
+    assert not heuristics.fused_scores(torch.bfloat16, torch.device("cpu"))
     # Its chunks are over twice as tall for the same workspace (S and dP never stored; equal chunks round it).
-    assert _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True, fused=True)[1] >= \
-        2 * _chunked.plan(6, 1024, 1024, 6890, torch.bfloat16, True)[1]
-    assert _chunked.forward_rows(6, 512, 512, 6890, torch.bfloat16)[1] >= \
-        2 * _chunked.plan(6, 512, 512, 6890, torch.bfloat16)[1]
+    assert heuristics.plan(6, 1024, 1024, 6890, torch.bfloat16, True, fused=True)[1] >= \
+        2 * heuristics.plan(6, 1024, 1024, 6890, torch.bfloat16, True)[1]
+    assert heuristics.forward_rows(6, 512, 512, 6890, torch.bfloat16)[1] >= \
+        2 * heuristics.plan(6, 512, 512, 6890, torch.bfloat16)[1]
 
 
 def test_forward_chunks_tile_the_packed_rows_in_whole_waves():
@@ -140,8 +143,8 @@ def test_forward_chunks_tile_the_packed_rows_in_whole_waves():
     three chunks of two whole elements, as the element groups before. The CPU (sms = 0) and forced chunks: n rows
     each."""
     def chunks(B, C, V, cl=True, sms=132):
-        g, n = _chunked.forward_rows(B, C, C, V, torch.bfloat16, channels_last=cl)
-        return g, n, _chunked.forward_chunks(g * _chunked._round_up(V, 128), n, C, sms)
+        g, n = heuristics.forward_rows(B, C, C, V, torch.bfloat16, channels_last=cl)
+        return g, n, heuristics.forward_chunks(g * heuristics.round_up(V, 128), n, C, sms)
     g, n, ch = chunks(6, 1024, 6890)
     assert (g, n) == (6, 36 * 128) and [r for _, r in ch] == [33 * 128] * 9 + [27 * 128]
     assert [r for _, r in chunks(6, 512, 6890)[2]] == [33 * 128] * 9 + [27 * 128]
@@ -153,7 +156,7 @@ def test_forward_chunks_tile_the_packed_rows_in_whole_waves():
     assert [r for _, r in chunks(6, 1024, 6890, sms=0)[2]] == [36 * 128] * 9
     for total, n, cv, sms in [(128, 128, 16, 0), (6 * 6912, 4608, 1024, 132), (3 * 256, 384, 48, 132),
                               (5 * 128, 1 << 20, 512, 108), (7 * 384, 256, 64, 0)]:
-        ch = _chunked.forward_chunks(total, n, cv, sms)
+        ch = heuristics.forward_chunks(total, n, cv, sms)
         assert [f for f, _ in ch] == [sum(r for _, r in ch[:i]) for i in range(len(ch))]
         assert sum(r for _, r in ch) == total and all(r % 128 == 0 and r <= n for _, r in ch), (total, n, ch)
 
@@ -165,20 +168,20 @@ def test_forward_chunks_never_cost_more_waves_than_element_chunks():
     rb = 128
 
     def waves(chunks, cv, sms):
-        return sum(-(-r * cv // (_chunked.PV_WAVE_ELEMENTS * sms)) for _, r in chunks)
+        return sum(-(-r * cv // (heuristics.PV_WAVE_ELEMENTS * sms)) for _, r in chunks)
     for sms in (108, 132):
         for C in (512, 1024):
             for B in (1, 2, 6):
                 for V in [*range(1, 30000, 997), 3889, 6890, 27554]:
-                    g, n = _chunked.forward_rows(B, C, C, V, torch.bfloat16, channels_last=True)
-                    R = _chunked._round_up(V, rb)
+                    g, n = heuristics.forward_rows(B, C, C, V, torch.bfloat16, channels_last=True)
+                    R = heuristics.round_up(V, rb)
                     if n >= R:       # groups of k whole elements
                         k = n // R
                         old = [(e, min(k * R, B * R - e)) for e in range(0, B * R, k * R)]
                     else:            # equal whole-block chunks within each element
                         step = -(-(R // rb) // -(-R // n)) * rb
                         old = [(e + f, min(step, R - f)) for e in range(0, B * R, R) for f in range(0, R, step)]
-                    new = _chunked.forward_chunks(B * R, n, C, sms)
+                    new = heuristics.forward_chunks(B * R, n, C, sms)
                     assert (waves(new, C, sms), len(new)) <= (waves(old, C, sms), len(old)), (sms, C, B, V)
 
 
@@ -209,7 +212,7 @@ def test_row_lse_unrolled_loads_give_the_same_bits(layout, monkeypatch):
     args = (q, k, v) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)[:3]
     got = {}
     for tiles in (16, 4):
-        monkeypatch.setattr(_chunked, "LSE_TILES", triton.language.constexpr(tiles))
+        monkeypatch.setattr(fwd_kernels, "LSE_TILES", triton.language.constexpr(tiles))
         with _poisoned():
             got[tiles] = _chunked.chunked_forward(*args, 1.0, fused=True, chunk=384)
     assert all(torch.equal(a, b) for a, b in zip(got[16], got[4]))
@@ -259,24 +262,24 @@ def test_pv_gluon_rejects_what_it_cannot_run():
 
 
 def test_default_pv_is_gluon_where_it_can_run(monkeypatch):
-    """The forward runs the Gluon PV step where _pv_gluon.supported and the fused channels-last path allow it,
+    """The forward runs the Gluon PV step where heuristics.gluon_pv_supported and the fused channels-last path allow it,
     else the PV kernel, silently (no Hopper here, channels-first inputs, a float32 output)."""
     q, k, v, _ = _inputs(2, 16, 16, 37)
     cq, ck, cv = _channels_last(q, k, v, q, "transposed")[:3]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert _chunked.default_pv(cq, cv, True, True, cq.dtype) == "kernel"        # CPU tensors: not Hopper
-        monkeypatch.setattr(_pv_gluon, "supported", lambda q, v, p=None: (True, ""))
-        assert _chunked.default_pv(cq, cv, True, True, cq.dtype) == "gluon"
-        assert _chunked.default_pv(cq, cv, False, True, cq.dtype) == "kernel"       # the GEMM path
-        assert _chunked.default_pv(q, v, True, False, q.dtype) == "kernel"          # channels-first
-        assert _chunked.default_pv(cq, cv, True, True, torch.float64) == "kernel"   # another output dtype
+        assert heuristics.default_pv(cq, cv, True, True, cq.dtype) == "kernel"        # CPU tensors: not Hopper
+        monkeypatch.setattr(heuristics, "gluon_pv_supported", lambda q, v, p=None: (True, ""))
+        assert heuristics.default_pv(cq, cv, True, True, cq.dtype) == "gluon"
+        assert heuristics.default_pv(cq, cv, False, True, cq.dtype) == "kernel"       # the GEMM path
+        assert heuristics.default_pv(q, v, True, False, q.dtype) == "kernel"          # channels-first
+        assert heuristics.default_pv(cq, cv, True, True, torch.float64) == "kernel"   # another output dtype
 
 
 def test_two_pass_softmax(monkeypatch):
     """Rows longer than ONE_PASS_MAX take the online two-pass softmax (forced here at a small V)."""
-    monkeypatch.setattr(_chunked, "ONE_PASS_MAX", 64)
-    monkeypatch.setattr(_chunked, "TWO_PASS_BLOCK", 64)
+    monkeypatch.setattr(heuristics, "ONE_PASS_MAX", 64)
+    monkeypatch.setattr(heuristics, "TWO_PASS_BLOCK", 64)
     q, k, v, grad = _inputs(2, 16, 16, 150, logit_std=5.0)
     with _poisoned():
         got = _chunked.chunked_forward(q, k, v, 1.0, chunk=64)
@@ -328,11 +331,11 @@ def test_plan_respects_workspace():
     for B, C, Cv, V in [(6, 1024, 1024, 6890), (6, 512, 512, 27554), (6, 1024, 1024, 3889), (2, 256, 256, 10**5)]:
         for dtype in (torch.bfloat16, torch.float32):
             for backward in (False, True):
-                g, n = _chunked.plan(B, C, Cv, V, dtype, backward)
-                Vp = -(-V // _chunked.PAD) * _chunked.PAD
-                assert n % _chunked.PAD == 0 and 1 <= g <= B and n <= Vp
-                per_row = _chunked._per_row_bytes(Vp, C, Cv, dtype, backward)
-                assert g * n * per_row <= max(_chunked.WORKSPACE_BYTES, _chunked.PAD * per_row)
+                g, n = heuristics.plan(B, C, Cv, V, dtype, backward)
+                Vp = -(-V // heuristics.PAD) * heuristics.PAD
+                assert n % heuristics.PAD == 0 and 1 <= g <= B and n <= Vp
+                per_row = heuristics.per_row_bytes(Vp, C, Cv, dtype, backward)
+                assert g * n * per_row <= max(heuristics.WORKSPACE_BYTES, heuristics.PAD * per_row)
                 assert g == 1 or n == Vp
 
 
@@ -392,11 +395,11 @@ def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused, cl):
         with _LiveBytes((q, k, v)) as m:
             out, lse = _chunked.chunked_forward(q, k, v, 1.0, chunk=chunk, fused=fused, split=split, pv=pv)
         outputs = out.numel() * out.element_size() + lse.numel() * 4
-        assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, False, **ws), (split, pv)
+        assert 0 < m.peak - outputs <= heuristics.workspace_bytes(B, C, Cv, V, q.dtype, False, **ws), (split, pv)
     with _LiveBytes((q, k, v, grad, out, lse)) as m:
         grads = _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0, chunk=chunk, fused=fused)
     outputs = sum(t.numel() * t.element_size() for t in grads)
-    assert 0 < m.peak - outputs <= _chunked.workspace_bytes(B, C, Cv, V, q.dtype, True, **ws)
+    assert 0 < m.peak - outputs <= heuristics.workspace_bytes(B, C, Cv, V, q.dtype, True, **ws)
 
 
 def _channels_last(q, k, v, grad, layout):
@@ -582,10 +585,10 @@ def _force_tma_scores(monkeypatch):
     """The fused score kernels (forward and backward) forced to one TMA config each: small tiles under the
     interpreter, Hopper-sized ones on a GPU."""
     stages, m = (2, 64) if CUDA else (1, 32)
-    monkeypatch.setattr(_chunked._scores_fwd, "configs",
-                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16, KEY_TILES=1, TMA=True)])
-    monkeypatch.setattr(_chunked._scores_bwd, "configs",
-                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True)])
+    monkeypatch.setattr(fwd_kernels._scores_fwd, "configs",
+                        [tile_config(4, stages, BLOCK_M=m, BLOCK_C=16, KEY_TILES=1, TMA=True)])
+    monkeypatch.setattr(bwd_kernels._scores_bwd, "configs",
+                        [tile_config(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=16, TMA=True)])
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
@@ -598,8 +601,8 @@ def test_scores_bwd_forced_config(dtype, cl, monkeypatch):
     # float32 on a GPU: the float32 config's tiles (128 x 128 x 64 four-byte tiles in three stages would take
     # ~192 KB of shared memory before the P tile's layout conversion, past the H100's 227 KB).
     stages, m, c = ((3, 128, 64) if dtype != torch.float32 else (2, 64, 32)) if CUDA else (1, 32, 16)
-    monkeypatch.setattr(_chunked._scores_bwd, "configs",
-                        [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=c, TMA=False)])
+    monkeypatch.setattr(bwd_kernels._scores_bwd, "configs",
+                        [tile_config(4, stages, BLOCK_M=m, BLOCK_N=m, BLOCK_C=c, TMA=False)])
     q, k, v, grad = _inputs(2, 32, 48, 300, dtype=dtype, logit_std=3.0, seed=11)
     args = _channels_last(q, k, v, grad, "transposed") if cl else (q, k, v, grad)
     got = _run(*args, 0.7, fused=True, chunk=128)
@@ -619,7 +622,7 @@ def test_fused_tma_kernels(B, C, Cv, V, chunk, cl, dtype, monkeypatch):
     would show here."""
     _force_tma_scores(monkeypatch)
     stages, m = (2, 64) if CUDA else (1, 32)
-    monkeypatch.setattr(_chunked._pv_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_CV=m, BLOCK_K=64,
+    monkeypatch.setattr(fwd_kernels._pv_fwd, "configs", [tile_config(4, stages, BLOCK_M=m, BLOCK_CV=m, BLOCK_K=64,
                                                                      SCALE_P=True, P_IN_A=True, TMA=True)])
     q, k, v, grad = _inputs(B, C, Cv, V, dtype=dtype, logit_std=3.0, seed=7)
     args = _channels_last(q, k, v, grad, "transposed") if cl else (q, k, v, grad)
@@ -646,7 +649,7 @@ def test_scores_fwd_two_key_tiles(B, V, chunk, layout, dtype, tma, monkeypatch):
     args = (_channels_last(q, k, v, grad, "transposed") if layout == "transposed" else (q, k, v, grad))[:3]
     got = {}
     for tiles in (1, 2):
-        monkeypatch.setattr(_chunked._scores_fwd, "configs", [_chunked._cfg(4, stages, BLOCK_M=m, BLOCK_C=16,
+        monkeypatch.setattr(fwd_kernels._scores_fwd, "configs", [tile_config(4, stages, BLOCK_M=m, BLOCK_C=16,
                                                                             KEY_TILES=tiles, TMA=tma)])
         with _poisoned():
             got[tiles] = _chunked.chunked_forward(*args, 0.7, chunk=chunk, fused=True)
@@ -658,7 +661,7 @@ def test_scores_fwd_two_key_tiles(B, V, chunk, layout, dtype, tma, monkeypatch):
         _close(a, c, tol)
 
 
-#: The PV kernel's three ways to form v P^T, P_IN_A also with TMA loads (see _chunked._pv_fwd); the autotuner picks
+#: The PV kernel's three ways to form v P^T, P_IN_A also with TMA loads (see fwd_kernels._pv_fwd); the autotuner picks
 #: one per shape on a GPU.
 PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False, TMA=False),
                "scale-acc": dict(SCALE_P=False, P_IN_A=False, TMA=False),
@@ -682,10 +685,10 @@ def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     if CUDA:
         blocks = dict(BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128) if dtype == torch.float32 else \
             dict(BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64)
-        cfg = _chunked._cfg(4, 2, **{**blocks, **PV_VARIANTS[variant]})
+        cfg = tile_config(4, 2, **{**blocks, **PV_VARIANTS[variant]})
     else:
-        cfg = _chunked._cfg(4, 1, **{**dict(BLOCK_M=32, BLOCK_CV=32, BLOCK_K=64), **PV_VARIANTS[variant]})
-    monkeypatch.setattr(_chunked._pv_fwd, "configs", [cfg])
+        cfg = tile_config(4, 1, **{**dict(BLOCK_M=32, BLOCK_CV=32, BLOCK_K=64), **PV_VARIANTS[variant]})
+    monkeypatch.setattr(fwd_kernels._pv_fwd, "configs", [cfg])
     if cfg.kwargs["TMA"]:   # the whole forward through tensor descriptors: the score kernel's q and k tiles too
         _force_tma_scores(monkeypatch)
     B, C, Cv, V = 2, 32, 48, 300
@@ -704,43 +707,43 @@ def test_pv_split_fills_the_gpu_only_where_chunks_are_short():
     (C = 1,024) and 36 (C = 512) output blocks: split 3 (216 and 108 programs, 82 % of one and two waves, against
     55 % and 27 % unsplit); at V = 6,890 (3,456 rows) none: C = 1,024 has 216 blocks, and C = 512's 108 fill 82 %
     of the SMs at every split; a group of whole V = 3,889 elements none. The partials stay within PV_SPLIT_BYTES."""
-    assert _chunked.pv_split(1152, 1024, 1, 132) == 3
-    assert _chunked.pv_split(1152, 512, 1, 132) == 3
-    assert _chunked.pv_split(1058, 1024, 1, 132) == 3
-    assert _chunked.pv_split(3456, 1024, 1, 132) == 1
-    assert _chunked.pv_split(3456, 512, 1, 132) == 1
-    assert _chunked.pv_split(3904, 1024, 2, 132) == 1
-    assert _chunked.pv_split(64, 16, 1, 132) == 4                 # one block: as many splits as allowed
+    assert heuristics.pv_split(1152, 1024, 1, 132) == 3
+    assert heuristics.pv_split(1152, 512, 1, 132) == 3
+    assert heuristics.pv_split(1058, 1024, 1, 132) == 3
+    assert heuristics.pv_split(3456, 1024, 1, 132) == 1
+    assert heuristics.pv_split(3456, 512, 1, 132) == 1
+    assert heuristics.pv_split(3904, 1024, 2, 132) == 1
+    assert heuristics.pv_split(64, 16, 1, 132) == 4                 # one block: as many splits as allowed
     for rows, cv in ((1152, 1024), (64, 4096), (4096, 1024), (8192, 64)):
-        s = _chunked.pv_split(rows, cv, 1, 132)
-        assert s == 1 or s * rows * cv * 4 <= _chunked.PV_SPLIT_BYTES, (rows, cv, s)
-    assert _chunked.pv_split(4096, 1024, 1, 132) == 1           # 128 blocks: 97 %, as much as 2 splits fill
+        s = heuristics.pv_split(rows, cv, 1, 132)
+        assert s == 1 or s * rows * cv * 4 <= heuristics.PV_SPLIT_BYTES, (rows, cv, s)
+    assert heuristics.pv_split(4096, 1024, 1, 132) == 1           # 128 blocks: 97 %, as much as 2 splits fill
 
 
 def test_gluon_plan_fills_the_gpu_with_the_widest_tile():
-    """_pv_gluon.plan at AniFormer's chunks on 132 SMs (B·T = 6): at V = 6,890 (3,456- and 4,224-row chunks) the
+    """gluon_pv_plan at AniFormer's chunks on 132 SMs (B·T = 6): at V = 6,890 (3,456- and 4,224-row chunks) the
     256-channel config unsplit at C = 1,024 (108 and 132 programs) and split in two at C = 512 (108 and 132, as
     many as the 128-channel one unsplit: on that tie the wider tile, which measured faster; its 4,224-row split
     holds 17.3 MB of partials, within PV_SPLIT_BYTES); at V = 27,554 (1,152 rows) three key-range splits of the
     wide config at C = 1,024 (108 programs, against 72 with the narrow one unsplit) and of the narrow one at
     C = 512 (108 against 72 for the wide one split in four). No plan fills less of the GPU than any config
     unsplit, and a config's BLOCK_CV always divides Cv."""
-    wide, narrow = _pv_gluon.CONFIGS
+    wide, narrow = GLUON_PV_CONFIGS
     assert wide[2] == 256 and narrow[2] == 128
-    assert _pv_gluon.plan(3456, 1024, 132) == (wide, 1)
-    assert _pv_gluon.plan(4224, 1024, 132) == (wide, 1)
-    assert _pv_gluon.plan(3456, 512, 132) == (wide, 2)       # ties with the narrow one unsplit: the wider wins
-    assert _pv_gluon.plan(4224, 512, 132) == (wide, 2)
-    assert _pv_gluon.plan(1152, 1024, 132) == (wide, 3)
-    assert _pv_gluon.plan(1152, 512, 132) == (narrow, 3)
-    assert _pv_gluon.plan(512, 384, 132)[0] == narrow        # 384 channels: only the 128-channel tile divides
+    assert heuristics.gluon_pv_plan(3456, 1024, 132) == (wide, 1)
+    assert heuristics.gluon_pv_plan(4224, 1024, 132) == (wide, 1)
+    assert heuristics.gluon_pv_plan(3456, 512, 132) == (wide, 2)    # ties with the narrow one unsplit: the wider wins
+    assert heuristics.gluon_pv_plan(4224, 512, 132) == (wide, 2)
+    assert heuristics.gluon_pv_plan(1152, 1024, 132) == (wide, 3)
+    assert heuristics.gluon_pv_plan(1152, 512, 132) == (narrow, 3)
+    assert heuristics.gluon_pv_plan(512, 384, 132)[0] == narrow        # 384 channels: only the 128-channel tile divides
     for rows in (128, 1152, 3456, 4224, 6912):
         for cv in (128, 256, 512, 1024):
-            config, split = _pv_gluon.plan(rows, cv, 132)
+            config, split = heuristics.gluon_pv_plan(rows, cv, 132)
             assert cv % config[2] == 0
-            fill = _chunked.wave_fill(-(-rows // config[0]) * (cv // config[2]) * split, 132)
-            assert all(fill >= _chunked.wave_fill(-(-rows // c[0]) * (cv // c[2]), 132)
-                       for c in _pv_gluon.CONFIGS if cv % c[2] == 0), (rows, cv)
+            fill = heuristics.wave_fill(-(-rows // config[0]) * (cv // config[2]) * split, 132)
+            assert all(fill >= heuristics.wave_fill(-(-rows // c[0]) * (cv // c[2]), 132)
+                       for c in GLUON_PV_CONFIGS if cv % c[2] == 0), (rows, cv)
 
 
 @pytest.mark.skipif(_pv_gluon.gluon is None, reason="this triton has no Gluon for Hopper")
@@ -750,19 +753,19 @@ def test_gluon_launch_covers_every_tile_once(nt, split):
     s * per .. min(nt, (s + 1) * per), which together are each tile exactly once (splits past the end sum none and
     store zero partials), and UNROLL divides every split's step count (the kernel's loop has no remainder: a step
     past its split's end would wait for a load never issued)."""
-    config = _pv_gluon.CONFIGS[0]
-    rows, vp, V, cv = 256, nt * _chunked.STAT_TILE, nt * _chunked.STAT_TILE - 5, 256
+    config = GLUON_PV_CONFIGS[0]
+    rows, vp, V, cv = 256, nt * heuristics.STAT_TILE, nt * heuristics.STAT_TILE - 5, 256
     vg = torch.empty(1, V, cv, dtype=torch.bfloat16).transpose(1, 2)
     p = torch.empty(rows, vp, dtype=torch.bfloat16)
     mt = torch.empty(rows, nt)
     lse = torch.empty(1, V)
-    grid, args, kwargs = _pv_gluon.launch_args(vg, p, mt, mt, vg, lse, lse, V, 0, _chunked._round_up(V, 128),
+    grid, args, kwargs = _pv_gluon.launch_args(vg, p, mt, mt, vg, lse, lse, V, 0, heuristics.round_up(V, 128),
                                                config, split)
     assert grid == (cv // config[2], rows // config[0], split)
     per = dict(zip(_pv_gluon._pv_fwd_gluon.arg_names, args))["per"]
     covered = [t for s in range(split) for t in range(s * per, min(nt, (s + 1) * per))]
     assert covered == list(range(nt))
-    steps = _chunked.STAT_TILE // config[1]
+    steps = heuristics.STAT_TILE // config[1]
     for s in range(split):
         assert max(0, min(per, nt - s * per)) * steps % kwargs["UNROLL"] == 0
     assert kwargs["SPLIT"] == split and kwargs["UNROLL"] in (2, 4)
@@ -818,8 +821,8 @@ def test_gpu_pv_gluon_error_within_twice_plain(C, V, logit_std, dtype, layout):
     written."""
     q, k, v, grad = _inputs(3, C, C, V, dtype=dtype, device="cuda", logit_std=logit_std, seed=C + V)
     args = _channels_last(q, k, v, grad, layout)[:3]
-    if not _pv_gluon.supported(args[0], args[2])[0]:
-        pytest.skip(f"pv='gluon': {_pv_gluon.supported(args[0], args[2])[1]}")
+    if not heuristics.gluon_pv_supported(args[0], args[2])[0]:
+        pytest.skip(f"pv='gluon': {heuristics.gluon_pv_supported(args[0], args[2])[1]}")
     with _poisoned():
         got = _chunked.chunked_forward(*args, 1.0, fused=True, pv="gluon")
     want = _ref64(q, k, v, grad, 1.0)
@@ -832,7 +835,7 @@ def test_gpu_pv_gluon_error_within_twice_plain(C, V, logit_std, dtype, layout):
 @pytest.mark.gpu
 @pytest.mark.parametrize("V", [37, 3889])
 @pytest.mark.parametrize("split", [1, 3])
-@pytest.mark.parametrize("config", range(len(_pv_gluon.CONFIGS)), ids=lambda i: f"cv{_pv_gluon.CONFIGS[i][2]}")
+@pytest.mark.parametrize("config", range(len(GLUON_PV_CONFIGS)), ids=lambda i: f"cv{GLUON_PV_CONFIGS[i][2]}")
 def test_gpu_pv_gluon_each_config_and_split(config, split, V, monkeypatch):
     """Each of the Gluon PV kernel's configs, unsplit and with its key range split in three (float32 partials,
     then _pv_reduce; at V = 37 two of the splits sum no tiles), forced on a chunked forward at C = 512, B = 3
@@ -840,9 +843,9 @@ def test_gpu_pv_gluon_each_config_and_split(config, split, V, monkeypatch):
     of the poisoned outputs written."""
     q, k, v, grad = _inputs(3, 512, 512, V, dtype=torch.bfloat16, device="cuda", logit_std=100.0, seed=V + split)
     args = _channels_last(q, k, v, grad, "transposed")[:3]
-    if not _pv_gluon.supported(args[0], args[2])[0]:
-        pytest.skip(f"pv='gluon': {_pv_gluon.supported(args[0], args[2])[1]}")
-    monkeypatch.setattr(_pv_gluon, "CONFIGS", (_pv_gluon.CONFIGS[config],))
+    if not heuristics.gluon_pv_supported(args[0], args[2])[0]:
+        pytest.skip(f"pv='gluon': {heuristics.gluon_pv_supported(args[0], args[2])[1]}")
+    monkeypatch.setattr(heuristics, "GLUON_PV_CONFIGS", (GLUON_PV_CONFIGS[config],))
     with _poisoned():
         got = _chunked.chunked_forward(*args, 1.0, fused=True, pv="gluon", split=split)
     want = _ref64(q, k, v, grad, 1.0)
@@ -885,7 +888,8 @@ def test_gpu_fused_forward_c256(layout):
 
 
 #: The fused kernels whose autotuner picks per shape; each list's last config is the float32 one.
-_FUSED_KERNELS = {"scores_fwd": _chunked._scores_fwd, "pv_fwd": _chunked._pv_fwd, "scores_bwd": _chunked._scores_bwd}
+_FUSED_KERNELS = {"scores_fwd": fwd_kernels._scores_fwd, "pv_fwd": fwd_kernels._pv_fwd,
+                  "scores_bwd": bwd_kernels._scores_bwd}
 _HALF_CONFIGS = [(name, c) for name, kernel in _FUSED_KERNELS.items() for c in kernel.configs[:-1]]
 
 
@@ -912,7 +916,7 @@ def test_gpu_fused_config_under_load(case, monkeypatch):
     name, config = case
     if not CUDA:
         pytest.skip("needs CUDA")
-    if config.kwargs["TMA"] and not _chunked._has_tma(None):
+    if config.kwargs["TMA"] and not heuristics.has_tma(None):
         pytest.skip("a TMA config (sm_90+)")
     monkeypatch.setattr(_FUSED_KERNELS[name], "configs", [config])
     q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
@@ -958,7 +962,7 @@ def test_gpu_memory_bound_long_sequence(backward, cl):
         res = _chunked.chunked_forward(q, k, v, 1.0)
     torch.cuda.synchronize()
     extra = torch.cuda.max_memory_allocated() - base - outputs_bytes
-    bound = _chunked.workspace_bytes(B, C, C, V, q.dtype, backward, fused=_chunked.fused_scores(q.dtype, q.device),
+    bound = heuristics.workspace_bytes(B, C, C, V, q.dtype, backward, fused=heuristics.fused_scores(q.dtype, q.device),
                                      channels_last=cl)
     assert all(torch.isfinite(t).all() for t in res)
     assert extra <= bound + 8 * 2**20, (extra, bound)

@@ -13,8 +13,7 @@ import pytest
 import torch
 
 import aniformer_kernels as ak
-from aniformer_kernels.triton import _chunked, _scaled_half
-from aniformer_kernels.triton import attention as tri_attn
+from aniformer_kernels.triton import _chunked, _scaled_half, heuristics
 from test_attention_chunked import NAMES, _channels_last, _inputs, _poisoned, _ref64
 from torch_flags import matmul_tf32
 
@@ -165,13 +164,13 @@ def test_forward_algorithm_tf32_rule():
     CPU always the chunked GEMMs."""
     cuda, cpu = torch.device("cuda"), torch.device("cpu")
     with matmul_tf32(False):
-        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "chunked"
+        assert heuristics.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "chunked"
     with matmul_tf32(True):
-        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "scaled-half"
-        assert tri_attn.forward_algorithm(256, 256, 6890, torch.float32, cuda) == "scaled-half"
-        assert tri_attn.forward_algorithm(1024, 256, 6890, torch.float32, cuda) == "scaled-half"
-        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.float32, cpu) == "chunked"
-        assert tri_attn.forward_algorithm(1024, 1024, 6890, torch.bfloat16, cuda) == "chunked"
+        assert heuristics.forward_algorithm(1024, 1024, 6890, torch.float32, cuda) == "scaled-half"
+        assert heuristics.forward_algorithm(256, 256, 6890, torch.float32, cuda) == "scaled-half"
+        assert heuristics.forward_algorithm(1024, 256, 6890, torch.float32, cuda) == "scaled-half"
+        assert heuristics.forward_algorithm(1024, 1024, 6890, torch.float32, cpu) == "chunked"
+        assert heuristics.forward_algorithm(1024, 1024, 6890, torch.bfloat16, cuda) == "chunked"
 
 
 @pytest.mark.gpu
@@ -188,7 +187,7 @@ def test_gpu_op_tf32_within_2x_of_cublas_tf32(C, layout, logit_std):
     q, k, v, grad = _inputs(2, C, C, 6890, device="cuda", logit_std=logit_std, seed=C)
     args = (q, k, v, grad) if layout == "channels-first" else _channels_last(q, k, v, grad, layout)
     with matmul_tf32(True):
-        assert tri_attn.forward_algorithm(C, C, 6890, torch.float32, q.device) == "scaled-half"
+        assert heuristics.forward_algorithm(C, C, 6890, torch.float32, q.device) == "scaled-half"
         leaves = [t.clone().requires_grad_() for t in args[:3]]
         out = ak.vertex_attention(*leaves, backend="triton")
         grads = torch.autograd.grad(out, leaves, args[3])

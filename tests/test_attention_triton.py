@@ -13,7 +13,7 @@ import torch
 
 import aniformer_kernels as ak
 from aniformer_kernels.reference import attention as ref
-from aniformer_kernels.triton import _chunked, _flash
+from aniformer_kernels.triton import _chunked, _flash, heuristics
 from aniformer_kernels.triton import attention as tri_attn
 from torch_flags import matmul_tf32
 
@@ -264,7 +264,7 @@ def test_cudnn_refusal_falls_back_to_our_kernels_once(monkeypatch):
     def refuse(*args):
         calls.append(1)
         raise RuntimeError("cuDNN Frontend error: No valid execution plans built.")
-    monkeypatch.setattr(tri_attn, "forward_algorithm", lambda *a: "cudnn")
+    monkeypatch.setattr(heuristics, "forward_algorithm", lambda *a: "cudnn")
     monkeypatch.setattr(tri_attn, "_cudnn_forward", refuse)
     monkeypatch.setattr(tri_attn, "_cudnn_backward", refuse)
     monkeypatch.setattr(tri_attn, "_CUDNN_REFUSED", set())
@@ -301,8 +301,8 @@ def test_gpu_one_vertex_skips_cudnn():
     """V = 1 at C = 256 in half precision runs the flash forward: cuDNN's frontend refuses s_q = s_kv = 1 (H200,
     torch 2.11), and a refusal would warn. The op by the 2x rule, with no warning."""
     q, k, v, do = _inputs(2, 256, 256, 1, torch.bfloat16)
-    assert tri_attn.forward_algorithm(256, 256, 1, torch.bfloat16, q.device) == "flash"
-    assert tri_attn.forward_algorithm(256, 256, 2, torch.bfloat16, q.device) == "cudnn"
+    assert heuristics.forward_algorithm(256, 256, 1, torch.bfloat16, q.device) == "flash"
+    assert heuristics.forward_algorithm(256, 256, 2, torch.bfloat16, q.device) == "cudnn"
     _check_op_quietly(q, k, v, do)
 
 
@@ -314,7 +314,7 @@ def test_gpu_cudnn_forward_and_its_lse(V, dtype):
     every backward consumes) against float64; cuDNN's backward on our flash forward's lse (the contract) against
     float64 by the 2x rule; the op's output and gradients by the 2x rule, with no refusal warning."""
     q, k, v, do = _inputs(2, 256, 256, V, dtype)
-    assert tri_attn.forward_algorithm(256, 256, V, dtype, q.device) == "cudnn"
+    assert heuristics.forward_algorithm(256, 256, V, dtype, q.device) == "cudnn"
     out, lse = tri_attn._cudnn_forward(q, k, v, 1.0)
     want = _reference64(q, k, v, do, 1.0)
     # out is the (B, C, V) view of cuDNN's (B, 1, V, C) result: channels-last (see _from_heads)
@@ -393,8 +393,8 @@ def test_gpu_long_sequence_memory_bound(C):
     out = ak.vertex_attention(*leaves, backend="triton")
     torch.autograd.grad(out, leaves, do)
     torch.cuda.synchronize()
-    workspace = max(4 * one, *(_chunked.workspace_bytes(B, C, C, V, torch.bfloat16, backward=bw) for bw in (0, 1)))
-    if tri_attn.forward_algorithm(C, C, V, torch.bfloat16, q.device) == "cudnn":
+    workspace = max(4 * one, *(heuristics.workspace_bytes(B, C, C, V, torch.bfloat16, backward=bw) for bw in (0, 1)))
+    if heuristics.forward_algorithm(C, C, V, torch.bfloat16, q.device) == "cudnn":
         workspace = max(workspace, tri_attn.cudnn_backward_bytes(B, C, V, torch.bfloat16))
     assert torch.cuda.max_memory_allocated() - base <= outputs + stats + workspace + slack
 

@@ -2,11 +2,11 @@
 
 Why a second PV kernel: Triton (3.6, sm_90) cannot keep a register-operand wgmma in flight while the next P tile is
 scaled. Its one-MMA loop rewrote the P registers of a wgmma still in flight (the twentieth session's race), and the
-race-free two-MMA loop of :func:`._chunked._pv_fwd` is serialised by ptxas in its TMA configs. Gluon places the
+race-free two-MMA loop of :func:`._chunked_fwd_kernels._pv_fwd` is serialised by ptxas in its TMA configs. Gluon places the
 waits by hand. On one H200 chunk (V = 6,890, C = 1,024, bf16; bench/gluon_pv_probe.py, twenty-third session) this
 loop ran at 499 TFLOP/s against the Triton kernel's 334, with the same error against float64.
 
-Math (as :func:`._chunked._pv_fwd`, channels-last): for the chunk's packed rows r (query row
+Math (as :func:`._chunked_fwd_kernels._pv_fwd`, channels-last): for the chunk's packed rows r (query row
 i = (f0 + r) % R of element b = (f0 + r) // R) and output channels c,
 
     lse[r] = M + log sum_t l[r, t] exp(m[r, t] - M),  M = max_t m[r, t]
@@ -16,7 +16,7 @@ from P' (rows, Vp) and the tile statistics m, l (rows, n_tiles) that ``_scores_f
 (CV / BLOCK_CV, cdiv(rows, BLOCK_M), SPLIT); BLOCK_M divides the packed row block, so a program's rows belong to
 one element. SPLIT > 1 (a chunk with too few output blocks for the GPU, :func:`plan`): program (c, r, s) sums the
 statistics tiles s * per .. (s + 1) * per only and stores its float32 block in PART (SPLIT, rows, CV), which
-``_chunked._pv_reduce`` adds up into out, as for the Triton kernel's split. Numerics: P = P' * exp(m - lse) in float32, rounded to the input dtype (the Triton kernel's and the GEMM
+``_chunked_fwd_kernels._pv_reduce`` adds up into out, as for the Triton kernel's split. Numerics: P = P' * exp(m - lse) in float32, rounded to the input dtype (the Triton kernel's and the GEMM
 path's rounding), accumulated in float32 by wgmma with P from registers and v from shared memory, one rounding to
 the output dtype; lse in float32.
 
@@ -30,44 +30,17 @@ registers in a first version, found by tests/sass_hazards.py).
 from __future__ import annotations
 
 import functools
-from typing import Optional, Tuple
-
 import torch
-import triton
 
 from ._host import cdiv
+from .heuristics import HAS_GLUON, LSE_TILES, STAT_TILE
 
-try:
+if HAS_GLUON:
     from triton.experimental import gluon
     from triton.experimental.gluon import language as gl
     from triton.experimental.gluon.language.nvidia.hopper import mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
-except ImportError:        # a Triton without Gluon for Hopper: pv="gluon" is then unavailable (see supported)
+else:              # a Triton without Gluon for Hopper: pv="gluon" is then unavailable (heuristics.gluon_pv_supported)
     gluon = None
-
-#: (BLOCK_M, BLOCK_K, BLOCK_CV, NUM_BUF, UNROLL, num_warps), widest first; :func:`plan` picks one per chunk. The
-#: first is the fastest of the probe's five variants on the H200 (499 TFLOP/s at C = 1,024; 192 KB of shared
-#: memory); the second, with half the channels per program (the same 192 KB in six buffers), gives a chunk twice
-#: the programs: at C = 512, V = 6,890 the first makes 54-66 for 132 SMs unsplit (:func:`plan` splits it in two
-#: there). UNROLL is lowered to a divisor of every split's step count (see launch_args).
-CONFIGS = ((128, 64, 256, 4, 4, 8), (128, 64, 128, 6, 4, 8))
-
-
-def supported(q: torch.Tensor, v: torch.Tensor, p: Optional[torch.Tensor] = None) -> Tuple[bool, str]:
-    """Whether :func:`pv_gluon` can run on these operands, and if not, why (for the caller's error message)."""
-    from . import _chunked   # the TMA checks live there (_chunked imports this module)
-    if gluon is None:
-        return False, f"triton {triton.__version__} has no Gluon for Hopper"
-    if not q.is_cuda or torch.cuda.get_device_capability(q.device) != (9, 0):
-        return False, "it needs a Hopper GPU (compute capability 9.0: wgmma)"
-    if q.dtype not in (torch.bfloat16, torch.float16):
-        return False, f"it needs bf16 or fp16 inputs, got {q.dtype}"
-    narrowest = min(c[2] for c in CONFIGS)
-    if v.shape[1] % narrowest:
-        return False, f"it needs the value channels Cv to be a multiple of {narrowest}, got {v.shape[1]}"
-    if not _chunked._use_tma(v, *(() if p is None else (p,))):
-        return False, "it needs TMA-ready operands (16-byte aligned start and row stride)"
-    return True, ""
-
 
 if gluon is not None:
     # Renamed after triton 3.6 (the lent GPUs have 3.6, CI a later one).
@@ -86,7 +59,7 @@ if gluon is not None:
     @gluon.jit
     def _tile_sum(st, lt, t, live, big):
         """l[r, t] exp(m[r, t] - big[r]), tile t's share of the rows' lse sum (0 where not live): the Gluon twin
-        of ``_chunked._tile_sum``, which a Gluon kernel cannot call."""
+        of ``_chunked_fwd_kernels._tile_sum``, which a Gluon kernel cannot call."""
         return gl.load(lt + t, mask=live, other=0.0) * gl.exp2((gl.load(st + t, mask=live, other=0.0) - big)
                                                                * 1.4426950408889634)
 
@@ -141,7 +114,7 @@ if gluon is not None:
         st = MT + offs_r.to(gl.int64) * st_r
         lt = LT + offs_r.to(gl.int64) * st_r
         # lse from all the statistics (every split needs the row's whole sum), straight in P's row layout, as
-        # _chunked._row_lse forms it (a Triton helper, which a Gluon kernel cannot call): LSE_TILES independent
+        # _chunked_fwd_kernels._row_lse forms it (a Triton helper, which a Gluon kernel cannot call): LSE_TILES independent
         # loads per iteration of the main loops, so that the prologue is a few L2 round trips, not one per tile;
         # rows past the chunk get 0 (their alpha is then 0)
         whole = n_tiles - n_tiles % LSE_TILES
@@ -194,50 +167,20 @@ if gluon is not None:
             gl.store(LSE + b.to(gl.int64) * V + offs_i, lse, mask=m_r & (offs_i < V))
 
 
-def plan(rows: int, Cv: int, sms: int):
-    """``(config, split)`` for a chunk of ``rows`` packed rows and ``Cv`` value channels on ``sms``
-    multiprocessors: per config of :data:`CONFIGS` whose BLOCK_CV divides Cv, the key-range split
-    ``_chunked.pv_split`` takes for its output blocks (each config runs one program per SM), and of those the
-    config whose programs fill the most of the GPU's waves (``_chunked.wave_fill``); on a tie the wider one
-    (each P' tile read for more channels), then the one with fewer splits. Measured in the graphed forward of
-    B·T = 6 at V = 6,890 (chunks of 3,456 and 4,224 rows, H200, ``bench/pv_plan_ab.py``, 1e0126e): at C = 512 the
-    256-channel config split in two took 1.508 ms against 1.621 for the 128-channel one unsplit (both fill the
-    same waves), which the earlier tie-break (fewer splits first) took; at C = 1,024 the 256-channel one unsplit
-    2.434 ms against 2.871. Picks: those two at V = 6,890; at V = 27,554 (1,152 rows) three splits of the
-    256-channel config at C = 1,024 and of the 128-channel one at C = 512 (the wide one fills less there)."""
-    return _plan(rows, Cv, sms, CONFIGS)
-
-
-@functools.lru_cache(maxsize=1024)     # per chunk of every forward: 52 us uncached (see _launch_meta)
-def _plan(rows: int, Cv: int, sms: int, configs):
-    from . import _chunked
-    best = None
-    for config in configs:
-        bm, bcv = config[0], config[2]
-        if Cv % bcv:
-            continue
-        split = _chunked.pv_split(rows, Cv, 1, sms, bm, bcv)
-        key = (_chunked.wave_fill(cdiv(rows, bm) * (Cv // bcv) * split, sms), bcv, -split)
-        if best is None or key > best[0]:
-            best = (key, config, split)
-    return best[1], best[2]
-
-
 @functools.lru_cache(maxsize=1024)
 def _launch_meta(config, Cv: int, nt: int, split: int, dtype: torch.dtype, lse_tiles: int):
     """``(per, kwargs)`` of :func:`launch_args` that depend on no tensor: cached, because the host work per chunk
     was what the eager forward waited on. At C = 512 (H100, twenty-fifth session) each of the forward's 10 chunks
     spent ~85 us in :func:`plan` and here (the shared layouts, the UNROLL search) against ~0.16 ms of GPU time, and
     the eager forward took 1.97 ms where its CUDA graph took 1.58."""
-    from . import _chunked
     bm, bk, bcv, nb, unroll, warps = config
     per = cdiv(nt, split)
     tiles = {t for t in (min(per, nt - s * per) for s in range(split)) if t > 0}   # the splits' tile counts
-    steps_per_tile = _chunked.STAT_TILE // bk
+    steps_per_tile = STAT_TILE // bk
     while unroll > 1 and any(t * steps_per_tile % unroll for t in tiles):
         unroll //= 2
     el = gl.bfloat16 if dtype == torch.bfloat16 else gl.float16
-    kwargs = dict(CV=Cv, TILE=_chunked.STAT_TILE, BLOCK_M=bm, BLOCK_K=bk, BLOCK_CV=bcv, NUM_BUF=nb, UNROLL=unroll,
+    kwargs = dict(CV=Cv, TILE=STAT_TILE, BLOCK_M=bm, BLOCK_K=bk, BLOCK_CV=bcv, NUM_BUF=nb, UNROLL=unroll,
                   SPLIT=split, LSE_TILES=lse_tiles, P_LAYOUT=gl.NVMMASharedLayout.get_default_for([bm, bk], el),
                   V_LAYOUT=gl.NVMMASharedLayout.get_default_for([bk, bcv], el), num_warps=warps)
     return per, kwargs
@@ -248,10 +191,9 @@ def launch_args(vg, p, mt, lt, ob, lb, part, V: int, f0: int, R: int, config, sp
     channels-last (unit channel stride), the chunk's P' ``p`` (rows, Vp) and statistics ``mt``, ``lt``
     (rows, n_tiles), lse ``lb`` (g, V), ``part`` (split, rows, Cv) float32 when ``split`` > 1 (else any tensor:
     not read). UNROLL drops to the largest of its value, halved, that divides every split's step count."""
-    from . import _chunked
     rows, Vp = p.shape
     Cv, nt = vg.shape[1], mt.shape[1]
-    per, kwargs = _launch_meta(tuple(config), Cv, nt, split, p.dtype, _chunked.LSE_TILES.value)
+    per, kwargs = _launch_meta(tuple(config), Cv, nt, split, p.dtype, LSE_TILES.value)
     grid = (Cv // config[2], cdiv(rows, config[0]), split)
     args = (vg, p, mt, lt, ob, lb, part, V, Vp, rows, f0, R, vg.stride(0), vg.stride(2), p.stride(0),
             mt.stride(0), ob.stride(0), ob.stride(2), nt, per)

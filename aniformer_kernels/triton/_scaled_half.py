@@ -4,7 +4,7 @@ Why: TF32 keeps 10 explicit mantissa bits of each float32 operand and accumulate
 10 bits (rounded to nearest, where TF32 conversion may truncate) in a narrower exponent range. So float16 MMAs with
 float32 accumulation compute the same products to the same precision as TF32 ones, at twice the tensor-core rate
 (H100: 787 TFLOP/s measured in bf16/fp16 GEMMs against 433 in TF32), and they run the fused score kernels that
-float16 inputs take (:func:`._chunked.fused_scores`), where float32 inputs under TF32 had only the GEMM path
+float16 inputs take (:func:`.heuristics.fused_scores`), where float32 inputs under TF32 had only the GEMM path
 (123 TFLOP/s at C = 1,024, V = 6,890 on the H100, eleventh session). What is left is the range, which exact
 power-of-two scales restore (a multiplication by 2^n changes no mantissa bit):
 
@@ -37,7 +37,7 @@ import torch
 import triton
 import triton.language as tl
 
-from . import _chunked
+from . import _chunked, _chunked_bwd_kernels
 from ._host import cdiv
 
 #: Largest column norm of the scaled v and dO: in [2^(TOP-1), 2^TOP).
@@ -114,7 +114,7 @@ def backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.
     sd = _pow2_scale(_column_norm_max(grad_out) * (abs(scale) or 1.0), TOP)
     do16 = _half(grad_out, sd)
     # delta' = sum dO' out = sd delta, times sv: the units of dP' = dO'^T v' = sd sv dP.
-    delta = _chunked.delta_rows(do16, out).mul_(sv)
+    delta = _chunked_bwd_kernels.delta_rows(do16, out).mul_(sv)
     dq, dk, dv = _chunked.chunked_backward(do16, q16, k16, v16, out, lse, scale, grad_dtype=torch.float32,
                                            delta=delta, **kw)
     # dS' = sd sv dS; dq' = dS' k' = sd sv sk dq, dk' = dS'^T q' = sd sv sq dk, dv' = P^T dO' = sd dv.

@@ -9,7 +9,7 @@ either runs on the forward of either:
   rows are not 16-element aligned.
 * ``_chunked`` -- query-chunked GEMM attention with a fused softmax and a bounded workspace.
 
-The forward picks one per call with :func:`forward_algorithm` from (C, Cv, V, dtype); the rule comes from
+The forward picks one per call with :func:`.heuristics.forward_algorithm` from (C, Cv, V, dtype); the rule comes from
 measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md, section 1):
 
     TFLOP/s (4*B*V^2*C forward, 2.5x that backward), B = 6, bf16, H100, torch 2.11, triton 3.6:
@@ -58,10 +58,10 @@ from .. import _dispatch
 from .._ops import define_attention_op
 
 try:
-    from . import _chunked, _flash, _scaled_half
+    from . import _chunked, _flash, _scaled_half, heuristics
     _IMPORT_ERROR: Optional[str] = None
 except ImportError as exc:  # triton missing or broken: the backend reports itself unavailable
-    _chunked = _flash = _scaled_half = None
+    _chunked = _flash = _scaled_half = heuristics = None
     _IMPORT_ERROR = f"triton cannot be imported ({type(exc).__name__}: {exc})"
 
 _MAX_C = 1024
@@ -73,23 +73,6 @@ _CUDNN_REFUSED_BWD: set = set()
 
 def _interpret() -> bool:
     return os.environ.get("TRITON_INTERPRET") == "1"
-
-
-def _cudnn_usable(device: torch.device) -> bool:
-    return (device.type == "cuda" and torch.backends.cudnn.is_available()
-            and torch.cuda.get_device_capability(device) >= (8, 0))
-
-
-def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype, device: torch.device) -> str:
-    """``"cudnn"``, ``"flash"``, ``"chunked"`` or ``"scaled-half"`` (TF32 on CUDA) for the forward of this problem
-    (the measured rule in the module docstring); the backward follows it."""
-    if dtype == torch.float32:
-        return "scaled-half" if device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32 else "chunked"
-    if max(C, Cv) > 256:
-        return "chunked"
-    # V = 1: cuDNN's frontend refuses it ("s_q = s_kv = 1 is not supported", H200, torch 2.11), so the flash
-    # forward runs instead of a refusal and its warning
-    return "cudnn" if C == Cv and V > 1 and _cudnn_usable(device) else "flash"
 
 
 def _heads(x: torch.Tensor) -> torch.Tensor:
@@ -132,7 +115,7 @@ def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
 def cudnn_backward_bytes(B: int, C: int, V: int, dtype: torch.dtype) -> int:
     """Bound on what the cuDNN backward allocates beyond its inputs, dq, dk and dv: eight (B, V, C) copies in
     ``dtype`` and up to three float32 (B, V, C) buffers of cuDNN's workspace (its dq accumulator and row sums)."""
-    return B * V * C * (8 * _chunked._elt(dtype) + 3 * 4)
+    return B * V * C * (8 * heuristics.elt(dtype) + 3 * 4)
 
 
 def _with_cudnn(kind: str, refused: set, key, run, fallback):
@@ -159,7 +142,7 @@ def _on_device(x: torch.Tensor):
 
 def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     with _on_device(q):
-        alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
+        alg = heuristics.forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
         if alg == "cudnn":
             return _with_cudnn("forward", _CUDNN_REFUSED, (q.shape, q.dtype),
                                lambda: _cudnn_forward(q, k, v, scale), lambda: _flash.flash_forward(q, k, v, scale))
@@ -176,7 +159,7 @@ def _bwd(grad_out, q, k, v, out, lse, scale: float):
     # than the flash one at every C (table above). Each runs on the lse of any forward.
     with _on_device(q):
         chunked = lambda: _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)  # noqa: E731
-        alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
+        alg = heuristics.forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
         if alg == "cudnn":
             return _with_cudnn("backward", _CUDNN_REFUSED_BWD, (q.shape, q.dtype),
                                lambda: _cudnn_backward(grad_out, q, k, v, out, lse, scale), chunked)
