@@ -56,8 +56,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from aniformer_kernels import (Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv, spadain,
-                               to_channels_last, unsupported)
+from aniformer_kernels import Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv, spadain, unsupported
+from aniformer_kernels.layout import to_channels_last
 
 _EXTRACTOR_WIDTHS = (64, 128)
 

@@ -6,19 +6,21 @@ Public API::
     spadain(x, cond, wg, bg, wb, bb, *, eps=1e-5, relu=False, backend=None)
     spadain_dual(x, cond, params1, params2, ...) -> (y1, y2)     # two SPAdaINs of one x, one normalisation
     pointwise_conv(x, weight, bias), Conv1x1                    # 1x1 conv; a channels-last GEMM on CUDA
-    pointwise_conv_split(x, weight, bias, sizes)                 # its output as channel blocks, no concat backward
-    is_channels_last(x), to_channels_last(x)                     # the (B, V, C)-in-memory activation layout
     VertexSelfAttention, SPAdaIN, SPAdaINResBlock                # drop-in modules, public parameter names
     patch(model) -> int                                          # swap them into an existing model
     available_backends(), explain_backend(op, *tensors)          # what runs here, and what auto picks
     unsupported(op, backend, *tensors)                           # why that backend cannot run them, or None
+    BackendUnavailableError                                      # an explicit backend cannot run the inputs
+
+The activation layout helpers (``is_channels_last``, ``to_channels_last``) and ``pointwise_conv_split`` live in
+:mod:`aniformer_kernels.layout`; the environment variables the package reads are listed in
+:mod:`aniformer_kernels.config`.
 """
 
 from . import _dispatch
-from ._dispatch import ENV_VAR, BackendUnavailableError, available_backends, unsupported
+from ._dispatch import BackendUnavailableError, available_backends, unsupported
 from ._dispatch import explain as explain_backend
-from .functional import (is_channels_last, pointwise_conv, pointwise_conv_split, spadain, spadain_dual,
-                         to_channels_last, vertex_attention)
+from .functional import pointwise_conv, spadain, spadain_dual, vertex_attention
 from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexSelfAttention
 from .patch import patch
 
@@ -27,8 +29,9 @@ _dispatch._load_backends()
 __version__ = "0.1.0"
 
 __all__ = [
-    "ENV_VAR", "BackendUnavailableError", "available_backends", "explain_backend", "unsupported",
-    "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "pointwise_conv_split", "is_channels_last",
-    "to_channels_last", "Conv1x1", "VertexSelfAttention", "SPAdaIN",
-    "SPAdaINResBlock", "patch",
+    "vertex_attention", "spadain", "spadain_dual", "pointwise_conv",
+    "Conv1x1", "VertexSelfAttention", "SPAdaIN", "SPAdaINResBlock",
+    "patch",
+    "available_backends", "explain_backend", "unsupported",
+    "BackendUnavailableError",
 ]

@@ -32,11 +32,11 @@ trace), so set ``TRITON_INTERPRET`` and friends before ``import aniformer_kernel
 from __future__ import annotations
 
 import importlib
-import os
 from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Tuple
 
-ENV_VAR = "ANIFORMER_KERNELS_BACKEND"
+from . import config
+from .config import ENV_VAR
 BACKENDS = ("reference", "triton", "cuda")
 _CHOICES = ("auto",) + BACKENDS
 
@@ -113,7 +113,7 @@ def _is_available(impl: Impl) -> Optional[str]:
 def requested_backend(backend: Optional[str] = None) -> str:
     """The backend asked for: the argument if given and not None, else the environment variable (set and not
     blank; ``ANIFORMER_KERNELS_BACKEND=`` in a shell reads as unset), else auto."""
-    choice = backend if backend is not None else (os.environ.get(ENV_VAR, "").strip() or "auto")
+    choice = backend if backend is not None else (config.backend().strip() or "auto")
     choice = choice.strip().lower()
     if choice not in _CHOICES:
         source = "backend" if backend is not None else ENV_VAR

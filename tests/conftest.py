@@ -26,7 +26,7 @@ def _extension_ruled_out() -> bool:
     is why this asks find_spec, not the loader): their tests run and fail with the reason."""
     import importlib.util
 
-    from aniformer_kernels.cuda.spadain import SKIP_JIT_ENV
+    from aniformer_kernels.config import SKIP_JIT_ENV
     return os.environ.get(SKIP_JIT_ENV) == "1" and importlib.util.find_spec("aniformer_kernels._C") is None
 
 

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 import aniformer_kernels as ak
+from aniformer_kernels.layout import is_channels_last, to_channels_last
 import public_structure as pub
 from aniformer import AniFormer, convert_public_state_dict, from_public_checkpoint
 
@@ -191,7 +192,7 @@ def test_gpu_extractor_frame_embed_channels_last(dtype):
                      out))
     (err, gerr, out), (perr, pgerr, _) = errs
     if half:
-        assert ak.is_channels_last(out)
+        assert is_channels_last(out)
     assert err <= 2 * perr + 1e-6, (err, perr)
     assert gerr <= 2 * pgerr + 1e-6, (gerr, pgerr)
 
@@ -298,7 +299,7 @@ def test_encoder_on_channels_last_activations(backend):
         block.attention.gamma.fill_(0.5)
     x, cond = _randn(3, 32, 37, seed=1), _randn(3, 3, 37, seed=2)
     results = []
-    for inp in (x, ak.to_channels_last(x)):
+    for inp in (x, to_channels_last(x)):
         inp = inp.detach().requires_grad_()
         block.zero_grad()
         out = block(inp, cond)
@@ -321,12 +322,12 @@ def test_encoder_compiles_on_channels_last_activations(monkeypatch):
     block = AniFormer(feat_channels=32, encoder_channels=(32, 32, 32, 32), backend=REF).encoders[1]
     with torch.no_grad():
         block.attention.gamma.fill_(0.5)
-    x, cond = ak.to_channels_last(_randn(3, 32, 37, seed=1)), _randn(3, 3, 37, seed=2)
+    x, cond = to_channels_last(_randn(3, 32, 37, seed=1)), _randn(3, 3, 37, seed=2)
     with torch.no_grad():
         want = block(x, cond)
         torch._dynamo.reset()
         got = torch.compile(block, fullgraph=True)(x, cond)
-    assert ak.is_channels_last(want)
+    assert is_channels_last(want)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 import aniformer_kernels as ak
+from aniformer_kernels.config import ENV_VAR
 import public_structure as pub
 
 REF = "reference"
@@ -134,12 +135,12 @@ def test_patched_model_runs_through_the_dispatcher(monkeypatch):
     model = _public_model(width=64)
     assert ak.patch(model) == N_PATCHED                          # backend=None: the environment decides per call
     driving, target = _inputs()
-    monkeypatch.setenv(ak.ENV_VAR, "reference")
+    monkeypatch.setenv(ENV_VAR, "reference")
     model(driving, target)
-    monkeypatch.setenv(ak.ENV_VAR, "no-such-backend")
-    with pytest.raises(ValueError, match=ak.ENV_VAR):
+    monkeypatch.setenv(ENV_VAR, "no-such-backend")
+    with pytest.raises(ValueError, match=ENV_VAR):
         model(driving, target)
-    monkeypatch.setenv(ak.ENV_VAR, " ")                          # blank, as `VAR= cmd` leaves it: auto
+    monkeypatch.setenv(ENV_VAR, " ")                          # blank, as `VAR= cmd` leaves it: auto
     assert ak._dispatch.requested_backend() == "auto"
     model(driving, target)
 

@@ -102,3 +102,33 @@ def test_no_python_file_over_the_line_limit():
     long = {str(p.relative_to(PACKAGE.parent)): n for p in PACKAGE.rglob("*.py")
             if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, long
+
+
+def test_environment_is_read_in_config_alone():
+    """Every environment variable the package reads is read in aniformer_kernels/config.py (and documented there)."""
+    readers = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Attribute) and node.attr in ("environ", "getenv", "putenv"):
+                readers.append(str(path.relative_to(PACKAGE.parent)))
+    assert readers and set(readers) == {"aniformer_kernels/config.py"}, sorted(set(readers))
+    doc = (PACKAGE / "config.py").read_text()
+    for name in ("ANIFORMER_KERNELS_BACKEND", "ANIFORMER_KERNELS_SKIP_JIT_BUILD", "XDG_CACHE_HOME", "TRITON_INTERPRET"):
+        assert f"``{name}``" in doc, name
+
+
+def test_public_api():
+    """The top level exports the ops, the modules, patch, backend introspection and the error type; the layout
+    helpers come from aniformer_kernels.layout, the backend variable's name from aniformer_kernels.config."""
+    import aniformer_kernels as ak
+    from aniformer_kernels import config, layout
+
+    assert sorted(ak.__all__) == sorted([
+        "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "Conv1x1", "VertexSelfAttention", "SPAdaIN",
+        "SPAdaINResBlock", "patch", "available_backends", "explain_backend", "unsupported", "BackendUnavailableError"])
+    assert all(callable(getattr(ak, name)) for name in ak.__all__)
+    assert not any(hasattr(ak, name) for name in ("is_channels_last", "to_channels_last", "pointwise_conv_split",
+                                                  "ENV_VAR"))
+    assert sorted(layout.__all__) == ["is_channels_last", "pointwise_conv_split", "to_channels_last"]
+    assert all(callable(getattr(layout, name)) for name in layout.__all__)
+    assert config.ENV_VAR == "ANIFORMER_KERNELS_BACKEND"

@@ -11,6 +11,7 @@ from torch import nn
 
 import aniformer_kernels as ak
 from aniformer_kernels import functional
+from aniformer_kernels.layout import is_channels_last, pointwise_conv_split, to_channels_last
 from torch_flags import matmul_tf32
 
 DTYPES = [torch.float32, torch.bfloat16, torch.float16]
@@ -35,11 +36,11 @@ def test_channels_last_layout(gemm, monkeypatch):
     """The GEMM path keeps a channels-last x channels-last (no copy in or out); values equal conv1d's."""
     monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: gemm)
     g = torch.Generator().manual_seed(1)
-    x = ak.to_channels_last(torch.randn(3, 12, 7, generator=g, dtype=torch.float64))
-    assert ak.is_channels_last(x) and ak.to_channels_last(x) is x
+    x = to_channels_last(torch.randn(3, 12, 7, generator=g, dtype=torch.float64))
+    assert is_channels_last(x) and to_channels_last(x) is x
     w, b = torch.randn(5, 12, generator=g, dtype=torch.float64), torch.randn(5, generator=g, dtype=torch.float64)
     out = ak.pointwise_conv(x, w, b)
-    assert ak.is_channels_last(out) == gemm
+    assert is_channels_last(out) == gemm
     torch.testing.assert_close(out, F.conv1d(x, w[..., None], b), rtol=1e-12, atol=1e-12)
 
 
@@ -48,10 +49,10 @@ def test_channels_last_layout(gemm, monkeypatch):
 def test_is_channels_last(shape, want):
     B, C, V = shape
     x = torch.randn(B, V, C).transpose(1, 2)
-    assert ak.is_channels_last(x) == want
-    assert not ak.is_channels_last(torch.randn(B, V, 2 * C).transpose(1, 2)[:, :C])    # not dense: a view
-    y = ak.to_channels_last(torch.randn(shape))
-    assert y.shape == shape and (ak.is_channels_last(y) or not want)
+    assert is_channels_last(x) == want
+    assert not is_channels_last(torch.randn(B, V, 2 * C).transpose(1, 2)[:, :C])    # not dense: a view
+    y = to_channels_last(torch.randn(shape))
+    assert y.shape == shape and (is_channels_last(y) or not want)
 
 
 def test_gradients_through_the_gemm_path(monkeypatch):
@@ -72,7 +73,7 @@ def test_residual_equals_conv_plus_residual_and_its_gradients(gemm, layouts, bia
     the output keeps x's layout on the GEMM path; gradcheck through each path."""
     monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: gemm)
     g = torch.Generator().manual_seed(len(layouts[0]) + 2 * bias + gemm)
-    make = {"channels-last": ak.to_channels_last, "channels-first": lambda t: t.contiguous()}
+    make = {"channels-last": to_channels_last, "channels-first": lambda t: t.contiguous()}
     x = make[layouts[0]](torch.randn(3, 6, 11, generator=g, dtype=torch.float64)).requires_grad_()
     r = make[layouts[1]](torch.randn(3, 4, 11, generator=g, dtype=torch.float64)).requires_grad_()
     w = torch.randn(4, 6, 1, generator=g, dtype=torch.float64, requires_grad=True)
@@ -81,7 +82,7 @@ def test_residual_equals_conv_plus_residual_and_its_gradients(gemm, layouts, bia
     want = F.conv1d(x, w, b) + r
     torch.testing.assert_close(out, want, rtol=1e-12, atol=1e-12)
     if gemm:
-        assert ak.is_channels_last(out) == (layouts[0] == "channels-last")
+        assert is_channels_last(out) == (layouts[0] == "channels-last")
     leaves = [t for t in (x, w, b, r) if t is not None]
     dy = torch.randn(out.shape, generator=g, dtype=torch.float64)
     for got, ref in zip(torch.autograd.grad(out, leaves, dy), torch.autograd.grad(want, leaves, dy)):
@@ -111,7 +112,7 @@ def test_bad_arguments_are_errors_naming_them(bad, kwargs, err, match):
         ak.pointwise_conv(args["x"], args["weight"], args["bias"], residual=args["residual"])
     if bad != "residual":
         with pytest.raises(err, match=match):
-            ak.pointwise_conv_split(args["x"], args["weight"], args["bias"], (2, 2))
+            pointwise_conv_split(args["x"], args["weight"], args["bias"], (2, 2))
 
 
 def test_mixed_dtypes_stay_allowed_for_autocast():
@@ -137,7 +138,7 @@ def test_residual_block_adds_inside_conv2_with_the_same_result(monkeypatch):
     monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: True)
     torch.manual_seed(0)
     block = ak.SPAdaINResBlock(3, 8, backend="reference").double()
-    x = ak.to_channels_last(torch.randn(2, 8, 13, dtype=torch.float64))
+    x = to_channels_last(torch.randn(2, 8, 13, dtype=torch.float64))
     cond = torch.randn(2, 3, 13, dtype=torch.float64)
     calls = []
     # Dynamo keys its table of torch functions by the objects found when it is first imported: imported under the
@@ -169,7 +170,7 @@ def test_split_matches_split_of_the_conv_and_its_gradients(gemm, layout, bias, m
     monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: gemm)
     g = torch.Generator().manual_seed(3)
     x0 = torch.randn(2, 6, 7, generator=g, dtype=torch.float64)
-    x0 = ak.to_channels_last(x0) if layout == "channels-last" else x0
+    x0 = to_channels_last(x0) if layout == "channels-last" else x0
     w0 = torch.randn(9, 6, generator=g, dtype=torch.float64)
     b0 = torch.randn(9, generator=g, dtype=torch.float64) if bias else None
     sizes = (4, 2, 3)
@@ -178,12 +179,12 @@ def test_split_matches_split_of_the_conv_and_its_gradients(gemm, layout, bias, m
     for split in (True, False):
         x, w = x0.clone().requires_grad_(), w0.clone().requires_grad_()
         b = b0.clone().requires_grad_() if bias else None
-        outs = ak.pointwise_conv_split(x, w, b, sizes) if split else ak.pointwise_conv(x, w, b).split(sizes, 1)
+        outs = pointwise_conv_split(x, w, b, sizes) if split else ak.pointwise_conv(x, w, b).split(sizes, 1)
         torch.autograd.backward(outs, grads)
         results.append((outs, x.grad, w.grad, b.grad if bias else None))
         if split:
             assert [o.shape[1] for o in outs] == list(sizes)
-            assert ak.is_channels_last(x.grad) == (layout == "channels-last")
+            assert is_channels_last(x.grad) == (layout == "channels-last")
     (o1, *g1), (o2, *g2) = results
     for a, c in zip(o1, o2):
         torch.testing.assert_close(a, c, rtol=1e-12, atol=1e-12)
@@ -192,14 +193,14 @@ def test_split_matches_split_of_the_conv_and_its_gradients(gemm, layout, bias, m
             torch.testing.assert_close(a, c, rtol=1e-12, atol=1e-12)
     x, w = x0.clone().requires_grad_(), w0.clone().requires_grad_()
     b = b0.clone().requires_grad_() if bias else None
-    torch.autograd.gradcheck(lambda x, w, *b: ak.pointwise_conv_split(x, w, b[0] if b else None, sizes),
+    torch.autograd.gradcheck(lambda x, w, *b: pointwise_conv_split(x, w, b[0] if b else None, sizes),
                              (x, w) + ((b,) if bias else ()))
-    first, _, _ = ak.pointwise_conv_split(x, w, b, sizes)      # the other blocks unused: undefined gradients
+    first, _, _ = pointwise_conv_split(x, w, b, sizes)      # the other blocks unused: undefined gradients
     (first * grads[0]).sum().backward()
     torch.testing.assert_close(w.grad[4:], torch.zeros_like(w.grad[4:]))
     torch.testing.assert_close(x.grad, torch.einsum("bov,oc->bcv", grads[0], w0[:4]), rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="sizes"):
-        ak.pointwise_conv_split(x, w, b, (4, 4))
+        pointwise_conv_split(x, w, b, (4, 4))
 
 
 def test_split_under_autocast_returns_gradients_in_the_inputs_dtypes():
@@ -212,7 +213,7 @@ def test_split_under_autocast_returns_gradients_in_the_inputs_dtypes():
     for split in (True, False):
         x, w, b = (t.clone().requires_grad_() for t in (x0, w0, b0))
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            outs = ak.pointwise_conv_split(x, w, b, (3, 3)) if split else ak.pointwise_conv(x, w, b).split(3, 1)
+            outs = pointwise_conv_split(x, w, b, (3, 3)) if split else ak.pointwise_conv(x, w, b).split(3, 1)
         assert all(o.dtype == torch.bfloat16 for o in outs)
         torch.autograd.backward(outs, [t.bfloat16() for t in grads])
         assert x.grad.dtype == w.grad.dtype == b.grad.dtype == torch.float32
@@ -232,7 +233,7 @@ def test_module_is_a_conv1d_with_the_same_state():
 
 def test_rule_on_cpu():
     assert not functional._pointwise_as_gemm(torch.empty(1, 512, 3), torch.empty(512, 512))   # CPU: conv1d
-    x = ak.to_channels_last(torch.empty(1, 512, 3))
+    x = to_channels_last(torch.empty(1, 512, 3))
     assert not functional._pointwise_as_gemm(x, torch.empty(512, 512))
     assert not functional._pointwise_as_gemm(torch.empty(1, 3, 7), torch.empty(64, 3))
 
@@ -260,11 +261,11 @@ def test_coordinate_input_through_the_gemm_path_matches_conv1d_and_its_weight_gr
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16], ids=str)
 def test_gpu_channels_last_is_a_gemm_at_any_width(dtype):
     """Channels-last x: the GEMM path from the smallest widths (no copies to amortise), output channels-last."""
-    x = ak.to_channels_last(torch.randn(2, 64, 37, device="cuda", dtype=dtype))
+    x = to_channels_last(torch.randn(2, 64, 37, device="cuda", dtype=dtype))
     w = torch.randn(3, 64, device="cuda", dtype=dtype)
     assert functional._pointwise_as_gemm(x, w)
     out = ak.pointwise_conv(x, w)
-    assert ak.is_channels_last(out)
+    assert is_channels_last(out)
     want = F.conv1d(x.double(), w.double()[..., None])
     e, ep = ((t.double() - want).abs().max().item() for t in (out, F.conv1d(x, w[..., None])))
     assert e <= 2 * ep + 1e-6, (e, ep)
@@ -299,14 +300,14 @@ def test_gpu_residual_in_the_gemm_epilogue(C, V, dtype):
     conv1d + add in the same dtype (float32 with TF32 matmuls allowed, against TF32 conv1d), output
     channels-last."""
     g = torch.Generator().manual_seed(C + V)
-    x, r = (ak.to_channels_last(torch.randn(6, C, V, generator=g).cuda().to(dtype)) for _ in range(2))
+    x, r = (to_channels_last(torch.randn(6, C, V, generator=g).cuda().to(dtype)) for _ in range(2))
     w = (torch.randn(C, C, generator=g) / C ** 0.5).cuda().to(dtype)
     want = F.conv1d(x.double(), w.double()[..., None]) + r.double()
     with matmul_tf32(dtype == torch.float32):
         assert functional._pointwise_as_gemm(x, w)
         got = ak.pointwise_conv(x, w, residual=r)
         plain = F.conv1d(x, w[..., None]) + r
-    assert got.dtype == dtype and ak.is_channels_last(got)
+    assert got.dtype == dtype and is_channels_last(got)
     e, ep = ((t.double() - want).abs().max().item() for t in (got, plain))
     assert e <= 2 * ep + 1e-6, (e, ep)
 

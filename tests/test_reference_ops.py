@@ -6,7 +6,9 @@ import torch
 import torch.nn.functional as F
 
 import aniformer_kernels as ak
-from aniformer_kernels import BackendUnavailableError, ENV_VAR
+from aniformer_kernels import BackendUnavailableError
+from aniformer_kernels.config import ENV_VAR
+from aniformer_kernels.layout import is_channels_last, to_channels_last
 from aniformer_kernels.reference import attention as ref_attention
 from aniformer_kernels.reference import spadain as ref_spadain
 
@@ -193,10 +195,10 @@ def test_attention_output_layout_follows_q():
     q, k, v = attention_inputs(2, 4, 3, 5, seed=4)
     qv = torch.cat([q, v], 1).transpose(1, 2).contiguous().transpose(1, 2)
     q_cl, v_cl = qv.split([4, 3], dim=1)
-    k_cl = ak.to_channels_last(k)
-    assert not ak.is_channels_last(q_cl) and q_cl.stride(1) == 1 and ak.is_channels_last(k_cl)
+    k_cl = to_channels_last(k)
+    assert not is_channels_last(q_cl) and q_cl.stride(1) == 1 and is_channels_last(k_cl)
     out_cl = ak.vertex_attention(q_cl, k_cl, v_cl, backend="reference")
-    assert ak.is_channels_last(out_cl)
+    assert is_channels_last(out_cl)
     out = ak.vertex_attention(q, k, v, backend="reference")
     assert out.is_contiguous()
     torch.testing.assert_close(out_cl, out, rtol=1e-12, atol=1e-12)

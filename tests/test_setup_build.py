@@ -110,13 +110,14 @@ def test_skip_jit_build_switch(monkeypatch):
     that reason, and no JIT build is attempted (cpp_extension.load would raise here)."""
     from torch.utils import cpp_extension
 
+    from aniformer_kernels import config
     from aniformer_kernels.cuda import spadain as cs
     _skip_if_built()
 
     def no_build(*args, **kwargs):
         raise AssertionError("a JIT build was attempted")
     monkeypatch.setattr(cpp_extension, "load", no_build)
-    monkeypatch.setenv(cs.SKIP_JIT_ENV, "1")
+    monkeypatch.setenv(config.SKIP_JIT_ENV, "1")
     ext, reason = cs._load()
     assert ext is None and "is not built" in reason and "ANIFORMER_KERNELS_SKIP_JIT_BUILD=1" in reason
 
@@ -129,14 +130,14 @@ def test_extension_tests_skip_only_where_the_switch_rules_the_extension_out(monk
 
     import conftest
 
-    from aniformer_kernels.cuda import spadain as cs
+    from aniformer_kernels import config
     _skip_if_built()
-    monkeypatch.setenv(cs.SKIP_JIT_ENV, "1")
+    monkeypatch.setenv(config.SKIP_JIT_ENV, "1")
     assert conftest._extension_ruled_out()
     for value in ("0", ""):
-        monkeypatch.setenv(cs.SKIP_JIT_ENV, value)
+        monkeypatch.setenv(config.SKIP_JIT_ENV, value)
         assert not conftest._extension_ruled_out()
-    monkeypatch.delenv(cs.SKIP_JIT_ENV)
+    monkeypatch.delenv(config.SKIP_JIT_ENV)
     assert not conftest._extension_ruled_out()
 
     def item(keywords=(), **params):
@@ -155,9 +156,10 @@ def test_jit_build_says_so_first(tmp_path, monkeypatch):
 
     from torch.utils import cpp_extension
 
+    from aniformer_kernels import config
     from aniformer_kernels.cuda import spadain as cs
     _skip_if_built()
-    monkeypatch.delenv(cs.SKIP_JIT_ENV, raising=False)
+    monkeypatch.delenv(config.SKIP_JIT_ENV, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setattr(torch.version, "cuda", "13.0")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)

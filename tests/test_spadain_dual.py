@@ -12,6 +12,7 @@ import torch
 import aniformer_kernels as ak
 from aniformer_kernels import BackendUnavailableError
 from aniformer_kernels.cuda import spadain as cuda_spadain
+from aniformer_kernels.layout import to_channels_last
 from aniformer_kernels.reference import spadain as ref_spadain
 from aniformer_kernels.triton import spadain as tri_spadain
 from spadain_inputs import away_from_relu_kinks, pre_activation, triton_path  # noqa: F401 - a fixture
@@ -127,7 +128,7 @@ def test_gpu_dual_error_at_most_twice_plain_torch(C, V, dtype, backend, layout):
     (Triton: V split into slices at these grids)."""
     x, cond, p1, p2 = inputs(2, C, V, dtype=dtype, device="cuda", seed=1)
     if layout == "last":
-        x = ak.to_channels_last(x)
+        x = to_channels_last(x)
     leaves = [t.clone().requires_grad_() for t in (x, cond, *p1, *p2)]
     got = ak.spadain_dual(leaves[0], leaves[1], leaves[2:6], leaves[6:], relu=True, backend=backend)
     g = [torch.randn_like(t) for t in got]

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 
 import aniformer_kernels as ak
 from aniformer_kernels import BackendUnavailableError
+from aniformer_kernels.layout import to_channels_last
 from aniformer_kernels.triton import spadain as tri_spadain
 from spadain_inputs import triton_path  # noqa: F401 - a fixture
 
@@ -317,7 +318,7 @@ def test_gpu_matches_reference_and_2x_rule(backend, dtype, B, C, V, layout):
     # V = 1 is test_gpu_v1_gives_beta: torch's instance_norm (the eager baseline) refuses a single vertex.
     inputs, grad_y = make_inputs(B, C, V, dtype=dtype, device="cuda", seed=V)
     if layout == "last":
-        inputs[0], grad_y = ak.to_channels_last(inputs[0]), ak.to_channels_last(grad_y)
+        inputs[0], grad_y = to_channels_last(inputs[0]), to_channels_last(grad_y)
     relu = True
     y, grads = run(inputs, grad_y, backend, relu)
     y_ref, grads_ref = oracle(inputs, grad_y, relu)

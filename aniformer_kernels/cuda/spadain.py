@@ -17,23 +17,19 @@ per-(b, c) parameter-gradient partials over B, and cast the gradients back to th
 from __future__ import annotations
 
 import hashlib
-import os
 import warnings
 from pathlib import Path
 from typing import Optional, Tuple
 
 import torch
 
-from .. import _dispatch
+from .. import _dispatch, config
 from .._ops import define_spadain_op, like_fake, param_grads
 
 _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 MAX_COND_CHANNELS = 8  # kMaxCondChannels in csrc/spadain.h
 _SOURCES = ("spadain_bindings.cpp", "spadain.cu")
 _CSRC = Path(__file__).resolve().parents[2] / "csrc"
-# "1": never JIT-build the sources (the build takes minutes of nvcc, in whichever process first imports the package
-# on a CUDA machine); the backend is then available only where setup.py built aniformer_kernels._C.
-SKIP_JIT_ENV = "ANIFORMER_KERNELS_SKIP_JIT_BUILD"
 
 _ext = None
 _ext_error: Optional[str] = None
@@ -44,7 +40,7 @@ def _jit_build_dir() -> Path:
     digest = hashlib.sha256()
     for name in _SOURCES + ("spadain.h",):
         digest.update((_CSRC / name).read_bytes())
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "aniformer_kernels"
+    base = config.cache_home() / "aniformer_kernels"
     tag = f"torch{torch.__version__}-cuda{torch.version.cuda}-{digest.hexdigest()[:12]}".replace("+", "_")
     return base / tag
 
@@ -55,8 +51,8 @@ def _load() -> Tuple[object, Optional[str]]:
         return _C, None
     except ImportError as exc:
         not_built = f"aniformer_kernels._C is not built ({exc})"
-    if os.environ.get(SKIP_JIT_ENV) == "1":
-        return None, f"{not_built}, and {SKIP_JIT_ENV}=1 rules out a JIT build"
+    if config.skip_jit_build():
+        return None, f"{not_built}, and {config.SKIP_JIT_ENV}=1 rules out a JIT build"
     if torch.version.cuda is None:
         return None, f"{not_built}, and torch {torch.__version__} is a CPU build (no JIT build possible)"
     if not torch.cuda.is_available():
@@ -70,7 +66,7 @@ def _load() -> Tuple[object, Optional[str]]:
     build_dir.mkdir(parents=True, exist_ok=True)
     if not (build_dir / "aniformer_kernels_C.so").is_file():   # say so before minutes of nvcc; a cached build is quiet
         warnings.warn(f"aniformer_kernels: {not_built}; JIT-building it once into {build_dir} (minutes of nvcc). "
-                      f"{SKIP_JIT_ENV}=1 skips the build (SPAdaIN then runs its Triton kernels).", stacklevel=2)
+                      f"{config.SKIP_JIT_ENV}=1 skips the build (SPAdaIN then runs its Triton kernels).", stacklevel=2)
     try:
         ext = cpp_extension.load(
             name="aniformer_kernels_C", sources=[str(_CSRC / n) for n in _SOURCES], build_directory=str(build_dir),

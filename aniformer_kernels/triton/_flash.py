@@ -45,15 +45,14 @@ Autotuning: one small config under ``TRITON_INTERPRET=1``; on a GPU a short meas
 
 from __future__ import annotations
 
-import os
-
 import torch
 import triton
 import triton.language as tl
 
+from .. import config
 from ._host import cdiv, next_power_of_2
 
-_INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
+_INTERPRET = config.interpret()
 _LOG2E = 1.4426950408889634
 
 

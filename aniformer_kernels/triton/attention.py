@@ -48,13 +48,12 @@ copies those it cannot read fast (rows not aligned for wide loads) into aligned 
 from __future__ import annotations
 
 import contextlib
-import os
 import warnings
 from typing import Optional
 
 import torch
 
-from .. import _dispatch
+from .. import _dispatch, config
 from .._ops import define_attention_op
 
 try:
@@ -72,7 +71,7 @@ _CUDNN_REFUSED_BWD: set = set()
 
 
 def _interpret() -> bool:
-    return os.environ.get("TRITON_INTERPRET") == "1"
+    return config.interpret()
 
 
 def _heads(x: torch.Tensor) -> torch.Tensor:

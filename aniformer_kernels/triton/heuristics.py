@@ -16,8 +16,10 @@ import torch
 import triton
 import triton.language as tl
 
-from . import _flash
+from .. import config
 from ._host import cdiv, next_power_of_2
+
+_INTERPRET = config.interpret()
 
 try:   # the Gluon PV step's language (Hopper wgmma, TMA, mbarriers); without it the Triton PV kernel runs
     from triton.experimental import gluon as _gluon  # noqa: F401
@@ -296,7 +298,7 @@ def use_tma(*tensors: torch.Tensor) -> bool:
     program) must come from an allocator set in the calling context: Triton keeps it in a ContextVar, and
     autograd's backward runs in threads of its own, so it is set here, in the launching thread, unless the caller
     has set one. Launchers ask once per group of tensors, not per chunk."""
-    if _flash._INTERPRET or not hasattr(tl, "make_tensor_descriptor"):
+    if _INTERPRET or not hasattr(tl, "make_tensor_descriptor"):
         return False
     for t in tensors:
         if not t.is_cuda or not has_tma(t.device.index) or t.data_ptr() % 16:
@@ -323,7 +325,7 @@ def _with_tma(configs, wanted, tma_only=()):
            for c in [*filter(wanted, configs[:-1]), *tma_only]]
     return plain[:-1] + tma + plain[-1:]
 
-if _flash._INTERPRET:
+if _INTERPRET:
     SCORES_BWD_CONFIGS = [tile_config(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False)]
     SCORES_FWD_CONFIGS = [tile_config(4, 1, BLOCK_M=32, BLOCK_C=16, KEY_TILES=1, TMA=False)]
     PV_CONFIGS = [tile_config(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a, TMA=False)

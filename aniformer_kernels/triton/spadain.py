@@ -47,17 +47,16 @@ offsets are 32-bit except for the batch offset, which is 64-bit.
 from __future__ import annotations
 
 import contextlib
-import os
 from typing import Optional
 
 import torch
 
-from .. import _dispatch
+from .. import _dispatch, config
 from .._ops import define_spadain_op, like_fake, param_grads
 from ._host import cdiv, next_power_of_2
 from ._spadain_kernels import _bwd_kernel, _dcond_kernel, _fwd_kernel
 
-_INTERPRET = os.environ.get("TRITON_INTERPRET") == "1"
+_INTERPRET = config.interpret()
 _DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 # Condition channels are unrolled at compile time (one specialisation per Cc); more than this is not a "small" Cc.
 MAX_COND_CHANNELS = 16

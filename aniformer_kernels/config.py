@@ -1,0 +1,54 @@
+"""Every environment variable aniformer-kernels reads, read here and nowhere else.
+
+====================================  ==================  =========================================================
+Variable                              Read                Effect
+====================================  ==================  =========================================================
+``ANIFORMER_KERNELS_BACKEND``         at every op call    The backend of calls that pass ``backend=None``: ``auto``
+                                                          (default; also when unset or blank), ``reference``,
+                                                          ``triton`` or ``cuda``, case and blanks ignored. An
+                                                          explicit ``backend=`` argument wins. :data:`ENV_VAR`.
+``ANIFORMER_KERNELS_SKIP_JIT_BUILD``  when the CUDA       ``1``: never JIT-build the CUDA extension from csrc/
+                                      backend loads       (minutes of nvcc); the ``cuda`` backend is then available
+                                                          only where setup.py built it. :data:`SKIP_JIT_ENV`.
+``XDG_CACHE_HOME``                    when the CUDA       Where the JIT build goes: ``$XDG_CACHE_HOME/
+                                      backend loads       aniformer_kernels/`` (default ``~/.cache``), one folder
+                                                          per torch / CUDA version and source hash.
+``TRITON_INTERPRET``                  at import, and per  Triton's own. ``1``: the Triton kernels run in Triton's
+                                      call for backend    interpreter on CPU tensors (the CPU tests), with one small
+                                      availability        autotune config per kernel; the ``triton`` backend then
+                                                          accepts CPU tensors. Set it before ``import
+                                                          aniformer_kernels``.
+====================================  ==================  =========================================================
+
+The build switches of ``setup.py`` (``ANIFORMER_KERNELS_FORCE_CUDA``, ``ANIFORMER_KERNELS_SKIP_CUDA_BUILD``) are read
+by the build alone and documented there.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+#: The backend variable's name.
+ENV_VAR = "ANIFORMER_KERNELS_BACKEND"
+#: "1" rules out a JIT build of the CUDA extension.
+SKIP_JIT_ENV = "ANIFORMER_KERNELS_SKIP_JIT_BUILD"
+
+
+def backend() -> str:
+    """The raw value of ``ANIFORMER_KERNELS_BACKEND`` (``""`` when unset); the dispatcher parses it."""
+    return os.environ.get(ENV_VAR, "")
+
+
+def skip_jit_build() -> bool:
+    return os.environ.get(SKIP_JIT_ENV) == "1"
+
+
+def cache_home() -> Path:
+    """``$XDG_CACHE_HOME``, or ``~/.cache`` when it is unset or empty."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+
+
+def interpret() -> bool:
+    """Whether Triton runs its interpreter (``TRITON_INTERPRET=1``)."""
+    return os.environ.get("TRITON_INTERPRET") == "1"
