@@ -41,7 +41,7 @@ def vertex_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, scale
 POINTWISE_GEMM_MIN_CHANNELS = 512
 #: Largest input channel count (a point's coordinates) at which a CUDA 1x1 conv runs as a GEMM at any width and
 #: layout. The reason is its weight gradient: cuDNN took 515 µs for the extractor's first conv's (3 -> 64) in a
-#: training step (``wgrad2d_shmem_tiling``, H100, bf16, B = 6, V = 6,890, 19d5403's profile), its largest conv
+#: training step (``wgrad2d_shmem_tiling``, H100, bf16, B = 6, V = 6,890), its largest conv
 #: launch, for 16 MFLOP. The GEMM's is one mm over the B*V rows.
 POINTWISE_GEMM_MAX_COORD_CHANNELS = 4
 
@@ -98,7 +98,7 @@ def pointwise_conv_split(x: torch.Tensor, weight: torch.Tensor, bias: Optional[t
     ``pointwise_conv(x, weight, bias).split(sizes, dim=1)``), and a backward that takes the blocks' gradients as
     they are. Through ``split`` autograd would concatenate them into one (B, sum(sizes), V) gradient first: on the
     channels-last gradients of the fused attention projection that copy (``CatArrayBatchedCopy``) took 1.34 ms of
-    a 44 ms training step (H200, bf16, B·T = 6, V = 6,890, eighth session), ~7x its bytes at the copy rate. Here
+    a 44 ms training step (H200, bf16, B·T = 6, V = 6,890), ~7x its bytes at the copy rate. Here
     ``dx = sum_i g_i^T W_i`` accumulates block by block in one buffer (an ``addmm`` per further block) and
     ``dW_i = g_i x^T`` per block, so the FLOPs are those of the one GEMM and nothing of size (B, sum, V) is
     written (in half precision dx is rounded to the dtype once per block, where the one GEMM rounds once: at the

@@ -4,10 +4,10 @@ fragment (or the accumulator) of a warpgroup MMA that may still be in flight.
 ``wgmma.mma_async`` with A in registers reads those registers asynchronously, until a ``wgmma.wait_group`` that
 covers it (PTX ISA: touching them before is undefined). In SASS, ``HGMMA ... R24, R152, gdesc[...]`` is issued,
 ``WARPGROUP.DEPBAR.LE gsb0, N`` leaves at most N commit groups of them pending (an HGMMA marked ``gsb0`` closes a
-group), and nothing orders a later write to R152 after the MMA's read. On the H100 (triton 3.6, 2026-12-21) the fused attention's PV kernel at 64 x 256 x 64, 4 warps, 3
-stages, P_IN_A with TMA loads left three HGMMAs pending across its loop's back edge, and the next iteration's
-``LDSM`` of the P tile (and an address computation) wrote their A registers: scattered wrong rows, different ones
-each run, only once the GPU was busy enough (bench/NOTES.md, twentieth session).
+group), and nothing orders a later write to R152 after the MMA's read. Under triton 3.6 a PV kernel with one MMA
+per loop iteration (64 x 256 x 64, 4 warps, 3 stages, P_IN_A with TMA loads) left three HGMMAs pending across its
+loop's back edge, and the next iteration's ``LDSM`` of the P tile (and an address computation) wrote their A
+registers: on the H100, scattered wrong rows, different ones each run, only once the GPU was busy enough.
 
 :func:`hazards` walks each loop of the disassembly twice in program order (the second pass starts with the first's
 pending MMAs, as the back edge does), keeping the queue of pending wgmma groups (oldest first: HGMMAs join the open

@@ -873,8 +873,8 @@ def test_gpu_large_logits(dtype):
 @pytest.mark.parametrize("layout", ["channels-first", "transposed"])
 def test_gpu_fused_forward_c256(layout):
     """The fused float16 forward at C = Cv = 256, V = 6,890, B = 2 as the autotuner runs it: out and lse within 2x
-    of plain PyTorch's error. On the H100 (2026-12-21, 4d1868e) channels-last out was wrong here (max error 4.9
-    against |out| <= 0.11): the PV pick of that shape raced (see test_gpu_fused_config_under_load)."""
+    of plain PyTorch's error. A racing PV config picked for this shape makes channels-last out wrong here (max error
+    4.9 against |out| <= 0.11 on the H100; see test_gpu_fused_config_under_load)."""
     if not CUDA:
         pytest.skip("needs CUDA")
     q, k, v, grad = _inputs(2, 256, 256, 6890, dtype=torch.float16, device="cuda", logit_std=4.0, seed=256)
@@ -904,15 +904,15 @@ def _config_id(case):
 @pytest.mark.gpu
 @pytest.mark.parametrize("case", _HALF_CONFIGS, ids=_config_id)
 def test_gpu_fused_config_under_load(case, monkeypatch):
-    """Every half config of the three fused kernels, forced, on the shape that exposed a race (H100, triton 3.6,
-    2026-12-21): C = Cv = 256 channels-last float16, B = 2, V = 6,890; the forward kernels with all 13,824 packed rows
+    """Every half config of the three fused kernels, forced, on the shape that exposes a PV race (H100, triton 3.6):
+    C = Cv = 256 channels-last float16, B = 2, V = 6,890; the forward kernels with all 13,824 packed rows
     in one chunk (several waves of programs; the PV kernel with its key range unsplit and split in three), the
     backward's score kernel on the default chunks; each run twice, the outputs within 2x of plain PyTorch's error.
-    The PV config 64 x 256 x 64, 4 warps, 3 stages, P_IN_A with both tiles by TMA failed here in every run (a few
-    scattered rows wrong in every channel, different rows each run, NaN once; right with 2 or 4 stages, 8 warps, or
-    either tile by plain loads, and in the correctness tests of smaller loads): its loop rewrote the P registers of
-    wgmmas still in flight, as every P_IN_A loop did in its SASS (tests/sass_hazards.py finds that on the CPU), until
-    the kernel took two MMAs per iteration."""
+    A P_IN_A loop with one MMA per iteration (64 x 256 x 64, 4 warps, 3 stages, both tiles by TMA) fails here in
+    every run (a few scattered rows wrong in every channel, different rows each run, sometimes NaN; right with 2 or
+    4 stages, 8 warps, or either tile by plain loads, and in the correctness tests of smaller loads): it rewrites the
+    P registers of wgmmas still in flight (tests/sass_hazards.py finds that on the CPU). The kernel's two MMAs per
+    iteration avoid it."""
     name, config = case
     if not CUDA:
         pytest.skip("needs CUDA")

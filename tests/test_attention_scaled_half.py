@@ -180,7 +180,7 @@ def test_forward_algorithm_tf32_rule():
 def test_gpu_op_tf32_within_2x_of_cublas_tf32(C, layout, logit_std):
     """The public op in float32 under TF32 (the scaled float16 path) at V = 6,890, B = 2: out and the three
     gradients within 2x of cuBLAS TF32's error against float64, finite at logits in the hundreds. (C = 256
-    channels-last failed here on the H100 on 2026-12-21 while the PV kernel had a config that raced: see
+    channels-last fails here when the PV kernel has a config that races: see
     test_attention_chunked.py::test_gpu_fused_config_under_load.)"""
     if not CUDA:
         pytest.skip("needs CUDA")

@@ -51,5 +51,5 @@ def test_fused_attention_kernels_compile_for_sm90(dtype, layout):
 ])
 def test_programs_per_sm(regs, warps, shared, want):
     """The occupancy arithmetic the compile reports carry (per_sm), at the register counts and shared memory sizes
-    the sixteenth and seventeenth sessions' sm_90 compiles reported."""
+    of real sm_90 compiles of these kernels."""
     assert programs_per_sm(regs, warps, shared) == want

@@ -208,9 +208,9 @@ def test_forward_launch_plans_prefetch_more_than_they_lose(sets, C, monkeypatch)
 def test_backward_launch_plans_compile_without_spilling(sets, C):
     """Every backward phase the launcher runs at AniFormer's shapes (B·T = 6, V = 6,890, channels-last bf16 x on
     an H100's 132 SMs; C = 512 splits V, 1,024 does not), specialised as the model calls it (float32 weights and
-    condition), compiles for sm_90 with at most 128 bytes of stack per thread. The dual backward's 2,048-element
-    chunks before the ninth session spilled 576 bytes here (triton 3.9) and collapsed to 32 registers with 1,976
-    bytes of stack under triton 3.6 (the device's), which made it 5x slower in the training profile."""
+    condition), compiles for sm_90 with at most 128 bytes of stack per thread. The dual backward at 2,048-element
+    chunks spills 576 bytes here (triton 3.9) and collapses to 32 registers with 1,976 bytes of stack under
+    triton 3.6, which makes it 5x slower in the training profile: its chunks are halved (``_launch_plan``)."""
     out = _ptx_loops("plan", "bwd", 6, C, 6890, sets, 132, "fp32")
     assert out["phases"], out
     for phase, usage in out["phases"].items():

@@ -1,4 +1,10 @@
-"""Query-chunked GEMM attention (Rabe & Staats) for large head dims (C = 512, 1024): forward and backward.
+"""Query-chunked GEMM attention (Rabe & Staats) for head dims 512 and 1024: the forward and backward drivers.
+
+The drivers allocate the buffers, walk the chunks and launch the kernels; every per-shape choice (chunk sizes, score
+path, PV step and split, TMA, tiles) is :mod:`.heuristics`' (``plan``, ``forward_rows``, ``forward_chunks``,
+``fused_scores``, ``pv_split``, ``gluon_pv_plan``, ``use_tma``, ``workspace_bytes``), the kernels are in
+:mod:`._chunked_fwd_kernels` (``_softmax_fwd``, ``_scores_fwd``, ``_pv_fwd``, ``_pv_reduce``),
+:mod:`._chunked_bwd_kernels` (``_softmax_bwd``, ``_scores_bwd``, ``_delta_kernel``) and :mod:`._pv_gluon`.
 
 Math (channels-first, one head, ``scale`` multiplies the logits; AniFormer uses ``scale = 1``)::
 
@@ -176,8 +182,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     ``fused`` (default :func:`fused_scores`): per chunk one Triton
     kernel writes P' = exp(S - per-tile max) and the tiles' statistics, and a second one computes lse and
     out = v P^T from them, writing out directly (scores in registers, no float32 score block, no output copy).
-    ``split`` forces the PV step's key-range splits per chunk (default :func:`pv_split`, or :func:`._pv_gluon.plan`
-    for ``pv="gluon"``; 1 on the CPU; tests).
+    ``split`` forces the PV step's key-range splits per chunk (default :func:`pv_split`, or :func:`gluon_pv_plan` for
+    ``pv="gluon"``; 1 on the CPU; tests).
     ``out_dtype`` (default q's): the output's dtype, written from the float32 accumulation without passing through
     q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
     ``"kernel"``: :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gluon"`` runs
@@ -448,13 +454,13 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     accumulator is read and written per chunk instead of two, and two of the three GEMMs per chunk write the
     input dtype (cuBLAS's sm90 kernels; its float32-output ones are sm80's: 293 TFLOP/s at 6,890 on the H100).
     Same FLOPs; same roundings (every product accumulates in float32 and is rounded to the dtype once). One
-    batch element per group (``plan`` gives g = 1 whenever several chunks are needed).
+    batch element per group (``heuristics.plan`` gives g = 1 whenever several chunks are needed).
 
     The short chunk (V not a multiple of n) comes first, and its dv and dk GEMMs run over its keys rounded up to
     ``PAD`` rows: the extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
-    overwrite (stream order). In the eleventh session's H100 profile (bf16, V = 6,890) the short last chunk's
-    GEMMs, 2,282 rows, ran on cuBLAS's sm80 kernels at 90 µs per call against 64 µs for the 2,304-row ones on
-    its sm90 kernels: a row count that is not a multiple of 8 takes cuBLAS off its aligned path."""
+    overwrite (stream order). A row count that is not a multiple of 8 takes cuBLAS off its aligned path: in an H100
+    profile (bf16, V = 6,890) a short last chunk's GEMMs, 2,282 rows, ran on cuBLAS's sm80 kernels at 90 µs per
+    call against 64 µs for the 2,304-row ones on its sm90 kernels."""
     B, C, V = q.shape
     Cv = v.shape[1]
     dq_acc = torch.empty((1, V, C), dtype=acc_dtype(q.dtype), device=q.device)

@@ -95,8 +95,8 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     if TMA:     # P and dS as bulk copies from shared memory (rows and keys past the end clipped): the P copy
         # drains while the dP loop runs, without the threads that issued it. Both descriptors are made here and the
         # stores stay inline: a store helper shared with _scores_fwd (dS's descriptor made after the loop, the
-        # offsets formed per store) compiled to 2-4 more registers per thread in every backward TMA config
-        # (sm_90, triton 3.6, eighteenth session).
+        # offsets formed per store) compiles to 2-4 more registers per thread in every backward TMA config
+        # (sm_90, triton 3.6).
         pd = tl.make_tensor_descriptor(P + b * sp_b, shape=[rows, Vp], strides=[sp_r, 1],
                                        block_shape=[BLOCK_M, BLOCK_N])
         dsd = tl.make_tensor_descriptor(DS + b * sp_b, shape=[rows, Vp], strides=[sp_r, 1],

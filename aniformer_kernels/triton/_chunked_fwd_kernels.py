@@ -272,11 +272,11 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     # P_IN_A: two MMAs per iteration, each with its own P registers. Triton (3.6, sm_90) leaves the last wgmma
     # groups of an iteration in flight across the loop's back edge while the next iteration writes the same
     # registers (P's A fragments); with two MMAs the next iteration's first one rewrites the registers of an MMA
-    # that the previous wait has retired (tests/sass_hazards.py checks the SASS; bench/NOTES.md, twentieth session).
+    # that the previous wait has retired (tests/sass_hazards.py checks the SASS for such races).
     UNROLL: tl.constexpr = 2 if P_IN_A else 1
     # An iteration within one statistics tile (the range starts and ends on tile boundaries) has one alpha for all
     # its steps: computed once, since each computation moves it through shared memory into the MMA operand's row
-    # layout between two block-wide barriers (sm_90 SASS, twenty-first session).
+    # layout between two block-wide barriers (sm_90 SASS).
     ONE_TILE: tl.constexpr = TILE % (BLOCK_K * UNROLL) == 0
     for j00 in range(split * per * TILE, hi, BLOCK_K * UNROLL):
         if ONE_TILE:

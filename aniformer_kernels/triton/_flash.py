@@ -80,8 +80,8 @@ if _INTERPRET:
     _DQ_CONFIGS = [_cfg(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, BLOCK_D=32)]
     _DELTA_CONFIG = dict(BLOCK_V=32, BLOCK_C=16)
 else:
-    # The measured best of a wider sweep (bench/attention_flash_gpu.py --sweep, H100, bf16, V = 6890; table in
-    # bench/NOTES.md, section 1), plus one small config (last) that also fits float32 tiles in shared memory.
+    # The measured best of a wider sweep (H100, bf16, V = 6890; the table in :mod:`.attention`), plus one small
+    # config (last) that also fits float32 tiles in shared memory.
     _FWD_CONFIGS = [
         _cfg(8, 2, BLOCK_M=128, BLOCK_N=128, BLOCK_C=256, BLOCK_CV=128),  # best at C = 256
         _cfg(8, 2, BLOCK_M=128, BLOCK_N=64, BLOCK_C=256, BLOCK_CV=256),

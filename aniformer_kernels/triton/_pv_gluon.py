@@ -1,12 +1,13 @@
-"""The fused forward's PV step written in Gluon for Hopper (``pv="gluon"`` of :func:`._chunked.chunked_forward`).
+"""The fused forward's PV step written in Gluon for Hopper (``pv="gluon"`` of :func:`chunked_forward`).
 
 Why a second PV kernel: Triton (3.6, sm_90) cannot keep a register-operand wgmma in flight while the next P tile is
-scaled. Its one-MMA loop rewrote the P registers of a wgmma still in flight (the twentieth session's race), and the
-race-free two-MMA loop of :func:`._chunked_fwd_kernels._pv_fwd` is serialised by ptxas in its TMA configs. Gluon places the
-waits by hand. On one H200 chunk (V = 6,890, C = 1,024, bf16; bench/gluon_pv_probe.py, twenty-third session) this
-loop ran at 499 TFLOP/s against the Triton kernel's 334, with the same error against float64.
+scaled. A one-MMA loop rewrites the P registers of a wgmma still in flight (a race tests/sass_hazards.py detects),
+and the race-free two-MMA loop of :func:`_pv_fwd` is serialised by ptxas in its TMA configs.
+Gluon places the waits by hand. On one H200 chunk (V = 6,890, C = 1,024, bf16) this loop runs at 499 TFLOP/s
+against the Triton kernel's 334, with the same error against float64. Its configs and per-chunk plan are
+:data:`.heuristics.GLUON_PV_CONFIGS` and :func:`.heuristics.gluon_pv_plan`.
 
-Math (as :func:`._chunked_fwd_kernels._pv_fwd`, channels-last): for the chunk's packed rows r (query row
+Math (as :func:`_pv_fwd`, channels-last): for the chunk's packed rows r (query row
 i = (f0 + r) % R of element b = (f0 + r) // R) and output channels c,
 
     lse[r] = M + log sum_t l[r, t] exp(m[r, t] - M),  M = max_t m[r, t]
@@ -23,8 +24,8 @@ the output dtype; lse in float32.
 Pipeline: BLOCK_K-key steps through a ring of NUM_BUF TMA buffers (descriptors made on the device: the chunk's P'
 and element b's v rows, zero fill past Vp and past element b's V keys). UNROLL steps per loop iteration, each with
 its own P registers: step u's P is scaled while step u - 1's MMA runs, and each iteration ends with no MMA in
-flight, so no register tensor an MMA reads crosses the loop's back edge (a loop-carried copy let ptxas reuse such
-registers in a first version, found by tests/sass_hazards.py).
+flight, so no register tensor an MMA reads crosses the loop's back edge (a loop-carried copy would let ptxas reuse
+such registers while the MMA reads them; tests/sass_hazards.py checks the SASS for that).
 """
 
 from __future__ import annotations
@@ -170,9 +171,8 @@ if gluon is not None:
 @functools.lru_cache(maxsize=1024)
 def _launch_meta(config, Cv: int, nt: int, split: int, dtype: torch.dtype, lse_tiles: int):
     """``(per, kwargs)`` of :func:`launch_args` that depend on no tensor: cached, because the host work per chunk
-    was what the eager forward waited on. At C = 512 (H100, twenty-fifth session) each of the forward's 10 chunks
-    spent ~85 us in :func:`plan` and here (the shared layouts, the UNROLL search) against ~0.16 ms of GPU time, and
-    the eager forward took 1.97 ms where its CUDA graph took 1.58."""
+    is what the eager forward waits on: uncached, each of a C = 512 forward's 10 chunks spends ~85 us in the plan and
+    here (the shared layouts, the UNROLL search) against ~0.16 ms of GPU time (H100)."""
     bm, bk, bcv, nb, unroll, warps = config
     per = cdiv(nt, split)
     tiles = {t for t in (min(per, nt - s * per) for s in range(split)) if t > 0}   # the splits' tile counts

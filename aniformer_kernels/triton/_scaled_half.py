@@ -5,7 +5,7 @@ Why: TF32 keeps 10 explicit mantissa bits of each float32 operand and accumulate
 float32 accumulation compute the same products to the same precision as TF32 ones, at twice the tensor-core rate
 (H100: 787 TFLOP/s measured in bf16/fp16 GEMMs against 433 in TF32), and they run the fused score kernels that
 float16 inputs take (:func:`.heuristics.fused_scores`), where float32 inputs under TF32 had only the GEMM path
-(123 TFLOP/s at C = 1,024, V = 6,890 on the H100, eleventh session). What is left is the range, which exact
+(123 TFLOP/s at C = 1,024, V = 6,890 on the H100). What is left is the range, which exact
 power-of-two scales restore (a multiplication by 2^n changes no mantissa bit):
 
 * q and k are scaled by 2^a and 2^-a, a chosen so that their largest magnitudes meet: q'^T k' = q^T k exactly, so
@@ -82,7 +82,7 @@ def _half(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """float16 x * s in one pass (float32 product, rounded once), channels-last when x is (read in place by the
     fused kernels), else contiguous. A Triton pass: ``torch.mul(x, s, out=y)`` into float16 takes TensorIterator's
     casting path, which is not vectorised (``elementwise_kernel<128, 4>``: 1.05 ms of the TF32 model's 13.4 ms of
-    device time per forward, B·T = 6, V = 6,890, H200, twenty-third session; ~1.6 TB/s if it is all these casts)."""
+    device time per forward, B·T = 6, V = 6,890, H200; ~1.6 TB/s if it is all these casts)."""
     B, C, V = x.shape
     if _chunked.channels_last(x):
         y = torch.empty((B, V, C), dtype=torch.float16, device=x.device).transpose(1, 2)

@@ -9,40 +9,29 @@ either runs on the forward of either:
   rows are not 16-element aligned.
 * ``_chunked`` -- query-chunked GEMM attention with a fused softmax and a bounded workspace.
 
-The forward picks one per call with :func:`.heuristics.forward_algorithm` from (C, Cv, V, dtype); the rule comes from
-measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md, section 1):
+The forward picks one per call with :func:`.heuristics.forward_algorithm` from (C, Cv, V, dtype), a rule measured
+on the H100 (B = 6, bf16, V from 3,889 to 27,554; the current tables are in docs/):
 
-    TFLOP/s (4*B*V^2*C forward, 2.5x that backward), B = 6, bf16, H100, torch 2.11, triton 3.6:
-    | C    | V      | fwd flash | fwd chunked | bwd flash | bwd chunked |
-    | 256  | 3,889  | 121       | 46          |           |             |
-    | 256  | 6,890  | 126       | 67          | 48        | 56          |
-    | 256  | 27,554 | 133       | 91          |           |             |
-    | 512  | 3,889  | 72        | 88          |           |             |
-    | 512  | 6,890  | 70        | 133         | 27        | 122         |
-    | 512  | 27,554 | 72        | 186         |           |             |
-    | 1024 | 3,889  | 41        | 176         |           |             |
-    | 1024 | 6,890  | 39        | 292         | 15        | 239         |
-    | 1024 | 27,554 | 40        | 319         |           |             |
-    TF32 forward, C = 1024, V = 6,890: flash 16, chunked 154.
+* C == Cv <= 256, half dtypes, sm_80+, V > 1: cuDNN's fused attention through torch, forward and backward (at
+  C = 256, V = 6,890 about 4x our flash forward and 6x our chunked backward).
+* other C, Cv <= 256 (Cv != C, or no cuDNN): the flash forward, about twice the chunked one there: one value split is
+  at most two blocks (its best config splits Cv = 256 in two).
+* max(C, Cv) > 256: chunked. The flash forward recomputes the scores once per value split and falls to about half
+  the chunked forward at C = 512 and an eighth at C = 1,024.
+* float32: chunked (TF32 on CUDA: scaled-half, below).
 
-    At C <= 256 (C == Cv, half dtypes, sm_80+, V > 1) forward and backward are cuDNN's fused attention through torch:
-    measured there at 504-600 TFLOP/s forward and 332 backward (C = 256, V = 6,890, B = 6, bf16; cuDNN SDPA in
-    ``python -m bench attention``), against 126 and 56 for our flash forward and chunked backward. Elsewhere at
-    C <= 256 (no cuDNN, Cv != C) the flash forward runs: it wins at C <= 256, where one value split is at most two
-    blocks (its best config splits Cv = 256 in two); beyond that it recomputes the scores once per value split and
-    falls behind the GEMMs. float32 goes to chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs
-    against Triton's float32 dots at C <= 256 were not measured). Without cuDNN the backward is chunked: faster
-    than the flash one at every C measured (the flash backward recomputes the scores in three kernels and once per
-    channel split; it stays in ``_flash`` for the bench and as the reference for the lse contract).
+Without cuDNN the backward is the chunked one, faster than the flash backward at every C (which recomputes the
+scores in three kernels and once per channel split; it stays in ``_flash`` as the second implementation of the lse
+contract that the tests cross-check).
 
 float32 inputs run on TF32 tensor cores only when ``torch.backends.cuda.matmul.allow_tf32`` is true (torch's
 default: false, so true float32); the flag is read at every call (forward and backward must see the same). On
 CUDA, TF32 runs as ``"scaled-half"`` (:mod:`._scaled_half`): the chunked attention's fused float16 kernels on q, k,
 v (and dO) scaled by powers of two, which keeps TF32's 10-bit mantissa and float32 accumulation at the float16
-tensor-core rate, with float32 outputs (H100, C = 1,024, V = 6,890, B = 6, channels-last: 375 TFLOP/s forward, 354
-backward, against 100 and 97 for the GEMM path; errors within 1.03x of cuBLAS TF32's); true float32 stays on the
-chunked GEMM path. Inputs of any strides are accepted; each algorithm
-copies those it cannot read fast (rows not aligned for wide loads) into aligned buffers, and documents the memory.
+tensor-core rate, with float32 outputs (at C = 1,024, V = 6,890 about 3.7x the GEMM path's TF32 rate, with errors
+within 1.03x of cuBLAS TF32's); true float32 stays on the chunked GEMM path. Inputs of any strides are accepted;
+each algorithm copies those it cannot read fast (rows not aligned for wide loads) into aligned buffers, and documents
+the memory.
 """
 
 from __future__ import annotations
@@ -153,9 +142,8 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
 
 
 def _bwd(grad_out, q, k, v, out, lse, scale: float):
-    # Where the forward rule picks cuDNN (C = Cv <= 256, half dtypes) the backward is cuDNN's too (measured 332
-    # TFLOP/s at C = 256, V = 6,890 against 56 for our chunked one); elsewhere the chunked backward, measured faster
-    # than the flash one at every C (table above). Each runs on the lse of any forward.
+    # Where the forward rule picks cuDNN (C = Cv <= 256, half dtypes) the backward is cuDNN's too; elsewhere the
+    # chunked backward (see the module docstring). Each runs on the lse of any forward.
     with _on_device(q):
         chunked = lambda: _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)  # noqa: E731
         alg = heuristics.forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)

@@ -47,19 +47,19 @@ STAT_TILE = 128
 #: so no row block straddles two elements) and cuts its chunks from the packed rows of a whole group.
 ROW_BLOCK = tl.constexpr(128)
 #: Output elements one multiprocessor holds per wave of the PV kernel, for :func:`forward_chunks`' wave count: the
-#: smallest tile the H100 ran one per SM, 128 x 128 (P_IN_A with 128-key steps: 132 KB of shared memory; its pick
-#: at C = 512, V = 6,890 in the eleventh session). Its picks at C = 1,024 (128 x 256 and 64 x 256, also one per SM)
-#: hold twice as much, so a whole even number of these waves is whole waves of theirs too.
+#: smallest PV tile that runs one program per SM, 128 x 128 (P_IN_A with 128-key steps: 132 KB of shared memory; the
+#: autotuner's pick at C = 512, V = 6,890). Its picks at C = 1,024 (128 x 256 and 64 x 256, also one per SM) hold
+#: twice as much, so a whole even number of these waves is whole waves of theirs too.
 PV_WAVE_ELEMENTS = 128 * 128
 
 
 #: The PV kernel's key range is split over at most this many programs per output block (:func:`pv_split`), and
 #: their float32 partial blocks take at most PV_SPLIT_BYTES (beyond WORKSPACE_BYTES): 32 MiB lets the Gluon PV step
-#: split its 256-channel tile in two at C = 512, V = 6,890 (4,224-row chunks: 17.3 MB), the pick that measured 7 %
-#: faster there than the 128-channel tile unsplit (H200, 1e0126e; bench/NOTES.md, thirtieth session).
+#: split its 256-channel tile in two at C = 512, V = 6,890 (4,224-row chunks: 17.3 MB), which takes 7 % less time
+#: there than the 128-channel tile unsplit (H200).
 PV_MAX_SPLIT = 4
 PV_SPLIT_BYTES = 32 * 2**20
-#: Statistics tiles :func:`_row_lse` loads per loop iteration (and the Gluon kernel's copy of it in ``_pv_gluon``).
+#: Statistics tiles the PV kernels' lse prologue loads per loop iteration (``_row_lse`` and its Gluon twin).
 LSE_TILES = tl.constexpr(16)
 
 
@@ -76,7 +76,7 @@ def pv_split(rows: int, Cv: int, g: int, sms: int, block_m: int = 128, block_cv:
     elements on ``sms`` multiprocessors. The kernel's output blocks (counted at block_m x block_cv, rows x
     channels, one program per SM; 128 x 128 for the Triton kernel, the smallest tile it ran one per SM) are few when
     the workspace bound leaves few rows per chunk: at V = 27,554, C = 1,024 (1,152 rows) 72 blocks for an H100's
-    132 SMs, and `_pv_fwd` ran at ~161 TFLOP/s there against 408 at V = 6,890 (ninth session's profile).
+    132 SMs, where `_pv_fwd` unsplit runs at ~161 TFLOP/s against 408 at V = 6,890 (H100 profile).
     Splitting each block's keys over s programs fills (blocks * s) / (waves * sms) of the GPU
     (:func:`wave_fill`); the smallest s <= PV_MAX_SPLIT with the best fill is taken when it beats no split by 25 %
     (at V = 6,890, C = 512, 108 blocks fill 82 % at every s: no split), within PV_SPLIT_BYTES of partials."""
@@ -325,23 +325,23 @@ def _with_tma(configs, wanted, tma_only=()):
            for c in [*filter(wanted, configs[:-1]), *tma_only]]
     return plain[:-1] + tma + plain[-1:]
 
+
 if _INTERPRET:
     SCORES_BWD_CONFIGS = [tile_config(4, 1, BLOCK_M=32, BLOCK_N=32, BLOCK_C=16, TMA=False)]
     SCORES_FWD_CONFIGS = [tile_config(4, 1, BLOCK_M=32, BLOCK_C=16, KEY_TILES=1, TMA=False)]
     PV_CONFIGS = [tile_config(4, 1, BLOCK_M=32, BLOCK_CV=32, BLOCK_K=k, SCALE_P=p, P_IN_A=a, TMA=False)
-                   for k, p, a in ((64, True, True), (128, False, False))]
+                  for k, p, a in ((64, True, True), (128, False, False))]
 else:
     # Forward: one float32 S tile of BLOCK_M x STAT_TILE (the key tile is fixed: P' and its statistics share it);
     # the PV kernel holds a BLOCK_CV x BLOCK_M accumulator. The last config of each list is the float32 one (see
-    # _prune_by_dtype). The half configs are those the autotuner ever chose in the committed GPU logs
-    # (`python bench/autotune_choices.py`: 146 tunings of these three kernels, H100 and H200, sessions 4-11) plus
-    # the untried ones added since; each config never chosen there was dropped (sixteenth session), since every
-    # one costs a compile of ~1 s per tuning key on each fresh machine (12-15 s per cold PV key before). Forward
-    # scores: 128 x 64 at 8 warps (24 choices) and 128 x 32 (7); 64-row tiles never.
-    # Two key tiles per program (128 x 256 MMA tiles, twenty-third session, unmeasured): a 128 x 128 tile brings
-    # in 512 KB of q and k per 33.5 MFLOP at C = 1,024, so at the ~450 TFLOP/s measured the kernel streams ~6.8 TB/s
-    # from L2, near Hopper's L2 bandwidth (not measured here); 128 x 256 needs 3/4 of the bytes per FLOP (cuBLAS's
-    # nvjet tiles for these GEMMs are 128 x 256 and 256 x 128). One program per SM instead of two (registers).
+    # _prune_by_dtype). The half configs are those the autotuner has chosen on H100s and H200s (in the tuning logs of
+    # the GPU runs), and a few not yet tried; a config never chosen is
+    # dropped, since every one costs a compile of ~1 s per tuning key on each fresh machine. Forward scores: 128 x 64
+    # at 8 warps and 128 x 32; 64-row tiles were never chosen.
+    # Two key tiles per program (128 x 256 MMA tiles, not yet measured): a 128 x 128 tile brings in 512 KB of q and k
+    # per 33.5 MFLOP at C = 1,024, so at ~450 TFLOP/s the kernel streams ~6.8 TB/s from L2, near Hopper's L2
+    # bandwidth; 128 x 256 needs 3/4 of the bytes per FLOP (cuBLAS's tiles for these GEMMs are 128 x 256 and
+    # 256 x 128). One program per SM instead of two (registers).
     SCORES_FWD_CONFIGS = [
         tile_config(8, 3, BLOCK_M=128, BLOCK_C=64, KEY_TILES=1),
         tile_config(8, 4, BLOCK_M=128, BLOCK_C=32, KEY_TILES=1),
@@ -351,16 +351,15 @@ else:
         tile_config(4, 3, BLOCK_M=64, BLOCK_C=32, KEY_TILES=1),      # float32: 72 KB
     ]
     # PV (SCALE_P, P_IN_A as in _pv_fwd; the P_IN_A ones also with TMA, below): v P'^T scaled after the MMA with
-    # 128-key steps (21 choices; 64 rows x 128 channels at 8 warps: 6), P scaled before it with a 256-channel tile
-    # (8), and P as wgmma's register operand (eighth session) at 128 x 256 (24), 64 x 256 at 4 warps with TMA (12)
-    # and 128 x 128 with 128-key steps (11), all in 3 stages then. Never chosen, dropped: 128 x 128 and 64 x 128
-    # with P scaled before the MMA, 128 x 64 channels, and every 128 x 128 tile with 64-key steps. Since the
-    # twentieth session the P_IN_A kernels take two steps per loop iteration (see _pv_fwd) in 2 stages: as many
-    # tiles in flight, 148-198 KB of shared memory, no spills (sm_90 compile, triton 3.6; since one alpha per
-    # iteration, 8 bytes in one launch of 64 x 256 without TMA). Compiled for sm_90 (tests/ptx_attention.py,
-    # triton 3.6 and 3.9) every TMA P_IN_A config comes out with its wgmmas serialised by ptxas (each waited for
-    # before the next; note C7513), the plain-load ones keep 4-16 in flight (one launch of 128 x 128: 1); the
-    # autotuner still chose 128 x 256 with TMA at C = 1,024 on the H200 (twenty-first session).
+    # 128-key steps (also 64 rows x 128 channels at 8 warps), P scaled before it with a 256-channel tile, and P as
+    # wgmma's register operand at 128 x 256, 64 x 256 at 4 warps (chosen with TMA) and 128 x 128 with 128-key steps.
+    # Never chosen, so absent: 128 x 128 and 64 x 128 with P scaled before the MMA, 128 x 64 channels, and every
+    # 128 x 128 tile with 64-key steps. The P_IN_A kernels take two steps per loop iteration (see _pv_fwd) in 2
+    # stages: as many tiles in flight, 148-198 KB of shared memory, no spills (sm_90, triton 3.6; 8 bytes of stack
+    # in one launch of 64 x 256 without TMA). Compiled for sm_90 (tests/ptx_attention.py, triton 3.6 and 3.9) every
+    # TMA P_IN_A config comes out with its wgmmas serialised by ptxas (each waited for before the next; note
+    # C7513), the plain-load ones keep 4-16 in flight (one launch of 128 x 128: 1); the autotuner still chooses
+    # 128 x 256 with TMA at C = 1,024 on the H200.
     PV_CONFIGS = [tile_config(w, st, BLOCK_M=m, BLOCK_CV=cv, BLOCK_K=k, SCALE_P=sp, P_IN_A=a)
                   for w, st, m, cv, k, sp, a in (
         (8, 3, 128, 128, 128, False, False),
@@ -372,15 +371,12 @@ else:
         (8, 4, 128, 256, 32, True, True),      # 32-key steps: 4 stages fit (184 KB; 64-key ones need 265 KB)
         (4, 2, 64, 64, 128, True, False),      # float32: 128 KB
     )]
-    # Backward scores: the first three are the tiles measured through the eleventh session (~310-340 TFLOP/s at
-    # V = 6,890 on the H100; the autotuner chose 64 x 128 at 4 warps in 28 of 29 tunings, 128 x 64 once, 128 x 128
-    # never, 64 x 64 never: dropped). 128 x 128 at 8 warps stays for the P-first kernel (fourteenth session), which
-    # was to make room for larger tiles. Compiled for sm_90 without a GPU (tests/ptx_attention.py, triton 3.6 and
-    # 3.9, bf16, C = 1,024, channels-last) it takes 226 registers per thread (186 with TMA), and 128 x 256 spills
-    # at 8 and at 16 warps (272-968 bytes of stack per thread), as does 128 x 128 at 4: the fourteenth session's
-    # configs of those shapes are gone, with its option of keeping P in the input dtype during the dP loop (it moved
-    # no register count by more than 7). 128 x 128 at 16 warps fits in 115 (103 with TMA): twice the warps per SM,
-    # so one warpgroup's exp and P, dS stores can overlap another's MMAs (unmeasured).
+    # Backward scores (~310-340 TFLOP/s at V = 6,890 on the H100): the autotuner takes 64 x 128 at 4 warps almost
+    # always, 128 x 64 rarely; 64 x 64 never (absent). 128 x 128 at 8 warps: 226 registers per thread (186 with
+    # TMA; sm_90, tests/ptx_attention.py, triton 3.6 and 3.9, bf16, C = 1,024, channels-last); 128 x 256 spills at 8
+    # and at 16 warps (272-968 bytes of stack per thread), as does 128 x 128 at 4 warps, so neither is offered.
+    # 128 x 128 at 16 warps fits in 115 (103 with TMA): twice the warps per SM, so one warpgroup's exp and P, dS
+    # stores can overlap another's MMAs (not yet measured).
     SCORES_BWD_CONFIGS = [
         tile_config(8, 3, BLOCK_M=128, BLOCK_N=128, BLOCK_C=64),
         tile_config(8, 4, BLOCK_M=128, BLOCK_N=64, BLOCK_C=64),
@@ -391,17 +387,17 @@ else:
     # Each kernel's half tiles also with their operand tiles brought in by the Tensor Memory Accelerator (sm_90+:
     # one descriptor copy per tile instead of per-thread address arithmetic and masks; rows and keys out of range
     # come back as zeros); dropped by _prune_by_dtype where TMA cannot run (see use_tma). In the PV kernel only
-    # with P_IN_A (its other variants read transposed P' tiles). Measured on the H100 (tenth session, V = 6,890,
-    # C = 1,024, channels-last, graphed): forward 458 TFLOP/s with them against 427 without; the PV kernel took
-    # them for most keys, the score kernels never.
+    # with P_IN_A (its other variants read transposed P' tiles). On the H100 (V = 6,890, C = 1,024, channels-last,
+    # graphed) the forward runs at 458 TFLOP/s with them against 427 without; the PV kernel takes them for most
+    # keys, the score kernels never.
     SCORES_FWD_CONFIGS = _with_tma(SCORES_FWD_CONFIGS, lambda c: True)
     PV_CONFIGS = _with_tma(PV_CONFIGS, lambda c: c.kwargs["P_IN_A"])
-    # The backward's 64 x 128 tile at 4 warps with TMA takes 140 registers (246 without) since its P and dS go out
-    # through descriptors (seventeenth session, compiled for sm_90): three programs per SM fit its registers, and in
-    # three stages (72 KB instead of the four stages' 96) their shared memory too; twelve warps per SM instead of
-    # eight to overlap one program's exp and stores with another's MMAs (unmeasured).
+    # The backward's 64 x 128 tile at 4 warps with TMA takes 140 registers (246 without: its P and dS go out through
+    # descriptors; sm_90): three programs per SM fit its registers, and in three stages (72 KB instead of the four
+    # stages' 96) their shared memory too; twelve warps per SM instead of eight to overlap one program's exp and
+    # stores with another's MMAs (not yet measured).
     SCORES_BWD_CONFIGS = _with_tma(SCORES_BWD_CONFIGS, lambda c: True,
-                                tma_only=[tile_config(4, 3, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64)])
+                                   tma_only=[tile_config(4, 3, BLOCK_M=64, BLOCK_N=128, BLOCK_C=64)])
 
 
 # ------------------------------------------------------------------------------------------------------ PV step
