@@ -9,59 +9,47 @@ either runs on the forward of either:
   rows are not 16-element aligned.
 * ``_chunked`` -- query-chunked GEMM attention with a fused softmax and a bounded workspace.
 
-The forward picks one per call with :func:`forward_algorithm` from (C, Cv, V, dtype); the rule comes from
-measurements on the H100 (bench/attention_flash_gpu.py, table in bench/NOTES.md, section 1):
+The forward picks one per call with :func:`.heuristics.forward_algorithm` from (C, Cv, V, dtype), a rule measured
+on the H100 (B = 6, bf16, V from 3,889 to 27,554; the current tables are in docs/):
 
-    TFLOP/s (4*B*V^2*C forward, 2.5x that backward), B = 6, bf16, H100, torch 2.11, triton 3.6:
-    | C    | V      | fwd flash | fwd chunked | bwd flash | bwd chunked |
-    | 256  | 3,889  | 121       | 46          |           |             |
-    | 256  | 6,890  | 126       | 67          | 48        | 56          |
-    | 256  | 27,554 | 133       | 91          |           |             |
-    | 512  | 3,889  | 72        | 88          |           |             |
-    | 512  | 6,890  | 70        | 133         | 27        | 122         |
-    | 512  | 27,554 | 72        | 186         |           |             |
-    | 1024 | 3,889  | 41        | 176         |           |             |
-    | 1024 | 6,890  | 39        | 292         | 15        | 239         |
-    | 1024 | 27,554 | 40        | 319         |           |             |
-    TF32 forward, C = 1024, V = 6,890: flash 16, chunked 154.
+* C == Cv <= 256, half dtypes, sm_80+, V > 1: cuDNN's fused attention through torch, forward and backward (at
+  C = 256, V = 6,890 about 4x our flash forward and 6x our chunked backward).
+* other C, Cv <= 256 (Cv != C, or no cuDNN): the flash forward, about twice the chunked one there: one value split is
+  at most two blocks (its best config splits Cv = 256 in two).
+* max(C, Cv) > 256: chunked. The flash forward recomputes the scores once per value split and falls to about half
+  the chunked forward at C = 512 and an eighth at C = 1,024.
+* float32: chunked (TF32 on CUDA: scaled-half, below).
 
-    At C <= 256 (C == Cv, half dtypes, sm_80+, V > 1) forward and backward are cuDNN's fused attention through torch:
-    measured there at 504-600 TFLOP/s forward and 332 backward (C = 256, V = 6,890, B = 6, bf16; cuDNN SDPA in
-    ``python -m bench attention``), against 126 and 56 for our flash forward and chunked backward. Elsewhere at
-    C <= 256 (no cuDNN, Cv != C) the flash forward runs: it wins at C <= 256, where one value split is at most two
-    blocks (its best config splits Cv = 256 in two); beyond that it recomputes the scores once per value split and
-    falls behind the GEMMs. float32 goes to chunked (measured only as TF32 at C = 1024; cuBLAS float32 GEMMs
-    against Triton's float32 dots at C <= 256 were not measured). Without cuDNN the backward is chunked: faster
-    than the flash one at every C measured (the flash backward recomputes the scores in three kernels and once per
-    channel split; it stays in ``_flash`` for the bench and as the reference for the lse contract).
+Without cuDNN the backward is the chunked one, faster than the flash backward at every C (which recomputes the
+scores in three kernels and once per channel split; it stays in ``_flash`` as the second implementation of the lse
+contract that the tests cross-check).
 
 float32 inputs run on TF32 tensor cores only when ``torch.backends.cuda.matmul.allow_tf32`` is true (torch's
 default: false, so true float32); the flag is read at every call (forward and backward must see the same). On
 CUDA, TF32 runs as ``"scaled-half"`` (:mod:`._scaled_half`): the chunked attention's fused float16 kernels on q, k,
 v (and dO) scaled by powers of two, which keeps TF32's 10-bit mantissa and float32 accumulation at the float16
-tensor-core rate, with float32 outputs (H100, C = 1,024, V = 6,890, B = 6, channels-last: 375 TFLOP/s forward, 354
-backward, against 100 and 97 for the GEMM path; errors within 1.03x of cuBLAS TF32's); true float32 stays on the
-chunked GEMM path. Inputs of any strides are accepted; each algorithm
-copies those it cannot read fast (rows not aligned for wide loads) into aligned buffers, and documents the memory.
+tensor-core rate, with float32 outputs (at C = 1,024, V = 6,890 about 3.7x the GEMM path's TF32 rate, with errors
+within 1.03x of cuBLAS TF32's); true float32 stays on the chunked GEMM path. Inputs of any strides are accepted;
+each algorithm copies those it cannot read fast (rows not aligned for wide loads) into aligned buffers, and documents
+the memory.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 import warnings
 from typing import Optional
 
 import torch
 
-from .. import _dispatch
+from .. import _dispatch, config
 from .._ops import define_attention_op
 
 try:
-    from . import _chunked, _flash, _scaled_half
+    from . import _chunked, _flash, _scaled_half, heuristics
     _IMPORT_ERROR: Optional[str] = None
 except ImportError as exc:  # triton missing or broken: the backend reports itself unavailable
-    _chunked = _flash = _scaled_half = None
+    _chunked = _flash = _scaled_half = heuristics = None
     _IMPORT_ERROR = f"triton cannot be imported ({type(exc).__name__}: {exc})"
 
 _MAX_C = 1024
@@ -72,24 +60,7 @@ _CUDNN_REFUSED_BWD: set = set()
 
 
 def _interpret() -> bool:
-    return os.environ.get("TRITON_INTERPRET") == "1"
-
-
-def _cudnn_usable(device: torch.device) -> bool:
-    return (device.type == "cuda" and torch.backends.cudnn.is_available()
-            and torch.cuda.get_device_capability(device) >= (8, 0))
-
-
-def forward_algorithm(C: int, Cv: int, V: int, dtype: torch.dtype, device: torch.device) -> str:
-    """``"cudnn"``, ``"flash"``, ``"chunked"`` or ``"scaled-half"`` (TF32 on CUDA) for the forward of this problem
-    (the measured rule in the module docstring); the backward follows it."""
-    if dtype == torch.float32:
-        return "scaled-half" if device.type == "cuda" and torch.backends.cuda.matmul.allow_tf32 else "chunked"
-    if max(C, Cv) > 256:
-        return "chunked"
-    # V = 1: cuDNN's frontend refuses it ("s_q = s_kv = 1 is not supported", H200, torch 2.11), so the flash
-    # forward runs instead of a refusal and its warning
-    return "cudnn" if C == Cv and V > 1 and _cudnn_usable(device) else "flash"
+    return config.interpret()
 
 
 def _heads(x: torch.Tensor) -> torch.Tensor:
@@ -132,7 +103,7 @@ def _cudnn_backward(grad_out, q, k, v, out, lse, scale: float):
 def cudnn_backward_bytes(B: int, C: int, V: int, dtype: torch.dtype) -> int:
     """Bound on what the cuDNN backward allocates beyond its inputs, dq, dk and dv: eight (B, V, C) copies in
     ``dtype`` and up to three float32 (B, V, C) buffers of cuDNN's workspace (its dq accumulator and row sums)."""
-    return B * V * C * (8 * _chunked._elt(dtype) + 3 * 4)
+    return B * V * C * (8 * heuristics.elt(dtype) + 3 * 4)
 
 
 def _with_cudnn(kind: str, refused: set, key, run, fallback):
@@ -159,7 +130,7 @@ def _on_device(x: torch.Tensor):
 
 def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
     with _on_device(q):
-        alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
+        alg = heuristics.forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
         if alg == "cudnn":
             return _with_cudnn("forward", _CUDNN_REFUSED, (q.shape, q.dtype),
                                lambda: _cudnn_forward(q, k, v, scale), lambda: _flash.flash_forward(q, k, v, scale))
@@ -171,12 +142,11 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
 
 
 def _bwd(grad_out, q, k, v, out, lse, scale: float):
-    # Where the forward rule picks cuDNN (C = Cv <= 256, half dtypes) the backward is cuDNN's too (measured 332
-    # TFLOP/s at C = 256, V = 6,890 against 56 for our chunked one); elsewhere the chunked backward, measured faster
-    # than the flash one at every C (table above). Each runs on the lse of any forward.
+    # Where the forward rule picks cuDNN (C = Cv <= 256, half dtypes) the backward is cuDNN's too; elsewhere the
+    # chunked backward (see the module docstring). Each runs on the lse of any forward.
     with _on_device(q):
         chunked = lambda: _chunked.chunked_backward(grad_out, q, k, v, out, lse, scale)  # noqa: E731
-        alg = forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
+        alg = heuristics.forward_algorithm(q.shape[1], v.shape[1], q.shape[2], q.dtype, q.device)
         if alg == "cudnn":
             return _with_cudnn("backward", _CUDNN_REFUSED_BWD, (q.shape, q.dtype),
                                lambda: _cudnn_backward(grad_out, q, k, v, out, lse, scale), chunked)
