@@ -33,6 +33,8 @@ from pathlib import Path
 ENV_VAR = "ANIFORMER_KERNELS_BACKEND"
 #: "1" rules out a JIT build of the CUDA extension.
 SKIP_JIT_ENV = "ANIFORMER_KERNELS_SKIP_JIT_BUILD"
+#: The variables that change which kernels run (a benchmark record names those that are set).
+KERNEL_CHOICE_VARS = (ENV_VAR,)
 
 
 def backend() -> str:

@@ -44,6 +44,7 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence
 import torch
 
 from aniformer.inference import Precision  # noqa: F401  (the precision policy; bench re-exports it)
+from aniformer_kernels import config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -105,7 +106,7 @@ def _commit() -> str:
 
 
 #: Environment variables that change which kernels the library runs; a record carries those that are set.
-KERNEL_ENV = ("ANIFORMER_KERNELS_BACKEND", "ANIFORMER_KERNELS_PV")
+KERNEL_ENV = config.KERNEL_CHOICE_VARS
 
 
 def environment(device: torch.device) -> Dict[str, str]:

@@ -53,21 +53,22 @@ def test_every_suite_writes_json_markdown_and_png(results):
 
 
 def test_records_say_which_kernel_environment_variables_were_set(monkeypatch):
-    """A run with ANIFORMER_KERNELS_PV (or ..._BACKEND) set says so in every record and in both tables, so an A/B
+    """A run with ANIFORMER_KERNELS_BACKEND set says so in every record and in both tables, so an A/B
     of two such runs cannot be confused; unset, kernel_env is None and the tables say nothing."""
     for name in harness.KERNEL_ENV:
         monkeypatch.delenv(name, raising=False)
     plain = harness.environment(torch.device("cpu"))
     assert plain["kernel_env"] is None
-    monkeypatch.setenv("ANIFORMER_KERNELS_PV", " gluon ")
     monkeypatch.setenv("ANIFORMER_KERNELS_BACKEND", "")      # set but empty: not a request
+    assert harness.environment(torch.device("cpu"))["kernel_env"] is None
+    monkeypatch.setenv("ANIFORMER_KERNELS_BACKEND", " reference ")
     env = harness.environment(torch.device("cpu"))
-    assert env["kernel_env"] == "ANIFORMER_KERNELS_PV=gluon"
+    assert env["kernel_env"] == "ANIFORMER_KERNELS_BACKEND=reference"
     rec = harness.new_record(env, suite="model", op="aniformer", impl="lib-auto", kind="library", dtype="bf16",
                              B=2, T=3, V=16, C=32, status="ok", ms=1.0, ms_per_frame=1.0 / 6, **{"pass": "infer"})
-    assert rec["kernel_env"] == "ANIFORMER_KERNELS_PV=gluon"
-    assert "with `ANIFORMER_KERNELS_PV=gluon`" in harness.markdown("model", [rec], env, {"copy_gbps": 1.0})
-    assert "with `ANIFORMER_KERNELS_PV=gluon`" in harness.summary_markdown([rec], env)
+    assert rec["kernel_env"] == "ANIFORMER_KERNELS_BACKEND=reference"
+    assert "with `ANIFORMER_KERNELS_BACKEND=reference`" in harness.markdown("model", [rec], env, {"copy_gbps": 1.0})
+    assert "with `ANIFORMER_KERNELS_BACKEND=reference`" in harness.summary_markdown([rec], env)
     assert "ANIFORMER" not in harness.markdown("model", [dict(rec, kernel_env=None)], plain, {"copy_gbps": 1.0})
 
 
