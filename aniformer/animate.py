@@ -145,6 +145,10 @@ def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: s
     model, cfg, _ = load_model(checkpoint, dev, backend=backend)
     tv, tf = load_mesh(target)
     frames, dfaces, files = load_sequence(driving)
+    if cfg.pool is None and frames.shape[1] != len(tv):
+        raise ValueError(f"target {target!r} has {len(tv)} vertices but the driving frames ({files[0]!r}, ...) have "
+                         f"{frames.shape[1]}: this checkpoint's model (pool=None) reads driving vertex v as target "
+                         f"vertex v, so both meshes need one vertex order")
     result = animate(model, frames, tv, window=cfg.frames, device=dev, origin=cfg.origin, precision=precision,
                      cuda_graph=cuda_graph)
     paths = write_meshes(out, result, tf, fmt)

@@ -1,17 +1,73 @@
-"""The ``aniformer`` command: ``train``, ``eval``, ``animate`` and ``demo`` (``aniformer <command> --help``)."""
+"""The ``aniformer`` command: ``train``, ``eval``, ``animate`` and ``demo`` (``aniformer <command> --help``).
+
+Every argument is checked by the parser (counts at least 1, rates positive and finite): a bad value is a one-line
+``error:`` and exit status 2. An expected failure while running (a missing or damaged file, meshes that do not fit
+together, a checkpoint that does not fit the flags, a run folder in use) prints one line naming the file and the
+problem and exits with status 1; ``--debug`` shows the traceback instead. A training run stopped by Ctrl-C writes a
+checkpoint and exits with status 130.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
-from typing import List, Optional
+from typing import List, Optional, Set
 
+from .errors import AniformerError
 from .train import LR_SCHEDULES, TrainConfig
 
 #: Template vertex counts of the synthetic bodies when --vertices is not given (SMPL's and SMAL's).
 DEFAULT_VERTICES = {"humanoid": 6890, "quadruped": 3889}
+#: Kernel backends a run may ask for (aniformer_kernels; "auto" lets it choose).
+BACKENDS = ("auto", "reference", "triton", "cuda")
+#: Exit status of a run stopped by SIGINT after writing its checkpoint (128 + SIGINT, the shell's convention).
+EXIT_INTERRUPTED = 130
+#: Failures printed as one line (AniformerError and what the loaders and the model raise for bad input).
+EXPECTED_FAILURES = (AniformerError, OSError, ValueError, KeyError, FloatingPointError, ImportError)
+
+
+def _int_at_least(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+    parse.__name__ = f"int >= {minimum}"
+    return parse
+
+
+count = _int_at_least(1)
+non_negative = _int_at_least(0)
+
+
+def rate(text: str) -> float:
+    """A positive, finite float (a learning rate)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def device_name(text: str) -> str:
+    """``auto`` or a torch device string (cpu, cuda, cuda:1, mps, ...)."""
+    if text == "auto":
+        return text
+    import torch
+    try:
+        torch.device(text)
+    except (RuntimeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected auto or a torch device such as cpu, cuda or cuda:1, "
+                                         f"got {text!r}") from None
+    return text
 
 
 def _pool(value: str) -> Optional[str]:
@@ -20,47 +76,68 @@ def _pool(value: str) -> Optional[str]:
     return None if value == "none" else value
 
 
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line: ``<prog>: error: <message> (see <prog> --help)``,
+    exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _common(p) -> None:
+    # SUPPRESS: the subcommand's --debug must not reset one given before the subcommand
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                   help="show the traceback of a failure instead of one line")
+
+
 def _train_parser(sub) -> None:
     d = TrainConfig()
     p = sub.add_parser("train", help="train AniFormer (paper recipe by default) on the synthetic bodies",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default=d.out, help="run directory: log.csv, loss.png, checkpoint.pt")
     p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
-                   help="continue from CKPT (no value: OUT/checkpoint.pt)")
+                   help="continue from CKPT (no value: OUT/checkpoint.pt); flags that would change the run's data, "
+                        "model or recipe are refused")
     p.add_argument("--kind", choices=("humanoid", "quadruped"), default=d.kind)
-    p.add_argument("--vertices", type=int, default=None, help="template vertex count (default 6890 / 3889)")
-    p.add_argument("--sequence-frames", type=int, default=d.sequence_frames, help="frames per synthetic motion")
+    p.add_argument("--vertices", type=count, default=None, help="template vertex count (default 6890 / 3889)")
+    p.add_argument("--sequence-frames", type=count, default=d.sequence_frames, help="frames per synthetic motion")
     p.add_argument("--data-seed", type=int, default=d.data_seed, help="seed of the synthetic bodies")
-    p.add_argument("--frames", type=int, default=d.frames, help="T, frames per training window")
-    p.add_argument("--pairs-per-epoch", type=int, default=d.pairs_per_epoch)
+    p.add_argument("--frames", type=count, default=d.frames, help="T, frames per training window")
+    p.add_argument("--pairs-per-epoch", type=count, default=d.pairs_per_epoch)
     p.add_argument("--shuffle", choices=("auto", "yes", "no"), default="auto",
                    help="shuffle vertex orders (driving and target independently); auto: yes exactly with --pool max")
     p.add_argument("--target-pose", choices=("random", "rest"), default=d.target_pose,
                    help="the target mesh's pose: a random frame of a seen motion, or the rest pose")
-    p.add_argument("--feat-channels", type=int, default=d.feat_channels)
-    p.add_argument("--encoder-channels", type=int, nargs=4, default=list(d.encoder_channels))
+    p.add_argument("--feat-channels", type=count, default=d.feat_channels)
+    p.add_argument("--encoder-channels", type=count, nargs=4, default=list(d.encoder_channels))
     p.add_argument("--pool", type=_pool, default=d.pool, help="'none' (shared vertex order) or 'max'")
     p.add_argument("--checkpoint-encoders", action="store_true", help="recompute encoders in the backward")
     p.add_argument("--cuda-graph", action="store_true",
                    help="replay the model's forward and backward from CUDA graphs (CUDA, one process)")
-    p.add_argument("--backend", default=d.backend, help="auto (fused kernels where available), reference, "
-                                                       "triton or cuda")
-    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--backend", choices=BACKENDS, default=d.backend,
+                   help="auto: the fused kernels where available; reference: plain PyTorch")
+    p.add_argument("--lr", type=rate, default=d.lr)
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=d.lr_schedule,
                    help="constant (the paper's) or cosine decay to 0 over the run's steps")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="per process")
-    p.add_argument("--epochs", type=int, default=d.epochs)
-    p.add_argument("--steps", type=int, default=None, help="stop after this many optimizer steps in total")
+    p.add_argument("--batch-size", type=count, default=d.batch_size, help="per process")
+    p.add_argument("--epochs", type=count, default=d.epochs)
+    p.add_argument("--steps", type=count, default=None, help="stop after this many optimizer steps in total")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model's forward")
     p.add_argument("--fp64", action="store_true", help="the whole run in float64 (the precision oracle; slow)")
     p.add_argument("--deterministic", action="store_true",
                    help="deterministic algorithms only, so a GPU run of one seed repeats itself bit for bit")
     p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--device", default=d.device, help="auto, cpu, cuda, cuda:1, ...")
-    p.add_argument("--workers", type=int, default=d.workers, help="DataLoader worker processes")
-    p.add_argument("--log-every", type=int, default=d.log_every)
-    p.add_argument("--save-every", type=int, default=d.save_every)
+    p.add_argument("--device", type=device_name, default=d.device, help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--workers", type=non_negative, default=d.workers, help="DataLoader worker processes")
+    p.add_argument("--log-every", type=count, default=d.log_every)
+    p.add_argument("--save-every", type=count, default=d.save_every)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _common(p)
+
+
+#: train's options that are not TrainConfig fields of the same name.
+_OPTION_FIELDS = {"shuffle": "shuffle_vertices", "no_progress": "progress"}
+_NOT_CONFIG = ("command", "resume", "overwrite", "debug")
 
 
 def config_from_args(a: argparse.Namespace) -> TrainConfig:
@@ -76,7 +153,25 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         save_every=a.save_every, progress=not a.no_progress)
 
 
-def _cmd_train(a) -> int:
+def given_fields(argv: List[str]) -> Set[str]:
+    """The TrainConfig fields set by options present on the command line ``argv`` (default values excluded)."""
+    parser = build_parser()
+    for action in _all_actions(parser):
+        if action.dest != "command":
+            action.default = argparse.SUPPRESS
+    given = vars(parser.parse_args(argv))
+    return {_OPTION_FIELDS.get(k, k) for k in given if k not in _NOT_CONFIG}
+
+
+def _all_actions(parser: argparse.ArgumentParser):
+    for action in parser._actions:
+        yield action
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield from _all_actions(sub)
+
+
+def _cmd_train(a, argv: List[str]) -> int:
     from .train import CHECKPOINT_NAME, train
     cfg = config_from_args(a)
     resume = None if a.resume is None else (a.resume or os.path.join(cfg.out, CHECKPOINT_NAME))
@@ -88,7 +183,7 @@ def _cmd_train(a) -> int:
     return 0
 
 
-def _cmd_eval(a) -> int:
+def _cmd_eval(a, argv) -> int:
     from .evaluate import evaluate_checkpoint, format_report
     out = a.out or os.path.join(os.path.dirname(os.path.abspath(a.checkpoint)), "eval.json")
     report = evaluate_checkpoint(a.checkpoint, out=out, pairs=a.pairs, batch_size=a.batch_size, device=a.device,
@@ -98,7 +193,7 @@ def _cmd_eval(a) -> int:
     return 0
 
 
-def _cmd_animate(a) -> int:
+def _cmd_animate(a, argv) -> int:
     from .animate import animate_files
     driving = a.driving[0] if len(a.driving) == 1 else a.driving
     res = animate_files(a.target, driving, a.checkpoint, a.out, fmt=a.format, device=a.device,
@@ -107,7 +202,7 @@ def _cmd_animate(a) -> int:
     return 0
 
 
-def _cmd_demo(a) -> int:
+def _cmd_demo(a, argv) -> int:
     from .demo import run_demo
     res = run_demo(a.out, quick=a.quick, device=a.device, seed=a.seed, steps=a.steps)
     if a.json:
@@ -122,8 +217,9 @@ def _add_precision(p) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="aniformer", description="AniFormer on aniformer-kernels: train, "
-                                     "evaluate (PMD), animate meshes, or run the end-to-end demo.")
+    parser = _Parser(prog="aniformer", description="AniFormer on aniformer-kernels: train, evaluate (PMD), "
+                     "animate meshes, or run the end-to-end demo.")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of a failure instead of one line")
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
 
@@ -131,39 +227,58 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--out", default=None, help="JSON report (default: eval.json next to the checkpoint)")
-    p.add_argument("--pairs", type=int, default=256, help="pairs per split")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--device", default="auto")
-    p.add_argument("--backend", default=None, help="override the checkpoint's backend")
+    p.add_argument("--pairs", type=count, default=256, help="pairs per split")
+    p.add_argument("--batch-size", type=count, default=8)
+    p.add_argument("--device", type=device_name, default="auto")
+    p.add_argument("--backend", choices=BACKENDS, default=None, help="override the checkpoint's backend")
     _add_precision(p)
+    _common(p)
 
     p = sub.add_parser("animate", help="pose a target mesh with a driving sequence; meshes + preview PNG",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--target", required=True, help="target mesh (OBJ/PLY/OFF) in its rest pose")
     p.add_argument("--driving", required=True, nargs="+", help="a directory of frames or the frame files in order")
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True, help="output directory (new or empty)")
     p.add_argument("--format", choices=("obj", "ply"), default="obj")
-    p.add_argument("--rows", type=int, default=6, help="frames shown in the preview")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--backend", default=None, help="override the checkpoint's backend")
+    p.add_argument("--rows", type=count, default=6, help="frames shown in the preview")
+    p.add_argument("--device", type=device_name, default="auto")
+    p.add_argument("--backend", choices=BACKENDS, default=None, help="override the checkpoint's backend")
     _add_precision(p)
     p.add_argument("--cuda-graph", action="store_true", help="replay each window from a CUDA graph (CUDA only)")
+    _common(p)
 
     p = sub.add_parser("demo", help="synthetic data -> short training -> PMD vs baseline -> animation + preview",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--out", default="aniformer_demo")
+    p.add_argument("--out", default="aniformer_demo", help="output directory (new or empty)")
     p.add_argument("--quick", action="store_true", help="tiny sizes, seconds not minutes (a smoke test)")
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", type=device_name, default="auto")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=None, help="override the schedule's number of steps")
+    p.add_argument("--steps", type=count, default=None, help="override the schedule's number of steps")
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
+    _common(p)
     return parser
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    return {"train": _cmd_train, "eval": _cmd_eval, "animate": _cmd_animate, "demo": _cmd_demo}[args.command](args)
+    command = {"train": _cmd_train, "eval": _cmd_eval, "animate": _cmd_animate, "demo": _cmd_demo}[args.command]
+    try:
+        return command(args, argv)
+    except EXPECTED_FAILURES as exc:
+        if args.debug:
+            raise
+        print(f"aniformer {args.command}: error: {one_line(exc)}", file=sys.stderr)
+        return 1
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of an expected failure on one line (a KeyError's without its quotes)."""
+    text = str(exc.args[0]) if isinstance(exc, KeyError) and exc.args else str(exc)
+    text = " ".join(text.split()) or type(exc).__name__
+    return text if not isinstance(exc, OSError) or exc.filename is None or str(exc.filename) in text \
+        else f"{exc.filename}: {text}"
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ import contextlib
 import csv
 import math
 import os
+import pickle
 import time
 from dataclasses import asdict, dataclass, fields
 from typing import Dict, Iterator, List, Optional, Tuple
@@ -43,6 +44,7 @@ from typing import Dict, Iterator, List, Optional, Tuple
 import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
+from .errors import CheckpointError
 from .losses import aniformer_loss
 
 #: Columns of ``log.csv``.
@@ -121,9 +123,15 @@ def lr_at(cfg: "TrainConfig", step: int, total: int) -> float:
 
 
 def resolve_device(name: str) -> torch.device:
+    """``auto``: the GPU if there is one, else the CPU; otherwise the named device, which must exist here."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.type == "cuda":
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if n == 0 or (device.index is not None and device.index >= n):
+            raise ValueError(f"device {name!r} is not available: this machine has {n} CUDA device(s)")
+    return device
 
 
 def model_backend(cfg: TrainConfig) -> Optional[str]:
@@ -191,12 +199,27 @@ def save_checkpoint(path: str, payload: dict) -> None:
 
 
 def load_checkpoint(path: str, map_location="cpu") -> dict:
+    """A training checkpoint, read with ``weights_only=True`` (tensors and plain containers only: a pickle that
+    would run code is refused). A file that is not one fails with :class:`CheckpointError` naming it."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {path!r} does not exist")
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":
+            raise CheckpointError(f"{path!r} is not a checkpoint: not a torch.save file (a zip archive)")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(f"{path!r} holds objects other than tensors and plain containers, which "
+                              f"torch.load(weights_only=True) refuses to unpickle") from exc
+    except Exception as exc:  # noqa: BLE001 - torch.load raises many types for a damaged archive
+        first = " ".join(str(exc).split("\n")[0].split())[:200]
+        raise CheckpointError(f"{path!r} is damaged: torch.load cannot read it ({type(exc).__name__}: "
+                              f"{first})") from exc
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path!r} is not an aniformer training checkpoint (it holds a {type(ckpt).__name__})")
     for key in ("model", "config", "step"):
         if key not in ckpt:
-            raise ValueError(f"{path!r} is not an aniformer training checkpoint (no {key!r} entry)")
+            raise CheckpointError(f"{path!r} is not an aniformer training checkpoint (no {key!r} entry)")
     return ckpt
 
 

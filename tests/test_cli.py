@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from aniformer import cli
 from aniformer.animate import animate, load_mesh, windows, write_mesh, write_meshes
@@ -176,10 +177,26 @@ def test_demo_gpu_schedule_is_the_paper_model_with_the_fused_kernels(tmp_path):
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
 
 
-def test_errors_name_the_file(tmp_path):
+def one_line_error(capsys, argv, status=1) -> str:
+    """``aniformer argv`` fails with ``status`` and one line on stderr, ``aniformer <command>: error: ...``, and no
+    traceback; returns the line."""
+    if status == 2:
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main(argv)
+        assert exit_info.value.code == 2
+    else:
+        assert cli.main(argv) == status
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and ": error: " in lines[0] and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_errors_name_the_file(tmp_path, capsys):
     missing = str(tmp_path / "nope.pt")
+    assert "nope.pt' does not exist" in one_line_error(capsys, ["eval", "--checkpoint", missing])
     with pytest.raises(FileNotFoundError, match="nope.pt"):
-        cli.main(["eval", "--checkpoint", missing])
+        cli.main(["eval", "--checkpoint", missing, "--debug"])
     bad = tmp_path / "bad.obj"
     bad.write_text("this is not a mesh\n")
     with pytest.raises(ValueError, match="bad.obj"):
@@ -188,6 +205,91 @@ def test_errors_name_the_file(tmp_path):
     torch.save({"weights": torch.zeros(1)}, not_ckpt)
     with pytest.raises(ValueError, match="weights.pt"):
         load_checkpoint(str(not_ckpt))
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint")
+    line = one_line_error(capsys, ["eval", "--checkpoint", str(text)])
+    assert "notes.pt" in line and "not a torch.save file" in line
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo pwned",))
+
+
+def test_a_checkpoint_holding_code_is_refused(tmp_path, capsys):
+    """weights_only=True: a pickle that would run code is refused with one line naming the file."""
+    path = tmp_path / "evil.pt"
+    torch.save({"model": _Evil(), "config": {}, "step": 0}, path)
+    line = one_line_error(capsys, ["eval", "--checkpoint", str(path)])
+    assert "evil.pt" in line and "weights_only=True" in line
+
+
+BAD_ARGUMENTS = [
+    (["train", "--steps", "0"], "--steps: must be at least 1, got 0"),
+    (["train", "--steps", "-5"], "--steps: must be at least 1, got -5"),
+    (["train", "--epochs", "0"], "--epochs: must be at least 1"),
+    (["train", "--batch-size", "-1"], "--batch-size: must be at least 1"),
+    (["train", "--batch-size", "0"], "--batch-size: must be at least 1"),
+    (["train", "--save-every", "0"], "--save-every: must be at least 1"),
+    (["train", "--log-every", "0"], "--log-every: must be at least 1"),
+    (["train", "--pairs-per-epoch", "0"], "--pairs-per-epoch: must be at least 1"),
+    (["train", "--frames", "0"], "--frames: must be at least 1"),
+    (["train", "--vertices", "0"], "--vertices: must be at least 1"),
+    (["train", "--encoder-channels", "8", "0", "8", "8"], "--encoder-channels: must be at least 1"),
+    (["train", "--workers", "-1"], "--workers: must be at least 0"),
+    (["train", "--lr", "0"], "--lr: must be a positive finite number"),
+    (["train", "--lr=-1e-3"], "--lr: must be a positive finite number"),
+    (["train", "--lr", "nan"], "--lr: must be a positive finite number"),
+    (["train", "--lr", "fast"], "--lr: expected a number"),
+    (["train", "--steps", "2.5"], "--steps: expected an integer"),
+    (["train", "--device", "gpu7"], "--device: expected auto or a torch device"),
+    (["train", "--backend", "fused"], "--backend: invalid choice"),
+    (["eval", "--checkpoint", "x.pt", "--pairs", "0"], "--pairs: must be at least 1"),
+    (["eval", "--checkpoint", "x.pt", "--batch-size", "0"], "--batch-size: must be at least 1"),
+    (["animate", "--target", "t.obj", "--driving", "d", "--checkpoint", "c.pt", "--out", "o", "--rows", "0"],
+     "--rows: must be at least 1"),
+    (["demo", "--steps", "0"], "--steps: must be at least 1"),
+]
+
+
+@pytest.mark.parametrize("argv,message", BAD_ARGUMENTS, ids=[" ".join(a[0:1] + a[-2:]) for a, _ in BAD_ARGUMENTS])
+def test_the_parser_refuses_bad_numbers(capsys, argv, message):
+    """Counts below 1, rates that are not positive and finite, unknown devices and backends: one ``error:`` line
+    naming the argument, exit status 2, before anything runs."""
+    line = one_line_error(capsys, argv, status=2)
+    assert line.startswith(f"aniformer {argv[0]}: error: argument ") and message in line, line
+
+
+def test_the_command_fails_in_one_line_and_shows_a_traceback_with_debug(tmp_path):
+    """The installed command in a subprocess: a bad argument exits 2 and a missing checkpoint exits 1, each with one
+    line on stderr; --debug shows the traceback."""
+    run = lambda *argv: subprocess.run([sys.executable, "-m", "aniformer", *argv], capture_output=True, text=True,
+                                       timeout=120)
+    proc = run("train", "--steps", "0", "--out", str(tmp_path / "run"))
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        "aniformer train: error: argument --steps: must be at least 1, got 0 (see aniformer train --help)"]
+    assert not (tmp_path / "run").exists()
+    missing = str(tmp_path / "none.pt")
+    proc = run("eval", "--checkpoint", missing)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines() == [
+        f"aniformer eval: error: checkpoint {missing!r} does not exist"]
+    proc = run("--debug", "eval", "--checkpoint", missing)
+    assert proc.returncode == 1 and "Traceback" in proc.stderr and "FileNotFoundError" in proc.stderr
+
+
+def test_animate_names_both_files_when_the_meshes_do_not_fit(run, tmp_path, capsys):
+    """A target with another vertex count than the driving frames, for a model that pairs vertices by index
+    (pool=None): one line naming the target and the driving file."""
+    args = [a for a in TINY if a not in ("--pool", "max")]
+    assert cli.main(["train", "--out", str(tmp_path / "run"), "--steps", "1", *args]) == 0
+    bodies = SyntheticBodies(n_vertices=200, n_frames=6)
+    write_meshes(str(tmp_path / "driving"), bodies.sequence(0, 0)[:3], bodies.faces, "obj")
+    box = trimesh.creation.box()
+    write_mesh(str(tmp_path / "box.obj"), box.vertices, box.faces)
+    line = one_line_error(capsys, ["animate", "--target", str(tmp_path / "box.obj"), "--driving",
+                                   str(tmp_path / "driving"), "--checkpoint", str(tmp_path / "run" / "checkpoint.pt"),
+                                   "--out", str(tmp_path / "anim"), "--device", "cpu"])
+    assert "box.obj" in line and "frame_0000.obj" in line and "8 vertices" in line and "200" in line
 
 
 def test_torchrun_two_processes(tmp_path):
@@ -211,7 +313,7 @@ def test_bf16_autocast_and_the_paper_architecture_train(tmp_path):
     assert ckpt["config"]["pool"] is None and ckpt["config"]["bf16"]
     assert all(np.isfinite(r["loss"]) for r in read_log(tmp_path / "log.csv"))
     with pytest.raises(ValueError, match="pool='max'"):
-        cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--shuffle", "yes", *args])
+        cli.main(["--debug", "train", "--out", str(tmp_path / "x"), "--steps", "1", "--shuffle", "yes", *args])
 
 
 def test_fp64_training_runs_in_float64_and_loads_for_eval(tmp_path):
@@ -226,7 +328,7 @@ def test_fp64_training_runs_in_float64_and_loads_for_eval(tmp_path):
     model, _, _ = load_model(str(tmp_path / "checkpoint.pt"))
     assert next(model.parameters()).dtype == torch.float32
     with pytest.raises(ValueError, match="fp64"):
-        cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--fp64", "--bf16", *args])
+        cli.main(["train", "--out", str(tmp_path / "x"), "--steps", "1", "--fp64", "--bf16", *args, "--debug"])
 
 
 @pytest.fixture
@@ -293,7 +395,7 @@ def test_cuda_graph_training_refuses_what_it_cannot_do(tmp_path):
     error before any data is made."""
     from aniformer.train import _check_cuda_graph
     with pytest.raises(ValueError, match="needs a CUDA device"):
-        cli.main(["train", "--out", str(tmp_path), "--steps", "1", "--cuda-graph", *TINY])
+        cli.main(["--debug", "train", "--out", str(tmp_path), "--steps", "1", "--cuda-graph", *TINY])
     cfg = TrainConfig(cuda_graph=True)
     with pytest.raises(ValueError, match="several processes"):
         _check_cuda_graph(cfg, torch.device("cuda"), world=2)
