@@ -98,6 +98,8 @@ def _train_parser(sub) -> None:
     p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
                    help="continue from CKPT (no value: OUT/checkpoint.pt); flags that would change the run's data, "
                         "model or recipe are refused")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in OUT (without it, a folder holding a run is refused)")
     p.add_argument("--kind", choices=("humanoid", "quadruped"), default=d.kind)
     p.add_argument("--vertices", type=count, default=None, help="template vertex count (default 6890 / 3889)")
     p.add_argument("--sequence-frames", type=count, default=d.sequence_frames, help="frames per synthetic motion")
@@ -175,7 +177,7 @@ def _cmd_train(a, argv: List[str]) -> int:
     from .train import CHECKPOINT_NAME, train
     cfg = config_from_args(a)
     resume = None if a.resume is None else (a.resume or os.path.join(cfg.out, CHECKPOINT_NAME))
-    summary = train(cfg, resume=resume)
+    summary = train(cfg, resume=resume, overwrite=a.overwrite, given=given_fields(argv))
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"trained to step {summary['step']} (epoch {summary['epoch']}) on {summary['device']}"
               f" x{summary['world_size']}; last losses {summary['last']}")

@@ -37,14 +37,15 @@ import csv
 import math
 import os
 import pickle
+import sys
 import time
 from dataclasses import asdict, dataclass, fields
-from typing import Dict, Iterator, List, Optional, Tuple
+from typing import Dict, Iterable, Iterator, List, Optional, Tuple
 
 import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
-from .errors import CheckpointError
+from .errors import CheckpointError, RunDirectoryError
 from .losses import aniformer_loss
 
 #: Columns of ``log.csv``.
@@ -52,6 +53,10 @@ LOG_COLUMNS = ("step", "epoch", "loss", "rec", "edge", "motion", "lr", "time")
 CHECKPOINT_NAME = "checkpoint.pt"
 LOG_NAME = "log.csv"
 CURVE_NAME = "loss.png"
+#: What a run (and ``aniformer eval``'s default report) writes into its folder; ``--overwrite`` deletes these.
+RUN_FILES = (CHECKPOINT_NAME, LOG_NAME, CURVE_NAME, "eval.json")
+#: The lock file of a run folder, held (``flock``) while a run writes into it.
+LOCK_NAME = ".lock"
 
 
 @dataclass
@@ -198,6 +203,69 @@ def save_checkpoint(path: str, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+@contextlib.contextmanager
+def claim_run_dir(out: str, *, resume: Optional[str] = None, overwrite: bool = False) -> Iterator[None]:
+    """Own the run folder ``out`` while the block runs: create it, take its lock, and make sure it holds no other
+    run.
+
+    The lock is an exclusive ``flock`` on ``out/.lock``, which the operating system drops when the process ends, so a
+    killed run never leaves a stale lock; a second run into ``out`` meanwhile fails at once, naming the process that
+    holds it. A folder holding a run (a checkpoint or a log) is refused unless ``resume`` names that run's own
+    checkpoint, or ``overwrite`` is given, which deletes that run's files (:data:`RUN_FILES`) and says so on
+    stderr."""
+    os.makedirs(out, exist_ok=True)
+    lock = _RunLock(os.path.join(out, LOCK_NAME))
+    lock.acquire()
+    try:
+        own = os.path.join(out, CHECKPOINT_NAME)
+        continues = resume is not None and os.path.exists(own) and os.path.samefile(resume, own)
+        if overwrite and continues:
+            raise RunDirectoryError(f"--overwrite would delete {own}, the checkpoint --resume continues from: give "
+                                    f"one of the two")
+        held = [n for n in (CHECKPOINT_NAME, LOG_NAME) if os.path.exists(os.path.join(out, n))]
+        if held and not continues:
+            if not overwrite:
+                what = "holds a run" if resume is None else "holds another run than --resume's checkpoint"
+                raise RunDirectoryError(f"{out} {what} ({', '.join(held)}): continue it with --resume, replace it "
+                                        f"with --overwrite, or choose another --out")
+            removed = [n for n in RUN_FILES if os.path.exists(os.path.join(out, n))]
+            for n in removed:
+                os.remove(os.path.join(out, n))
+            print(f"--overwrite: deleted the previous run's {', '.join(removed)} in {out}", file=sys.stderr)
+        yield
+    finally:
+        lock.release()
+
+
+class _RunLock:
+    """An exclusive, non-blocking ``flock`` on a file holding the owner's process id (POSIX; elsewhere no lock)."""
+
+    def __init__(self, path: str):
+        self.path, self.fd = path, None
+
+    def acquire(self) -> None:
+        try:
+            import fcntl
+        except ImportError:   # no flock on this platform: runs are not protected from each other
+            return
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            owner = os.read(fd, 64).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunDirectoryError(f"{os.path.dirname(self.path)} is in use by another run (process {owner} holds "
+                                    f"{self.path}): wait for it to end or choose another --out") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)   # closing the descriptor drops the flock
+            self.fd = None
+
+
 def load_checkpoint(path: str, map_location="cpu") -> dict:
     """A training checkpoint, read with ``weights_only=True`` (tensors and plain containers only: a pickle that
     would run code is refused). A file that is not one fails with :class:`CheckpointError` naming it."""
@@ -296,8 +364,15 @@ def _distributed() -> Tuple[int, int, int]:
     return int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0")), world
 
 
-def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
-    """Run (or continue, from checkpoint path ``resume``) a training run; returns a summary dict."""
+def train(cfg: TrainConfig, resume: Optional[str] = None, *, overwrite: bool = False,
+          given: Optional[Iterable[str]] = None) -> dict:
+    """Run (or continue, from checkpoint path ``resume``) a training run; returns a summary dict.
+
+    The run owns ``cfg.out`` (:func:`claim_run_dir`): a folder that holds another run is refused unless
+    ``overwrite`` (which deletes that run's files) or ``resume`` from its checkpoint, and a lock refuses a second
+    run into it while this one is going. On resume, the fields named in ``given`` (those the caller set on purpose;
+    default: those that differ from :class:`TrainConfig`'s defaults) must agree with the checkpoint's config
+    wherever they define the run (data, model, recipe; see :func:`resume_conflicts`)."""
     rank, local_rank, world = _distributed()
     device = resolve_device(cfg.device)
     if world > 1:
@@ -308,7 +383,7 @@ def train(cfg: TrainConfig, resume: Optional[str] = None) -> dict:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     try:
         with deterministic_algorithms(cfg.deterministic):
-            summary = _train(cfg, resume, rank, world, device)
+            summary = _train(cfg, resume, rank, world, device, overwrite, given)
         if world > 1:
             # Leave together: rank 0 still writes the checkpoint and the curve when the others are done, and a gloo
             # rank that tears its group down while a peer is busy can abort ("terminate called without an active
@@ -431,14 +506,38 @@ class _Position:
     elapsed: float = 0.0
 
 
-def _resume_state(cfg: TrainConfig, resume: Optional[str]) -> Optional[dict]:
+def _option(name: str) -> str:
+    """The ``aniformer train`` option of a TrainConfig field."""
+    return {"shuffle_vertices": "--shuffle", "progress": "--no-progress"}.get(name, "--" + name.replace("_", "-"))
+
+
+def resume_conflicts(cfg: TrainConfig, stored: TrainConfig, given: Optional[Iterable[str]] = None) -> List[str]:
+    """The fields of ``given`` (default: those of ``cfg`` that differ from the defaults) that define a run (all but
+    how far to go and how to run it) and whose value in ``cfg`` differs from the checkpoint's ``stored`` config."""
+    default = TrainConfig()
+    if given is None:
+        given = [f.name for f in fields(TrainConfig) if getattr(cfg, f.name) != getattr(default, f.name)]
+    identity = {f.name for f in fields(TrainConfig)} - set(_RUNTIME_FIELDS)
+    return sorted(name for name in set(given) & identity
+                  if TrainConfig.to_dict(cfg)[name] != TrainConfig.to_dict(stored)[name])
+
+
+def _resume_state(cfg: TrainConfig, resume: Optional[str], given: Optional[Iterable[str]]) -> Optional[dict]:
     """The checkpoint to continue from, with ``cfg`` set to its run's identity. The data, the model and the recipe
     come from the checkpoint; only how far to go (epochs, steps) and how to run it (device, kernel backend, output,
-    logging, workers) may change on resume."""
+    logging, workers) may change on resume: a given field that would change the run is refused, naming it."""
     if resume is None:
         return None
     state = load_checkpoint(resume)
     stored = TrainConfig.from_dict(state["config"])
+    conflicts = resume_conflicts(cfg, stored, given)
+    if conflicts:
+        stored_d, asked_d = stored.to_dict(), cfg.to_dict()
+        raise CheckpointError(
+            f"--resume {resume}: " + "; ".join(f"{_option(n)} {asked_d[n]!r} contradicts the checkpoint's "
+                                               f"{n}={stored_d[n]!r}" for n in conflicts)
+            + " (a resumed run keeps its data, model and recipe: drop these flags, or start a new run in another "
+              "--out)")
     for f in fields(TrainConfig):
         if f.name not in _RUNTIME_FIELDS:
             setattr(cfg, f.name, getattr(stored, f.name))
@@ -483,19 +582,26 @@ class _RunLog:
             self.file.close()
 
 
-def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, device: torch.device) -> dict:
+def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, device: torch.device,
+           overwrite: bool, given: Optional[Iterable[str]]) -> dict:
     lr_at(cfg, 0, 1)   # an unknown schedule fails here, before any data is made
     _check_cuda_graph(cfg, device, world)
     if cfg.fp64 and (cfg.bf16 or cfg.cuda_graph):
         raise ValueError("fp64 is the float64 oracle run: it cannot be combined with bf16 or cuda_graph")
+    state = _resume_state(cfg, resume, given)
+    with contextlib.ExitStack() as stack:
+        if rank == 0:
+            stack.enter_context(claim_run_dir(cfg.out, resume=resume, overwrite=overwrite))
+        return _run(cfg, state, rank, world, device)
+
+
+def _run(cfg: TrainConfig, state: Optional[dict], rank: int, world: int, device: torch.device) -> dict:
     dtype = torch.float64 if cfg.fp64 else torch.float32
     main = rank == 0
-    os.makedirs(cfg.out, exist_ok=True)
     ckpt_path = os.path.join(cfg.out, CHECKPOINT_NAME)
     csv_path = os.path.join(cfg.out, LOG_NAME)
     png_path = os.path.join(cfg.out, CURVE_NAME)
 
-    state = _resume_state(cfg, resume)
     torch.manual_seed(cfg.seed)
     bodies = make_bodies(cfg)
     if cfg.origin is None:

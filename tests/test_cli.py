@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -420,3 +421,69 @@ def test_cuda_graph_training_follows_the_eager_run(tmp_path, bf16):
     np.testing.assert_allclose(logs[1], logs[0], rtol=5e-2 if bf16 else 1e-2)
     assert cli.main(["train", "--out", str(tmp_path / "graph"), "--steps", "6", "--resume",
                      str(tmp_path / "graph" / "checkpoint.pt"), *args]) == 0
+
+
+def aniformer(*argv, timeout=240) -> subprocess.CompletedProcess:
+    """``python -m aniformer argv`` in a subprocess, on the reference ops, one thread."""
+    env = dict(os.environ, ANIFORMER_KERNELS_BACKEND="reference", OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "aniformer", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def error_line(proc: subprocess.CompletedProcess, status=1) -> str:
+    """The one stderr line of a failed command (no traceback)."""
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == status and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    return lines[0]
+
+
+def test_a_run_directory_is_owned(tmp_path):
+    """A second ``train`` into a folder holding a run is refused (the run's files untouched) unless --resume or
+    --overwrite; --resume refuses flags that contradict the checkpoint, naming each; --overwrite replaces the run
+    and says what it deleted."""
+    out = tmp_path / "run"
+    assert cli.main(["train", "--out", str(out), "--steps", "2", *TINY]) == 0
+    (out / "eval.json").write_text("{}")
+    kept = {n: (out / n).read_bytes() for n in ("checkpoint.pt", "log.csv", "loss.png")}
+
+    line = error_line(aniformer("train", "--out", out, "--steps", "2", "--seed", "1", *TINY))
+    assert f"{out} holds a run (checkpoint.pt, log.csv)" in line and "--resume" in line and "--overwrite" in line
+    line = error_line(aniformer("train", "--out", out, "--steps", "3", "--resume", "--lr", "1e-3", "--seed", "1",
+                                *TINY))
+    assert "--lr 0.001 contradicts the checkpoint's lr=5e-05" in line, line
+    assert "--seed 1 contradicts the checkpoint's seed=0" in line and "--pool" not in line   # --pool max agrees
+    assert {n: (out / n).read_bytes() for n in kept} == kept
+
+    proc = aniformer("train", "--out", out, "--steps", "1", "--seed", "1", "--overwrite", *TINY)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"--overwrite: deleted the previous run's checkpoint.pt, log.csv, loss.png, eval.json in {out}" \
+        in proc.stderr
+    ckpt = load_checkpoint(str(out / "checkpoint.pt"))
+    assert ckpt["step"] == 1 and ckpt["config"]["seed"] == 1 and not (out / "eval.json").exists()
+    assert [int(r["step"]) for r in read_log(out / "log.csv")] == [1]
+    line = error_line(aniformer("train", "--out", out, "--resume", "--overwrite", *TINY))
+    assert "--overwrite would delete" in line
+
+
+def test_a_second_run_into_a_busy_folder_is_refused(tmp_path):
+    """While a run writes into a folder, a second one (even with --overwrite) is refused, naming the first's
+    process; the first's lock dies with it (SIGKILL), and the run then resumes."""
+    out = tmp_path / "run"
+    env = dict(os.environ, ANIFORMER_KERNELS_BACKEND="reference", OMP_NUM_THREADS="1")
+    first = subprocess.Popen([sys.executable, "-m", "aniformer", "train", "--out", str(out), "--epochs", "10000",
+                              *TINY], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not (out / "checkpoint.pt").exists():
+            assert first.poll() is None and time.time() < deadline, first.stderr.read() if first.poll() else ""
+            time.sleep(0.2)
+        line = error_line(aniformer("train", "--out", out, "--overwrite", "--steps", "1", *TINY))
+        assert f"{out} is in use by another run (process {first.pid} holds" in line, line
+        assert first.poll() is None
+    finally:
+        first.kill()
+        first.wait()
+    step = load_checkpoint(str(out / "checkpoint.pt"))["step"]
+    proc = aniformer("train", "--out", out, "--resume", "--steps", step + 1, *TINY)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert load_checkpoint(str(out / "checkpoint.pt"))["step"] == step + 1

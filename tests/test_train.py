@@ -139,3 +139,14 @@ def test_the_training_loop_takes_every_step_through_train_step(tmp_path, monkeyp
     assert [c[0] for c in calls] == pytest.approx([lr_at(cfg, s, 4) for s in range(4)])
     assert all(c[1] == cfg.origin for c in calls)
     assert [r["loss"] for r in read_log(tmp_path / "log.csv")] == pytest.approx([c[2] for c in calls], rel=1e-6)
+
+
+def test_resume_conflicts_are_the_run_defining_fields_that_differ():
+    """Without ``given``, the fields set away from the defaults count as given; how far to go and how to run
+    (steps, device, ...) may always change."""
+    from aniformer.train import resume_conflicts
+    stored = tiny_config(lr=1e-3)
+    assert resume_conflicts(tiny_config(lr=1e-3, steps=9, backend="reference", log_every=5), stored) == []
+    assert resume_conflicts(tiny_config(lr=2e-3, feat_channels=16), stored) == ["feat_channels", "lr"]
+    assert resume_conflicts(tiny_config(), stored) == []                     # lr at its default: not given
+    assert resume_conflicts(tiny_config(), stored, given=["lr", "steps"]) == ["lr"]   # given on purpose
