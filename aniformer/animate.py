@@ -21,6 +21,8 @@ from typing import List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from .errors import DivergedError
+
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
 
 
@@ -151,6 +153,8 @@ def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: s
                          f"vertex v, so both meshes need one vertex order")
     result = animate(model, frames, tv, window=cfg.frames, device=dev, origin=cfg.origin, precision=precision,
                      cuda_graph=cuda_graph)
+    if not np.isfinite(result).all():
+        raise DivergedError(f"{checkpoint}: the model's predictions for {target!r} are not finite; nothing written")
     paths = write_meshes(out, result, tf, fmt)
     sheet = os.path.join(out, "preview.png")
     shown = preview(sheet, frames, dfaces, tv, tf, result, max_rows=max_rows)

@@ -179,6 +179,10 @@ def _cmd_train(a, argv: List[str]) -> int:
     resume = None if a.resume is None else (a.resume or os.path.join(cfg.out, CHECKPOINT_NAME))
     summary = train(cfg, resume=resume, overwrite=a.overwrite, given=given_fields(argv))
     if int(os.environ.get("RANK", "0")) == 0:
+        if summary["interrupted"]:
+            print(f"interrupted at step {summary['step']} (epoch {summary['epoch']}); checkpoint: "
+                  f"{summary['checkpoint']}; continue with --resume", file=sys.stderr)
+            return EXIT_INTERRUPTED
         print(f"trained to step {summary['step']} (epoch {summary['epoch']}) on {summary['device']}"
               f" x{summary['world_size']}; last losses {summary['last']}")
         print(f"checkpoint: {summary['checkpoint']}\nlog:        {summary['log']}\ncurve:      {summary['curve']}")

@@ -18,12 +18,14 @@ about that. Values are reported raw and in the papers' units of 1e-4.
 from __future__ import annotations
 
 import json
+import math
 import os
 from typing import Dict, Optional, Sequence, Tuple
 
 import torch
 from torch.utils.data import DataLoader
 
+from .errors import DivergedError
 from .metrics import in_paper_units, pmd
 
 SPLITS = ("seen_motions", "unseen_motions", "unseen_identities", "unseen_both")
@@ -85,23 +87,26 @@ def evaluate(model, bodies, *, frames: int, pairs: int = 256, batch_size: int = 
 
 def evaluate_checkpoint(checkpoint: str, *, out: Optional[str] = None, pairs: int = 256, batch_size: int = 8,
                         device: str = "auto", backend: Optional[str] = None, precision: str = "fp32") -> dict:
-    """Load a training checkpoint, rebuild its synthetic bodies, evaluate, and write the JSON report to ``out``."""
-    from .train import load_model, make_bodies, resolve_device, shuffles
+    """Load a training checkpoint, rebuild its synthetic bodies, evaluate, and write the JSON report to ``out``.
+    Non-finite predictions are a :class:`aniformer.errors.DivergedError`, never a reported PMD."""
+    from .train import atomic_write, load_model, make_bodies, resolve_device, shuffles
     dev = resolve_device(device)
     model, cfg, ckpt = load_model(checkpoint, dev, backend=backend)
     results = evaluate(model, make_bodies(cfg), frames=cfg.frames, pairs=pairs, batch_size=batch_size,
                        device=dev, precision=precision, shuffle_vertices=shuffles(cfg),
                        target_pose=cfg.target_pose, origin=cfg.origin)
+    bad = [split for split, r in results.items() if not math.isfinite(r["pmd"])]
+    if bad:
+        raise DivergedError(f"{checkpoint}: the model's predictions are not finite on {', '.join(bad)} (PMD "
+                            f"{results[bad[0]]['pmd']}); no report written")
     report = {"checkpoint": os.path.abspath(checkpoint), "step": int(ckpt["step"]), "device": str(dev),
               "backend": backend or cfg.backend, "precision": precision, "pmd_unit_note":
               "pmd is the raw mean squared error per coordinate after bounding-box centring; *_x1e-4 is it / 1e-4",
               "splits": results, "config": ckpt["config"]}
     if out is not None:
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-        tmp = f"{out}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            json.dump(report, f, indent=2)
-        os.replace(tmp, out)
+        with atomic_write(out) as f:
+            f.write(json.dumps(report, indent=2).encode())
     return report
 
 

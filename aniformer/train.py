@@ -19,11 +19,23 @@ What a run writes under ``out``:
 * ``log.csv``        -- one row every ``log_every`` steps: step, epoch, the window means of the losses, lr and the
                         wall time since the run started (summed over resumed segments);
 * ``loss.png``       -- the loss curve, redrawn at every checkpoint;
-* ``checkpoint.pt``  -- model, optimizer, epoch, step, position inside the epoch, RNG state and the config, written
-                        atomically (a temporary file, then ``os.replace``) every ``save_every`` steps, at the end of
-                        every epoch and at the end of the run. ``resume`` continues exactly where it stopped: the
-                        sample order of an epoch is a function of (seed, epoch) only, so the batches already seen are
-                        skipped, not redrawn.
+* ``checkpoint.pt``  -- model, optimizer, epoch, step, position inside the epoch, RNG state, the config and a
+                        checksum of all of it (:func:`save_checkpoint`), written every ``save_every`` steps, at the
+                        end of every epoch, at the end of the run and on Ctrl-C. ``resume`` continues exactly where
+                        it stopped: the sample order of an epoch is a function of (seed, epoch) only, so the batches
+                        already seen are skipped, not redrawn.
+
+What a run guarantees:
+
+* the folder is the run's own (:func:`claim_run_dir`): another run's folder is refused unless resumed or
+  overwritten, and a lock refuses a second run into it while one is going;
+* only finite, verified checkpoints exist: the weights are checked finite before every save, each file is written
+  through ``mkstemp`` in the same folder and moved into place atomically, and :func:`load_checkpoint` refuses a
+  file whose content does not match its checksum. A non-finite loss (checked at each log step) or non-finite
+  weights (checked at each save) stop the run with :class:`aniformer.errors.DivergedError`, keeping the last good
+  checkpoint;
+* the first SIGINT of a one-process run finishes the step in flight, writes a checkpoint and returns
+  (``summary["interrupted"]``); a second one stops at once.
 
 Multi-GPU: launched by ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) each process takes the GPU
 ``LOCAL_RANK``, the model is wrapped in ``DistributedDataParallel`` and a ``DistributedSampler`` splits each epoch's
@@ -34,10 +46,14 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import math
 import os
 import pickle
+import signal
 import sys
+import tempfile
+import threading
 import time
 from dataclasses import asdict, dataclass, fields
 from typing import Dict, Iterable, Iterator, List, Optional, Tuple
@@ -45,7 +61,7 @@ from typing import Dict, Iterable, Iterator, List, Optional, Tuple
 import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
-from .errors import CheckpointError, RunDirectoryError
+from .errors import CheckpointError, DivergedError, RunDirectoryError
 from .losses import aniformer_loss
 
 #: Columns of ``log.csv``.
@@ -196,11 +212,80 @@ def training_set(cfg: TrainConfig, bodies):
                        seed=cfg.seed, target_pose=cfg.target_pose)
 
 
+#: Version of the checkpoint layout: 2 adds the ``checksum`` entry (:func:`state_digest`).
+CHECKPOINT_FORMAT = 2
+
+
+def state_digest(obj) -> str:
+    """SHA-256 of a checkpoint's content: every tensor's dtype, shape and bytes and every other value's repr, in an
+    order fixed by the dict keys, so the digest of what ``torch.load`` gives back equals that of what was saved."""
+    h = hashlib.sha256()
+    _feed(h, obj)
+    return h.hexdigest()
+
+
+def _feed(h, obj) -> None:
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous().reshape(-1)
+        h.update(f"T{t.dtype}{tuple(obj.shape)}:".encode())
+        h.update(t.view(torch.uint8).numpy())
+    elif isinstance(obj, dict):
+        h.update(f"D{len(obj)}:".encode())
+        for k in sorted(obj, key=repr):
+            _feed(h, k)
+            _feed(h, obj[k])
+    elif isinstance(obj, (list, tuple)):
+        h.update(f"{type(obj).__name__[0]}{len(obj)}:".encode())
+        for x in obj:
+            _feed(h, x)
+    else:
+        h.update(f"{type(obj).__name__}:{obj!r};".encode())
+
+
+def nonfinite_tensors(tensors: Dict[str, torch.Tensor]) -> List[str]:
+    """Names of the floating-point tensors of a state dict holding a NaN or an infinity (one device sync)."""
+    named = [(k, v) for k, v in tensors.items() if isinstance(v, torch.Tensor) and v.is_floating_point()]
+    if not named:
+        return []
+    finite = torch.stack([torch.isfinite(v).all().to(named[0][1].device) for _, v in named]).tolist()
+    return [k for (k, _), ok in zip(named, finite) if not ok]
+
+
+def _nonfinite_message(bad: List[str], total: int) -> str:
+    return f"{len(bad)} of {total} weight tensors are non-finite ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''})"
+
+
+@contextlib.contextmanager
+def atomic_write(path: str) -> Iterator:
+    """A binary file object whose content replaces ``path`` when the block ends without error: a temporary file from
+    ``mkstemp`` in the same folder (a name nobody can predict, so a planted symlink is never followed), flushed to
+    disk, then ``os.replace``-d over ``path``. Readers see the old file or the new one, never part of one."""
+    folder, name = os.path.split(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+
+
 def save_checkpoint(path: str, payload: dict) -> None:
-    """``torch.save`` to a temporary file in the same directory, then an atomic ``os.replace``."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    """Write a training checkpoint: its model weights checked finite (else :class:`DivergedError`), its checksum
+    (:func:`state_digest`) stored with it, through :func:`atomic_write`, so ``path`` always holds a complete
+    checkpoint."""
+    bad = nonfinite_tensors(payload["model"])
+    if bad:
+        raise DivergedError(f"refusing to write {path}: {_nonfinite_message(bad, len(payload['model']))}")
+    payload = dict(payload, format=CHECKPOINT_FORMAT)
+    payload.pop("checksum", None)
+    payload["checksum"] = state_digest(payload)
+    with atomic_write(path) as f:
+        torch.save(payload, f)
 
 
 @contextlib.contextmanager
@@ -288,6 +373,14 @@ def load_checkpoint(path: str, map_location="cpu") -> dict:
     for key in ("model", "config", "step"):
         if key not in ckpt:
             raise CheckpointError(f"{path!r} is not an aniformer training checkpoint (no {key!r} entry)")
+    if int(ckpt.get("format", 1)) >= 2:
+        stored = ckpt.pop("checksum", None)
+        if stored != state_digest(ckpt):
+            raise CheckpointError(f"{path!r} is damaged: its content does not match the checksum stored with it"
+                                  if stored is not None else f"{path!r} is damaged: its checksum entry is missing")
+    bad = nonfinite_tensors(ckpt["model"])
+    if bad:
+        raise CheckpointError(f"{path!r} is unusable: {_nonfinite_message(bad, len(ckpt['model']))}")
     return ckpt
 
 
@@ -320,17 +413,31 @@ def plot_curve(csv_path: str, png_path: str) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    tmp = f"{png_path}.tmp{os.getpid()}.png"
-    fig.savefig(tmp)
+    with atomic_write(png_path) as f:
+        fig.savefig(f, format="png")
     plt.close(fig)
-    os.replace(tmp, png_path)
 
 
 def read_log(csv_path: str) -> List[Dict[str, float]]:
+    """The rows of ``log.csv`` as numbers. A last row cut short (a run killed while writing it) is dropped; a bad
+    row elsewhere is a ``ValueError`` naming the file and line."""
     if not os.path.isfile(csv_path):
         return []
     with open(csv_path, newline="") as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        lines = list(csv.reader(f))
+    if lines and lines[0] != list(LOG_COLUMNS):
+        raise ValueError(f"{csv_path}: line 1 is not the header of an aniformer log ({','.join(LOG_COLUMNS)})")
+    rows = []
+    for i, line in enumerate(lines[1:], start=2):
+        try:
+            if len(line) != len(LOG_COLUMNS):
+                raise ValueError
+            rows.append({k: float(v) for k, v in zip(LOG_COLUMNS, line)})
+        except ValueError:
+            if i == len(lines):
+                break
+            raise ValueError(f"{csv_path}: line {i} is not a row of {len(LOG_COLUMNS)} numbers: {line}") from None
+    return rows
 
 
 def _truncate_log(csv_path: str, last_step: int) -> None:
@@ -473,27 +580,51 @@ LOSS_TERMS = ("loss", "rec", "edge", "motion")
 
 
 class _LossWindow:
-    """Sums of the loss terms since the last log row; at a log step their means over the window (averaged over
-    the processes too), checked finite."""
+    """Sums of the loss terms of the steps since the last log row; at a log step their means over those steps
+    (averaged over the processes too). A resumed run's first window holds only the steps after the resume."""
 
     def __init__(self):
         self.sums: Dict[str, torch.Tensor] = {}
+        self.n = 0
 
     def add(self, losses: Dict[str, torch.Tensor]) -> None:
         for k in LOSS_TERMS:
             self.sums[k] = self.sums.get(k, 0.0) + losses[k]
+        self.n += 1
 
-    def means(self, n: int, step: int, world: int) -> Dict[str, float]:
-        means = torch.stack([self.sums[k] for k in LOSS_TERMS]) / n
+    def means(self, world: int) -> Dict[str, float]:
+        means = torch.stack([self.sums[k] for k in LOSS_TERMS]) / self.n
         if world > 1:
             import torch.distributed as dist
             dist.all_reduce(means)
             means /= world
-        self.sums = {}
-        last = dict(zip(LOSS_TERMS, means.tolist()))
-        if not all(math.isfinite(v) for v in last.values()):
-            raise FloatingPointError(f"non-finite loss at step {step}: {last}")
-        return last
+        self.sums, self.n = {}, 0
+        return dict(zip(LOSS_TERMS, means.tolist()))
+
+
+class _Interrupt:
+    """While active, the first SIGINT (Ctrl-C) only sets ``requested``: the loop then writes a checkpoint after the
+    step in flight and returns. A second SIGINT raises ``KeyboardInterrupt`` at once. Installed only in the main
+    thread of a single-process run (the processes of a torchrun job would stop at different steps)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.requested, self._previous = False, None
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\ninterrupt: writing a checkpoint after this step (Ctrl-C again to stop at once)", file=sys.stderr)
+
+    def __enter__(self):
+        if self.enabled:
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 @dataclass
@@ -636,13 +767,26 @@ def _run(cfg: TrainConfig, state: Optional[dict], rank: int, world: int, device:
         bar = tqdm(total=total, initial=at.step, desc="train", unit="step", dynamic_ncols=True)
     t0 = time.time()
 
+    saved = None if state is None else at.step     # the step of the last good checkpoint of this run
+
+    def diverged(what: str) -> DivergedError:
+        kept = (f"the last good checkpoint, {ckpt_path} at step {saved}, is kept" if saved is not None
+                else "no checkpoint was written")
+        return DivergedError(f"training diverged at step {at.step}: {what}; {kept} (a lower --lr may help)")
+
     def checkpoint():
+        nonlocal saved
+        weights = model.state_dict()
+        bad = nonfinite_tensors(weights)   # on every process: they hold the same weights and stop together
+        if bad:
+            raise diverged(_nonfinite_message(bad, len(weights)))
         if not main:
             return
         save_checkpoint(ckpt_path, {
-            "format": 1, "model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": at.step,
+            "model": weights, "optimizer": optimizer.state_dict(), "step": at.step,
             "epoch": at.epoch, "batch_in_epoch": at.done_in_epoch, "elapsed": at.elapsed + time.time() - t0,
             "torch_rng": torch.get_rng_state(), "config": cfg.to_dict()})
+        saved = at.step
         log.flush()
         plot_curve(csv_path, png_path)
 
@@ -650,39 +794,43 @@ def _run(cfg: TrainConfig, state: Optional[dict], rank: int, world: int, device:
     window, last = _LossWindow(), {}
     model.train()
     try:
-        while at.epoch < cfg.epochs and at.step < total:
-            if at.done_in_epoch >= per_epoch:
-                at.epoch, at.done_in_epoch = at.epoch + 1, 0
-                continue
-            for batch in _epoch_loader(dataset, sampler, cfg, at, device):
-                driving, target, gt, faces = batch_on(batch, device, dtype)
-                if cfg.cuda_graph and forward is net:
-                    from .inference import graphed_for_training
-                    # The precision policies of aniformer.inference: "bf16" is the eager path's autocast (plus TF32
-                    # for what stays float32); "fp32" turns TF32 off in cuDNN convs too, which torch's default (the
-                    # eager path) leaves on.
-                    forward = graphed_for_training(model, driving, target, "bf16" if cfg.bf16 else "fp32")
-                window.add(train_step(forward, optimizer, driving, target, gt, faces,
-                                      lr=lr_at(cfg, at.step, total), origin=cfg.origin, bf16=cfg.bf16))
-                at.step += 1
-                at.done_in_epoch += 1
-                if at.step % cfg.log_every == 0 or at.step == total:
-                    last = window.means((at.step - 1) % cfg.log_every + 1, at.step, world)
-                    log.row(at, last, optimizer.param_groups[0]["lr"], at.elapsed + time.time() - t0)
+        with _Interrupt(world == 1) as interrupt:
+            while at.epoch < cfg.epochs and at.step < total and not interrupt.requested:
+                if at.done_in_epoch >= per_epoch:
+                    at.epoch, at.done_in_epoch = at.epoch + 1, 0
+                    continue
+                for batch in _epoch_loader(dataset, sampler, cfg, at, device):
+                    driving, target, gt, faces = batch_on(batch, device, dtype)
+                    if cfg.cuda_graph and forward is net:
+                        from .inference import graphed_for_training
+                        # The precision policies of aniformer.inference: "bf16" is the eager path's autocast (plus
+                        # TF32 for what stays float32); "fp32" turns TF32 off in cuDNN convs too, which torch's
+                        # default (the eager path) leaves on.
+                        forward = graphed_for_training(model, driving, target, "bf16" if cfg.bf16 else "fp32")
+                    window.add(train_step(forward, optimizer, driving, target, gt, faces,
+                                          lr=lr_at(cfg, at.step, total), origin=cfg.origin, bf16=cfg.bf16))
+                    at.step += 1
+                    at.done_in_epoch += 1
+                    if at.step % cfg.log_every == 0 or at.step == total:
+                        last = window.means(world)
+                        if not all(math.isfinite(v) for v in last.values()):
+                            raise diverged(f"non-finite loss {last}")
+                        log.row(at, last, optimizer.param_groups[0]["lr"], at.elapsed + time.time() - t0)
+                        if bar is not None:
+                            bar.set_postfix(loss=f"{last['loss']:.3g}", epoch=at.epoch)
                     if bar is not None:
-                        bar.set_postfix(loss=f"{last['loss']:.3g}", epoch=at.epoch)
-                if bar is not None:
-                    bar.update(1)
-                if at.step >= total:
-                    break
-                if at.step % cfg.save_every == 0 and at.done_in_epoch < per_epoch:
-                    checkpoint()
-            if at.done_in_epoch >= per_epoch:
-                at.epoch, at.done_in_epoch = at.epoch + 1, 0
-            checkpoint()
+                        bar.update(1)
+                    if at.step >= total or interrupt.requested:
+                        break
+                    if at.step % cfg.save_every == 0 and at.done_in_epoch < per_epoch:
+                        checkpoint()
+                if at.done_in_epoch >= per_epoch:
+                    at.epoch, at.done_in_epoch = at.epoch + 1, 0
+                checkpoint()
     finally:
         if bar is not None:
             bar.close()
         log.close()
     return {"step": at.step, "epoch": at.epoch, "checkpoint": ckpt_path, "log": csv_path, "curve": png_path,
-            "last": last, "seconds": time.time() - t0, "device": str(device), "world_size": world}
+            "last": last, "seconds": time.time() - t0, "device": str(device), "world_size": world,
+            "interrupted": interrupt.requested}

@@ -3,6 +3,7 @@ files, the demo's pipeline (``--quick``), torchrun, and error messages that name
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -431,8 +432,9 @@ def aniformer(*argv, timeout=240) -> subprocess.CompletedProcess:
 
 
 def error_line(proc: subprocess.CompletedProcess, status=1) -> str:
-    """The one stderr line of a failed command (no traceback)."""
-    lines = proc.stderr.strip().splitlines()
+    """The one stderr line of a failed command (no traceback). Warp's notice that it found no CUDA driver, printed
+    when the synthetic bodies first load it on a machine without a GPU, is not the command's."""
+    lines = [ln for ln in proc.stderr.strip().splitlines() if not ln.startswith("Warp CUDA warning")]
     assert proc.returncode == status and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     return lines[0]
 
@@ -487,3 +489,116 @@ def test_a_second_run_into_a_busy_folder_is_refused(tmp_path):
     proc = aniformer("train", "--out", out, "--resume", "--steps", step + 1, *TINY)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert load_checkpoint(str(out / "checkpoint.pt"))["step"] == step + 1
+
+
+def _flip_tensor_bytes(path, tensor: torch.Tensor, n=64) -> None:
+    """Flip ``n`` bytes in the middle of ``tensor``'s data inside the checkpoint file (torch.save stores tensor
+    data uncompressed, so its bytes appear in the file as they are)."""
+    blob = bytearray(path.read_bytes())
+    data = tensor.contiguous().numpy().tobytes()
+    at = blob.find(data)
+    assert at >= 0 and blob.find(data, at + 1) < 0
+    mid = at + len(data) // 2
+    blob[mid:mid + n] = bytes(b ^ 0xFF for b in blob[mid:mid + n])
+    path.write_bytes(bytes(blob))
+
+
+def test_a_damaged_checkpoint_is_refused(tmp_path):
+    """64 flipped bytes inside a weight tensor: the checksum stored with the checkpoint no longer matches, and
+    eval and --resume refuse the file in one line naming it."""
+    out = tmp_path / "run"
+    assert cli.main(["train", "--out", str(out), "--steps", "2", *TINY]) == 0
+    ckpt_path = out / "checkpoint.pt"
+    ckpt = load_checkpoint(str(ckpt_path))
+    assert ckpt["format"] == 2 and len(torch.load(ckpt_path, weights_only=True)["checksum"]) == 64
+    biggest = max(ckpt["model"].values(), key=lambda t: t.numel())
+    _flip_tensor_bytes(ckpt_path, biggest)
+    damaged = f"{str(ckpt_path)!r} is damaged: its content does not match the checksum stored with it"
+    assert damaged in error_line(aniformer("eval", "--checkpoint", ckpt_path, "--pairs", 2, "--device", "cpu"))
+    assert damaged in error_line(aniformer("train", "--out", out, "--resume", "--steps", 3, *TINY))
+
+
+def test_a_diverging_run_stops_and_keeps_its_last_good_checkpoint(tmp_path):
+    """A learning rate of 1e30 overflows the weights after the first step. At a log step the non-finite loss stops
+    the run; between log steps the weights are checked before each save. Either way: one line saying so, and the
+    checkpoint on disk is the finite one of step 1."""
+    for name, extra, what in (("loss", [], "non-finite loss"),
+                              ("weights", ["--log-every", "100"], "weight tensors are non-finite")):
+        out = tmp_path / name
+        args = [*TINY, *extra, "--steps", "8", "--lr", "1e30", "--save-every", "1"]
+        line = error_line(aniformer("train", "--out", out, *args))
+        assert line.startswith("aniformer train: error: training diverged at step 2: ") and what in line, line
+        assert f"the last good checkpoint, {out / 'checkpoint.pt'} at step 1, is kept" in line
+        ckpt = load_checkpoint(str(out / "checkpoint.pt"))
+        assert ckpt["step"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
+        assert not [p for p in os.listdir(out) if p.endswith(".tmp")]
+    # Finite weights of 1e30 still predict NaN: eval says so instead of reporting a PMD.
+    line = error_line(aniformer("eval", "--checkpoint", out / "checkpoint.pt", "--pairs", 2, "--device", "cpu"))
+    assert "the model's predictions are not finite on seen_motions" in line and "no report written" in line
+    assert not (out / "eval.json").exists()
+
+
+def test_checkpoints_are_written_through_mkstemp_and_checked_finite(tmp_path):
+    """A symlink planted where a temporary name derived from the process id would go is not followed; a save that
+    fails part-way leaves the previous checkpoint and no temporary file; non-finite weights are never written."""
+    from aniformer.errors import DivergedError
+    from aniformer.train import save_checkpoint
+    path = tmp_path / "checkpoint.pt"
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    os.symlink(victim, f"{path}.tmp{os.getpid()}")
+    good = {"model": {"w": torch.ones(3)}, "config": {}, "step": 1}
+    save_checkpoint(str(path), good)
+    assert victim.read_text() == "keep me" and load_checkpoint(str(path))["step"] == 1
+    with pytest.raises(Exception):
+        save_checkpoint(str(path), dict(good, step=2, unpicklable=lambda: None))
+    assert load_checkpoint(str(path))["step"] == 1
+    with pytest.raises(DivergedError, match="1 of 2 weight tensors are non-finite \\(b\\)"):
+        save_checkpoint(str(path), dict(good, step=3, model={"w": torch.ones(3), "b": torch.tensor([0.0, np.inf])}))
+    assert load_checkpoint(str(path))["step"] == 1
+    assert sorted(os.listdir(tmp_path)) == sorted(["checkpoint.pt", "victim.txt", f"checkpoint.pt.tmp{os.getpid()}"])
+
+
+def test_ctrl_c_writes_a_checkpoint_and_the_run_resumes(tmp_path):
+    """SIGINT during training: the step in flight finishes, a checkpoint of it is written, the command exits with
+    status 130 and no traceback; --resume then continues from that step, the log without a gap."""
+    out = tmp_path / "run"
+    env = dict(os.environ, ANIFORMER_KERNELS_BACKEND="reference", OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "aniformer", "train", "--out", str(out), "--epochs", "10000",
+                             "--save-every", "100000", *TINY], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while len(read_log(out / "log.csv")) < 5:   # past the first epoch's checkpoint (step 3)
+            assert proc.poll() is None and time.time() < deadline
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "Traceback" not in stderr, stderr[-3000:]
+    step = load_checkpoint(str(out / "checkpoint.pt"))["step"]
+    assert f"interrupted at step {step} " in stderr and step >= 5
+    assert [int(r["step"]) for r in read_log(out / "log.csv")] == list(range(1, step + 1))
+    assert cli.main(["train", "--out", str(out), "--resume", "--steps", str(step + 2), *TINY]) == 0
+    assert [int(r["step"]) for r in read_log(out / "log.csv")] == list(range(1, step + 3))
+
+
+def test_a_partial_last_log_row_does_not_block_resume(run, tmp_path):
+    """A run killed while writing a log row leaves it cut short: --resume drops it and continues, and the log ends
+    as the straight run's; a bad row before the last is an error naming the file and line."""
+    out = tmp_path / "run"
+    assert cli.main(["train", "--out", str(out), "--steps", "2", *TINY]) == 0
+    with open(out / "log.csv", "a") as f:
+        f.write("3,1,0.19")
+    assert [int(r["step"]) for r in read_log(out / "log.csv")] == [1, 2]
+    proc = aniformer("train", "--out", out, "--resume", "--steps", 4, *TINY)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    resumed, straight = read_log(out / "log.csv"), read_log(run / "log.csv")
+    assert [(r["step"], r["epoch"]) for r in resumed] == [(r["step"], r["epoch"]) for r in straight]
+    # one thread in the subprocess: float sums in another order than this process's
+    assert [r["loss"] for r in resumed] == pytest.approx([r["loss"] for r in straight], rel=1e-5)
+    with open(out / "log.csv", "a") as f:
+        f.write("5,1,x,0,0,0,0,0\n6,1,0,0,0,0,0,0\n")
+    with pytest.raises(ValueError, match="log.csv: line 6 is not a row of 8 numbers"):
+        read_log(out / "log.csv")
