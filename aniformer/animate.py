@@ -16,37 +16,33 @@ from __future__ import annotations
 
 import glob
 import os
+import re
+import sys
 from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 
-from .errors import DivergedError
+from . import meshio
+from .meshio import MESH_SUFFIXES
+from .errors import DivergedError, RunDirectoryError
 
-MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl")
+#: What ``animate`` writes into its output folder; ``--overwrite`` deletes exactly these.
+OUTPUT_FILES = re.compile(r"(frame_\d{4,}\.(obj|ply)|preview\.png)")
 
 
 def load_mesh(path: str) -> Tuple[np.ndarray, np.ndarray]:
-    """(vertices (V, 3) float32, faces (F, 3) int64) of a triangle mesh file, in the file's vertex order."""
-    import trimesh
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"mesh file {path!r} does not exist")
-    try:
-        mesh = trimesh.load(path, process=False, force="mesh")
-    except Exception as exc:  # noqa: BLE001 - any parser failure is reported with the file's name
-        raise ValueError(f"could not read {path!r} as a triangle mesh ({type(exc).__name__}: {exc})") from exc
-    v = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float32)
-    f = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-        raise ValueError(f"{path!r} must hold a triangle mesh (vertices (V, 3) and faces (F, 3)); got vertices "
-                         f"{v.shape} and faces {f.shape}")
-    return v, f
+    """(vertices (V, 3) float32, faces (F, 3) int64) of an OBJ/PLY/OFF triangle mesh, read as stored
+    (:func:`aniformer.meshio.load_mesh`)."""
+    return meshio.load_mesh(path)
 
 
 def sequence_files(driving: Union[str, Sequence[str]]) -> List[str]:
-    """The mesh files of a sequence: a directory (its mesh files, sorted by name) or an explicit list of files."""
+    """The mesh files of a sequence: a directory (its mesh files in natural order: frame2 before frame10) or an
+    explicit list of files, in the order given."""
     if isinstance(driving, str) and os.path.isdir(driving):
-        files = sorted(p for p in glob.glob(os.path.join(driving, "*")) if p.lower().endswith(MESH_SUFFIXES))
+        files = sorted((p for p in glob.glob(os.path.join(driving, "*")) if p.lower().endswith(MESH_SUFFIXES)),
+                       key=meshio.natural_key)
         if not files:
             raise FileNotFoundError(f"directory {driving!r} holds no mesh files ({', '.join(MESH_SUFFIXES)})")
         return files
@@ -119,9 +115,8 @@ def write_meshes(out_dir: str, frames: np.ndarray, faces: np.ndarray, fmt: str =
 
 
 def write_mesh(path: str, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """One mesh file, format from the suffix, vertex order kept."""
-    import trimesh
-    trimesh.Trimesh(vertices=vertices, faces=faces, process=False).export(path)
+    """One mesh file, format from the suffix, vertex order kept (:func:`aniformer.meshio.save_mesh`)."""
+    meshio.save_mesh(path, vertices, faces)
 
 
 def preview(path: str, driving: np.ndarray, driving_faces: np.ndarray, target: np.ndarray,
@@ -138,11 +133,33 @@ def preview(path: str, driving: np.ndarray, driving_faces: np.ndarray, target: n
     return shown
 
 
+def earlier_output(out: str, overwrite: bool) -> List[str]:
+    """The files of an earlier animation in ``out``, which :func:`animate_files` deletes before writing (so frames of
+    two runs never mix). A folder holding anything else is refused, and so is an earlier animation without
+    ``overwrite``."""
+    if not os.path.exists(out):
+        return []
+    if not os.path.isdir(out):
+        raise RunDirectoryError(f"--out {out} exists and is not a folder")
+    entries = sorted(os.listdir(out))
+    foreign = [e for e in entries if not OUTPUT_FILES.fullmatch(e)]
+    if foreign:
+        raise RunDirectoryError(f"{out} holds files animate did not write ({', '.join(foreign[:3])}"
+                                f"{', ...' if len(foreign) > 3 else ''}): choose a new or empty --out")
+    if entries and not overwrite:
+        raise RunDirectoryError(f"{out} holds an earlier animation ({len(entries)} files): replace it with "
+                                f"--overwrite or choose another --out")
+    return [os.path.join(out, e) for e in entries]
+
+
 def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: str, out: str, *,
                   fmt: str = "obj", device: str = "auto", backend: Optional[str] = None,
-                  max_rows: int = 6, precision: str = "fp32", cuda_graph: bool = False) -> dict:
-    """The ``aniformer animate`` command: files in, one mesh per frame and ``preview.png`` out."""
+                  max_rows: int = 6, precision: str = "fp32", cuda_graph: bool = False,
+                  overwrite: bool = False) -> dict:
+    """The ``aniformer animate`` command: files in, one mesh per frame and ``preview.png`` out, into a new or empty
+    folder ``out``, or one holding an earlier animation, which ``overwrite`` replaces (:func:`earlier_output`)."""
     from .train import load_model, resolve_device
+    stale = earlier_output(out, overwrite)
     dev = resolve_device(device)
     model, cfg, _ = load_model(checkpoint, dev, backend=backend)
     tv, tf = load_mesh(target)
@@ -155,6 +172,10 @@ def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: s
                      cuda_graph=cuda_graph)
     if not np.isfinite(result).all():
         raise DivergedError(f"{checkpoint}: the model's predictions for {target!r} are not finite; nothing written")
+    for path in stale:
+        os.remove(path)
+    if stale:
+        print(f"--overwrite: deleted the earlier animation's {len(stale)} files in {out}", file=sys.stderr)
     paths = write_meshes(out, result, tf, fmt)
     sheet = os.path.join(out, "preview.png")
     shown = preview(sheet, frames, dfaces, tv, tf, result, max_rows=max_rows)

@@ -203,14 +203,15 @@ def _cmd_animate(a, argv) -> int:
     from .animate import animate_files
     driving = a.driving[0] if len(a.driving) == 1 else a.driving
     res = animate_files(a.target, driving, a.checkpoint, a.out, fmt=a.format, device=a.device,
-                        backend=a.backend, max_rows=a.rows, precision=a.precision, cuda_graph=a.cuda_graph)
+                        backend=a.backend, max_rows=a.rows, precision=a.precision, cuda_graph=a.cuda_graph,
+                        overwrite=a.overwrite)
     print(f"{len(res['meshes'])} frames written to {os.path.abspath(a.out)}; preview: {res['preview']}")
     return 0
 
 
 def _cmd_demo(a, argv) -> int:
     from .demo import run_demo
-    res = run_demo(a.out, quick=a.quick, device=a.device, seed=a.seed, steps=a.steps)
+    res = run_demo(a.out, quick=a.quick, device=a.device, seed=a.seed, steps=a.steps, overwrite=a.overwrite)
     if a.json:
         print(json.dumps(res, indent=2, default=str))
     return 0
@@ -246,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--driving", required=True, nargs="+", help="a directory of frames or the frame files in order")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--out", required=True, help="output directory (new or empty)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the frames and preview of an earlier animation in OUT")
     p.add_argument("--format", choices=("obj", "ply"), default="obj")
     p.add_argument("--rows", type=count, default=6, help="frames shown in the preview")
     p.add_argument("--device", type=device_name, default="auto")
@@ -257,6 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="synthetic data -> short training -> PMD vs baseline -> animation + preview",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", default="aniformer_demo", help="output directory (new or empty)")
+    p.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo in OUT")
     p.add_argument("--quick", action="store_true", help="tiny sizes, seconds not minutes (a smoke test)")
     p.add_argument("--device", type=device_name, default="auto")
     p.add_argument("--seed", type=int, default=0)

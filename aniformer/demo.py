@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import sys
 import time
 from dataclasses import replace
 from typing import Optional
@@ -29,6 +31,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from .errors import RunDirectoryError
 from .train import TrainConfig, resolve_device
 
 #: name -> (TrainConfig overrides, eval pairs per split)
@@ -60,9 +63,37 @@ def demo_config(out: str, device: torch.device, *, quick: bool = False, seed: in
     return cfg, eval_pairs, name
 
 
+#: What the demo writes into its folder; ``overwrite`` deletes exactly these.
+DEMO_OUTPUTS = ("train", "driving", "animation", "target.obj", "eval.json")
+
+
+def clear_earlier_demo(out: str, overwrite: bool) -> None:
+    """Make ``out`` ready for a demo: new or empty, or holding an earlier demo's outputs, which ``overwrite``
+    deletes (saying so). A folder holding anything else is refused."""
+    if not os.path.isdir(out):
+        return
+    entries = sorted(os.listdir(out))
+    foreign = [e for e in entries if e not in DEMO_OUTPUTS]
+    if foreign:
+        raise RunDirectoryError(f"{out} holds files the demo did not write ({', '.join(foreign[:3])}"
+                                f"{', ...' if len(foreign) > 3 else ''}): choose a new or empty --out")
+    if entries and not overwrite:
+        raise RunDirectoryError(f"{out} holds an earlier demo ({', '.join(entries)}): replace it with --overwrite "
+                                f"or choose another --out")
+    for e in entries:
+        path = os.path.join(out, e)
+        if os.path.isdir(path):
+            shutil.rmtree(path)
+        else:
+            os.remove(path)
+    if entries:
+        print(f"[demo] --overwrite: deleted the earlier demo's {', '.join(entries)} in {out}", file=sys.stderr)
+
+
 def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = "auto", seed: int = 0,
-             steps: Optional[int] = None) -> dict:
-    """Run the demo into directory ``out``; returns a summary (paths, PMDs, timings) and prints it."""
+             steps: Optional[int] = None, overwrite: bool = False) -> dict:
+    """Run the demo into directory ``out`` (new, empty, or an earlier demo's with ``overwrite``); returns a summary
+    (paths, PMDs, timings) and prints it."""
     from .animate import animate_files, write_mesh, write_meshes
     from .evaluate import evaluate, format_report
     from .metrics import in_paper_units, pmd
@@ -71,6 +102,7 @@ def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = 
     t_start = time.time()
     dev = resolve_device(device)
     cfg, eval_pairs, schedule = demo_config(out, dev, quick=quick, seed=seed, steps=steps)
+    clear_earlier_demo(out, overwrite)
     os.makedirs(out, exist_ok=True)
     print(f"[demo] schedule {schedule!r} on {dev}: {cfg.vertices} vertices, width {cfg.feat_channels}/"
           f"{list(cfg.encoder_channels)}, {cfg.steps} steps of batch {cfg.batch_size}, lr {cfg.lr:g}")

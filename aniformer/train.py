@@ -252,7 +252,8 @@ def nonfinite_tensors(tensors: Dict[str, torch.Tensor]) -> List[str]:
 
 
 def _nonfinite_message(bad: List[str], total: int) -> str:
-    return f"{len(bad)} of {total} weight tensors are non-finite ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''})"
+    more = ", ..." if len(bad) > 3 else ""
+    return f"{len(bad)} of {total} weight tensors are non-finite ({', '.join(bad[:3])}{more})"
 
 
 @contextlib.contextmanager

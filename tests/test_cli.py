@@ -602,3 +602,56 @@ def test_a_partial_last_log_row_does_not_block_resume(run, tmp_path):
         f.write("5,1,x,0,0,0,0,0\n6,1,0,0,0,0,0,0\n")
     with pytest.raises(ValueError, match="log.csv: line 6 is not a row of 8 numbers"):
         read_log(out / "log.csv")
+
+
+def test_animate_orders_frames_naturally_and_never_mixes_output_folders(run, tmp_path, capsys):
+    """A driving folder of step1, step2, step10 runs in that order (not step1, step10, step2). A second animation
+    into the same folder is refused, or with --overwrite replaces the first's files and says so; a folder holding
+    other files is refused either way; a target with a NaN vertex is refused naming the file and the vertex."""
+    bodies = SyntheticBodies(n_vertices=200, n_frames=6)
+    seq = bodies.sequence(bodies.test_identities[1], bodies.unseen_motions[0])
+    for t, name in enumerate(("step1", "step2", "step10")):
+        write_mesh(str(tmp_path / "driving" / f"{name}.obj"), seq[t], bodies.faces)
+    target = tmp_path / "target.obj"
+    write_mesh(str(target), bodies.rest(bodies.test_identities[0]), bodies.faces)
+    out = tmp_path / "anim"
+    base = ["animate", "--target", str(target), "--checkpoint", str(run / "checkpoint.pt"), "--out", str(out),
+            "--device", "cpu"]
+    assert cli.main([*base, "--driving", str(tmp_path / "driving")]) == 0
+    model, cfg, _ = load_model(str(run / "checkpoint.pt"))
+    want = animate(model, seq[:3], load_mesh(str(target))[0], window=3, origin=cfg.origin)
+    got = np.stack([load_mesh(str(out / f"frame_{i:04d}.obj"))[0] for i in range(3)])
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+    line = error_line(aniformer(*base, "--driving", tmp_path / "driving"))
+    assert f"{out} holds an earlier animation (4 files)" in line and "--overwrite" in line
+    two = [str(tmp_path / "driving" / f"step{i}.obj") for i in (1, 2)]
+    assert cli.main([*base, "--overwrite", "--driving", *two]) == 0
+    assert f"--overwrite: deleted the earlier animation's 4 files in {out}" in capsys.readouterr().err
+    assert sorted(os.listdir(out)) == ["frame_0000.obj", "frame_0001.obj", "preview.png"]
+    (out / "notes.txt").write_text("mine")
+    line = one_line_error(capsys, [*base, "--overwrite", "--driving", *two])
+    assert f"{out} holds files animate did not write (notes.txt)" in line
+    assert sorted(os.listdir(out)) == ["frame_0000.obj", "frame_0001.obj", "notes.txt", "preview.png"]
+
+    lines = target.read_text().splitlines()
+    lines[7] = "v 0.1 nan 0.2"
+    target.write_text("\n".join(lines) + "\n")
+    line = error_line(aniformer(*base[:-4], "--out", tmp_path / "anim2", "--driving", *two, "--device", "cpu"))
+    assert f"{target}: vertex 7 (0-based) has a non-finite coordinate (0.1" in line, line
+    assert not (tmp_path / "anim2").exists()
+
+
+def test_demo_refuses_a_used_folder(tmp_path, capsys):
+    """A second demo into a folder holding one is refused before it trains; --overwrite replaces it."""
+    (tmp_path / "eval.json").write_text("{}")
+    (tmp_path / "train").mkdir()
+    line = one_line_error(capsys, ["demo", "--quick", "--out", str(tmp_path), "--device", "cpu"])
+    assert f"{tmp_path} holds an earlier demo (eval.json, train)" in line
+    (tmp_path / "mine.txt").write_text("x")
+    line = one_line_error(capsys, ["demo", "--quick", "--out", str(tmp_path), "--device", "cpu", "--overwrite"])
+    assert "holds files the demo did not write (mine.txt)" in line
+    (tmp_path / "mine.txt").unlink()
+    assert cli.main(["demo", "--quick", "--out", str(tmp_path), "--device", "cpu", "--overwrite"]) == 0
+    assert "--overwrite: deleted the earlier demo's eval.json, train" in capsys.readouterr().err
+    assert set(json.loads((tmp_path / "eval.json").read_text())["splits"]) == set(SPLITS)

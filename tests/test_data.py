@@ -341,7 +341,7 @@ def test_mesh_sequence_loader_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing_dir"):
         load_mesh_sequence(tmp_path / "missing_dir")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(FileNotFoundError, match="no .obj or .ply files"):
+    with pytest.raises(FileNotFoundError, match="no .obj, .ply or .off files"):
         load_mesh_sequence(tmp_path / "empty")
     box, sphere = trimesh.creation.box(), trimesh.creation.icosphere(subdivisions=1)
     save_mesh(tmp_path / "mix" / "a0.obj", box.vertices, box.faces)
@@ -353,10 +353,115 @@ def test_mesh_sequence_loader_errors(tmp_path):
     with pytest.raises(ValueError, match="garbage.obj"):
         load_mesh(garbage)
     (tmp_path / "x.stl").write_text("")
-    with pytest.raises(ValueError, match=r"x\.stl.*OBJ or PLY"):
+    with pytest.raises(ValueError, match=r"x\.stl.*OBJ, PLY or OFF.*no shared vertices"):
         load_mesh(tmp_path / "x.stl")
     with pytest.raises(FileNotFoundError, match="nope.obj"):
         load_mesh_sequence([tmp_path / "nope.obj"])
+
+
+MESH_WITH_AN_UNUSED_VERTEX_AND_A_SEAM = """# vertex 3 is used by no face; faces give vertex 0 two texture coordinates
+v 0 0 0
+v 1 0 0
+v 0 1 0
+v 5 5 5
+v 0 0 1
+vt 0 0
+vt 1 0
+vt 0 1
+vt 1 1
+vn 0 0 1
+f 1/1/1 2/2/1 3/3/1
+f 1/4/1 3/3/1 5/2/1
+f -5 -1 -4 2
+"""
+
+
+def test_meshes_load_as_stored(tmp_path):
+    """The file's vertex list in its order: a vertex no face uses stays, a UV seam adds no vertex, polygons are
+    fan-triangulated and negative indices count back; saving and loading again gives the same arrays, bit for bit,
+    in every format."""
+    obj = tmp_path / "seam.obj"
+    obj.write_text(MESH_WITH_AN_UNUSED_VERTEX_AND_A_SEAM)
+    v, f = load_mesh(obj)
+    np.testing.assert_array_equal(v, [[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5], [0, 0, 1]])
+    np.testing.assert_array_equal(f, [[0, 1, 2], [0, 2, 4], [0, 4, 1], [0, 1, 1]])
+    assert len(trimesh.load(obj, process=False, force="mesh").vertices) != 5   # what a trimesh load would do
+    rng = np.random.default_rng(0)
+    verts = (rng.standard_normal((50, 3)) * 10 ** rng.uniform(-3, 3, (50, 1))).astype(np.float32)
+    faces = rng.integers(0, 40, (30, 3))                                   # vertices 40..49 unused
+    for suffix in (".obj", ".ply", ".off"):
+        save_mesh(tmp_path / f"m{suffix}", verts, faces)
+        v, f = load_mesh(tmp_path / f"m{suffix}")
+        assert v.dtype == np.float32 and np.array_equal(v, verts) and np.array_equal(f, faces), suffix
+
+
+@pytest.mark.parametrize("suffix,bad", [(".obj", "nan"), (".obj", "inf"), (".ply", "nan"), (".off", "-inf")])
+def test_non_finite_coordinates_are_refused_naming_the_vertex(tmp_path, suffix, bad):
+    box = trimesh.creation.box()
+    path = tmp_path / f"box{suffix}"
+    save_mesh(path, box.vertices, box.faces)
+    if suffix == ".ply":
+        v = box.vertices.copy()
+        v[5, 1] = float(bad)
+        trimesh.Trimesh(v, box.faces, process=False).export(path)
+    else:
+        lines = path.read_text().splitlines()
+        first = next(i for i, ln in enumerate(lines) if ln.startswith("v ") or ln.count(" ") == 2 and i > 1)
+        lines[first + 5] = " ".join(("v " if suffix == ".obj" else "").split() + ["0", bad, "1"])
+        path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=rf"box\{suffix}: vertex 5 \(0-based\) has a non-finite coordinate"):
+        load_mesh(path)
+
+
+def test_malformed_mesh_files_name_the_line_or_the_count(tmp_path):
+    obj = tmp_path / "bad.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 one 0\nf 1 2 3\n")
+    with pytest.raises(ValueError, match=r"bad.obj: line 3 is not a valid OBJ 'v' line"):
+        load_mesh(obj)
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n")
+    with pytest.raises(ValueError, match=r"bad.obj.*face indices must lie in \[0, 3\)"):
+        load_mesh(obj)
+    off = tmp_path / "bad.off"
+    off.write_text("OFF\n1000000 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    with pytest.raises(ValueError, match=r"bad.off: declares 1000000 vertices and 1 faces but holds 4 data lines"):
+        load_mesh(off)
+    ply = tmp_path / "bad.ply"
+    ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\nproperty float x\n"
+                    b"property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+                    b"end_header\n" + bytes(100))
+    with pytest.raises(ValueError, match=r"bad.ply: the header declares 1000000000 vertices and 1 faces, more than"):
+        load_mesh(ply)
+
+
+def test_dfaust_declared_sizes_are_checked_before_reading(tmp_path):
+    """A small file declaring a huge sequence is refused before anything is allocated: over the size limit, or
+    more than the file stores (unwritten contiguous or compressed datasets); non-finite coordinates are refused
+    naming the sequence, the vertex and the frame."""
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    huge = tmp_path / "huge.hdf5"
+    with h5py.File(huge, "w") as f:
+        f["faces"] = faces
+        f.create_dataset("50002_x", shape=(10_000_000, 3, 1000), dtype="f4")        # 112 GiB declared
+    assert huge.stat().st_size < 10_000
+    with pytest.raises(ValueError, match=r"huge.hdf5: dataset '50002_x' declares shape .*111.8 GiB.*over the limit"):
+        load_dfaust_registrations(huge)
+    for name, kw in (("empty", {}), ("gzip", dict(chunks=(1000, 3, 10), compression="gzip"))):
+        path = tmp_path / f"{name}.hdf5"
+        with h5py.File(path, "w") as f:
+            f["faces"] = faces
+            f.create_dataset("50002_x", shape=(100_000, 3, 1000), dtype="f4", **kw)  # 1.1 GiB, nothing written
+        with pytest.raises(ValueError, match=rf"{name}.hdf5: dataset '50002_x' declares shape .* but the file "
+                                             rf"stores 0 bytes"):
+            load_dfaust_registrations(path)
+    nan = tmp_path / "nan.hdf5"
+    seq = np.zeros((4, 3, 5), np.float32)
+    seq[2, 1, 3] = np.nan
+    with h5py.File(nan, "w") as f:
+        f["faces"] = faces
+        f["50002_x"] = seq
+    with pytest.raises(ValueError, match=r"nan.hdf5: sequence '50002_x' has a non-finite coordinate at vertex 2 of "
+                                         r"frame 3"):
+        load_dfaust_registrations(nan)
 
 
 def test_smpl_loader_errors(tmp_path, monkeypatch):

@@ -1,5 +1,5 @@
-"""Loaders for real mesh data: DFAUST registrations (HDF5), OBJ/PLY sequences (trimesh), and SMPL-posed bodies
-(through the optional ``smplx`` package and the user's own SMPL model file).
+"""Loaders for real mesh data: DFAUST registrations (HDF5), OBJ/PLY/OFF sequences (:mod:`aniformer.meshio`), and
+SMPL-posed bodies (through the optional ``smplx`` package and the user's own SMPL model file).
 
 Every loader checks what it reads and raises ``FileNotFoundError`` / ``ValueError`` naming the file and what was
 expected, instead of failing later with a shape error inside training.
@@ -8,33 +8,47 @@ expected, instead of failing later with a shape error inside training.
 from __future__ import annotations
 
 import os
-import re
 from collections import OrderedDict
 from pathlib import Path
 from typing import Dict, Iterable, Sequence, Tuple, Union
 
 import numpy as np
 
+from ..meshio import MESH_SUFFIXES, check_faces, load_mesh, natural_key, save_mesh  # noqa: F401 (re-exported)
 from .synthetic import MotionLibrary
 
 PathLike = Union[str, os.PathLike]
-MESH_SUFFIXES = (".obj", ".ply")
 _DFAUST_LAYOUT = ("DFAUST registrations layout: one float dataset per '<subject>_<sequence>' key of shape "
                   "(V, 3, T) and an integer 'faces' dataset of shape (F, 3)")
 
 
-def _check_faces(faces, n_vertices, where):
-    faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"{where}: faces must be an integer (F, 3) array, got {faces.dtype} {faces.shape}")
-    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
-        raise ValueError(f"{where}: face indices must lie in [0, {n_vertices}), got [{faces.min()}, {faces.max()}]")
-    return faces.astype(np.int64)
+#: Largest dataset :func:`load_dfaust_registrations` reads (a DFAUST sequence of 6,890 vertices and 1,000 frames
+#: takes 83 MB as float32).
+MAX_DATASET_BYTES = 4 << 30
 
 
-def load_dfaust_registrations(path: PathLike, keys: Iterable[str] = None) -> Tuple[Dict[str, np.ndarray], np.ndarray]:
+def _checked_size(path, name, d, max_bytes: int) -> int:
+    """The bytes dataset ``d`` declares, refused before anything is allocated when over ``max_bytes`` or more than
+    the file stores for it (unfiltered data occupies its full size; filtered data is allowed a 1,000-fold
+    compression, far beyond what gzip does to coordinates)."""
+    nbytes = int(np.prod(d.shape, dtype=np.int64)) * d.dtype.itemsize
+    if nbytes > max_bytes:
+        raise ValueError(f"{path}: dataset {name!r} declares shape {d.shape} ({nbytes / 2**30:.1f} GiB), over the "
+                         f"limit of {max_bytes / 2**30:.1f} GiB (max_bytes)")
+    stored = d.id.get_storage_size()
+    filtered = d.id.get_create_plist().get_nfilters() > 0
+    if nbytes and stored * (1000 if filtered else 1) < nbytes:
+        raise ValueError(f"{path}: dataset {name!r} declares shape {d.shape} ({nbytes} bytes) but the file stores "
+                         f"{stored} bytes for it")
+    return nbytes
+
+
+def load_dfaust_registrations(path: PathLike, keys: Iterable[str] = None, *, max_bytes: int = MAX_DATASET_BYTES
+                              ) -> Tuple[Dict[str, np.ndarray], np.ndarray]:
     """Read a DFAUST ``registrations_{m,f}.hdf5``: returns ({"<subject>_<sequence>": float32 (T, V, 3)}, faces (F, 3)
-    int64). The file stores each sequence as (V, 3, T); ``keys`` selects sequences (default: all)."""
+    int64). The file stores each sequence as (V, 3, T); ``keys`` selects sequences (default: all). Every declared
+    size is checked against the file and ``max_bytes`` before it is read, and non-finite coordinates are refused,
+    naming the sequence, the vertex and the frame."""
     import h5py
 
     path = Path(path)
@@ -65,56 +79,32 @@ def load_dfaust_registrations(path: PathLike, keys: Iterable[str] = None) -> Tup
                 n_vertices = d.shape[0]
             elif d.shape[0] != n_vertices:
                 raise ValueError(f"{path}: sequence {k!r} has {d.shape[0]} vertices, the others {n_vertices}")
-            out[k] = np.ascontiguousarray(np.asarray(d[()], dtype=np.float32).transpose(2, 0, 1))
-        faces = _check_faces(f["faces"][()], n_vertices, f"{path} 'faces'")
+            if d.dtype.kind != "f":
+                raise ValueError(f"{path}: sequence {k!r} holds {d.dtype}, expected floating-point coordinates")
+            _checked_size(path, k, d, max_bytes)
+            seq = np.ascontiguousarray(np.asarray(d[()], dtype=np.float32).transpose(2, 0, 1))   # (T, V, 3)
+            bad = np.argwhere(~np.isfinite(seq).all(axis=2))
+            if bad.size:
+                t, v = (int(x) for x in bad[0])
+                raise ValueError(f"{path}: sequence {k!r} has a non-finite coordinate at vertex {v} of frame {t} "
+                                 f"{tuple(seq[t, v].tolist())}")
+            out[k] = seq
+        if not isinstance(f["faces"], h5py.Dataset):
+            raise ValueError(f"{path}: 'faces' is not a dataset; expected the {_DFAUST_LAYOUT}")
+        _checked_size(path, "faces", f["faces"], max_bytes)
+        faces = check_faces(f["faces"][()], n_vertices, f"{path} 'faces'")
     return out, faces
 
 
-def _natural_key(p: Path):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
-
-
-def load_mesh(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
-    """One OBJ/PLY triangle mesh, read as stored (no merging or reordering): (vertices (V, 3) float32, faces int64)."""
-    import trimesh
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"mesh file not found: {path}")
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise ValueError(f"{path}: expected an OBJ or PLY triangle mesh, got suffix {path.suffix!r}")
-    try:
-        mesh = trimesh.load(path, process=False, force="mesh")
-    except Exception as e:  # trimesh raises many types for malformed files
-        raise ValueError(f"{path}: could not be read as a triangle mesh ({type(e).__name__}: {e})") from None
-    verts = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float32)
-    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))))
-    if len(verts) == 0 or len(faces) == 0:
-        raise ValueError(f"{path}: expected a triangle mesh with vertices and faces, found {len(verts)} vertices "
-                         f"and {len(faces)} faces")
-    return verts, _check_faces(faces, len(verts), str(path))
-
-
-def save_mesh(path: PathLike, vertices, faces):
-    """Write a triangle mesh as OBJ or PLY (by suffix), vertex order kept."""
-    import trimesh
-
-    path = Path(path)
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise ValueError(f"{path}: expected an .obj or .ply file name")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False).export(path)
-
-
 def load_mesh_sequence(paths_or_dir: Union[PathLike, Sequence[PathLike]]) -> Tuple[np.ndarray, np.ndarray]:
-    """A mesh sequence from a directory of OBJ/PLY files (natural sort: frame2 before frame10) or a list of paths:
+    """A mesh sequence from a directory of OBJ/PLY/OFF files (natural sort: frame2 before frame10) or a list of paths:
     returns (vertices (T, V, 3) float32, faces (F, 3) int64). Every frame must have the first frame's topology."""
     if isinstance(paths_or_dir, (str, os.PathLike)):
         root = Path(paths_or_dir)
         if root.is_dir():
-            paths = sorted((p for p in root.iterdir() if p.suffix.lower() in MESH_SUFFIXES), key=_natural_key)
+            paths = sorted((p for p in root.iterdir() if p.suffix.lower() in MESH_SUFFIXES), key=natural_key)
             if not paths:
-                raise FileNotFoundError(f"no .obj or .ply files in directory {root}")
+                raise FileNotFoundError(f"no .obj, .ply or .off files in directory {root}")
         elif root.exists():
             paths = [root]
         else:
