@@ -655,3 +655,14 @@ def test_demo_refuses_a_used_folder(tmp_path, capsys):
     assert cli.main(["demo", "--quick", "--out", str(tmp_path), "--device", "cpu", "--overwrite"]) == 0
     assert "--overwrite: deleted the earlier demo's eval.json, train" in capsys.readouterr().err
     assert set(json.loads((tmp_path / "eval.json").read_text())["splits"]) == set(SPLITS)
+
+
+def test_training_checkpoints_load_with_weights_only(run):
+    """The README's way to a trained model without the package's loader: ``torch.load(..., weights_only=True)``
+    unpickles no code, and its config rebuilds the model that holds its weights."""
+    from aniformer.train import build_model
+    ckpt = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)
+    model = build_model(TrainConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    reference, _, _ = load_model(str(run / "checkpoint.pt"))
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), reference.state_dict().values()))

@@ -455,6 +455,22 @@ def test_convert_training_script_checkpoint_formats():
         from_public_checkpoint(missing)
 
 
+def test_public_checkpoints_load_with_weights_only(tmp_path):
+    """The README's ``from_public_checkpoint(torch.load(path, map_location="cpu", weights_only=True))``: a public
+    training-script checkpoint (weights, optimizer state, epoch) unpickles without code and converts."""
+    public = _public(7, 64, 2)
+    opt = torch.optim.Adam(public.parameters())
+    public(*_mesh_pair(N=1, T=2, Vd=7)).square().mean().backward()   # gives Adam a state
+    opt.step()
+    path = tmp_path / "x.model"
+    torch.save({"epoch": 3, "model_state_dict": public.state_dict(), "optimizer_state_dict": opt.state_dict()}, path)
+    model = from_public_checkpoint(torch.load(path, map_location="cpu", weights_only=True), backend=REF)
+    driving, target = _mesh_pair(N=1, T=2, Vd=7, seed=4)
+    with torch.no_grad():
+        torch.testing.assert_close(model(driving, target), public(driving, target).transpose(3, 2),
+                                   rtol=1e-5, atol=1e-5)
+
+
 def test_package_import_is_light():
     """``import aniformer`` (what ``aniformer.data`` and the CLI pay) loads neither torch nor the kernels."""
     import pathlib
