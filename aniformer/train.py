@@ -724,10 +724,11 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
     with contextlib.ExitStack() as stack:
         if rank == 0:
             stack.enter_context(claim_run_dir(cfg.out, resume=resume, overwrite=overwrite))
-        return _run(cfg, state, rank, world, device)
+        return _run(cfg, state, resume, rank, world, device)
 
 
-def _run(cfg: TrainConfig, state: Optional[dict], rank: int, world: int, device: torch.device) -> dict:
+def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: int, world: int,
+         device: torch.device) -> dict:
     dtype = torch.float64 if cfg.fp64 else torch.float32
     main = rank == 0
     ckpt_path = os.path.join(cfg.out, CHECKPOINT_NAME)
@@ -768,10 +769,10 @@ def _run(cfg: TrainConfig, state: Optional[dict], rank: int, world: int, device:
         bar = tqdm(total=total, initial=at.step, desc="train", unit="step", dynamic_ncols=True)
     t0 = time.time()
 
-    saved = None if state is None else at.step     # the step of the last good checkpoint of this run
+    saved = None if state is None else (resume, at.step)     # the last good checkpoint of this run and its step
 
     def diverged(what: str) -> DivergedError:
-        kept = (f"the last good checkpoint, {ckpt_path} at step {saved}, is kept" if saved is not None
+        kept = (f"the last good checkpoint, {saved[0]} at step {saved[1]}, is kept" if saved is not None
                 else "no checkpoint was written")
         return DivergedError(f"training diverged at step {at.step}: {what}; {kept} (a lower --lr may help)")
 
@@ -787,7 +788,7 @@ def _run(cfg: TrainConfig, state: Optional[dict], rank: int, world: int, device:
             "model": weights, "optimizer": optimizer.state_dict(), "step": at.step,
             "epoch": at.epoch, "batch_in_epoch": at.done_in_epoch, "elapsed": at.elapsed + time.time() - t0,
             "torch_rng": torch.get_rng_state(), "config": cfg.to_dict()})
-        saved = at.step
+        saved = (ckpt_path, at.step)
         log.flush()
         plot_curve(csv_path, png_path)
 
