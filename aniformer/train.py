@@ -613,6 +613,8 @@ class _Interrupt:
         self.requested, self._previous = False, None
 
     def _handle(self, signum, frame):
+        if os.getpid() != self._pid:   # a forked DataLoader worker inherited the handler: the main process acts
+            return
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
@@ -620,6 +622,7 @@ class _Interrupt:
 
     def __enter__(self):
         if self.enabled:
+            self._pid = os.getpid()
             self._previous = signal.signal(signal.SIGINT, self._handle)
         return self
 
