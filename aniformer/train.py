@@ -38,8 +38,27 @@ What a run guarantees:
   (``summary["interrupted"]``); a second one stops at once.
 
 Multi-GPU: launched by ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) each process takes the GPU
-``LOCAL_RANK``, the model is wrapped in ``DistributedDataParallel`` and a ``DistributedSampler`` splits each epoch's
-pairs; only rank 0 logs, draws and checkpoints. ``batch_size`` is per process.
+``LOCAL_RANK`` and joins an NCCL group (gloo on the CPU), the model is wrapped in ``DistributedDataParallel`` and
+:func:`pair_sampler` splits each epoch's pairs. ``batch_size`` is per process, so N processes take optimizer steps
+of N x ``batch_size`` pairs, the same pairs that one process at N x ``batch_size`` would take (DDP averages the
+gradients; every loss term is a mean over the batch), in another summation order. What the processes share and what
+each does alone:
+
+* pairs: a pair is a function of (seed, epoch, index) alone (:class:`aniformer.data.PairDataset` draws it from its
+  own generator), and the sampler deals each epoch's index order out round-robin, so the processes' pairs are
+  disjoint and no torch generator state decides which pairs a process sees;
+* weights: every process builds the model from the same seed (or loads the same checkpoint) and DDP broadcasts
+  rank 0's weights when it wraps the model;
+* the run folder: rank 0 alone claims and locks it (:func:`claim_run_dir`), and writes the log, the curve and the
+  checkpoints; the others wait for its claim and stop with its error when it fails. Every process checks the
+  weights before a save, so a divergence stops them all at the same step;
+* ``resume``: every process reads the checkpoint, which records the number of processes that wrote it: the
+  position inside an epoch counts batches of ``batch_size`` per process, so a run resumes with that same number;
+* ``cuda_graph``: each process captures the model's forward and backward (:func:`aniformer.inference.graphed_for_
+  training`) before DDP wraps the graphed module, so DDP's gradient hooks fire after the replayed backward and its
+  all-reduce runs eagerly, outside the graphs (PyTorch's partial-network capture; a capture of the collectives
+  themselves needs NCCL's asynchronous error handling off and DDP built on a side stream). Where a capture fails
+  on any process, they all train eagerly and rank 0 says why in one line.
 """
 
 from __future__ import annotations
@@ -451,6 +470,16 @@ def _truncate_log(csv_path: str, last_step: int) -> None:
             w.writerow([int(r["step"]), int(r["epoch"])] + [r[k] for k in LOG_COLUMNS[2:]])
 
 
+def pair_sampler(dataset, cfg: TrainConfig, rank: int, world: int) -> DistributedSampler:
+    """The indices of ``dataset`` process ``rank`` of ``world`` trains on, epoch by epoch (``set_epoch``).
+
+    One permutation per (seed, epoch), the same on every process and for every ``world``; process ``rank`` takes its
+    positions ``rank, rank + world, ...`` (the tail that does not fill a round is dropped). Batch ``k`` of size b
+    on the N processes together is therefore positions ``[k N b, (k + 1) N b)`` of the permutation: the same pairs
+    as batch ``k`` of one process at batch N b, dealt out disjointly."""
+    return DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True)
+
+
 class _SkipSampler(Sampler):
     """The base sampler's order for this epoch, minus its first ``skip`` indices (resuming mid-epoch)."""
 
@@ -488,7 +517,10 @@ def train(cfg: TrainConfig, resume: Optional[str] = None, *, overwrite: bool = F
         if device.type == "cuda":
             device = torch.device("cuda", local_rank)
             torch.cuda.set_device(device)
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        if device.type == "cuda":
+            dist.init_process_group("nccl", device_id=device)
+        else:
+            dist.init_process_group("gloo")
     try:
         with deterministic_algorithms(cfg.deterministic):
             summary = _train(cfg, resume, rank, world, device, overwrite, given)
@@ -532,17 +564,43 @@ def deterministic_algorithms(enabled: bool) -> Iterator[None]:
 
 def _check_cuda_graph(cfg: TrainConfig, device: torch.device, world: int) -> None:
     """``cuda_graph`` replays the model's forward and backward (``aniformer.inference.graphed_for_training``: one
-    capture at the first batch's shapes, which drop_last keeps fixed); the losses and the Adam step stay eager.
-    Combinations it was not built for fail here, before any data is made."""
+    capture at the first batch's shapes, which drop_last keeps fixed); the losses, DDP's all-reduce (``world`` > 1)
+    and the Adam step stay eager. Combinations it was not built for fail here, before any data is made."""
     if not cfg.cuda_graph:
         return
     if device.type != "cuda":
         raise ValueError(f"cuda_graph needs a CUDA device, the run is on {device}")
-    if world > 1:
-        raise ValueError("cuda_graph is not supported with several processes (DistributedDataParallel's gradient "
-                         "hooks would run inside the captured backward)")
     if cfg.checkpoint_encoders:
         raise ValueError("cuda_graph and checkpoint_encoders together are not supported (never tested together)")
+
+
+def _ddp(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+    from torch.nn.parallel import DistributedDataParallel
+    return DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
+
+
+def _graphed_forward(model: torch.nn.Module, driving: torch.Tensor, target: torch.Tensor, cfg: TrainConfig,
+                     world: int, device: torch.device, main: bool) -> torch.nn.Module:
+    """The model's forward and backward captured for these batch shapes, wrapped in DDP when ``world`` > 1 (after
+    the capture, so that DDP's hooks stay out of the graphs). A capture that fails on any process leaves every
+    process on the eager model, rank 0 saying why; alone, a failed capture is the run's error."""
+    from .inference import graphed_for_training
+    # The precision policies of aniformer.inference: "bf16" is the eager path's autocast (plus TF32 for what stays
+    # float32); "fp32" turns TF32 off in cuDNN convs too, which torch's default (the eager path) leaves on.
+    policy = "bf16" if cfg.bf16 else "fp32"
+    if world == 1:
+        return graphed_for_training(model, driving, target, policy)
+    graphed, reason = None, None
+    try:
+        graphed = graphed_for_training(model, driving, target, policy)
+    except RuntimeError as exc:
+        reason = " ".join(str(exc).split())[:300]
+    if _all_agree(graphed is not None, device):
+        return _ddp(graphed, device)
+    if main:
+        why = reason or "the capture failed on another process"
+        print(f"cuda_graph: training eagerly, the CUDA-graph capture failed: {why}", file=sys.stderr)
+    return _ddp(model, device)
 
 
 def batch_on(batch: Dict[str, torch.Tensor], device: torch.device, dtype: torch.dtype
@@ -657,13 +715,22 @@ def resume_conflicts(cfg: TrainConfig, stored: TrainConfig, given: Optional[Iter
                   if TrainConfig.to_dict(cfg)[name] != TrainConfig.to_dict(stored)[name])
 
 
-def _resume_state(cfg: TrainConfig, resume: Optional[str], given: Optional[Iterable[str]]) -> Optional[dict]:
+def _resume_state(cfg: TrainConfig, resume: Optional[str], given: Optional[Iterable[str]],
+                  world: int = 1) -> Optional[dict]:
     """The checkpoint to continue from, with ``cfg`` set to its run's identity. The data, the model and the recipe
     come from the checkpoint; only how far to go (epochs, steps) and how to run it (device, kernel backend, output,
-    logging, workers) may change on resume: a given field that would change the run is refused, naming it."""
+    logging, workers) may change on resume: a given field that would change the run is refused, naming it, and so
+    is another number of processes (``world``) than the one that wrote the checkpoint (its steps and its position
+    in the epoch count batches of that many processes)."""
     if resume is None:
         return None
     state = load_checkpoint(resume)
+    wrote = int(state.get("world_size", world))
+    if wrote != world:
+        how = "one process" if wrote == 1 else f"torchrun --nproc_per_node {wrote}"
+        raise CheckpointError(
+            f"--resume {resume}: the checkpoint was written by a run of {wrote} process(es), this one has {world}; "
+            f"resume it with {how} (an optimizer step is {wrote} x batch_size pairs in that run)")
     stored = TrainConfig.from_dict(state["config"])
     conflicts = resume_conflicts(cfg, stored, given)
     if conflicts:
@@ -723,11 +790,35 @@ def _train(cfg: TrainConfig, resume: Optional[str], rank: int, world: int, devic
     _check_cuda_graph(cfg, device, world)
     if cfg.fp64 and (cfg.bf16 or cfg.cuda_graph):
         raise ValueError("fp64 is the float64 oracle run: it cannot be combined with bf16 or cuda_graph")
-    state = _resume_state(cfg, resume, given)
+    state = _resume_state(cfg, resume, given, world)
     with contextlib.ExitStack() as stack:
+        failure = None
         if rank == 0:
-            stack.enter_context(claim_run_dir(cfg.out, resume=resume, overwrite=overwrite))
+            try:
+                stack.enter_context(claim_run_dir(cfg.out, resume=resume, overwrite=overwrite))
+            except RunDirectoryError as exc:
+                failure = exc
+        if world > 1:
+            failure = _from_rank0(failure, device)
+        if failure is not None:
+            raise failure
         return _run(cfg, state, resume, rank, world, device)
+
+
+def _from_rank0(obj, device: torch.device):
+    """``obj`` of rank 0, on every process (a collective: every process calls it at the same point)."""
+    import torch.distributed as dist
+    box = [obj]
+    dist.broadcast_object_list(box, src=0, device=device if device.type == "cuda" else None)
+    return box[0]
+
+
+def _all_agree(ok: bool, device: torch.device) -> bool:
+    """Whether ``ok`` holds on every process (a collective)."""
+    import torch.distributed as dist
+    flag = torch.tensor([1 if ok else 0], dtype=torch.int32, device=device)
+    dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+    return bool(flag.item())
 
 
 def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: int, world: int,
@@ -752,13 +843,10 @@ def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: i
         at = _Position(int(state["step"]), int(state["epoch"]), int(state["batch_in_epoch"]),
                        float(state.get("elapsed", 0.0)))
         torch.set_rng_state(state["torch_rng"])
-    net = model
-    if world > 1:
-        from torch.nn.parallel import DistributedDataParallel
-        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    # cuda_graph: DDP wraps the graphed module once it is captured, at the first batch (module docstring)
+    net = _ddp(model, device) if world > 1 and not cfg.cuda_graph else model
 
-    sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=cfg.seed,
-                                 drop_last=True)
+    sampler = pair_sampler(dataset, cfg, rank, world)
     per_epoch = len(sampler) // cfg.batch_size
     if per_epoch == 0:
         raise ValueError(f"pairs_per_epoch={cfg.pairs_per_epoch} gives no full batch of {cfg.batch_size} "
@@ -786,16 +874,17 @@ def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: i
         if bad:
             raise diverged(_nonfinite_message(bad, len(weights)))
         if not main:
+            saved = (ckpt_path, at.step)   # rank 0's, so that every process names the kept checkpoint
             return
         save_checkpoint(ckpt_path, {
             "model": weights, "optimizer": optimizer.state_dict(), "step": at.step,
             "epoch": at.epoch, "batch_in_epoch": at.done_in_epoch, "elapsed": at.elapsed + time.time() - t0,
-            "torch_rng": torch.get_rng_state(), "config": cfg.to_dict()})
+            "torch_rng": torch.get_rng_state(), "config": cfg.to_dict(), "world_size": world})
         saved = (ckpt_path, at.step)
         log.flush()
         plot_curve(csv_path, png_path)
 
-    forward = net      # cuda_graph: replaced by the graphed model, captured at the first batch
+    forward = None if cfg.cuda_graph else net   # cuda_graph: the graphed model, captured at the first batch
     window, last = _LossWindow(), {}
     model.train()
     try:
@@ -806,12 +895,8 @@ def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: i
                     continue
                 for batch in _epoch_loader(dataset, sampler, cfg, at, device):
                     driving, target, gt, faces = batch_on(batch, device, dtype)
-                    if cfg.cuda_graph and forward is net:
-                        from .inference import graphed_for_training
-                        # The precision policies of aniformer.inference: "bf16" is the eager path's autocast (plus
-                        # TF32 for what stays float32); "fp32" turns TF32 off in cuDNN convs too, which torch's
-                        # default (the eager path) leaves on.
-                        forward = graphed_for_training(model, driving, target, "bf16" if cfg.bf16 else "fp32")
+                    if forward is None:
+                        forward = _graphed_forward(model, driving, target, cfg, world, device, main)
                     window.add(train_step(forward, optimizer, driving, target, gt, faces,
                                           lr=lr_at(cfg, at.step, total), origin=cfg.origin, bf16=cfg.bf16))
                     at.step += 1

@@ -393,14 +393,13 @@ def test_gpu_deterministic_training_repeats_bit_for_bit(deterministic_twice, mon
 
 
 def test_cuda_graph_training_refuses_what_it_cannot_do(tmp_path):
-    """--cuda-graph needs CUDA and one process, and is not combined with encoder checkpointing: each is a clear
-    error before any data is made."""
+    """--cuda-graph needs CUDA and is not combined with encoder checkpointing: each is a clear error before any data
+    is made (several processes are fine: tests/test_ddp.py)."""
     from aniformer.train import _check_cuda_graph
     with pytest.raises(ValueError, match="needs a CUDA device"):
         cli.main(["--debug", "train", "--out", str(tmp_path), "--steps", "1", "--cuda-graph", *TINY])
     cfg = TrainConfig(cuda_graph=True)
-    with pytest.raises(ValueError, match="several processes"):
-        _check_cuda_graph(cfg, torch.device("cuda"), world=2)
+    _check_cuda_graph(cfg, torch.device("cuda"), world=2)
     cfg.checkpoint_encoders = True
     with pytest.raises(ValueError, match="checkpoint_encoders"):
         _check_cuda_graph(cfg, torch.device("cuda"), world=1)
