@@ -10,7 +10,9 @@
 #                                     #   inference, merged into summary.md; then the attention suite at 6,890
 #   bash bench/device_run.sh profile  # bench/profile_model.py at V = 6,890, B = 2, bf16: device time per category,
 #                                     #   then the host's Python profile of the same eager calls
-#   bash bench/device_run.sh train    # fp32 (reference ops) against bf16 (fused kernels) training, same seed,
+#   bash bench/device_run.sh train    # on 2+ GPUs first the training step on all of them against one
+#                                     #   (bench/ddp_scaling.py, V = 6,890 and 27,554, B = 2 per GPU); then fp32
+#                                     #   (reference ops) against bf16 (fused kernels) training, same seed,
 #                                     #   --deterministic, 1,024 eval pairs per split (bench/seed_spread.py), then
 #                                     #   bench/precision_report.py on the bf16 checkpoint and on random weights
 #   bash bench/device_run.sh demo     # `aniformer demo` at its GPU schedule (needs warp and trimesh, see below)
@@ -110,6 +112,9 @@ case "$phase" in
     step 200 profile-host python bench/profile_model.py $HEADLINE --dtype bf16 --impl lib-auto --host \
       --out "$R/profile-host" ;;
   train)
+    gpus=$(nvidia-smi -L | grep -c '^GPU')
+    [ "$gpus" -lt 2 ] || step 420 ddp-scaling python bench/ddp_scaling.py --gpus "$gpus" --V 6890 27554 --batch 2 \
+      --out "$R/ddp"
     use_warp || echo "== no warp: the synthetic data's skinning runs its numpy reference (the same data either way)"
     # The schedule of `aniformer demo` on a GPU (lr 2e-4 decayed to 0, rest-pose targets) on a 2,048-vertex
     # template: at 6,890 vertices the fp32 reference path alone would take ~20 minutes for 3,000 steps.

@@ -158,8 +158,8 @@ SCRIPTS = sorted(set(re.findall(r"python (bench/\w+\.py|-m bench\.merge|-m bench
 
 
 def test_the_phases_run_the_suite_scripts():
-    assert SCRIPTS == ["-m bench", "-m bench.merge", "bench/precision_report.py", "bench/profile_model.py",
-                       "bench/seed_spread.py"]
+    assert SCRIPTS == ["-m bench", "-m bench.merge", "bench/ddp_scaling.py", "bench/precision_report.py",
+                       "bench/profile_model.py", "bench/seed_spread.py"]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
