@@ -1,14 +1,20 @@
-"""``patch(model)``: swap this library's modules into a model that has the public AniFormer/NPT structure.
+"""``patch(model)``: swap this library's modules into a model written like the public AniFormer/NPT code.
 
-Modules are recognised by structure, never by class, so any model written like the public code qualifies:
+Candidates are found by their children's names, never by class, so any model written like the public code
+qualifies:
 
-* attention block: children ``query_conv``, ``key_conv``, ``value_conv`` (1x1 Conv1d, with bias, q/k/v all
-  reading C channels, value writing C) and a 1-element parameter ``gamma``; a ``softmax`` child, if any, must be
-  ``nn.Softmax`` over the last axis;
-* SPAdaIN: children ``conv_weight``, ``conv_bias`` (1x1 Conv1d with bias, same shapes) and ``norm``, an
-  ``InstanceNorm1d`` without affine parameters or running statistics;
-* residual block: children ``spadain1, conv1, spadain2, conv2, spadain_res, conv_res`` whose SPAdaINs qualify;
-  a ``relu`` child, if any, must be ``nn.ReLU``.
+* attention block: children ``query_conv``, ``key_conv``, ``value_conv`` (1x1 ``Conv1d`` with bias, C -> C) and a
+  1-element parameter ``gamma``;
+* SPAdaIN: children ``conv_weight``, ``conv_bias`` (1x1 ``Conv1d`` with bias, same shapes) and ``norm``;
+* residual block: children ``spadain1, conv1, spadain2, conv2, spadain_res, conv_res`` whose SPAdaINs qualify.
+
+The names only nominate a block; its maths decides. Each candidate's replacement is checked against the block
+itself before anything is swapped: both run on a float64 CPU copy of the block (constant parameters, such as a
+zero-initialised ``gamma``, given random values so that every term counts) on random inputs of the block's shapes,
+in train and eval mode, at two input scales. A block whose outputs differ (another scaling, another activation, a
+``(1 + gamma)`` modulation, dropout), whose forward does not take the replacement's arguments, or whose shapes the
+replacement cannot serve (query/key widths other than C) is left as it is, with a warning naming it and why; so is
+everything inside it.
 
 Replacements hold the *same* Parameter and submodule objects, so an optimizer built before the patch keeps
 working and ``state_dict`` keys are unchanged. The model's own ``forward`` must call these blocks as
@@ -17,11 +23,23 @@ working and ``state_dict`` keys are unchanged. The model's own ``forward`` must 
 
 from __future__ import annotations
 
-from typing import Optional
+import copy
+import warnings
+from typing import Callable, List, Optional, Tuple
 
+import torch
 from torch import nn
 
 from .modules import SPAdaIN, SPAdaINResBlock, VertexSelfAttention
+
+#: The verification's tolerance, relative to the largest output magnitude (float64 on both sides: the replacement's
+#: folded weights and fused ops round differently, ~1e-14; a change of maths moves outputs by orders more).
+_RTOL = 1e-7
+_SAMPLE_B, _SAMPLE_V = 2, 12
+
+
+class _Reject(Exception):
+    """A candidate the replacement cannot serve; the message says why."""
 
 
 def _around(cls, **attrs) -> nn.Module:
@@ -39,72 +57,180 @@ def _is_1x1(conv) -> bool:
             and conv.padding == (0,) and conv.dilation == (1,) and conv.groups == 1 and conv.bias is not None)
 
 
-def _as_attention(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
-    if isinstance(m, VertexSelfAttention):
-        return None
-    q, k, v = (getattr(m, n, None) for n in ("query_conv", "key_conv", "value_conv"))
+def _need_1x1(m: nn.Module, names) -> List[nn.Conv1d]:
+    convs = [getattr(m, n, None) for n in names]
+    for n, c in zip(names, convs):
+        if not _is_1x1(c):
+            raise _Reject(f"{n} is not a 1x1 Conv1d with bias")
+    return convs
+
+
+# ------------------------------------------------------------------ candidates: (kind, builder, sample shapes)
+
+def _attention(m: nn.Module, backend: Optional[str]) -> nn.Module:
+    q, k, v = _need_1x1(m, ("query_conv", "key_conv", "value_conv"))
     gamma = getattr(m, "gamma", None)
-    if not all(_is_1x1(c) for c in (q, k, v)) or not isinstance(gamma, nn.Parameter) or gamma.numel() != 1:
-        return None
-    softmax = getattr(m, "softmax", None)          # the public block's softmax runs over the keys (last axis)
-    if softmax is not None and not (type(softmax) is nn.Softmax and softmax.dim in (-1, 2)):
-        return None
+    if not isinstance(gamma, nn.Parameter) or gamma.numel() != 1:
+        raise _Reject("gamma is not a 1-element Parameter")
     C = v.in_channels
-    if not (q.in_channels == k.in_channels == C and v.out_channels == C and q.out_channels == k.out_channels):
-        return None
+    if v.out_channels != C or q.in_channels != C or k.in_channels != C:
+        raise _Reject(f"query/key/value convs must all read the block's {C} channels and value_conv write {C}")
+    if q.out_channels != C or k.out_channels != C:
+        raise _Reject(f"query/key widths {q.out_channels}/{k.out_channels} differ from the {C} channels "
+                      f"VertexSelfAttention projects to")
     return _around(VertexSelfAttention, channels=C, backend=backend, query_conv=q, key_conv=k, value_conv=v,
                    gamma=gamma)
 
 
-def _as_spadain(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
+def _spadain(m: nn.Module, backend: Optional[str]) -> nn.Module:
     if isinstance(m, SPAdaIN):
-        return None
-    cw, cb, norm = (getattr(m, n, None) for n in ("conv_weight", "conv_bias", "norm"))
-    if not (_is_1x1(cw) and _is_1x1(cb) and isinstance(norm, nn.InstanceNorm1d)):
-        return None
-    if norm.affine or norm.track_running_stats or cw.weight.shape != cb.weight.shape:
-        return None
-    return _around(SPAdaIN, eps=float(norm.eps), backend=backend, conv_weight=cw, conv_bias=cb)
+        return m
+    cw, cb = _need_1x1(m, ("conv_weight", "conv_bias"))
+    if cw.weight.shape != cb.weight.shape:
+        raise _Reject(f"conv_weight {tuple(cw.weight.shape)} and conv_bias {tuple(cb.weight.shape)} differ")
+    eps = getattr(getattr(m, "norm", None), "eps", 1e-5)
+    return _around(SPAdaIN, eps=float(eps), backend=backend, conv_weight=cw, conv_bias=cb)
 
 
 _RES_CHILDREN = ("spadain1", "conv1", "spadain2", "conv2", "spadain_res", "conv_res")
 
 
-def _as_resblock(m: nn.Module, backend: Optional[str]) -> Optional[nn.Module]:
-    if isinstance(m, SPAdaINResBlock):
-        return None
-    parts = [getattr(m, n, None) for n in _RES_CHILDREN]
-    if not all(isinstance(p, nn.Module) for p in parts):
-        return None
-    if not all(isinstance(getattr(m, n), SPAdaIN) for n in ("spadain1", "spadain2", "spadain_res")):
-        return None
-    relu = getattr(m, "relu", None)                # the public block's activation; any other is not ours to fuse
-    if relu is not None and type(relu) is not nn.ReLU:
-        return None
-    return _around(SPAdaINResBlock, **dict(zip(_RES_CHILDREN, parts)))
+def _resblock(m: nn.Module, backend: Optional[str]) -> nn.Module:
+    parts = {}
+    for n in _RES_CHILDREN:
+        child = getattr(m, n)
+        parts[n] = _spadain(child, backend) if n.startswith("spadain") else child
+    for n in ("conv1", "conv2", "conv_res"):
+        if not _is_1x1(parts[n]):
+            raise _Reject(f"{n} is not a 1x1 Conv1d with bias")
+    return _around(SPAdaINResBlock, **parts)
 
 
-_MATCHERS = (_as_attention, _as_spadain, _as_resblock)
+def _shapes_attention(m):
+    return ((m.value_conv.in_channels,),)
 
 
-def _patch(parent: nn.Module, backend: Optional[str]) -> int:
-    count = 0
+def _shapes_spadain(m):
+    w = m.conv_weight.weight
+    return ((w.shape[0],), (w.shape[1],))
+
+
+def _shapes_resblock(m):
+    return _shapes_spadain(m.spadain1)
+
+
+_KINDS: Tuple[Tuple[str, Tuple[str, ...], Callable, Callable, type], ...] = (
+    ("attention block", ("query_conv", "key_conv", "value_conv", "gamma"), _attention, _shapes_attention,
+     VertexSelfAttention),
+    ("residual block", _RES_CHILDREN, _resblock, _shapes_resblock, SPAdaINResBlock),
+    ("SPAdaIN", ("conv_weight", "conv_bias", "norm"), _spadain, _shapes_spadain, SPAdaIN),
+)
+
+
+# ------------------------------------------------------------------ verification
+
+def _float64_copy(block: nn.Module) -> nn.Module:
+    """A deep copy of ``block`` on the CPU in float64 (its tensors copied there directly, never on its device), with
+    every constant floating parameter (a zero gamma, a unit norm weight) given random values."""
+    memo = {}
+    for t in list(block.parameters()) + list(block.buffers()):
+        d = t.detach().to("cpu", torch.float64 if t.is_floating_point() else t.dtype).clone()
+        memo[id(t)] = nn.Parameter(d, requires_grad=t.requires_grad) if isinstance(t, nn.Parameter) else d
+    twin = copy.deepcopy(block, memo)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in twin.parameters():
+            if p.is_floating_point() and p.numel() and bool((p == p.flatten()[0]).all()):
+                p.copy_(0.5 + torch.rand(p.shape, generator=g, dtype=p.dtype))
+    return twin
+
+
+def _mismatch(block: nn.Module, build: Callable, shapes: Callable) -> Optional[str]:
+    """None if ``build(block)`` computes what ``block`` does (module docstring), else why not."""
+    twin = _float64_copy(block)
+    candidate = build(twin, "reference")
+    g = torch.Generator().manual_seed(1)
+    widths = shapes(twin)
+    sample = [torch.randn(_SAMPLE_B, w[0], _SAMPLE_V, generator=g, dtype=torch.float64) for w in widths]
+    for training in (True, False):
+        twin.train(training)
+        candidate.train(training)
+        for scale in (1.0, 0.05):
+            args = [sample[0] * scale] + sample[1:]
+            with torch.no_grad():
+                try:
+                    want = twin(*args)
+                except Exception as e:       # the block's own forward refuses the replacement's arguments
+                    return f"its forward does not take {_signature(widths)}: {type(e).__name__}: {e}"
+                got = candidate(*args)
+            if not isinstance(want, torch.Tensor) or want.shape != got.shape:
+                return f"its forward returns {getattr(want, 'shape', type(want).__name__)}, not {tuple(got.shape)}"
+            err = (got - want).abs().max().item()
+            tol = _RTOL * max(1.0, want.abs().max().item())
+            if not err <= tol:
+                return (f"the replacement's output differs by {err:.3g} ({'train' if training else 'eval'} mode, "
+                        f"on random inputs {_signature(widths)}): other maths")
+    return None
+
+
+def _signature(widths) -> str:
+    names = ("x", "cond")
+    return "(" + ", ".join(f"{n}: (B, {w[0]}, V)" for n, w in zip(names, widths)) + ")"
+
+
+# ------------------------------------------------------------------ the walk
+
+def _patch(parent: nn.Module, prefix: str, backend: Optional[str], swapped: list, left: list) -> None:
     for name, child in list(parent.named_children()):
-        count += _patch(child, backend)          # children first: a res block needs its SPAdaINs patched
-        for match in _MATCHERS:
-            new = match(child, backend)
-            if new is not None:
-                new.train(child.training)
-                setattr(parent, name, new)
-                count += 1
-                break
-    return count
+        path = f"{prefix}{name}"
+        kind = next((k for k in _KINDS if all(hasattr(child, n) for n in k[1])), None)
+        if kind is None or isinstance(child, kind[4]):
+            if kind is None:
+                _patch(child, path + ".", backend, swapped, left)
+            continue
+        label, _, build, shapes, _ = kind
+        try:
+            new = build(child, backend)
+            keys, theirs = set(new.state_dict()), set(child.state_dict())
+            if keys != theirs:
+                raise _Reject(f"its parameters and buffers {sorted(theirs)} are not the replacement's {sorted(keys)}")
+            reason = _mismatch(child, build, shapes)
+        except _Reject as e:
+            reason = str(e)
+        if reason is not None:
+            left.append((path, type(child).__name__, label, reason))
+            continue
+        new.train(child.training)
+        setattr(parent, name, new)
+        swapped.append((path, label))
+        if label == "residual block":
+            swapped.extend((f"{path}.{n}", "SPAdaIN") for n in ("spadain1", "spadain2", "spadain_res")
+                           if getattr(child, n) is not getattr(new, n))
 
 
-def patch(model: nn.Module, *, backend: Optional[str] = None) -> int:
-    """Replace, in place, every public-structure attention, SPAdaIN and residual block inside ``model``.
+def patch(model: nn.Module, *, backend: Optional[str] = None, verbose: bool = False) -> int:
+    """Replace, in place, every attention, SPAdaIN and residual block inside ``model`` that computes what this
+    library's module computes (module docstring), after checking that it does.
 
-    Returns the number of modules replaced. ``model`` itself is never replaced (only its descendants), and a
-    second call replaces nothing. ``backend`` is passed to the new modules (``None``: environment or auto).
+    Returns the number of blocks replaced (a residual block counts with its three SPAdaINs). ``model`` itself is
+    never replaced (only its descendants), and a second call replaces nothing. A candidate left as it is raises a
+    ``UserWarning`` naming it and why. ``backend`` is passed to the new modules (``None``: environment or auto).
+    ``verbose``: print what was replaced and what was left.
     """
-    return _patch(model, backend)
+    swapped: list = []
+    left: list = []
+    _patch(model, "", backend, swapped, left)
+    for path, cls, label, reason in left:
+        warnings.warn(f"aniformer_kernels.patch: left {path} ({cls}, named like a {label}) as it is: {reason}",
+                      stacklevel=2)
+    if verbose:
+        print(_summary(swapped, left))
+    return len(swapped)
+
+
+def _summary(swapped, left) -> str:
+    lines = [f"patch: replaced {len(swapped)} blocks"]
+    lines += [f"  {path}: {label}" for path, label in swapped]
+    lines.append(f"left as is: {len(left)}")
+    lines += [f"  {path} ({cls}): {reason}" for path, cls, _, reason in left]
+    return "\n".join(lines)

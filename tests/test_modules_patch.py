@@ -164,7 +164,9 @@ def test_patch_recognises_structure_not_names():
             self.c = nn.Sequential(pub.SPAdaIN(nn.InstanceNorm1d, 3, 4))   # nested and unrelated names: found
 
     holder = Holder()
-    assert ak.patch(holder, backend=REF) == 1
+    with pytest.warns(UserWarning) as record:
+        assert ak.patch(holder, backend=REF) == 1
+    assert sorted(str(w.message).split()[2] for w in record) == ["a", "b"]   # each left block named
     assert isinstance(holder.a, NotOneByOne) and isinstance(holder.b, AffineNorm)
     assert isinstance(holder.c[0], ak.SPAdaIN)
 
@@ -175,8 +177,77 @@ def test_patch_leaves_blocks_whose_activation_or_softmax_differ():
     leaky.relu = nn.LeakyReLU(0.2)                               # the public block's activation is a plain ReLU
     column = pub.AttentionBlock(4)
     column.softmax = nn.Softmax(dim=1)                           # normalised over the queries, not the keys
-    holder = nn.Sequential(leaky, column)
-    # The three SPAdaINs inside the leaky block are still ordinary SPAdaINs; the block itself and the attention stay.
-    assert ak.patch(holder, backend=REF) == 3
-    assert holder[0].relu is leaky.relu and type(holder[0]) is pub.SPAdaINResBlock
-    assert type(holder[1]) is pub.AttentionBlock
+    holder = nn.Sequential(leaky, column, pub.SPAdaIN(nn.InstanceNorm1d, 3, 4))
+    with pytest.warns(UserWarning) as record:
+        assert ak.patch(holder, backend=REF) == 1                # the plain SPAdaIN beside them only
+    messages = [str(w.message) for w in record]
+    assert len(messages) == 2 and "left 0 (SPAdaINResBlock" in messages[0] and "left 1 (AttentionBlock" in messages[1]
+    assert holder[0] is leaky and holder[0].relu is leaky.relu and holder[1] is column
+    assert type(leaky.spadain1) is pub.SPAdaIN                   # nothing inside a block left as is is touched
+    assert isinstance(holder[2], ak.SPAdaIN)
+
+
+# ---------------------------------------------------------------- patch() checks maths before it swaps
+
+class _SAGAN(nn.Module):
+    """SAGAN's attention: queries and keys projected to C/8."""
+
+    def __init__(self, c):
+        super().__init__()
+        self.query_conv, self.key_conv = nn.Conv1d(c, c // 8, 1), nn.Conv1d(c, c // 8, 1)
+        self.value_conv = nn.Conv1d(c, c, 1)
+        self.gamma = nn.Parameter(torch.zeros(1))
+
+    def forward(self, x):
+        energy = torch.bmm(self.query_conv(x).transpose(1, 2), self.key_conv(x))
+        return x + self.gamma * torch.bmm(self.value_conv(x), energy.softmax(-1).transpose(1, 2))
+
+
+class _ScaledAttention(pub.AttentionBlock):
+    def forward(self, x):
+        energy = torch.bmm(self.query_conv(x).transpose(1, 2), self.key_conv(x)) / x.shape[1] ** 0.5
+        return x + self.gamma * torch.bmm(self.value_conv(x), energy.softmax(-1).transpose(1, 2))
+
+
+class _OnePlusGamma(pub.SPAdaIN):
+    def forward(self, x, addition):
+        return (1 + self.conv_weight(addition)) * self.norm(x) + self.conv_bias(addition)
+
+
+class _LeakyInForward(pub.SPAdaINResBlock):
+    def forward(self, x, addition):
+        act = lambda t: torch.nn.functional.leaky_relu(t, 0.2)     # noqa: E731
+        out = self.conv2(act(self.spadain2(self.conv1(act(self.spadain1(x, addition))), addition)))
+        return out + self.conv_res(act(self.spadain_res(x, addition)))
+
+
+@pytest.mark.parametrize("make,why", [
+    (lambda: _SAGAN(16), "query/key widths 2/2"),
+    (lambda: _ScaledAttention(16), "other maths"),
+    (lambda: _OnePlusGamma(nn.InstanceNorm1d, 3, 16), "other maths"),
+    (lambda: _LeakyInForward(3, 16), "other maths"),
+])
+def test_patch_leaves_other_maths_with_a_warning(make, why):
+    block = make()
+    holder = nn.Sequential(nn.Identity(), block)
+    x, cond = _randn(2, 16, 7, seed=3), _randn(2, 3, 7, seed=4)
+    args = (x,) if hasattr(block, "query_conv") else (x, cond)
+    with torch.no_grad():
+        block.gamma.fill_(0.7) if hasattr(block, "gamma") else None
+        before = block(*args)
+    with pytest.warns(UserWarning, match=rf"left 1 \({type(block).__name__}.*{why}"):
+        assert ak.patch(holder, backend=REF) == 0
+    assert holder[1] is block and all(type(m).__module__ != "aniformer_kernels.modules" for m in holder.modules())
+    with torch.no_grad():
+        torch.testing.assert_close(holder[1](*args), before, rtol=0, atol=0)   # untouched, and still runs
+
+
+def test_patch_full_public_model_without_warnings(recwarn):
+    model = _public_model(width=64)
+    driving, target = _inputs()
+    with torch.no_grad():
+        before = model(driving, target)
+    assert ak.patch(model, backend=REF) == N_PATCHED
+    assert not [w for w in recwarn if "aniformer_kernels.patch" in str(w.message)]
+    with torch.no_grad():
+        assert (model(driving, target) - before).abs().max().item() <= 1e-5
