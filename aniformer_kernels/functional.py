@@ -76,20 +76,30 @@ def pointwise_conv(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.T
 
 
 def _pointwise_conv(x: torch.Tensor, w: torch.Tensor, bias: Optional[torch.Tensor],
-                    residual: Optional[torch.Tensor]) -> torch.Tensor:
-    """:func:`pointwise_conv` on checked arguments, ``w`` (Cout, Cin)."""
+                    residual: Optional[torch.Tensor], layout: Optional[str] = None) -> torch.Tensor:
+    """:func:`pointwise_conv` on checked arguments, ``w`` (Cout, Cin). ``layout``: ``None``, the output's layout
+    as :func:`pointwise_conv` gives it; ``"channels_last"`` or ``"channels_first"``: the output in that layout
+    (on the GEMM path a channels-first x then gives its channels-last result without the copy back)."""
     B, _, V = x.shape
     if _pointwise_as_gemm(x, w):
         cl = is_channels_last(x)
         if residual is not None and cl and is_channels_last(residual):
             out = torch.addmm(_rows(residual), _rows(x), w.t())
             out = (out if bias is None else out + bias).view(B, V, -1).transpose(1, 2)
-            return out
+            return _in_layout(out, layout)
         out = F.linear(x.transpose(1, 2), w, bias).transpose(1, 2)
-        out = out if cl else out.contiguous()
+        out = out if cl or layout == "channels_last" else out.contiguous()
     else:
         out = F.conv1d(x, w[:, :, None], bias)
-    return out if residual is None else out + residual
+    return _in_layout(out if residual is None else out + residual, layout)
+
+
+def _in_layout(x: torch.Tensor, layout: Optional[str]) -> torch.Tensor:
+    """x unchanged (``layout`` None), or in the layout named ``"channels_last"`` / ``"channels_first"``: one copy
+    unless it already is."""
+    if layout == "channels_last":
+        return to_channels_last(x)
+    return x.contiguous() if layout == "channels_first" else x
 
 
 def pointwise_conv_split(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],

@@ -7,18 +7,34 @@ from typing import Optional
 import torch
 from torch import nn
 
-from .functional import pointwise_conv, pointwise_conv_split, spadain, spadain_dual, vertex_attention
+from ._checks import check_pointwise_args
+from .functional import _in_layout, _pointwise_conv, pointwise_conv, pointwise_conv_split, spadain, spadain_dual
+from .functional import to_channels_last, vertex_attention
+
+# Every module here has an ``out_layout`` attribute. ``None`` (the default): the output's layout follows the
+# input's, as the ops do. ``"channels_last"``: the block computes on a channels-last copy of its input if it is not
+# one already, and returns channels-last. ``"channels_first"``: it returns a contiguous (channels-first) tensor.
+# :func:`~aniformer_kernels.patch` sets them from the dataflow of the model it patches (channels-last between its
+# modules, channels-first where the model's own code reads a result).
+
+
+def _enter(x: torch.Tensor, layout: Optional[str]) -> torch.Tensor:
+    return to_channels_last(x) if layout == "channels_last" else x
 
 
 class Conv1x1(nn.Conv1d):
     """``nn.Conv1d(in_channels, out_channels, 1)`` (same parameters and state dict) whose forward is
-    :func:`pointwise_conv`: a channels-last GEMM on CUDA where that was measured faster."""
+    :func:`pointwise_conv`: a channels-last GEMM on CUDA where that was measured faster. ``out_layout``: see the
+    module's note (``"channels_last"`` keeps a GEMM's result channels-last even for a channels-first input)."""
+
+    out_layout: Optional[str] = None
 
     def __init__(self, in_channels: int, out_channels: int, bias: bool = True):
         super().__init__(in_channels, out_channels, kernel_size=1, bias=bias)
 
     def forward(self, x: torch.Tensor, residual: Optional[torch.Tensor] = None) -> torch.Tensor:
-        return pointwise_conv(x, self.weight, self.bias, residual=residual)
+        check_pointwise_args(x, self.weight, self.bias, residual)
+        return _pointwise_conv(x, self.weight[..., 0], self.bias, residual, self.out_layout)
 
 
 class VertexSelfAttention(nn.Module):
@@ -43,6 +59,8 @@ class VertexSelfAttention(nn.Module):
     are exactly zero, and so is its output.
     """
 
+    out_layout: Optional[str] = None
+
     def __init__(self, channels: int, *, backend: Optional[str] = None):
         super().__init__()
         self.channels = channels
@@ -53,6 +71,7 @@ class VertexSelfAttention(nn.Module):
         self.gamma = nn.Parameter(torch.zeros(1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = _enter(x, self.out_layout)
         wq, wk, wv = (c.weight[:, :, 0] for c in (self.query_conv, self.key_conv, self.value_conv))
         acc = torch.promote_types(x.dtype, torch.float32)
         with torch.autocast(x.device.type, enabled=False):   # the folded weights in (at least) float32
@@ -63,7 +82,7 @@ class VertexSelfAttention(nn.Module):
             bq = wk_t @ self.query_conv.bias.to(acc) + 0 * self.key_conv.bias.to(acc)
             b = torch.cat([bq, gamma * self.value_conv.bias.to(acc)]).to(x.dtype)
         q, v = pointwise_conv_split(x, w, b, (self.channels, self.channels))      # v: gamma times the values
-        return x + vertex_attention(q, x, v, scale=1.0, backend=self.backend)
+        return _in_layout(x + vertex_attention(q, x, v, scale=1.0, backend=self.backend), self.out_layout)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}"
@@ -71,6 +90,8 @@ class VertexSelfAttention(nn.Module):
 
 class SPAdaIN(nn.Module):
     """Instance norm over V, modulated per vertex by ``conv_weight(cond)`` (scale) and ``conv_bias(cond)`` (shift)."""
+
+    out_layout: Optional[str] = None
 
     def __init__(self, cond_channels: int, channels: int, *, eps: float = 1e-5, backend: Optional[str] = None):
         super().__init__()
@@ -84,7 +105,8 @@ class SPAdaIN(nn.Module):
         return self.conv_weight.weight, self.conv_weight.bias, self.conv_bias.weight, self.conv_bias.bias
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, *, relu: bool = False) -> torch.Tensor:
-        return spadain(x, cond, *self.params(), eps=self.eps, relu=relu, backend=self.backend)
+        y = spadain(_enter(x, self.out_layout), cond, *self.params(), eps=self.eps, relu=relu, backend=self.backend)
+        return _in_layout(y, self.out_layout)
 
 
 class SPAdaINResBlock(nn.Module):
@@ -93,6 +115,8 @@ class SPAdaINResBlock(nn.Module):
     spadain1 and spadain_res run as one :func:`spadain_dual` (one normalisation of x for both; spadain1's eps and
     backend serve both, as the constructor gives them the same). The final add is conv2's GEMM epilogue
     (:func:`pointwise_conv`'s ``residual``), with conv2's bias added in conv_res instead (the same sum)."""
+
+    out_layout: Optional[str] = None
 
     def __init__(self, cond_channels: int, channels: int, *, eps: float = 1e-5, backend: Optional[str] = None):
         super().__init__()
@@ -106,9 +130,11 @@ class SPAdaINResBlock(nn.Module):
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         # spadain1 and spadain_res normalise the same x: one fused op serves both (x read once).
         a, r = self.spadain1, self.spadain_res
+        x = _enter(x, self.out_layout)
         h, res = spadain_dual(x, cond, a.params(), r.params(), eps=a.eps, relu=True, backend=a.backend)
         skip = pointwise_conv(res, self.conv_res.weight, _add(self.conv_res.bias, self.conv2.bias))
-        return pointwise_conv(self.spadain2(self.conv1(h), cond, relu=True), self.conv2.weight, residual=skip)
+        out = pointwise_conv(self.spadain2(self.conv1(h), cond, relu=True), self.conv2.weight, residual=skip)
+        return _in_layout(out, self.out_layout)
 
 
 def _add(a: Optional[torch.Tensor], b: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
