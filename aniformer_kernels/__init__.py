@@ -8,6 +8,7 @@ Public API::
     pointwise_conv(x, weight, bias), Conv1x1                    # 1x1 conv; a channels-last GEMM on CUDA
     VertexSelfAttention, SPAdaIN, SPAdaINResBlock                # drop-in modules, public parameter names
     patch(model) -> int                                          # swap them into an existing model
+    optimize(model, example_inputs, precision="bf16", train=True) # patched, under a precision, CUDA-graphed
     available_backends(), explain_backend(op, *tensors)          # what runs here, and what auto picks
     unsupported(op, backend, *tensors)                           # why that backend cannot run them, or None
     BackendUnavailableError                                      # an explicit backend cannot run the inputs
@@ -22,6 +23,7 @@ from ._dispatch import BackendUnavailableError, available_backends, unsupported
 from ._dispatch import explain as explain_backend
 from .functional import pointwise_conv, spadain, spadain_dual, vertex_attention
 from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexSelfAttention
+from .graphs import optimize
 from .patch import patch
 
 _dispatch._load_backends()
@@ -31,7 +33,7 @@ __version__ = "0.1.0"
 __all__ = [
     "vertex_attention", "spadain", "spadain_dual", "pointwise_conv",
     "Conv1x1", "VertexSelfAttention", "SPAdaIN", "SPAdaINResBlock",
-    "patch",
+    "patch", "optimize",
     "available_backends", "explain_backend", "unsupported",
     "BackendUnavailableError",
 ]

@@ -118,14 +118,15 @@ def test_environment_is_read_in_config_alone():
 
 
 def test_public_api():
-    """The top level exports the ops, the modules, patch, backend introspection and the error type; the layout
+    """The top level exports the ops, the modules, patch and optimize, backend introspection and the error type; the layout
     helpers come from aniformer_kernels.layout, the backend variable's name from aniformer_kernels.config."""
     import aniformer_kernels as ak
     from aniformer_kernels import config, layout
 
     assert sorted(ak.__all__) == sorted([
         "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "Conv1x1", "VertexSelfAttention", "SPAdaIN",
-        "SPAdaINResBlock", "patch", "available_backends", "explain_backend", "unsupported", "BackendUnavailableError"])
+        "SPAdaINResBlock", "patch", "optimize", "available_backends", "explain_backend", "unsupported",
+        "BackendUnavailableError"])
     assert all(callable(getattr(ak, name)) for name in ak.__all__)
     assert not any(hasattr(ak, name) for name in ("is_channels_last", "to_channels_last", "pointwise_conv_split",
                                                   "ENV_VAR"))
