@@ -12,14 +12,17 @@ Implementations (``kind`` comparator | library)
                 ``plain-sdpa`` (model), ``compile`` (``torch.compile`` of ``plain``).
     library     ``lib-<backend>`` for reference, triton, cuda and auto (op-level: the functional op with that
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
-                ``aniformer_kernels.patch`` applied to ``plain``); model suites also ``lib-auto-compile``
+                ``aniformer_kernels.patch`` applied to ``plain``, its convs included, eager; GPU also
+                ``lib-patch-graph``: ``aniformer_kernels.optimize`` of ``plain``, the precision policy and CUDA graphs
+                of inference or of a training step's forward and backward); model suites also ``lib-auto-compile``
                 (``torch.compile`` of our model, headline case only), ``lib-auto-graph`` (CUDA graphs: inference, or
                 forward and backward of a training step; op suites: the op's calls replayed, one graph per input
                 set, i.e. device time without the host path), ``lib-auto-cfirst`` (GPU: channels-first activations,
                 ``AniFormer(channels_last=False)``; the default is channels-last) and ``lib-auto-ckpt`` (training with per-encoder
                 checkpointing); op suites also ``lib-auto-cl`` and ``lib-auto-cl-graph``: the auto op, eager and
-                replayed, on the model's channels-last inputs (the other impls get channels-first (B, C, V)
-                tensors, which take other paths inside the op). A backend that cannot run here is recorded as
+                replayed, on the model's channels-last inputs (the other impls, ``lib-auto`` among them, get
+                channels-first (B, C, V) tensors and, training, a channels-first output gradient: what a user's
+                channels-first code hands the op). A backend that cannot run here is recorded as
                 skipped with the reason ``aniformer_kernels.explain_backend`` gives.
 Precision (``dtype`` field): ``bf16`` | ``tf32`` | ``fp32``, see :class:`aniformer.inference.Precision`.
 
@@ -635,6 +638,11 @@ class ModelWorkload:
             _kernels().patch(model)
             return model
         out.append(Impl("lib-patch", "library", self._plain_build(transform=patched)))
+        if self.device.type == "cuda":
+            def optimized(model):
+                return _kernels().optimize(model, self.make_inputs(0)[:2], precision=c.dtype, train=self.train)
+            out.append(Impl("lib-patch-graph", "library", self._plain_build(transform=optimized),
+                            graph_capture=True))
         gpu_large = self.device.type == "cuda" and c.V > REFERENCE_MODEL_MAX_V
         out += [self._lib_impl(b) for b in LIB_BACKENDS if not (b == "reference" and gpu_large)]
         if (c.V, c.B, c.C, c.dtype) == head:   # our ops are torch.library ops: the whole model compiles

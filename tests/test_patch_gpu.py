@@ -1,0 +1,110 @@
+"""On the GPU, in bf16: the patched public-structure model and ``optimize()`` against float64, each within 2x the
+error of the plain model under the same bf16 autocast; ``optimize()``'s graphed training steps equal eager steps.
+``python -m pytest -q -m gpu tests/test_patch_gpu.py``."""
+
+import copy
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import aniformer_kernels as ak
+from aniformer_kernels.graphs import precision_policy
+from aniformer_kernels.layout import is_channels_last
+import public_structure as pub
+
+pytestmark = pytest.mark.gpu
+V, WIDTH, N, T = 1000, 256, 2, 3
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    return pub.randomize_(pub.Transformer3D(num_points=V, bottleneck_size=WIDTH, video_len=T), seed=seed).cuda()
+
+
+def _inputs(seed=1):
+    g = torch.Generator(device="cuda").manual_seed(seed)
+    return (0.5 * torch.randn(N, T, 3, V, generator=g, device="cuda"),
+            0.5 * torch.randn(N, 3, V, generator=g, device="cuda"),
+            torch.randn(N, T, V, 3, generator=g, device="cuda"))
+
+
+def _err(a, b):
+    return ((a.double() - b.double()).norm() / b.double().norm()).item()
+
+
+def _bf16(model, driving, target, goal=None):
+    model.zero_grad(set_to_none=True)
+    with precision_policy("bf16", "cuda"):
+        out = model(driving, target)
+    if goal is not None:
+        F.mse_loss(out.float(), goal).backward()
+    return out.float()
+
+
+def test_patched_bf16_within_twice_plain_bf16_error_against_float64():
+    plain = _model()
+    exact = copy.deepcopy(plain).double()
+    patched = copy.deepcopy(plain)
+    assert ak.patch(patched) == 20
+    driving, target, goal = _inputs()
+    want = exact(driving.double(), target.double())
+    F.mse_loss(want, goal.double()).backward()
+    for run in (plain, patched):
+        _bf16(run, driving, target, goal)                                 # patched: the planning forward
+    seen = {}
+    h = patched.decoder.conv2.register_forward_hook(lambda m, a, out: seen.setdefault("cl", is_channels_last(out)))
+    got_plain, got = _bf16(plain, driving, target, goal), _bf16(patched, driving, target, goal)
+    h.remove()
+    assert seen["cl"], "activations between patched modules are channels-last on CUDA"
+    e_plain, e = _err(got_plain, want), _err(got, want)
+    assert e <= 2 * e_plain + 1e-4, (e, e_plain)
+    worse = []
+    for (name, p), q, r in zip(patched.named_parameters(), plain.parameters(), exact.parameters()):
+        if r.grad is None or r.grad.norm() < 1e-6 * max(1.0, r.norm().item()) or name.endswith("key_conv.bias"):
+            continue                                                       # unused, or a gradient that is ~0
+        ep, eq = _err(p.grad, r.grad), _err(q.grad, r.grad)
+        if ep > 2 * eq + 1e-3:
+            worse.append((name, ep, eq))
+    assert not worse, worse
+
+
+def test_optimize_inference_matches_eager_patched():
+    model = _model(seed=2)
+    exact = copy.deepcopy(model).double().eval()
+    plain = copy.deepcopy(model).eval()
+    driving, target, _ = _inputs(seed=3)
+    fast = ak.optimize(model, (driving, target), precision="bf16", train=False)
+    assert fast.fallback is None
+    with torch.no_grad():
+        want = exact(driving.double(), target.double())
+        e_plain = _err(_bf16(plain, driving, target), want)
+        for _ in range(2):
+            e = _err(fast(driving, target), want)
+            assert e <= 2 * e_plain + 1e-4, (e, e_plain)
+
+
+def test_optimize_training_steps_match_eager_steps():
+    graphed_model, eager_model = _model(seed=4), _model(seed=4)
+    ak.patch(eager_model)
+    driving, target, goal = _inputs(seed=5)
+    fast = ak.optimize(graphed_model, (driving, target), precision="bf16", train=True)
+    assert fast.fallback is None
+    start = [p.detach().clone() for p in eager_model.parameters()]
+    opts = [torch.optim.SGD(m.parameters(), lr=0.05) for m in (graphed_model, eager_model)]
+    for step in range(3):
+        losses = []
+        for run, opt in ((fast, opts[0]), (eager_model, opts[1])):
+            opt.zero_grad(set_to_none=step != 1)                           # both ways of zeroing
+            with precision_policy("bf16", "cuda"):
+                out = run(driving, target)
+            loss = F.mse_loss(out.float(), goal)
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        assert abs(losses[0] - losses[1]) <= 1e-2 * losses[1], (step, losses)
+    for (name, p), q, s in zip(graphed_model.named_parameters(), eager_model.parameters(), start):
+        moved = (q - s).abs().max().item()
+        assert (p - q).abs().max().item() <= 0.05 * moved + 1e-6, name
+    with pytest.warns(UserWarning, match="differ from the example"):
+        fast(driving[:1], target[:1])                                      # another shape: eager, saying why
