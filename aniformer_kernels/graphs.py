@@ -106,6 +106,13 @@ class OptimizedModel(nn.Module):
                                                               allow_unused_input=True)
             own_grads(model)   # after the capture: a hook registered before it would be captured in the graph
 
+    def state_dict(self, *args, **kwargs):
+        """The model's own ``state_dict`` (its keys, not this wrapper's)."""
+        return self.model.state_dict(*args, **kwargs)
+
+    def load_state_dict(self, *args, **kwargs):
+        return self.model.load_state_dict(*args, **kwargs)
+
     def _eagerly(self, why: str, args):
         if why not in self._warned:
             self._warned.add(why)

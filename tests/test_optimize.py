@@ -28,6 +28,7 @@ def test_cpu_fallback_equals_eager_and_says_why():
         fast = ak.optimize(model, (driving, target), precision="fp32", backend="reference")
     assert "CUDA graphs need CUDA" in fast.fallback and model.training
     assert {id(p) for p in fast.parameters()} == {id(p) for p in model.parameters()}
+    assert list(fast.state_dict()) == list(model.state_dict())
     opts = [torch.optim.SGD(m.parameters(), lr=0.02, momentum=0.9) for m in (model, twin)]
     for _ in range(2):
         for run, opt in ((fast, opts[0]), (twin, opts[1])):
