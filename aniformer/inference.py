@@ -177,5 +177,5 @@ def own_grads(model: torch.nn.Module) -> None:
         # the flag lives on the tensor: a model graphed twice is hooked once (a set of tensors would compare them
         # elementwise)
         if p.requires_grad and not getattr(p, "_aniformer_owns_grad", False):
-            p.register_hook(lambda g, p=p: g.clone() if p.grad is None else None)
+            p.register_hook(lambda g, p=p: g.clone() if g is not None and p.grad is None else None)
             p._aniformer_owns_grad = True

@@ -74,7 +74,8 @@ def own_grads(model: nn.Module) -> None:
     for p in model.parameters():
         # the flag lives on the tensor: a model graphed twice is hooked once
         if p.requires_grad and not getattr(p, "_aniformer_owns_grad", False):
-            p.register_hook(lambda g, p=p: g.clone() if p.grad is None else None)
+            # g is None for a parameter the forward never uses (the graphed backward still reports it)
+            p.register_hook(lambda g, p=p: g.clone() if g is not None and p.grad is None else None)
             p._aniformer_owns_grad = True
 
 

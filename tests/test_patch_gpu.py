@@ -53,7 +53,11 @@ def test_patched_bf16_within_twice_plain_bf16_error_against_float64():
     for run in (plain, patched):
         _bf16(run, driving, target, goal)                                 # patched: the planning forward
     seen = {}
-    h = patched.decoder.conv2.register_forward_hook(lambda m, a, out: seen.setdefault("cl", is_channels_last(out)))
+
+    def record_layout(module, args, out):                                  # returns None: the output stays
+        seen.setdefault("cl", is_channels_last(out))
+
+    h = patched.decoder.conv2.register_forward_hook(record_layout)
     got_plain, got = _bf16(plain, driving, target, goal), _bf16(patched, driving, target, goal)
     h.remove()
     assert seen["cl"], "activations between patched modules are channels-last on CUDA"
