@@ -85,9 +85,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _common(p) -> None:
-    # SUPPRESS: the subcommand's --debug must not reset one given before the subcommand
+    # SUPPRESS: the subcommand's --debug/--verbose must not reset one given before the subcommand
     p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                    help="show the traceback of a failure instead of one line")
+    p.add_argument("--verbose", action="store_true", default=argparse.SUPPRESS,
+                   help="show the details: warp's start-up banner and kernel load times")
 
 
 def _train_parser(sub) -> None:
@@ -139,7 +141,7 @@ def _train_parser(sub) -> None:
 
 #: train's options that are not TrainConfig fields of the same name.
 _OPTION_FIELDS = {"shuffle": "shuffle_vertices", "no_progress": "progress"}
-_NOT_CONFIG = ("command", "resume", "overwrite", "debug")
+_NOT_CONFIG = ("command", "resume", "overwrite", "debug", "verbose")
 
 
 def config_from_args(a: argparse.Namespace) -> TrainConfig:
@@ -227,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="aniformer", description="AniFormer on aniformer-kernels: train, evaluate (PMD), "
                      "animate meshes, or run the end-to-end demo.")
     parser.add_argument("--debug", action="store_true", help="show the traceback of a failure instead of one line")
+    parser.add_argument("--verbose", action="store_true",
+                        help="show the details: warp's start-up banner and kernel load times")
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
 
@@ -273,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    if args.verbose:
+        from .console import set_verbose
+        set_verbose(True)
     command = {"train": _cmd_train, "eval": _cmd_eval, "animate": _cmd_animate, "demo": _cmd_demo}[args.command]
     try:
         return command(args, argv)

@@ -23,6 +23,8 @@ from typing import Sequence
 import numpy as np
 import warp as wp
 
+from .console import init_warp
+
 
 @wp.kernel
 def _raycast_fwd(mesh: wp.uint64, centre: wp.vec3, right: wp.vec3, up: wp.vec3, view: wp.vec3,
@@ -59,6 +61,7 @@ def render(vertices, faces, width: int = 256, height: int = 256, azimuth: float 
     ``bounds`` = (lo (3,), hi (3,)) is the box to frame (default: the mesh's); the rest is in the module docstring.
     Accepts numpy arrays or torch tensors (channels-last vertices).
     """
+    init_warp()
     verts = np.ascontiguousarray(_numpy(vertices), dtype=np.float32)
     tri = np.ascontiguousarray(_numpy(faces), dtype=np.int32)
     if verts.ndim != 2 or verts.shape[1] != 3 or tri.ndim != 2 or tri.shape[1] != 3 or len(tri) == 0:

@@ -768,8 +768,8 @@ def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: i
     log = _RunLog(csv_path, None if state is None else at.step, main)
     bar = None
     if main and cfg.progress:
-        from tqdm import tqdm
-        bar = tqdm(total=total, initial=at.step, desc="train", unit="step", dynamic_ncols=True)
+        from .console import progress
+        bar = progress(total, initial=at.step, desc="train")
     t0 = time.time()
 
     saved = None if state is None else (resume, at.step)     # the last good checkpoint of this run and its step

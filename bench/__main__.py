@@ -113,6 +113,15 @@ def run_suite(suite: str, args: argparse.Namespace, device: torch.device, cfg: h
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    try:
+        return _main(argv)
+    finally:
+        # Objects frozen by gc.freeze() are never collected, not even at exit, and triton's nanobind module then
+        # reports each of its objects among them as leaked: hand them back to the collector.
+        gc.unfreeze()
+
+
+def _main(argv: Optional[Sequence[str]] = None) -> int:
     args = parse_args(argv)
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():

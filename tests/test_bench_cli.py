@@ -30,6 +30,7 @@ def results(tmp_path_factory):
                            "--dtype", "bf16", "--reps", "1", "--skip", "compile", "--out", str(out)],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert "leaked" not in proc.stderr, proc.stderr[-4000:]     # no nanobind leak report at exit
     docs = {s: json.loads((out / f"{s}.json").read_text()) for s in cases.SUITES}
     return out, docs, proc.stdout
 

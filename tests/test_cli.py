@@ -432,9 +432,8 @@ def aniformer(*argv, timeout=240) -> subprocess.CompletedProcess:
 
 
 def error_line(proc: subprocess.CompletedProcess, status=1) -> str:
-    """The one stderr line of a failed command (no traceback). Warp's notice that it found no CUDA driver, printed
-    when the synthetic bodies first load it on a machine without a GPU, is not the command's."""
-    lines = [ln for ln in proc.stderr.strip().splitlines() if not ln.startswith("Warp CUDA warning")]
+    """The one stderr line of a failed command (no traceback, no other output)."""
+    lines = proc.stderr.strip().splitlines()
     assert proc.returncode == status and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     return lines[0]
 

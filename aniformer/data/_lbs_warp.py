@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from ..console import init_warp
+
 
 @wp.kernel
 def _lbs_fwd(rest: wp.array(dtype=wp.vec3),
@@ -26,6 +28,7 @@ def _lbs_fwd(rest: wp.array(dtype=wp.vec3),
 
 def skin(rest, joint_index, weight, rot, trans, device: str) -> np.ndarray:
     """Contiguous float32/int32 numpy inputs, checked by the caller -> (F, V, 3) float32."""
+    init_warp()
     F, V = rot.shape[0], rest.shape[0]
     out = wp.empty((F, V), dtype=wp.vec3, device=device)
     wp.launch(_lbs_fwd, dim=(F, V), device=device,
