@@ -9,7 +9,8 @@ channels-first layout stays inside :func:`animate`.
 Meshes are read in world coordinates and must be in the frame of the training data (for the built-in synthetic
 bodies: y up, feet on y = 0, 1.5 to 2.1 units tall); the shift to the model's frame (the checkpoint's ``origin``,
 see :func:`aniformer.train.data_origin`) is applied inside. With a model trained without ``pool="max"`` the driving
-and target meshes must share one vertex order (as all SMPL meshes, or all meshes of one synthetic template, do).
+and target meshes must be in the vertex order of the template it was trained on; :func:`animate_files` refuses
+others (:func:`check_template`).
 """
 
 from __future__ import annotations
@@ -152,6 +153,29 @@ def earlier_output(out: str, overwrite: bool) -> List[str]:
     return [os.path.join(out, e) for e in entries]
 
 
+def _triangles(faces: np.ndarray) -> np.ndarray:
+    """The faces as a set: each triangle's indices sorted, the triangles sorted (winding and order ignored)."""
+    t = np.sort(np.asarray(faces, dtype=np.int64).reshape(-1, 3), axis=1)
+    return t[np.lexsort(t.T[::-1])]
+
+
+def check_template(cfg, checkpoint: str, meshes) -> None:
+    """Refuse meshes that are not in the vertex order of the template a ``pool=None`` checkpoint was trained on:
+    such a model reads vertex v as the template's vertex v, so another mesh comes out distorted without a word.
+    ``meshes``: (path, vertices, faces) triples; a mesh with faces must have the template's (in any order)."""
+    from .train import make_bodies
+    template = make_bodies(cfg)
+    faces = _triangles(template.faces)
+    what = f"the {cfg.vertices}-vertex synthetic {cfg.kind} template that {checkpoint} was trained on (pool=None)"
+    for path, vertices, mesh_faces in meshes:
+        if len(vertices) != cfg.vertices:
+            raise ValueError(f"{path} has {len(vertices)} vertices but {what} has {cfg.vertices}: animate meshes "
+                             f"of that template, or train with --pool max for meshes of any vertex order")
+        if mesh_faces is not None and len(mesh_faces) and not np.array_equal(_triangles(mesh_faces), faces):
+            raise ValueError(f"{path} has {len(vertices)} vertices but not the faces of {what}: its vertices are "
+                             f"not in the template's order (train with --pool max for meshes of any vertex order)")
+
+
 def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: str, out: str, *,
                   fmt: str = "obj", device: str = "auto", backend: Optional[str] = None,
                   max_rows: int = 6, precision: str = "fp32", cuda_graph: bool = False,
@@ -164,10 +188,12 @@ def animate_files(target: str, driving: Union[str, Sequence[str]], checkpoint: s
     model, cfg, _ = load_model(checkpoint, dev, backend=backend)
     tv, tf = load_mesh(target)
     frames, dfaces, files = load_sequence(driving)
-    if cfg.pool is None and frames.shape[1] != len(tv):
-        raise ValueError(f"target {target!r} has {len(tv)} vertices but the driving frames ({files[0]!r}, ...) have "
-                         f"{frames.shape[1]}: this checkpoint's model (pool=None) reads driving vertex v as target "
-                         f"vertex v, so both meshes need one vertex order")
+    if cfg.pool is None:
+        if frames.shape[1] != len(tv):
+            raise ValueError(f"target {target!r} has {len(tv)} vertices but the driving frames ({files[0]!r}, ...) "
+                             f"have {frames.shape[1]}: this checkpoint's model (pool=None) reads driving vertex v as "
+                             f"target vertex v, so both meshes need one vertex order")
+        check_template(cfg, checkpoint, [(target, tv, tf), (files[0], frames[0], dfaces)])
     result = animate(model, frames, tv, window=cfg.frames, device=dev, origin=cfg.origin, precision=precision,
                      cuda_graph=cuda_graph)
     if not np.isfinite(result).all():

@@ -92,59 +92,108 @@ def _common(p) -> None:
                    help="show the details: warp's start-up banner and kernel load times")
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default, except where there is none to show (a flag, a default of None) or its help
+    already says it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (action.default is None or action.default is False or action.default is argparse.SUPPRESS
+                or "default" in text or not action.option_strings):
+            return text
+        if isinstance(action.default, (list, tuple)):
+            return f"{text} (default: {' '.join(map(str, action.default))})"
+        return super()._get_help_string(action)
+
+
+#: ``train --schedule``: TrainConfig values of each named schedule (flags given on the command line win).
+#: ``paper`` is the paper's recipe (the defaults); ``cpu`` and ``quick`` are the demo's (:data:`aniformer.demo.SCHEDULES`).
+def train_schedules() -> dict:
+    from .demo import SCHEDULES
+    return {"paper": {}, "cpu": dict(SCHEDULES["cpu"][0]), "quick": dict(SCHEDULES["quick"][0])}
+
+
+SCHEDULE_NAMES = ("paper", "cpu", "quick")
+
+
 def _train_parser(sub) -> None:
     d = TrainConfig()
     p = sub.add_parser("train", help="train AniFormer (paper recipe by default) on the synthetic bodies",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_Help,
+                       description="Train AniFormer on the built-in synthetic bodies. The defaults shown are the "
+                                   "paper schedule's; --schedule cpu or quick changes them, and a flag given here "
+                                   "overrides the schedule.")
+    p.add_argument("--schedule", choices=SCHEDULE_NAMES, default="paper",
+                   help="paper: 6,890 vertices, width 1024, Adam 5e-5, 200 epochs x 8,000 pairs (a GPU's weeks); "
+                        "cpu: 400 vertices, width 64, 500 steps (minutes on a CPU, the demo's); quick: toy sizes, "
+                        "3 steps (seconds: a smoke test)")
     p.add_argument("--out", default=d.out, help="run directory: log.csv, loss.png, checkpoint.pt")
     p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
-                   help="continue from CKPT (no value: OUT/checkpoint.pt); flags that would change the run's data, "
-                        "model or recipe are refused")
+                   help="continue from CKPT (no value: OUT/checkpoint.pt) with the run's command (its --schedule "
+                        "and --steps set how far it goes); flags that would change its data, model or recipe are "
+                        "refused")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in OUT (without it, a folder holding a run is refused)")
-    p.add_argument("--kind", choices=("humanoid", "quadruped"), default=d.kind)
-    p.add_argument("--vertices", type=count, default=None, help="template vertex count (default 6890 / 3889)")
+    p.add_argument("--kind", choices=("humanoid", "quadruped"), default=d.kind, help="synthetic body kind")
+    p.add_argument("--vertices", type=count, default=None,
+                   help="template vertex count (default: 6890 for humanoids, 3889 for quadrupeds)")
     p.add_argument("--sequence-frames", type=count, default=d.sequence_frames, help="frames per synthetic motion")
     p.add_argument("--data-seed", type=int, default=d.data_seed, help="seed of the synthetic bodies")
     p.add_argument("--frames", type=count, default=d.frames, help="T, frames per training window")
-    p.add_argument("--pairs-per-epoch", type=count, default=d.pairs_per_epoch)
+    p.add_argument("--pairs-per-epoch", type=count, default=d.pairs_per_epoch,
+                   help="(driving, target) pairs drawn per epoch")
     p.add_argument("--shuffle", choices=("auto", "yes", "no"), default="auto",
                    help="shuffle vertex orders (driving and target independently); auto: yes exactly with --pool max")
     p.add_argument("--target-pose", choices=("random", "rest"), default=d.target_pose,
                    help="the target mesh's pose: a random frame of a seen motion, or the rest pose")
-    p.add_argument("--feat-channels", type=count, default=d.feat_channels)
-    p.add_argument("--encoder-channels", type=count, nargs=4, default=list(d.encoder_channels))
-    p.add_argument("--pool", type=_pool, default=d.pool, help="'none' (shared vertex order) or 'max'")
+    p.add_argument("--feat-channels", type=count, default=d.feat_channels,
+                   help="width of the driving-motion features (the model's C)")
+    p.add_argument("--encoder-channels", type=count, nargs=4, default=list(d.encoder_channels), metavar="C",
+                   help="widths of the four target-encoder stages")
+    p.add_argument("--pool", type=_pool, default="none", metavar="{none,max}",
+                   help="none: driving and target share one vertex order (the paper's); max: order-free")
     p.add_argument("--checkpoint-encoders", action="store_true", help="recompute encoders in the backward")
     p.add_argument("--cuda-graph", action="store_true",
                    help="replay the model's forward and backward from CUDA graphs (CUDA, one process)")
     p.add_argument("--backend", choices=BACKENDS, default=d.backend,
                    help="auto: the fused kernels where available; reference: plain PyTorch")
-    p.add_argument("--lr", type=rate, default=d.lr)
+    p.add_argument("--lr", type=rate, default=d.lr, help="Adam's learning rate")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=d.lr_schedule,
                    help="constant (the paper's) or cosine decay to 0 over the run's steps")
-    p.add_argument("--batch-size", type=count, default=d.batch_size, help="per process")
-    p.add_argument("--epochs", type=count, default=d.epochs)
-    p.add_argument("--steps", type=count, default=None, help="stop after this many optimizer steps in total")
+    p.add_argument("--batch-size", type=count, default=d.batch_size, help="pairs per step, per process")
+    p.add_argument("--epochs", type=count, default=d.epochs, help="epochs of --pairs-per-epoch pairs")
+    p.add_argument("--steps", type=count, default=None,
+                   help="stop after this many optimizer steps in total (default: all epochs)")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the model's forward")
     p.add_argument("--fp64", action="store_true", help="the whole run in float64 (the precision oracle; slow)")
     p.add_argument("--deterministic", action="store_true",
                    help="deterministic algorithms only, so a GPU run of one seed repeats itself bit for bit")
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of the model's initialisation and the pair order")
     p.add_argument("--device", type=device_name, default=d.device, help="auto, cpu, cuda, cuda:1, ...")
     p.add_argument("--workers", type=non_negative, default=d.workers, help="DataLoader worker processes")
-    p.add_argument("--log-every", type=count, default=d.log_every)
-    p.add_argument("--save-every", type=count, default=d.save_every)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--log-every", type=count, default=d.log_every, help="steps per row of log.csv")
+    p.add_argument("--save-every", type=count, default=d.save_every,
+                   help="steps between checkpoints (one is also written at each epoch's end and the run's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress report")
     _common(p)
 
 
 #: train's options that are not TrainConfig fields of the same name.
 _OPTION_FIELDS = {"shuffle": "shuffle_vertices", "no_progress": "progress"}
-_NOT_CONFIG = ("command", "resume", "overwrite", "debug", "verbose")
+_NOT_CONFIG = ("command", "resume", "overwrite", "debug", "verbose", "schedule")
 
 
-def config_from_args(a: argparse.Namespace) -> TrainConfig:
+def config_from_args(a: argparse.Namespace, given: Optional[Set[str]] = None) -> TrainConfig:
+    """The run's config: the values of ``a``, where ``a.schedule`` supplies those of the fields not in ``given``
+    (the fields set on the command line; default: none)."""
+    cfg = _config_from_values(a)
+    for name, value in train_schedules()[getattr(a, "schedule", "paper")].items():
+        if name not in (given or ()):
+            setattr(cfg, name, value)
+    return cfg
+
+
+def _config_from_values(a: argparse.Namespace) -> TrainConfig:
     return TrainConfig(
         kind=a.kind, vertices=a.vertices or DEFAULT_VERTICES[a.kind], sequence_frames=a.sequence_frames,
         data_seed=a.data_seed, frames=a.frames, pairs_per_epoch=a.pairs_per_epoch,
@@ -177,9 +226,12 @@ def _all_actions(parser: argparse.ArgumentParser):
 
 def _cmd_train(a, argv: List[str]) -> int:
     from .train import CHECKPOINT_NAME, train
-    cfg = config_from_args(a)
+    given = given_fields(argv)
+    cfg = config_from_args(a, given)
     resume = None if a.resume is None else (a.resume or os.path.join(cfg.out, CHECKPOINT_NAME))
-    summary = train(cfg, resume=resume, overwrite=a.overwrite, given=given_fields(argv))
+    if resume is None and int(os.environ.get("RANK", "0")) == 0:
+        warn_if_too_big_for_a_cpu(cfg)
+    summary = train(cfg, resume=resume, overwrite=a.overwrite, given=given)
     if int(os.environ.get("RANK", "0")) == 0:
         if summary["interrupted"]:
             print(f"interrupted at step {summary['step']} (epoch {summary['epoch']}); checkpoint: "
@@ -189,6 +241,24 @@ def _cmd_train(a, argv: List[str]) -> int:
               f" x{summary['world_size']}; last losses {summary['last']}")
         print(f"checkpoint: {summary['checkpoint']}\nlog:        {summary['log']}\ncurve:      {summary['curve']}")
     return 0
+
+
+#: A model at least this wide, or a template at least this large, is paper-sized: on a CPU one step of it takes
+#: tens of seconds to minutes (170 s measured for the paper's 6,890 vertices at width 1024 on 2 cores).
+PAPER_SIZED_CHANNELS, PAPER_SIZED_VERTICES = 512, 3000
+
+
+def warn_if_too_big_for_a_cpu(cfg: TrainConfig) -> None:
+    """Say so on stderr, with the command of a run that fits, when a paper-sized model is about to train on a CPU."""
+    from .train import resolve_device
+    try:
+        on_cpu = resolve_device(cfg.device).type == "cpu"
+    except (RuntimeError, ValueError):
+        return      # an unavailable device is train()'s error to report
+    if on_cpu and (cfg.feat_channels >= PAPER_SIZED_CHANNELS or cfg.vertices >= PAPER_SIZED_VERTICES):
+        print(f"aniformer train: warning: a paper-sized model ({cfg.vertices} vertices, width {cfg.feat_channels}) "
+              f"on a CPU takes minutes per step; a run of minutes: aniformer train --schedule cpu --out "
+              f"runs/cpu", file=sys.stderr)
 
 
 def _cmd_eval(a, argv) -> int:
@@ -235,39 +305,39 @@ def build_parser() -> argparse.ArgumentParser:
     _train_parser(sub)
 
     p = sub.add_parser("eval", help="PMD of a checkpoint on seen/unseen motions and identities, plus the baseline",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--checkpoint", required=True)
+                       formatter_class=_Help)
+    p.add_argument("--checkpoint", required=True, help="a checkpoint.pt of aniformer train")
     p.add_argument("--out", default=None, help="JSON report (default: eval.json next to the checkpoint)")
     p.add_argument("--pairs", type=count, default=256, help="pairs per split")
-    p.add_argument("--batch-size", type=count, default=8)
-    p.add_argument("--device", type=device_name, default="auto")
+    p.add_argument("--batch-size", type=count, default=8, help="pairs per forward pass")
+    p.add_argument("--device", type=device_name, default="auto", help="auto, cpu, cuda, cuda:1, ...")
     p.add_argument("--backend", choices=BACKENDS, default=None, help="override the checkpoint's backend")
     _add_precision(p)
     _common(p)
 
     p = sub.add_parser("animate", help="pose a target mesh with a driving sequence; meshes + preview PNG",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_Help)
     p.add_argument("--target", required=True, help="target mesh (OBJ/PLY/OFF) in its rest pose")
     p.add_argument("--driving", required=True, nargs="+", help="a directory of frames or the frame files in order")
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", required=True, help="a checkpoint.pt of aniformer train")
     p.add_argument("--out", required=True, help="output directory (new or empty)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the frames and preview of an earlier animation in OUT")
-    p.add_argument("--format", choices=("obj", "ply"), default="obj")
+    p.add_argument("--format", choices=("obj", "ply"), default="obj", help="format of the frames written")
     p.add_argument("--rows", type=count, default=6, help="frames shown in the preview")
-    p.add_argument("--device", type=device_name, default="auto")
+    p.add_argument("--device", type=device_name, default="auto", help="auto, cpu, cuda, cuda:1, ...")
     p.add_argument("--backend", choices=BACKENDS, default=None, help="override the checkpoint's backend")
     _add_precision(p)
     p.add_argument("--cuda-graph", action="store_true", help="replay each window from a CUDA graph (CUDA only)")
     _common(p)
 
     p = sub.add_parser("demo", help="synthetic data -> short training -> PMD vs baseline -> animation + preview",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                       formatter_class=_Help)
     p.add_argument("--out", default="aniformer_demo", help="output directory (new or empty)")
     p.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo in OUT")
     p.add_argument("--quick", action="store_true", help="tiny sizes, seconds not minutes (a smoke test)")
-    p.add_argument("--device", type=device_name, default="auto")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", type=device_name, default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--seed", type=int, default=0, help="seed of the training run")
     p.add_argument("--steps", type=count, default=None, help="override the schedule's number of steps")
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     _common(p)

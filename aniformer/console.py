@@ -3,8 +3,8 @@
 * warp is initialised through :func:`init_warp`, which keeps its start-up banner, its per-module load timings and its
   native notice that a machine has no CUDA driver off stderr (a CPU machine is a supported target, not a fault);
   warp's own warnings and errors still show. With :func:`set_verbose` everything warp says is shown.
-* :func:`progress` is a tqdm bar when stderr is a terminal, and plain lines (about one per tenth of the run) when
-  stderr is a file or a pipe, so that a log holds no carriage-return redraws.
+* :func:`progress` is a tqdm bar when stderr is a terminal, and plain lines (one per tenth of the run, and at least
+  one a minute) when stderr is a file or a pipe, so that a log holds no carriage-return redraws.
 """
 
 from __future__ import annotations
@@ -75,24 +75,28 @@ def _native_stderr_without(needle: str):
 
 
 class _Lines:
-    """A tqdm-like progress report as plain lines: at about every tenth of ``total`` and at the end."""
+    """A tqdm-like progress report as plain lines: at every tenth of ``total``, at least every ``PERIOD`` seconds,
+    and at the end."""
+
+    PERIOD = 60.0
 
     def __init__(self, total: int, initial: int, desc: str, unit: str, stream):
         self.total, self.n, self.desc, self.unit, self.stream = total, initial, desc, unit, stream
         self.start_n, self.t0, self.postfix = initial, time.time(), ""
         self.every = max(1, total // 10)
-        self.last_printed = initial
+        self.last_printed, self.last_time = initial, self.t0
 
     def set_postfix(self, **values) -> None:
         self.postfix = ", ".join(f"{k} {v}" for k, v in values.items())
 
     def update(self, n: int = 1) -> None:
         self.n += n
-        if self.n >= self.total or self.n - self.last_printed >= self.every:
+        if (self.n >= self.total or self.n - self.last_printed >= self.every
+                or time.time() - self.last_time >= self.PERIOD):
             self._print()
 
     def _print(self) -> None:
-        self.last_printed = self.n
+        self.last_printed, self.last_time = self.n, time.time()
         done = self.n - self.start_n
         rate = f", {(time.time() - self.t0) / done:.3g} s/{self.unit}" if done else ""
         self.stream.write(f"{self.desc}: {self.unit} {self.n}/{self.total}{rate}"

@@ -17,7 +17,8 @@ nondeterministic, as are some cuDNN algorithms. CPU runs repeat without it.
 What a run writes under ``out``:
 
 * ``log.csv``        -- one row every ``log_every`` steps: step, epoch, the window means of the losses, lr and the
-                        wall time since the run started (summed over resumed segments);
+                        wall time since the run started (summed over resumed segments); created with the first
+                        checkpoint, so that a run killed before it leaves nothing behind;
 * ``loss.png``       -- the loss curve, redrawn at every checkpoint;
 * ``checkpoint.pt``  -- model, optimizer, epoch, step, position inside the epoch, RNG state, the config and a
                         checksum of all of it (:func:`save_checkpoint`), written every ``save_every`` steps, at the
@@ -689,28 +690,44 @@ def _epoch_loader(dataset, sampler, cfg: TrainConfig, at: _Position, device: tor
 
 
 class _RunLog:
-    """``log.csv``, written by the main process only (elsewhere every call does nothing). A fresh run starts a fresh
-    log; a resumed one keeps the rows up to its checkpoint's step (a crashed run may have logged past its last
-    save) and appends."""
+    """``log.csv``, written by the main process only (elsewhere every call does nothing). A fresh run keeps its rows
+    in memory until its first checkpoint, which creates the file, and then writes each row as it comes; so a run
+    killed before its first checkpoint leaves no log (nor anything else) to refuse the next run into its folder. A
+    resumed run keeps the rows up to its checkpoint's step (a killed run may have logged past its last save) and
+    appends."""
 
     def __init__(self, path: str, resume_step: Optional[int], enabled: bool):
+        self.path, self.enabled, self.pending = path, enabled, []
         self.file = self.writer = None
-        if not enabled:
-            return
-        if resume_step is not None:
+        if enabled and resume_step is not None:
             _truncate_log(path, resume_step)
-        self.file = open(path, "a" if resume_step is not None else "w", newline="")
+            self._open()
+
+    def _open(self) -> None:
+        self.file = open(self.path, "a", newline="")
         self.writer = csv.writer(self.file)
         if self.file.tell() == 0:
             self.writer.writerow(LOG_COLUMNS)
 
     def row(self, at: _Position, last: Dict[str, float], lr: float, elapsed: float) -> None:
-        if self.writer is not None:
-            self.writer.writerow([at.step, at.epoch] + [last[k] for k in LOSS_TERMS] + [lr, elapsed])
+        if not self.enabled:
+            return
+        row = [at.step, at.epoch] + [last[k] for k in LOSS_TERMS] + [lr, elapsed]
+        if self.writer is None:
+            self.pending.append(row)
+        else:
+            self.writer.writerow(row)
+            self.file.flush()
 
     def flush(self) -> None:
-        if self.file is not None:
-            self.file.flush()
+        """At a checkpoint: the log is on disk up to it."""
+        if not self.enabled:
+            return
+        if self.writer is None:
+            self._open()
+        self.writer.writerows(self.pending)
+        self.pending.clear()
+        self.file.flush()
 
     def close(self) -> None:
         if self.file is not None:
