@@ -97,7 +97,7 @@ def main():
             "trimesh",
         ],
         extras_require={
-            "test": ["pytest", "pytest-benchmark"],
+            "test": ["pytest", "pytest-benchmark", "pytest-xdist"],
             "smpl": ["smplx"],
         },
         entry_points={"console_scripts": ["aniformer=aniformer.cli:main"]},

@@ -1,7 +1,18 @@
 """Test set-up. Triton kernels run under its interpreter when there is no GPU: the variable must be set before any
-kernel module is imported, i.e. before ``import aniformer_kernels``."""
+kernel module is imported, i.e. before ``import aniformer_kernels``.
+
+Under pytest-xdist (``-n``) each worker is a process of its own, which loads this file first; the workers share the
+machine's cores, so each runs torch (and the subprocesses it starts) on its share of them: two workers of two
+threads each on two cores would spend much of their time waiting on each other's spinning OpenMP threads."""
 
 import os
+
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+if _workers > 1:
+    _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    _share = str(max(1, _cores // _workers))
+    os.environ.setdefault("OMP_NUM_THREADS", _share)
+    os.environ.setdefault("MKL_NUM_THREADS", _share)
 
 try:
     import torch

@@ -17,6 +17,7 @@ TF32_KERNELS = KERNELS | {"_scale_half"}
 TMA_STORES = {"_scores_fwd": 1, "_scores_bwd": 2, "_pv_fwd": 0}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["cl", "cf"])
 @pytest.mark.parametrize("dtype", ["bf16", "tf32"])
 def test_fused_attention_kernels_compile_for_sm90(dtype, layout):

@@ -22,6 +22,11 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 VS = (16, 32)
 
 
+#: The tests of one ``python -m bench all`` run (the ``results`` fixture, a minute of CPU): under pytest-xdist's
+#: ``--dist loadgroup`` they share one worker, so that the run is made once.
+BENCH_RUN = pytest.mark.xdist_group("bench-all-cpu")
+
+
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
@@ -35,6 +40,7 @@ def results(tmp_path_factory):
     return out, docs, proc.stdout
 
 
+@BENCH_RUN
 def test_every_suite_writes_json_markdown_and_png(results):
     import matplotlib.image
 
@@ -73,6 +79,7 @@ def test_records_say_which_kernel_environment_variables_were_set(monkeypatch):
     assert "ANIFORMER" not in harness.markdown("model", [dict(rec, kernel_env=None)], plain, {"copy_gbps": 1.0})
 
 
+@BENCH_RUN
 def test_the_headline_table_has_one_row_per_model_case(results):
     out, docs, _ = results
     rows = [line for line in (out / "summary.md").read_text().splitlines()
@@ -85,6 +92,7 @@ def test_the_headline_table_has_one_row_per_model_case(results):
         assert float(cells[5]) == pytest.approx(plain[(ps, int(cells[4]))]["ms_per_frame"], rel=1e-2)
 
 
+@BENCH_RUN
 def test_records_cover_the_cases_and_are_consistent(results):
     _, docs, _ = results
     for suite, doc in docs.items():
@@ -111,6 +119,7 @@ def test_records_cover_the_cases_and_are_consistent(results):
                 doc["ceilings"]["copy_gbps"] if suite == "spadain" else doc["ceilings"]["gemm_bf16_tflops"]))
 
 
+@BENCH_RUN
 def test_the_harness_own_impls_run_and_match_float64(results):
     _, docs, _ = results
     must_run = {"attention": ("plain", "sdpa-math", "lib-reference", "lib-auto", "lib-auto-cl"),
@@ -127,6 +136,7 @@ def test_the_harness_own_impls_run_and_match_float64(results):
         assert {r["impl"] for r in docs[suite]["records"]} >= set(names)
 
 
+@BENCH_RUN
 def test_unavailable_backends_and_refused_sdpa_are_skipped_with_reasons(results):
     _, docs, _ = results
     for suite, doc in docs.items():
@@ -169,6 +179,7 @@ def test_channels_last_impls_get_the_same_values_in_the_models_layout(suite):
     assert torch.equal(wl.make_inputs(1)[0], first[0])                 # seeded: the same set each time
 
 
+@BENCH_RUN
 def test_speedups_are_comparator_over_library(results):
     _, docs, _ = results
     for suite, doc in docs.items():
@@ -454,6 +465,7 @@ def test_profile_breakdown_leaves_out_cupti_marker_kernels():
     assert [(t["us"], t["launches"]) for t in res["top_launches"]] == [(200.0, 2)]   # two launches, one key
 
 
+@pytest.mark.slow
 def test_profile_breakdown_on_cpu(tmp_path):
     """bench/profile_model.py attributes time to categories: the plain model's bmm/softmax is attention, its
     instance norms are norms, its 1x1 convs (including q/k/v projections) convs, Adam the optimizer. With --host,
@@ -513,6 +525,7 @@ def test_seed_spread_summary_math():
     assert "of another seed" in alone and alone.rstrip().endswith("| 12.00 ± 2.83 (24 %) | 34.3 % |")
 
 
+@pytest.mark.slow
 def test_seed_spread_runs_four_paths_at_tiny_size(tmp_path):
     """One seed, four paths at once (--parallel 4), the CLI end to end (on the CPU the bf16 path is bfloat16
     autocast), every checkpoint evaluated on two pair counts: rows per (split, count), one report per count;
@@ -640,6 +653,7 @@ def _split_by_v(doc, tmp_path):
     return paths
 
 
+@BENCH_RUN
 def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
     """bench/merge.py on the model and train suites cut into one run per V gives back every record (in case
     order), a summary row per model case, and a plot; the files are found under the folders given."""
@@ -672,6 +686,7 @@ def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
     assert merge.merge(merge.find_results([str(one)]))["model"]["ceilings"] == docs["model"]["ceilings"]
 
 
+@BENCH_RUN
 def test_merge_refuses_mixed_code_states_and_twice_timed_cases(results, tmp_path):
     from bench import merge
 

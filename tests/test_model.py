@@ -197,6 +197,7 @@ def test_gpu_extractor_frame_embed_channels_last(dtype):
     assert gerr <= 2 * pgerr + 1e-6, (gerr, pgerr)
 
 
+@pytest.mark.slow
 def test_extractor_frame_embed_gradcheck():
     """gradcheck (float64) of the extractor's output in its input frames and the frame embeddings."""
     model = _small(max_frames=4).double()

@@ -452,6 +452,7 @@ def test_compiled_ops_accept_permuted_inputs():
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)   # GEMMs sum in different orders: fp32 rounding
 
 
+@pytest.mark.slow
 def test_reference_attention_runs_the_cloth_resolution_in_bounded_memory():
     """V = 27,554 (MG-cloth): the CPU fallback never builds V x V (3 GB in float32 here); it is chunked by
     WORKSPACE_BYTES. Checked against SDPA on a slice of query rows, forward and backward."""
