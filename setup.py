@@ -17,6 +17,7 @@ FORCE_ENV = "ANIFORMER_KERNELS_FORCE_CUDA"
 SKIP_ENV = "ANIFORMER_KERNELS_SKIP_CUDA_BUILD"
 # Distinct basenames: setuptools names object files after them.
 CUDA_SOURCES = ["csrc/spadain_bindings.cpp", "csrc/spadain.cu"]
+TRITON = "triton>=3.6,<4; platform_system == 'Linux'"
 
 
 def _flag(env, name):
@@ -83,13 +84,15 @@ def main():
         name="aniformer-kernels",
         version="0.1.0",
         description="Fused GPU kernels (vertex attention with head dims up to 1024, SPAdaIN) and the AniFormer model",
-        packages=find_packages(include=["aniformer_kernels", "aniformer_kernels.*", "aniformer", "aniformer.*",
-                                        "bench", "bench.*"]),
+        # bench/ is the source checkout's benchmark suite (`python -m bench` from the repository root), not an
+        # installed package: a top-level name that generic would shadow others.
+        packages=find_packages(include=["aniformer_kernels", "aniformer_kernels.*", "aniformer", "aniformer.*"]),
         python_requires=">=3.9",
+        # The tested range: torch 2.11 (GPU results) to 2.13 (CPU CI); triton 3.6 (GPU results) to the newest 3.x
+        # (CPU CI, interpreter). A CPU user needs no triton: its backend is then simply unavailable.
         install_requires=[
-            "torch>=2.4",
+            "torch>=2.11",
             "numpy",
-            "triton>=3.0; platform_system == 'Linux'",
             "warp-lang>=1.5",
             "tqdm",
             "matplotlib",
@@ -97,7 +100,8 @@ def main():
             "trimesh",
         ],
         extras_require={
-            "test": ["pytest", "pytest-benchmark", "pytest-xdist"],
+            "gpu": [TRITON],
+            "test": ["pytest", "pytest-benchmark", "pytest-xdist", TRITON],
             "smpl": ["smplx"],
         },
         entry_points={"console_scripts": ["aniformer=aniformer.cli:main"]},
