@@ -203,6 +203,7 @@ def test_fused_forward_chunks_across_batch_elements(cl, split):
 
 
 @pytest.mark.parametrize("layout", ["channels-first", "transposed"])
+@pytest.mark.slow
 def test_row_lse_unrolled_loads_give_the_same_bits(layout, monkeypatch):
     """_row_lse (the PV kernels' lse prologue) takes LSE_TILES statistics tiles per iteration, then the rest one by
     one, in the old per-tile order: with LSE_TILES = 4 at V = 1,100 (9 tiles: two unrolled iterations and one
@@ -383,6 +384,7 @@ class _LiveBytes(TorchDispatchMode):
 ])
 @pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
+@pytest.mark.slow
 def test_allocations_within_workspace_bytes(B, C, Cv, V, chunk, fused, cl):
     """Peak bytes allocated beyond inputs and outputs <= workspace_bytes: several chunks with float32 dk/dv
     accumulators and padded copies (channels-first; none channels-last), and a group of whole batch elements."""
@@ -676,6 +678,7 @@ PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False, TMA=False),
 @pytest.mark.parametrize("cl", [False, True], ids=["channels-first", "channels-last"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
 @pytest.mark.parametrize("variant", list(PV_VARIANTS))
+@pytest.mark.slow
 def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     """Each PV variant forced as the only config (small tiles under the interpreter, a Hopper-sized one on a GPU):
     the forward's out and lse against float64 (by the 2x rule for float16), three chunks with a masked key tail,

@@ -41,6 +41,7 @@ def results(tmp_path_factory):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_every_suite_writes_json_markdown_and_png(results):
     import matplotlib.image
 
@@ -80,6 +81,7 @@ def test_records_say_which_kernel_environment_variables_were_set(monkeypatch):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_the_headline_table_has_one_row_per_model_case(results):
     out, docs, _ = results
     rows = [line for line in (out / "summary.md").read_text().splitlines()
@@ -93,6 +95,7 @@ def test_the_headline_table_has_one_row_per_model_case(results):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_records_cover_the_cases_and_are_consistent(results):
     _, docs, _ = results
     for suite, doc in docs.items():
@@ -120,6 +123,7 @@ def test_records_cover_the_cases_and_are_consistent(results):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_the_harness_own_impls_run_and_match_float64(results):
     _, docs, _ = results
     must_run = {"attention": ("plain", "sdpa-math", "lib-reference", "lib-auto", "lib-auto-cl"),
@@ -137,6 +141,7 @@ def test_the_harness_own_impls_run_and_match_float64(results):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_unavailable_backends_and_refused_sdpa_are_skipped_with_reasons(results):
     _, docs, _ = results
     for suite, doc in docs.items():
@@ -180,6 +185,7 @@ def test_channels_last_impls_get_the_same_values_in_the_models_layout(suite):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_speedups_are_comparator_over_library(results):
     _, docs, _ = results
     for suite, doc in docs.items():
@@ -654,6 +660,7 @@ def _split_by_v(doc, tmp_path):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
     """bench/merge.py on the model and train suites cut into one run per V gives back every record (in case
     order), a summary row per model case, and a plot; the files are found under the folders given."""
@@ -687,6 +694,7 @@ def test_merge_puts_separate_runs_back_into_one_suite(results, tmp_path):
 
 
 @BENCH_RUN
+@pytest.mark.slow
 def test_merge_refuses_mixed_code_states_and_twice_timed_cases(results, tmp_path):
     from bench import merge
 

@@ -516,6 +516,7 @@ def test_a_damaged_checkpoint_is_refused(tmp_path):
     assert damaged in error_line(aniformer("train", "--out", out, "--resume", "--steps", 3, *TINY))
 
 
+@pytest.mark.slow
 def test_a_diverging_run_stops_and_keeps_its_last_good_checkpoint(tmp_path):
     """A learning rate of 1e30 overflows the weights after the first step. At a log step the non-finite loss stops
     the run; between log steps the weights are checked before each save. Either way: one line saying so, and the

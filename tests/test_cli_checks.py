@@ -61,6 +61,7 @@ def test_every_option_has_help_and_no_none_default_is_shown():
     assert "--pool {none,max}" in sub.choices["train"].format_help()
 
 
+@pytest.mark.slow
 def test_a_run_killed_before_its_first_checkpoint_leaves_no_log(tmp_path):
     """SIGKILL gives the run no chance to tidy up: its log rows stay in memory until the first checkpoint, so the
     folder holds no run afterwards, and a new run into it starts without --overwrite."""

@@ -136,6 +136,7 @@ def test_two_processes_train_what_one_process_at_twice_the_batch_trains(tmp_path
 
 
 @pytest.mark.parametrize("device", DISTS)
+@pytest.mark.slow
 def test_a_two_process_run_resumes_with_two_processes(tmp_path, device):
     """2 steps, then --resume to 4, both on two processes: the log and the weights are the straight 4-step run's.
     Resuming with another number of processes is refused in one line naming the one to use; so is a second
@@ -189,6 +190,7 @@ def _capture_worker(rank: int, port: int, fail_on: list, out: str) -> None:
 
 
 @pytest.mark.parametrize("fail_on", [[], [1]], ids=["none", "rank1"])
+@pytest.mark.slow
 def test_a_failed_capture_on_one_process_leaves_every_process_eager(tmp_path, capfd, fail_on):
     """--cuda-graph on several processes: DDP wraps the graphed module where every process captured; where any
     failed, every process wraps the eager model (their DDP buckets and all-reduces must match) and rank 0 alone

@@ -61,6 +61,7 @@ def test_reference_dual_matches_two_formulas(V, relu):
 
 
 @pytest.mark.parametrize("V", [1, 7, 37])
+@pytest.mark.slow
 def test_triton_dual_matches_two_formulas(V, triton_path):
     if DEV == "cuda":
         pytest.skip("the interpreter case; the GPU case is below")
