@@ -39,6 +39,8 @@ from typing import Dict, Tuple
 
 import torch
 
+from aniformer_kernels.graphs import own_grads  # the gradient-copy hooks a graphed backward needs (shared)
+
 PRECISIONS = ("bf16", "tf32", "fp32")
 
 
@@ -169,13 +171,3 @@ def graphed_for_training(model: torch.nn.Module, driving: torch.Tensor, target: 
     return graphed
 
 
-def own_grads(model: torch.nn.Module) -> None:
-    """Hook every parameter of ``model`` so that a gradient arriving while ``.grad`` is None is stored as a copy,
-    never as the incoming tensor itself. A CUDA-graphed backward returns views of its static buffers, which the
-    next replay overwrites (module docstring); with ``.grad`` present autograd adds in place and no copy is made."""
-    for p in model.parameters():
-        # the flag lives on the tensor: a model graphed twice is hooked once (a set of tensors would compare them
-        # elementwise)
-        if p.requires_grad and not getattr(p, "_aniformer_owns_grad", False):
-            p.register_hook(lambda g, p=p: g.clone() if g is not None and p.grad is None else None)
-            p._aniformer_owns_grad = True
