@@ -5,7 +5,7 @@ import copy
 import pytest
 import torch
 
-import public_structure as pub
+from aniformer import public_structure as pub
 from aniformer import from_public_checkpoint
 from aniformer.inference import GraphedModel, PolicyForward, Precision, graphed_for_training, own_grads
 from aniformer.model import AniFormer

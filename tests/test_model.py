@@ -6,7 +6,7 @@ import torch
 
 import aniformer_kernels as ak
 from aniformer_kernels.layout import is_channels_last, to_channels_last
-import public_structure as pub
+from aniformer import public_structure as pub
 from aniformer import AniFormer, convert_public_state_dict, from_public_checkpoint
 
 REF = "reference"

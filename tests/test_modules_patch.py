@@ -1,5 +1,5 @@
 """The drop-in modules carry the public code's parameter names, and ``patch()`` swaps them into a model with the
-public structure (tests/public_structure.py, written independently of this package) without changing its outputs,
+public structure (aniformer/public_structure.py, written independently of the library) without changing its outputs,
 its gradients or its Parameter objects."""
 
 import copy
@@ -10,7 +10,7 @@ from torch import nn
 
 import aniformer_kernels as ak
 from aniformer_kernels.config import ENV_VAR
-import public_structure as pub
+from aniformer import public_structure as pub
 
 REF = "reference"
 

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 import aniformer_kernels as ak
-import public_structure as pub
+from aniformer import public_structure as pub
 
 
 def _model(seed=0):

@@ -12,7 +12,7 @@ from torch import nn
 
 import aniformer_kernels as ak
 from aniformer_kernels.layout import is_channels_last, to_channels_last
-import public_structure as pub
+from aniformer import public_structure as pub
 
 REF = "reference"
 TOL = dict(rtol=1e-5, atol=1e-5)

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 import aniformer_kernels as ak
 from aniformer_kernels.graphs import precision_policy
 from aniformer_kernels.layout import is_channels_last
-import public_structure as pub
+from aniformer import public_structure as pub
 
 pytestmark = pytest.mark.gpu
 V, WIDTH, N, T = 1000, 256, 2, 3

@@ -74,3 +74,17 @@ def test_cited_files_exist():
             if not (base / rel).exists():
                 missing.append(f"{doc.relative_to(ROOT)}: {rel}")
     assert not missing, "cited files that do not exist:\n" + "\n".join(missing)
+
+
+def test_the_patch_example_runs_as_written(capsys):
+    """The README's `patch(model)` example, executed as printed (on a CPU here): it patches 20 blocks, prints the
+    summary and the count (the first forward then prints its layout plan), and the output has the stated shape."""
+    text = README.read_text()
+    start = text.index("### 1. `patch(model)`")
+    code = re.search(r"```python\n(.*?)```", text[start:], re.S).group(1)
+    scope = {}
+    exec(compile(code, "README.md (patch example)", "exec"), scope)
+    printed = capsys.readouterr().out
+    lines = [line.strip() for line in printed.splitlines()]
+    assert "patch: replaced 20 blocks" in lines and "20" in lines and "left as is: 0" in lines, printed[-500:]
+    assert tuple(scope["animated"].shape) == (2, 3, 400, 3)

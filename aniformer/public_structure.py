@@ -1,5 +1,6 @@
 """An independent plain-PyTorch model with the structure of the public AniFormer code (Chen et al., BMVC 2021,
-``model/model_3Dtransformer_temporal_embedding.py``), written for the tests: it imports nothing of this project.
+``model/model_3Dtransformer_temporal_embedding.py``), written from its description: it imports nothing of this
+project, so it stands in for a user's own model (the README's ``patch()`` example runs on it, on a CPU too).
 
 It is the fixture for three claims: the drop-in modules have the public parameter names, ``patch()`` swaps them into
 a model like this without changing its outputs or its Parameter objects, and ``aniformer.convert`` turns its
