@@ -33,15 +33,13 @@ the parameters per step under ``set_to_none=True``; none where ``.grad`` exists,
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from typing import Dict, Tuple
 
 import torch
 
-from aniformer_kernels.graphs import own_grads  # the gradient-copy hooks a graphed backward needs (shared)
-
-PRECISIONS = ("bf16", "tf32", "fp32")
+# The precision policy's flags and autocast, and the gradient-copy hooks a graphed backward needs, are the library's.
+from aniformer_kernels.graphs import PRECISIONS, own_grads, precision_autocast, precision_policy, tf32_flags
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,33 +58,17 @@ class Precision:
         return torch.bfloat16 if self.name == "bf16" else torch.float32
 
     def autocast(self, device_type: str):
-        """bf16 autocast for ``bf16``, nothing otherwise. Wrap forwards only (the backward runs outside it).
+        """bf16 autocast for ``bf16``, nothing otherwise. Wrap forwards only (the backward runs outside it); the
+        cast-weight cache is off (a cache filled during a CUDA graph capture would hand the replay freed tensors)."""
+        return precision_autocast(self.name, device_type)
 
-        The cast-weight cache is off: a weight is used once per forward (the extractor's twice with pool="max"),
-        and a cache filled during a CUDA graph capture would hand the replay tensors freed at the end of the capture
-        (PyTorch's CUDA-graph notes)."""
-        if self.name == "bf16":
-            return torch.autocast(device_type, dtype=torch.bfloat16, cache_enabled=False)
-        return contextlib.nullcontext()
-
-    @contextlib.contextmanager
     def flags(self):
-        """TF32 on for ``bf16``/``tf32`` and off for ``fp32``, in matmuls and cuDNN convolutions; restored after.
-        (PyTorch's own default is TF32 off in matmuls but on in cuDNN convolutions.)"""
-        old_mm, old_conv = torch.get_float32_matmul_precision(), torch.backends.cudnn.allow_tf32
-        torch.set_float32_matmul_precision("highest" if self.name == "fp32" else "high")
-        torch.backends.cudnn.allow_tf32 = self.name != "fp32"
-        try:
-            yield
-        finally:
-            torch.set_float32_matmul_precision(old_mm)
-            torch.backends.cudnn.allow_tf32 = old_conv
+        """TF32 on for ``bf16``/``tf32`` and off for ``fp32``, in matmuls and cuDNN convolutions; restored after."""
+        return tf32_flags(self.name)
 
-    @contextlib.contextmanager
     def apply(self, device_type: str):
         """``flags()`` and ``autocast()`` together: wrap an inference call or a training forward."""
-        with self.flags(), self.autocast(device_type):
-            yield
+        return precision_policy(self.name, device_type)
 
 
 def as_precision(p) -> Precision:

@@ -35,23 +35,40 @@ from .patch import patch
 PRECISIONS = ("bf16", "tf32", "fp32")
 
 
-@contextlib.contextmanager
-def precision_policy(precision: str, device_type: str):
-    """The flags and autocast of ``precision`` (module docstring), restored after. Autocast's weight-cast cache is
-    off: a cache filled during a CUDA graph capture would hand the replays tensors freed when the capture ends."""
+def check_precision(precision: str) -> None:
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+
+
+@contextlib.contextmanager
+def tf32_flags(precision: str):
+    """TF32 on for ``bf16``/``tf32`` and off for ``fp32``, in matmuls and cuDNN convolutions; restored after.
+    (PyTorch's own default is TF32 off in matmuls but on in cuDNN convolutions.)"""
+    check_precision(precision)
     old_mm, old_conv = torch.get_float32_matmul_precision(), torch.backends.cudnn.allow_tf32
     torch.set_float32_matmul_precision("highest" if precision == "fp32" else "high")
     torch.backends.cudnn.allow_tf32 = precision != "fp32"
-    cast = (torch.autocast(device_type, dtype=torch.bfloat16, cache_enabled=False) if precision == "bf16"
-            else contextlib.nullcontext())
     try:
-        with cast:
-            yield
+        yield
     finally:
         torch.set_float32_matmul_precision(old_mm)
         torch.backends.cudnn.allow_tf32 = old_conv
+
+
+def precision_autocast(precision: str, device_type: str):
+    """bf16 autocast for ``bf16``, nothing otherwise; wrap forwards only. Autocast's weight-cast cache is off: a
+    cache filled during a CUDA graph capture would hand the replays tensors freed when the capture ends."""
+    check_precision(precision)
+    if precision == "bf16":
+        return torch.autocast(device_type, dtype=torch.bfloat16, cache_enabled=False)
+    return contextlib.nullcontext()
+
+
+@contextlib.contextmanager
+def precision_policy(precision: str, device_type: str):
+    """The flags and autocast of ``precision`` (module docstring) together, restored after."""
+    with tf32_flags(precision), precision_autocast(precision, device_type):
+        yield
 
 
 class _PolicyForward(nn.Module):
@@ -163,8 +180,7 @@ def optimize(model: nn.Module, example_inputs: Sequence[torch.Tensor], *, precis
     ``model`` (module docstring). ``train``: capture forward and backward, for training with the user's own loss and
     optimizer (``model`` is put in train mode); ``False``: inference graphs (eval mode). Falls back to eager, with a
     warning saying why, where graphs cannot serve."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    check_precision(precision)
     example = tuple(example_inputs) if isinstance(example_inputs, (tuple, list)) else (example_inputs,)
     patch(model, backend=backend)
     return OptimizedModel(model, example, precision, bool(train), warmup)
