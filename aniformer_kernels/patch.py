@@ -263,7 +263,7 @@ def patch(model: nn.Module, *, backend: Optional[str] = None, channels_last: Opt
     for path, cls, label, reason in report["left"]:
         warnings.warn(f"aniformer_kernels.patch: left {path} ({cls}, named like a {label}) as it is: {reason}",
                       stacklevel=2)
-    placed = [(p, m) for p, m in report["convs"]] + [(p, m) for p, _, m in report["blocks"] if m is not None]
+    placed = report["convs"] + [(p, m) for p, _, m in report["blocks"] if m is not None]
     for _, m in placed:
         m.out_layout = "channels_first"          # the original's layout until the first forward plans
     planner = getattr(model, "_aniformer_layout_planner", None)
