@@ -352,9 +352,8 @@ class OpWorkload:
             out.append(Impl("compile", "comparator", self._compile_build()))
         out += [self._lib_impl(b) for b in LIB_BACKENDS]
         out.append(self._graph_impl())
-        # The model's layout: its activations are channels-last on CUDA, and some of the library's paths run only
-        # there (the attention's in-place reads and its Gluon PV step, SPAdaIN's channels-last tiles); channels-first
-        # attention inputs are copied into zero-padded channels-first buffers and take the Triton PV kernel.
+        # The model's layout: its activations are channels-last on CUDA, where the attention reads q, k, v in place
+        # and SPAdaIN runs its channels-last tiles; channels-first attention inputs pay a channels-last copy.
         out += [self._lib_impl("auto", channels_last=True), self._graph_impl(channels_last=True)]
         return out
 

@@ -6,7 +6,8 @@
 #   bash bench/device_run.sh tests    # every `-m gpu` test under tests/ ($TESTS narrows the paths, $K adds -k),
 #                                     #   node ids dealt round-robin to $SHARDS processes (default 5) at once
 #   bash bench/device_run.sh bench    # the headline: `python -m bench` model (bf16, every comparator) and train
-#                                     #   (plain, compile, ours eager and graphed) at V = 6,890, B = 2, TF32
+#                                     #   (plain, compile, ours eager and graphed, optimize() of the public
+#                                     #   structure) at V = 6,890, B = 2, TF32
 #                                     #   inference, merged into summary.md; then the attention suite at 6,890
 #   bash bench/device_run.sh profile  # bench/profile_model.py at V = 6,890, B = 2, bf16: device time per category,
 #                                     #   then the host's Python profile of the same eager calls
@@ -99,8 +100,8 @@ case "$phase" in
   bench)
     backends
     step 200 bench-model-bf16 python -m bench model $HEADLINE --dtype bf16 --out "$R/bench-model-bf16"
-    step 150 bench-train-bf16 python -m bench train $HEADLINE --dtype bf16 --only plain,compile,lib-auto,lib-auto-graph \
-      --out "$R/bench-train-bf16"
+    step 180 bench-train-bf16 python -m bench train $HEADLINE --dtype bf16 \
+      --only plain,compile,lib-auto,lib-auto-graph,lib-patch-graph --out "$R/bench-train-bf16"
     step 100 bench-model-tf32 python -m bench model $HEADLINE --dtype tf32 --only plain,lib-auto,lib-auto-graph \
       --out "$R/bench-model-tf32"
     step 30 merge python -m bench.merge "$R/table" "$R/bench-model-bf16" "$R/bench-train-bf16" "$R/bench-model-tf32"

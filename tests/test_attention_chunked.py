@@ -253,27 +253,31 @@ def test_pv_gluon_rejects_what_it_cannot_run():
     cq, ck, cv = _channels_last(q, k, v, grad, "transposed")[:3]
     with pytest.raises(ValueError, match="pv must be"):
         _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="cublas")
-    for kw, args in ((dict(fused=True), (q, k, v)), (dict(fused=False), (cq, ck, cv)),
-                     (dict(fused=True, out_dtype=torch.float64), (cq, ck, cv))):
+    for kw, args in ((dict(fused=False), (cq, ck, cv)), (dict(fused=True, out_dtype=torch.float64), (cq, ck, cv))):
         with pytest.raises(ValueError, match="pv='gluon' needs"):
             _chunked.chunked_forward(*args, 1.0, pv="gluon", **kw)
-    # the channels-last fused request itself: on this CPU tensor, no Hopper (or no Gluon)
-    with pytest.raises(ValueError, match="pv='gluon': (it needs a Hopper|triton .* has no Gluon)"):
-        _chunked.chunked_forward(cq, ck, cv, 1.0, fused=True, pv="gluon")
+    # the fused request itself, in either layout: on these CPU tensors, no Hopper (or no Gluon)
+    for args in ((cq, ck, cv), (q, k, v)):
+        with pytest.raises(ValueError, match="pv='gluon': (it needs a Hopper|triton .* has no Gluon)"):
+            _chunked.chunked_forward(*args, 1.0, fused=True, pv="gluon")
 
 
 def test_default_pv_is_gluon_where_it_can_run(monkeypatch):
-    """The forward runs the Gluon PV step where heuristics.gluon_pv_supported and the fused channels-last path allow it,
-    else the PV kernel, silently (no Hopper here, channels-first inputs, a float32 output)."""
+    """The forward runs the Gluon PV step where heuristics.gluon_pv_supported and the fused path allow it (on
+    channels-first inputs too: the fused path reads channels-last copies of them), else the PV kernel, silently
+    (no Hopper here, the GEMM path, a float32 output)."""
     q, k, v, _ = _inputs(2, 16, 16, 37)
     cq, ck, cv = _channels_last(q, k, v, q, "transposed")[:3]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert heuristics.default_pv(cq, cv, True, True, cq.dtype) == "kernel"        # CPU tensors: not Hopper
-        monkeypatch.setattr(heuristics, "gluon_pv_supported", lambda q, v, p=None: (True, ""))
+        seen = []
+        monkeypatch.setattr(heuristics, "gluon_pv_supported",
+                            lambda q, v, in_place=True: seen.append(in_place) or (True, ""))
         assert heuristics.default_pv(cq, cv, True, True, cq.dtype) == "gluon"
         assert heuristics.default_pv(cq, cv, False, True, cq.dtype) == "kernel"       # the GEMM path
-        assert heuristics.default_pv(q, v, True, False, q.dtype) == "kernel"          # channels-first
+        assert heuristics.default_pv(q, v, True, False, q.dtype) == "gluon"           # channels-first: copies
+        assert seen == [True, False]                       # a copy is TMA-ready by construction, v in place is not
         assert heuristics.default_pv(cq, cv, True, True, torch.float64) == "kernel"   # another output dtype
 
 
@@ -499,48 +503,67 @@ def test_key_chunked_backward_is_the_fused_channels_last_path(grad_layout, monke
         _close(a, b, 1e-4)
 
 
+def _count_copies(monkeypatch):
+    """Counts of the launchers' operand copies, by kind: "padded" (the GEMM path's zero-padded channels-first
+    copies) and "channels_last" (the fused path's copies, and a channels-last copy of dO)."""
+    calls = {"padded": 0, "channels_last": 0}
+    padded, cl_copy = _chunked._padded, _chunked._channels_last_copy
+
+    def count(kind, fn):
+        return lambda *a: calls.__setitem__(kind, calls[kind] + 1) or fn(*a)
+    monkeypatch.setattr(_chunked, "_padded", count("padded", padded))
+    monkeypatch.setattr(_chunked, "_channels_last_copy", count("channels_last", cl_copy))
+    return calls
+
+
 @pytest.mark.parametrize("fused", [False, True])
-def test_channels_first_layout_unchanged(fused, monkeypatch):
-    """Channels-first inputs keep the padded path (V % 64 != 0: the copies are made) and contiguous outputs."""
-    calls = []
-    padded = _chunked._padded
-    monkeypatch.setattr(_chunked, "_padded", lambda x, Vp: calls.append(x.shape) or padded(x, Vp))
+def test_channels_first_inputs_are_copied(fused, monkeypatch):
+    """Channels-first inputs at V % 64 != 0: the GEMM path makes its zero-padded copies and returns contiguous
+    outputs; the fused path reads channels-last copies and returns channels-last outputs. One copy per operand and
+    batch element (chunk=64: groups of one element): q, k, v forward; q, k, v and dO backward."""
+    calls = _count_copies(monkeypatch)
     q, k, v, grad = _inputs(2, 16, 32, 37)
     got = _run(q, k, v, grad, 1.0, fused=fused, chunk=64)
-    assert len(calls) == 2 * (3 + 4)                        # per batch element (one per group): q, k, v; + dO
+    kind, other = ("channels_last", "padded") if fused else ("padded", "channels_last")
+    assert calls[kind] == 2 * (3 + 4) and calls[other] == 0, calls
     for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 1.0)):
-        assert a.is_contiguous(), name
+        if name != "lse":
+            assert _chunked.channels_last(a) if fused else a.is_contiguous(), name
         _close(a, b, 1e-4)
 
 
 @pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("mixed", ["k", "grad", "misaligned-rows"])
 def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
-    """Not all operands channels-last: the padded channels-first path (today's), matching the reference. "k": k
-    channels-first, q, v, dO channels-last (forward and backward copy); "grad": only dO channels-first (both run in
-    place: the backward copies dO channels-last, no padded copy, outputs channels-last); "misaligned-rows": q and v
-    split from a (B, V, C + Cv + 4) buffer (row stride not a multiple of 8)."""
-    calls = []
-    padded = _chunked._padded
-    monkeypatch.setattr(_chunked, "_padded", lambda x, Vp: calls.append(x.shape) or padded(x, Vp))
+    """Not all operands channels-last: copies, matching the reference. "k": k channels-first, q, v, dO
+    channels-last; "grad": only dO channels-first (q, k, v are read in place: the backward copies dO channels-last,
+    outputs channels-last); "misaligned-rows": q and v split from a (B, V, C + Cv + 4) buffer (row stride not a
+    multiple of 8). Per batch element (chunk=64: groups of one element), (forward, backward) copies: the GEMM path
+    pads q, k, v and dO; the fused path copies q, k, v channels-last and reads a channels-last dO in place."""
+    calls = _count_copies(monkeypatch)
     B, C, Cv, V = 2, 16, 32, 37
     q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0)
     ql, kl, vl, gl = _channels_last(q, k, v, grad, "transposed")
-    bwd_copies = 4
     if mixed == "k":
-        args, fwd_copies = (ql, k, vl, gl), 3
+        args = (ql, k, vl, gl)
     elif mixed == "grad":
-        args, fwd_copies, bwd_copies = (ql, kl, vl, grad), 0, 0
+        args = (ql, kl, vl, grad)
     else:
         buf = _to_channels_last(torch.cat([q, v, torch.zeros(B, 4, V, device=DEV)], dim=1))
-        args, fwd_copies = (buf[:, :C], kl, buf[:, C:C + Cv], gl), 3
+        args = (buf[:, :C], kl, buf[:, C:C + Cv], gl)
         assert not _chunked.channels_last(args[0]) and args[0].stride(2) == C + Cv + 4
+    if mixed == "grad":
+        want = {"padded": (0, 0), "channels_last": (0, 1)}
+    elif fused:
+        want = {"padded": (0, 0), "channels_last": (3, 3)}
+    else:
+        want = {"padded": (3, 4), "channels_last": (0, 0)}
     with _poisoned():
         out, lse = _chunked.chunked_forward(*args[:3], 0.7, fused=fused, chunk=64)
-        assert len(calls) == B * fwd_copies                  # chunk=64: groups of one element
+        assert calls == {kind: B * f for kind, (f, _) in want.items()}, calls
         grads = _chunked.chunked_backward(args[3], *args[:3], out, lse, 0.7, fused=fused, chunk=64)
-        assert len(calls) == B * (fwd_copies + bwd_copies)
-    if mixed == "grad":
+        assert calls == {kind: B * (f + b) for kind, (f, b) in want.items()}, calls
+    if mixed == "grad" or fused:
         for name, t in zip(NAMES[2:], grads):
             _assert_channels_last(t, name)
     for name, a, b in zip(NAMES, (out, lse) + tuple(grads), _ref64(q, k, v, grad, 0.7)):

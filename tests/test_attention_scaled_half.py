@@ -137,8 +137,8 @@ def test_scales_fit_float16():
 def test_half_is_the_scaled_product_rounded_once(layout):
     """_half's Triton pass: float16(x * s) exactly (the float32 product of a power of two is exact, so one rounding
     to float16, as from float64), every element written (tails of the 64 x 64 tiles at C = 48, V = 70), inf and
-    NaN carried through, the layout kept (channels-last in, channels-last out; a channel slice of a wider buffer
-    too)."""
+    NaN carried through, the output channels-last whatever the input's layout (the fused kernels read it in
+    place; a channel slice of a wider buffer, channels-first x too)."""
     g = torch.Generator().manual_seed(3)
     base = torch.randn(2, 70, 96, generator=g) * torch.logspace(-6, 6, 96)   # magnitudes over 12 decades
     base[0, 5, 50], base[1, 69, 95] = float("inf"), float("nan")
@@ -147,7 +147,7 @@ def test_half_is_the_scaled_product_rounded_once(layout):
     s = torch.tensor(2.0 ** -3)
     y = _scaled_half._half(x, s)
     assert y.dtype == torch.float16 and y.shape == x.shape
-    assert _chunked.channels_last(y) == (layout != "channels-first")
+    assert _chunked.channels_last(y)
     torch.testing.assert_close(y, (x.double() * 2.0 ** -3).to(torch.float16), rtol=0, atol=0, equal_nan=True)
 
 

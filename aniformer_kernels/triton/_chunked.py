@@ -41,7 +41,7 @@ of two.
 Layouts and padding: cuBLAS leaves its fast path when a leading dimension is not a multiple of 8 elements (measured
 on the H100: the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 6912). Our own buffers (P, dS, the
 score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V rounded up to a multiple of 64
-(columns V..Vp hold P = dS = 0, or are never written nor read). For the operands there are two paths:
+(columns V..Vp hold P = dS = 0, or are never written nor read). For the operands:
 
 * channels-last (all of q, k, v, :func:`channels_last`: logical (B, C, V) views of (B, V, C') memory with a row
   stride that is a multiple of 8): read in place at any V, no copy (dO in the backward too; a dO in another layout
@@ -51,17 +51,21 @@ score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V
   key dimension is V (views ``P[:, :, :V]``). out, dq, dk, dv are allocated channels-last (contiguous (B, V, C)
   memory, returned as the (B, C, V) transpose) and written in place (the GEMMs are computed transposed, e.g.
   out^T = P v^T, straight into the rows of out).
-* otherwise (channels-first, or mixed layouts): when ``V % 64 != 0`` or V is not the dense innermost axis each
-  group's q, k, v (and dO) are copied, zero-padded, into channels-first (g, C, Vp) buffers; padded keys are masked
-  to -inf in the softmax (their probability is exactly 0) and padded query rows are computed and dropped. Every GEMM
-  has aligned leading dimensions; chunk outputs are (C, n) blocks with n % 64 == 0, copied into the contiguous
-  (B, C, V) results (dq, dk, dv ``empty_like`` the inputs). Inputs of any strides are accepted (they are read by the
-  padding copy, or used in place when V % 64 == 0 and V is the dense innermost axis).
+* otherwise (channels-first, or mixed layouts), on the fused path: each group's q, k, v (and dO) are copied
+  channels-last (one copy kernel each, any strides) and the group then runs as above. Channels-first operand tiles
+  cost the fused kernels their TMA and Gluon paths: on the H100 at C = 1,024, V = 6,890 a channels-first forward ran
+  at 325 TFLOP/s in place against 475 channels-last, while the copy moves 2 * (2C + Cv) * V bytes per element.
+* otherwise, on the GEMM path: when ``V % 64 != 0`` or V is not the dense innermost axis each group's q, k, v (and
+  dO) are copied, zero-padded, into channels-first (g, C, Vp) buffers; padded keys are masked to -inf in the
+  softmax (their probability is exactly 0) and padded query rows are computed and dropped. Every GEMM has aligned
+  leading dimensions; chunk outputs are (C, n) blocks with n % 64 == 0, copied into the contiguous (B, C, V)
+  results (dq, dk, dv ``empty_like`` the inputs). Inputs of any strides are accepted (they are read by the padding
+  copy, or used in place when V % 64 == 0 and V is the dense innermost axis).
 
 Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests): the chunk buffers (P and S or the
 tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chunk's output or dq rows) take at most
 ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
-padded copies (channels-first only, when V % 64 != 0) and, in the backward with several chunks, the float32 dk/dv
+operand copies (inputs that are not all channels-last; on the GEMM path only when V % 64 != 0) and, in the backward with several chunks, the float32 dk/dv
 accumulators; and in the fused forward, when a chunk has too few output blocks to fill the GPU (:func:`pv_split`,
 V = 27,554), at most ``PV_SPLIT_BYTES`` = 32 MiB of float32 partial outputs of the PV kernel's key-range splits.
 At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 242 MiB (forward) and 493 MiB (backward) beyond
@@ -191,10 +195,10 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     multiple of 128, channels-last inputs and out in q's dtype; a request that cannot be met raises ValueError).
     ``None``: :func:`default_pv` (Gluon where it can run, else the kernel).
 
-    Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V) and ``out`` is
-    channels-last too (a contiguous (B, V, Cv) tensor returned as its (B, Cv, V) transpose), written in place;
-    otherwise (channels-first or mixed) the inputs go through the zero-padded channels-first copies and ``out`` is a
-    contiguous (B, Cv, V) tensor."""
+    Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V); otherwise
+    (channels-first or mixed) the fused path reads channels-last copies of each batch group, and the GEMM path the
+    zero-padded channels-first copies. ``out`` is channels-last (a contiguous (B, V, Cv) tensor returned as its
+    (B, Cv, V) transpose) on the fused path and for channels-last inputs, else a contiguous (B, Cv, V) tensor."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = round_up(V, PAD)
@@ -209,7 +213,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     why = pv_unmet(pv, q, v, fused, cl, od)
     if why is not None:
         raise ValueError(why)
-    if cl:
+    if cl or fused:
         out = _empty_channels_last(B, Cv, V, q, od)      # (B, Cv, V), strides (V*Cv, 1, Cv)
     else:
         out = torch.empty((B, Cv, V), dtype=od, device=q.device)
@@ -248,15 +252,24 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     return out, lse
 
 
-def _operand_groups(q, k, v, g: int, Vp: int, cl: bool):
-    """Per group of ``g`` batch elements ``(b0, b1, qg, kg, vg)``: channels-last, (b1 - b0, C, V) views with strides
-    (s_b, 1, s_v); otherwise (b1 - b0, C, Vp) zero-padded channels-first copies, strides (C*Vp, Vp, 1) (or the
-    inputs themselves when aligned and dense). A group's copies die when the caller moves on to the next."""
+def _channels_last_copy(x: torch.Tensor) -> torch.Tensor:
+    """x (g, C, V) copied into channels-last memory: a contiguous (g, V, C) tensor returned as its transpose."""
+    return _empty_channels_last(*x.shape, x).copy_(x)
+
+
+def _operand_groups(q, k, v, g: int, Vp: int, cl: bool, fused: bool = False):
+    """Per group of ``g`` batch elements ``(b0, b1, qg, kg, vg)``: channels-last inputs as (b1 - b0, C, V) views
+    with strides (s_b, 1, s_v); otherwise copies: for the ``fused`` kernels channels-last ones (their operand tiles
+    are then rows of channels, the layout their TMA and Gluon paths read), for the GEMM path (b1 - b0, C, Vp)
+    zero-padded channels-first ones, strides (C*Vp, Vp, 1) (or the inputs themselves when aligned and dense). A
+    group's copies die when the caller moves on to the next."""
     B = q.shape[0]
     for b0 in range(0, B, g):
         b1 = min(B, b0 + g)
         if cl:
             yield b0, b1, q[b0:b1], k[b0:b1], v[b0:b1]
+        elif fused:
+            yield b0, b1, _channels_last_copy(q[b0:b1]), _channels_last_copy(k[b0:b1]), _channels_last_copy(v[b0:b1])
         else:
             yield b0, b1, _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
 
@@ -268,12 +281,11 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     :func:`_pv_fwd` (with :func:`_pv_reduce` when the key range is split) writes out and lse, or with
     ``pv="gluon"`` :mod:`._pv_gluon`'s kernel (see
     :func:`chunked_forward`). Channels-last inputs are read in place as one group of the whole batch; otherwise
-    each group's zero-padded channels-first copies."""
+    each group's channels-last copies. ``out`` is channels-last."""
     B, C, V = q.shape
     Cv = v.shape[1]
     Vp = round_up(V, PAD)
     R = round_up(V, ROW_BLOCK.value)
-    Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
     g, n = forward_rows(B, C, Cv, V, q.dtype, chunk, cl)
     nt = stat_tiles(Vp)
     sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
@@ -285,16 +297,16 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     l_buf = torch.empty_like(m_buf)
     bucket, prec = min(next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
     part = None   # the PV split partials (float32), allocated when a chunk splits
-    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
+    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl, fused=True):
         gb = b1 - b0
         ob, lb = out[b0:b1], lse[b0:b1]
         tma = use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
         for f0, rows in forward_chunks(gb * R, n, Cv, sms_plan):
             p, mt, lt = p_buf[:rows], m_buf[:rows], l_buf[:rows]
             _scores_fwd[_grid_2d(rows, nt, 1, "BLOCK_M", "KEY_TILES")](
-                qg, kg, p, mt, lt, V, Vp, Vk, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
-                float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, CL=cl, TMA_OK=tma)
-            if pv == "gluon":    # channels-last, Hopper, TMA-ready (checked by the caller)
+                qg, kg, p, mt, lt, V, Vp, rows, f0, R, *qg.stride(), *kg.stride(), p.stride(0), mt.stride(0),
+                float(scale), C=C, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, TMA_OK=tma)
+            if pv == "gluon":    # Hopper, TMA-ready (checked by the caller)
                 config, sp = gluon_pv_plan(rows, Cv, sms)
                 sp = split or sp
             else:
@@ -308,9 +320,8 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
                 _pv_gluon.pv_gluon(vg, p, mt, lt, ob, lb, dst, V, f0, R, config, sp)
             else:
                 _pv_fwd[_grid_2d(Cv, rows, sp, "BLOCK_CV", "BLOCK_M")](
-                    vg, p, mt, lt, ob, lb, dst, V, Vp, Vk, rows, f0, R, *vg.stride(), p.stride(0), mt.stride(0),
-                    *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, SPLIT=sp, CL=cl,
-                    TMA_OK=tma)
+                    vg, p, mt, lt, ob, lb, dst, V, Vp, rows, f0, R, *vg.stride(), p.stride(0), mt.stride(0),
+                    *ob.stride(), nt, CV=Cv, VP_BUCKET=bucket, PREC=prec, TILE=STAT_TILE, SPLIT=sp, TMA_OK=tma)
             if sp > 1:
                 pv_reduce(part, ob, rows, f0, R, V, sp)
         del qg, kg, vg
@@ -338,9 +349,10 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     accumulate in float32 inside the GEMMs.
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (grad_out too, or a channels-last
-    copy of it per group when it is not) and dq, dk, dv are channels-last (contiguous (B, V, C) memory, returned as
-    (B, C, V) transposes), written in place; otherwise they are copied (zero-padded, channels-first) as in the
-    forward and dq, dk, dv are ``empty_like`` the inputs. ``out``
+    copy of it per group when it is not); otherwise they are copied as in the forward (the fused path: channels-last
+    copies per group, or per batch element when it needs several chunks; the GEMM path: zero-padded channels-first
+    ones). dq, dk, dv are channels-last (contiguous (B, V, C) memory, returned as (B, C, V) transposes), written in
+    place, on the fused path and for channels-last inputs, else ``empty_like`` the inputs. ``out``
     is only read by the delta reduction, in any layout; ``delta`` (B, V) float32, when given, is that reduction's
     result (``sum_c dO[c, i] out[c, i]`` in the units of ``grad_out`` and ``v``) and ``out`` is not read."""
     B, C, V = q.shape
@@ -355,11 +367,11 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     # group rather than sending everything down the padded path: the chunks then have the forward's shapes (the
     # float32 recompute rule of plan()), and one (g, Cv, V) copy replaces four padded ones.
     cl = all(channels_last(t) for t in (q, k, v))
-    Vk = V if cl else Vp                                 # keys present in memory: V in place, Vp in the copies
+    rows_cl = cl or fused                                # the operands read are channels-last: in place or copies
     if delta is None:
         delta = delta_rows(grad_out, out)
     gd = grad_dtype or q.dtype
-    if cl:    # (B, C, V) with strides (V*C, 1, C)
+    if rows_cl:    # (B, C, V) with strides (V*C, 1, C)
         dq, dk, dv = (_empty_channels_last(B, t.shape[1], V, t, gd) for t in (q, k, v))
     else:
         dq, dk, dv = (torch.empty_like(t, dtype=gd) for t in (q, k, v))
@@ -367,17 +379,17 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     rows_t, block = softmax_bwd_tiles(Vp)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=dev)        # P and dS of one chunk, reused
     ds_buf = torch.empty_like(p_buf)
-    if fused and cl and not single:
+    if fused and not single:
         return _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_buf, n, scale)
     if not single:    # float32 dk, dv accumulators: (g, C, Vp) channels-first, or (g, V, C) channels-last
-        dk_acc = torch.empty((g, V, C) if cl else (g, C, Vp), dtype=acc, device=dev)
-        dv_acc = torch.empty((g, V, Cv) if cl else (g, Cv, Vp), dtype=acc, device=dev)
-    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
+        dk_acc = torch.empty((g, V, C) if rows_cl else (g, C, Vp), dtype=acc, device=dev)
+        dv_acc = torch.empty((g, V, Cv) if rows_cl else (g, Cv, Vp), dtype=acc, device=dev)
+    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl, fused):
         gb = b1 - b0
-        if cl:    # dO read in place too, or copied channels-last
+        if rows_cl:    # dO read in place too, or copied channels-last
             dog = grad_out[b0:b1]
             if not channels_last(dog):
-                dog = _empty_channels_last(gb, Cv, V, dog).copy_(dog)
+                dog = _channels_last_copy(dog)
         else:     # (gb, Cv, Vp) zero-padded copy, V dense
             dog = _padded(grad_out[b0:b1], Vp)
         tma = fused and use_tma(qg, kg, dog, vg, p_buf, ds_buf)   # read and written by every chunk's _scores_bwd
@@ -386,17 +398,17 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             dv_acc[:gb].zero_()
         for i0 in range(0, V, n):
             valid = min(n, V - i0)
-            rows = valid if cl else min(n, Vp - i0)
+            rows = valid if rows_cl else min(n, Vp - i0)
             q_c, do_c = qg[:, :, i0:i0 + rows], dog[:, :, i0:i0 + rows]      # (gb, C, rows), (gb, Cv, rows)
             p, ds = p_buf[:gb, :rows], ds_buf[:gb, :rows]                     # (gb, rows, Vp)
             if fused:
                 _scores_bwd[_grid_2d(rows, Vp, gb, "BLOCK_M", "BLOCK_N")](
-                    qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, Vk, V, rows, valid, i0,
+                    qg, kg, dog, vg, p, ds, lse[b0:], delta[b0:], V, Vp, V, rows, valid, i0,
                     *qg.stride(), *kg.stride(), *dog.stride(), *vg.stride(), p.stride(0), p.stride(1), float(scale),
                     C=C, CV=Cv, VP_BUCKET=min(next_power_of_2(Vp), 8192), PREC=_flash.precision(q.dtype),
-                    CL=cl, TMA_OK=tma)
+                    TMA_OK=tma)
             else:
-                if cl:    # (gb, rows, Vp) buffers, columns V..Vp never written or read
+                if rows_cl:    # (gb, rows, Vp) buffers, columns V..Vp never written or read
                     s = torch.empty((gb, rows, Vp), dtype=sd, device=dev)
                     _bmm_into(q_c.transpose(1, 2), kg, s[:, :, :V])
                     dp = torch.empty_like(s)
@@ -408,7 +420,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
                     s, dp, p, ds, lse[b0:], delta[b0:], V, Vp, gb * rows, rows, valid, i0, s.stride(0), s.stride(1),
                     p.stride(0), p.stride(1), float(scale), ROWS=rows_t, BLOCK=block, num_warps=4)
                 del s, dp
-            if cl:
+            if rows_cl:
                 # Transposed products, so that each lands in (B, V, C) memory: the key dimension is V (P and dS
                 # columns :V, leading dimension Vp), the others are channels-last views.
                 pt, dst = p[:, :, :V].transpose(1, 2), ds[:, :, :V].transpose(1, 2)   # (gb, V, rows)
@@ -431,7 +443,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
             dq[b0:b1, :, i0:i0 + valid] = dq_c[:, :, :valid]
             del dq_c
         if not single:
-            if cl:
+            if rows_cl:
                 _rows(dk, b0, b1, 0, V).copy_(dk_acc[:gb])
                 _rows(dv, b0, b1, 0, V).copy_(dv_acc[:gb])
             else:
@@ -454,7 +466,8 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     accumulator is read and written per chunk instead of two, and two of the three GEMMs per chunk write the
     input dtype (cuBLAS's sm90 kernels; its float32-output ones are sm80's: 293 TFLOP/s at 6,890 on the H100).
     Same FLOPs; same roundings (every product accumulates in float32 and is rounded to the dtype once). One
-    batch element per group (``heuristics.plan`` gives g = 1 whenever several chunks are needed).
+    batch element per group (``heuristics.plan`` gives g = 1 whenever several chunks are needed); operands that
+    are not channels-last are copied channels-last one element at a time.
 
     The short chunk (V not a multiple of n) comes first, and its dv and dk GEMMs run over its keys rounded up to
     ``PAD`` rows: the extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
@@ -466,9 +479,8 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     dq_acc = torch.empty((1, V, C), dtype=acc_dtype(q.dtype), device=q.device)
     prec = _flash.precision(q.dtype)
     for b in range(B):
-        qg, kg, vg, dog = q[b:b + 1], k[b:b + 1], v[b:b + 1], grad_out[b:b + 1]
-        if not channels_last(dog):
-            dog = _empty_channels_last(1, Cv, V, dog).copy_(dog)
+        qg, kg, vg, dog = (t[b:b + 1] if channels_last(t) else _channels_last_copy(t[b:b + 1])
+                           for t in (q, k, v, grad_out))
         dq_acc.zero_()
         # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already;
         # the P and dS views start at their buffers with rows of n_p (a multiple of PAD) elements.
@@ -483,9 +495,9 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             ds = ds_buf.view(-1)[:V * n_p].view(1, V, n_p)
             kc, vc = kg[:, :, j0:], vg[:, :, j0:]     # keys from j0 on, in place; loads masked to the chunk's nk
             _scores_bwd[_grid_2d(V, n_p, 1, "BLOCK_M", "BLOCK_N")](
-                qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, nk, V, V, 0,
+                qg, kc, dog, vc, p, ds, lse[b:], delta[b:], V, n_p, nk, V, V, 0,
                 *qg.stride(), *kc.stride(), *dog.stride(), *vc.stride(), p.stride(0), p.stride(1), float(scale),
-                C=C, CV=Cv, VP_BUCKET=min(next_power_of_2(n_p), 8192), PREC=prec, CL=True, TMA_OK=tma)
+                C=C, CV=Cv, VP_BUCKET=min(next_power_of_2(n_p), 8192), PREC=prec, TMA_OK=tma)
             pm, dsm = p[:, :, :m].transpose(1, 2), ds[:, :, :m].transpose(1, 2)     # (1, m, V)
             _bmm_into(pm, dog.transpose(1, 2), _rows(dv, b, b + 1, j0, m))          # dv^T = P^T dO^T
             _bmm_into(dsm, qg.transpose(1, 2), _rows(dk, b, b + 1, j0, m))          # dk^T = dS^T q^T

@@ -47,10 +47,10 @@ def _softmax_bwd(S, DP, P, DS, LSE, DELTA, V, Vp, n_rows, rows, rows_valid, i0, 
 
 @triton.autotune(configs=SCORES_BWD_CONFIGS, key=["C", "CV", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **PRUNE_BY_DTYPE)
 @triton.jit
-def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid, i0,
+def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vl, rows, rows_valid, i0,
                 sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sdo_b, sdo_c, sdo_v, sv_b, sv_c, sv_v, sp_b, sp_r, scale,
                 C: tl.constexpr, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-                CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
+                TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
                 BLOCK_C: tl.constexpr, TMA: tl.constexpr):
     """The backward's score tiles of one chunk, fused: for query rows i0 + i (i < rows) and keys j < Vp of batch
     element b (grid (cdiv(rows, BLOCK_M), cdiv(Vp, BLOCK_N), g)),
@@ -60,16 +60,15 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
                                                                       (V, or the keys of a key chunk) or the query
                                                                       row is padding (i >= rows_valid).
 
-    Shapes and strides: Q, K (g, C, Vk) with strides (s*_b, s*_c, s*_v); DO, VV (g, CV, Vk) likewise; Vk keys in
-    memory as in :func:`_scores_fwd` (Vp in the padded channels-first copies, V dense: s*_v = 1; V in place for
-    channels-last inputs: s*_c = 1, rows = the chunk's valid rows); key loads masked by j < Vk, query loads by
-    i < rows. P, DS (g, rows, Vp) with row stride sp_r, all Vp columns written; LSE, DELTA (g, V) float32 at the
+    Shapes and strides: Q, K (g, C, Vl) with strides (s*_b, s*_c, s*_v); DO, VV (g, CV, Vl) likewise,
+    channels-last as in :func:`_scores_fwd` (s*_c = 1; rows = the chunk's valid rows); key loads masked by
+    j < Vl, query loads by i < rows. P, DS (g, rows, Vp) with row stride sp_r, all Vp columns written; LSE, DELTA (g, V) float32 at the
     group's first element. :func:`_key_chunked_backward` passes K and VV from a key chunk's first key, all V
-    query rows (i0 = 0) and Vp, Vk, Vl of the chunk. Against the GEMM path this skips writing and re-reading S and
+    query rows (i0 = 0) and Vp, Vl of the chunk. Against the GEMM path this skips writing and re-reading S and
     dP in float32 (16 of its 26 bytes per score), and the smaller chunk buffers let a chunk hold over twice the
     rows (1,728 against 768 at C = 1024, V = 6,890, bf16), so the float32 accumulators are read and written fewer
     times. TMA (only where the launcher found TMA_OK): the four operand tiles through tensor descriptors, as in
-    :func:`_scores_fwd` (CL likewise), and the P and dS tiles stored through two (clipped at rows and Vp).
+    :func:`_scores_fwd`, and the P and dS tiles stored through two (clipped at rows and Vp).
 
     Order: S first, then P is formed and stored, then the dP tile is accumulated, so that the P stores drain while
     the dP loop runs; P stays float32 in registers for dS."""
@@ -78,12 +77,12 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
     offs_i = m0 + tl.arange(0, BLOCK_M)
     offs_j = j0 + tl.arange(0, BLOCK_N)
     m_i, m_j = offs_i < rows, offs_j < Vp
-    m_k = offs_j < Vk                                 # keys present in memory (Vp: padded copy; V: in place)
+    m_k = offs_j < Vl                                 # keys present in memory
     zero = tl.zeros((BLOCK_M, BLOCK_N), tl.float32)
     r0 = i0 + m0                                      # its first query row
     if TMA:
-        s = _channel_dot_tma(zero, Q + b * sq_b, sq_c, sq_v, r0, i0 + rows, K + b * sk_b, sk_c, sk_v, j0, Vk, C,
-                             CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
+        s = _channel_dot_tma(zero, Q + b * sq_b, sq_v, r0, i0 + rows, K + b * sk_b, sk_v, j0, Vl, C,
+                             BLOCK_M, BLOCK_N, BLOCK_C, PREC)
     else:
         s = _flash._channel_dot(zero, Q + b * sq_b + i0 * sq_v, sq_c, sq_v, offs_i, m_i, K + b * sk_b, sk_c, sk_v,
                                 offs_j, m_k, C, BLOCK_C, PREC)
@@ -107,8 +106,8 @@ def _scores_bwd(Q, K, DO, VV, P, DS, LSE, DELTA, V, Vp, Vk, Vl, rows, rows_valid
         store = m_i[:, None] & m_j[None, :]
         tl.store(P + po, p.to(P.dtype.element_ty), mask=store)
     if TMA:
-        dp = _channel_dot_tma(zero, DO + b * sdo_b, sdo_c, sdo_v, r0, i0 + rows, VV + b * sv_b, sv_c, sv_v, j0, Vk,
-                              CV, CL, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
+        dp = _channel_dot_tma(zero, DO + b * sdo_b, sdo_v, r0, i0 + rows, VV + b * sv_b, sv_v, j0, Vl,
+                              CV, BLOCK_M, BLOCK_N, BLOCK_C, PREC)
     else:
         dp = _flash._channel_dot(zero, DO + b * sdo_b + i0 * sdo_v, sdo_c, sdo_v, offs_i, m_i, VV + b * sv_b, sv_c,
                                  sv_v, offs_j, m_k, CV, BLOCK_C, PREC)

@@ -70,23 +70,14 @@ def _softmax_fwd(S, P, LSE, V, Vp, n_rows, rows, rows_valid, i0, stride_sb, stri
 
 
 @triton.jit
-def _channel_dot_tma(acc, X, sx_c, sx_v, x0, Vx, Y, sy_c, sy_v, y0, Vy, C: tl.constexpr, CL: tl.constexpr,
-                     BLOCK_X: tl.constexpr, BLOCK_Y: tl.constexpr, BLOCK_C: tl.constexpr, PREC: tl.constexpr):
+def _channel_dot_tma(acc, X, sx_v, x0, Vx, Y, sy_v, y0, Vy, C: tl.constexpr, BLOCK_X: tl.constexpr,
+                     BLOCK_Y: tl.constexpr, BLOCK_C: tl.constexpr, PREC: tl.constexpr):
     """acc[a, b] += sum_c x[c, x0 + a] * y[c, y0 + b] over C channels BLOCK_C at a time, x (C, Vx) and y (C, Vy)
-    with strides (s*_c, s*_v) read through tensor descriptors (zero past Vx, Vy): rows of channels when CL
-    (s*_c = 1), else channel rows of vertices (s*_v = 1); the MMA takes the transposed tiles from shared memory
-    either way."""
-    if CL:
-        xd = tl.make_tensor_descriptor(X, shape=[Vx, C], strides=[sx_v, 1], block_shape=[BLOCK_X, BLOCK_C])
-        yd = tl.make_tensor_descriptor(Y, shape=[Vy, C], strides=[sy_v, 1], block_shape=[BLOCK_Y, BLOCK_C])
-    else:
-        xd = tl.make_tensor_descriptor(X, shape=[C, Vx], strides=[sx_c, 1], block_shape=[BLOCK_C, BLOCK_X])
-        yd = tl.make_tensor_descriptor(Y, shape=[C, Vy], strides=[sy_c, 1], block_shape=[BLOCK_C, BLOCK_Y])
+    channels-last (rows of C channels, row strides s*_v) read through tensor descriptors (zero past Vx, Vy)."""
+    xd = tl.make_tensor_descriptor(X, shape=[Vx, C], strides=[sx_v, 1], block_shape=[BLOCK_X, BLOCK_C])
+    yd = tl.make_tensor_descriptor(Y, shape=[Vy, C], strides=[sy_v, 1], block_shape=[BLOCK_Y, BLOCK_C])
     for c0 in range(0, C, BLOCK_C):
-        if CL:
-            acc = tl.dot(xd.load([x0, c0]), yd.load([y0, c0]).T, acc, input_precision=PREC)
-        else:
-            acc = tl.dot(xd.load([c0, x0]).T, yd.load([c0, y0]), acc, input_precision=PREC)
+        acc = tl.dot(xd.load([x0, c0]), yd.load([y0, c0]).T, acc, input_precision=PREC)
     return acc
 
 
@@ -101,9 +92,9 @@ def _packed_block(f0, r0, R, BLOCK_M: tl.constexpr):
 
 @triton.autotune(configs=SCORES_FWD_CONFIGS, key=["C", "VP_BUCKET", "PREC", "sk_v", "TMA_OK"], **PRUNE_BY_DTYPE)
 @triton.jit
-def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_r, st_r, scale,
+def _scores_fwd(Q, K, P, MT, LT, V, Vp, rows, f0, R, sq_b, sq_c, sq_v, sk_b, sk_c, sk_v, sp_r, st_r, scale,
                 C: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr, TILE: tl.constexpr,
-                CL: tl.constexpr, TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr,
+                TMA_OK: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr,
                 KEY_TILES: tl.constexpr, TMA: tl.constexpr):
     """The forward's score tiles of one chunk, fused. A chunk is ``rows`` consecutive *packed rows* f0 ..
     f0 + rows of its batch group: packed row f is query row i = f % R of batch element b = f // R, where R is V
@@ -117,17 +108,15 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
         m[r, t] = max_j S                  P'[r, keys] = exp(S - m[r, t])  (input dtype; exactly 0 for keys >= V)
         l[r, t] = sum_j exp(S - m[r, t])   (float32, from the unrounded exponentials)
 
-    Shapes and strides: Q (g, C, Vk) with strides (sq_b, sq_c, sq_v), K (g, C, Vk) likewise; Vk is the number of
-    keys in memory: either the zero-padded channels-first copies (Vk = Vp, sq_v = sk_v = 1, which Triton
-    specialises: V dense, wide loads along V) or channels-last inputs in place (Vk = V, sq_c = sk_c = 1, sq_v, sk_v
-    the row strides). Key loads are masked by j < Vk, query loads by i < V (the rows V..R of an element are
-    computed from zeros and never stored by :func:`_pv_fwd`). P (rows, Vp) with row stride sp_r; MT, LT
+    Shapes and strides: Q (g, C, V) with strides (sq_b, sq_c, sq_v), K (g, C, V) likewise, channels-last (sq_c =
+    sk_c = 1, which Triton specialises; sq_v, sk_v the row strides: inputs in place or the drivers' copies). Key
+    loads are masked by j < V, query loads by i < V (the rows V..R of an element are computed from zeros and never
+    stored by :func:`_pv_fwd`). P (rows, Vp) with row stride sp_r; MT, LT
     (rows, cdiv(Vp, TILE)) float32 with row stride st_r: our own buffers, all Vp columns written.
     :func:`_pv_fwd` turns the per-tile statistics into lse and P' into P on the fly, so the scores are never
     stored in float32 and no separate softmax pass reads them. TMA (only where the launcher found TMA_OK, see
-    :func:`use_tma`) loads the q and k tiles through tensor descriptors of the batch element (q's V and k's Vk
-    vertices; rows of channels when CL, the channels-last layout with unit channel strides, else channel rows),
-    whose zero fill replaces the masks, and stores the P' tile through one of P (clipped at rows and Vp): a bulk
+    :func:`use_tma`) loads the q and k tiles through tensor descriptors of the batch element (V rows of C channels
+    each), whose zero fill replaces the masks, and stores the P' tile through one of P (clipped at rows and Vp): a bulk
     copy from shared memory that drains without the threads, where plain stores hold them in the epilogue."""
     KEYS: tl.constexpr = KEY_TILES * TILE
     r0 = tl.program_id(0) * BLOCK_M
@@ -138,11 +127,11 @@ def _scores_fwd(Q, K, P, MT, LT, V, Vp, Vk, rows, f0, R, sq_b, sq_c, sq_v, sk_b,
     offs_j = t0 * TILE + tl.arange(0, KEYS)
     m_r, m_j = offs_r < rows, offs_j < Vp
     if TMA:
-        x = _channel_dot_tma(tl.zeros((BLOCK_M, KEYS), tl.float32), Q + b * sq_b, sq_c, sq_v, i, V,
-                             K + b * sk_b, sk_c, sk_v, t0 * TILE, Vk, C, CL, BLOCK_M, KEYS, BLOCK_C, PREC) * scale
+        x = _channel_dot_tma(tl.zeros((BLOCK_M, KEYS), tl.float32), Q + b * sq_b, sq_v, i, V,
+                             K + b * sk_b, sk_v, t0 * TILE, V, C, BLOCK_M, KEYS, BLOCK_C, PREC) * scale
     else:
         x = _flash._channel_dot(tl.zeros((BLOCK_M, KEYS), tl.float32), Q + b * sq_b, sq_c, sq_v, offs_i,
-                                offs_i < V, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < Vk, C, BLOCK_C, PREC) * scale
+                                offs_i < V, K + b * sk_b, sk_c, sk_v, offs_j, offs_j < V, C, BLOCK_C, PREC) * scale
     x = tl.where((offs_j < V)[None, :], x, float("-inf"))
     # Each key tile's max, broadcast back over its keys with selects on the MMA tile itself (a reshape to
     # (BLOCK_M, KEY_TILES, TILE) would move the float32 tile through shared memory); -inf for a tile without live
@@ -213,9 +202,9 @@ def _tile_alpha(st, t, live, lse):
 @triton.autotune(configs=PV_CONFIGS, key=["CV", "VP_BUCKET", "PREC", "sv_v", "rows", "SPLIT", "TMA_OK"],
                  **PRUNE_BY_DTYPE)
 @triton.jit
-def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, sv_v, sp_r, st_r, so_b, so_c, so_v,
+def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, rows, f0, R, sv_b, sv_c, sv_v, sp_r, st_r, so_b, so_c, so_v,
             n_tiles, CV: tl.constexpr, VP_BUCKET: tl.constexpr, PREC: tl.constexpr,
-            TILE: tl.constexpr, SPLIT: tl.constexpr, CL: tl.constexpr, TMA_OK: tl.constexpr,
+            TILE: tl.constexpr, SPLIT: tl.constexpr, TMA_OK: tl.constexpr,
             BLOCK_M: tl.constexpr, BLOCK_CV: tl.constexpr, BLOCK_K: tl.constexpr, SCALE_P: tl.constexpr,
             P_IN_A: tl.constexpr, TMA: tl.constexpr):
     """out[b, :, i] = sum_t exp(m[r, t] - lse[r]) * v[b, :, tile t] P'[r, tile t]^T for the chunk's packed rows r
@@ -227,10 +216,9 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     SPLIT > 1 (:func:`pv_split`: a chunk with too few row x channel blocks to fill the GPU): program (c, r, s) sums
     the s-th of SPLIT contiguous runs of statistics tiles only and stores its float32 block in PART (SPLIT, rows,
     CV) contiguous, which :func:`_pv_reduce` adds up into out (one rounding to the output dtype, as without the
-    split). The programs of the first channel block (and split) write lse (g, V). VV (g, CV, Vk) with strides
-    (sv_b, sv_c, sv_v), Vk keys in memory (as in :func:`_scores_fwd`: the padded copy, Vk = Vp and sv_v = 1, with
-    zero padded columns; or channels-last in place, Vk = V, loads masked to 0 for keys >= V). P' (rows, Vp) is
-    exactly 0 for keys V..Vp, so those columns add 0 either way.
+    split). The programs of the first channel block (and split) write lse (g, V). VV (g, CV, V) with strides
+    (sv_b, sv_c, sv_v), channels-last as in :func:`_scores_fwd` (sv_c = 1), loads masked to 0 for keys >= V. P'
+    (rows, Vp) is exactly 0 for keys V..Vp, so those columns add 0 either way.
 
     Three ways to run the product (the autotuner picks per shape): P_IN_A computes the transposed block
     out^T = (P' * alpha) v^T with the scaled P tile as the MMA's first operand, which Hopper's wgmma reads from
@@ -240,8 +228,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     the accumulator is (BLOCK_CV, BLOCK_M) = v P'^T, with P' scaled in registers before the MMA (SCALE_P, P as the
     second operand must return to shared memory for wgmma) or the float32 product scaled after it. TMA (with
     P_IN_A; only where the launcher found TMA_OK, see :func:`use_tma`) loads the P' and v tiles through tensor
-    descriptors (the chunk's P' (rows, Vp); v (Vk, CV) of element b when CL, the channels-last layout with unit
-    channel strides, else (CV, Vk)), whose zero fill past rows and Vk replaces the masks."""
+    descriptors (the chunk's P' (rows, Vp); v (V, CV) of element b), whose zero fill past rows and V replaces the
+    masks."""
     r0 = tl.program_id(1) * BLOCK_M
     b, i = _packed_block(f0, r0, R, BLOCK_M)          # the block's batch element and first query row in it
     split = tl.program_id(2)
@@ -260,12 +248,8 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
     offs_k = tl.arange(0, BLOCK_K)
     if TMA:
         pd = tl.make_tensor_descriptor(P, shape=[rows, Vp], strides=[sp_r, 1], block_shape=[BLOCK_M, BLOCK_K])
-        if CL:
-            vd = tl.make_tensor_descriptor(VV + b * sv_b, shape=[Vk, CV], strides=[sv_v, 1],
-                                           block_shape=[BLOCK_K, BLOCK_CV])
-        else:
-            vd = tl.make_tensor_descriptor(VV + b * sv_b, shape=[CV, Vk], strides=[sv_c, 1],
-                                           block_shape=[BLOCK_CV, BLOCK_K])
+        vd = tl.make_tensor_descriptor(VV + b * sv_b, shape=[V, CV], strides=[sv_v, 1],
+                                       block_shape=[BLOCK_K, BLOCK_CV])
     # Split s sums the statistics tiles [s * per, (s + 1) * per): with SPLIT = 1 the loop is the whole key range.
     per = tl.cdiv(n_tiles, SPLIT)
     hi = tl.minimum(n_tiles, (split + 1) * per) * TILE
@@ -294,20 +278,17 @@ def _pv_fwd(VV, P, MT, LT, OUT, LSE, PART, V, Vp, Vk, rows, f0, R, sv_b, sv_c, s
                 # the MMA.
                 if TMA:
                     pa = pd.load([r0, j0])
-                    if CL:
-                        vb = vd.load([j0, tl.program_id(0) * BLOCK_CV])
-                    else:
-                        vb = vd.load([tl.program_id(0) * BLOCK_CV, j0]).T
+                    vb = vd.load([j0, tl.program_id(0) * BLOCK_CV])
                 else:
                     pa = tl.load(P + offs_r[:, None].to(tl.int64) * sp_r + offs_j[None, :],
                                  mask=m_i[:, None] & m_j[None, :], other=0.0)      # (BLOCK_M, BLOCK_K): P'
                     vb = tl.load(VV + b * sv_b + offs_j[:, None] * sv_v + offs_c[None, :] * sv_c,
-                                 mask=(offs_j < Vk)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
+                                 mask=(offs_j < V)[:, None] & m_c[None, :], other=0.0)   # (BLOCK_K, BLOCK_CV): v^T
                 pa = (pa.to(tl.float32) * alpha[:, None]).to(VV.dtype.element_ty)
                 acc = tl.dot(pa, vb, acc, input_precision=PREC)
             else:
                 vt = tl.load(VV + b * sv_b + offs_c[:, None] * sv_c + offs_j[None, :] * sv_v,
-                             mask=m_c[:, None] & (offs_j < Vk)[None, :], other=0.0)
+                             mask=m_c[:, None] & (offs_j < V)[None, :], other=0.0)
                 pt = tl.load(P + offs_r[None, :].to(tl.int64) * sp_r + offs_j[:, None],
                              mask=m_j[:, None] & m_i[None, :], other=0.0)      # (BLOCK_K, BLOCK_M): P'^T
                 if SCALE_P:

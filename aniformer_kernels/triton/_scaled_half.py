@@ -79,15 +79,13 @@ def _scale_half(X, S, Y, C, V, sx_b, sx_c, sx_v, sy_b, sy_c, sy_v, BLOCK_C: tl.c
 
 
 def _half(x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """float16 x * s in one pass (float32 product, rounded once), channels-last when x is (read in place by the
-    fused kernels), else contiguous. A Triton pass: ``torch.mul(x, s, out=y)`` into float16 takes TensorIterator's
-    casting path, which is not vectorised (``elementwise_kernel<128, 4>``: 1.05 ms of the TF32 model's 13.4 ms of
-    device time per forward, B·T = 6, V = 6,890, H200; ~1.6 TB/s if it is all these casts)."""
+    """float16 x * s in one pass (float32 product, rounded once), channels-last whatever x's layout (the layout the
+    fused kernels read in place, so the pass is also their copy). A Triton pass: ``torch.mul(x, s, out=y)`` into
+    float16 takes TensorIterator's casting path, which is not vectorised (``elementwise_kernel<128, 4>``: 1.05 ms
+    of the TF32 model's 13.4 ms of device time per forward, B·T = 6, V = 6,890, H200; ~1.6 TB/s if it is all these
+    casts)."""
     B, C, V = x.shape
-    if _chunked.channels_last(x):
-        y = torch.empty((B, V, C), dtype=torch.float16, device=x.device).transpose(1, 2)
-    else:
-        y = torch.empty((B, C, V), dtype=torch.float16, device=x.device)
+    y = torch.empty((B, V, C), dtype=torch.float16, device=x.device).transpose(1, 2)
     _scale_half[(cdiv(C, 64), cdiv(V, 64), B)](x, s, y, C, V, *x.stride(), *y.stride(), BLOCK_C=64,
                                                            BLOCK_V=64, num_warps=4)
     return y

@@ -146,8 +146,9 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
                     chunk: Optional[int] = None, fused: bool = False, channels_last: bool = False) -> int:
     """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
     along V (``channels_last=False``) or all :func:`channels_last` (``channels_last=True``): the chunk buffers (at
-    most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the zero-padded copies (channels-first
-    only, when ``V % PAD != 0``; inputs not dense along V, or of mixed layouts, are copied at any V) and, in the
+    most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the operand copies of inputs that are not
+    all channels-last (``fused``: channels-last copies of q, k, v and, backward, dO at any V; the GEMM path:
+    zero-padded channels-first copies when ``V % PAD != 0``, or at any V for inputs not dense along V) and, in the
     backward, the dk/dv accumulators ((C + Cv) x Vp channels-first, V x (C + Cv) channels-last, per element; only
     with several chunks, but counted always) and the (B, V) delta. (A channels-last backward whose dO is in another
     layout adds its per-group copy, g x Cv x V elements.) ``fused``: the fused score kernels (no float32
@@ -161,10 +162,12 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
     else:
         g, n = plan(B, C, Cv, V, dtype, backward, chunk, fused)
         total = g * n * per_row
-    if Vp != V and not channels_last:
+    if not channels_last and fused:    # the fused kernels' channels-last copies, per group, at any V
+        total += g * V * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
+    elif not channels_last and Vp != V:
         total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
     if backward:
-        total += g * (V if channels_last else Vp) * elt(acc_dtype(dtype)) * (C + Cv) + B * V * 4
+        total += g * (V if channels_last or fused else Vp) * elt(acc_dtype(dtype)) * (C + Cv) + B * V * 4
     return total
 
 
@@ -176,8 +179,8 @@ def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Opt
     chunks are cut from the g * R packed rows of a group (:func:`forward_chunks`), so a chunk may hold the end of
     one element and the start of the next. ``n`` is the multiple of ``ROW_BLOCK`` whose P' rows and tile
     statistics fit ``WORKSPACE_BYTES`` (``chunk``, rounded up to ``ROW_BLOCK``, forces it: tests). Channels-last
-    inputs are read in place, so the group is the whole batch (g = B); the channels-first copies are made per group,
-    g = the whole elements n rows hold (at least one)."""
+    inputs are read in place, so the group is the whole batch (g = B); other inputs are copied channels-last per
+    group, g = the whole elements n rows hold (at least one)."""
     rb = ROW_BLOCK.value
     R = round_up(V, rb)
     if chunk is not None:
@@ -289,27 +292,37 @@ def has_tma(device_index: Optional[int]) -> bool:
     return torch.cuda.get_device_capability(device_index) >= (9, 0)
 
 
-def use_tma(*tensors: torch.Tensor) -> bool:
-    """The TMA_OK argument of a fused kernel's launch: whether the Tensor Memory Accelerator can bring in tiles of
-    each tensor (the kernel's TMA configs are pruned otherwise). It needs a CUDA device of compute capability 9.0
-    or later, a Triton with device-side tensor descriptors, and per tensor a 16-byte-aligned start, a unit stride in
-    one of its last two dimensions and every other stride a multiple of 16 bytes (the descriptor's constraints; a
-    batch element's start is then aligned too). When it can, the descriptors' global scratch (128 bytes per
-    program) must come from an allocator set in the calling context: Triton keeps it in a ContextVar, and
-    autograd's backward runs in threads of its own, so it is set here, in the launching thread, unless the caller
-    has set one. Launchers ask once per group of tensors, not per chunk."""
+def tma_device(device: torch.device) -> bool:
+    """Whether a fused kernel on ``device`` can use the Tensor Memory Accelerator: a CUDA device of compute
+    capability 9.0 or later and a Triton with device-side tensor descriptors. When it can, the descriptors' global
+    scratch (128 bytes per program) must come from an allocator set in the calling context: Triton keeps it in a
+    ContextVar, and autograd's backward runs in threads of its own, so it is set here, in the launching thread,
+    unless the caller has set one."""
     if _INTERPRET or not hasattr(tl, "make_tensor_descriptor"):
         return False
+    if device.type != "cuda" or not has_tma(device.index):
+        return False
+    from triton.runtime import _allocation
+    if isinstance(_allocation._allocator.get(), _allocation.NullAllocator):
+        triton.set_allocator(lambda size, alignment, stream: torch.empty(size, dtype=torch.int8, device="cuda"))
+    return True
+
+
+def use_tma(*tensors: torch.Tensor) -> bool:
+    """The TMA_OK argument of a fused kernel's launch: whether the TMA can bring in tiles of each tensor (the
+    kernel's TMA configs are pruned otherwise): :func:`tma_device`, and per tensor a 16-byte-aligned start, a unit
+    stride in one of its last two dimensions and every other stride a multiple of 16 bytes (the descriptor's
+    constraints; a batch element's start is then aligned too). Launchers ask once per group of tensors, not per
+    chunk."""
+    if not tensors or not tma_device(tensors[0].device):
+        return False
     for t in tensors:
-        if not t.is_cuda or not has_tma(t.device.index) or t.data_ptr() % 16:
+        if not t.is_cuda or t.data_ptr() % 16:
             return False
         strides = list(t.stride())
         unit = next((d for d in (t.dim() - 1, t.dim() - 2) if strides[d] == 1), None)
         if unit is None or any(st * t.element_size() % 16 for d, st in enumerate(strides) if d != unit):
             return False
-    from triton.runtime import _allocation
-    if isinstance(_allocation._allocator.get(), _allocation.NullAllocator):
-        triton.set_allocator(lambda size, alignment, stream: torch.empty(size, dtype=torch.int8, device="cuda"))
     return True
 
 
@@ -406,24 +419,25 @@ else:
 PV_STEPS = ("kernel", "gluon")
 
 
-def pv_unmet(pv: str, q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torch.dtype) -> Optional[str]:
-    """Why the PV step ``pv`` cannot run this forward (None: it can)."""
+def pv_unmet(pv: str, q: torch.Tensor, v: torch.Tensor, fused: bool, in_place: bool,
+             od: torch.dtype) -> Optional[str]:
+    """Why the PV step ``pv`` cannot run this forward (None: it can). ``in_place``: the fused path reads q, k, v
+    where they are (all channels-last); otherwise it reads channels-last copies."""
     if pv == "gluon":
-        if not (fused and cl and od == q.dtype):
-            return (f"pv='gluon' needs the fused path (fused=True), channels-last q, k, v and out_dtype None "
-                    f"(got fused={fused}, channels-last={cl}, out_dtype={od})")
-        ok, why = gluon_pv_supported(q, v)
+        if not (fused and od == q.dtype):
+            return (f"pv='gluon' needs the fused path (fused=True) and out_dtype None "
+                    f"(got fused={fused}, out_dtype={od})")
+        ok, why = gluon_pv_supported(q, v, in_place)
         if not ok:
             return f"pv='gluon': {why}"
     return None
 
 
-def default_pv(q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torch.dtype) -> str:
-    """The PV step of a forward whose caller names none: ``"gluon"`` where it can run (the fused path, channels-last
-    bf16/fp16 inputs with Cv a multiple of 128, Hopper, a Triton with Gluon), else ``"kernel"``, the Triton PV
-    kernel (the fallback for every other forward: channels-first inputs, the TF32 path's float32 output, no
-    Hopper)."""
-    return "gluon" if pv_unmet("gluon", q, v, fused, cl, od) is None else "kernel"
+def default_pv(q: torch.Tensor, v: torch.Tensor, fused: bool, in_place: bool, od: torch.dtype) -> str:
+    """The PV step of a forward whose caller names none: ``"gluon"`` where it can run (the fused path, bf16/fp16
+    inputs with Cv a multiple of 128, Hopper, a Triton with Gluon), else ``"kernel"``, the Triton PV kernel (the
+    fallback for every other forward: the TF32 path's float32 output, no Hopper)."""
+    return "gluon" if pv_unmet("gluon", q, v, fused, in_place, od) is None else "kernel"
 
 
 # ------------------------------------------------------------------------------------------------- Gluon PV step
@@ -436,8 +450,9 @@ def default_pv(q: torch.Tensor, v: torch.Tensor, fused: bool, cl: bool, od: torc
 GLUON_PV_CONFIGS = ((128, 64, 256, 4, 4, 8), (128, 64, 128, 6, 4, 8))
 
 
-def gluon_pv_supported(q: torch.Tensor, v: torch.Tensor, p: Optional[torch.Tensor] = None) -> Tuple[bool, str]:
-    """Whether the Gluon PV kernel can run on these operands, and if not, why (for the caller's error message)."""
+def gluon_pv_supported(q: torch.Tensor, v: torch.Tensor, in_place: bool = True) -> Tuple[bool, str]:
+    """Whether the Gluon PV kernel can run on these operands, and if not, why (for the caller's error message).
+    ``in_place``: v is read where it is, so it must be TMA-ready; a channels-last copy is by construction."""
     if not HAS_GLUON:
         return False, f"triton {triton.__version__} has no Gluon for Hopper"
     if not q.is_cuda or torch.cuda.get_device_capability(q.device) != (9, 0):
@@ -447,7 +462,7 @@ def gluon_pv_supported(q: torch.Tensor, v: torch.Tensor, p: Optional[torch.Tenso
     narrowest = min(c[2] for c in GLUON_PV_CONFIGS)
     if v.shape[1] % narrowest:
         return False, f"it needs the value channels Cv to be a multiple of {narrowest}, got {v.shape[1]}"
-    if not use_tma(v, *(() if p is None else (p,))):
+    if not (use_tma(v) if in_place else tma_device(v.device)):
         return False, "it needs TMA-ready operands (16-byte aligned start and row stride)"
     return True, ""
 
