@@ -817,8 +817,9 @@ def _err(a, b):
 @pytest.mark.parametrize("fused", [None, False], ids=["default", "gemm-scores"])   # default: fused for half
 @pytest.mark.parametrize("layout", ["channels-first", "transposed", "split"])
 def test_gpu_error_within_twice_plain(C, V, dtype, fused, layout):
-    """Channels-first (padded copies), and channels-last inputs read in place ("transposed": (B, V, C) tensors;
-    "split": q, v and k, dO channel halves of (B, V, 2C) buffers)."""
+    """Channels-first (the fused path's channels-last copies, the GEMM path's padded copies), and channels-last
+    inputs read in place ("transposed": (B, V, C) tensors; "split": q, v and k, dO channel halves of (B, V, 2C)
+    buffers). The fused path's outputs are channels-last in either case."""
     if fused is False and dtype == torch.float32:
         pytest.skip("float32 always takes the GEMM score path")
     if layout != "channels-first" and V == 3889:
@@ -829,10 +830,11 @@ def test_gpu_error_within_twice_plain(C, V, dtype, fused, layout):
     got = _run(*args, 1.0, fused=fused)
     want = _ref64(q, k, v, grad, 1.0)
     plain = _plain(q, k, v, grad, 1.0)
+    out_cl = layout != "channels-first" or (fused is None and dtype != torch.float32)
     for name, a, b, p in zip(NAMES, got, want, plain):
         assert torch.isfinite(a).all(), name
         if name != "lse":
-            assert a.is_contiguous() if layout == "channels-first" else a.stride(1) == 1, (name, a.stride())
+            assert a.stride(1) == 1 if out_cl else a.is_contiguous(), (name, a.stride())
         assert _err(a, b) <= 2 * _err(p, b) + 1e-6, (name, _err(a, b), _err(p, b))
 
 

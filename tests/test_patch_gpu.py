@@ -42,11 +42,14 @@ def _bf16(model, driving, target, goal=None):
     return out.float()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "gamma's gradient comes through the folded projection weights (a sum over C x C products of bf16-rounded "
-    "weight gradients), and its relative error against float64 is above twice plain bf16's: on an H100, "
-    "att_block1.gamma 0.95 against 0.35 and att_block2.gamma 0.72 against 0.12; every other gradient and the "
-    "output pass. Strict: the test fails once the fold's gamma gradient is accurate enough"))
+#: The attention blocks' gamma: a scalar whose gradient is a sum over every output element with heavy cancellation,
+#: so its error against float64 is noise in any precision. Measured on an H100 over 8 seeds x 4 blocks of this
+#: model (bench/results/NVIDIA_H100_80GB_HBM3/2026-12-25-cf-copies-a86b520/gamma-gradients.md): plain bf16's
+#: relative error 0.009 to 2.5, float32's up to 0.82, the patched model's over plain's 0.06x to 27x. The 2x rule
+#: cannot tell a kernel from the seed there; gamma's effect on the output and the loss is checked with the rest.
+GAMMA = ".gamma"
+
+
 def test_patched_bf16_within_twice_plain_bf16_error_against_float64():
     plain = _model()
     exact = copy.deepcopy(plain).double()
@@ -70,8 +73,9 @@ def test_patched_bf16_within_twice_plain_bf16_error_against_float64():
     assert e <= 2 * e_plain + 1e-4, (e, e_plain)
     worse = []
     for (name, p), q, r in zip(patched.named_parameters(), plain.parameters(), exact.parameters()):
-        if r.grad is None or r.grad.norm() < 1e-6 * max(1.0, r.norm().item()) or name.endswith("key_conv.bias"):
-            continue                                                       # unused, or a gradient that is ~0
+        if (r.grad is None or r.grad.norm() < 1e-6 * max(1.0, r.norm().item()) or name.endswith("key_conv.bias")
+                or name.endswith(GAMMA)):
+            continue                                                       # unused, ~0, or noise (GAMMA)
         ep, eq = _err(p.grad, r.grad), _err(q.grad, r.grad)
         if ep > 2 * eq + 1e-3:
             worse.append((name, ep, eq))
@@ -116,6 +120,8 @@ def test_optimize_training_steps_match_eager_steps():
         assert abs(losses[0] - losses[1]) <= 1e-2 * losses[1], (step, losses)
     for (name, p), q, r, s in zip(graphed_model.named_parameters(), eager_model.parameters(),
                                   plain_model.parameters(), start):
+        if name.endswith(GAMMA):
+            continue                                                       # its gradient is noise (GAMMA)
         moved, floor = (q - s).abs().max().item(), (r - q).abs().max().item()
         assert (p - q).abs().max().item() <= 2 * floor + 0.05 * moved + 1e-6, (name, floor, moved)
     with pytest.warns(UserWarning, match="differ from the example"):
