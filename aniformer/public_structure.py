@@ -4,7 +4,8 @@ project, so it stands in for a user's own model (the README's ``patch()`` exampl
 
 It is the fixture for three claims: the drop-in modules have the public parameter names, ``patch()`` swaps them into
 a model like this without changing its outputs or its Parameter objects, and ``aniformer.convert`` turns its
-state_dict into an :class:`aniformer.AniFormer` with the same outputs.
+state_dict into an :class:`aniformer.AniFormer` with the same outputs. It is also the benchmark's ``plain``
+comparator (``bench/cases.py``): what a user runs without this library.
 
 Structure (parameter names are the public ones; they are what checkpoints contain):
 
@@ -12,7 +13,8 @@ Structure (parameter names are the public ones; they are what checkpoints contai
   over the vertex axis and a ReLU. LayerNorm(V) ties the model to one vertex count.
 * ``AttentionBlock`` (SAGAN style): ``query_conv, key_conv, value_conv`` (1x1, C -> C), ``softmax`` over the last
   axis, ``gamma`` (1 element, zero-initialised). ``energy = bmm(q^T, k)`` (V x V, no 1/sqrt(C)),
-  ``A = softmax(energy)``, ``out = gamma * bmm(v, A^T) + x``.
+  ``A = softmax(energy)``, ``out = gamma * bmm(v, A^T) + x``. The keyword-only ``attention`` argument of the
+  blocks and models below replaces that bmm-softmax-bmm (see :data:`Attention`); the default is the public code's.
 * ``SPAdaIN(norm, input_nc, planes)``: ``norm = InstanceNorm1d(planes)`` (no affine), ``conv_weight``, ``conv_bias``
   (1x1, input_nc -> planes) of the condition; ``out = conv_weight(cond) * norm(x) + conv_bias(cond)``.
 * ``SPAdaINResBlock(input_nc, planes)``: ``spadain1, relu, conv1, spadain2, conv2, spadain_res, conv_res``;
@@ -21,19 +23,41 @@ Structure (parameter names are the public ones; they are what checkpoints contai
   ``spadain_block1..4`` (condition: the target's xyz), then ``2 * tanh(conv5(x))`` (256 -> 3). It also owns
   ``norm1..3 = LayerNorm(num_points)``, which its forward never uses: they are in every public checkpoint.
 * ``Transformer3D``: ``Temporal_pos_embed`` (1, video_len, 1024, num_points), zero-initialised, added to the features
-  of every frame after the extractor; the decoder runs once per frame in a Python loop. Input ``(b, f, 3, p)`` and
-  target ``(b, 3, p)``; output ``(b, f, p, 3)`` (the public code transposes the last two axes at the end).
+  of every frame after the extractor. Input ``(b, f, 3, p)`` and target ``(b, 3, p)``; output ``(b, f, p, 3)`` (the
+  public code transposes the last two axes at the end).
 
-Deviations from the public file, none of which changes the math: the output is stacked in the input's dtype on the
-input's device (the public code writes into a float64 CUDA buffer), and the feature width is a parameter
-(``bottleneck_size``, 1024 in the public code) that sets the extractor's last width as well.
+Deviations from the public file, none of which changes the math: the decoder runs once on the ``b * f`` frames as
+one batch instead of once per frame in a Python loop (it treats every mesh on its own, so the outputs are the
+same; batching is what a user tuning the model does first, and what :class:`aniformer.AniFormer` does), the output
+is in the decoder's dtype on the input's device (the public code writes into a float64 CUDA buffer), and the
+feature width is a parameter (``bottleneck_size``, 1024 in the public code) that sets the extractor's last width as
+well.
 """
 
 from __future__ import annotations
 
+import functools
+from typing import Callable, Optional
+
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+#: An attention hook: ``(q (B, C, V), k (B, C, V), v (B, Cv, V)) -> (B, Cv, V)``, channels-first, computing
+#: ``v @ softmax(q^T k)^T`` (softmax over the keys, no 1/sqrt(C)) by whatever means; ``None`` is the public code's
+#: bmm-softmax-bmm (:func:`plain_attention` with the block's ``softmax``).
+Attention = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def plain_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                    softmax: Callable[[torch.Tensor], torch.Tensor] = functools.partial(torch.softmax, dim=-1)
+                    ) -> torch.Tensor:
+    """The public code's attention: ``energy = bmm(q^T, k)`` (B, V, V), ``bmm(v, softmax(energy)^T)`` (B, Cv, V).
+
+    It materialises two V x V matrices per call (energy and its softmax).
+    """
+    energy = torch.bmm(q.permute(0, 2, 1), k)
+    return torch.bmm(v, softmax(energy).permute(0, 2, 1))
 
 
 class PoseFeature(nn.Module):
@@ -81,29 +105,32 @@ class SPAdaINResBlock(nn.Module):
 
 
 class AttentionBlock(nn.Module):
-    def __init__(self, planes: int):
+    """``x + gamma * attention(query_conv(x), key_conv(x), value_conv(x))``; ``attention=None`` (the default) is the
+    public code's bmm, ``self.softmax``, bmm. The hook is a plain attribute: it can also be set after construction."""
+
+    def __init__(self, planes: int, *, attention: Optional[Attention] = None):
         super().__init__()
         self.query_conv = nn.Conv1d(planes, planes, kernel_size=1)
         self.key_conv = nn.Conv1d(planes, planes, kernel_size=1)
         self.value_conv = nn.Conv1d(planes, planes, kernel_size=1)
         self.softmax = nn.Softmax(dim=-1)
         self.gamma = nn.Parameter(torch.zeros(1))
+        self.attention = attention
 
     def forward(self, x):
-        energy = torch.bmm(self.query_conv(x).permute(0, 2, 1), self.key_conv(x))      # (B, V, V)
-        attention = self.softmax(energy)
-        out = torch.bmm(self.value_conv(x), attention.permute(0, 2, 1))                 # (B, C, V)
+        q, k, v = self.query_conv(x), self.key_conv(x), self.value_conv(x)
+        out = plain_attention(q, k, v, self.softmax) if self.attention is None else self.attention(q, k, v)
         return x + self.gamma * out
 
 
 class TransformerDecoder(nn.Module):
-    def __init__(self, num_points: int, bottleneck_size: int = 1024):
+    def __init__(self, num_points: int, bottleneck_size: int = 1024, *, attention: Optional[Attention] = None):
         super().__init__()
         c = bottleneck_size
-        self.att_block1 = AttentionBlock(c)
-        self.att_block2 = AttentionBlock(c // 2)
-        self.att_block3 = AttentionBlock(c // 2)
-        self.att_block4 = AttentionBlock(c // 4)
+        self.att_block1 = AttentionBlock(c, attention=attention)
+        self.att_block2 = AttentionBlock(c // 2, attention=attention)
+        self.att_block3 = AttentionBlock(c // 2, attention=attention)
+        self.att_block4 = AttentionBlock(c // 4, attention=attention)
         self.conv1 = nn.Conv1d(c, c, 1)
         self.conv2 = nn.Conv1d(c, c // 2, 1)
         self.conv3 = nn.Conv1d(c // 2, c // 2, 1)
@@ -127,20 +154,26 @@ class TransformerDecoder(nn.Module):
 
 
 class Transformer3D(nn.Module):
-    def __init__(self, num_points: int = 6890, bottleneck_size: int = 1024, video_len: int = 1):
+    """Driving ``(b, f, 3, p)`` with ``f == video_len`` and ``p == num_points``, target ``(b, 3, p)`` ->
+    ``(b, f, p, 3)``. ``attention`` replaces the bmm-softmax-bmm of every attention block (``None``: the public
+    code's)."""
+
+    def __init__(self, num_points: int = 6890, bottleneck_size: int = 1024, video_len: int = 1, *,
+                 attention: Optional[Attention] = None):
         super().__init__()
         self.num_points = num_points
         self.bottleneck_size = bottleneck_size
         self.Temporal_pos_embed = nn.Parameter(torch.zeros(1, video_len, bottleneck_size, num_points))
         self.encoder = PoseFeature(num_points, bottleneck_size)
-        self.decoder = TransformerDecoder(num_points, bottleneck_size)
+        self.decoder = TransformerDecoder(num_points, bottleneck_size, attention=attention)
 
     def forward(self, source_sq, target_ms):
         b, f, c, p = source_sq.shape
         f_sq = self.encoder(source_sq.reshape(b * f, c, p)).view(b, f, -1, p)
         f_sq = f_sq + self.Temporal_pos_embed
-        out = torch.stack([self.decoder(f_sq[:, frame], target_ms) for frame in range(f)], dim=1)  # (b, f, 3, p)
-        return out.transpose(3, 2)
+        # Row i * f + t of the frame batch is frame t of clip i, so each clip's target repeats f times in a row.
+        out = self.decoder(f_sq.reshape(b * f, -1, p), target_ms.repeat_interleave(f, dim=0))
+        return out.view(b, f, 3, p).transpose(3, 2)
 
 
 def randomize_(model: nn.Module, seed: int = 0) -> nn.Module:
