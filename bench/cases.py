@@ -8,8 +8,10 @@ Suites
 An op's batch is the model's frame batch, ``B*T`` meshes, so "ms per frame" means the same at both levels.
 
 Implementations (``kind`` comparator | library)
-    comparator  ``plain`` (the public code's structure, :mod:`bench.baselines`), ``sdpa-<backend>`` (ops) /
-                ``plain-sdpa`` (model), ``compile`` (``torch.compile`` of ``plain``).
+    comparator  ``plain`` (the public code's structure: :mod:`bench.baselines`, and the model
+                :class:`aniformer.public_structure.Transformer3D`), ``sdpa-<backend>`` (ops) / ``plain-sdpa``
+                (model: ``Transformer3D`` with the SDPA attention hook), ``compile`` (``torch.compile`` of
+                ``plain``).
     library     ``lib-<backend>`` for reference, triton, cuda and auto (op-level: the functional op with that
                 ``backend=``; model: ``aniformer.model.AniFormer(backend=...)``), and ``lib-patch`` (model:
                 ``aniformer_kernels.patch`` applied to ``plain``, its convs included, eager; GPU also
@@ -49,6 +51,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
+
+from aniformer import public_structure
 
 from . import baselines
 from .harness import Precision, Skip, relative_error
@@ -513,7 +517,8 @@ class ModelWorkload:
         self.case, self.device = case, device
         self.precision = Precision(case.dtype)
         self.train = case.suite == "train"
-        self.master = init_for_benchmark(baselines.PlainAniFormer(case.T, bottleneck=case.C), seed=0)
+        self.master = init_for_benchmark(public_structure.Transformer3D(
+            num_points=case.V, bottleneck_size=case.C, video_len=case.T), seed=0)
         self._ours_master = None
         self._refs: Dict[str, object] = {}
 
@@ -532,7 +537,9 @@ class ModelWorkload:
         m.load_state_dict(self._ours_master.state_dict())
         return m
 
-    def _runner(self, model: torch.nn.Module) -> Callable:
+    def _runner(self, model: torch.nn.Module, vertices_last: bool = False) -> Callable:
+        """Inference or a training step of ``model``; ``vertices_last``: its output is ``(B, T, V, 3)`` (the public
+        structure's), transposed to the ground truth's ``(B, T, 3, V)`` for the loss."""
         dev, prec = self.device.type, self.precision
         if not self.train:
             model.eval()
@@ -547,7 +554,8 @@ class ModelWorkload:
         def step(driving, target, gt):
             opt.zero_grad(set_to_none=True)
             with prec.autocast(dev):
-                loss = F.mse_loss(model(driving, target).float(), gt)
+                out = model(driving, target)
+                loss = F.mse_loss((out.transpose(-1, -2) if vertices_last else out).float(), gt)
             loss.backward()
             opt.step()
             return loss.detach()
@@ -583,10 +591,10 @@ class ModelWorkload:
             model = copy.deepcopy(self.master)
             if attention is not None:
                 for m in model.modules():
-                    if isinstance(m, baselines.PlainAttentionBlock):
+                    if isinstance(m, public_structure.AttentionBlock):
                         m.attention = attention
             model = model.to(self.device)
-            return self._runner(transform(model) if transform else model)
+            return self._runner(transform(model) if transform else model, vertices_last=True)
         return build
 
     def _lib_build(self, backend: str, graph: bool = False, transform: Optional[Callable] = None, **options):

@@ -6,6 +6,7 @@ with the library's reason, and ``auto`` resolves to the reference backend (the T
 timing them under the interpreter would only make this one slow).
 """
 
+import copy
 import json
 import math
 import os
@@ -624,6 +625,35 @@ def test_sdpa_comparator_matches_the_plain_attention_from_channels_first_views(b
     out = baselines.sdpa_attention(q, k, v, backend=backend)
     assert out.shape == (2, 24, 37)
     torch.testing.assert_close(out, baselines.plain_attention(q, k, v), rtol=1e-10, atol=1e-12)
+
+
+def test_plain_model_rows_run_the_package_public_structure_and_its_sdpa_hook():
+    """The model suites' plain comparator is aniformer.public_structure.Transformer3D, the model the README patches
+    and the tests use; its ``plain-sdpa`` variant (SDPA, scale 1.0, as the attention hook of every block) is within
+    float32 rounding of the default bmm-softmax-bmm: its error against the float64 default is no larger than the
+    float32 default's own, and it differs from it by about that much."""
+    from aniformer import public_structure as pub
+    from bench import baselines
+    case = cases.Case("model", "infer", "fp32", 2, 3, 40, 32)
+    wl = cases.ModelWorkload(case, torch.device("cpu"))
+    assert type(wl.master) is pub.Transformer3D and wl.master.Temporal_pos_embed.shape == (1, 3, 32, 40)
+    inputs = wl.make_inputs(0)
+    with torch.no_grad():
+        want = copy.deepcopy(wl.master).double()(*(x.double() for x in inputs))   # the default hook, float64
+    plain = wl._plain_build()()
+    hooked_wl = wl._plain_build(attention=baselines.sdpa_attention)
+    got_plain, got_sdpa = plain(*inputs), hooked_wl()(*inputs)
+    assert got_sdpa.shape == got_plain.shape == (2, 3, 40, 3) and got_sdpa.dtype == torch.float32
+    err_plain = (got_plain.double() - want).abs().max().item()
+    err_sdpa = (got_sdpa.double() - want).abs().max().item()
+    assert 0 < err_plain < 1e-5 * want.abs().max().item()
+    assert err_sdpa <= 4 * err_plain
+    assert (got_sdpa - got_plain).abs().max().item() <= 4 * err_plain
+    model = pub.Transformer3D(num_points=40, bottleneck_size=32, video_len=3, attention=baselines.sdpa_attention)
+    assert all(m.attention is baselines.sdpa_attention for m in model.modules() if isinstance(m, pub.AttentionBlock))
+    model.load_state_dict(wl.master.state_dict())                       # same keys, same shapes
+    with torch.no_grad():
+        torch.testing.assert_close(model.double()(*(x.double() for x in inputs)), want, rtol=1e-12, atol=1e-12)
 
 
 def test_dirty_commit_names_the_files_tree(tmp_path, monkeypatch):
