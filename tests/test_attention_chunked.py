@@ -994,3 +994,19 @@ def test_gpu_memory_bound_long_sequence(backward, cl):
                                      channels_last=cl)
     assert all(torch.isfinite(t).all() for t in res)
     assert extra <= bound + 8 * 2**20, (extra, bound)
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (2, 16, 37), (3, 80, 130)])
+@pytest.mark.parametrize("dtype", [torch.float16, torch.float32, torch.float64])
+def test_layout_copy_preserves_values(shape, dtype):
+    """The tile copy between layouts (channels-first <-> channels-last, and a channel slice of a wider buffer) is
+    exact, tails of the 64 x 64 tiles included; ``like`` returns the input itself when the layouts already match."""
+    from aniformer_kernels.triton import _layout_copy
+    B, C, V = shape
+    x = torch.randn(B, C, V, dtype=torch.float64, device=DEV).to(dtype)
+    cl = torch.empty(B, V, C + 8, dtype=dtype, device=DEV).fill_(float("nan")).transpose(1, 2)[:, 4:4 + C]
+    _layout_copy.copy_into(cl, x)
+    assert torch.equal(cl, x)
+    back = _layout_copy.like(cl, x)
+    assert back.is_contiguous() and torch.equal(back, x)
+    assert _layout_copy.like(x, x) is x

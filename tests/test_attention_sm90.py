@@ -10,8 +10,10 @@ from ptx_attention import programs_per_sm
 from ptx_loops import run_script
 
 KERNELS = {"_scores_fwd", "_pv_fwd", "_pv_reduce", "_scores_bwd", "_delta_kernel"}
-#: The TF32 path also runs its scaled float16 conversions (triton/_scaled_half.py).
+#: The TF32 path also runs its scaled float16 conversions (triton/_scaled_half.py), which are channels-last.
 TF32_KERNELS = KERNELS | {"_scale_half"}
+#: Channels-first bfloat16 operands are copied channels-last by the tile copy (triton/_layout_copy.py).
+CF_KERNELS = KERNELS | {"_copy_tiles"}
 #: The tiles each kernel's TMA configs store through tensor descriptors (P'; P and dS); the PV kernel's output
 #: goes out by plain stores (channels-first or -last, and its split partials).
 TMA_STORES = {"_scores_fwd": 1, "_scores_bwd": 2, "_pv_fwd": 0}
@@ -29,7 +31,8 @@ def test_fused_attention_kernels_compile_for_sm90(dtype, layout):
     triton 3.6, until it took two MMAs per iteration)."""
     out = run_script("ptx_attention.py", dtype, layout, 1024, 370, "paths")
     kernels, limit = out["kernels"], out["shared_limit"]
-    assert set(kernels) == (TF32_KERNELS if dtype == "tf32" else KERNELS), sorted(kernels)
+    want = TF32_KERNELS if dtype == "tf32" else CF_KERNELS if layout == "cf" else KERNELS
+    assert set(kernels) == want, sorted(kernels)
     errors = [(name, r["config"], r["error"]) for name, rs in kernels.items() for r in rs if "error" in r]
     assert not errors, errors
     for name, rs in kernels.items():

@@ -43,13 +43,13 @@ from typing import Optional
 import torch
 
 from .. import _dispatch, config
-from .._ops import define_attention_op
+from .._ops import attention_out_like, define_attention_op
 
 try:
-    from . import _chunked, _flash, _scaled_half, heuristics
+    from . import _chunked, _flash, _layout_copy, _scaled_half, heuristics
     _IMPORT_ERROR: Optional[str] = None
 except ImportError as exc:  # triton missing or broken: the backend reports itself unavailable
-    _chunked = _flash = _scaled_half = heuristics = None
+    _chunked = _flash = _layout_copy = _scaled_half = heuristics = None
     _IMPORT_ERROR = f"triton cannot be imported ({type(exc).__name__}: {exc})"
 
 _MAX_C = 1024
@@ -137,8 +137,12 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
         if alg == "flash":
             return _flash.flash_forward(q, k, v, scale)
         if alg == "scaled-half":
-            return _scaled_half.forward(q, k, v, scale)
-        return _chunked.chunked_forward(q, k, v, scale)
+            out, lse = _scaled_half.forward(q, k, v, scale)
+        else:
+            out, lse = _chunked.chunked_forward(q, k, v, scale)
+        # The fused path writes channels-last: the layout of the inputs by a tile copy (torch's copy_ would be the
+        # op wrapper's, at a quarter of the rate).
+        return _layout_copy.like(out, attention_out_like(torch.empty_like(q, device="meta"), v.shape[1])), lse
 
 
 def _bwd(grad_out, q, k, v, out, lse, scale: float):
@@ -150,9 +154,8 @@ def _bwd(grad_out, q, k, v, out, lse, scale: float):
         if alg == "cudnn":
             return _with_cudnn("backward", _CUDNN_REFUSED_BWD, (q.shape, q.dtype),
                                lambda: _cudnn_backward(grad_out, q, k, v, out, lse, scale), chunked)
-        if alg == "scaled-half":
-            return _scaled_half.backward(grad_out, q, k, v, out, lse, scale)
-        return chunked()
+        grads = _scaled_half.backward(grad_out, q, k, v, out, lse, scale) if alg == "scaled-half" else chunked()
+        return tuple(_layout_copy.like(g, t) for g, t in zip(grads, (q, k, v)))
 
 
 def available() -> Optional[str]:

@@ -1,0 +1,43 @@
+"""Layout copies of logical (B, C, V) tensors between channels-first and channels-last memory, in tiles.
+
+``torch``'s ``copy_`` between the two layouts reads or writes one side with a stride of C or V elements: on an H200
+the attention's channels-first operands and outputs (B = 6, C = 1,024, V = 6,890, bf16) moved at about 0.6 TB/s
+that way, a quarter of the time of the forward they feed. A tile kernel reads and writes both sides along their
+unit strides (Triton specialises a stride of 1 and stages the tile through shared memory between the two).
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+from ._host import cdiv
+
+
+@triton.jit
+def _copy_tiles(X, Y, C, V, sx_b, sx_c, sx_v, sy_b, sy_c, sy_v, BLOCK_C: tl.constexpr, BLOCK_V: tl.constexpr):
+    """Y[b, c, i] = X[b, c, i] for one BLOCK_C x BLOCK_V tile (grid (cdiv(C, BLOCK_C), cdiv(V, BLOCK_V), B))."""
+    offs_c = tl.program_id(0) * BLOCK_C + tl.arange(0, BLOCK_C)
+    offs_v = tl.program_id(1) * BLOCK_V + tl.arange(0, BLOCK_V)
+    b = tl.program_id(2).to(tl.int64)
+    m = (offs_c < C)[:, None] & (offs_v < V)[None, :]
+    x = tl.load(X + b * sx_b + offs_c[:, None] * sx_c + offs_v[None, :] * sx_v, mask=m)
+    tl.store(Y + b * sy_b + offs_c[:, None] * sy_c + offs_v[None, :] * sy_v, x, mask=m)
+
+
+def copy_into(dst: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """dst[...] = src for two (B, C, V) tensors of one dtype and device, any strides; returns dst."""
+    B, C, V = src.shape
+    _copy_tiles[(cdiv(C, 64), cdiv(V, 64), B)](src, dst, C, V, *src.stride(), *dst.stride(), BLOCK_C=64,
+                                                BLOCK_V=64, num_warps=4)
+    return dst
+
+
+def like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """``t`` with the strides of ``torch.empty_like(ref)`` (the op's fake impl's layout): ``t`` itself when they
+    match, else a tile copy."""
+    strides = torch.empty_like(ref, device="meta").stride()
+    if t.stride() == strides:
+        return t
+    return copy_into(torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device), t)
