@@ -43,9 +43,9 @@ def _bf16(model, driving, target, goal=None):
 
 
 #: The attention blocks' gamma: a scalar whose gradient is a sum over every output element with heavy cancellation,
-#: so its error against float64 is noise in any precision. Measured on an H100 over 8 seeds x 4 blocks of this
-#: model (bench/results/NVIDIA_H100_80GB_HBM3/2026-12-25-cf-copies-a86b520/gamma-gradients.md): plain bf16's
-#: relative error 0.009 to 2.5, float32's up to 0.82, the patched model's over plain's 0.06x to 27x. The 2x rule
+#: so its error against float64 is noise in any precision. Measured on an H200 over 8 seeds x 4 blocks of this
+#: model (bench/results/NVIDIA_H200/2026-12-25-cf-copies-73021f3/gamma-gradients.md): plain bf16's relative
+#: error 0.009 to 2.5, float32's up to 0.82, the patched model's over plain's 0.14x to 28x. The 2x rule
 #: cannot tell a kernel from the seed there; gamma's effect on the output and the loss is checked with the rest.
 GAMMA = ".gamma"
 
