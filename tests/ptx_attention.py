@@ -77,7 +77,8 @@ def _launches(dtype: str, layout: str, C: int, V: int):
     backward in several chunks (query chunks channels-first, the key-chunked path channels-last)."""
     import torch
 
-    from aniformer_kernels.triton import _chunked, _chunked_bwd_kernels, _chunked_fwd_kernels, _layout_copy, _scaled_half
+    from aniformer_kernels.triton import (_chunked, _chunked_bwd_kernels, _chunked_fwd_kernels, _layout_copy,
+                                          _scaled_half)
     calls = _capture(_chunked_fwd_kernels, ["_scores_fwd", "_pv_fwd", "_pv_reduce"])
     _capture(_layout_copy, ["_copy_tiles"], calls)      # channels-first operands' channels-last copies
     _capture(_chunked_bwd_kernels, ["_scores_bwd", "_delta_kernel"], calls)

@@ -65,8 +65,8 @@ score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V
 Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests): the chunk buffers (P and S or the
 tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chunk's output or dq rows) take at most
 ``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
-operand copies (inputs that are not all channels-last; on the GEMM path only when V % 64 != 0) and, in the backward with several chunks, the float32 dk/dv
-accumulators; and in the fused forward, when a chunk has too few output blocks to fill the GPU (:func:`pv_split`,
+operand copies (inputs that are not all channels-last; on the GEMM path only when V % 64 != 0) and, in the
+backward with several chunks, the float32 dk/dv accumulators; and in the fused forward, when a chunk has too few output blocks to fill the GPU (:func:`pv_split`,
 V = 27,554), at most ``PV_SPLIT_BYTES`` = 32 MiB of float32 partial outputs of the PV kernel's key-range splits.
 At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 242 MiB (forward) and 493 MiB (backward) beyond
 inputs and outputs channels-first, 81 MiB and 278 MiB channels-last. Nothing of size V x V ever exists.
@@ -193,7 +193,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     q's (float32 from float16 operands: the TF32 path of :mod:`._scaled_half`). ``pv``, the fused path's PV step:
     ``"kernel"``: :func:`_pv_fwd` scales each P' tile in registers on its way into the MMA; ``"gluon"`` runs
     :mod:`._pv_gluon`'s kernel (the same math with the wgmma waits placed by hand; Hopper, half dtypes, Cv a
-    multiple of 128, channels-last inputs and out in q's dtype; a request that cannot be met raises ValueError).
+    multiple of 128, the fused path and out in q's dtype; a request that cannot be met raises ValueError).
     ``None``: :func:`default_pv` (Gluon where it can run, else the kernel).
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (no copy at any V); otherwise

@@ -140,8 +140,8 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
             out, lse = _scaled_half.forward(q, k, v, scale)
         else:
             out, lse = _chunked.chunked_forward(q, k, v, scale)
-        # The fused path writes channels-last: the layout of the inputs by a tile copy (torch's copy_ would be the
-        # op wrapper's, at a quarter of the rate).
+        # The fused path writes channels-last; the inputs' layout comes from the tile copy here, not from the op
+        # wrapper's strided copy_ (see _layout_copy).
         return _layout_copy.like(out, attention_out_like(torch.empty_like(q, device="meta"), v.shape[1])), lse
 
 
