@@ -705,9 +705,10 @@ PV_VARIANTS = {"scale-p": dict(SCALE_P=True, P_IN_A=False, TMA=False),
 def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     """Each PV variant forced as the only config (small tiles under the interpreter, a Hopper-sized one on a GPU):
     the forward's out and lse against float64 (by the 2x rule for float16), three chunks with a masked key tail,
-    Cv > C, both output layouts (the channels-last store of P_IN_A walks rows x channels; the TMA variant reads
-    the score kernel's q and k tiles through descriptors too); with the key range split over 1, 2 (uneven: 2 + 1
-    of the 3 statistics tiles) and 4 programs (one split without keys), summed by _pv_reduce."""
+    Cv > C, both input layouts (channels-first through their channels-last copies; the channels-last output store
+    of P_IN_A walks rows x channels; the TMA variant reads the score kernel's q and k tiles through descriptors
+    too); with the key range split over 1, 2 (uneven: 2 + 1 of the 3 statistics tiles) and 4 programs (one split
+    without keys), summed by _pv_reduce."""
     if CUDA:
         blocks = dict(BLOCK_M=64, BLOCK_CV=64, BLOCK_K=128) if dtype == torch.float32 else \
             dict(BLOCK_M=128, BLOCK_CV=128, BLOCK_K=64)
@@ -722,7 +723,7 @@ def test_fused_pv_variants(variant, dtype, cl, split, monkeypatch):
     args = _channels_last(q, k, v, grad, "transposed")[:3] if cl else (q, k, v)
     with _poisoned():
         got = _chunked.chunked_forward(*args, 0.7, chunk=128, fused=True, split=split)
-    assert got[0].stride(1) == 1 if cl else got[0].is_contiguous()
+    assert got[0].stride(1) == 1
     want = _ref64(q, k, v, grad, 0.7)[:2]
     plain = _plain(q, k, v, grad, 0.7)[:2]
     _assert_within(got, want, plain, dtype)

@@ -506,6 +506,6 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             # dq^T += dS k^T over the chunk's nk keys
             _bmm_keys_into(ds[:, :, :nk], kg[:, :, j0:j0 + nk].transpose(1, 2), dq_acc, accumulate=True)
         _rows(dq, b, b + 1, 0, V).copy_(dq_acc)
-        del qg, kg, vg, dog
+        del qg, kg, vg, dog, kc, vc    # kc, vc are views of kg, vg: they would keep an element's copies alive
     return dq, dk, dv
 
