@@ -46,14 +46,26 @@ count = _int_at_least(1)
 non_negative = _int_at_least(0)
 
 
-def rate(text: str) -> float:
-    """A positive, finite float (a learning rate)."""
+def _number(text: str) -> float:
     try:
-        value = float(text)
+        return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def rate(text: str) -> float:
+    """A positive, finite float (a learning rate)."""
+    value = _number(text)
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
+def weight(text: str) -> float:
+    """A non-negative, finite float (a loss weight)."""
+    value = _number(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a non-negative finite number, got {text}")
     return value
 
 
@@ -160,6 +172,8 @@ def _train_parser(sub) -> None:
     p.add_argument("--lr", type=rate, default=d.lr, help="Adam's learning rate")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=d.lr_schedule,
                    help="constant (the paper's) or cosine decay to 0 over the run's steps")
+    p.add_argument("--edge-weight", type=weight, default=d.edge_weight,
+                   help="weight of the edge-length loss against the reconstruction's 1 (the paper's 5e-4)")
     p.add_argument("--batch-size", type=count, default=d.batch_size, help="pairs per step, per process")
     p.add_argument("--epochs", type=count, default=d.epochs, help="epochs of --pairs-per-epoch pairs")
     p.add_argument("--steps", type=count, default=None,
@@ -200,7 +214,8 @@ def _config_from_values(a: argparse.Namespace) -> TrainConfig:
         shuffle_vertices={"auto": None, "yes": True, "no": False}[a.shuffle], target_pose=a.target_pose,
         feat_channels=a.feat_channels, encoder_channels=tuple(a.encoder_channels), pool=a.pool,
         checkpoint_encoders=a.checkpoint_encoders, cuda_graph=a.cuda_graph,
-        backend=a.backend, lr=a.lr, lr_schedule=a.lr_schedule, batch_size=a.batch_size, epochs=a.epochs,
+        backend=a.backend, lr=a.lr, lr_schedule=a.lr_schedule, edge_weight=a.edge_weight,
+        batch_size=a.batch_size, epochs=a.epochs,
         steps=a.steps, bf16=a.bf16, fp64=a.fp64, deterministic=a.deterministic,
         seed=a.seed, device=a.device, workers=a.workers, out=a.out, log_every=a.log_every,
         save_every=a.save_every, progress=not a.no_progress)

@@ -1,10 +1,10 @@
 """Training AniFormer: the paper's recipe on the built-in synthetic bodies, one GPU, many GPUs, or a CPU.
 
 Recipe (defaults of :class:`TrainConfig`): Adam, lr 5e-5, batch 2 (per process), windows of T = 3 frames,
-8,000 random pairs per epoch, 200 epochs; loss ``rec + 5e-4 edge + 5e-4 motion`` (:mod:`aniformer.losses`), the
-paper's architecture (``pool=None``: driving and target meshes in one template vertex order, so pairs are not
-shuffled; ``pool="max"`` is order-free and trains on independently shuffled vertex orders), constant learning rate
-(``lr_schedule="cosine"`` decays it to 0 over the run).
+8,000 random pairs per epoch, 200 epochs; loss ``rec + 5e-4 edge + 5e-4 motion`` (:mod:`aniformer.losses`; the
+edge term's weight is ``edge_weight``), the paper's architecture (``pool=None``: driving and target meshes in one
+template vertex order, so pairs are not shuffled; ``pool="max"`` is order-free and trains on independently shuffled
+vertex orders), constant learning rate (``lr_schedule="cosine"`` decays it to 0 over the run).
 ``bf16`` runs the model's forward under ``torch.autocast(bfloat16)``; the losses are computed in float32. ``fp64`` runs
 everything (model, data, losses, Adam) in float64: the oracle against which float32 and bf16 training are judged
 (how far a path's final PMD moves from float64's is what rounding alone does to a run). ``backend``
@@ -82,7 +82,7 @@ import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from .errors import CheckpointError, DivergedError, RunDirectoryError
-from .losses import aniformer_loss
+from .losses import LossWeights, aniformer_loss
 
 #: Columns of ``log.csv``.
 LOG_COLUMNS = ("step", "epoch", "loss", "rec", "edge", "motion", "lr", "time")
@@ -118,6 +118,7 @@ class TrainConfig:
     # optimisation
     lr: float = 5e-5
     lr_schedule: str = "constant"              # or "cosine": lr * (1 + cos(pi * step / total)) / 2
+    edge_weight: float = 5e-4                  # weight of the edge-length loss (the paper's lambda_a)
     batch_size: int = 2
     epochs: int = 200
     steps: Optional[int] = None                # stop after this many optimizer steps in total (None: run all epochs)
@@ -613,21 +614,21 @@ def batch_on(batch: Dict[str, torch.Tensor], device: torch.device, dtype: torch.
 
 
 def train_step(forward, optimizer: torch.optim.Optimizer, driving: torch.Tensor, target: torch.Tensor,
-               gt: torch.Tensor, faces: torch.Tensor, *, lr: float, origin=None, bf16: bool = False
-               ) -> Dict[str, torch.Tensor]:
+               gt: torch.Tensor, faces: torch.Tensor, *, lr: float, origin=None, bf16: bool = False,
+               weights: LossWeights = LossWeights()) -> Dict[str, torch.Tensor]:
     """One optimizer step: forward, loss, backward, the parameters updated at learning rate ``lr``.
 
     ``forward(driving, target)`` returns the prediction with autograd history and its backward fills the ``.grad`` of
     the parameters ``optimizer`` holds: the model itself, its ``DistributedDataParallel`` wrapper, or the module of
     :func:`aniformer.inference.graphed_for_training` (which replays the captured forward and backward). The forward
     runs in the frame centred on ``origin`` (:func:`predict`), under a bf16 autocast when ``bf16``; the losses
-    (:func:`aniformer.losses.aniformer_loss`) are computed outside the autocast. Gradients are reset to None before
-    the backward, so nothing accumulates across steps. Returns the detached loss terms
+    (:func:`aniformer.losses.aniformer_loss`, weighted by ``weights``) are computed outside the autocast. Gradients
+    are reset to None before the backward, so nothing accumulates across steps. Returns the detached loss terms
     ``{"loss", "rec", "edge", "motion"}`` (0-d tensors on the device: reading them is left to the caller, so a step
     does not wait for the GPU)."""
     with torch.autocast(device_type=driving.device.type, dtype=torch.bfloat16, enabled=bf16):
         pred = predict(forward, driving, target, origin)
-    losses = aniformer_loss(pred, gt, faces)
+    losses = aniformer_loss(pred, gt, faces, weights)
     optimizer.zero_grad(set_to_none=True)
     losses["loss"].backward()
     for group in optimizer.param_groups:
@@ -903,6 +904,7 @@ def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: i
 
     forward = None if cfg.cuda_graph else net   # cuda_graph: the graphed model, captured at the first batch
     window, last = _LossWindow(), {}
+    weights = LossWeights(edge=cfg.edge_weight)
     model.train()
     try:
         with _Interrupt(world == 1) as interrupt:
@@ -915,7 +917,8 @@ def _run(cfg: TrainConfig, state: Optional[dict], resume: Optional[str], rank: i
                     if forward is None:
                         forward = _graphed_forward(model, driving, target, cfg, world, device, main)
                     window.add(train_step(forward, optimizer, driving, target, gt, faces,
-                                          lr=lr_at(cfg, at.step, total), origin=cfg.origin, bf16=cfg.bf16))
+                                          lr=lr_at(cfg, at.step, total), origin=cfg.origin, bf16=cfg.bf16,
+                                          weights=weights))
                     at.step += 1
                     at.done_in_epoch += 1
                     if at.step % cfg.log_every == 0 or at.step == total:
