@@ -90,13 +90,43 @@ def clear_earlier_demo(out: str, overwrite: bool) -> None:
         print(f"[demo] --overwrite: deleted the earlier demo's {', '.join(entries)} in {out}", file=sys.stderr)
 
 
+def clip_pmd(result: np.ndarray, bodies, target_id: int, motion: int) -> "tuple[float, float]":
+    """(PMD, baseline PMD) in units of 1e-4 of an animated sequence ``result`` (T, V, 3) of identity ``target_id``
+    performing ``motion``, against its ground truth; the baseline is the rest-pose target held still."""
+    from .metrics import in_paper_units, pmd
+    gt = torch.from_numpy(bodies.sequence(target_id, motion)).transpose(1, 2)
+    rest = torch.from_numpy(bodies.rest(target_id)).T.expand_as(gt)
+    return (in_paper_units(pmd(torch.from_numpy(result).transpose(1, 2), gt).mean().item()),
+            in_paper_units(pmd(rest, gt).mean().item()))
+
+
+def score_clips(model, bodies, cfg: TrainConfig, device: torch.device) -> "list[dict]":
+    """The demo's candidate clips, each animated whole and scored: one per unseen motion, the k-th posing test
+    identity k (cyclically) by the motion of test identity k + 1, from the rest pose (what ``animate`` is given)."""
+    from .animate import animate
+    ids = list(bodies.test_identities)
+    clips = []
+    for k, motion in enumerate(bodies.unseen_motions):
+        target_id, driver_id = ids[k % len(ids)], ids[(k + 1) % len(ids)]
+        result = animate(model, bodies.sequence(driver_id, motion), bodies.rest(target_id), window=cfg.frames,
+                         device=device, origin=cfg.origin)
+        p, base = clip_pmd(result, bodies, target_id, motion)
+        clips.append({"target": int(target_id), "driver": int(driver_id), "motion": int(motion),
+                      "motion_name": bodies.motion_name(motion), "pmd_x1e-4": p, "baseline_pmd_x1e-4": base})
+    return clips
+
+
+def median_clip(clips: "list[dict]") -> dict:
+    """The clip of median PMD; of an even number, the worse of the two middle ones."""
+    return sorted(clips, key=lambda c: c["pmd_x1e-4"])[len(clips) // 2]
+
+
 def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = "auto", seed: int = 0,
              steps: Optional[int] = None, overwrite: bool = False) -> dict:
     """Run the demo into directory ``out`` (new, empty, or an earlier demo's with ``overwrite``); returns a summary
     (paths, PMDs, timings) and prints it."""
     from .animate import animate_files, write_mesh, write_meshes
     from .evaluate import evaluate, format_report
-    from .metrics import in_paper_units, pmd
     from .train import load_model, make_bodies, shuffles, train
 
     t_start = time.time()
@@ -122,15 +152,15 @@ def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = 
     t = time.time()
     splits = evaluate(model, bodies, frames=cfg.frames, pairs=eval_pairs, batch_size=8, device=dev,
                       shuffle_vertices=shuffles(cfg), target_pose=cfg.target_pose, origin=cfg.origin)
-    eval_path = os.path.join(out, "eval.json")
-    with open(eval_path, "w") as f:
-        json.dump({"schedule": schedule, "splits": splits, "config": cfg.to_dict()}, f, indent=2)
     print(f"[demo] PMD (units of 1e-4; {eval_pairs} pairs per split, {time.time() - t:.1f} s):")
     print(format_report(splits))
 
-    # Animation: an unseen identity, an unseen motion performed by another unseen identity, full sequence.
-    target_id, driver_id = bodies.test_identities[0], bodies.test_identities[1]
-    motion = bodies.unseen_motions[0]
+    # Animation: the median of one scored clip per unseen motion (unseen target and driver identities).
+    t = time.time()
+    clips = score_clips(model, bodies, cfg, dev)
+    clip = median_clip(clips)
+    t_clips = time.time() - t
+    target_id, driver_id, motion = clip["target"], clip["driver"], clip["motion"]
     driving = bodies.sequence(driver_id, motion)
     target = bodies.rest(target_id)
     faces = np.asarray(bodies.faces)
@@ -139,17 +169,20 @@ def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = 
     write_mesh(target_path, target, faces)
     anim = animate_files(target_path, os.path.join(out, "driving"), summary["checkpoint"],
                          os.path.join(out, "animation"), device=str(dev))
-    result = anim["result"]
-    gt = torch.from_numpy(bodies.sequence(target_id, motion)).transpose(1, 2)
-    anim_pmd = in_paper_units(pmd(torch.from_numpy(result).transpose(1, 2), gt).mean().item())
-    anim_base = in_paper_units(pmd(torch.from_numpy(target).T.expand_as(gt), gt).mean().item())
+    anim_pmd, anim_base = clip_pmd(anim["result"], bodies, target_id, motion)
+    eval_path = os.path.join(out, "eval.json")
+    with open(eval_path, "w") as f:
+        json.dump({"schedule": schedule, "splits": splits, "clips": clips, "animated_clip": clip,
+                   "config": cfg.to_dict()}, f, indent=2)
 
     total = time.time() - t_start
     unseen = splits["unseen_motions"]
     beats = all(r["pmd"] < r["baseline_pmd"] for r in splits.values())
-    print(f"[demo] animation of unseen identity {target_id} with unseen motion "
-          f"{bodies.motion_name(motion)!r} (driven by identity {driver_id}): PMD {anim_pmd:.3f} vs baseline "
-          f"{anim_base:.3f} (x1e-4)")
+    ranked = sorted(c["pmd_x1e-4"] for c in clips)
+    print(f"[demo] animation: the median of {len(clips)} clips (one per unseen motion, unseen identities; "
+          f"{t_clips:.1f} s): identity {target_id} with {clip['motion_name']!r} driven by identity {driver_id}, "
+          f"PMD {anim_pmd:.3f} vs baseline {anim_base:.3f} (x1e-4; the clips' PMDs run from {ranked[0]:.1f} to "
+          f"{ranked[-1]:.1f})")
     print(f"[demo] unseen motions: PMD {unseen['pmd_x1e-4']:.3f} vs baseline {unseen['baseline_pmd_x1e-4']:.3f} "
           f"(x1e-4) -> {'below the baseline on every split' if beats else 'NOT below the baseline everywhere'}")
     print(f"[demo] outputs in {os.path.abspath(out)}:\n"
@@ -161,7 +194,8 @@ def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = 
           f"[demo] done in {total:.0f} s")
     return {"schedule": schedule, "device": str(dev), "seconds": total, "train_seconds": t_train,
             "splits": splits, "beats_baseline": beats, "animation_pmd_x1e-4": anim_pmd,
-            "animation_baseline_pmd_x1e-4": anim_base, "preview": anim["preview"], "animation": anim["meshes"],
+            "animation_baseline_pmd_x1e-4": anim_base, "clips": clips, "animated_clip": clip,
+            "preview": anim["preview"], "animation": anim["meshes"],
             "eval": eval_path, "checkpoint": summary["checkpoint"], "log": summary["log"],
             "curve": summary["curve"]}
 

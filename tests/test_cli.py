@@ -92,6 +92,17 @@ def test_cosine_lr_schedule(tmp_path):
     assert load_checkpoint(str(tmp_path / "checkpoint.pt"))["config"]["lr_schedule"] == "cosine"
 
 
+def test_edge_weight_sets_the_edge_term_of_the_trained_loss(tmp_path):
+    """--edge-weight w trains on rec + w edge + 5e-4 motion: each log row's loss is that sum of its terms; the
+    checkpoint records w, and a negative weight is refused."""
+    assert cli.main(["train", "--out", str(tmp_path), "--steps", "2", "--edge-weight", "0.5", *TINY]) == 0
+    for r in read_log(tmp_path / "log.csv"):
+        assert r["loss"] == pytest.approx(r["rec"] + 0.5 * r["edge"] + 5e-4 * r["motion"], rel=1e-5)
+    assert load_checkpoint(str(tmp_path / "checkpoint.pt"))["config"]["edge_weight"] == 0.5
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["train", "--edge-weight", "-1"])
+
+
 def test_eval_writes_json_report(run, tmp_path):
     out = tmp_path / "eval.json"
     assert cli.main(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(out), "--pairs", "5",
@@ -153,8 +164,26 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path):
     res = run_demo(str(tmp_path), quick=True, device="cpu")
     assert _is_png(res["preview"]) and _is_png(res["curve"])
     assert len(res["animation"]) == 8 and all(os.path.isfile(p) for p in res["animation"])
-    assert set(json.loads(open(res["eval"]).read())["splits"]) == set(SPLITS)
+    report = json.loads(open(res["eval"]).read())
+    assert set(report["splits"]) == set(SPLITS)
     assert np.isfinite(res["animation_pmd_x1e-4"]) and res["animation_baseline_pmd_x1e-4"] > 0
+    # The animated clip is the median of one scored clip per unseen motion, and the files say what was scored.
+    clips, clip = report["clips"], report["animated_clip"]
+    bodies = SyntheticBodies(n_vertices=200, n_frames=8)
+    assert sorted(c["motion"] for c in clips) == sorted(bodies.unseen_motions)
+    assert all(c["target"] in bodies.test_identities and c["driver"] in bodies.test_identities
+               and c["target"] != c["driver"] for c in clips)
+    ranked = sorted(c["pmd_x1e-4"] for c in clips)
+    assert clip in clips and clip["pmd_x1e-4"] == ranked[len(clips) // 2]
+    assert res["animation_pmd_x1e-4"] == pytest.approx(clip["pmd_x1e-4"], rel=1e-4)
+    assert res["animation_baseline_pmd_x1e-4"] == pytest.approx(clip["baseline_pmd_x1e-4"], rel=1e-6)
+
+
+def test_median_clip_is_the_middle_one_or_the_worse_of_two():
+    from aniformer.demo import median_clip
+    clips = [{"pmd_x1e-4": v} for v in (5.0, 1.0, 9.0)]
+    assert median_clip(clips)["pmd_x1e-4"] == 5.0
+    assert median_clip(clips + [{"pmd_x1e-4": 7.0}])["pmd_x1e-4"] == 7.0
 
 
 def test_demo_gpu_schedule_is_the_paper_model_with_the_fused_kernels(tmp_path):
