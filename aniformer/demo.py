@@ -45,8 +45,9 @@ SCHEDULES = {
     "gpu": (dict(vertices=6890, feat_channels=1024, encoder_channels=(1024, 512, 512, 256), batch_size=2,
                  lr=2e-4, lr_schedule="cosine", bf16=True, steps=3000, pairs_per_epoch=8000, save_every=1000,
                  target_pose="rest"), 256),
-    "cpu": (dict(vertices=400, feat_channels=64, encoder_channels=(64, 64, 32, 32), batch_size=4, lr=2e-3,
-                 lr_schedule="cosine", steps=500, pairs_per_epoch=2000, save_every=10_000, target_pose="rest"), 256),
+    "cpu": (dict(vertices=400, feat_channels=64, encoder_channels=(64, 64, 32, 32), batch_size=2, lr=4e-3,
+                 lr_schedule="cosine", edge_weight=1e-2, steps=1000, pairs_per_epoch=2000, save_every=10_000,
+                 target_pose="rest"), 256),
     "quick": (dict(vertices=200, sequence_frames=8, feat_channels=8, encoder_channels=(8, 8, 8, 8), batch_size=2,
                    lr=1e-3, steps=3, pairs_per_epoch=6, save_every=10_000, target_pose="rest", log_every=1), 2),
 }
