@@ -122,22 +122,22 @@ def test_train_step_takes_any_forward_and_autocasts_it_under_bf16():
 
 
 def test_the_training_loop_takes_every_step_through_train_step(tmp_path, monkeypatch):
-    """``train`` runs each optimizer step through ``train_step``, at ``lr_at``'s rate, and logs the losses it
-    returns (log_every=1: a row per step)."""
+    """``train`` runs each optimizer step through ``train_step``, at ``lr_at``'s rate with the config's edge weight,
+    and logs the losses it returns (log_every=1: a row per step)."""
     calls = []
     real = train_mod.train_step
 
-    def recording(forward, optimizer, *tensors, lr, origin, bf16):
-        losses = real(forward, optimizer, *tensors, lr=lr, origin=origin, bf16=bf16)
-        calls.append((lr, origin, losses["loss"].item()))
+    def recording(forward, optimizer, *tensors, lr, origin, bf16, weights):
+        losses = real(forward, optimizer, *tensors, lr=lr, origin=origin, bf16=bf16, weights=weights)
+        calls.append((lr, origin, losses["loss"].item(), weights.edge))
         return losses
 
     monkeypatch.setattr(train_mod, "train_step", recording)
-    cfg = tiny_config(out=str(tmp_path), steps=4, lr=1e-3, lr_schedule="cosine")
+    cfg = tiny_config(out=str(tmp_path), steps=4, lr=1e-3, lr_schedule="cosine", edge_weight=0.25)
     summary = train_mod.train(cfg)
     assert summary["step"] == 4 and len(calls) == 4
     assert [c[0] for c in calls] == pytest.approx([lr_at(cfg, s, 4) for s in range(4)])
-    assert all(c[1] == cfg.origin for c in calls)
+    assert all(c[1] == cfg.origin and c[3] == 0.25 for c in calls)
     assert [r["loss"] for r in read_log(tmp_path / "log.csv")] == pytest.approx([c[2] for c in calls], rel=1e-6)
 
 
