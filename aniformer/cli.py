@@ -137,8 +137,8 @@ def _train_parser(sub) -> None:
                                    "overrides the schedule.")
     p.add_argument("--schedule", choices=SCHEDULE_NAMES, default="paper",
                    help="paper: 6,890 vertices, width 1024, Adam 5e-5, 200 epochs x 8,000 pairs (a GPU's weeks); "
-                        "cpu: 400 vertices, width 64, 500 steps (minutes on a CPU, the demo's); quick: toy sizes, "
-                        "3 steps (seconds: a smoke test)")
+                        "cpu: 400 vertices, width 64, 1,000 steps (2 minutes on a CPU, the demo's); "
+                        "quick: toy sizes, 3 steps (seconds: a smoke test)")
     p.add_argument("--out", default=d.out, help="run directory: log.csv, loss.png, checkpoint.pt")
     p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
                    help="continue from CKPT (no value: OUT/checkpoint.pt) with the run's command (its --schedule "

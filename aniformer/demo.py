@@ -3,19 +3,22 @@
 1. generate synthetic bodies (:class:`aniformer.data.SyntheticBodies`);
 2. train a short schedule (:func:`aniformer.train.train`), writing ``train/{checkpoint.pt, log.csv, loss.png}``;
 3. evaluate PMD on the four splits against the unposed-target baseline (``eval.json``);
-4. animate an unseen identity with an unseen motion driven by another unseen identity, through the same file path
-   as ``aniformer animate`` (``driving/*.obj``, ``target.obj`` in; ``animation/frame_*.obj`` and
-   ``animation/preview.png`` out), and score that sequence against its ground truth;
+4. animate and score one clip per unseen motion, each posing an unseen identity by the performance of another
+   (:func:`score_clips`), and show the median one (:func:`median_clip`): no single clip stands for the model, and the
+   clips' PMDs spread widely (on the CPU schedule 8 to 167 x1e-4: an arm circle barely moves the body, a turn is the
+   hardest). It goes through the same file path as ``aniformer animate`` (``driving/*.obj``, ``target.obj`` in;
+   ``animation/frame_*.obj`` and ``animation/preview.png`` out); ``eval.json`` lists every clip's PMD;
 5. print where everything went.
 
 Schedules (:func:`demo_config`, :data:`SCHEDULES`). All use the paper's architecture (``pool=None``, driving and
 target in the template's vertex order), windows of T = 3 and a rest-pose target (what ``animate`` is given). On a
 CPU the paper's model and recipe (6,890 vertices, width 1024, lr 5e-5, 800k steps) would take weeks, so the CPU
-schedule shrinks everything: a 400-vertex template, widths 64/(64, 64, 32, 32), batch 4, lr 2e-3 (40x the paper's,
-for a 500-step run), 500 steps; measured on a shared 2-core machine: 2.5 to 3 minutes in all,
-unseen-motion PMD about 115 against a baseline of 400 (x1e-4). On a GPU the demo uses the full template and model
-with the fused kernels (backend ``auto``), lr 2e-4, 3,000 steps. ``quick`` is a smoke test of the pipeline at toy
-sizes (seconds; its PMD means nothing).
+schedule shrinks everything: a 400-vertex template, widths 64/(64, 64, 32, 32), 1,000 steps of batch 2 at lr 4e-3
+(80x the paper's) decaying to 0 (cosine), and an edge-loss weight of 1e-2 (20x the paper's 5e-4). Measured on a
+2-core machine with torch's default two threads: 152 s in all (119 s of training, 27 s of evaluation, 4 s for the
+clips); unseen-motion PMD 65.0 against a baseline of 388.5 (x1e-4), the animated clip 23.1 against 407.0. On a GPU
+the demo uses the full template and model with the fused kernels (backend ``auto``), lr 2e-4, 3,000 steps.
+``quick`` is a smoke test of the pipeline at toy sizes (seconds; its PMD means nothing).
 """
 
 from __future__ import annotations
@@ -37,10 +40,16 @@ from .train import TrainConfig, resolve_device
 #: name -> (TrainConfig overrides, eval pairs per split)
 #: 256 eval pairs on the CPU as on the GPU (~20 s there): on 32 the unseen-motion PMDs of this schedule's checkpoints
 #: lie 27-77 % above their 1,024-pair values.
-#: The lr decays to 0 (cosine): on the CPU schedule it lowers the unseen-motion PMD from 116.0 to 84.1 (x1e-4,
-#: baseline 399.7; seen motions 19.8 -> 15.7, the identity splits within 10 %), and at 2,048 vertices on a GPU
-#: every split's PMD (unseen motions 61.9 -> 54.0, fused bf16). The GPU schedule trains in bf16 with the fused
-#: kernels: with the cosine schedule its fit matches the float32 reference ops' within 2 %.
+#: The CPU schedule's edge weight: at the paper's 5e-4 (lr 2e-3, 500 steps of batch 4) the surfaces come out crumpled
+#: and torn (thin detached arms, a spiky head), the edge term ending at 0.61 (each edge 20 % off its length on
+#: average); at 1e-2 with the lr and batch below they are smooth (edge term 0.23) and the PMD is lower on every split
+#: (unseen motions 70.6 -> 65.0, x1e-4). Unseen-motion PMDs of the runs behind it (one thread, which sums in another
+#: order than two: the final schedule gives 68.5 there): at 500 steps of batch 4, lr 2e-3, edge weight 5e-3 75.0,
+#: 1e-2 77.7, 2e-2 83.0 (smooth), 5e-2 150.7 (too stiff); edge 2e-2 at lr 1e-3 95.2, 4e-3 75.7, 8e-3 94.0; at lr 4e-3
+#: the same 2,000 pairs as 1,000 steps of batch 2: edge 2e-2 70.9, 1e-2 68.5; as 2,000 of batch 1 (edge 2e-2) 72.0.
+#: The GPU schedule trains in bf16 with the fused kernels: with the cosine schedule its fit matches the float32
+#: reference ops' within 2 %, and at 2,048 vertices the cosine decay lowers every split's PMD against a constant lr
+#: (unseen motions 61.9 -> 54.0, fused bf16).
 SCHEDULES = {
     "gpu": (dict(vertices=6890, feat_channels=1024, encoder_channels=(1024, 512, 512, 256), batch_size=2,
                  lr=2e-4, lr_schedule="cosine", bf16=True, steps=3000, pairs_per_epoch=8000, save_every=1000,
