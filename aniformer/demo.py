@@ -192,7 +192,7 @@ def run_demo(out: str = "aniformer_demo", *, quick: bool = False, device: str = 
     print(f"[demo] animation: the median of {len(clips)} clips (one per unseen motion, unseen identities; "
           f"{t_clips:.1f} s): identity {target_id} with {clip['motion_name']!r} driven by identity {driver_id}, "
           f"PMD {anim_pmd:.3f} vs baseline {anim_base:.3f} (x1e-4; the clips' PMDs run from {ranked[0]:.1f} to "
-          f"{ranked[-1]:.1f})")
+          f"{ranked[-1]:.1f}, mean {np.mean(ranked):.1f})")
     print(f"[demo] unseen motions: PMD {unseen['pmd_x1e-4']:.3f} vs baseline {unseen['baseline_pmd_x1e-4']:.3f} "
           f"(x1e-4) -> {'below the baseline on every split' if beats else 'NOT below the baseline everywhere'}")
     print(f"[demo] outputs in {os.path.abspath(out)}:\n"
