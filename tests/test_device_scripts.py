@@ -97,7 +97,8 @@ def _bench_commands():
 def test_the_bench_phase_runs_the_commands_of_the_committed_headline():
     """The headline rows (V = 6,890, B = 2, T = 3, bf16 inference and training step, ours graphed beside plain and
     torch.compile; TF32 inference) come from the phase's three suite runs: each committed headline record set is
-    one of them (same suite, dtype, V, B and the same impls), so rerunning the phase remeasures exactly those rows."""
+    one of them (same suite, dtype, V, B, and its impls among the run's), so rerunning the phase remeasures those
+    rows (the train run adds ``optimize()``'s ``lib-patch-graph``)."""
     from bench import __main__ as cli
     runs = {}
     for argv in _bench_commands():
@@ -114,7 +115,7 @@ def test_the_bench_phase_runs_the_commands_of_the_committed_headline():
         if args.only is None:
             assert {"plain", "compile", "lib-auto", "lib-auto-graph"} <= impls
         else:
-            assert impls == set(args.only)
+            assert impls <= set(args.only)
     assert ("attention", ("bf16",)) in runs and runs[("attention", ("bf16",))].V == [6890]
 
 

@@ -122,9 +122,14 @@ def test_patch_training_optimizer_built_before_patch():
             assert p.grad is not None, name
             torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-6, msg=name)
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
-    # key_conv.bias adds q_i . b to every logit of row i: softmax ignores it, so its gradient is exactly zero.
+    # key_conv.bias adds q_i . b to every logit of row i: softmax ignores it, so its gradient is exactly zero; the
+    # bias of a conv that a norm over V follows (SPAdaIN's instance norm, LayerNorm(V)) has a zero gradient too,
+    # which rounding makes ~1e-9 or exactly 0 depending on the kernels: "used" is what the unpatched twin's
+    # gradient says moves.
+    twin_grads = dict(twin.named_parameters())
     used = [(n, p) for n, p in model.named_parameters()
-            if not n.startswith("decoder.norm") and not n.endswith("key_conv.bias")]
+            if not n.startswith("decoder.norm") and not n.endswith("key_conv.bias")
+            and twin_grads[n].grad.abs().max() > 1e-6]
     initial = dict(_public_model(seed=5).named_parameters())
     moved = [n for n, p in used if not torch.equal(p.detach(), initial[n])]
     assert len(moved) == len(used), sorted(set(n for n, _ in used) - set(moved))  # every used parameter stepped
