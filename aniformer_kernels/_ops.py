@@ -24,7 +24,7 @@ SPAdaIN
 
 from __future__ import annotations
 
-from typing import Callable, Dict
+from typing import Callable, Dict, Optional
 
 import torch
 
@@ -82,18 +82,19 @@ def attention_out_like(q: torch.Tensor, cv: int) -> torch.Tensor:
     return q.new_empty((B, cv, V))
 
 
-def define_attention_op(backend: str, fwd: Callable, bwd: Callable):
+def define_attention_op(backend: str, fwd: Callable, bwd: Callable, copy: Optional[Callable] = None):
     """Register the forward/backward launchers of one backend; returns the forward op. The launchers may return
     outputs in any layout; they are given the fake impl's (out like :func:`attention_out_like`, dq, dk, dv like
-    ``empty_like`` of q, k, v) here, a copy only where a launcher wrote another layout."""
+    ``empty_like`` of q, k, v) here, a copy only where a launcher wrote another layout, made by ``copy`` (see
+    :func:`like_fake`)."""
     name = f"vertex_attention_{backend}"
 
     def forward(q, k, v, scale):
         out, lse = fwd(q, k, v, scale)
-        return like_fake(out, attention_out_like(q, v.shape[1])), lse
+        return like_fake(out, attention_out_like(q, v.shape[1]), copy), lse
 
     def backward_launch(grad_out, q, k, v, out, lse, scale):
-        return tuple(like_fake(g, t) for g, t in zip(bwd(grad_out, q, k, v, out, lse, scale), (q, k, v)))
+        return tuple(like_fake(g, t, copy) for g, t in zip(bwd(grad_out, q, k, v, out, lse, scale), (q, k, v)))
 
     fwd_op = torch.library.custom_op(
         f"{_NS}::{name}", forward, mutates_args=(),
@@ -200,12 +201,13 @@ def param_grads(sums: torch.Tensor, params) -> list:
             for c, p in zip(cols, (wg, bg, wb, bb))]
 
 
-def like_fake(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+def like_fake(t: torch.Tensor, ref: torch.Tensor, copy: Optional[Callable] = None) -> torch.Tensor:
     """``t`` with the strides of ``torch.empty_like(ref)``, which the fake impls above return (for a dense ``ref``,
     such as :func:`attention_out_like`'s, those are ref's own); torch.compile checks that real outputs match them.
     Backends whose kernels write contiguous outputs pass them through this (a copy only when the layouts differ,
-    e.g. a channels-last ``ref``)."""
+    e.g. a channels-last ``ref``), by ``copy(dst, src)`` (returning dst; default ``dst.copy_(src)``)."""
     strides = torch.empty_like(ref, device="meta").stride()
     if t.stride() == strides:
         return t
-    return torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device).copy_(t)
+    dst = torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device)
+    return dst.copy_(t) if copy is None else copy(dst, t)

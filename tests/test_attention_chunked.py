@@ -1001,13 +1001,15 @@ def test_gpu_memory_bound_long_sequence(backward, cl):
 @pytest.mark.parametrize("dtype", [torch.float16, torch.float32, torch.float64])
 def test_layout_copy_preserves_values(shape, dtype):
     """The tile copy between layouts (channels-first <-> channels-last, and a channel slice of a wider buffer) is
-    exact, tails of the 64 x 64 tiles included; ``like`` returns the input itself when the layouts already match."""
+    exact, tails of the 64 x 64 tiles included; as the triton op's ``like_fake`` copy it returns the input itself
+    when the layouts already match."""
+    from aniformer_kernels._ops import like_fake
     from aniformer_kernels.triton import _layout_copy
     B, C, V = shape
     x = torch.randn(B, C, V, dtype=torch.float64, device=DEV).to(dtype)
     cl = torch.empty(B, V, C + 8, dtype=dtype, device=DEV).fill_(float("nan")).transpose(1, 2)[:, 4:4 + C]
     _layout_copy.copy_into(cl, x)
     assert torch.equal(cl, x)
-    back = _layout_copy.like(cl, x)
+    back = like_fake(cl, x, _layout_copy.copy_into)
     assert back.is_contiguous() and torch.equal(back, x)
-    assert _layout_copy.like(x, x) is x
+    assert like_fake(x, x, _layout_copy.copy_into) is x

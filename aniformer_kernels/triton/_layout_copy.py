@@ -32,12 +32,3 @@ def copy_into(dst: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
     _copy_tiles[(cdiv(C, 64), cdiv(V, 64), B)](src, dst, C, V, *src.stride(), *dst.stride(), BLOCK_C=64,
                                                 BLOCK_V=64, num_warps=4)
     return dst
-
-
-def like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-    """``t`` with the strides of ``torch.empty_like(ref)`` (the op's fake impl's layout): ``t`` itself when they
-    match, else a tile copy."""
-    strides = torch.empty_like(ref, device="meta").stride()
-    if t.stride() == strides:
-        return t
-    return copy_into(torch.empty_strided(t.shape, strides, dtype=t.dtype, device=t.device), t)

@@ -43,7 +43,7 @@ from typing import Optional
 import torch
 
 from .. import _dispatch, config
-from .._ops import attention_out_like, define_attention_op
+from .._ops import define_attention_op
 
 try:
     from . import _chunked, _flash, _layout_copy, _scaled_half, heuristics
@@ -137,12 +137,8 @@ def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):
         if alg == "flash":
             return _flash.flash_forward(q, k, v, scale)
         if alg == "scaled-half":
-            out, lse = _scaled_half.forward(q, k, v, scale)
-        else:
-            out, lse = _chunked.chunked_forward(q, k, v, scale)
-        # The fused path writes channels-last; the inputs' layout comes from the tile copy here, not from the op
-        # wrapper's strided copy_ (see _layout_copy).
-        return _layout_copy.like(out, attention_out_like(torch.empty_like(q, device="meta"), v.shape[1])), lse
+            return _scaled_half.forward(q, k, v, scale)
+        return _chunked.chunked_forward(q, k, v, scale)
 
 
 def _bwd(grad_out, q, k, v, out, lse, scale: float):
@@ -154,8 +150,9 @@ def _bwd(grad_out, q, k, v, out, lse, scale: float):
         if alg == "cudnn":
             return _with_cudnn("backward", _CUDNN_REFUSED_BWD, (q.shape, q.dtype),
                                lambda: _cudnn_backward(grad_out, q, k, v, out, lse, scale), chunked)
-        grads = _scaled_half.backward(grad_out, q, k, v, out, lse, scale) if alg == "scaled-half" else chunked()
-        return tuple(_layout_copy.like(g, t) for g, t in zip(grads, (q, k, v)))
+        if alg == "scaled-half":
+            return _scaled_half.backward(grad_out, q, k, v, out, lse, scale)
+        return chunked()
 
 
 def available() -> Optional[str]:
@@ -185,7 +182,10 @@ def supports(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> Optional[str]
     return None
 
 
-vertex_attention_triton = define_attention_op("triton", _fwd, _bwd)
+# The fused path writes channels-last: outputs and gradients go back to the inputs' layout by the tile copy, not by
+# torch's strided copy_ (see _layout_copy).
+vertex_attention_triton = define_attention_op("triton", _fwd, _bwd,
+                                              copy=lambda dst, src: _layout_copy.copy_into(dst, src))
 
 _dispatch.register("vertex_attention", "triton", vertex_attention_triton, priority=10,
                    available=available, supports=supports)
