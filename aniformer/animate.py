@@ -26,7 +26,7 @@ import torch
 
 from . import meshio
 from .meshio import MESH_SUFFIXES
-from .errors import DivergedError, RunDirectoryError
+from .errors import DivergedError, RunDirectoryError, refuse_unowned_outputs
 
 #: What ``animate`` writes into its output folder; ``--overwrite`` deletes exactly these.
 OUTPUT_FILES = re.compile(r"(frame_\d{4,}\.(obj|ply)|preview\.png)")
@@ -143,13 +143,8 @@ def earlier_output(out: str, overwrite: bool) -> List[str]:
     if not os.path.isdir(out):
         raise RunDirectoryError(f"--out {out} exists and is not a folder")
     entries = sorted(os.listdir(out))
-    foreign = [e for e in entries if not OUTPUT_FILES.fullmatch(e)]
-    if foreign:
-        raise RunDirectoryError(f"{out} holds files animate did not write ({', '.join(foreign[:3])}"
-                                f"{', ...' if len(foreign) > 3 else ''}): choose a new or empty --out")
-    if entries and not overwrite:
-        raise RunDirectoryError(f"{out} holds an earlier animation ({len(entries)} files): replace it with "
-                                f"--overwrite or choose another --out")
+    refuse_unowned_outputs(out, entries, OUTPUT_FILES.fullmatch, "animate",
+                           f"an earlier animation ({len(entries)} files)", overwrite)
     return [os.path.join(out, e) for e in entries]
 
 

@@ -34,7 +34,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from .errors import RunDirectoryError
+from .errors import refuse_unowned_outputs
 from .train import TrainConfig, resolve_device
 
 #: name -> (TrainConfig overrides, eval pairs per split)
@@ -83,13 +83,8 @@ def clear_earlier_demo(out: str, overwrite: bool) -> None:
     if not os.path.isdir(out):
         return
     entries = sorted(os.listdir(out))
-    foreign = [e for e in entries if e not in DEMO_OUTPUTS]
-    if foreign:
-        raise RunDirectoryError(f"{out} holds files the demo did not write ({', '.join(foreign[:3])}"
-                                f"{', ...' if len(foreign) > 3 else ''}): choose a new or empty --out")
-    if entries and not overwrite:
-        raise RunDirectoryError(f"{out} holds an earlier demo ({', '.join(entries)}): replace it with --overwrite "
-                                f"or choose another --out")
+    refuse_unowned_outputs(out, entries, DEMO_OUTPUTS.__contains__, "the demo",
+                           f"an earlier demo ({', '.join(entries)})", overwrite)
     for e in entries:
         path = os.path.join(out, e)
         if os.path.isdir(path):

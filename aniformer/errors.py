@@ -17,6 +17,18 @@ class RunDirectoryError(AniformerError):
     or it holds files the command did not write."""
 
 
+def refuse_unowned_outputs(out: str, entries, owned, writer: str, earlier: str, overwrite: bool) -> None:
+    """RunDirectoryError when the ``entries`` of folder ``out`` hold a file that ``owned(entry)`` rejects (naming up
+    to three; ``writer``: who writes the folder, e.g. "animate"), or, without ``overwrite``, any earlier output
+    (``earlier`` describes it, e.g. "an earlier animation (12 files)")."""
+    foreign = [e for e in entries if not owned(e)]
+    if foreign:
+        raise RunDirectoryError(f"{out} holds files {writer} did not write ({', '.join(foreign[:3])}"
+                                f"{', ...' if len(foreign) > 3 else ''}): choose a new or empty --out")
+    if entries and not overwrite:
+        raise RunDirectoryError(f"{out} holds {earlier}: replace it with --overwrite or choose another --out")
+
+
 class CheckpointError(AniformerError, ValueError):
     """A checkpoint that cannot be used: unreadable, damaged (its checksum does not match), not a training
     checkpoint, holding non-finite weights, or contradicting the flags of a resumed run."""
