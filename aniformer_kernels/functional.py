@@ -12,6 +12,11 @@ import torch
 import torch.nn.functional as F
 
 from . import _dispatch, _ops
+
+try:
+    from .triton import _layout_copy
+except ImportError:            # no Triton on this platform: torch's copies
+    _layout_copy = None
 from ._checks import check_attention_args, check_pointwise_args, check_spadain_args
 
 
@@ -87,8 +92,8 @@ def _pointwise_conv(x: torch.Tensor, w: torch.Tensor, bias: Optional[torch.Tenso
             out = torch.addmm(_rows(residual), _rows(x), w.t())
             out = (out if bias is None else out + bias).view(B, V, -1).transpose(1, 2)
             return _in_layout(out, layout)
-        out = F.linear(x.transpose(1, 2), w, bias).transpose(1, 2)
-        out = out if cl or layout == "channels_last" else out.contiguous()
+        out = F.linear(to_channels_last(x).transpose(1, 2), w, bias).transpose(1, 2)
+        out = out if cl or layout == "channels_last" else to_channels_first(out)
     else:
         out = F.conv1d(x, w[:, :, None], bias)
     return _in_layout(out if residual is None else out + residual, layout)
@@ -99,7 +104,7 @@ def _in_layout(x: torch.Tensor, layout: Optional[str]) -> torch.Tensor:
     unless it already is."""
     if layout == "channels_last":
         return to_channels_last(x)
-    return x.contiguous() if layout == "channels_first" else x
+    return to_channels_first(x) if layout == "channels_first" else x
 
 
 def pointwise_conv_split(x: torch.Tensor, weight: torch.Tensor, bias: Optional[torch.Tensor],
@@ -123,7 +128,7 @@ def pointwise_conv_split(x: torch.Tensor, weight: torch.Tensor, bias: Optional[t
 
 def _rows(t: torch.Tensor) -> torch.Tensor:
     """A (B, C, V) tensor as (B*V, C) rows: a view of channels-last memory, else one copy."""
-    return t.transpose(1, 2).reshape(-1, t.shape[1])
+    return to_channels_last(t).transpose(1, 2).reshape(-1, t.shape[1])
 
 
 class _SplitProjection(torch.autograd.Function):
@@ -160,7 +165,7 @@ class _SplitProjection(torch.autograd.Function):
         if dx is not None:
             dx = dx.view(B, V, cin).transpose(1, 2).to(x.dtype)
             if not is_channels_last(x):
-                dx = dx.contiguous()
+                dx = to_channels_first(dx)
         return (dx, None if dw is None else dw.to(w.dtype), None if db is None else db.to(w.dtype), None)
 
 
@@ -174,7 +179,27 @@ def is_channels_last(x: torch.Tensor) -> bool:
 
 def to_channels_last(x: torch.Tensor) -> torch.Tensor:
     """``x`` as a channels-last ``(B, C, V)`` tensor (:func:`is_channels_last`): one copy unless it already is."""
-    return x if is_channels_last(x) else x.transpose(1, 2).contiguous().transpose(1, 2)
+    if is_channels_last(x):
+        return x
+    if _tile_copy_serves(x):
+        return _layout_copy.relayout(x, channels_last=True)
+    return x.transpose(1, 2).contiguous().transpose(1, 2)
+
+
+def to_channels_first(x: torch.Tensor) -> torch.Tensor:
+    """``x`` as a contiguous ``(B, C, V)`` tensor: one copy unless it already is."""
+    if x.is_contiguous():
+        return x
+    if _tile_copy_serves(x):
+        return _layout_copy.relayout(x, channels_last=False)
+    return x.contiguous()
+
+
+def _tile_copy_serves(x: torch.Tensor) -> bool:
+    """Layout copies of CUDA activations run as the tile kernel (``triton/_layout_copy.py``: both sides read and
+    written along their unit strides) instead of torch's strided copy, except inside a torch.compile trace, where
+    inductor writes its own."""
+    return _layout_copy is not None and _layout_copy.supports(x) and not torch.compiler.is_compiling()
 
 
 def _pointwise_as_gemm(x: torch.Tensor, w: torch.Tensor) -> bool:

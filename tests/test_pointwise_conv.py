@@ -55,6 +55,31 @@ def test_is_channels_last(shape, want):
     assert y.shape == shape and (is_channels_last(y) or not want)
 
 
+@pytest.mark.parametrize("shape", [(1, 1, 1), (2, 7, 37), (3, 80, 130)])
+@pytest.mark.parametrize("source", ["channels-first", "channels-last", "strided"])
+def test_relayout_copies_exactly_and_returns_gradients_in_the_input_layout(source, shape):
+    """The tile-copy layout change (Triton interpreter here; the 1x1 convs' and modules' layout changes on CUDA):
+    exact values in float64 in both directions, tile tails included, and the gradient back in the input's layout."""
+    from aniformer_kernels.triton import _layout_copy
+    B, C, V = shape
+    base = torch.randn(B, V, 2 * C, dtype=torch.float64)
+    x = {"channels-first": base[:, :, :C].permute(0, 2, 1).contiguous(),
+         "channels-last": base[:, :, :C].contiguous().transpose(1, 2),
+         "strided": base.transpose(1, 2)[:, ::2]}[source].requires_grad_()
+    for channels_last in (True, False):
+        y = _layout_copy.relayout(x, channels_last)
+        assert torch.equal(y, x) and y.shape == shape
+        assert (y.transpose(1, 2).is_contiguous() if channels_last else y.is_contiguous())
+        g = torch.randn(B, C, V, dtype=torch.float64)
+        g = g.transpose(1, 2).contiguous().transpose(1, 2) if not channels_last else g
+        (dx,) = torch.autograd.grad(y, x, g)
+        assert torch.equal(dx, g)
+        if source == "channels-last" and C > 1 and V > 1:
+            assert is_channels_last(dx)
+        else:
+            assert dx.is_contiguous()
+
+
 def test_gradients_through_the_gemm_path(monkeypatch):
     monkeypatch.setattr(functional, "_pointwise_as_gemm", lambda x, w: True)
     x = torch.randn(2, 6, 9, dtype=torch.float64, requires_grad=True)
@@ -255,6 +280,22 @@ def test_coordinate_input_through_the_gemm_path_matches_conv1d_and_its_weight_gr
     torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
     for a, e in zip(got, torch.autograd.grad(ref, (w, b), gy)):
         torch.testing.assert_close(a, e, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", DTYPES, ids=str)
+@pytest.mark.parametrize("C,V", [(1024, 6890), (7, 37)])
+def test_gpu_layout_changes_take_the_tile_copy(C, V, dtype):
+    """On CUDA ``to_channels_last`` and ``to_channels_first`` are the differentiable tile copy: exact values, and
+    the gradient in the input's layout."""
+    x = torch.randn(2, C, V, device="cuda", dtype=dtype, requires_grad=True)
+    y = to_channels_last(x)
+    assert is_channels_last(y) and torch.equal(y, x) and "Relayout" in type(y.grad_fn).__name__
+    z = functional.to_channels_first(y)
+    assert z.is_contiguous() and torch.equal(z, x) and "Relayout" in type(z.grad_fn).__name__
+    g = torch.randn_like(x)
+    (dx,) = torch.autograd.grad(z, x, g)
+    assert dx.is_contiguous() and torch.equal(dx, g)
 
 
 @pytest.mark.gpu

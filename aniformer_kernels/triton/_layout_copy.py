@@ -4,7 +4,10 @@
 the attention's channels-first operands and output (B = 6, C = 1,024, V = 6,890, bf16; about 680 MB per forward)
 added 0.185 ms per frame to a 0.398 ms forward that way, near 0.6 TB/s. A tile kernel reads and writes both sides
 along their unit strides (Triton specialises a stride of 1 and stages the tile through shared memory between the
-two)."""
+two).
+
+:func:`relayout` is the differentiable form the 1x1 convs and the modules use to change an activation's layout: its
+backward puts the gradient back into the input's layout with the same kernel."""
 
 from __future__ import annotations
 
@@ -13,6 +16,9 @@ import triton
 import triton.language as tl
 
 from ._host import cdiv
+
+#: dtypes the tile kernel copies; others take torch's copy.
+DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
 @triton.jit
@@ -32,3 +38,45 @@ def copy_into(dst: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
     _copy_tiles[(cdiv(C, 64), cdiv(V, 64), B)](src, dst, C, V, *src.stride(), *dst.stride(), BLOCK_C=64,
                                                 BLOCK_V=64, num_warps=4)
     return dst
+
+
+def _empty(x: torch.Tensor, channels_last: bool) -> torch.Tensor:
+    B, C, V = x.shape
+    if channels_last:
+        return torch.empty((B, V, C), dtype=x.dtype, device=x.device).transpose(1, 2)
+    return torch.empty((B, C, V), dtype=x.dtype, device=x.device)
+
+
+def _in_layout(x: torch.Tensor, channels_last: bool) -> torch.Tensor:
+    """x copied into dense channels-last or channels-first memory (always a copy)."""
+    return copy_into(_empty(x, channels_last), x)
+
+
+def _is_channels_last(x: torch.Tensor) -> bool:
+    return x.transpose(1, 2).is_contiguous()
+
+
+class _Relayout(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, channels_last):
+        ctx.back_to_channels_last = _is_channels_last(x) and not x.is_contiguous()
+        return _in_layout(x, channels_last)
+
+    @staticmethod
+    def backward(ctx, g):
+        want_cl = ctx.back_to_channels_last
+        if (_is_channels_last(g) if want_cl else g.is_contiguous()) or g.dtype not in DTYPES:
+            return g, None
+        return _in_layout(g, want_cl), None
+
+
+def supports(x: torch.Tensor) -> bool:
+    """Whether :func:`relayout` copies ``x`` with the tile kernel (a 3-d CUDA tensor of a :data:`DTYPES` dtype)."""
+    return x.is_cuda and x.dim() == 3 and x.dtype in DTYPES
+
+
+def relayout(x: torch.Tensor, channels_last: bool) -> torch.Tensor:
+    """``x`` (B, C, V) copied into dense channels-last (memory (B, V, C)) or channels-first memory by the tile kernel,
+    differentiable; the caller has checked :func:`supports` and that x is not in that layout already. The gradient
+    returns channels-last where x was channels-last, else contiguous."""
+    return _Relayout.apply(x, channels_last)
