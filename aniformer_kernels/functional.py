@@ -195,11 +195,18 @@ def to_channels_first(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous()
 
 
+#: Smallest channel and vertex count at which a CUDA layout copy runs as the tile kernel. Measured on the H100
+#: (B = 6, V = 6,890, bf16, channels-first to channels-last and back): 111 / 152 us against torch's 321 / 345 at
+#: C = 1,024, 75 / 91 against 151 / 177 at C = 512, but 61 / 57 against 44 / 53 at C = 128.
+TILE_COPY_MIN = 512
+
+
 def _tile_copy_serves(x: torch.Tensor) -> bool:
-    """Layout copies of CUDA activations run as the tile kernel (``triton/_layout_copy.py``: both sides read and
-    written along their unit strides) instead of torch's strided copy, except inside a torch.compile trace, where
-    inductor writes its own."""
-    return _layout_copy is not None and _layout_copy.supports(x) and not torch.compiler.is_compiling()
+    """Layout copies of wide CUDA activations run as the tile kernel (``triton/_layout_copy.py``: both sides read
+    and written along their unit strides) instead of torch's strided copy, except inside a torch.compile trace,
+    where inductor writes its own."""
+    return (_layout_copy is not None and _layout_copy.supports(x) and min(x.shape[1], x.shape[2]) >= TILE_COPY_MIN
+            and not torch.compiler.is_compiling())
 
 
 def _pointwise_as_gemm(x: torch.Tensor, w: torch.Tensor) -> bool:

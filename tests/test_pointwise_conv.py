@@ -284,15 +284,18 @@ def test_coordinate_input_through_the_gemm_path_matches_conv1d_and_its_weight_gr
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", DTYPES, ids=str)
-@pytest.mark.parametrize("C,V", [(1024, 6890), (7, 37)])
-def test_gpu_layout_changes_take_the_tile_copy(C, V, dtype):
-    """On CUDA ``to_channels_last`` and ``to_channels_first`` are the differentiable tile copy: exact values, and
-    the gradient in the input's layout."""
+@pytest.mark.parametrize("C,V", [(1024, 6890), (512, 512), (128, 6890), (7, 37)])
+def test_gpu_layout_changes_take_the_tile_copy_from_its_threshold(C, V, dtype):
+    """On CUDA ``to_channels_last`` and ``to_channels_first`` are the differentiable tile copy from
+    ``TILE_COPY_MIN`` channels and vertices, torch's copy below: exact values, the gradient in the input's
+    layout either way."""
+    tile = min(C, V) >= functional.TILE_COPY_MIN
     x = torch.randn(2, C, V, device="cuda", dtype=dtype, requires_grad=True)
     y = to_channels_last(x)
-    assert is_channels_last(y) and torch.equal(y, x) and "Relayout" in type(y.grad_fn).__name__
+    assert is_channels_last(y) and torch.equal(y, x)
     z = functional.to_channels_first(y)
-    assert z.is_contiguous() and torch.equal(z, x) and "Relayout" in type(z.grad_fn).__name__
+    assert z.is_contiguous() and torch.equal(z, x)
+    assert all(("Relayout" in type(t.grad_fn).__name__) == tile for t in (y, z))
     g = torch.randn_like(x)
     (dx,) = torch.autograd.grad(z, x, g)
     assert dx.is_contiguous() and torch.equal(dx, g)
