@@ -7,12 +7,13 @@ layouts and return their output in the layout of their main input.
 
     is_channels_last(x)                              # x's memory is a dense (B, V, C) tensor
     to_channels_last(x)                              # x in that layout (one copy unless it already is)
+    to_channels_first(x)                             # x contiguous (one copy unless it already is)
     pointwise_conv_split(x, weight, bias, sizes)     # a 1x1 conv whose output comes as channel blocks (q and v of
                                                      # one projection), with a backward that needs no concat
 
 They are defined beside the ops that use them (:mod:`aniformer_kernels.functional`).
 """
 
-from .functional import is_channels_last, pointwise_conv_split, to_channels_last
+from .functional import is_channels_last, pointwise_conv_split, to_channels_first, to_channels_last
 
-__all__ = ["is_channels_last", "to_channels_last", "pointwise_conv_split"]
+__all__ = ["is_channels_last", "to_channels_last", "to_channels_first", "pointwise_conv_split"]

@@ -11,7 +11,7 @@ from torch import nn
 
 import aniformer_kernels as ak
 from aniformer_kernels import functional
-from aniformer_kernels.layout import is_channels_last, pointwise_conv_split, to_channels_last
+from aniformer_kernels.layout import is_channels_last, pointwise_conv_split, to_channels_first, to_channels_last
 from torch_flags import matmul_tf32
 
 DTYPES = [torch.float32, torch.bfloat16, torch.float16]
@@ -293,7 +293,7 @@ def test_gpu_layout_changes_take_the_tile_copy_from_its_threshold(C, V, dtype):
     x = torch.randn(2, C, V, device="cuda", dtype=dtype, requires_grad=True)
     y = to_channels_last(x)
     assert is_channels_last(y) and torch.equal(y, x)
-    z = functional.to_channels_first(y)
+    z = to_channels_first(y)
     assert z.is_contiguous() and torch.equal(z, x)
     assert all(("Relayout" in type(t.grad_fn).__name__) == tile for t in (y, z))
     g = torch.randn_like(x)
