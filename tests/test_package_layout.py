@@ -130,6 +130,7 @@ def test_public_api():
     assert all(callable(getattr(ak, name)) for name in ak.__all__)
     assert not any(hasattr(ak, name) for name in ("is_channels_last", "to_channels_last", "pointwise_conv_split",
                                                   "ENV_VAR"))
-    assert sorted(layout.__all__) == ["is_channels_last", "pointwise_conv_split", "to_channels_first", "to_channels_last"]
+    assert sorted(layout.__all__) == ["is_channels_last", "pointwise_conv_split", "to_channels_first",
+                                      "to_channels_last"]
     assert all(callable(getattr(layout, name)) for name in layout.__all__)
     assert config.ENV_VAR == "ANIFORMER_KERNELS_BACKEND"
