@@ -78,6 +78,8 @@ def test_relayout_copies_exactly_and_returns_gradients_in_the_input_layout(sourc
             assert is_channels_last(dx)
         else:
             assert dx.is_contiguous()
+    small = x[:1, :3, :5].detach().requires_grad_()     # numerical Jacobians: a few elements of the same strides
+    assert torch.autograd.gradgradcheck(lambda t: _layout_copy.relayout(t, True), (small,))
 
 
 def test_gradients_through_the_gemm_path(monkeypatch):

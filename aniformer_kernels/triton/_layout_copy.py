@@ -67,7 +67,7 @@ class _Relayout(torch.autograd.Function):
         want_cl = ctx.back_to_channels_last
         if (_is_channels_last(g) if want_cl else g.is_contiguous()) or g.dtype not in DTYPES:
             return g, None
-        return _in_layout(g, want_cl), None
+        return _Relayout.apply(g, want_cl), None       # differentiable again (double backward)
 
 
 def supports(x: torch.Tensor) -> bool:
