@@ -1,6 +1,7 @@
 """The public functional ops. The attention and SPAdaIN ops validate their arguments, ask :mod:`._dispatch` for a
 backend, and call that backend's ``torch.library`` op; the 1x1 convs are plain PyTorch (``pointwise_conv``, and
-``pointwise_conv_split`` with its own autograd backward, which torch.compile traces whole). Nothing else lives
+``pointwise_conv_split`` with its own autograd backward, which torch.compile traces whole); the layout helpers
+change a wide CUDA activation's layout with the tile copy of ``triton/_layout_copy.py``. Nothing else lives
 here."""
 
 from __future__ import annotations
@@ -12,12 +13,12 @@ import torch
 import torch.nn.functional as F
 
 from . import _dispatch, _ops
+from ._checks import check_attention_args, check_pointwise_args, check_spadain_args
 
 try:
     from .triton import _layout_copy
 except ImportError:            # no Triton on this platform: torch's copies
     _layout_copy = None
-from ._checks import check_attention_args, check_pointwise_args, check_spadain_args
 
 
 def vertex_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, scale: float = 1.0,
