@@ -149,8 +149,10 @@ def test_forward_chunks_tile_the_packed_rows_in_whole_waves():
     assert (g, n) == (6, 36 * 128) and [r for _, r in ch] == [33 * 128] * 9 + [27 * 128]
     assert [r for _, r in chunks(6, 512, 6890)[2]] == [33 * 128] * 9 + [27 * 128]
     assert [r for _, r in chunks(6, 1024, 3889)[2]] == [62 * 128] * 3
-    g, n, ch = chunks(6, 1024, 6890, cl=False)             # copies per element: two chunks each, as before
-    assert g == 1 and [r for _, r in ch] == [27 * 128] * 2
+    g, n, ch = chunks(6, 1024, 6890, cl=False)    # copies of the whole batch (COPY_BYTES): the channels-last plan
+    assert g == 6 and [r for _, r in ch] == [33 * 128] * 9 + [27 * 128]
+    g, n, ch = chunks(6, 1024, 27554, cl=False)   # one element's copies fill the budget: one element per group
+    assert g == 1 and n == 1152
     g, n, ch = chunks(6, 1024, 27554)
     assert n == 1152 and len(ch) == 6 * 216 // 9
     assert [r for _, r in chunks(6, 1024, 6890, sms=0)[2]] == [36 * 128] * 9
@@ -519,13 +521,14 @@ def _count_copies(monkeypatch):
 @pytest.mark.parametrize("fused", [False, True])
 def test_channels_first_inputs_are_copied(fused, monkeypatch):
     """Channels-first inputs at V % 64 != 0: the GEMM path makes its zero-padded copies and returns contiguous
-    outputs; the fused path reads channels-last copies and returns channels-last outputs. One copy per operand and
-    batch element (chunk=64: groups of one element): q, k, v forward; q, k, v and dO backward."""
+    outputs; the fused path reads channels-last copies and returns channels-last outputs. chunk=64 makes groups of
+    one element, except the fused forward's, whose copies of both elements fit ``COPY_BYTES``: q, k, v forward
+    (once for the fused path, per element for the GEMM path); q, k, v and dO backward, per element."""
     calls = _count_copies(monkeypatch)
     q, k, v, grad = _inputs(2, 16, 32, 37)
     got = _run(q, k, v, grad, 1.0, fused=fused, chunk=64)
     kind, other = ("channels_last", "padded") if fused else ("padded", "channels_last")
-    assert calls[kind] == 2 * (3 + 4) and calls[other] == 0, calls
+    assert calls[kind] == (3 if fused else 2 * 3) + 2 * 4 and calls[other] == 0, calls
     for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 1.0)):
         if name != "lse":
             assert _chunked.channels_last(a) if fused else a.is_contiguous(), name
@@ -538,8 +541,9 @@ def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
     """Not all operands channels-last: copies, matching the reference. "k": k channels-first, q, v, dO
     channels-last; "grad": only dO channels-first (q, k, v are read in place: the backward copies dO channels-last,
     outputs channels-last); "misaligned-rows": q and v split from a (B, V, C + Cv + 4) buffer (row stride not a
-    multiple of 8). Per batch element (chunk=64: groups of one element), (forward, backward) copies: the GEMM path
-    pads q, k, v and dO; the fused path copies q, k, v channels-last and reads a channels-last dO in place."""
+    multiple of 8). (forward, backward) copies per batch element (chunk=64: groups of one element, except the
+    fused forward's, whose copies of both elements fit ``COPY_BYTES``: one group): the GEMM path pads q, k, v and
+    dO; the fused path copies q, k, v channels-last and reads a channels-last dO in place."""
     calls = _count_copies(monkeypatch)
     B, C, Cv, V = 2, 16, 32, 37
     q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0)
@@ -560,9 +564,10 @@ def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
         want = {"padded": (3, 4), "channels_last": (0, 0)}
     with _poisoned():
         out, lse = _chunked.chunked_forward(*args[:3], 0.7, fused=fused, chunk=64)
-        assert calls == {kind: B * f for kind, (f, _) in want.items()}, calls
+        groups = 1 if fused else B                   # forward groups
+        assert calls == {kind: groups * f for kind, (f, _) in want.items()}, calls
         grads = _chunked.chunked_backward(args[3], *args[:3], out, lse, 0.7, fused=fused, chunk=64)
-        assert calls == {kind: B * (f + b) for kind, (f, b) in want.items()}, calls
+        assert calls == {kind: groups * f + B * b for kind, (f, b) in want.items()}, calls
     if mixed == "grad" or fused:
         for name, t in zip(NAMES[2:], grads):
             _assert_channels_last(t, name)

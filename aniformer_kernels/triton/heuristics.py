@@ -35,6 +35,11 @@ except ImportError:
 #: Bound on the per-chunk buffers (P, and S or the tile statistics; P, dS and dP, S on the GEMM path in the
 #: backward; the chunk's output or dq rows).
 WORKSPACE_BYTES = 64 * 2**20
+#: Bound on the fused forward's channels-last copies of one group's operands (inputs not all channels-last): the
+#: group is then as many whole elements as this holds, so that at V = 6,890 channels-first inputs are copied as one
+#: group of the whole batch (254 MB at B = 6, C = 1,024) and run the channels-last chunk schedule (ten chunks, three
+#: copy launches) instead of per element (twelve chunks, eighteen copy launches); at V = 27,554 one element (169 MB).
+COPY_BYTES = 256 * 2**20
 #: V is padded to a multiple of this (a multiple of 8 keeps cuBLAS on its fast path; 64 matches the kernels' tiles).
 PAD = 64
 #: Longest padded row the forward softmax holds in registers (one read of S); longer rows take two passes.
@@ -180,7 +185,8 @@ def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Opt
     one element and the start of the next. ``n`` is the multiple of ``ROW_BLOCK`` whose P' rows and tile
     statistics fit ``WORKSPACE_BYTES`` (``chunk``, rounded up to ``ROW_BLOCK``, forces it: tests). Channels-last
     inputs are read in place, so the group is the whole batch (g = B); other inputs are copied channels-last per
-    group, g = the whole elements n rows hold (at least one)."""
+    group, g = the whole elements whose copies fit ``COPY_BYTES`` or whose rows fit one chunk, whichever is more
+    (at least one)."""
     rb = ROW_BLOCK.value
     R = round_up(V, rb)
     if chunk is not None:
@@ -188,7 +194,8 @@ def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Opt
     else:
         per_row = per_row_bytes(round_up(V, PAD), C, Cv, dtype, False, fused=True)
         n = max(rb, WORKSPACE_BYTES // per_row // rb * rb)
-    g = B if channels_last else max(1, min(B, n // R))
+    copies = max(1, (2 * C + Cv) * V * elt(dtype))
+    g = B if channels_last else max(1, min(B, max(n // R, COPY_BYTES // copies)))
     return g, min(n, g * R)
 
 
