@@ -91,7 +91,7 @@ from . import _flash, _pv_gluon
 from ._chunked_bwd_kernels import _scores_bwd, _softmax_bwd, delta_rows
 from ._chunked_fwd_kernels import _pv_fwd, _scores_fwd, _softmax_fwd, pv_reduce
 from ._host import cdiv, next_power_of_2
-from ._layout_copy import copy_into
+from ._layout_copy import dense_copy
 from .heuristics import (PAD, PV_STEPS, ROW_BLOCK, STAT_TILE, acc_dtype, default_pv, forward_chunks, forward_rows,
                          fused_scores, gluon_pv_plan, plan, pv_split, pv_unmet, round_up, softmax_bwd_tiles,
                          softmax_fwd_tiles, stat_tiles, use_tma)
@@ -254,9 +254,8 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
 
 
 def _channels_last_copy(x: torch.Tensor) -> torch.Tensor:
-    """x (g, C, V) copied into channels-last memory (:func:`._layout_copy.copy_into`): a contiguous (g, V, C) tensor
-    returned as its transpose."""
-    return copy_into(_empty_channels_last(*x.shape, x), x)
+    """x (g, C, V) copied into channels-last memory by the tile copy (:func:`._layout_copy.dense_copy`)."""
+    return dense_copy(x, channels_last=True)
 
 
 def _operand_groups(q, k, v, g: int, Vp: int, cl: bool, fused: bool = False):

@@ -47,8 +47,10 @@ def _empty(x: torch.Tensor, channels_last: bool) -> torch.Tensor:
     return torch.empty((B, C, V), dtype=x.dtype, device=x.device)
 
 
-def _in_layout(x: torch.Tensor, channels_last: bool) -> torch.Tensor:
-    """x copied into dense channels-last or channels-first memory (always a copy)."""
+def dense_copy(x: torch.Tensor, channels_last: bool) -> torch.Tensor:
+    """x (B, C, V) copied into dense channels-last (a contiguous (B, V, C) tensor returned as its transpose) or
+    channels-first memory: always a copy, not differentiable (the attention's operand copies; :func:`relayout`
+    for activations)."""
     return copy_into(_empty(x, channels_last), x)
 
 
@@ -60,7 +62,7 @@ class _Relayout(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, channels_last):
         ctx.back_to_channels_last = _is_channels_last(x) and not x.is_contiguous()
-        return _in_layout(x, channels_last)
+        return dense_copy(x, channels_last)
 
     @staticmethod
     def backward(ctx, g):

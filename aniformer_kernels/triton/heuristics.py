@@ -167,10 +167,11 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
     else:
         g, n = plan(B, C, Cv, V, dtype, backward, chunk, fused)
         total = g * n * per_row
+    operands = (2 * C + 2 * Cv) if backward else (2 * C + Cv)   # channels of q, k, v (and dO)
     if not channels_last and fused:    # the fused kernels' channels-last copies, per group, at any V
-        total += g * V * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
+        total += g * V * e * operands
     elif not channels_last and Vp != V:
-        total += g * Vp * e * ((2 * C + 2 * Cv) if backward else (2 * C + Cv))
+        total += g * Vp * e * operands
     if backward:
         total += g * (V if channels_last or fused else Vp) * elt(acc_dtype(dtype)) * (C + Cv) + B * V * 4
     return total
