@@ -505,6 +505,19 @@ def test_key_chunked_backward_is_the_fused_channels_last_path(grad_layout, monke
         _close(a, b, 1e-4)
 
 
+def test_backward_copy_groups():
+    """The backward's channels-last copies cover as many whole elements as COPY_BYTES holds, in whole compute
+    groups: at V = 6,890, B = 6 in bf16 the whole batch at C = 512 (q, k, v, dO: 28 MB per element), four
+    elements at C = 1,024; at V = 27,554, C = 1,024 one (226 MB); nothing copied, the whole batch."""
+    bf = torch.bfloat16
+    assert heuristics.copy_group(6, 4 * 512, 6890, bf, 1) == 6
+    assert heuristics.copy_group(6, 4 * 1024, 6890, bf, 1) == 4
+    assert heuristics.copy_group(6, 4 * 1024, 6890, bf, 3) == 3       # a multiple of the compute group
+    assert heuristics.copy_group(6, 4 * 1024, 27554, bf, 1) == 1
+    assert heuristics.copy_group(6, 4 * 1024, 27554, bf, 2) == 2      # never less than the compute group
+    assert heuristics.copy_group(6, 0, 6890, bf, 1) == 6
+
+
 def _count_copies(monkeypatch):
     """Counts of the launchers' operand copies, by kind: "padded" (the GEMM path's zero-padded channels-first
     copies) and "channels_last" (the fused path's copies, and a channels-last copy of dO)."""
@@ -522,13 +535,13 @@ def _count_copies(monkeypatch):
 def test_channels_first_inputs_are_copied(fused, monkeypatch):
     """Channels-first inputs at V % 64 != 0: the GEMM path makes its zero-padded copies and returns contiguous
     outputs; the fused path reads channels-last copies and returns channels-last outputs. chunk=64 makes groups of
-    one element, except the fused forward's, whose copies of both elements fit ``COPY_BYTES``: q, k, v forward
-    (once for the fused path, per element for the GEMM path); q, k, v and dO backward, per element."""
+    one element, but the fused path's channels-last copies of both elements fit ``COPY_BYTES``, so it copies each
+    operand once: q, k, v forward and q, k, v, dO backward; the GEMM path pads them per element."""
     calls = _count_copies(monkeypatch)
     q, k, v, grad = _inputs(2, 16, 32, 37)
     got = _run(q, k, v, grad, 1.0, fused=fused, chunk=64)
     kind, other = ("channels_last", "padded") if fused else ("padded", "channels_last")
-    assert calls[kind] == (3 if fused else 2 * 3) + 2 * 4 and calls[other] == 0, calls
+    assert calls[kind] == (3 + 4 if fused else 2 * 3 + 2 * 4) and calls[other] == 0, calls
     for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 1.0)):
         if name != "lse":
             assert _chunked.channels_last(a) if fused else a.is_contiguous(), name
@@ -541,9 +554,10 @@ def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
     """Not all operands channels-last: copies, matching the reference. "k": k channels-first, q, v, dO
     channels-last; "grad": only dO channels-first (q, k, v are read in place: the backward copies dO channels-last,
     outputs channels-last); "misaligned-rows": q and v split from a (B, V, C + Cv + 4) buffer (row stride not a
-    multiple of 8). (forward, backward) copies per batch element (chunk=64: groups of one element, except the
-    fused forward's, whose copies of both elements fit ``COPY_BYTES``: one group): the GEMM path pads q, k, v and
-    dO; the fused path copies q, k, v channels-last and reads a channels-last dO in place."""
+    multiple of 8). (forward, backward) copies per copy group: chunk=64 makes compute groups of one element, and the
+    GEMM path pads q, k, v and dO per element; the channels-last copies of both elements fit ``COPY_BYTES``, one
+    copy group. The fused forward copies q, k, v; the fused backward only the operands that are not channels-last
+    (k; q and v split from a misaligned buffer), as the channels-last backward copies dO."""
     calls = _count_copies(monkeypatch)
     B, C, Cv, V = 2, 16, 32, 37
     q, k, v, grad = _inputs(B, C, Cv, V, logit_std=3.0)
@@ -556,18 +570,19 @@ def test_mixed_layouts_fall_back(mixed, fused, monkeypatch):
         buf = _to_channels_last(torch.cat([q, v, torch.zeros(B, 4, V, device=DEV)], dim=1))
         args = (buf[:, :C], kl, buf[:, C:C + Cv], gl)
         assert not _chunked.channels_last(args[0]) and args[0].stride(2) == C + Cv + 4
+    # (forward, backward) copies per copy group: B groups for the padded copies, one for the channels-last ones
     if mixed == "grad":
         want = {"padded": (0, 0), "channels_last": (0, 1)}
     elif fused:
-        want = {"padded": (0, 0), "channels_last": (3, 3)}
+        want = {"padded": (0, 0), "channels_last": (3, 1 if mixed == "k" else 2)}
     else:
         want = {"padded": (3, 4), "channels_last": (0, 0)}
+    groups = {"padded": B, "channels_last": 1}
     with _poisoned():
         out, lse = _chunked.chunked_forward(*args[:3], 0.7, fused=fused, chunk=64)
-        groups = 1 if fused else B                   # forward groups
-        assert calls == {kind: groups * f for kind, (f, _) in want.items()}, calls
+        assert calls == {kind: groups[kind] * f for kind, (f, _) in want.items()}, calls
         grads = _chunked.chunked_backward(args[3], *args[:3], out, lse, 0.7, fused=fused, chunk=64)
-        assert calls == {kind: groups * f + B * b for kind, (f, b) in want.items()}, calls
+        assert calls == {kind: groups[kind] * (f + b) for kind, (f, b) in want.items()}, calls
     if mixed == "grad" or fused:
         for name, t in zip(NAMES[2:], grads):
             _assert_channels_last(t, name)

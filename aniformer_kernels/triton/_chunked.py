@@ -45,14 +45,16 @@ score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V
 
 * channels-last (all of q, k, v, :func:`channels_last`: logical (B, C, V) views of (B, V, C') memory with a row
   stride that is a multiple of 8): read in place at any V, no copy (dO in the backward too; a dO in another layout
-  is copied channels-last, one group at a time). Their leading dimension is the
-  row stride, so every GEMM is aligned as it is; the fused kernels take each operand's V stride and mask keys >= V
+  is copied channels-last, see below). Their leading dimension is the row stride, so every GEMM is aligned as it is; the fused kernels take each operand's V stride and mask keys >= V
   and query rows >= V on load (exactly what zero padding did). A chunk holds only valid query rows; the GEMMs'
   key dimension is V (views ``P[:, :, :V]``). out, dq, dk, dv are allocated channels-last (contiguous (B, V, C)
   memory, returned as the (B, C, V) transpose) and written in place (the GEMMs are computed transposed, e.g.
   out^T = P v^T, straight into the rows of out).
-* otherwise (channels-first, or mixed layouts), on the fused path: each group's q, k, v (and dO) are copied
-  channels-last (one copy kernel each, any strides) and the group then runs as above. Channels-first operand tiles
+* otherwise (channels-first, or mixed layouts), on the fused path: q, k, v are copied channels-last (one copy
+  kernel each, any strides; the forward copies all three, the backward only the operands, dO included, that are
+  not channels-last) and the groups then run as above. The copies are made for as many whole elements at once as
+  ``COPY_BYTES`` holds (:func:`.heuristics.forward_rows`, :func:`.heuristics.copy_group`), so at V = 6,890 one
+  launch per operand serves several groups. Channels-first operand tiles
   cost the fused kernels their TMA and Gluon paths: on the H100 at C = 1,024, V = 6,890 a channels-first forward ran
   at 325 TFLOP/s in place against 475 channels-last, while the copy moves 2 * (2C + Cv) * V bytes per element.
 * otherwise, on the GEMM path: when ``V % 64 != 0`` or V is not the dense innermost axis each group's q, k, v (and
@@ -93,8 +95,8 @@ from ._chunked_fwd_kernels import _pv_fwd, _scores_fwd, _softmax_fwd, pv_reduce
 from ._host import cdiv, next_power_of_2
 from ._layout_copy import dense_copy
 from .heuristics import (PAD, PV_STEPS, ROW_BLOCK, STAT_TILE, acc_dtype, default_pv, forward_chunks, forward_rows,
-                         fused_scores, gluon_pv_plan, plan, pv_split, pv_unmet, round_up, softmax_bwd_tiles,
-                         softmax_fwd_tiles, stat_tiles, use_tma)
+                         copy_group, fused_scores, gluon_pv_plan, plan, pv_split, pv_unmet, round_up,
+                         softmax_bwd_tiles, softmax_fwd_tiles, stat_tiles, use_tma)
 
 
 def _bmm(a: torch.Tensor, b: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
@@ -258,6 +260,30 @@ def _channels_last_copy(x: torch.Tensor) -> torch.Tensor:
     return dense_copy(x, channels_last=True)
 
 
+def _backward_operands(q, k, v, grad_out, g: int, pad_to: Optional[int] = None):
+    """Per group of ``g`` batch elements ``(b0, b1, qg, kg, vg, dog)``: the operands the backward's kernels read.
+    ``pad_to`` None (the fused path, or q, k, v all channels-last): each operand in place where it is
+    :func:`channels_last`, else a channels-last copy made once per copy group (:func:`.heuristics.copy_group`: as
+    many whole elements as ``COPY_BYTES`` holds, so one copy launch serves several groups) and viewed per group;
+    ``pad_to`` = Vp: the GEMM path's zero-padded channels-first copies (:func:`_padded`), per group."""
+    ts = (q, k, v, grad_out)
+    B, V = q.shape[0], q.shape[2]
+    if pad_to is not None:
+        for b0 in range(0, B, g):
+            b1 = min(B, b0 + g)
+            yield (b0, b1, *(_padded(t[b0:b1], pad_to) for t in ts))
+        return
+    copied = [not channels_last(t) for t in ts]
+    gc = copy_group(B, sum(t.shape[1] for t, c in zip(ts, copied) if c), V, q.dtype, g)
+    for c0 in range(0, B, gc):
+        c1 = min(B, c0 + gc)
+        group = [_channels_last_copy(t[c0:c1]) if c else t[c0:c1] for t, c in zip(ts, copied)]
+        for b0 in range(c0, c1, g):
+            b1 = min(c1, b0 + g)
+            yield (b0, b1, *(x[b0 - c0:b1 - c0] for x in group))
+        del group
+
+
 def _operand_groups(q, k, v, g: int, Vp: int, cl: bool, fused: bool = False):
     """Per group of ``g`` batch elements ``(b0, b1, qg, kg, vg)``: channels-last inputs as (b1 - b0, C, V) views
     with strides (s_b, 1, s_v); otherwise copies: for the ``fused`` kernels channels-last ones (their operand tiles
@@ -350,9 +376,10 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     accumulate in float32 inside the GEMMs.
 
     Layout: when q, k and v are all :func:`channels_last` they are read in place (grad_out too, or a channels-last
-    copy of it per group when it is not); otherwise they are copied as in the forward (the fused path: channels-last
-    copies per group, or per batch element when it needs several chunks; the GEMM path: zero-padded channels-first
-    ones). dq, dk, dv are channels-last (contiguous (B, V, C) memory, returned as (B, C, V) transposes), written in
+    copy of it when it is not); otherwise the fused path reads each operand in place where it is channels-last and
+    a channels-last copy where it is not, and the GEMM path zero-padded channels-first copies
+    (:func:`_backward_operands`: the channels-last copies per copy group of whole elements, the padded ones per
+    group). dq, dk, dv are channels-last (contiguous (B, V, C) memory, returned as (B, C, V) transposes), written in
     place, on the fused path and for channels-last inputs, else ``empty_like`` the inputs. ``out``
     is only read by the delta reduction, in any layout; ``delta`` (B, V) float32, when given, is that reduction's
     result (``sum_c dO[c, i] out[c, i]`` in the units of ``grad_out`` and ``v``) and ``out`` is not read."""
@@ -385,14 +412,8 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     if not single:    # float32 dk, dv accumulators: (g, C, Vp) channels-first, or (g, V, C) channels-last
         dk_acc = torch.empty((g, V, C) if rows_cl else (g, C, Vp), dtype=acc, device=dev)
         dv_acc = torch.empty((g, V, Cv) if rows_cl else (g, Cv, Vp), dtype=acc, device=dev)
-    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl, fused):
+    for b0, b1, qg, kg, vg, dog in _backward_operands(q, k, v, grad_out, g, None if rows_cl else Vp):
         gb = b1 - b0
-        if rows_cl:    # dO read in place too, or copied channels-last
-            dog = grad_out[b0:b1]
-            if not channels_last(dog):
-                dog = _channels_last_copy(dog)
-        else:     # (gb, Cv, Vp) zero-padded copy, V dense
-            dog = _padded(grad_out[b0:b1], Vp)
         tma = fused and use_tma(qg, kg, dog, vg, p_buf, ds_buf)   # read and written by every chunk's _scores_bwd
         if not single:
             dk_acc[:gb].zero_()
@@ -468,7 +489,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     input dtype (cuBLAS's sm90 kernels; its float32-output ones are sm80's: 293 TFLOP/s at 6,890 on the H100).
     Same FLOPs; same roundings (every product accumulates in float32 and is rounded to the dtype once). One
     batch element per group (``heuristics.plan`` gives g = 1 whenever several chunks are needed); operands that
-    are not channels-last are copied channels-last one element at a time.
+    are not channels-last are copied channels-last per copy group of whole elements (:func:`_backward_operands`).
 
     The short chunk (V not a multiple of n) comes first, and its dv and dk GEMMs run over its keys rounded up to
     ``PAD`` rows: the extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
@@ -479,9 +500,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     Cv = v.shape[1]
     dq_acc = torch.empty((1, V, C), dtype=acc_dtype(q.dtype), device=q.device)
     prec = _flash.precision(q.dtype)
-    for b in range(B):
-        qg, kg, vg, dog = (t[b:b + 1] if channels_last(t) else _channels_last_copy(t[b:b + 1])
-                           for t in (q, k, v, grad_out))
+    for b, _, qg, kg, vg, dog in _backward_operands(q, k, v, grad_out, 1):
         dq_acc.zero_()
         # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already;
         # the P and dS views start at their buffers with rows of n_p (a multiple of PAD) elements.

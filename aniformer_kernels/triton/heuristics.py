@@ -152,11 +152,12 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
     """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
     along V (``channels_last=False``) or all :func:`channels_last` (``channels_last=True``): the chunk buffers (at
     most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the operand copies of inputs that are not
-    all channels-last (``fused``: channels-last copies of q, k, v and, backward, dO at any V; the GEMM path:
+    all channels-last (``fused``: channels-last copies of q, k, v and, backward, dO at any V, in the backward for
+    a :func:`copy_group` of elements; the GEMM path:
     zero-padded channels-first copies when ``V % PAD != 0``, or at any V for inputs not dense along V) and, in the
     backward, the dk/dv accumulators ((C + Cv) x Vp channels-first, V x (C + Cv) channels-last, per element; only
     with several chunks, but counted always) and the (B, V) delta. (A channels-last backward whose dO is in another
-    layout adds its per-group copy, g x Cv x V elements.) ``fused``: the fused score kernels (no float32
+    layout adds its copy, :func:`copy_group` x Cv x V elements.) ``fused``: the fused score kernels (no float32
     score buffers; see :func:`fused_scores`)."""
     Vp = round_up(V, PAD)
     e = elt(dtype)
@@ -168,13 +169,22 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
         g, n = plan(B, C, Cv, V, dtype, backward, chunk, fused)
         total = g * n * per_row
     operands = (2 * C + 2 * Cv) if backward else (2 * C + Cv)   # channels of q, k, v (and dO)
-    if not channels_last and fused:    # the fused kernels' channels-last copies, per group, at any V
-        total += g * V * e * operands
+    if not channels_last and fused:    # the fused kernels' channels-last copies, per copy group, at any V
+        total += (copy_group(B, operands, V, dtype, g) if backward else g) * V * e * operands
     elif not channels_last and Vp != V:
         total += g * Vp * e * operands
     if backward:
         total += g * (V if channels_last or fused else Vp) * elt(acc_dtype(dtype)) * (C + Cv) + B * V * 4
     return total
+
+
+def copy_group(B: int, channels: int, V: int, dtype: torch.dtype, g: int) -> int:
+    """Whole batch elements per group of the backward's channels-last operand copies (``channels``: the channel
+    count of the operands copied, e.g. 2C + 2Cv for q, k, v and dO): as many as ``COPY_BYTES`` holds, a multiple of
+    the compute group ``g`` and at least ``g``. Each copy is then one launch for the group instead of one per
+    element: at V = 6,890, B = 6 the whole batch at C = 512 (28 MB per element), four elements at C = 1,024."""
+    per_element = max(1, channels * V * elt(dtype))
+    return max(g, min(B, COPY_BYTES // per_element) // g * g)
 
 
 def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Optional[int] = None,
