@@ -488,19 +488,22 @@ def test_channels_last_in_place(B, C, Cv, V, chunk, fused, dtype, layout, monkey
 def test_key_chunked_backward_is_the_fused_channels_last_path(grad_layout, monkeypatch):
     """Fused, channels-last, several chunks (V = 130, chunks of 64: 2 + 64 + 64 keys): the backward runs key chunks
     (_key_chunked_backward, once) and its dq, dk, dv match float64, with dO channels-last (read in place) or
-    channels-first (copied per batch element); dk and dv are written chunk by chunk (the short chunk's GEMMs over
-    64 rows, the next chunk overwriting the extra ones), dq from its accumulator."""
+    channels-first (copied once for both elements); dk and dv are written chunk by chunk (the short chunk's GEMMs
+    over 64 rows, the next chunk overwriting the extra ones), dq from its accumulator, which the short chunk's
+    GEMM writes over 64 keys deep (the 62 past its keys multiply zeros of dS: one GEMM, no 2-key tail) and the
+    other chunks add to."""
     calls, gemm_rows = [], []
     key_chunked = _chunked._key_chunked_backward
     monkeypatch.setattr(_chunked, "_key_chunked_backward", lambda *a, **kw: calls.append(1) or key_chunked(*a, **kw))
     bmm = torch.bmm
-    monkeypatch.setattr(torch, "bmm", lambda a, b, **kw: gemm_rows.append(a.shape[1]) or bmm(a, b, **kw))
+    monkeypatch.setattr(torch, "bmm", lambda a, b, **kw: gemm_rows.append(a.shape[1:]) or bmm(a, b, **kw))
     q, k, v, grad = _inputs(2, 16, 24, 130, logit_std=3.0, seed=3)
     ql, kl, vl, gl = _channels_last(q, k, v, grad, "transposed")
     got = _run(ql, kl, vl, gl if grad_layout == "channels-last" else grad, 0.7, fused=True, chunk=64)
     assert calls == [1]
     # the dv and dk GEMMs (keys x V) of every chunk, the 2-key one first, on whole 64-row blocks
-    assert [r for r in gemm_rows if r != 130] == [64] * 12, gemm_rows
+    assert [r for r, _ in gemm_rows if r != 130] == [64] * 12, gemm_rows
+    assert [rk for rk in gemm_rows if rk[0] == 130] == [(130, 64)] * 2, gemm_rows    # dq: the first chunk's
     for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 0.7)):
         _close(a, b, 1e-4)
 

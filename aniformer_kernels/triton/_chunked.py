@@ -482,7 +482,8 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
 
         dv^T[keys] = P^T dO^T,   dk^T[keys] = dS^T q^T   (complete: one GEMM over all V queries each, written once
                                                           into dv, dk in the input dtype),
-        dq^T += dS k[keys]^T     (a float32 (V, C) accumulator, copied into dq after the last chunk).
+        dq^T += dS k[keys]^T     (a float32 (V, C) accumulator, written by the first chunk's GEMM, added to by
+                                  the others', copied into dq after the last chunk).
 
     Against query chunks (dk and dv accumulated in float32 across chunks, dq complete per chunk) one float32
     accumulator is read and written per chunk instead of two, and two of the three GEMMs per chunk write the
@@ -491,9 +492,11 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     batch element per group (``heuristics.plan`` gives g = 1 whenever several chunks are needed); operands that
     are not channels-last are copied channels-last per copy group of whole elements (:func:`_backward_operands`).
 
-    The short chunk (V not a multiple of n) comes first, and its dv and dk GEMMs run over its keys rounded up to
-    ``PAD`` rows: the extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
-    overwrite (stream order). A row count that is not a multiple of 8 takes cuBLAS off its aligned path: in an H100
+    The short chunk (V not a multiple of n) comes first, and its GEMMs run over its keys rounded up to ``PAD``:
+    the dv and dk GEMMs' extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
+    overwrite (stream order); its dq GEMM's extra depth multiplies the next chunk's first k rows by the columns
+    that :func:`_scores_bwd` writes as 0 past the chunk's keys, so it adds nothing, in one aligned GEMM instead
+    of two (:func:`_bmm_keys_into`). A row count that is not a multiple of 8 takes cuBLAS off its aligned path: in an H100
     profile (bf16, V = 6,890) a short last chunk's GEMMs, 2,282 rows, ran on cuBLAS's sm80 kernels at 90 µs per
     call against 64 µs for the 2,304-row ones on its sm90 kernels."""
     B, C, V = q.shape
@@ -501,7 +504,6 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     dq_acc = torch.empty((1, V, C), dtype=acc_dtype(q.dtype), device=q.device)
     prec = _flash.precision(q.dtype)
     for b, _, qg, kg, vg, dog in _backward_operands(q, k, v, grad_out, 1):
-        dq_acc.zero_()
         # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already;
         # the P and dS views start at their buffers with rows of n_p (a multiple of PAD) elements.
         tma = use_tma(qg, kg, dog, vg, p_buf, ds_buf)
@@ -509,7 +511,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
         for j0 in (0, *range(first, V, n)):
             nk = first if j0 == 0 else n
             n_p = round_up(nk, PAD)
-            m = n_p if j0 == 0 and first < V else nk       # the dv, dk GEMMs' rows (see above)
+            m = n_p if j0 == 0 and first < V else nk       # the GEMMs' keys (see above)
             # (1, V, n_p) views of the chunk buffers (n x Vp elements each, >= V x n_p)
             p = p_buf.view(-1)[:V * n_p].view(1, V, n_p)
             ds = ds_buf.view(-1)[:V * n_p].view(1, V, n_p)
@@ -521,8 +523,8 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
             pm, dsm = p[:, :, :m].transpose(1, 2), ds[:, :, :m].transpose(1, 2)     # (1, m, V)
             _bmm_into(pm, dog.transpose(1, 2), _rows(dv, b, b + 1, j0, m))          # dv^T = P^T dO^T
             _bmm_into(dsm, qg.transpose(1, 2), _rows(dk, b, b + 1, j0, m))          # dk^T = dS^T q^T
-            # dq^T += dS k^T over the chunk's nk keys
-            _bmm_keys_into(ds[:, :, :nk], kg[:, :, j0:j0 + nk].transpose(1, 2), dq_acc, accumulate=True)
+            # dq^T (+)= dS k^T over the chunk's m keys (dS is 0 past its nk)
+            _bmm_keys_into(ds[:, :, :m], kg[:, :, j0:j0 + m].transpose(1, 2), dq_acc, accumulate=j0 > 0)
         _rows(dq, b, b + 1, 0, V).copy_(dq_acc)
         del qg, kg, vg, dog, kc, vc    # kc, vc are views of kg, vg: they would keep an element's copies alive
     return dq, dk, dv
