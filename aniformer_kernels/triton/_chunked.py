@@ -45,8 +45,8 @@ score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V
 
 * channels-last (all of q, k, v, :func:`channels_last`: logical (B, C, V) views of (B, V, C') memory with a row
   stride that is a multiple of 8): read in place at any V, no copy (dO in the backward too; a dO in another layout
-  is copied channels-last, see below). Their leading dimension is the row stride, so every GEMM is aligned as it is; the fused kernels take each operand's V stride and mask keys >= V
-  and query rows >= V on load (exactly what zero padding did). A chunk holds only valid query rows; the GEMMs'
+  is copied channels-last, see below). Their leading dimension is the row stride, so every GEMM is aligned as it
+  is; the fused kernels take each operand's V stride and mask keys >= V and query rows >= V on load (exactly what zero padding did). A chunk holds only valid query rows; the GEMMs'
   key dimension is V (views ``P[:, :, :V]``). out, dq, dk, dv are allocated channels-last (contiguous (B, V, C)
   memory, returned as the (B, C, V) transpose) and written in place (the GEMMs are computed transposed, e.g.
   out^T = P v^T, straight into the rows of out).
@@ -54,9 +54,9 @@ score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V
   kernel each, any strides; the forward copies all three, the backward only the operands, dO included, that are
   not channels-last) and the groups then run as above. The copies are made for as many whole elements at once as
   ``COPY_BYTES`` holds (:func:`.heuristics.forward_rows`, :func:`.heuristics.copy_group`), so at V = 6,890 one
-  launch per operand serves several groups. Channels-first operand tiles
-  cost the fused kernels their TMA and Gluon paths: on the H100 at C = 1,024, V = 6,890 a channels-first forward ran
-  at 325 TFLOP/s in place against 475 channels-last, while the copy moves 2 * (2C + Cv) * V bytes per element.
+  launch per operand serves several groups. Channels-first operand tiles cost the fused kernels their TMA and
+  Gluon paths: on the H100 at C = 1,024, V = 6,890 a channels-first forward ran at 325 TFLOP/s in place against
+  475 channels-last, while the copy moves 2 * (2C + Cv) * V bytes per element.
 * otherwise, on the GEMM path: when ``V % 64 != 0`` or V is not the dense innermost axis each group's q, k, v (and
   dO) are copied, zero-padded, into channels-first (g, C, Vp) buffers; padded keys are masked to -inf in the
   softmax (their probability is exactly 0) and padded query rows are computed and dropped. Every GEMM has aligned
@@ -496,9 +496,9 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     the dv and dk GEMMs' extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
     overwrite (stream order); its dq GEMM's extra depth multiplies the next chunk's first k rows by the columns
     that :func:`_scores_bwd` writes as 0 past the chunk's keys, so it adds nothing, in one aligned GEMM instead
-    of two (:func:`_bmm_keys_into`). A row count that is not a multiple of 8 takes cuBLAS off its aligned path: in an H100
-    profile (bf16, V = 6,890) a short last chunk's GEMMs, 2,282 rows, ran on cuBLAS's sm80 kernels at 90 µs per
-    call against 64 µs for the 2,304-row ones on its sm90 kernels."""
+    of two (:func:`_bmm_keys_into`). A row count that is not a multiple of 8 takes cuBLAS off its aligned path:
+    in an H100 profile (bf16, V = 6,890) a short last chunk's GEMMs, 2,282 rows, ran on cuBLAS's sm80 kernels at
+    90 µs per call against 64 µs for the 2,304-row ones on its sm90 kernels."""
     B, C, V = q.shape
     Cv = v.shape[1]
     dq_acc = torch.empty((1, V, C), dtype=acc_dtype(q.dtype), device=q.device)
