@@ -43,13 +43,13 @@ on the H100: the QK^T GEMM runs at 260 TFLOP/s at V = 6890 and at 728 at V = 691
 score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V rounded up to a multiple of 64
 (columns V..Vp hold P = dS = 0, or are never written nor read). For the operands:
 
-* channels-last (all of q, k, v, :func:`channels_last`: logical (B, C, V) views of (B, V, C') memory with a row
-  stride that is a multiple of 8): read in place at any V, no copy (dO in the backward too; a dO in another layout
-  is copied channels-last, see below). Their leading dimension is the row stride, so every GEMM is aligned as it
-  is; the fused kernels take each operand's V stride and mask keys >= V and query rows >= V on load (exactly what zero padding did). A chunk holds only valid query rows; the GEMMs'
-  key dimension is V (views ``P[:, :, :V]``). out, dq, dk, dv are allocated channels-last (contiguous (B, V, C)
-  memory, returned as the (B, C, V) transpose) and written in place (the GEMMs are computed transposed, e.g.
-  out^T = P v^T, straight into the rows of out).
+* channels-last (all of q, k, v, :func:`channels_last`: logical (B, C, V) views of (B, V, C') memory with a row stride
+  that is a multiple of 8): read in place at any V, no copy (dO in the backward too; a dO in another layout is copied
+  channels-last, see below). Their leading dimension is the row stride, so every GEMM is aligned as it is; the fused
+  kernels take each operand's V stride and mask keys >= V and query rows >= V on load (exactly what zero padding did).
+  A chunk holds only valid query rows; the GEMMs' key dimension is V (views ``P[:, :, :V]``). out, dq, dk, dv are
+  allocated channels-last (contiguous (B, V, C) memory, returned as the (B, C, V) transpose) and written in place (the
+  GEMMs are computed transposed, e.g. out^T = P v^T, straight into the rows of out).
 * otherwise (channels-first, or mixed layouts), on the fused path: q, k, v are copied channels-last (one copy
   kernel each, any strides; the forward copies all three, the backward only the operands, dO included, that are
   not channels-last) and the groups then run as above. The copies are made for as many whole elements at once as
@@ -66,21 +66,23 @@ score blocks and the fused path's P') are therefore (g, rows, Vp) with ``Vp``, V
 
 Memory (:func:`workspace_bytes` is the exact upper bound, checked by the tests): the chunk buffers (P and S or the
 tile statistics; P, dS and, on the GEMM path, S and dP in the backward; the chunk's output or dq rows) take at most
-``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the
-operand copies (inputs that are not all channels-last; on the GEMM path only when V % 64 != 0) and, in the
-backward with several chunks, the float32 dk/dv accumulators; and in the fused forward, when a chunk has too few output blocks to fill the GPU (:func:`pv_split`,
-V = 27,554), at most ``PV_SPLIT_BYTES`` = 32 MiB of float32 partial outputs of the PV kernel's key-range splits.
-At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 242 MiB (forward) and 493 MiB (backward) beyond
-inputs and outputs channels-first, 81 MiB and 278 MiB channels-last. Nothing of size V x V ever exists.
+``WORKSPACE_BYTES`` = 64 MiB, which fixes ``n``; on top of that come O((C + Cv) * V) buffers of one group: the operand
+copies (inputs that are not all channels-last; on the GEMM path only when V % 64 != 0) and, in the backward with
+several chunks, the float32 dk/dv accumulators; and in the fused forward, when a chunk has too few output blocks to
+fill the GPU (:func:`pv_split`, V = 27,554), at most ``PV_SPLIT_BYTES`` = 32 MiB of float32 partial outputs of the PV
+kernel's key-range splits. At B = 6, V = 27,554, C = 1024, bfloat16 (fused path) that is 242 MiB (forward) and 493 MiB
+(backward) beyond inputs and outputs channels-first, 81 MiB and 278 MiB channels-last. Nothing of size V x V ever
+exists.
 
 Numerics: scores, softmax statistics, dP and the dk/dv accumulation are float32. The fused kernels keep S and dP in
 float32 registers and round P' and P = P' * exp(m - lse) to the input dtype (one rounding more than the GEMM path,
 ~2^-9 relative in bfloat16); the backward's score kernel forms dS from the float32 P. On the GEMM path with
-float16/bfloat16 inputs the GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP, and P and dS are rounded to the input dtype before the GEMMs that consume them, as in
-FlashAttention. The softmax subtracts the row max (forward) or lse (backward) in natural units before converting
-to base 2, so the exponent's rounding is that of the difference, not of the logit. float32 inputs: the GEMMs
-follow ``torch.backends.cuda.matmul.allow_tf32`` (torch's default False: true fp32; set it True for TF32). On CPU
-tensors (tests, under ``TRITON_INTERPRET=1``) the GEMMs are torch matmuls in float32 (float64 stays float64). """
+float16/bfloat16 inputs the GEMMs run on the tensor cores with float32 accumulation and float32 output for S and dP,
+and P and dS are rounded to the input dtype before the GEMMs that consume them, as in FlashAttention. The softmax
+subtracts the row max (forward) or lse (backward) in natural units before converting to base 2, so the exponent's
+rounding is that of the difference, not of the logit. float32 inputs: the GEMMs follow
+``torch.backends.cuda.matmul.allow_tf32`` (torch's default False: true fp32; set it True for TF32). On CPU tensors
+(tests, under ``TRITON_INTERPRET=1``) the GEMMs are torch matmuls in float32 (float64 stays float64). """
 
 from __future__ import annotations
 
