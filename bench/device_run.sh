@@ -10,7 +10,8 @@
 #                                     #   structure) at V = 6,890, B = 2, TF32
 #                                     #   inference, merged into summary.md; then the attention suite at 6,890
 #   bash bench/device_run.sh profile  # bench/profile_model.py at V = 6,890, B = 2, bf16: device time per category,
-#                                     #   then the host's Python profile of the same eager calls
+#                                     #   then the host's Python profile of the same eager calls, then the eager
+#                                     #   attention op's forward and backward at C = 512 (launches, host time)
 #   bash bench/device_run.sh train    # on 2+ GPUs first the training step on all of them against one
 #                                     #   (bench/ddp_scaling.py, V = 6,890 and 27,554, B = 2 per GPU); then fp32
 #                                     #   (reference ops) against bf16 (fused kernels) training, same seed,
@@ -111,7 +112,9 @@ case "$phase" in
     backends
     step 150 profile python bench/profile_model.py $HEADLINE --dtype bf16 --impl lib-auto --out "$R/profile"
     step 200 profile-host python bench/profile_model.py $HEADLINE --dtype bf16 --impl lib-auto --host \
-      --out "$R/profile-host" ;;
+      --out "$R/profile-host"
+    step 120 profile-attention python bench/profile_model.py $HEADLINE --suite attention --C 512 --dtype bf16 \
+      --impl lib-auto,lib-auto-cl --host --out "$R/profile-attention" ;;
   train)
     gpus=$(nvidia-smi -L | grep -c '^GPU')
     [ "$gpus" -lt 2 ] || step 420 ddp-scaling python bench/ddp_scaling.py --gpus "$gpus" --V 6890 27554 --batch 2 \

@@ -1,8 +1,10 @@
-"""Where a model call's time goes: device time per category (attention, convs, norms, optimizer, other) under
-``torch.profiler``, for inference and for a training step, for any implementation of the model suites.
+"""Where a call's time goes: device time per category (attention, convs, norms, optimizer, other) under
+``torch.profiler``, for inference and for a training step, for any implementation of the model suites, and for the
+op suites' calls (``--suite attention``: the op's forward and backward, or ``--op-pass fwd``).
 
     python bench/profile_model.py --V 6890 --batch 2 --dtype bf16 --impl lib-auto,plain --out DIR
     python bench/profile_model.py --device cpu --V 64 --C 32        # CPU: self CPU time instead of kernels
+    python bench/profile_model.py --suite attention --C 512 --impl lib-auto,lib-auto-cl --host
 
 Each kernel is attributed to the op that launched it, through the chain of enclosing profiler ranges: the
 outermost op range whose name matches a category decides (so the bmm inside our attention op counts as attention,
@@ -12,8 +14,9 @@ kernels are attributed by their autograd node's name (``ConvolutionBackward0`` i
 ``SoftmaxBackward0`` the plain model's attention: nothing else in either model uses bmm or softmax outside the
 attention, as the tests check on the CPU). "wall" is the elapsed time of the profiled calls divided by their
 number; "busy" the summed device time of their kernels: wall - busy is time the GPU sat idle (launch gaps,
-host work). On CUDA the top kernels are also listed with the op that launched them and its input shapes. Writes
-``profile.json`` and ``profile.md`` to ``--out``.
+host work). "kernels" counts the kernel launches per call: an eager call whose host time per launch exceeds its
+kernels' device time per launch waits on the host. On CUDA the top kernels are also listed with the op that
+launched them and its input shapes. Writes ``profile.json`` and ``profile.md`` to ``--out``.
 
 ``--host`` adds where the host's time goes: cProfile over the same number of calls, without the torch profiler,
 and the Python functions with the most time of their own per call: the eager model is host-bound (on an H100 it
@@ -116,6 +119,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
     launch_calls: Dict[tuple, int] = defaultdict(int)     # kernel launches under each of those keys
     copies = 0.0
     markers = 0   # kernels listed under CUPTI_MARKERS, left out
+    kernels = 0   # kernel launches (CUDA) or CPU ops counted
     for evt in events:
         if device_type == "cuda":
             if not evt.kernels:
@@ -125,6 +129,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
                 continue
             cat = categorize(_chain(evt))
             shapes = str([list(sh) for sh in (evt.input_shapes or []) if sh])[:120]
+            kernels += len(evt.kernels)
             for k in evt.kernels:
                 per_cat[cat] += k.duration
                 per_kernel[(cat, k.name[:90])] += k.duration
@@ -138,6 +143,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
             if evt.name.startswith(("label::", "ProfilerStep", "## ")):
                 continue
             cat = categorize(_chain(evt))
+            kernels += 1
             per_cat[cat] += evt.self_cpu_time_total
             per_kernel[(cat, evt.name[:90])] += evt.self_cpu_time_total
             copies += evt.self_cpu_time_total if COPY.search(evt.name) else 0.0
@@ -146,6 +152,7 @@ def breakdown(events, device_type: str) -> Dict[str, object]:
     top = sorted(per_kernel.items(), key=lambda kv: -kv[1])[:12]
     launches = sorted(per_launch.items(), key=lambda kv: -kv[1])[:40]
     return {"us": {c: per_cat.get(c, 0.0) for c in CATEGORIES}, "copies_us": copies, "marker_kernels": markers,
+            "kernels": kernels,
             "top": [{"category": c, "name": n, "us": us} for (c, n), us in top],
             "top_launches": [{"category": c, "kernel": k, "op": op, "input_shapes": sh, "us": us,
                               "launches": launch_calls[(c, k, op, sh)]} for (c, k, op, sh), us in launches]}
@@ -177,13 +184,13 @@ def host_profile(fn, inputs, steps: int, device: torch.device, top: int = 30) ->
 
 def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch.device, steps: int,
                  warmup: int, host: bool = False) -> Dict[str, object]:
-    wl = cases_mod.ModelWorkload(case, device)
+    wl = cases_mod.WORKLOADS[suite](case, device)
     impl = next((i for i in wl.impls(cases_mod.headline([case])) if i.name == impl_name), None)
     if impl is None:
         raise SystemExit(f"--impl {impl_name!r} is not an implementation of the {suite} suite")
     with wl.precision.flags():
         fn = impl.build()
-        inputs = [wl.make_inputs(i % 2) for i in range(2)]
+        inputs = [(impl.inputs or wl.make_inputs)(i % 2) for i in range(2)]
         for i in range(warmup):
             fn(*inputs[i % 2])
         harness.synchronize(device)
@@ -207,6 +214,7 @@ def profile_impl(suite: str, impl_name: str, case: cases_mod.Case, device: torch
     return {"host": host_rec, "suite": suite, "impl": impl_name, "V": case.V, "B": case.B, "T": case.T, "C": case.C,
             "dtype": case.dtype, "frames": case.frames, "steps": steps, "wall_us": wall,
             "busy_us": sum(per_call.values()), "us": per_call, "copies_us": res["copies_us"] / steps,
+            "kernels": res["kernels"] / steps,
             "marker_kernels_left_out": res["marker_kernels"],
             "top": [dict(t, us=t["us"] / steps) for t in res["top"]],
             "top_launches": [dict(t, us=t["us"] / steps, launches=t["launches"] / steps)
@@ -228,15 +236,17 @@ def _closure_modules(fn) -> List[torch.nn.Module]:
 
 
 def to_markdown(records: Sequence[Dict[str, object]]) -> str:
-    lines = ["| suite | impl | V | B·T | dtype | wall ms/frame | busy ms/frame | "
+    lines = ["| suite | impl | V | C | B·T | dtype | wall ms/frame | busy ms/frame | kernels per call | "
              + " | ".join(CATEGORIES) + " | of which layout copies |",
-             "| --- | --- | --- | --- | --- | --- | --- | " + " | ".join("---" for _ in CATEGORIES) + " | --- |"]
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | " + " | ".join("---" for _ in CATEGORIES)
+             + " | --- |"]
     for r in records:
         f = r["frames"]
         busy = r["busy_us"] or 1.0
         cells = [f"{r['us'][c] / 1e3 / f:.3f} ({100 * r['us'][c] / busy:.0f} %)" for c in CATEGORIES]
-        lines.append(f"| {r['suite']} | {r['impl']} | {r['V']} | {f} | {r['dtype']} | {r['wall_us'] / 1e3 / f:.3f} | "
-                     f"{r['busy_us'] / 1e3 / f:.3f} | " + " | ".join(cells)
+        lines.append(f"| {r['suite']} | {r['impl']} | {r['V']} | {r['C']} | {f} | {r['dtype']} | "
+                     f"{r['wall_us'] / 1e3 / f:.3f} | {r['busy_us'] / 1e3 / f:.3f} | {r.get('kernels', 0):g} | "
+                     + " | ".join(cells)
                      + f" | {r['copies_us'] / 1e3 / f:.3f} ({100 * r['copies_us'] / busy:.0f} %) |")
     lines.append("")
     for r in records:
@@ -267,7 +277,10 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Dict[str, object]]:
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--C", type=int, default=None, help="model width (default 1024 on a GPU, 32 on a CPU)")
     ap.add_argument("--dtype", default="bf16")
-    ap.add_argument("--suite", default="model,train", help="model (inference), train, or both")
+    ap.add_argument("--suite", default="model,train",
+                    help="model (inference), train, or both; or an op suite: attention, spadain")
+    ap.add_argument("--op-pass", default="train", choices=("fwd", "train"),
+                    help="the op suites' pass: the forward, or forward and backward (default)")
     ap.add_argument("--impl", default="lib-auto,plain")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--host", action="store_true", help="also cProfile the calls: where the host time goes")
@@ -278,7 +291,8 @@ def main(argv: Optional[Sequence[str]] = None) -> List[Dict[str, object]]:
     steps = a.steps or (10 if device.type == "cuda" else 2)
     records = []
     for suite in a.suite.split(","):
-        case = cases_mod.Case(suite, "infer" if suite == "model" else "train", a.dtype, a.batch, a.frames, a.V, C)
+        pass_ = {"model": "infer", "train": "train"}.get(suite, a.op_pass)
+        case = cases_mod.Case(suite, pass_, a.dtype, a.batch, a.frames, a.V, C)
         for impl in a.impl.split(","):
             rec = profile_impl(suite, impl, case, device, steps, warmup=3 if device.type == "cuda" else 1,
                                host=a.host)

@@ -472,6 +472,25 @@ def test_profile_breakdown_leaves_out_cupti_marker_kernels():
     assert [(t["us"], t["launches"]) for t in res["top_launches"]] == [(200.0, 2)]   # two launches, one key
 
 
+@pytest.mark.parametrize("op_pass", ["fwd", "train"])
+def test_profile_op_suite_counts_launches(op_pass, tmp_path):
+    """``--suite attention`` profiles the op's calls: all their time is attention, and each record counts the
+    launches (on the CPU: the ops) per call, more with the backward than without."""
+    prof = pytest.importorskip("bench.profile_model")
+    recs = prof.main(["--device", "cpu", "--suite", "attention", "--V", "7", "--C", "8", "--batch", "1",
+                      "--frames", "2", "--impl", "plain,lib-reference", "--op-pass", op_pass, "--out", str(tmp_path)])
+    assert [(r["suite"], r["impl"], r["C"]) for r in recs] == [("attention", "plain", 8),
+                                                              ("attention", "lib-reference", 8)]
+    for r in recs:
+        assert r["kernels"] > 0 and r["us"]["attention"] > 0.5 * r["busy_us"], r
+    text = (tmp_path / "profile.md").read_text()
+    assert "| attention | lib-reference | 7 | 8 | 2 |" in text
+    if op_pass == "train":
+        fwd = prof.main(["--device", "cpu", "--suite", "attention", "--V", "7", "--C", "8", "--batch", "1",
+                         "--frames", "2", "--impl", "lib-reference", "--op-pass", "fwd"])
+        assert recs[1]["kernels"] > fwd[0]["kernels"]
+
+
 @pytest.mark.slow
 def test_profile_breakdown_on_cpu(tmp_path):
     """bench/profile_model.py attributes time to categories: the plain model's bmm/softmax is attention, its
