@@ -835,6 +835,27 @@ def _err(a, b):
 # --------------------------------------------------------------------------------------------------------------- GPU
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("grad_layout", ["channels-first", "channels-last"])
+@pytest.mark.parametrize("C", [512, 1024])
+def test_gpu_copy_groups_of_the_whole_batch(C, grad_layout):
+    """AniFormer's batch, B·T = 6 at V = 6,890, bf16, channels-first q, k, v: the forward copies the whole batch
+    at once, the backward its operands in copy groups (all six elements at C = 512; four and two at C = 1,024)
+    viewed one element per key-chunked group. Every output within 2x plain bf16's error against float64, and equal
+    to the channels-last run's within that error too."""
+    assert heuristics.copy_group(6, 4 * C, 6890, torch.bfloat16, 1) == (6 if C == 512 else 4)
+    q, k, v, grad = _inputs(6, C, C, 6890, dtype=torch.bfloat16, device="cuda", logit_std=4.0, seed=C)
+    g = grad if grad_layout == "channels-first" else _to_channels_last(grad)
+    got = _run(q, k, v, g, 1.0)
+    in_place = _run(*_channels_last(q, k, v, grad, "transposed"), 1.0)
+    want = _ref64(q, k, v, grad, 1.0)
+    plain = _plain(q, k, v, grad, 1.0)
+    for name, a, c, b, p in zip(NAMES, got, in_place, want, plain):
+        assert torch.isfinite(a).all(), name
+        limit = 2 * _err(p, b) + 1e-6
+        assert _err(a, b) <= limit and _err(a, c.double()) <= limit, (name, _err(a, b), _err(a, c.double()), limit)
+
+
+@pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32], ids=["bf16", "fp16", "fp32"])
 @pytest.mark.parametrize("V", [37, 3889, 6890])
 @pytest.mark.parametrize("C", [512, 1024])
