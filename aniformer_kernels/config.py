@@ -10,6 +10,11 @@ Variable                              Read                Effect
 ``ANIFORMER_KERNELS_SKIP_JIT_BUILD``  when the CUDA       ``1``: never JIT-build the CUDA extension from csrc/
                                       backend loads       (minutes of nvcc); the ``cuda`` backend is then available
                                                           only where setup.py built it. :data:`SKIP_JIT_ENV`.
+``ANIFORMER_KERNELS_WORKSPACE_MIB``   at every attention  The bound, in MiB, on the attention's per-chunk buffers
+                                      call                (default 64; a positive whole number). More memory means
+                                                          fewer, larger chunks: fewer launches, which is what an
+                                                          eager call waits on at V = 6,890 and above.
+                                                          :data:`WORKSPACE_ENV`.
 ``XDG_CACHE_HOME``                    when the CUDA       Where the JIT build goes: ``$XDG_CACHE_HOME/
                                       backend loads       aniformer_kernels/`` (default ``~/.cache``), one folder
                                                           per torch / CUDA version and source hash.
@@ -28,18 +33,34 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Optional
 
 #: The backend variable's name.
 ENV_VAR = "ANIFORMER_KERNELS_BACKEND"
 #: "1" rules out a JIT build of the CUDA extension.
 SKIP_JIT_ENV = "ANIFORMER_KERNELS_SKIP_JIT_BUILD"
-#: The variables that change which kernels run (a benchmark record names those that are set).
-KERNEL_CHOICE_VARS = (ENV_VAR,)
+#: The attention's chunk-buffer bound in MiB.
+WORKSPACE_ENV = "ANIFORMER_KERNELS_WORKSPACE_MIB"
+#: The variables that change which kernels run, or how the work is cut into launches (a benchmark record names
+#: those that are set).
+KERNEL_CHOICE_VARS = (ENV_VAR, WORKSPACE_ENV)
 
 
 def backend() -> str:
     """The raw value of ``ANIFORMER_KERNELS_BACKEND`` (``""`` when unset); the dispatcher parses it."""
     return os.environ.get(ENV_VAR, "")
+
+
+def workspace_mib() -> Optional[int]:
+    """``ANIFORMER_KERNELS_WORKSPACE_MIB`` as a positive whole number, or None when unset or blank; any other
+    value raises ValueError naming the variable."""
+    raw = os.environ.get(WORKSPACE_ENV, "").strip()
+    if not raw:
+        return None
+    value = int(raw) if raw.isdigit() else 0
+    if value < 1:
+        raise ValueError(f"{WORKSPACE_ENV} must be a positive whole number of MiB, got {raw!r}")
+    return value
 
 
 def skip_jit_build() -> bool:

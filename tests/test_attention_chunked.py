@@ -23,7 +23,8 @@ import triton
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_leaves
 
-import aniformer_kernels  # noqa: F401  (registers the reference op)
+import aniformer_kernels as ak
+from aniformer_kernels import config
 from aniformer_kernels.reference import attention as ref
 from aniformer_kernels.triton import _chunked, _pv_gluon, heuristics
 from aniformer_kernels.triton.heuristics import GLUON_PV_CONFIGS, tile_config
@@ -505,6 +506,43 @@ def test_key_chunked_backward_is_the_fused_channels_last_path(grad_layout, monke
     assert [r for r, _ in gemm_rows if r != 130] == [64] * 12, gemm_rows
     assert [rk for rk in gemm_rows if rk[0] == 130] == [(130, 64)] * 2, gemm_rows    # dq: the first chunk's
     for name, a, b in zip(NAMES, got, _ref64(q, k, v, grad, 0.7)):
+        _close(a, b, 1e-4)
+
+
+def test_workspace_variable_sets_the_chunks(monkeypatch):
+    """ANIFORMER_KERNELS_WORKSPACE_MIB replaces the 64 MiB chunk-buffer bound: at V = 6,890, B·T = 6, C = 1,024,
+    bf16, 256 MiB cut the fused forward into three chunks instead of ten and give the backward one chunk per
+    element instead of four key chunks; the reference's query chunks follow it too. A value that is not a
+    positive whole number fails at the call, naming the variable."""
+    bf = torch.bfloat16
+
+    def fwd_chunks():
+        g, n = heuristics.forward_rows(6, 1024, 1024, 6890, bf, channels_last=True)
+        return len(heuristics.forward_chunks(g * heuristics.round_up(6890, 128), n, 1024, 132))
+    monkeypatch.delenv(config.WORKSPACE_ENV, raising=False)
+    assert heuristics.chunk_workspace() == heuristics.WORKSPACE_BYTES == 64 * 2**20
+    assert fwd_chunks() == 10 and heuristics.plan(6, 1024, 1024, 6890, bf, True, fused=True) == (1, 1728)
+    assert ref._chunk(6, 6890) == 64 * 2**20 // (4 * 6 * 6890)       # float32 score rows of the whole batch
+    monkeypatch.setenv(config.WORKSPACE_ENV, " 256 ")
+    assert heuristics.chunk_workspace() == 256 * 2**20
+    assert fwd_chunks() == 3 and heuristics.plan(6, 1024, 1024, 6890, bf, True, fused=True) == (1, 6912)
+    assert ref._chunk(6, 6890) == 256 * 2**20 // (4 * 6 * 6890)
+    for bad in ("0", "-5", "1.5", "lots"):
+        monkeypatch.setenv(config.WORKSPACE_ENV, bad)
+        with pytest.raises(ValueError, match=config.WORKSPACE_ENV):
+            heuristics.chunk_workspace()
+        with pytest.raises(ValueError, match=config.WORKSPACE_ENV):
+            ak.vertex_attention(*(torch.randn(1, 4, 7) for _ in range(3)), backend="reference")
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_small_workspace_runs_many_chunks(fused, monkeypatch):
+    """With a 1 MiB bound V = 600 (float32, C = 16) runs in several chunks, forward and backward, and matches
+    float64 as one chunk does."""
+    monkeypatch.setenv(config.WORKSPACE_ENV, "1")
+    q, k, v, grad = _inputs(1, 16, 16, 600, logit_std=3.0, seed=5)
+    assert heuristics.plan(1, 16, 16, 600, torch.float32, True, fused=fused)[1] < 600
+    for name, a, b in zip(NAMES, _run(q, k, v, grad, 1.0, fused=fused), _ref64(q, k, v, grad, 1.0)):
         _close(a, b, 1e-4)
 
 

@@ -7,7 +7,8 @@ Math (channels-first, one head, no 1/sqrt(d) unless ``scale`` says so)::
     out[b, :, i] = sum_j exp(S[b, i, j] - lse[b, i]) * v[b, :, j]
 
 Memory: queries are processed in chunks so that one chunk's score block (B x chunk x V, float32) stays under
-``WORKSPACE_BYTES``; nothing of size V x V is kept, so V = 27,554 runs on a CPU in a few GiB. The backward
+``WORKSPACE_BYTES`` (or ``ANIFORMER_KERNELS_WORKSPACE_MIB``); nothing of size V x V is kept, so V = 27,554 runs
+on a CPU in a few GiB. The backward
 recomputes each chunk's probabilities from ``lse``::
 
     P = exp(S - lse);  dV += dO P;  dP = dO^T V;  D_i = sum_c dO[c,i] O[c,i];  dS = P (dP - D);
@@ -21,10 +22,11 @@ from __future__ import annotations
 
 import torch
 
-from .. import _dispatch
+from .. import _dispatch, config
 from .._ops import define_attention_op, stat_dtype
 
-#: Bound on the float32 score block of one query chunk (all batches together).
+#: Default bound on the float32 score block of one query chunk (all batches together); the environment's
+#: ``ANIFORMER_KERNELS_WORKSPACE_MIB`` replaces it.
 WORKSPACE_BYTES = 64 * 2**20
 
 
@@ -33,7 +35,9 @@ def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _chunk(B: int, V: int) -> int:
-    return max(1, min(V, WORKSPACE_BYTES // (4 * B * V)))
+    mib = config.workspace_mib()
+    workspace = WORKSPACE_BYTES if mib is None else mib * 2**20
+    return max(1, min(V, workspace // (4 * B * V)))
 
 
 def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):

@@ -32,8 +32,9 @@ except ImportError:
 
 # ------------------------------------------------------------------------------------------------ tiles and bounds
 
-#: Bound on the per-chunk buffers (P, and S or the tile statistics; P, dS and dP, S on the GEMM path in the
-#: backward; the chunk's output or dq rows).
+#: Default bound on the per-chunk buffers (P, and S or the tile statistics; P, dS and dP, S on the GEMM path in
+#: the backward; the chunk's output or dq rows); ``ANIFORMER_KERNELS_WORKSPACE_MIB`` replaces it
+#: (:func:`chunk_workspace`).
 WORKSPACE_BYTES = 64 * 2**20
 #: Bound on the fused forward's channels-last copies of one group's operands (inputs not all channels-last): the
 #: group is then as many whole elements as this holds, so that at V = 6,890 channels-first inputs are copied as one
@@ -69,6 +70,14 @@ LSE_TILES = tl.constexpr(16)
 
 
 # --------------------------------------------------------------------------------------------------- planning
+
+def chunk_workspace() -> int:
+    """The bound on the per-chunk buffers in bytes: ``ANIFORMER_KERNELS_WORKSPACE_MIB`` where it is set, else
+    ``WORKSPACE_BYTES``. The chunk count, and with it the launches per call, scale inversely with it: at V = 6,890,
+    B·T = 6 the default gives the forward ten chunks and the backward three or four key chunks per element."""
+    mib = config.workspace_mib()
+    return WORKSPACE_BYTES if mib is None else mib * 2**20
+
 
 def wave_fill(programs: int, sms: int) -> float:
     """The share of ``sms`` multiprocessors (one program each) that ``programs`` keep busy over their waves."""
@@ -123,11 +132,11 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
          chunk: Optional[int] = None, fused: bool = False):
     """``(g, n)``: batch elements per group and query rows per chunk.
 
-    ``n`` is a multiple of ``PAD`` such that the chunk buffers of ``g`` batch elements fit ``WORKSPACE_BYTES``; the
+    ``n`` is a multiple of ``PAD`` such that the chunk buffers of ``g`` batch elements fit :func:`chunk_workspace`; the
     rows are split into chunks of equal size (so no GEMM is a thin tail). When a whole batch element fits, ``g > 1``
     elements share each GEMM (``n = Vp``), which keeps small meshes from being launch-bound. ``chunk`` forces ``n``
     (tests) and then ``g = 1``. A chunk has at least ``PAD`` rows, so beyond V ~ 87,000 (bfloat16 backward)
-    the chunk buffers exceed ``WORKSPACE_BYTES`` by that floor.
+    the chunk buffers exceed :func:`chunk_workspace` by that floor.
 
     Full-precision inputs (float32, float64) chunk the forward like the backward: the backward's score GEMMs then
     have the forward's shapes, so cuBLAS picks the same kernel and the recomputed scores are the forward's bit for
@@ -140,9 +149,10 @@ def plan(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backward: bool = F
     if chunk is not None:
         return 1, max(PAD, min(Vp, round_up(chunk, PAD)))
     per_row = per_row_bytes(Vp, C, Cv, dtype, backward or acc_dtype(dtype) == dtype, fused)
-    n_max = max(PAD, WORKSPACE_BYTES // per_row // PAD * PAD)
+    workspace = chunk_workspace()
+    n_max = max(PAD, workspace // per_row // PAD * PAD)
     if n_max >= Vp:
-        return max(1, min(B, WORKSPACE_BYTES // (per_row * Vp))), Vp
+        return max(1, min(B, workspace // (per_row * Vp))), Vp
     pieces = -(-Vp // n_max)
     return 1, round_up(-(-Vp // pieces), PAD)
 
@@ -151,7 +161,7 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
                     chunk: Optional[int] = None, fused: bool = False, channels_last: bool = False) -> int:
     """Upper bound of the memory a launcher allocates beyond its inputs and outputs (lse included), for inputs dense
     along V (``channels_last=False``) or all :func:`channels_last` (``channels_last=True``): the chunk buffers (at
-    most ``WORKSPACE_BYTES``) plus, for one group of ``g`` batch elements, the operand copies of inputs that are not
+    most :func:`chunk_workspace`) plus, for one group of ``g`` batch elements, the operand copies of inputs that are not
     all channels-last (``fused``: channels-last copies of q, k, v and, backward, dO at any V, in the backward for
     a :func:`copy_group` of elements; the GEMM path:
     zero-padded channels-first copies when ``V % PAD != 0``, or at any V for inputs not dense along V) and, in the
@@ -194,7 +204,7 @@ def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Opt
     Each element's query rows are packed to R = V rounded up to ``ROW_BLOCK`` (see :func:`_scores_fwd`), and the
     chunks are cut from the g * R packed rows of a group (:func:`forward_chunks`), so a chunk may hold the end of
     one element and the start of the next. ``n`` is the multiple of ``ROW_BLOCK`` whose P' rows and tile
-    statistics fit ``WORKSPACE_BYTES`` (``chunk``, rounded up to ``ROW_BLOCK``, forces it: tests). Channels-last
+    statistics fit :func:`chunk_workspace` (``chunk``, rounded up to ``ROW_BLOCK``, forces it: tests). Channels-last
     inputs are read in place, so the group is the whole batch (g = B); other inputs are copied channels-last per
     group, g = the whole elements whose copies fit ``COPY_BYTES`` or whose rows fit one chunk, whichever is more
     (at least one)."""
@@ -204,7 +214,7 @@ def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Opt
         n = round_up(max(chunk, 1), rb)
     else:
         per_row = per_row_bytes(round_up(V, PAD), C, Cv, dtype, False, fused=True)
-        n = max(rb, WORKSPACE_BYTES // per_row // rb * rb)
+        n = max(rb, chunk_workspace() // per_row // rb * rb)
     copies = max(1, (2 * C + Cv) * V * elt(dtype))
     g = B if channels_last else max(1, min(B, max(n // R, COPY_BYTES // copies)))
     return g, min(n, g * R)
