@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
 
 #: The backend variable's name.
 ENV_VAR = "ANIFORMER_KERNELS_BACKEND"
@@ -51,16 +50,16 @@ def backend() -> str:
     return os.environ.get(ENV_VAR, "")
 
 
-def workspace_mib() -> Optional[int]:
-    """``ANIFORMER_KERNELS_WORKSPACE_MIB`` as a positive whole number, or None when unset or blank; any other
-    value raises ValueError naming the variable."""
+def workspace_bytes(default: int) -> int:
+    """``ANIFORMER_KERNELS_WORKSPACE_MIB`` in bytes, or ``default`` when it is unset or blank; a value that is not
+    a positive whole number raises ValueError naming the variable."""
     raw = os.environ.get(WORKSPACE_ENV, "").strip()
     if not raw:
-        return None
-    value = int(raw) if raw.isdigit() else 0
-    if value < 1:
+        return default
+    mib = int(raw) if raw.isdigit() else 0
+    if mib < 1:
         raise ValueError(f"{WORKSPACE_ENV} must be a positive whole number of MiB, got {raw!r}")
-    return value
+    return mib * 2**20
 
 
 def skip_jit_build() -> bool:

@@ -35,9 +35,7 @@ def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _chunk(B: int, V: int) -> int:
-    mib = config.workspace_mib()
-    workspace = WORKSPACE_BYTES if mib is None else mib * 2**20
-    return max(1, min(V, workspace // (4 * B * V)))
+    return max(1, min(V, config.workspace_bytes(WORKSPACE_BYTES) // (4 * B * V)))
 
 
 def _fwd(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float):

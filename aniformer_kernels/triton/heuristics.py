@@ -75,8 +75,7 @@ def chunk_workspace() -> int:
     """The bound on the per-chunk buffers in bytes: ``ANIFORMER_KERNELS_WORKSPACE_MIB`` where it is set, else
     ``WORKSPACE_BYTES``. The chunk count, and with it the launches per call, scale inversely with it: at V = 6,890,
     B·T = 6 the default gives the forward ten chunks and the backward three or four key chunks per element."""
-    mib = config.workspace_mib()
-    return WORKSPACE_BYTES if mib is None else mib * 2**20
+    return config.workspace_bytes(WORKSPACE_BYTES)
 
 
 def wave_fill(programs: int, sms: int) -> float:
