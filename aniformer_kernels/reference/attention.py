@@ -8,8 +8,7 @@ Math (channels-first, one head, no 1/sqrt(d) unless ``scale`` says so)::
 
 Memory: queries are processed in chunks so that one chunk's score block (B x chunk x V, float32) stays under
 ``WORKSPACE_BYTES`` (or ``ANIFORMER_KERNELS_WORKSPACE_MIB``); nothing of size V x V is kept, so V = 27,554 runs
-on a CPU in a few GiB. The backward
-recomputes each chunk's probabilities from ``lse``::
+on a CPU in a few GiB. The backward recomputes each chunk's probabilities from ``lse``::
 
     P = exp(S - lse);  dV += dO P;  dP = dO^T V;  D_i = sum_c dO[c,i] O[c,i];  dS = P (dP - D);
     dQ = scale * K dS^T;  dK += scale * Q dS
