@@ -12,6 +12,8 @@ its implementation with :func:`register`, giving
 * ``defer``     -- optional, taking the op's tensor arguments: a reason for ``auto`` to pass this backend over for
                    *these* inputs although it can run them (a lower-priority backend was measured faster at this
                    shape), or ``None``. An explicit request ignores it.
+* ``describe``  -- optional, taking the op's tensor arguments: what the backend would run for them (its algorithm,
+                   how it cuts the work), which :func:`explain` adds to the chosen backend's line.
 
 Selection rules (documented in the README):
 
@@ -65,6 +67,8 @@ class Impl:
     supports: Callable[..., Optional[str]]
     priority: int
     defer: Callable[..., Optional[str]]
+    #: What this backend would run for the arguments (its algorithm, how it cuts the work), for :func:`explain`.
+    describe: Callable[..., Optional[str]] = lambda *a, **k: None
 
 
 _REGISTRY: Dict[str, Dict[str, Impl]] = {}
@@ -76,7 +80,8 @@ _loaded = False
 def register(op: str, backend: str, fn: Callable, *, priority: int,
              available: Callable[[], Optional[str]] = lambda: None,
              supports: Callable[..., Optional[str]] = lambda *a, **k: None,
-             defer: Callable[..., Optional[str]] = lambda *a, **k: None) -> None:
+             defer: Callable[..., Optional[str]] = lambda *a, **k: None,
+             describe: Callable[..., Optional[str]] = lambda *a, **k: None) -> None:
     """Register ``fn`` as the ``backend`` implementation of ``op`` (see the module docstring)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
@@ -84,7 +89,7 @@ def register(op: str, backend: str, fn: Callable, *, priority: int,
     for other in impls.values():
         if other.backend != backend and other.priority == priority:
             raise ValueError(f"{op}: backends {other.backend!r} and {backend!r} share priority {priority}")
-    impls[backend] = Impl(op, backend, fn, available, supports, priority, defer)
+    impls[backend] = Impl(op, backend, fn, available, supports, priority, defer, describe)
 
 
 def _load_backends() -> None:
@@ -186,7 +191,8 @@ def explain(op: str, *args) -> str:
         chosen = None
     for impl, why in _reasons(op, args):
         if impl.backend == chosen:
-            lines.append(f"  {impl.backend:<10} priority {impl.priority:>3}: CHOSEN")
+            plan = impl.describe(*args)
+            lines.append(f"  {impl.backend:<10} priority {impl.priority:>3}: CHOSEN" + (f"; {plan}" if plan else ""))
         elif why is None:
             deferred = impl.defer(*args)
             lines.append(f"  {impl.backend:<10} priority {impl.priority:>3}: usable, "

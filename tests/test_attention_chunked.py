@@ -535,6 +535,30 @@ def test_workspace_variable_sets_the_chunks(monkeypatch):
             ak.vertex_attention(*(torch.randn(1, 4, 7) for _ in range(3)), backend="reference")
 
 
+def test_describe_names_the_chunks(monkeypatch):
+    """The triton backend's account of a call (``explain_backend`` adds it to the chosen line): the chunked
+    attention's forward and backward chunk counts from the plan, the bound and the variable that sets it, and
+    whether the operands are read in place; at 256 MiB the same inputs take fewer chunks."""
+    from aniformer_kernels.triton import attention as triton_attention
+    monkeypatch.delenv(config.WORKSPACE_ENV, raising=False)
+    q = torch.empty(6, 1024, 6890)
+    g, n = heuristics.plan(6, 1024, 1024, 6890, torch.float32, False)
+    chunks = -(-6 // g) * -(-6890 // n)
+    text = triton_attention.describe(q, q, q)
+    assert text.startswith(f"chunked, GEMM scores: forward {chunks} chunks, backward {chunks} chunks;"), text
+    assert f"<= 64 MiB ({config.WORKSPACE_ENV})" in text and text.endswith("zero-padded, channels-first")
+    ql = _to_channels_last(q)
+    assert triton_attention.describe(ql, ql, ql).endswith("operands read in place (channels-last)")
+    monkeypatch.setenv(config.WORKSPACE_ENV, "256")
+    g, n = heuristics.plan(6, 1024, 1024, 6890, torch.float32, False)
+    assert -(-6 // g) * -(-6890 // n) < chunks
+    assert f"forward {-(-6 // g) * -(-6890 // n)} chunks" in triton_attention.describe(q, q, q)
+    small = torch.empty(2, 256, 10, dtype=torch.float16)
+    assert triton_attention.describe(small, small, small) == "the flash forward (online softmax); the chunked backward"
+    one = torch.empty(1, 16, 7)
+    assert "forward 1 chunk, backward 1 chunk;" in triton_attention.describe(one, one, one)
+
+
 @pytest.mark.parametrize("fused", [False, True])
 def test_small_workspace_runs_many_chunks(fused, monkeypatch):
     """With a 1 MiB bound V = 600 (float32, C = 16) runs in several chunks, forward and backward, and matches

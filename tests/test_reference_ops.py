@@ -408,6 +408,20 @@ def test_explain_backend_names_the_choice():
     assert ak.explain_backend("spadain", x, cond).startswith("spadain: auto -> ")
 
 
+def test_explain_adds_the_chosen_backends_account(monkeypatch):
+    """A backend's ``describe`` (what it would run for the inputs) follows CHOSEN on its line, and only there."""
+    q, k, v = attention_inputs(1, 4, 4, 5)
+    ref_impl = ak._dispatch._REGISTRY["vertex_attention"]["reference"]
+    hi = ak._dispatch.Impl("vertex_attention", "cuda", ref_attention.vertex_attention_reference, lambda: None,
+                           lambda *a: None, 99, lambda *a: None, lambda q, k, v: f"{q.shape[2]} keys in one chunk")
+    monkeypatch.setitem(ak._dispatch._REGISTRY, "vertex_attention", {"reference": ref_impl, "cuda": hi})
+    monkeypatch.setitem(ak._dispatch._AVAILABLE_CACHE, ("vertex_attention", "cuda"), None)
+    lines = ak.explain_backend("vertex_attention", q, k, v).splitlines()
+    assert lines[0] == "vertex_attention: auto -> cuda"
+    assert next(x for x in lines if x.strip().startswith("cuda")).endswith("CHOSEN; 5 keys in one chunk")
+    assert next(x for x in lines if x.strip().startswith("reference")).endswith("usable, lower priority")
+
+
 def test_auto_passes_over_a_deferring_backend(monkeypatch):
     """``defer`` steers auto only: a higher-priority backend that defers for these inputs loses to the next usable
     one, is still taken when it is the only usable one, and an explicit request gets it regardless."""

@@ -182,10 +182,49 @@ def supports(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> Optional[str]
     return None
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def describe(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> str:
+    """What the forward and backward of these inputs run: the algorithm and, for the chunked attention, its chunks
+    (each a score kernel and one to three GEMM or PV launches: the launches an eager call waits on), the chunk
+    buffers' bound and whether the operands are read in place or copied."""
+    B, C, V = q.shape
+    Cv = v.shape[1]
+    alg = heuristics.forward_algorithm(C, Cv, V, q.dtype, q.device)
+    if alg == "cudnn":
+        return "cuDNN's fused attention, forward and backward"
+    if alg == "flash":
+        return "the flash forward (online softmax); the chunked backward"
+    fused = alg == "scaled-half" or heuristics.fused_scores(q.dtype, q.device)
+    in_place = all(_chunked.channels_last(t) for t in (q, k, v))
+    if fused:
+        g, n = heuristics.forward_rows(B, C, Cv, V, q.dtype, None, in_place)
+        R = heuristics.round_up(V, heuristics.ROW_BLOCK.value)
+        sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
+        forward = sum(len(heuristics.forward_chunks(min(g, B - b0) * R, n, Cv, sms)) for b0 in range(0, B, g))
+    else:
+        g, n = heuristics.plan(B, C, Cv, V, q.dtype, False)
+        forward = -(-B // g) * -(-V // n)
+    g, n = heuristics.plan(B, C, Cv, V, q.dtype, True, None, fused)
+    Vp = heuristics.round_up(V, heuristics.PAD)
+    if fused and n < Vp:
+        backward = f"{-(-V // n)} key chunks per element ({B * -(-V // n)} in all)"
+    else:
+        backward = _count(-(-B // g) * -(-V // n), "chunk")
+    operands = ("read in place (channels-last)" if in_place else
+                "copied channels-last" if fused else "copied, zero-padded, channels-first")
+    name = "chunked, TF32 as scaled float16" if alg == "scaled-half" else (
+        "chunked, fused scores" if fused else "chunked, GEMM scores")
+    return (f"{name}: forward {_count(forward, 'chunk')}, backward {backward}; chunk buffers <= "
+            f"{heuristics.chunk_workspace() / 2**20:g} MiB ({config.WORKSPACE_ENV}); operands {operands}")
+
+
 # The fused path writes channels-last: outputs and gradients go back to the inputs' layout by the tile copy, not by
 # torch's strided copy_ (see _layout_copy).
 vertex_attention_triton = define_attention_op("triton", _fwd, _bwd,
                                               copy=lambda dst, src: _layout_copy.copy_into(dst, src))
 
 _dispatch.register("vertex_attention", "triton", vertex_attention_triton, priority=10,
-                   available=available, supports=supports)
+                   available=available, supports=supports, describe=describe)
