@@ -557,6 +557,12 @@ def test_describe_names_the_chunks(monkeypatch):
     assert triton_attention.describe(small, small, small) == "the flash forward (online softmax); the chunked backward"
     one = torch.empty(1, 16, 7)
     assert "forward 1 chunk, backward 1 chunk;" in triton_attention.describe(one, one, one)
+    # TF32 on CUDA: the fused kernels' plan for the float16 copies (half the bytes per row of float32's)
+    monkeypatch.setattr(heuristics, "forward_algorithm", lambda *a: "scaled-half")
+    text = triton_attention.describe(q, q, q)
+    assert text.startswith("chunked, TF32 as scaled float16: ") and text.endswith("channels-last float16 copies")
+    g, n = heuristics.plan(6, 1024, 1024, 6890, torch.float16, True, None, True)
+    assert f"backward {-(-6890 // n)} key chunks per element" in text, text
 
 
 @pytest.mark.parametrize("fused", [False, True])

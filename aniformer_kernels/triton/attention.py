@@ -197,23 +197,26 @@ def describe(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> str:
         return "cuDNN's fused attention, forward and backward"
     if alg == "flash":
         return "the flash forward (online softmax); the chunked backward"
-    fused = alg == "scaled-half" or heuristics.fused_scores(q.dtype, q.device)
-    in_place = all(_chunked.channels_last(t) for t in (q, k, v))
+    half = alg == "scaled-half"      # the chunked kernels run on channels-last float16 copies
+    dtype = torch.float16 if half else q.dtype
+    fused = half or heuristics.fused_scores(q.dtype, q.device)
+    in_place = half or all(_chunked.channels_last(t) for t in (q, k, v))
     if fused:
-        g, n = heuristics.forward_rows(B, C, Cv, V, q.dtype, None, in_place)
+        g, n = heuristics.forward_rows(B, C, Cv, V, dtype, None, in_place)
         R = heuristics.round_up(V, heuristics.ROW_BLOCK.value)
         sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
         forward = sum(len(heuristics.forward_chunks(min(g, B - b0) * R, n, Cv, sms)) for b0 in range(0, B, g))
     else:
-        g, n = heuristics.plan(B, C, Cv, V, q.dtype, False)
+        g, n = heuristics.plan(B, C, Cv, V, dtype, False)
         forward = -(-B // g) * -(-V // n)
-    g, n = heuristics.plan(B, C, Cv, V, q.dtype, True, None, fused)
+    g, n = heuristics.plan(B, C, Cv, V, dtype, True, None, fused)
     Vp = heuristics.round_up(V, heuristics.PAD)
     if fused and n < Vp:
         backward = f"{-(-V // n)} key chunks per element ({B * -(-V // n)} in all)"
     else:
         backward = _count(-(-B // g) * -(-V // n), "chunk")
-    operands = ("read in place (channels-last)" if in_place else
+    operands = ("scaled into channels-last float16 copies" if half else
+                "read in place (channels-last)" if in_place else
                 "copied channels-last" if fused else "copied, zero-padded, channels-first")
     name = "chunked, TF32 as scaled float16" if alg == "scaled-half" else (
         "chunked, fused scores" if fused else "chunked, GEMM scores")
