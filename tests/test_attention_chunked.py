@@ -558,6 +558,7 @@ def test_describe_names_the_chunks(monkeypatch):
     one = torch.empty(1, 16, 7)
     assert "forward 1 chunk, backward 1 chunk;" in triton_attention.describe(one, one, one)
     # TF32 on CUDA: the fused kernels' plan for the float16 copies (half the bytes per row of float32's)
+    monkeypatch.delenv(config.WORKSPACE_ENV)
     monkeypatch.setattr(heuristics, "forward_algorithm", lambda *a: "scaled-half")
     text = triton_attention.describe(q, q, q)
     assert text.startswith("chunked, TF32 as scaled float16: ") and text.endswith("channels-last float16 copies")
