@@ -97,7 +97,7 @@ from ._chunked_fwd_kernels import _pv_fwd, _scores_fwd, _softmax_fwd, pv_reduce
 from ._host import cdiv, next_power_of_2
 from ._layout_copy import dense_copy
 from .heuristics import (PAD, PV_STEPS, ROW_BLOCK, STAT_TILE, acc_dtype, default_pv, forward_chunks, forward_rows,
-                         copy_group, fused_scores, gluon_pv_plan, plan, pv_split, pv_unmet, round_up,
+                         copy_group, fused_scores, gluon_pv_plan, plan, pv_split, pv_unmet, round_up, sm_count,
                          softmax_bwd_tiles, softmax_fwd_tiles, stat_tiles, use_tma)
 
 
@@ -317,7 +317,7 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     R = round_up(V, ROW_BLOCK.value)
     g, n = forward_rows(B, C, Cv, V, q.dtype, chunk, cl)
     nt = stat_tiles(Vp)
-    sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
+    sms = sm_count(q.device)
     sms_plan = 0 if chunk else sms                       # forced chunks: n rows each
     # The buffers hold the longest chunk of any group (full groups and a smaller last one), at most n rows.
     longest = max(r for gb in {min(g, B), B % g or g} for _, r in forward_chunks(gb * R, n, Cv, sms_plan))

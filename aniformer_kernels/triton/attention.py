@@ -204,7 +204,7 @@ def describe(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> str:
     if fused:
         g, n = heuristics.forward_rows(B, C, Cv, V, dtype, None, in_place)
         R = heuristics.round_up(V, heuristics.ROW_BLOCK.value)
-        sms = torch.cuda.get_device_properties(q.device).multi_processor_count if q.is_cuda else 0
+        sms = heuristics.sm_count(q.device)
         forward = sum(len(heuristics.forward_chunks(min(g, B - b0) * R, n, Cv, sms)) for b0 in range(0, B, g))
     else:
         g, n = heuristics.plan(B, C, Cv, V, dtype, False)

@@ -78,6 +78,11 @@ def chunk_workspace() -> int:
     return config.workspace_bytes(WORKSPACE_BYTES)
 
 
+def sm_count(device: torch.device) -> int:
+    """The multiprocessors of a CUDA device, the ``sms`` of :func:`forward_chunks`; 0 on the CPU (chunks of n rows)."""
+    return torch.cuda.get_device_properties(device).multi_processor_count if device.type == "cuda" else 0
+
+
 def wave_fill(programs: int, sms: int) -> float:
     """The share of ``sms`` multiprocessors (one program each) that ``programs`` keep busy over their waves."""
     return programs / (cdiv(programs, sms) * sms)
@@ -188,10 +193,11 @@ def workspace_bytes(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, backwar
 
 
 def copy_group(B: int, channels: int, V: int, dtype: torch.dtype, g: int) -> int:
-    """Whole batch elements per group of the backward's channels-last operand copies (``channels``: the channel
-    count of the operands copied, e.g. 2C + 2Cv for q, k, v and dO): as many as ``COPY_BYTES`` holds, a multiple of
-    the compute group ``g`` and at least ``g``. Each copy is then one launch for the group instead of one per
-    element: at V = 6,890, B = 6 the whole batch at C = 512 (28 MB per element), four elements at C = 1,024."""
+    """Whole batch elements per group of channels-last operand copies (``channels``: the channel count of the
+    operands copied, e.g. 2C + Cv for the forward's q, k, v, 2C + 2Cv for the backward's with dO): as many as
+    ``COPY_BYTES`` holds, a multiple of the compute group ``g`` and at least ``g``. Each copy is then one launch
+    for the group instead of one per element: in the backward at V = 6,890, B = 6 the whole batch at C = 512
+    (28 MB per element), four elements at C = 1,024."""
     per_element = max(1, channels * V * elt(dtype))
     return max(g, min(B, COPY_BYTES // per_element) // g * g)
 
@@ -214,8 +220,7 @@ def forward_rows(B: int, C: int, Cv: int, V: int, dtype: torch.dtype, chunk: Opt
     else:
         per_row = per_row_bytes(round_up(V, PAD), C, Cv, dtype, False, fused=True)
         n = max(rb, chunk_workspace() // per_row // rb * rb)
-    copies = max(1, (2 * C + Cv) * V * elt(dtype))
-    g = B if channels_last else max(1, min(B, max(n // R, COPY_BYTES // copies)))
+    g = B if channels_last else max(min(B, n // R), copy_group(B, 2 * C + Cv, V, dtype, 1))
     return g, min(n, g * R)
 
 
