@@ -7,6 +7,7 @@ Public API::
     spadain_dual(x, cond, params1, params2, ...) -> (y1, y2)     # two SPAdaINs of one x, one normalisation
     pointwise_conv(x, weight, bias), Conv1x1                    # 1x1 conv; a channels-last GEMM on CUDA
     VertexSelfAttention, SPAdaIN, SPAdaINResBlock                # drop-in modules, public parameter names
+    VertexLayerNorm                                              # LayerNorm(V) over (B, C, V), the fused op
     patch(model) -> int                                          # swap them into an existing model
     optimize(model, example_inputs, precision="bf16", train=True) # patched, under a precision, CUDA-graphed
     available_backends(), explain_backend(op, *tensors)          # what runs here, and what auto picks
@@ -22,7 +23,7 @@ from . import _dispatch
 from ._dispatch import BackendUnavailableError, available_backends, unsupported
 from ._dispatch import explain as explain_backend
 from .functional import pointwise_conv, spadain, spadain_dual, vertex_attention
-from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexSelfAttention
+from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexLayerNorm, VertexSelfAttention
 from .graphs import optimize
 from .patch import patch
 
@@ -32,7 +33,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "vertex_attention", "spadain", "spadain_dual", "pointwise_conv",
-    "Conv1x1", "VertexSelfAttention", "SPAdaIN", "SPAdaINResBlock",
+    "Conv1x1", "VertexSelfAttention", "SPAdaIN", "SPAdaINResBlock", "VertexLayerNorm",
     "patch", "optimize",
     "available_backends", "explain_backend", "unsupported",
     "BackendUnavailableError",

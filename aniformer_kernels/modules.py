@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Dict, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ._checks import check_pointwise_args
@@ -135,6 +136,52 @@ class SPAdaINResBlock(nn.Module):
         skip = pointwise_conv(res, self.conv_res.weight, _add(self.conv_res.bias, self.conv2.bias))
         out = pointwise_conv(self.spadain2(self.conv1(h), cond, relu=True), self.conv2.weight, residual=skip)
         return _in_layout(out, self.out_layout)
+
+
+class VertexLayerNorm(nn.LayerNorm):
+    """``nn.LayerNorm(V)`` (same parameters and state dict) whose forward on ``(B, C, V)`` features runs as the
+    fused SPAdaIN op: a layer norm over the last axis V of a ``(B, C, V)`` tensor normalises each channel over the
+    vertices (the mean and biased variance over V, ``eps`` inside the square root, as instance norm) and then
+    scales and shifts every vertex by ``weight[v]``, ``bias[v]``: SPAdaIN with the two-channel condition
+    ``(weight; bias)``, broadcast over the batch, and the modulation convs that pick one channel each.
+
+    Under autocast torch runs ``layer_norm`` in float32: it keeps a float32 copy of its input for the backward and
+    hands a float32 result to what follows. Here x is read in its own dtype and the result is written in it (the
+    statistics in float32), which halves what a bfloat16 model keeps of the public extractor's three norms and the
+    ReLUs after them. Any other input (not three-dimensional, or a last axis other than ``normalized_shape``) goes
+    to ``F.layer_norm``, as the original. ``out_layout``: see the module's note."""
+
+    out_layout: Optional[str] = None
+
+    def __init__(self, n_vertices: int, eps: float = 1e-5, *, backend: Optional[str] = None):
+        super().__init__(n_vertices, eps=eps)
+        self.backend = backend
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 3 or (x.shape[2],) != tuple(self.normalized_shape):
+            return F.layer_norm(x, self.normalized_shape, self.weight, self.bias, self.eps)
+        B, C, V = x.shape
+        cond = torch.stack((self.weight, self.bias))[None].expand(B, 2, V)
+        wg, wb, zero = _channel_picks(C, self.weight)
+        y = spadain(_enter(x, self.out_layout), cond, wg, zero, wb, zero, eps=self.eps, backend=self.backend)
+        return _in_layout(y, self.out_layout)
+
+
+#: One 2 x 2 identity per (device, dtype), made outside CUDA-graph capture (a tensor made during a capture holds
+#: its values only once the graph replays).
+_EYES: Dict[Tuple[torch.device, torch.dtype], torch.Tensor] = {}
+
+
+def _channel_picks(C: int, like: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The modulation weights (C, 2) that take channel 0 and channel 1 of the condition, and a (C,) zero bias, in
+    ``like``'s device and dtype: views of one 2 x 2 identity."""
+    key = (like.device, like.dtype)
+    eye = _EYES.get(key)
+    if eye is None:
+        eye = torch.eye(2, device=like.device, dtype=like.dtype)
+        if not (like.is_cuda and torch.cuda.is_current_stream_capturing()):
+            _EYES[key] = eye
+    return eye[0].expand(C, 2), eye[1].expand(C, 2), eye[0, 1].expand(C)
 
 
 def _add(a: Optional[torch.Tensor], b: Optional[torch.Tensor]) -> Optional[torch.Tensor]:

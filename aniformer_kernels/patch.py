@@ -17,7 +17,10 @@ replacement cannot serve (query/key widths other than C) is left as it is, with 
 everything inside it.
 
 The 1x1 ``nn.Conv1d`` layers outside those blocks (and the residual blocks' own) become :class:`Conv1x1`
-(:func:`pointwise_conv`: a GEMM on channels-last activations), holding the same Parameters under the same names.
+(:func:`pointwise_conv`: a GEMM on channels-last activations), and every ``nn.LayerNorm`` over one axis with a
+weight and a bias (the public extractor's ``LayerNorm(V)``) a :class:`VertexLayerNorm` (the fused SPAdaIN op on
+``(B, C, V)`` features, in their own dtype and layout; ``F.layer_norm`` on anything else), each holding the same
+Parameters under the same names.
 
 Layouts. On CUDA the library's ops are fastest on channels-last ``(B, C, V)`` tensors (memory ``(B, V, C)``), and a
 model that converts back and forth between its modules pays a copy each way. So on the model's first forward
@@ -46,7 +49,7 @@ from torch import nn
 from torch.overrides import TorchFunctionMode
 from torch.utils import _pytree
 
-from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexSelfAttention
+from .modules import Conv1x1, SPAdaIN, SPAdaINResBlock, VertexLayerNorm, VertexSelfAttention
 
 #: The verification's tolerance, relative to the largest output magnitude (float64 on both sides: the replacement's
 #: folded weights and fused ops round differently, ~1e-14; a change of maths moves outputs by orders more).
@@ -83,6 +86,20 @@ def _as_conv1x1(conv: nn.Conv1d) -> Conv1x1:
     """A :class:`Conv1x1` holding ``conv``'s Parameters, buffers and hooks (its own dicts of the same objects)."""
     new = Conv1x1.__new__(Conv1x1)
     new.__dict__.update({k: (v.copy() if isinstance(v, dict) else v) for k, v in conv.__dict__.items()})
+    return new
+
+
+def _vertex_norm(norm) -> bool:
+    """An ``nn.LayerNorm`` itself over one axis with a weight and a bias: the public extractor's ``LayerNorm(V)``."""
+    return (type(norm) is nn.LayerNorm and len(norm.normalized_shape) == 1 and norm.weight is not None
+            and norm.bias is not None)
+
+
+def _as_vertex_norm(norm: nn.LayerNorm, backend: Optional[str]) -> VertexLayerNorm:
+    """A :class:`VertexLayerNorm` holding ``norm``'s Parameters and hooks (its own dicts of the same objects)."""
+    new = VertexLayerNorm.__new__(VertexLayerNorm)
+    new.__dict__.update({k: (v.copy() if isinstance(v, dict) else v) for k, v in norm.__dict__.items()})
+    new.backend = backend
     return new
 
 
@@ -219,6 +236,11 @@ def _patch(parent: nn.Module, prefix: str, backend: Optional[str], report: dict)
             setattr(parent, name, new)
             report["convs"].append((path, new))
             continue
+        if _vertex_norm(child):
+            new = _as_vertex_norm(child, backend)
+            setattr(parent, name, new)
+            report["norms"].append((path, new))
+            continue
         kind = next((k for k in _KINDS if all(hasattr(child, n) for n in k[1])), None)
         if kind is None or isinstance(child, kind[4]):
             if kind is None:
@@ -248,22 +270,22 @@ def patch(model: nn.Module, *, backend: Optional[str] = None, channels_last: Opt
           verbose: bool = False) -> int:
     """Replace, in place, every attention, SPAdaIN and residual block inside ``model`` that computes what this
     library's module computes (module docstring), after checking that it does, and the 1x1 ``Conv1d`` layers by
-    :class:`Conv1x1`.
+    :class:`Conv1x1` and the ``nn.LayerNorm`` layers over one axis by :class:`VertexLayerNorm`.
 
-    Returns the number of blocks replaced (a residual block counts with its three SPAdaINs; the convs are not
-    counted). ``model`` itself is never replaced (only its descendants), and a second call replaces nothing. A
+    Returns the number of blocks replaced (a residual block counts with its three SPAdaINs; the convs and norms are
+    not counted). ``model`` itself is never replaced (only its descendants), and a second call replaces nothing. A
     candidate left as it is raises a ``UserWarning`` naming it and why. ``backend`` is passed to the new modules
     (``None``: environment or auto). ``channels_last``: hand activations channels-last between the modules placed
     here (module docstring); ``None``: where the model runs on CUDA, ``False``: never, ``True``: on every device (the
     same values; the CPU gains nothing from it). ``verbose``: print what was replaced and what was left, and the
     layout plan once the first forward has made it.
     """
-    report = {"convs": [], "blocks": [], "left": []}
+    report = {"convs": [], "norms": [], "blocks": [], "left": []}
     _patch(model, "", backend, report)
     for path, cls, label, reason in report["left"]:
         warnings.warn(f"aniformer_kernels.patch: left {path} ({cls}, named like a {label}) as it is: {reason}",
                       stacklevel=2)
-    placed = report["convs"] + [(p, m) for p, _, m in report["blocks"] if m is not None]
+    placed = report["convs"] + report["norms"] + [(p, m) for p, _, m in report["blocks"] if m is not None]
     for _, m in placed:
         m.out_layout = "channels_first"          # the original's layout until the first forward plans
     planner = getattr(model, "_aniformer_layout_planner", None)
@@ -282,7 +304,8 @@ def _summary(report) -> str:
     blocks, convs, left = report["blocks"], report["convs"], report["left"]
     lines = [f"patch: replaced {len(blocks)} blocks"]
     lines += [f"  {path}: {label}" for path, label, _ in blocks]
-    lines.append(f"1x1 Conv1d -> Conv1x1: {len(convs)}" + (f" ({', '.join(p for p, _ in convs)})" if convs else ""))
+    for kind, swapped in (("1x1 Conv1d -> Conv1x1", convs), ("LayerNorm -> VertexLayerNorm", report["norms"])):
+        lines.append(f"{kind}: {len(swapped)}" + (f" ({', '.join(p for p, _ in swapped)})" if swapped else ""))
     lines.append(f"left as is: {len(left)}")
     lines += [f"  {path} ({cls}): {reason}" for path, cls, _, reason in left]
     return "\n".join(lines)

@@ -53,6 +53,70 @@ def test_fresh_attention_block_is_identity():
     torch.testing.assert_close(block(x), x, rtol=0, atol=0)
 
 
+def _vertex_norm_pair(V, seed=5):
+    """(nn.LayerNorm(V), the VertexLayerNorm that patch() makes of it): float64, random affine, same Parameters."""
+    norm = nn.LayerNorm(V).double()
+    with torch.no_grad():
+        norm.weight.copy_(_randn(V, seed=seed, dtype=torch.float64))
+        norm.bias.copy_(_randn(V, seed=seed + 1, dtype=torch.float64))
+    holder = nn.Sequential(copy.deepcopy(norm))
+    ak.patch(holder, backend=REF)
+    assert type(holder[0]) is ak.VertexLayerNorm
+    return norm, holder[0]
+
+
+@pytest.mark.parametrize("V", [1, 7, 37])
+@pytest.mark.parametrize("layout", ["channels_first", "channels_last", "strided"])
+def test_vertex_layer_norm_equals_layer_norm_float64(V, layout):
+    norm, ours = _vertex_norm_pair(V)
+    base = _randn(3, 5, 2 * V, seed=7, dtype=torch.float64) * 3 + 1
+    x = {"channels_first": base[:, :, :V].contiguous(),
+         "channels_last": base[:, :, :V].transpose(1, 2).contiguous().transpose(1, 2),
+         "strided": base[:, :, ::2]}[layout].requires_grad_()
+    g = _randn(3, 5, V, seed=8, dtype=torch.float64)
+    want = norm(x)
+    got = ours(x)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    grads = torch.autograd.grad(got, (x, ours.weight, ours.bias), g)
+    wanted = torch.autograd.grad(want, (x, norm.weight, norm.bias), g)
+    for name, a, b in zip(("x", "weight", "bias"), grads, wanted):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+
+
+def test_vertex_layer_norm_gradcheck():
+    _, ours = _vertex_norm_pair(6)
+    x = _randn(2, 3, 6, seed=9, dtype=torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(lambda x, w, b: ak.VertexLayerNorm.forward(ours, x), (x, ours.weight, ours.bias))
+
+
+def test_vertex_layer_norm_other_inputs_take_layer_norm():
+    norm, ours = _vertex_norm_pair(7)
+    for shape in [(4, 7), (2, 3, 5, 7)]:
+        x = _randn(*shape, seed=10, dtype=torch.float64)
+        torch.testing.assert_close(ours(x), norm(x), rtol=0, atol=0)
+    with pytest.raises(RuntimeError, match="normalized_shape"):
+        ours(_randn(2, 3, 8, dtype=torch.float64))              # torch's own error, as the original's
+
+
+def test_vertex_layer_norm_keeps_a_half_input_dtype():
+    """Under autocast torch's layer norm returns float32; the fused op keeps x's dtype (statistics in float32)."""
+    norm, ours = _vertex_norm_pair(37)
+    norm.float(), ours.float()
+    x = _randn(2, 16, 37, seed=11).bfloat16()
+    got = ours(x)
+    assert got.dtype == torch.bfloat16
+    torch.testing.assert_close(got.float(), norm(x.float()), rtol=2 ** -7, atol=2 ** -7 * 4)
+
+
+def test_patch_swaps_only_plain_layer_norms_over_one_axis():
+    class MyNorm(nn.LayerNorm):
+        pass
+    holder = nn.Sequential(nn.LayerNorm(9), nn.LayerNorm((4, 9)), nn.LayerNorm(9, elementwise_affine=False),
+                           nn.LayerNorm(9, bias=False), MyNorm(9))
+    ak.patch(holder)
+    assert [type(m) for m in holder] == [ak.VertexLayerNorm, nn.LayerNorm, nn.LayerNorm, nn.LayerNorm, MyNorm]
+
+
 # ---------------------------------------------------------------- patch()
 
 N_PATCHED = 4 + 4 + 4 * 3       # attention blocks, residual blocks, and the three SPAdaINs of each residual block

@@ -1,7 +1,8 @@
-"""``patch()`` puts a public-structure model on the fast path end to end: its 1x1 convs become ``Conv1x1`` holding the
-same Parameters, and activations stay channels-last between the modules it placed (planned on the first forward,
-forced on the CPU here with ``channels_last=True``) while the model's own code and its output see channels-first
-tensors. Same outputs, gradients and optimizer steps as the original in float32."""
+"""``patch()`` puts a public-structure model on the fast path end to end: its 1x1 convs become ``Conv1x1`` and its
+``LayerNorm(V)``s ``VertexLayerNorm``, holding the same Parameters, and activations stay channels-last between the
+modules it placed (planned on the first forward, forced on the CPU here with ``channels_last=True``) while the
+model's own code and its output see channels-first tensors. Same outputs, gradients and optimizer steps as the
+original in float32."""
 
 import copy
 
@@ -75,7 +76,12 @@ def test_patched_public_model_is_channels_last_between_its_modules():
     for i in range(1, 4):
         assert seen[f"decoder.spadain_block{i}"], i
     assert seen["decoder.spadain_block4"]                               # read by conv5 only
-    assert not seen["decoder.conv5"] and not seen["encoder.conv3"]       # read by the model's own code
+    norms = [n for n, m in model.named_modules() if isinstance(m, nn.LayerNorm)]
+    assert len(norms) == 6 and all(type(model.get_submodule(n)) is ak.VertexLayerNorm for n in norms)
+    for i in range(1, 4):
+        assert seen[f"encoder.conv{i}"], i                              # read by its VertexLayerNorm only
+        assert not seen[f"encoder.norm{i}"], i                          # read by the model's own ReLU
+    assert not seen["decoder.conv5"]                                    # read by the model's own code
     assert got.is_contiguous() == want.is_contiguous()
 
 

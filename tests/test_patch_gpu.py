@@ -126,3 +126,34 @@ def test_optimize_training_steps_match_eager_steps():
         assert (p - q).abs().max().item() <= 2 * floor + 0.05 * moved + 1e-6, (name, floor, moved)
     with pytest.warns(UserWarning, match="differ from the example"):
         fast(driving[:1], target[:1])                                      # another shape: eager, saying why
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_vertex_layer_norm_within_twice_torchs_error(dtype, channels_last):
+    """The public extractor's widest norm (B·T = 6, C = 1,024, V = 6,890): output and gradients of x, weight and
+    bias against float64, each within 2x the error of torch's layer norm on the same half inputs."""
+    g = torch.Generator(device="cuda").manual_seed(3)
+    Vn = 6890
+    norm = torch.nn.LayerNorm(Vn).cuda()
+    with torch.no_grad():
+        norm.weight.copy_(1 + 0.3 * torch.randn(Vn, generator=g, device="cuda"))
+        norm.bias.copy_(0.3 * torch.randn(Vn, generator=g, device="cuda"))
+    holder = torch.nn.Sequential(copy.deepcopy(norm))
+    ak.patch(holder)
+    ours = holder[0]
+    x = (2 + 3 * torch.randn(6, 1024, Vn, generator=g, device="cuda")).to(dtype)
+    if channels_last:
+        x = x.transpose(1, 2).contiguous().transpose(1, 2)
+    grad = torch.randn(6, 1024, Vn, generator=g, device="cuda").to(dtype)
+    exact = copy.deepcopy(norm).double()
+    results = {}
+    for name, mod, inp, gr in (("exact", exact, x.double(), grad.double()), ("torch", norm, x, grad),
+                               ("ours", ours, x, grad)):
+        inp = inp.detach().requires_grad_()
+        y = mod(inp)
+        results[name] = (y, *torch.autograd.grad(y, (inp, mod.weight, mod.bias), gr.to(y.dtype)))
+    assert results["ours"][0].dtype == dtype
+    for i, what in enumerate(("y", "dx", "dweight", "dbias")):
+        ours_err, torch_err = (_err(results[k][i], results["exact"][i]) for k in ("ours", "torch"))
+        assert ours_err <= 2 * torch_err + 1e-6, (what, ours_err, torch_err)
