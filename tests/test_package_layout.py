@@ -125,7 +125,7 @@ def test_public_api():
 
     assert sorted(ak.__all__) == sorted([
         "vertex_attention", "spadain", "spadain_dual", "pointwise_conv", "Conv1x1", "VertexSelfAttention", "SPAdaIN",
-        "SPAdaINResBlock", "patch", "optimize", "available_backends", "explain_backend", "unsupported",
+        "SPAdaINResBlock", "VertexLayerNorm", "patch", "optimize", "available_backends", "explain_backend", "unsupported",
         "BackendUnavailableError"])
     assert all(callable(getattr(ak, name)) for name in ak.__all__)
     assert not any(hasattr(ak, name) for name in ("is_channels_last", "to_channels_last", "pointwise_conv_split",
