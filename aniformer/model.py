@@ -55,7 +55,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from aniformer_kernels import Conv1x1, SPAdaINResBlock, VertexSelfAttention, pointwise_conv, spadain, unsupported
+from aniformer_kernels import (Conv1x1, SPAdaINResBlock, VertexLayerNorm, VertexSelfAttention, pointwise_conv, spadain,
+                               unsupported)
 from aniformer_kernels.layout import to_channels_last
 
 _EXTRACTOR_WIDTHS = (64, 128)
@@ -66,7 +67,8 @@ class FeatureExtractor(nn.Module):
     vertex axis and a ReLU.
 
     ``norm="instance"``: ``InstanceNorm1d`` (per channel over V, biased variance, eps 1e-5, no affine): any V.
-    ``norm="layer"``: ``LayerNorm(n_vertices)`` over V with a per-vertex affine, as the public code; V is fixed.
+    ``norm="layer"``: ``LayerNorm(n_vertices)`` over V with a per-vertex affine, as the public code (the library's
+    ``VertexLayerNorm``: the fused norm in the features' dtype and layout); V is fixed.
 
     ``forward(x, frame_embed=None, channels_last=False)``. ``frame_embed`` ``(T, C)``, with the instance norm only:
     x holds clips of T frames (``B = N * T``, element b is frame ``b % T``) and ``E[b % T]`` is added before the last
@@ -89,7 +91,7 @@ class FeatureExtractor(nn.Module):
         for i in range(3):
             setattr(self, f"conv{i + 1}", Conv1x1(widths[i], widths[i + 1]))
             setattr(self, f"norm{i + 1}", nn.InstanceNorm1d(widths[i + 1]) if norm == "instance"
-                    else nn.LayerNorm(n_vertices))
+                    else VertexLayerNorm(n_vertices, backend=backend))
         self.backend = backend
 
     def forward(self, x: torch.Tensor, frame_embed: Optional[torch.Tensor] = None, *,
