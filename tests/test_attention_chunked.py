@@ -924,6 +924,36 @@ def test_gpu_copy_groups_of_the_whole_batch(C, grad_layout):
         assert _err(a, b) <= limit and _err(a, c.double()) <= limit, (name, _err(a, b), _err(a, c.double()), limit)
 
 
+@pytest.mark.slow
+def test_describe_counts_the_launches_the_drivers_make(monkeypatch):
+    """``describe`` counts the chunks from the plan; the drivers walk them. On the fused path (forced on the CPU),
+    with a 1 MiB bound that cuts V = 1,000 into several forward chunks and backward key chunks per element, the
+    counts it reports equal the score kernels' launches of one forward and one backward (channels-first inputs:
+    the forward's copy group and the backward's per-element copies)."""
+    from aniformer_kernels.triton import attention as triton_attention
+    monkeypatch.setenv(config.WORKSPACE_ENV, "1")
+    for module in (heuristics, _chunked):
+        monkeypatch.setattr(module, "fused_scores", lambda dtype, device: True)
+    launches = {"_scores_fwd": 0, "_scores_bwd": 0}
+    for module, name in ((_chunked, "_scores_fwd"), (_chunked, "_scores_bwd")):
+        kernel = getattr(module, name)
+
+        class Counted:
+            def __getitem__(self, grid, kernel=kernel, name=name):
+                launches[name] += 1
+                return kernel[grid]
+        monkeypatch.setattr(module, name, Counted())
+    q, k, v, grad = _inputs(2, 16, 16, 1000, seed=4)
+    text = triton_attention.describe(q, k, v)
+    out, lse = _chunked.chunked_forward(q, k, v, 1.0)
+    forward = launches["_scores_fwd"]
+    _chunked.chunked_backward(grad, q, k, v, out, lse, 1.0)
+    per_element = launches["_scores_bwd"] // 2
+    assert forward > 2 and per_element > 1 and launches["_scores_bwd"] == 2 * per_element, launches
+    assert f"forward {forward} chunks, backward {per_element} key chunks per element ({2 * per_element} in all)" \
+        in text, (text, launches)
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32], ids=["bf16", "fp16", "fp32"])
 @pytest.mark.parametrize("V", [37, 3889, 6890])
