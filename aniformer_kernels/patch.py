@@ -82,10 +82,12 @@ def _plain_1x1(conv) -> bool:
             and conv.dilation == (1,) and conv.groups == 1)
 
 
-def _as_conv1x1(conv: nn.Conv1d) -> Conv1x1:
-    """A :class:`Conv1x1` holding ``conv``'s Parameters, buffers and hooks (its own dicts of the same objects)."""
-    new = Conv1x1.__new__(Conv1x1)
-    new.__dict__.update({k: (v.copy() if isinstance(v, dict) else v) for k, v in conv.__dict__.items()})
+def _retyped(module: nn.Module, cls, **attrs) -> nn.Module:
+    """An instance of ``cls`` (a subclass of ``module``'s class) holding ``module``'s Parameters, buffers and hooks
+    (its own dicts of the same objects), with ``attrs`` set on it."""
+    new = cls.__new__(cls)
+    new.__dict__.update({k: (v.copy() if isinstance(v, dict) else v) for k, v in module.__dict__.items()})
+    new.__dict__.update(attrs)
     return new
 
 
@@ -93,14 +95,6 @@ def _vertex_norm(norm) -> bool:
     """An ``nn.LayerNorm`` itself over one axis with a weight and a bias: the public extractor's ``LayerNorm(V)``."""
     return (type(norm) is nn.LayerNorm and len(norm.normalized_shape) == 1 and norm.weight is not None
             and norm.bias is not None)
-
-
-def _as_vertex_norm(norm: nn.LayerNorm, backend: Optional[str]) -> VertexLayerNorm:
-    """A :class:`VertexLayerNorm` holding ``norm``'s Parameters and hooks (its own dicts of the same objects)."""
-    new = VertexLayerNorm.__new__(VertexLayerNorm)
-    new.__dict__.update({k: (v.copy() if isinstance(v, dict) else v) for k, v in norm.__dict__.items()})
-    new.backend = backend
-    return new
 
 
 def _need_1x1(m: nn.Module, names) -> List[nn.Conv1d]:
@@ -150,7 +144,7 @@ def _resblock(m: nn.Module, backend: Optional[str]) -> nn.Module:
         if not _is_1x1(parts[n]):
             raise _Reject(f"{n} is not a 1x1 Conv1d with bias")
         if _plain_1x1(parts[n]):
-            parts[n] = _as_conv1x1(parts[n])
+            parts[n] = _retyped(parts[n], Conv1x1)
     return _around(SPAdaINResBlock, **parts)
 
 
@@ -232,12 +226,12 @@ def _patch(parent: nn.Module, prefix: str, backend: Optional[str], report: dict)
     for name, child in list(parent.named_children()):
         path = f"{prefix}{name}"
         if _plain_1x1(child):
-            new = _as_conv1x1(child)
+            new = _retyped(child, Conv1x1)
             setattr(parent, name, new)
             report["convs"].append((path, new))
             continue
         if _vertex_norm(child):
-            new = _as_vertex_norm(child, backend)
+            new = _retyped(child, VertexLayerNorm, backend=backend)
             setattr(parent, name, new)
             report["norms"].append((path, new))
             continue
