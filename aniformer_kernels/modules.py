@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Dict, Optional, Tuple
+from typing import Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -145,10 +145,10 @@ class VertexLayerNorm(nn.LayerNorm):
     scales and shifts every vertex by ``weight[v]``, ``bias[v]``: SPAdaIN with the two-channel condition
     ``(weight; bias)``, broadcast over the batch, and the modulation convs that pick one channel each.
 
-    Under autocast torch runs ``layer_norm`` in float32: it keeps a float32 copy of its input for the backward and
-    hands a float32 result to what follows. Here x is read in its own dtype and the result is written in it (the
-    statistics in float32), which halves what a bfloat16 model keeps of the public extractor's three norms and the
-    ReLUs after them. Any other input (not three-dimensional, or a last axis other than ``normalized_shape``) goes
+    Under CUDA autocast torch runs ``layer_norm`` in float32: it keeps a float32 copy of its input for the backward
+    and hands a float32 result to what follows. Here x is read in its own dtype and the result is written in it
+    (the statistics in float32), which halves what a bfloat16 model keeps of the public extractor's three norms and
+    the ReLUs after them. Any other input (not three-dimensional, or a last axis other than ``normalized_shape``) goes
     to ``F.layer_norm``, as the original. ``out_layout``: see the module's note."""
 
     out_layout: Optional[str] = None
@@ -167,20 +167,11 @@ class VertexLayerNorm(nn.LayerNorm):
         return _in_layout(y, self.out_layout)
 
 
-#: One 2 x 2 identity per (device, dtype), made outside CUDA-graph capture (a tensor made during a capture holds
-#: its values only once the graph replays).
-_EYES: Dict[Tuple[torch.device, torch.dtype], torch.Tensor] = {}
-
-
 def _channel_picks(C: int, like: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The modulation weights (C, 2) that take channel 0 and channel 1 of the condition, and a (C,) zero bias, in
-    ``like``'s device and dtype: views of one 2 x 2 identity."""
-    key = (like.device, like.dtype)
-    eye = _EYES.get(key)
-    if eye is None:
-        eye = torch.eye(2, device=like.device, dtype=like.dtype)
-        if not (like.is_cuda and torch.cuda.is_current_stream_capturing()):
-            _EYES[key] = eye
+    ``like``'s device and dtype: views of one 2 x 2 identity, made at each call (one small kernel; a cached one
+    made during a CUDA-graph capture would hold its values only once the graph replays)."""
+    eye = torch.eye(2, device=like.device, dtype=like.dtype)
     return eye[0].expand(C, 2), eye[1].expand(C, 2), eye[0, 1].expand(C)
 
 

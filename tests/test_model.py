@@ -241,10 +241,12 @@ def test_maxpool_vertex_order():
 
 # ---------------------------------------------------------------- torch.compile and checkpointing
 
-def test_torch_compile_fullgraph():
+@pytest.mark.parametrize("norm", ["instance", "layer"])
+def test_torch_compile_fullgraph(norm):
     """Inductor on CPU, one graph for the whole model (the ops' fake impls; their autograd under AOTAutograd is
-    covered by the opchecks in test_reference_ops.py)."""
-    model = _small(encoder_channels=(32, 16, 16, 16))
+    covered by the opchecks in test_reference_ops.py), with either extractor norm."""
+    options = dict(extractor_norm="layer", n_vertices=9) if norm == "layer" else {}
+    model = _small(encoder_channels=(32, 16, 16, 16), **options)
     driving, target = _mesh_pair(N=2, T=2, Vd=9)
     compiled = torch.compile(model, fullgraph=True)
     with torch.no_grad():
