@@ -230,7 +230,7 @@ def chunked_forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: fl
     rows_t, block, one_pass, warps = softmax_fwd_tiles(Vp)
     p_buf = torch.empty((g, n, Vp), dtype=q.dtype, device=q.device)   # P of one chunk, reused
     # Buffers are freed (del) as soon as they are dead: the caching allocator's peak is what workspace_bytes bounds.
-    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl):
+    for b0, b1, qg, kg, vg in _grouped_operands((q, k, v), g, None if cl else Vp):
         gb = b1 - b0
         for i0 in range(0, V, n):
             # In place a chunk has only its valid query rows; the copies have padded rows up to Vp (computed, dropped).
@@ -262,21 +262,25 @@ def _channels_last_copy(x: torch.Tensor) -> torch.Tensor:
     return dense_copy(x, channels_last=True)
 
 
-def _backward_operands(q, k, v, grad_out, g: int, pad_to: Optional[int] = None):
-    """Per group of ``g`` batch elements ``(b0, b1, qg, kg, vg, dog)``: the operands the backward's kernels read.
-    ``pad_to`` None (the fused path, or q, k, v all channels-last): each operand in place where it is
-    :func:`channels_last`, else a channels-last copy made once per copy group (:func:`.heuristics.copy_group`: as
-    many whole elements as ``COPY_BYTES`` holds, so one copy launch serves several groups) and viewed per group;
-    ``pad_to`` = Vp: the GEMM path's zero-padded channels-first copies (:func:`_padded`), per group."""
-    ts = (q, k, v, grad_out)
-    B, V = q.shape[0], q.shape[2]
+def _grouped_operands(ts, g: int, pad_to: Optional[int] = None, copy_all: bool = False):
+    """Per group of ``g`` batch elements ``(b0, b1, *operands)``: the operands ``ts`` (logical (B, C, V) tensors:
+    q, k, v and, in the backward, dO) as the kernels read them. ``pad_to`` None (the fused path, or every operand
+    channels-last): each operand in place where it is :func:`channels_last`, else a channels-last copy made once
+    per copy group (:func:`.heuristics.copy_group`: as many whole elements as ``COPY_BYTES`` holds, so one copy
+    launch serves several groups) and viewed per group; ``copy_all`` (the fused forward): every operand is copied
+    when any is not channels-last. ``pad_to`` = Vp: the GEMM path's zero-padded channels-first copies
+    (:func:`_padded`: the inputs themselves when aligned and dense), per group. A copy group's copies die when the
+    caller moves on to the next."""
+    B, V = ts[0].shape[0], ts[0].shape[2]
     if pad_to is not None:
         for b0 in range(0, B, g):
             b1 = min(B, b0 + g)
             yield (b0, b1, *(_padded(t[b0:b1], pad_to) for t in ts))
         return
     copied = [not channels_last(t) for t in ts]
-    gc = copy_group(B, sum(t.shape[1] for t, c in zip(ts, copied) if c), V, q.dtype, g)
+    if copy_all and any(copied):
+        copied = [True] * len(ts)
+    gc = copy_group(B, sum(t.shape[1] for t, c in zip(ts, copied) if c), V, ts[0].dtype, g)
     for c0 in range(0, B, gc):
         c1 = min(B, c0 + gc)
         group = [_channels_last_copy(t[c0:c1]) if c else t[c0:c1] for t, c in zip(ts, copied)]
@@ -284,23 +288,6 @@ def _backward_operands(q, k, v, grad_out, g: int, pad_to: Optional[int] = None):
             b1 = min(c1, b0 + g)
             yield (b0, b1, *(x[b0 - c0:b1 - c0] for x in group))
         del group
-
-
-def _operand_groups(q, k, v, g: int, Vp: int, cl: bool, fused: bool = False):
-    """Per group of ``g`` batch elements ``(b0, b1, qg, kg, vg)``: channels-last inputs as (b1 - b0, C, V) views
-    with strides (s_b, 1, s_v); otherwise copies: for the ``fused`` kernels channels-last ones (their operand tiles
-    are then rows of channels, the layout their TMA and Gluon paths read), for the GEMM path (b1 - b0, C, Vp)
-    zero-padded channels-first ones, strides (C*Vp, Vp, 1) (or the inputs themselves when aligned and dense). A
-    group's copies die when the caller moves on to the next."""
-    B = q.shape[0]
-    for b0 in range(0, B, g):
-        b1 = min(B, b0 + g)
-        if cl:
-            yield b0, b1, q[b0:b1], k[b0:b1], v[b0:b1]
-        elif fused:
-            yield b0, b1, _channels_last_copy(q[b0:b1]), _channels_last_copy(k[b0:b1]), _channels_last_copy(v[b0:b1])
-        else:
-            yield b0, b1, _padded(q[b0:b1], Vp), _padded(k[b0:b1], Vp), _padded(v[b0:b1], Vp)
 
 
 def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[int], split: Optional[int],
@@ -326,7 +313,7 @@ def _fused_forward(q, k, v, out, lse, scale: float, cl: bool, chunk: Optional[in
     l_buf = torch.empty_like(m_buf)
     bucket, prec = min(next_power_of_2(Vp), 8192), _flash.precision(q.dtype)
     part = None   # the PV split partials (float32), allocated when a chunk splits
-    for b0, b1, qg, kg, vg in _operand_groups(q, k, v, g, Vp, cl, fused=True):
+    for b0, b1, qg, kg, vg in _grouped_operands((q, k, v), g, copy_all=True):
         gb = b1 - b0
         ob, lb = out[b0:b1], lse[b0:b1]
         tma = use_tma(qg, kg, vg, p_buf)   # the group's tensors; each chunk's P' starts p_buf
@@ -380,7 +367,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     Layout: when q, k and v are all :func:`channels_last` they are read in place (grad_out too, or a channels-last
     copy of it when it is not); otherwise the fused path reads each operand in place where it is channels-last and
     a channels-last copy where it is not, and the GEMM path zero-padded channels-first copies
-    (:func:`_backward_operands`: the channels-last copies per copy group of whole elements, the padded ones per
+    (:func:`_grouped_operands`: the channels-last copies per copy group of whole elements, the padded ones per
     group). dq, dk, dv are channels-last (contiguous (B, V, C) memory, returned as (B, C, V) transposes), written in
     place, on the fused path and for channels-last inputs, else ``empty_like`` the inputs. ``out``
     is only read by the delta reduction, in any layout; ``delta`` (B, V) float32, when given, is that reduction's
@@ -414,7 +401,7 @@ def chunked_backward(grad_out: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v
     if not single:    # float32 dk, dv accumulators: (g, C, Vp) channels-first, or (g, V, C) channels-last
         dk_acc = torch.empty((g, V, C) if rows_cl else (g, C, Vp), dtype=acc, device=dev)
         dv_acc = torch.empty((g, V, Cv) if rows_cl else (g, Cv, Vp), dtype=acc, device=dev)
-    for b0, b1, qg, kg, vg, dog in _backward_operands(q, k, v, grad_out, g, None if rows_cl else Vp):
+    for b0, b1, qg, kg, vg, dog in _grouped_operands((q, k, v, grad_out), g, None if rows_cl else Vp):
         gb = b1 - b0
         tma = fused and use_tma(qg, kg, dog, vg, p_buf, ds_buf)   # read and written by every chunk's _scores_bwd
         if not single:
@@ -492,7 +479,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     input dtype (cuBLAS's sm90 kernels; its float32-output ones are sm80's: 293 TFLOP/s at 6,890 on the H100).
     Same FLOPs; same roundings (every product accumulates in float32 and is rounded to the dtype once). One
     batch element per group (``heuristics.plan`` gives g = 1 whenever several chunks are needed); operands that
-    are not channels-last are copied channels-last per copy group of whole elements (:func:`_backward_operands`).
+    are not channels-last are copied channels-last per copy group of whole elements (:func:`_grouped_operands`).
 
     The short chunk (V not a multiple of n) comes first, and its GEMMs run over its keys rounded up to ``PAD``:
     the dv and dk GEMMs' extra output rows land on the next chunk's first rows, which that chunk's GEMMs then
@@ -505,7 +492,7 @@ def _key_chunked_backward(q, k, v, grad_out, lse, delta, dq, dk, dv, p_buf, ds_b
     Cv = v.shape[1]
     dq_acc = torch.empty((1, V, C), dtype=acc_dtype(q.dtype), device=q.device)
     prec = _flash.precision(q.dtype)
-    for b, _, qg, kg, vg, dog in _backward_operands(q, k, v, grad_out, 1):
+    for b, _, qg, kg, vg, dog in _grouped_operands((q, k, v, grad_out), 1):
         # Once per element: a key chunk's k and v start j0 rows on, and their row strides passed the check already;
         # the P and dS views start at their buffers with rows of n_p (a multiple of PAD) elements.
         tma = use_tma(qg, kg, dog, vg, p_buf, ds_buf)
